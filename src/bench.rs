@@ -1,0 +1,329 @@
+//! `visage bench`: the engine benchmark table.
+//!
+//! For the procedural face at several sizes and for every mesh file given on
+//! the command line it prints import, operator, assembly and factorisation
+//! times, factor size, one 3-column solve, per-frame times (median and p95
+//! over a smooth 100-frame expression sequence, cold and warm-started),
+//! solves per frame and memory. For the ICT-FaceKit face it also prints the
+//! fidelity against the twelve real expressions. Single thread, wall clock.
+
+use crate::deform::{DeformOptions, DeformationSession, Workspace};
+use crate::mesh::{self, Mesh, MeshLimits};
+use crate::sample::{self, SampleFace};
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+/// ICT-FaceKit vertex ids of the 16 features (shared/data manifest order).
+pub const ICT_FEATURES: [usize; 16] = [268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518];
+/// MediaPipe canonical-face vertex ids of the 16 features.
+pub const MEDIAPIPE_FEATURES: [usize; 16] = [70, 107, 336, 300, 33, 133, 362, 263, 1, 129, 358, 2, 61, 291, 0, 17];
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let k = ((v.len() - 1) as f64 * p).round() as usize;
+    v[k]
+}
+
+/// Peak resident set size of this process so far, MB (Linux; 0 elsewhere).
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(0.0)
+}
+
+/// One row of the table.
+struct Row {
+    name: String,
+    vertices: usize,
+    triangles: usize,
+    import_ms: f64,
+    session: DeformationSession,
+    solve_ms: f64,
+    bare_ms: f64,
+    cold: (f64, f64, f64),
+    warm: (f64, f64, f64),
+    peak_mb: f64,
+}
+
+/// The smooth expression sequence on a mesh whose features follow the
+/// sample order: the sample clip scaled by the mouth-width ratio.
+pub fn sequence(session: &DeformationSession, frames: usize) -> Vec<Vec<[f64; 3]>> {
+    let rest = session.feature_rest();
+    let width = if rest.len() == 16 { crate::geom::norm(crate::geom::sub(rest[13], rest[12])) / 5.0 } else { session.summary().diagonal / 25.0 };
+    (0..frames)
+        .map(|k| {
+            let d = sample::clip_displacements(k as f64 / 25.0 % sample::CLIP_SECONDS);
+            (0..rest.len()).map(|j| crate::geom::scale(d[j % 16], width)).collect()
+        })
+        .collect()
+}
+
+fn time_frames(session: &DeformationSession, seq: &[Vec<[f64; 3]>], warm: bool) -> (f64, f64, f64) {
+    let mut ws = Workspace::default();
+    let mut times = Vec::new();
+    let mut iters = Vec::new();
+    let mut prev = None;
+    for d in seq {
+        let t = Instant::now();
+        let Ok(frame) = session.solve(d, if warm { prev.as_ref() } else { None }, &mut ws) else { continue };
+        times.push(ms(t));
+        iters.push(frame.stats.iterations as f64);
+        prev = Some(frame.warm);
+    }
+    let med = percentile(&mut times.clone(), 0.5);
+    let p95 = percentile(&mut times, 0.95);
+    (med, p95, percentile(&mut iters, 0.5))
+}
+
+fn bare_solve_ms(session: &DeformationSession) -> f64 {
+    let f = session.factor();
+    let mut s = f.scratch(3);
+    let mut rhs = vec![1.0; 3 * f.dim()];
+    let mut times: Vec<f64> = (0..15)
+        .map(|_| {
+            let t = Instant::now();
+            f.solve_in_place(&mut rhs, 3, &mut s);
+            ms(t)
+        })
+        .collect();
+    percentile(&mut times, 0.5)
+}
+
+fn one_solve_ms(session: &DeformationSession) -> f64 {
+    // One iteration = one 3-column solve plus O(#F) right-hand-side work.
+    let mut ws = Workspace::default();
+    let d = vec![[0.0; 3]; session.feature_count()];
+    let mut times: Vec<f64> = (0..15)
+        .map(|_| {
+            let t = Instant::now();
+            let _ = session.solve(&d, None, &mut ws);
+            ms(t)
+        })
+        .collect();
+    percentile(&mut times, 0.5)
+}
+
+fn measure(name: String, mesh: Mesh, features: &[usize], import_ms: f64, options: &DeformOptions, anchors: &[usize]) -> Result<Row, String> {
+    let session = DeformationSession::new(&mesh, features, anchors, options.clone()).map_err(|e| format!("{name}: {e}"))?;
+    let peak_mb = peak_rss_mb();
+    let seq = sequence(&session, 100);
+    let solve_ms = one_solve_ms(&session);
+    let bare_ms = bare_solve_ms(&session);
+    let cold = time_frames(&session, &seq, false);
+    let warm = time_frames(&session, &seq, true);
+    Ok(Row { name, vertices: mesh.positions.len(), triangles: mesh.triangles.len(), import_ms, session, solve_ms, bare_ms, cold, warm, peak_mb })
+}
+
+fn load_file(path: &Path) -> Result<(Mesh, f64), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let t = Instant::now();
+    let imported = mesh::import(&bytes, mesh::MeshFormat::detect(None, &bytes), &MeshLimits::default(), None).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok((imported.mesh, ms(t)))
+}
+
+/// Features for a mesh file: ICT or MediaPipe ids when the vertex count
+/// matches, else 16 vertices spread by farthest-point sampling.
+pub fn features_for(mesh: &Mesh) -> Vec<usize> {
+    match mesh.positions.len() {
+        11248 | 26719 => ICT_FEATURES.to_vec(),
+        468 => MEDIAPIPE_FEATURES.to_vec(),
+        n => {
+            let mut used = vec![false; n];
+            for t in &mesh.triangles {
+                for &i in t {
+                    used[i as usize] = true;
+                }
+            }
+            let first = (0..n).find(|&i| used[i]).unwrap_or(0);
+            let mut chosen = vec![first];
+            let mut dist: Vec<f64> = mesh.positions.iter().map(|p| crate::geom::norm(crate::geom::sub(*p, mesh.positions[first]))).collect();
+            while chosen.len() < 16.min(n) {
+                let next = (0..n).filter(|&i| used[i]).max_by(|&a, &b| dist[a].total_cmp(&dist[b])).unwrap_or(0);
+                chosen.push(next);
+                for (i, d) in dist.iter_mut().enumerate() {
+                    *d = d.min(crate::geom::norm(crate::geom::sub(mesh.positions[i], mesh.positions[next])));
+                }
+            }
+            chosen
+        }
+    }
+}
+
+fn table(rows: &[Row]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "| mesh | V | F | import ms | weld ms | operators ms | assembly ms | symbolic ms | numeric ms | build ms | factor nnz | factor MB | session MB | peak RSS MB | n×3 solve ms | 1 iteration ms | frame cold med/p95 ms | solves cold | frame warm med/p95 ms | solves warm |"
+    );
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for r in rows {
+        let m = r.session.summary();
+        let t = m.timings;
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} | {:.2} / {:.2} | {:.0} | {:.2} / {:.2} | {:.0} |",
+            r.name,
+            r.vertices,
+            r.triangles,
+            r.import_ms,
+            t.weld_ms,
+            t.operators_ms,
+            t.assembly_ms,
+            t.symbolic_ms,
+            t.numeric_ms,
+            r.import_ms + t.total_ms,
+            m.factor_nnz,
+            m.factor_bytes as f64 / 1e6,
+            m.session_bytes as f64 / 1e6,
+            r.peak_mb,
+            r.bare_ms,
+            r.solve_ms,
+            r.cold.0,
+            r.cold.1,
+            r.cold.2,
+            r.warm.0,
+            r.warm.1,
+            r.warm.2
+        );
+    }
+    s
+}
+
+/// Fidelity of 16-feature transfer against the ICT expressions.
+fn ict_fidelity(dir: &Path, neutral: &Mesh, label: &str, options: &DeformOptions, anchors: &[usize]) -> Result<String, String> {
+    let session = DeformationSession::new(neutral, &ICT_FEATURES, anchors, options.clone()).map_err(|e| e.to_string())?;
+    let mut s = String::new();
+    let _ = writeln!(s, "\nICT fidelity ({label}): vertex error over vertices 0-6705, mesh units (about cm)\n");
+    let _ = writeln!(s, "| expression | do-nothing mean / p95 | XY features mean / p95 | 3D features mean / p95 | solves XY / 3D |");
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|");
+    let mut entries: Vec<_> = std::fs::read_dir(dir).map_err(|e| e.to_string())?.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "obj")).collect();
+    entries.sort();
+    let mut ws = Workspace::default();
+    let mut sums = [0.0f64; 3];
+    for path in &entries {
+        let (expr, _) = load_file(path)?;
+        if expr.positions.len() != neutral.positions.len() {
+            continue;
+        }
+        let range = 0..6706.min(expr.positions.len());
+        let err = |pos: &[[f64; 3]]| -> (f64, f64) {
+            let mut e: Vec<f64> = range.clone().map(|i| crate::geom::norm(crate::geom::sub(pos[i], expr.positions[i]))).collect();
+            let mean = e.iter().sum::<f64>() / e.len() as f64;
+            (mean, percentile(&mut e, 0.95))
+        };
+        let base = err(&neutral.positions);
+        let d3: Vec<[f64; 3]> = ICT_FEATURES.iter().map(|&f| crate::geom::sub(expr.positions[f], neutral.positions[f])).collect();
+        let dxy: Vec<[f64; 3]> = d3.iter().map(|d| [d[0], d[1], 0.0]).collect();
+        let fxy = session.solve(&dxy, None, &mut ws).map_err(|e| e.to_string())?;
+        let f3 = session.solve(&d3, None, &mut ws).map_err(|e| e.to_string())?;
+        let exy = err(&fxy.positions);
+        let e3 = err(&f3.positions);
+        sums[0] += base.0;
+        sums[1] += exy.0;
+        sums[2] += e3.0;
+        let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let _ = writeln!(
+            s,
+            "| {name} | {:.4} / {:.4} | {:.4} / {:.4} | {:.4} / {:.4} | {} / {} |",
+            base.0, base.1, exy.0, exy.1, e3.0, e3.1, fxy.stats.iterations, f3.stats.iterations
+        );
+    }
+    let k = entries.len().max(1) as f64;
+    let _ = writeln!(s, "| **mean** | {:.4} | {:.4} | {:.4} | |", sums[0] / k, sums[1] / k, sums[2] / k);
+    Ok(s)
+}
+
+/// Vertices of the ICT face far from the features, used as anchors in the
+/// "anchored" variant: the outer boundary ring (scalp, ears, neck edge) —
+/// every boundary vertex farther than 40% of the diagonal from the nose tip.
+pub fn ict_anchors(mesh: &Mesh) -> Vec<usize> {
+    let adj = crate::laplacian::topology::FaceAdjacency::new(&mesh.triangles);
+    let nose = mesh.positions[ICT_FEATURES[8]];
+    let diag = mesh.diagonal();
+    let mut out = Vec::new();
+    let mut mark = vec![false; mesh.positions.len()];
+    for (f, t) in mesh.triangles.iter().enumerate() {
+        for k in 0..3 {
+            if adj.nbr[f][k] == crate::laplacian::topology::FaceAdjacency::NONE {
+                for v in [t[k], t[(k + 1) % 3]] {
+                    let v = v as usize;
+                    if !mark[v] && crate::geom::norm(crate::geom::sub(mesh.positions[v], nose)) > 0.4 * diag {
+                        mark[v] = true;
+                        out.push(v);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Runs the benchmark: procedural sizes (`sizes`), then each file.
+pub fn run(files: &[String], sizes: &[usize]) -> String {
+    let options = DeformOptions::default();
+    let mut out = String::new();
+    let mut rows = Vec::new();
+    for &n in sizes {
+        let t = Instant::now();
+        let face = SampleFace::new(n);
+        let gen_ms = ms(t);
+        match measure(format!("sample face {}k", n / 1000), face.mesh, &face.features, gen_ms, &options, &[]) {
+            Ok(r) => rows.push(r),
+            Err(e) => {
+                let _ = writeln!(out, "error: {e}");
+            }
+        }
+    }
+    for f in files {
+        let path = Path::new(f);
+        match load_file(path) {
+            Ok((mesh, import_ms)) => {
+                let features = features_for(&mesh);
+                let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                match measure(name, mesh, &features, import_ms, &options, &[]) {
+                    Ok(r) => rows.push(r),
+                    Err(e) => {
+                        let _ = writeln!(out, "error: {e}");
+                    }
+                }
+            }
+            Err(e) => {
+                let _ = writeln!(out, "error: {e}");
+            }
+        }
+    }
+    out.push_str(&table(&rows));
+    for f in files {
+        let path = Path::new(f);
+        let Some(dir) = path.parent().map(|p| p.join("expressions")) else { continue };
+        if !dir.is_dir() {
+            continue;
+        }
+        let Ok((mesh, _)) = load_file(path) else { continue };
+        if mesh.positions.len() != 11248 {
+            continue;
+        }
+        for (label, opts, anchors) in [
+            ("defaults: dual, fixed boundary, soft w_h = 10, eps = 1e-6", options.clone(), vec![]),
+            ("anchored: defaults + outer boundary ring held at rest", options.clone(), ict_anchors(&mesh)),
+        ] {
+            match ict_fidelity(&dir, &mesh, label, &opts, &anchors) {
+                Ok(s) => out.push_str(&s),
+                Err(e) => {
+                    let _ = writeln!(out, "error: {e}");
+                }
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,248 @@
+//! The session system: analyse once, solve many (spec §2.4–2.7).
+//!
+//! [`DeformationSession::new`] welds the mesh, finds the components that hold
+//! features, builds the operators, assembles the normal matrix
+//! `M = AᵀA = (L̃D)ᵀL̃D + w_h²S_HᵀS_H + w_a²S_AᵀS_A + εL_uᵀL_u` and factors it:
+//! the only step that can fail on the matrix. [`DeformationSession::solve`]
+//! then only assembles right-hand sides and runs triangular solves, so a
+//! session is `Send + Sync` and many frames are solved at once on different
+//! threads, each with its own [`Workspace`].
+//!
+//! Per frame, the rotation-invariant iteration `V ← Φ(V)` (solve with the
+//! current coordinates, then re-orient every coordinate along the new
+//! surface keeping its length) runs until the largest vertex move of one
+//! step, `max_i ‖Φ(V)_i − V_i‖`, is below the tolerance. The iteration is a
+//! fixed point, so it is accelerated with Anderson mixing (default memory 5):
+//! the stopping test and the returned state `Φ(V)` are exactly those of the
+//! plain iteration, only the points at which `Φ` is evaluated differ, and
+//! `iterations` counts every solve.
+
+mod anderson;
+pub mod factor;
+mod session;
+
+pub use session::{DeformationSession, SessionSummary, Workspace};
+
+use crate::laplacian::dual::BoundaryMode;
+use crate::mesh::MeshError;
+use serde::{Deserialize, Serialize};
+
+/// Which Laplacian the shape rows use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Domain {
+    /// Au et al.'s dual Laplacian on face centroids (default).
+    #[default]
+    Dual,
+    /// The cotangent Laplacian on vertices (paper Eqs. 1–3), a slow fallback.
+    Primal,
+}
+
+/// How handle targets are imposed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ConstraintKind {
+    /// Least-squares rows of weight `handle_weight` (the paper's choice).
+    #[default]
+    Soft,
+    /// Handles eliminated from the unknowns: features land exactly.
+    Hard,
+}
+
+/// Session options; every field has the spec's default.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeformOptions {
+    /// Operator domain.
+    pub domain: Domain,
+    /// Treatment of faces with fewer than three neighbours (dual domain).
+    pub boundary: BoundaryMode,
+    /// Soft or hard handles.
+    pub constraints: ConstraintKind,
+    /// `w_h`, weight of soft handle rows (dimensionless, default 10).
+    pub handle_weight: f64,
+    /// Weight of anchor rows; `None` uses `handle_weight`.
+    pub anchor_weight: Option<f64>,
+    /// `ε`, weight of the displacement regulariser `εL_uᵀL_u` (default 1e-6;
+    /// forced to at least 1e-6 on 3-colourable meshes).
+    pub regularizer: f64,
+    /// Convergence tolerance on the largest vertex move, as a fraction of
+    /// the bounding-box diagonal (default 1e-5).
+    pub tolerance: f64,
+    /// Iteration cap per frame (default 20).
+    pub max_iterations: usize,
+    /// Weld tolerance as a fraction of the bounding-box diagonal (default
+    /// 1e-6; 0 welds only identical positions).
+    pub weld_tolerance: f64,
+    /// Anderson memory (0 = plain fixed-point iteration; default 5).
+    pub anderson_memory: usize,
+    /// Clamp cotangents to `[−c, c]` in the primal domain (spec: 19.1).
+    pub cotan_clamp: Option<f64>,
+}
+
+impl Default for DeformOptions {
+    fn default() -> Self {
+        Self {
+            domain: Domain::Dual,
+            boundary: BoundaryMode::Fixed,
+            constraints: ConstraintKind::Soft,
+            handle_weight: 10.0,
+            anchor_weight: None,
+            regularizer: 1e-6,
+            tolerance: 1e-5,
+            max_iterations: 20,
+            weld_tolerance: 1e-6,
+            anderson_memory: 5,
+            cotan_clamp: None,
+        }
+    }
+}
+
+impl DeformOptions {
+    /// Checks ranges.
+    ///
+    /// # Errors
+    /// [`DeformError::BadOption`] naming the field.
+    pub fn validate(&self) -> Result<(), DeformError> {
+        let bad = |field: &'static str, message: String| Err(DeformError::BadOption { field, message });
+        if !(self.handle_weight.is_finite() && self.handle_weight > 0.0 && self.handle_weight <= 1e6) {
+            return bad("handle_weight", format!("{} must be in (0, 1e6]", self.handle_weight));
+        }
+        if let Some(w) = self.anchor_weight
+            && !(w.is_finite() && w > 0.0 && w <= 1e6)
+        {
+            return bad("anchor_weight", format!("{w} must be in (0, 1e6]"));
+        }
+        if !(self.regularizer.is_finite() && (0.0..=1.0).contains(&self.regularizer)) {
+            return bad("regularizer", format!("{} must be in [0, 1]", self.regularizer));
+        }
+        if !(self.tolerance.is_finite() && self.tolerance > 0.0 && self.tolerance <= 0.1) {
+            return bad("tolerance", format!("{} must be in (0, 0.1]", self.tolerance));
+        }
+        if self.max_iterations == 0 || self.max_iterations > 1000 {
+            return bad("max_iterations", format!("{} must be in [1, 1000]", self.max_iterations));
+        }
+        if !(self.weld_tolerance.is_finite() && (0.0..=0.01).contains(&self.weld_tolerance)) {
+            return bad("weld_tolerance", format!("{} must be in [0, 0.01]", self.weld_tolerance));
+        }
+        if self.anderson_memory > 20 {
+            return bad("anderson_memory", format!("{} must be at most 20", self.anderson_memory));
+        }
+        if let Some(c) = self.cotan_clamp
+            && !(c.is_finite() && c > 0.0)
+        {
+            return bad("cotan_clamp", format!("{c} must be positive"));
+        }
+        Ok(())
+    }
+}
+
+/// Errors of the deformation layer. All are the client's doing (422) except
+/// [`DeformError::Mesh`]'s own mapping and [`DeformError::OutOfMemory`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DeformError {
+    /// The mesh itself is invalid.
+    #[error(transparent)]
+    Mesh(#[from] MeshError),
+    /// A vertex index in `field` is out of range.
+    #[error("{field}[{position}] = {index} is not a vertex of a {vertex_count}-vertex mesh")]
+    IndexOutOfRange {
+        /// "features" or "anchors"
+        field: &'static str,
+        /// position in the list
+        position: usize,
+        /// the index given
+        index: u64,
+        /// uploaded vertex count
+        vertex_count: usize,
+    },
+    /// A feature or anchor names a vertex that no triangle uses.
+    #[error("{field}[{position}] = {index} is a vertex that no triangle uses")]
+    Unreferenced {
+        /// "features" or "anchors"
+        field: &'static str,
+        /// position in the list
+        position: usize,
+        /// the index given
+        index: usize,
+    },
+    /// Two features name the same vertex (possibly two seam copies of it).
+    #[error("{field}[{first}] and {field}[{second}] name the same surface vertex ({a} and {b}, welded together)")]
+    Duplicate {
+        /// "features" or "anchors"
+        field: &'static str,
+        /// first position
+        first: usize,
+        /// second position
+        second: usize,
+        /// first index
+        a: usize,
+        /// second index
+        b: usize,
+    },
+    /// No features at all.
+    #[error("at least one feature vertex is needed")]
+    NoFeatures,
+    /// The normal matrix could not be factored.
+    #[error(transparent)]
+    Factor(#[from] factor::FactorError),
+    /// An option is out of range.
+    #[error("options.{field}: {message}")]
+    BadOption {
+        /// option name
+        field: &'static str,
+        /// what is wrong
+        message: String,
+    },
+    /// A frame gave the wrong number of targets.
+    #[error("{field} has {got} entries but the session has {expected} features")]
+    TargetCount {
+        /// field name
+        field: &'static str,
+        /// features in the session
+        expected: usize,
+        /// entries given
+        got: usize,
+    },
+    /// A frame target is NaN or infinite.
+    #[error("{field}[{index}] is not finite")]
+    NonFinite {
+        /// field name
+        field: &'static str,
+        /// entry index
+        index: usize,
+    },
+}
+
+/// Per-frame solver statistics.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct FrameStats {
+    /// Linear solves performed (one per evaluation of the iteration map).
+    pub iterations: usize,
+    /// Largest vertex move of the last step, mesh units.
+    pub max_move: f64,
+    /// Largest distance between a feature vertex and its target, mesh units.
+    pub max_feature_error: f64,
+    /// Whether `max_move` went below the tolerance before the cap.
+    pub converged: bool,
+    /// Wall time of the solve, milliseconds.
+    pub solve_ms: f64,
+}
+
+/// A solved frame.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    /// Deformed positions in upload order and count, mesh units.
+    pub positions: Vec<[f64; 3]>,
+    /// Solver statistics.
+    pub stats: FrameStats,
+    /// State to warm-start the next frame of the same stream.
+    pub warm: WarmStart,
+}
+
+/// The converged state of a frame, to start the next frame from.
+#[derive(Debug, Clone)]
+pub struct WarmStart {
+    /// Solve-domain positions (centred), one per solve vertex.
+    pub(crate) state: std::sync::Arc<Vec<[f64; 3]>>,
+}

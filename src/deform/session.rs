@@ -1,0 +1,829 @@
+//! [`DeformationSession`]: built once per (mesh, features, anchors, options).
+
+use super::anderson::Anderson;
+use super::factor::{Factor, SolveScratch};
+use super::{ConstraintKind, DeformError, DeformOptions, Domain, Frame, FrameStats, WarmStart};
+use crate::geom::{norm, normalize_or, scale, sub};
+use crate::laplacian::cotan::{apply, cotan_laplacian};
+use crate::laplacian::dual::{three_colourable, DualLaplacian};
+use crate::laplacian::topology::vertex_components;
+use crate::laplacian::uniform_rows;
+use crate::mesh::weld::Weld;
+use crate::mesh::Mesh;
+use serde::Serialize;
+use sprs::CsMat;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What was built, for clients and logs. Counts refer to the uploaded mesh
+/// unless named otherwise.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionSummary {
+    /// Vertices uploaded.
+    pub uploaded_vertices: usize,
+    /// Vertices after welding seam copies (referenced vertices only).
+    pub welded_vertices: usize,
+    /// Vertices that take part in the solve (components with features).
+    pub solve_vertices: usize,
+    /// Triangles uploaded.
+    pub triangles: usize,
+    /// Connected components of the welded mesh.
+    pub components: usize,
+    /// Components without any feature, held at rest, as vertex counts.
+    pub held_components: Vec<usize>,
+    /// Number of feature vertices.
+    pub features: usize,
+    /// Number of anchor vertices used.
+    pub anchors: usize,
+    /// Non-zeros of the Cholesky factor.
+    pub factor_nnz: usize,
+    /// Bytes of the factor.
+    pub factor_bytes: usize,
+    /// Approximate bytes held by the whole session.
+    pub session_bytes: usize,
+    /// Zero-area triangles whose contributions were dropped.
+    pub degenerate_triangles: usize,
+    /// Triangles that collapsed when seam copies were welded.
+    pub collapsed_triangles: usize,
+    /// Boundary edges of the solve mesh.
+    pub boundary_edges: usize,
+    /// Non-manifold (or inconsistently oriented) edges, treated as boundary.
+    pub nonmanifold_edges: usize,
+    /// Shape rows treated as boundary rows.
+    pub boundary_rows: usize,
+    /// Whether the mesh is 3-colourable (regulariser forced on).
+    pub three_colourable: bool,
+    /// Regulariser weight actually used.
+    pub regularizer: f64,
+    /// Absolute tolerance on the vertex move, mesh units.
+    pub tolerance: f64,
+    /// Bounding-box diagonal of the solve mesh, mesh units.
+    pub diagonal: f64,
+    /// Build time breakdown, milliseconds.
+    pub timings: BuildTimings,
+}
+
+/// Milliseconds spent in each build stage.
+#[derive(Debug, Clone, Copy, Serialize, Default)]
+pub struct BuildTimings {
+    /// Welding and component analysis.
+    pub weld_ms: f64,
+    /// Operator construction.
+    pub operators_ms: f64,
+    /// Normal-matrix assembly.
+    pub assembly_ms: f64,
+    /// Symbolic factorisation.
+    pub symbolic_ms: f64,
+    /// Numeric factorisation.
+    pub numeric_ms: f64,
+    /// Total.
+    pub total_ms: f64,
+}
+
+/// The shape rows and how their targets follow the surface.
+#[derive(Debug)]
+enum Shape {
+    Dual(DualLaplacian),
+    Primal { rows: CsMat<f64>, rest: Vec<[f64; 3]> },
+}
+
+impl Shape {
+    fn rows(&self) -> &CsMat<f64> {
+        match self {
+            Shape::Dual(d) => &d.rows,
+            Shape::Primal { rows, .. } => rows,
+        }
+    }
+    fn rest(&self) -> &[[f64; 3]] {
+        match self {
+            Shape::Dual(d) => &d.rest,
+            Shape::Primal { rest, .. } => rest,
+        }
+    }
+}
+
+/// A factored deformation system for one mesh and feature set.
+///
+/// Immutable after construction (`Send + Sync`); frames are solved with
+/// [`DeformationSession::solve`] using a caller-owned [`Workspace`].
+#[derive(Debug)]
+pub struct DeformationSession {
+    options: DeformOptions,
+    /// Upload-order rest positions (for pass-through vertices).
+    rest_upload: Vec<[f64; 3]>,
+    /// Per upload vertex: solve index or `u32::MAX` (held at rest).
+    solve_of_upload: Vec<u32>,
+    /// Per upload vertex: offset from its welded representative (so rest is exact).
+    seam_offset: Vec<[f32; 3]>,
+    /// Centroid subtracted from the solve mesh.
+    centre: [f64; 3],
+    /// Centred rest positions of the solve mesh.
+    v0: Vec<[f64; 3]>,
+    triangles: Vec<[u32; 3]>,
+    shape: Shape,
+    /// Handles, as solve indices, in feature order.
+    handles: Vec<u32>,
+    /// Per solve vertex: free-unknown index, or `u32::MAX` for a hard handle.
+    free_of: Vec<u32>,
+    n_free: usize,
+    /// `−Σ_blocks G_Fᵀ G_K` columns per handle (hard mode): (free row, coef).
+    coupling: Vec<Vec<(u32, f64)>>,
+    /// Constant right-hand side (regulariser, anchors), free × 3.
+    const_rhs: Vec<[f64; 3]>,
+    factor: Factor,
+    tolerance: f64,
+    summary: SessionSummary,
+}
+
+/// Per-thread scratch for solving frames; reuse it across frames.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    scratch: Option<SolveScratch>,
+    rhs: Vec<f64>,
+    frame_rhs: Vec<[f64; 3]>,
+    b: Vec<[f64; 3]>,
+    targets: Vec<[f64; 3]>,
+    centroids: Vec<[f64; 3]>,
+    full: Vec<[f64; 3]>,
+    x: Vec<f64>,
+    g: Vec<f64>,
+    f: Vec<f64>,
+    next: Vec<f64>,
+    anderson: Option<Anderson>,
+    motion: Motion,
+}
+
+/// Recent frame-to-frame motion of one stream: pairs of target changes and
+/// converged-state changes. A new frame's start point extrapolates along
+/// them (`x₀ = V_prev + Σ γ_k ΔV_k` with `ΔC ≈ Σ γ_k ΔC_k`), a secant
+/// estimate of the response to the new targets; the iteration then only
+/// removes what the extrapolation missed.
+#[derive(Debug, Default)]
+struct Motion {
+    last_state: Option<Arc<Vec<[f64; 3]>>>,
+    last_c: Vec<[f64; 3]>,
+    dc: std::collections::VecDeque<Vec<f64>>,
+    dv: std::collections::VecDeque<Vec<f64>>,
+}
+
+impl Motion {
+    const MEMORY: usize = 4;
+
+    /// Least-squares coefficients of `dc` on the stored target changes, when
+    /// they explain most of it.
+    fn fit(&self, dc: &[f64]) -> Option<Vec<f64>> {
+        let m = self.dc.len();
+        if m == 0 {
+            return None;
+        }
+        let mut a = nalgebra::DMatrix::<f64>::zeros(m, m);
+        let mut b = nalgebra::DVector::<f64>::zeros(m);
+        for i in 0..m {
+            for j in i..m {
+                let v: f64 = self.dc[i].iter().zip(&self.dc[j]).map(|(x, y)| x * y).sum();
+                a[(i, j)] = v;
+                a[(j, i)] = v;
+            }
+            b[i] = self.dc[i].iter().zip(dc).map(|(x, y)| x * y).sum();
+        }
+        let tr: f64 = (0..m).map(|i| a[(i, i)]).sum();
+        if !(tr > 0.0) {
+            return None;
+        }
+        for i in 0..m {
+            a[(i, i)] += 1e-9 * tr / m as f64;
+        }
+        let g = a.cholesky()?.solve(&b);
+        let total: f64 = dc.iter().map(|x| x * x).sum();
+        let mut res = dc.to_vec();
+        for i in 0..m {
+            for (r, d) in res.iter_mut().zip(&self.dc[i]) {
+                *r -= g[i] * d;
+            }
+        }
+        let left: f64 = res.iter().map(|x| x * x).sum();
+        (g.iter().all(|x| x.is_finite()) && left < 0.25 * total).then(|| g.iter().copied().collect())
+    }
+}
+
+/// Upper triangle (CSC) of `Σ_b w_b G_bᵀG_b + diag(diag_add)` over the free
+/// columns, by a sparse Gram product with a dense accumulator per column;
+/// for each constrained column in `constrained`, its coupling
+/// `Σ_b w_b G_b,Fᵀ g_b,k` as (free row, value).
+fn assemble_normal(
+    blocks: &[(&CsMat<f64>, f64)],
+    free_of: &[u32],
+    n_free: usize,
+    diag_add: &[f64],
+    constrained: &[u32],
+    coupling: &mut [Vec<(u32, f64)>],
+) -> CsMat<f64> {
+    let transposes: Vec<CsMat<f64>> = blocks.iter().map(|(g, _)| g.transpose_view().to_csr()).collect();
+    let mut acc = vec![0.0f64; n_free];
+    let mut mark = vec![u32::MAX; n_free];
+    let mut list: Vec<u32> = Vec::with_capacity(64);
+    let mut indptr = Vec::with_capacity(n_free + 1);
+    let nnz_guess: usize = blocks.iter().map(|(g, _)| g.nnz()).sum::<usize>() * 2 + n_free;
+    let mut indices = Vec::with_capacity(nnz_guess);
+    let mut data = Vec::with_capacity(nnz_guess);
+    indptr.push(0);
+    let column = |s: usize, limit: u32, stamp: u32, list: &mut Vec<u32>, acc: &mut [f64], mark: &mut [u32]| {
+        list.clear();
+        for ((g, w), gt) in blocks.iter().zip(&transposes) {
+            let (gp, gi, gv) = (g.indptr(), g.indices(), g.data());
+            let gp = gp.raw_storage();
+            let (tp, ti, tv) = (gt.indptr(), gt.indices(), gt.data());
+            let tp = tp.raw_storage();
+            for a in tp[s]..tp[s + 1] {
+                let (r, g_rs) = (ti[a], tv[a]);
+                for b in gp[r]..gp[r + 1] {
+                    let (i, g_ri) = (gi[b], gv[b]);
+                    let fi = free_of[i];
+                    if fi == u32::MAX || fi > limit {
+                        continue;
+                    }
+                    if mark[fi as usize] != stamp {
+                        mark[fi as usize] = stamp;
+                        acc[fi as usize] = 0.0;
+                        list.push(fi);
+                    }
+                    acc[fi as usize] += w * g_rs * g_ri;
+                }
+            }
+        }
+        list.sort_unstable();
+    };
+    for (s, &fj) in free_of.iter().enumerate() {
+        if fj == u32::MAX {
+            continue;
+        }
+        column(s, fj, fj, &mut list, &mut acc, &mut mark);
+        if mark[fj as usize] != fj {
+            list.push(fj);
+            acc[fj as usize] = 0.0;
+        }
+        acc[fj as usize] += diag_add[fj as usize];
+        for &i in &list {
+            indices.push(i as usize);
+            data.push(acc[i as usize]);
+        }
+        indptr.push(indices.len());
+    }
+    for (k, &s) in constrained.iter().enumerate() {
+        mark.iter_mut().for_each(|m| *m = u32::MAX);
+        column(s as usize, u32::MAX - 1, n_free as u32 + k as u32, &mut list, &mut acc, &mut mark);
+        coupling[k] = list.iter().map(|&i| (i, acc[i as usize])).collect();
+    }
+    CsMat::new_csc((n_free, n_free), indptr, indices, data)
+}
+
+/// `Gᵀ b` added into `out` over free columns (`free_of = None`: all free,
+/// identity numbering).
+fn add_gt_b(rows: &CsMat<f64>, b: &[[f64; 3]], w: f64, free_of: Option<&[u32]>, out: &mut [[f64; 3]]) {
+    let indptr = rows.indptr();
+    let ptr = indptr.raw_storage();
+    let (idx, val) = (rows.indices(), rows.data());
+    for (r, br) in b.iter().enumerate().take(rows.rows()) {
+        for k in ptr[r]..ptr[r + 1] {
+            let c = match free_of {
+                None => idx[k],
+                Some(map) => {
+                    let f = map[idx[k]];
+                    if f == u32::MAX {
+                        continue;
+                    }
+                    f as usize
+                }
+            };
+            let s = w * val[k];
+            let o = &mut out[c];
+            o[0] += s * br[0];
+            o[1] += s * br[1];
+            o[2] += s * br[2];
+        }
+    }
+}
+
+impl DeformationSession {
+    /// Builds and factors a session.
+    ///
+    /// `features` and `anchors` are upload-order vertex indices. Components
+    /// of the welded mesh that hold no feature stay at rest.
+    ///
+    /// # Errors
+    /// [`DeformError`] naming the field and index at fault, or
+    /// [`DeformError::Factor`] when the system is singular.
+    pub fn new(mesh: &Mesh, features: &[usize], anchors: &[usize], options: DeformOptions) -> Result<DeformationSession, DeformError> {
+        let t_start = Instant::now();
+        options.validate()?;
+        mesh.validate(&crate::mesh::MeshLimits { max_vertices: usize::MAX, max_triangles: usize::MAX })?;
+        if features.is_empty() {
+            return Err(DeformError::NoFeatures);
+        }
+        let n_up = mesh.positions.len();
+        let diag_up = mesh.diagonal().max(f64::MIN_POSITIVE);
+        let weld = Weld::new(mesh, options.weld_tolerance * diag_up);
+
+        let resolve = |field: &'static str, list: &[usize]| -> Result<Vec<u32>, DeformError> {
+            let mut out = Vec::with_capacity(list.len());
+            let mut seen = std::collections::HashMap::new();
+            for (position, &index) in list.iter().enumerate() {
+                if index >= n_up {
+                    return Err(DeformError::IndexOutOfRange { field, position, index: index as u64, vertex_count: n_up });
+                }
+                let w = weld.of_upload[index];
+                if w == Weld::UNUSED {
+                    return Err(DeformError::Unreferenced { field, position, index });
+                }
+                if let Some(&(first, a)) = seen.get(&w) {
+                    return Err(DeformError::Duplicate { field, first, second: position, a, b: index });
+                }
+                seen.insert(w, (position, index));
+                out.push(w);
+            }
+            Ok(out)
+        };
+        let feat_w = resolve("features", features)?;
+        let anchor_w = resolve("anchors", anchors)?;
+        for (position, (&a, &index)) in anchor_w.iter().zip(anchors).enumerate() {
+            if let Some(first) = feat_w.iter().position(|&f| f == a) {
+                return Err(DeformError::Duplicate { field: "anchors", first, second: position, a: features[first], b: index });
+            }
+        }
+
+        // Components: those with a feature are solved, the rest stay at rest.
+        let nw = weld.positions.len();
+        let (comp, ncomp) = vertex_components(nw, &weld.triangles);
+        let mut active = vec![false; ncomp];
+        for &f in &feat_w {
+            active[comp[f as usize] as usize] = true;
+        }
+        let mut comp_size = vec![0usize; ncomp];
+        for &c in &comp {
+            comp_size[c as usize] += 1;
+        }
+        let held: Vec<usize> = (0..ncomp).filter(|&c| !active[c]).map(|c| comp_size[c]).collect();
+        let mut solve_of_weld = vec![u32::MAX; nw];
+        let mut solve_pos = Vec::new();
+        for w in 0..nw {
+            if active[comp[w] as usize] {
+                solve_of_weld[w] = solve_pos.len() as u32;
+                solve_pos.push(weld.positions[w]);
+            }
+        }
+        let triangles: Vec<[u32; 3]> = weld
+            .triangles
+            .iter()
+            .filter(|t| active[comp[t[0] as usize] as usize])
+            .map(|t| t.map(|w| solve_of_weld[w as usize]))
+            .collect();
+        let ns = solve_pos.len();
+        let (lo, hi) = crate::mesh::bounds(&solve_pos);
+        let diagonal = norm(sub(hi, lo)).max(f64::MIN_POSITIVE);
+        let centre = {
+            let mut c = [0.0; 3];
+            for p in &solve_pos {
+                for k in 0..3 {
+                    c[k] += p[k];
+                }
+            }
+            scale(c, 1.0 / ns.max(1) as f64)
+        };
+        let v0: Vec<[f64; 3]> = solve_pos.iter().map(|p| sub(*p, centre)).collect();
+        let mut solve_of_upload = vec![u32::MAX; n_up];
+        let mut seam_offset = vec![[0.0f32; 3]; n_up];
+        for i in 0..n_up {
+            let w = weld.of_upload[i];
+            if w != Weld::UNUSED && solve_of_weld[w as usize] != u32::MAX {
+                solve_of_upload[i] = solve_of_weld[w as usize];
+                let rep = weld.positions[w as usize];
+                seam_offset[i] = sub(mesh.positions[i], rep).map(|x| x as f32);
+            }
+        }
+        let handles: Vec<u32> = feat_w.iter().map(|&w| solve_of_weld[w as usize]).collect();
+        let anchors_s: Vec<u32> = anchor_w.iter().map(|&w| solve_of_weld[w as usize]).filter(|&s| s != u32::MAX).collect();
+        let weld_ms = t_start.elapsed().as_secs_f64() * 1e3;
+
+        // Operators.
+        let t_ops = Instant::now();
+        let adjacency_counts;
+        let degenerate;
+        let shape = match options.domain {
+            Domain::Dual => {
+                let d = DualLaplacian::new(&v0, &triangles, options.boundary);
+                adjacency_counts = (d.adjacency.boundary_edges, d.adjacency.nonmanifold_edges);
+                degenerate = triangles
+                    .iter()
+                    .filter(|t| {
+                        let v = t.map(|i| v0[i as usize]);
+                        let e = [sub(v[1], v[0]), sub(v[2], v[0])];
+                        let l = norm(e[0]).max(norm(e[1]));
+                        norm(crate::geom::cross(e[0], e[1])) <= 1e-12 * l * l
+                    })
+                    .count();
+                Shape::Dual(d)
+            }
+            Domain::Primal => {
+                let l = cotan_laplacian(&v0, &triangles, options.cotan_clamp);
+                let adj = crate::laplacian::topology::FaceAdjacency::new(&triangles);
+                adjacency_counts = (adj.boundary_edges, adj.nonmanifold_edges);
+                degenerate = l.degenerate_triangles;
+                let rest = apply(&l.matrix, &v0);
+                Shape::Primal { rows: l.matrix, rest }
+            }
+        };
+        let colourable = {
+            let adj = match &shape {
+                Shape::Dual(d) => d.adjacency.clone(),
+                Shape::Primal { .. } => crate::laplacian::topology::FaceAdjacency::new(&triangles),
+            };
+            three_colourable(ns, &triangles, &adj)
+        };
+        let regularizer = if colourable { options.regularizer.max(1e-6) } else { options.regularizer };
+        let lu = if regularizer > 0.0 { Some(uniform_rows(ns, &triangles)) } else { None };
+        let operators_ms = t_ops.elapsed().as_secs_f64() * 1e3;
+
+        // Assembly.
+        let t_asm = Instant::now();
+        let hard = options.constraints == ConstraintKind::Hard;
+        let mut free_of = vec![0u32; ns];
+        let mut handle_slot = vec![u32::MAX; ns];
+        for (k, &h) in handles.iter().enumerate() {
+            handle_slot[h as usize] = k as u32;
+        }
+        let mut n_free = 0u32;
+        for s in 0..ns {
+            if hard && handle_slot[s] != u32::MAX {
+                free_of[s] = u32::MAX;
+            } else {
+                free_of[s] = n_free;
+                n_free += 1;
+            }
+        }
+        let n_free = n_free as usize;
+        let mut const_rhs = vec![[0.0; 3]; n_free];
+        let mut diag_add = vec![0.0f64; n_free];
+        let mut blocks: Vec<(&CsMat<f64>, f64)> = vec![(shape.rows(), 1.0)];
+        if let Some(lu) = &lu {
+            blocks.push((lu, regularizer));
+            let luv0 = apply(lu, &v0);
+            add_gt_b(lu, &luv0, regularizer, Some(&free_of), &mut const_rhs);
+        }
+        let wh2 = options.handle_weight * options.handle_weight;
+        if !hard {
+            for &h in &handles {
+                diag_add[free_of[h as usize] as usize] += wh2;
+            }
+        }
+        let wa = options.anchor_weight.unwrap_or(options.handle_weight);
+        for &a in &anchors_s {
+            let f = free_of[a as usize];
+            if f != u32::MAX {
+                diag_add[f as usize] += wa * wa;
+                let r = &mut const_rhs[f as usize];
+                for k in 0..3 {
+                    r[k] += wa * wa * v0[a as usize][k];
+                }
+            }
+        }
+        let mut coupling = vec![Vec::new(); handles.len()];
+        let upper = assemble_normal(&blocks, &free_of, n_free, &diag_add, if hard { &handles } else { &[] }, &mut coupling);
+        drop(blocks);
+        let assembly_ms = t_asm.elapsed().as_secs_f64() * 1e3;
+
+        let factor = Factor::new(&upper)?;
+        drop(upper);
+        let tolerance = options.tolerance * diagonal;
+        let (boundary_edges, nonmanifold_edges) = adjacency_counts;
+        let boundary_rows = match &shape {
+            Shape::Dual(d) => d.boundary_rows,
+            Shape::Primal { .. } => 0,
+        };
+        let shape_bytes = shape.rows().nnz() * 16 + shape.rest().len() * 24 + shape.rows().rows() * 40;
+        let session_bytes = factor.bytes()
+            + shape_bytes
+            + n_up * (24 + 4 + 12)
+            + ns * (24 + 8 + 4)
+            + triangles.len() * 12
+            + n_free * 24
+            + coupling.iter().map(|c| c.len() * 16).sum::<usize>();
+        let summary = SessionSummary {
+            uploaded_vertices: n_up,
+            welded_vertices: nw,
+            solve_vertices: ns,
+            triangles: mesh.triangles.len(),
+            components: ncomp,
+            held_components: held,
+            features: features.len(),
+            anchors: anchors_s.len(),
+            factor_nnz: factor.nnz(),
+            factor_bytes: factor.bytes(),
+            session_bytes,
+            degenerate_triangles: degenerate,
+            collapsed_triangles: weld.collapsed_triangles,
+            boundary_edges,
+            nonmanifold_edges,
+            boundary_rows,
+            three_colourable: colourable,
+            regularizer,
+            tolerance,
+            diagonal,
+            timings: BuildTimings {
+                weld_ms,
+                operators_ms,
+                assembly_ms,
+                symbolic_ms: factor.symbolic_ms,
+                numeric_ms: factor.numeric_ms,
+                total_ms: t_start.elapsed().as_secs_f64() * 1e3,
+            },
+        };
+        Ok(DeformationSession {
+            options,
+            rest_upload: mesh.positions.clone(),
+            solve_of_upload,
+            seam_offset,
+            centre,
+            v0,
+            triangles,
+            shape,
+            handles,
+            free_of,
+            n_free,
+            coupling,
+            const_rhs,
+            factor,
+            tolerance,
+            summary,
+        })
+    }
+
+    /// What was built.
+    pub fn summary(&self) -> &SessionSummary {
+        &self.summary
+    }
+
+    /// The factored normal matrix (for benchmarks).
+    pub fn factor(&self) -> &Factor {
+        &self.factor
+    }
+
+    /// The options in force.
+    pub fn options(&self) -> &DeformOptions {
+        &self.options
+    }
+
+    /// Number of features (handles).
+    pub fn feature_count(&self) -> usize {
+        self.handles.len()
+    }
+
+    /// Rest positions of the features in upload units (not centred).
+    pub fn feature_rest(&self) -> Vec<[f64; 3]> {
+        self.handles.iter().map(|&h| crate::geom::add(self.v0[h as usize], self.centre)).collect()
+    }
+
+    /// Rest positions in upload order, mesh units.
+    pub fn rest_positions(&self) -> &[[f64; 3]] {
+        &self.rest_upload
+    }
+
+    /// Absolute convergence tolerance, mesh units.
+    pub fn tolerance(&self) -> f64 {
+        self.tolerance
+    }
+
+    /// Evaluates the iteration map at the full solve state `v`: writes the
+    /// new free unknowns into `ws.g` (flattened, row-major).
+    fn phi(&self, ws: &mut Workspace) {
+        let Workspace { scratch, rhs, frame_rhs, targets, centroids, full, g, b, .. } = ws;
+        targets.resize(self.shape.rest().len(), [0.0; 3]);
+        match &self.shape {
+            Shape::Dual(d) => d.update_targets(full, &self.triangles, centroids, targets),
+            Shape::Primal { rows, rest } => {
+                let u = apply(rows, full);
+                for (r, t) in targets.iter_mut().enumerate() {
+                    let l = norm(rest[r]);
+                    *t = if norm(u[r]) > 1e-300 { scale(normalize_or(u[r], rest[r]), l) } else { rest[r] };
+                }
+            }
+        }
+        let n = self.n_free;
+        b.clear();
+        b.extend_from_slice(frame_rhs);
+        add_gt_b(self.shape.rows(), targets, 1.0, if self.n_free == self.v0.len() { None } else { Some(&self.free_of) }, b);
+        rhs.resize(3 * n, 0.0);
+        for (i, v) in b.iter().enumerate() {
+            rhs[i] = v[0];
+            rhs[n + i] = v[1];
+            rhs[2 * n + i] = v[2];
+        }
+        let s = scratch.get_or_insert_with(|| self.factor.scratch(3));
+        self.factor.solve_in_place(rhs, 3, s);
+        g.resize(3 * n, 0.0);
+        for i in 0..n {
+            g[3 * i] = rhs[i];
+            g[3 * i + 1] = rhs[n + i];
+            g[3 * i + 2] = rhs[2 * n + i];
+        }
+    }
+
+    /// Writes free unknowns `x` (and handle targets in hard mode) into `full`.
+    fn scatter(&self, x: &[f64], targets: &[[f64; 3]], full: &mut Vec<[f64; 3]>) {
+        full.resize(self.v0.len(), [0.0; 3]);
+        for (s, &f) in self.free_of.iter().enumerate() {
+            if f != u32::MAX {
+                let f = f as usize;
+                full[s] = [x[3 * f], x[3 * f + 1], x[3 * f + 2]];
+            }
+        }
+        if self.options.constraints == ConstraintKind::Hard {
+            for (k, &h) in self.handles.iter().enumerate() {
+                full[h as usize] = targets[k];
+            }
+        }
+    }
+
+    /// Solves one frame.
+    ///
+    /// `displacements` are per-feature 3D displacements from rest, mesh
+    /// units, in feature order. `warm` starts from a previous frame's state
+    /// (same stream); a zero-displacement frame always starts cold, so rest
+    /// comes back exactly.
+    ///
+    /// # Errors
+    /// [`DeformError::TargetCount`] or [`DeformError::NonFinite`].
+    pub fn solve(&self, displacements: &[[f64; 3]], warm: Option<&WarmStart>, ws: &mut Workspace) -> Result<Frame, DeformError> {
+        let t0 = Instant::now();
+        if displacements.len() != self.handles.len() {
+            return Err(DeformError::TargetCount { field: "displacements", expected: self.handles.len(), got: displacements.len() });
+        }
+        if let Some(index) = displacements.iter().position(|d| d.iter().any(|x| !x.is_finite())) {
+            return Err(DeformError::NonFinite { field: "displacements", index });
+        }
+        let targets: Vec<[f64; 3]> = self.handles.iter().zip(displacements).map(|(&h, d)| crate::geom::add(self.v0[h as usize], *d)).collect();
+        let n = self.n_free;
+        // Frame right-hand side.
+        ws.frame_rhs.clear();
+        ws.frame_rhs.extend_from_slice(&self.const_rhs);
+        match self.options.constraints {
+            ConstraintKind::Soft => {
+                let wh2 = self.options.handle_weight * self.options.handle_weight;
+                for (k, &h) in self.handles.iter().enumerate() {
+                    let r = &mut ws.frame_rhs[self.free_of[h as usize] as usize];
+                    for a in 0..3 {
+                        r[a] += wh2 * targets[k][a];
+                    }
+                }
+            }
+            ConstraintKind::Hard => {
+                for (k, col) in self.coupling.iter().enumerate() {
+                    for &(r, v) in col {
+                        let o = &mut ws.frame_rhs[r as usize];
+                        for a in 0..3 {
+                            o[a] -= v * targets[k][a];
+                        }
+                    }
+                }
+            }
+        }
+        // Start point.
+        let zero = displacements.iter().all(|d| d.iter().all(|&x| x == 0.0));
+        let start: &[[f64; 3]] = match warm {
+            Some(w) if !zero && w.state.len() == self.v0.len() => &w.state,
+            _ => &self.v0,
+        };
+        ws.x.clear();
+        ws.x.resize(3 * n, 0.0);
+        for (s, &f) in self.free_of.iter().enumerate() {
+            if f != u32::MAX {
+                let f = f as usize;
+                ws.x[3 * f..3 * f + 3].copy_from_slice(&start[s]);
+            }
+        }
+        let chained = match (warm, &ws.motion.last_state) {
+            (Some(w), Some(last)) => Arc::ptr_eq(&w.state, last) && ws.motion.last_c.len() == targets.len(),
+            _ => false,
+        };
+        if !chained {
+            ws.motion.dc.clear();
+            ws.motion.dv.clear();
+        }
+        let dc: Vec<f64> = if chained { targets.iter().zip(&ws.motion.last_c).flat_map(|(a, b)| sub(*a, *b)).collect() } else { Vec::new() };
+        if chained
+            && !zero
+            && let Some(gamma) = ws.motion.fit(&dc)
+        {
+            for (k, dv) in ws.motion.dv.iter().enumerate() {
+                for (s, &f) in self.free_of.iter().enumerate() {
+                    if f != u32::MAX {
+                        for a in 0..3 {
+                            ws.x[3 * f as usize + a] += gamma[k] * dv[3 * s + a];
+                        }
+                    }
+                }
+            }
+        }
+        let mut aa = ws.anderson.take().unwrap_or_default();
+        if aa.memory() != self.options.anderson_memory {
+            aa = Anderson::new(self.options.anderson_memory);
+        }
+        if warm.is_some() && !zero {
+            aa.new_frame();
+        } else {
+            aa.reset();
+        }
+        let mut iterations = 0;
+        let mut max_move;
+        let mut converged = false;
+        let mut x = std::mem::take(&mut ws.x);
+        let mut full = std::mem::take(&mut ws.full);
+        loop {
+            self.scatter(&x, &targets, &mut full);
+            ws.full = std::mem::take(&mut full);
+            self.phi(ws);
+            full = std::mem::take(&mut ws.full);
+            iterations += 1;
+            ws.f.resize(3 * n, 0.0);
+            max_move = 0.0f64;
+            for i in 0..n {
+                let d = [ws.g[3 * i] - x[3 * i], ws.g[3 * i + 1] - x[3 * i + 1], ws.g[3 * i + 2] - x[3 * i + 2]];
+                ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
+                max_move = max_move.max(norm(d));
+            }
+            if max_move < self.tolerance {
+                converged = true;
+                break;
+            }
+            if iterations >= self.options.max_iterations {
+                break;
+            }
+            aa.step(&ws.g, &ws.f, &mut ws.next);
+            std::mem::swap(&mut x, &mut ws.next);
+        }
+        ws.anderson = Some(aa);
+        // Result: Φ(x), the state the plain iteration would return.
+        let g = std::mem::take(&mut ws.g);
+        self.scatter(&g, &targets, &mut full);
+        ws.g = g;
+        ws.x = x;
+        let max_feature_error = self.handles.iter().zip(&targets).map(|(&h, t)| norm(sub(full[h as usize], *t))).fold(0.0, f64::max);
+        let positions = self.to_upload(&full);
+        let state = Arc::new(full.clone());
+        if chained && !zero {
+            if ws.motion.dc.len() >= Motion::MEMORY {
+                ws.motion.dc.pop_front();
+                ws.motion.dv.pop_front();
+            }
+            let prev = ws.motion.last_state.as_deref().map(|v| v.as_slice()).unwrap_or(&self.v0);
+            ws.motion.dv.push_back(full.iter().zip(prev).flat_map(|(a, b)| sub(*a, *b)).collect());
+            ws.motion.dc.push_back(dc);
+        }
+        ws.motion.last_state = Some(state.clone());
+        ws.motion.last_c = targets;
+        ws.full = full;
+        Ok(Frame {
+            positions,
+            stats: FrameStats { iterations, max_move, max_feature_error, converged, solve_ms: t0.elapsed().as_secs_f64() * 1e3 },
+            warm: WarmStart { state },
+        })
+    }
+
+    /// Maps centred solve positions to upload order (held vertices at rest).
+    fn to_upload(&self, full: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        self.solve_of_upload
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| {
+                if s == u32::MAX {
+                    self.rest_upload[i]
+                } else {
+                    let o = self.seam_offset[i];
+                    let p = full[s as usize];
+                    [p[0] + self.centre[0] + o[0] as f64, p[1] + self.centre[1] + o[1] as f64, p[2] + self.centre[2] + o[2] as f64]
+                }
+            })
+            .collect()
+    }
+
+    /// Dual-coordinate length drift and flipped faces of `positions`
+    /// (upload order) relative to rest: quality metrics of spec §5.5.
+    pub fn flipped_faces(&self, positions: &[[f64; 3]]) -> usize {
+        let mut rep = vec![0usize; self.v0.len()];
+        for (i, &s) in self.solve_of_upload.iter().enumerate() {
+            if s != u32::MAX {
+                rep[s as usize] = i;
+            }
+        }
+        self.triangles
+            .iter()
+            .filter(|t| {
+                let a = t.map(|i| self.v0[i as usize]);
+                let b = t.map(|i| positions[rep[i as usize]]);
+                let n0 = crate::geom::cross(sub(a[1], a[0]), sub(a[2], a[0]));
+                let n1 = crate::geom::cross(sub(b[1], b[0]), sub(b[2], b[0]));
+                crate::geom::dot(n0, n1) <= 0.0 && norm(n0) > 0.0
+            })
+            .count()
+    }
+}
+

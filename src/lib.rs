@@ -1,0 +1,27 @@
+//! visage: facial animation transfer from 2D video onto 3D face meshes.
+//!
+//! Zhao & Tai, *Subtle Facial Animation Transfer from 2D Videos to 3D Faces
+//! with Laplacian Deformation*, on Au et al. 2006's dual Laplacian editing.
+//!
+//! # Layout
+//! * [`geom`]: small `[f64; 3]` helpers.
+//! * [`mesh`]: the [`mesh::Mesh`] type, validation, OBJ / glTF / JSON import, welding.
+//! * [`laplacian`]: cotangent (primal) and dual Laplacian operators.
+//! * [`deform`]: [`deform::DeformationSession`], factor once, solve per frame.
+//! * [`transfer`]: 2D image measurements (pixels, y down) to 3D handle displacements (mesh units, y up).
+//! * [`sample`]: the procedural sample face with its 16 features.
+//! * [`gltf_out`]: GLB writing (single frames, source-asset round trips).
+//! * [`bench`]: the `visage bench` table.
+//! * [`service`]: the HTTP service (axum), a thin layer over the above.
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+
+pub mod bench;
+pub mod deform;
+pub mod geom;
+pub mod gltf_out;
+pub mod laplacian;
+pub mod mesh;
+pub mod sample;
+// pub mod service;
+pub mod transfer;

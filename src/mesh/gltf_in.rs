@@ -1,0 +1,267 @@
+//! glTF 2.0 import (`.glb`, and `.gltf` with embedded `data:` buffers).
+//!
+//! **Vertex order.** The uploaded vertex order is every triangle primitive of
+//! every mesh reachable from the default scene (or the first scene, or, with
+//! no scene, every mesh in document order), visited depth-first in
+//! scene-graph order (scene roots in order, children in order), each mesh's
+//! primitives in primitive order, each primitive's vertices in accessor order,
+//! concatenated. Node transforms are applied, so positions are in scene
+//! (world) units. A mesh instanced by several nodes is taken once, at its
+//! first instance. Alternatively the caller names one mesh by index.
+//!
+//! Primitives in `TRIANGLES`, `TRIANGLE_STRIP` and `TRIANGLE_FAN` mode are
+//! read (indexed or not); points and lines are skipped. Nothing outside the
+//! upload is ever read: a buffer or image with a non-`data:` URI is refused.
+
+use super::{Mesh, MeshError, MeshLimits};
+use base64::Engine as _;
+use gltf::mesh::Mode;
+
+/// Where one primitive's vertices sit in the concatenated vertex order and
+/// how to map them back into the asset.
+#[derive(Debug, Clone)]
+pub struct PrimitiveSlot {
+    /// glTF mesh index.
+    pub mesh: usize,
+    /// Primitive index within the mesh.
+    pub primitive: usize,
+    /// First vertex of this primitive in the concatenated order.
+    pub offset: usize,
+    /// Vertex count of this primitive.
+    pub count: usize,
+    /// Node-to-world matrix (column-major 4×4) applied at import.
+    pub world: [[f64; 4]; 4],
+}
+
+/// The parsed source asset, kept so outputs can be written back into it.
+#[derive(Debug, Clone)]
+pub struct GltfSource {
+    /// The original glTF JSON document.
+    pub json: serde_json::Value,
+    /// Buffer contents, by buffer index (GLB BIN chunk and decoded `data:` URIs).
+    pub buffers: Vec<Vec<u8>>,
+    /// The primitives that make up the mesh, in vertex order.
+    pub primitives: Vec<PrimitiveSlot>,
+}
+
+fn gltf_err(message: impl Into<String>) -> MeshError {
+    MeshError::Parse { format: "glTF", message: message.into() }
+}
+
+/// Decodes a `data:[mime];base64,...` URI.
+pub fn decode_data_uri(uri: &str) -> Option<Vec<u8>> {
+    let rest = uri.strip_prefix("data:")?;
+    let (meta, data) = rest.split_once(',')?;
+    if !meta.ends_with(";base64") {
+        return None;
+    }
+    base64::engine::general_purpose::STANDARD.decode(data.trim()).ok()
+}
+
+fn mat_mul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+    // column-major: (a·b)[c][r] = Σ_k a[k][r]·b[c][k]
+    let mut out = [[0.0; 4]; 4];
+    for c in 0..4 {
+        for r in 0..4 {
+            out[c][r] = (0..4).map(|k| a[k][r] * b[c][k]).sum();
+        }
+    }
+    out
+}
+
+/// Applies a column-major affine matrix to a point.
+pub fn transform_point(m: &[[f64; 4]; 4], p: [f64; 3]) -> [f64; 3] {
+    let mut out = [0.0; 3];
+    for (r, o) in out.iter_mut().enumerate() {
+        *o = m[0][r] * p[0] + m[1][r] * p[1] + m[2][r] * p[2] + m[3][r];
+    }
+    out
+}
+
+/// Identity 4×4.
+pub const IDENTITY: [[f64; 4]; 4] = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
+
+/// Parses a GLB or glTF upload into a [`Mesh`] and its [`GltfSource`].
+///
+/// # Errors
+/// [`MeshError::Parse`] for malformed files, [`MeshError::Unsupported`] for
+/// external URIs or missing positions, [`MeshError::TooLarge`] past limits.
+pub fn parse(
+    bytes: &[u8],
+    limits: &MeshLimits,
+    only_mesh: Option<usize>,
+) -> Result<(Mesh, GltfSource), MeshError> {
+    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| gltf_err(e.to_string()))?;
+    let json_bytes: Vec<u8> = if bytes.starts_with(b"glTF") {
+        gltf::binary::Glb::from_slice(bytes)
+            .map_err(|e| gltf_err(e.to_string()))?
+            .json
+            .into_owned()
+    } else {
+        bytes.to_vec()
+    };
+    let json: serde_json::Value =
+        serde_json::from_slice(&json_bytes).map_err(|e| gltf_err(e.to_string()))?;
+
+    let mut buffers = Vec::new();
+    for buffer in gltf.buffers() {
+        let data = match buffer.source() {
+            gltf::buffer::Source::Bin => gltf
+                .blob
+                .clone()
+                .ok_or_else(|| gltf_err(format!("buffer {} refers to a missing GLB BIN chunk", buffer.index())))?,
+            gltf::buffer::Source::Uri(uri) => decode_data_uri(uri).ok_or_else(|| {
+                MeshError::Unsupported(format!(
+                    "buffers[{}] has uri '{}', which is not an embedded base64 data: URI; embed buffers (GLB or data: URIs), the service never reads files or URLs",
+                    buffer.index(),
+                    uri.chars().take(80).collect::<String>()
+                ))
+            })?,
+        };
+        if data.len() < buffer.length() {
+            return Err(gltf_err(format!(
+                "buffers[{}] declares {} bytes but holds {}",
+                buffer.index(),
+                buffer.length(),
+                data.len()
+            )));
+        }
+        buffers.push(data);
+    }
+    for image in gltf.images() {
+        if let gltf::image::Source::Uri { uri, .. } = image.source()
+            && !uri.starts_with("data:")
+        {
+            return Err(MeshError::Unsupported(format!(
+                "images[{}] has uri '{}', which is not embedded; embed images (bufferView or data: URI), the service never reads files or URLs",
+                image.index(),
+                uri.chars().take(80).collect::<String>()
+            )));
+        }
+    }
+
+    // Which meshes, in which order, with which world matrix.
+    let mut order: Vec<(usize, [[f64; 4]; 4])> = Vec::new();
+    let mut seen = vec![false; gltf.meshes().len()];
+    let scene = gltf.default_scene().or_else(|| gltf.scenes().next());
+    if let Some(scene) = scene {
+        let mut stack: Vec<(gltf::Node, [[f64; 4]; 4], usize)> =
+            scene.nodes().map(|n| (n, IDENTITY, 0)).collect::<Vec<_>>().into_iter().rev().collect();
+        while let Some((node, parent, depth)) = stack.pop() {
+            if depth > 64 {
+                return Err(gltf_err("the node hierarchy is deeper than 64 levels"));
+            }
+            let local = node.transform().matrix().map(|c| c.map(f64::from));
+            let world = mat_mul(&parent, &local);
+            if let Some(mesh) = node.mesh()
+                && !seen[mesh.index()]
+            {
+                seen[mesh.index()] = true;
+                order.push((mesh.index(), world));
+            }
+            for child in node.children().collect::<Vec<_>>().into_iter().rev() {
+                stack.push((child, world, depth + 1));
+            }
+        }
+    } else {
+        order = (0..gltf.meshes().len()).map(|i| (i, IDENTITY)).collect();
+    }
+    if let Some(m) = only_mesh {
+        if m >= gltf.meshes().len() {
+            return Err(MeshError::Unsupported(format!(
+                "gltf_mesh = {m} is not a mesh of this asset, which has {} meshes",
+                gltf.meshes().len()
+            )));
+        }
+        let world = order.iter().find(|(i, _)| *i == m).map(|o| o.1).unwrap_or(IDENTITY);
+        order = vec![(m, world)];
+    }
+
+    let mut mesh = Mesh::default();
+    let mut uvs: Vec<[f32; 2]> = Vec::new();
+    let mut any_uv = false;
+    let mut primitives = Vec::new();
+    for (mesh_index, world) in order {
+        let Some(gmesh) = gltf.meshes().nth(mesh_index) else { continue };
+        for prim in gmesh.primitives() {
+            let mode = prim.mode();
+            if !matches!(mode, Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan) {
+                continue;
+            }
+            let reader = prim.reader(|b| buffers.get(b.index()).map(|v| v.as_slice()));
+            let Some(pos) = reader.read_positions() else {
+                return Err(MeshError::Unsupported(format!(
+                    "meshes[{mesh_index}].primitives[{}] has no readable float POSITION attribute",
+                    prim.index()
+                )));
+            };
+            let offset = mesh.positions.len();
+            let count = pos.len();
+            if offset + count > limits.max_vertices {
+                return Err(MeshError::TooLarge { what: "vertices", count: offset + count, limit: limits.max_vertices });
+            }
+            mesh.positions.extend(pos.map(|p| transform_point(&world, p.map(f64::from))));
+            match reader.read_tex_coords(0) {
+                Some(tc) => {
+                    any_uv = true;
+                    uvs.extend(tc.into_f32().take(count));
+                    uvs.resize(offset + count, [0.0, 0.0]);
+                }
+                None => uvs.resize(offset + count, [0.0, 0.0]),
+            }
+            let idx: Vec<u32> = match reader.read_indices() {
+                Some(i) => i.into_u32().collect(),
+                None => (0..count as u32).collect(),
+            };
+            let first_tri = mesh.triangles.len();
+            let mut tris: Vec<[u32; 3]> = Vec::new();
+            match mode {
+                Mode::Triangles => {
+                    for c in idx.chunks_exact(3) {
+                        tris.push([c[0], c[1], c[2]]);
+                    }
+                }
+                Mode::TriangleStrip => {
+                    for k in 2..idx.len() {
+                        if k % 2 == 0 {
+                            tris.push([idx[k - 2], idx[k - 1], idx[k]]);
+                        } else {
+                            tris.push([idx[k - 1], idx[k - 2], idx[k]]);
+                        }
+                    }
+                }
+                _ => {
+                    for k in 2..idx.len() {
+                        tris.push([idx[0], idx[k - 1], idx[k]]);
+                    }
+                }
+            }
+            if first_tri + tris.len() > limits.max_triangles {
+                return Err(MeshError::TooLarge { what: "triangles", count: first_tri + tris.len(), limit: limits.max_triangles });
+            }
+            for (t, tri) in tris.iter().enumerate() {
+                for (corner, &i) in tri.iter().enumerate() {
+                    if i as usize >= count {
+                        return Err(MeshError::IndexOutOfRange {
+                            triangle: first_tri + t,
+                            corner,
+                            index: u64::from(i),
+                            vertex_count: count,
+                        });
+                    }
+                }
+                mesh.triangles.push(tri.map(|i| i + offset as u32));
+            }
+            primitives.push(PrimitiveSlot { mesh: mesh_index, primitive: prim.index(), offset, count, world });
+        }
+    }
+    if any_uv {
+        mesh.uvs = Some(uvs);
+    }
+    Ok((mesh, GltfSource { json, buffers, primitives }))
+}
