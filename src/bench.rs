@@ -327,3 +327,88 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     }
     out
 }
+
+/// HTTP load benchmark: starts the service on loopback, creates the 13k
+/// sample session and posts `frames` frames of the clip from `clients`
+/// concurrent keep-alive connections, binary output. Returns a table.
+///
+/// # Errors
+/// When the server cannot start or a request fails.
+pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
+    use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
+    let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|e| e.to_string())?;
+        let addr = listener.local_addr().map_err(|e| e.to_string())?;
+        let state = crate::service::Shared::new(crate::service::Config::default());
+        tokio::spawn(async move {
+            let _ = axum::serve(listener, crate::service::app(state)).await;
+        });
+        async fn request(stream: &mut BufReader<tokio::net::TcpStream>, method: &str, path: &str, accept: &str, body: &str) -> Result<(u16, Vec<u8>), String> {
+            let req = format!("{method} {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nAccept: {accept}\r\nContent-Length: {}\r\n\r\n{body}", body.len());
+            stream.get_mut().write_all(req.as_bytes()).await.map_err(|e| e.to_string())?;
+            let mut line = String::new();
+            stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
+            let status: u16 = line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).ok_or("bad status line")?;
+            let mut len = 0usize;
+            loop {
+                line.clear();
+                stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
+                if line == "\r\n" || line.is_empty() {
+                    break;
+                }
+                if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                    len = v.trim().parse().unwrap_or(0);
+                }
+            }
+            let mut body = vec![0u8; len];
+            stream.read_exact(&mut body).await.map_err(|e| e.to_string())?;
+            Ok((status, body))
+        }
+        let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
+        let (status, body) = request(&mut s, "POST", "/v1/sessions", "application/json", r#"{"sample":"face"}"#).await?;
+        if status != 201 {
+            return Err(format!("create: {status} {}", String::from_utf8_lossy(&body)));
+        }
+        let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| e.to_string())?;
+        let id = v["id"].as_str().unwrap_or("").to_string();
+        let vertices = v["uploaded_vertices"].as_u64().unwrap_or(0);
+        let face = SampleFace::new(13_000);
+        let per = frames / clients;
+        let t = Instant::now();
+        let mut tasks = Vec::new();
+        for c in 0..clients {
+            let id = id.clone();
+            let reference = face.reference_points.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
+                let mut lat = Vec::new();
+                for k in 0..per {
+                    let tt = (c * per + k) as f64 / 25.0 % sample::CLIP_SECONDS;
+                    let d = sample::clip_displacements(tt);
+                    let pts: Vec<[f64; 2]> = reference.iter().zip(&d).map(|(r, d)| [r[0] + d[0] * sample::PIXELS_PER_UNIT, r[1] - d[1] * sample::PIXELS_PER_UNIT]).collect();
+                    let body = serde_json::json!({ "points": pts }).to_string();
+                    let t1 = Instant::now();
+                    let (status, b) = request(&mut s, "POST", &format!("/v1/sessions/{id}/frames"), "application/octet-stream", &body).await?;
+                    if status != 200 {
+                        return Err(format!("frame: {status} {}", String::from_utf8_lossy(&b)));
+                    }
+                    lat.push(ms(t1));
+                }
+                Ok::<Vec<f64>, String>(lat)
+            }));
+        }
+        let mut all = Vec::new();
+        for t in tasks {
+            all.extend(t.await.map_err(|e| e.to_string())??);
+        }
+        let secs = t.elapsed().as_secs_f64();
+        let n = all.len();
+        let med = percentile(&mut all.clone(), 0.5);
+        let p95 = percentile(&mut all, 0.95);
+        Ok(format!(
+            "\nHTTP load: sample face ({vertices} vertices), {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| frames | seconds | frames/s | latency median ms | latency p95 ms |\n|---:|---:|---:|---:|---:|\n| {n} | {secs:.2} | {:.0} | {med:.2} | {p95:.2} |\n",
+            n as f64 / secs
+        ))
+    })
+}

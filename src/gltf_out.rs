@@ -1,1 +1,236 @@
 //! GLB output.
+//!
+//! * [`mesh_glb`]: a self-contained GLB of one mesh (positions, recomputed
+//!   normals, the uploaded UVs, indices) in the uploaded vertex order.
+//! * [`source_glb`]: the uploaded glTF asset itself (materials, textures,
+//!   other meshes and nodes untouched) with only the deformed primitives'
+//!   `POSITION` and `NORMAL` replaced. All buffers are packed into the GLB's
+//!   single BIN chunk; new accessors are appended and the primitives
+//!   re-pointed, positions mapped back through the inverse node transform.
+//!
+//! Units and axes are the upload's (glTF: metres by convention, y up).
+
+use crate::mesh::gltf_in::GltfSource;
+use crate::mesh::Mesh;
+use serde_json::{json, Value};
+
+/// Errors writing a source asset back (the upload was accepted, so these
+/// are rare: a matrix that cannot be inverted, a document we cannot edit).
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("cannot write the glTF asset: {0}")]
+pub struct GltfWriteError(pub String);
+
+/// Appends `bytes` to `bin` at a 4-byte boundary and returns the offset.
+fn push_aligned(bin: &mut Vec<u8>, bytes: &[u8]) -> usize {
+    while bin.len() % 4 != 0 {
+        bin.push(0);
+    }
+    let off = bin.len();
+    bin.extend_from_slice(bytes);
+    off
+}
+
+fn f32_bytes(v: impl Iterator<Item = f32>) -> Vec<u8> {
+    v.flat_map(f32::to_le_bytes).collect()
+}
+
+/// Serialises a GLB container from a JSON document and a BIN chunk.
+pub fn write_glb(json: &Value, bin: &[u8]) -> Vec<u8> {
+    let mut j = serde_json::to_vec(json).unwrap_or_default();
+    while j.len() % 4 != 0 {
+        j.push(b' ');
+    }
+    let mut b = bin.to_vec();
+    while b.len() % 4 != 0 {
+        b.push(0);
+    }
+    let total = 12 + 8 + j.len() + if b.is_empty() { 0 } else { 8 + b.len() };
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"glTF");
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&(total as u32).to_le_bytes());
+    out.extend_from_slice(&(j.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&j);
+    if !b.is_empty() {
+        out.extend_from_slice(&(b.len() as u32).to_le_bytes());
+        out.extend_from_slice(b"BIN\0");
+        out.extend_from_slice(&b);
+    }
+    out
+}
+
+fn min_max(points: &[[f32; 3]]) -> (Vec<f32>, Vec<f32>) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (lo.to_vec(), hi.to_vec())
+}
+
+/// Adds a VEC3 float accessor (with its buffer view) and returns its index.
+fn add_vec3(doc: &mut Value, bin: &mut Vec<u8>, data: &[[f32; 3]], with_bounds: bool) -> usize {
+    let off = push_aligned(bin, &f32_bytes(data.iter().flatten().copied()));
+    let views = doc["bufferViews"].as_array_mut().map(|v| v.len()).unwrap_or(0);
+    if !doc["bufferViews"].is_array() {
+        doc["bufferViews"] = json!([]);
+    }
+    if let Some(v) = doc["bufferViews"].as_array_mut() {
+        v.push(json!({"buffer": 0, "byteOffset": off, "byteLength": data.len() * 12, "target": 34962}));
+    }
+    let mut acc = json!({"bufferView": views, "componentType": 5126, "count": data.len(), "type": "VEC3"});
+    if with_bounds {
+        let (lo, hi) = min_max(data);
+        acc["min"] = json!(lo);
+        acc["max"] = json!(hi);
+    }
+    if !doc["accessors"].is_array() {
+        doc["accessors"] = json!([]);
+    }
+    let a = doc["accessors"].as_array_mut().map(|a| {
+        a.push(acc);
+        a.len() - 1
+    });
+    a.unwrap_or(0)
+}
+
+/// A self-contained GLB of `mesh` with `positions` (upload order), normals
+/// recomputed, the mesh's UVs if it has any.
+pub fn mesh_glb(mesh: &Mesh, positions: &[[f64; 3]]) -> Vec<u8> {
+    let pos: Vec<[f32; 3]> = positions.iter().map(|p| p.map(|x| x as f32)).collect();
+    let nrm = mesh.vertex_normals(positions);
+    let mut bin = Vec::new();
+    let mut doc = json!({
+        "asset": {"version": "2.0", "generator": "visage"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": "face"}],
+        "bufferViews": [],
+        "accessors": [],
+    });
+    let pa = add_vec3(&mut doc, &mut bin, &pos, true);
+    let na = add_vec3(&mut doc, &mut bin, &nrm, false);
+    let mut attributes = json!({"POSITION": pa, "NORMAL": na});
+    if let Some(uvs) = &mesh.uvs {
+        let off = push_aligned(&mut bin, &f32_bytes(uvs.iter().flatten().copied()));
+        let view = doc["bufferViews"].as_array().map(|v| v.len()).unwrap_or(0);
+        if let Some(v) = doc["bufferViews"].as_array_mut() {
+            v.push(json!({"buffer": 0, "byteOffset": off, "byteLength": uvs.len() * 8, "target": 34962}));
+        }
+        if let Some(a) = doc["accessors"].as_array_mut() {
+            a.push(json!({"bufferView": view, "componentType": 5126, "count": uvs.len(), "type": "VEC2"}));
+            attributes["TEXCOORD_0"] = json!(a.len() - 1);
+        }
+    }
+    let idx: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
+    let off = push_aligned(&mut bin, &idx);
+    let view = doc["bufferViews"].as_array().map(|v| v.len()).unwrap_or(0);
+    if let Some(v) = doc["bufferViews"].as_array_mut() {
+        v.push(json!({"buffer": 0, "byteOffset": off, "byteLength": idx.len(), "target": 34963}));
+    }
+    let ia = doc["accessors"].as_array_mut().map(|a| {
+        a.push(json!({"bufferView": view, "componentType": 5125, "count": mesh.triangles.len() * 3, "type": "SCALAR"}));
+        a.len() - 1
+    });
+    doc["meshes"] = json!([{"name": "face", "primitives": [{"attributes": attributes, "indices": ia, "mode": 4}]}]);
+    doc["buffers"] = json!([{"byteLength": padded(bin.len())}]);
+    write_glb(&doc, &bin)
+}
+
+fn padded(n: usize) -> usize {
+    n.div_ceil(4) * 4
+}
+
+/// Inverse of a column-major affine 4×4, and the transpose of its 3×3 part
+/// (maps world normals back to local ones, up to normalisation).
+fn inverse(m: &[[f64; 4]; 4]) -> Option<nalgebra::Matrix4<f64>> {
+    let mat = nalgebra::Matrix4::from_fn(|r, c| m[c][r]);
+    mat.try_inverse()
+}
+
+/// The uploaded glTF asset with the deformed positions (upload order, world
+/// units) written into its primitives.
+///
+/// # Errors
+/// [`GltfWriteError`] when a node matrix is singular or the document lacks
+/// the structure it had at upload.
+pub fn source_glb(src: &GltfSource, mesh: &Mesh, positions: &[[f64; 3]]) -> Result<Vec<u8>, GltfWriteError> {
+    let mut doc = src.json.clone();
+    // Pack every buffer into buffer 0 (the BIN chunk).
+    let mut bin = Vec::new();
+    let mut offsets = Vec::with_capacity(src.buffers.len());
+    for b in &src.buffers {
+        while bin.len() % 8 != 0 {
+            bin.push(0);
+        }
+        offsets.push(bin.len());
+        bin.extend_from_slice(b);
+    }
+    if let Some(views) = doc["bufferViews"].as_array_mut() {
+        for v in views {
+            let b = v["buffer"].as_u64().unwrap_or(0) as usize;
+            let off = v["byteOffset"].as_u64().unwrap_or(0) as usize + offsets.get(b).copied().unwrap_or(0);
+            v["buffer"] = json!(0);
+            v["byteOffset"] = json!(off);
+        }
+    }
+    let normals = mesh.vertex_normals(positions);
+    for slot in &src.primitives {
+        let inv = inverse(&slot.world).ok_or_else(|| GltfWriteError(format!("the node matrix of mesh {} is singular", slot.mesh)))?;
+        let range = slot.offset..slot.offset + slot.count;
+        let local: Vec<[f32; 3]> = positions[range.clone()]
+            .iter()
+            .map(|p| {
+                let v = inv * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
+                [v[0] as f32, v[1] as f32, v[2] as f32]
+            })
+            .collect();
+        let w3 = nalgebra::Matrix3::from_fn(|r, c| slot.world[c][r]);
+        let local_n: Vec<[f32; 3]> = normals[range]
+            .iter()
+            .map(|n| {
+                let v = w3.transpose() * nalgebra::Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2]));
+                let l = v.norm();
+                if l > 0.0 { [(v[0] / l) as f32, (v[1] / l) as f32, (v[2] / l) as f32] } else { [0.0, 0.0, 1.0] }
+            })
+            .collect();
+        let pa = add_vec3(&mut doc, &mut bin, &local, true);
+        let na = add_vec3(&mut doc, &mut bin, &local_n, false);
+        let prim = doc
+            .get_mut("meshes")
+            .and_then(|m| m.get_mut(slot.mesh))
+            .and_then(|m| m.get_mut("primitives"))
+            .and_then(|p| p.get_mut(slot.primitive))
+            .ok_or_else(|| GltfWriteError(format!("meshes[{}].primitives[{}] is missing", slot.mesh, slot.primitive)))?;
+        prim["attributes"]["POSITION"] = json!(pa);
+        prim["attributes"]["NORMAL"] = json!(na);
+    }
+    doc["buffers"] = json!([{"byteLength": padded(bin.len())}]);
+    Ok(write_glb(&doc, &bin))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mesh_glb_reimports_with_same_positions() {
+        let face = crate::sample::SampleFace::new(800);
+        let glb = mesh_glb(&face.mesh, &face.mesh.positions);
+        let (m, src) = crate::mesh::gltf_in::parse(&glb, &Default::default(), None).unwrap();
+        assert_eq!(m.positions.len(), face.mesh.positions.len());
+        assert_eq!(m.triangles, face.mesh.triangles);
+        for (a, b) in m.positions.iter().zip(&face.mesh.positions) {
+            assert!(crate::geom::norm(crate::geom::sub(*a, *b)) < 1e-5);
+        }
+        // and writing back into the source keeps it importable
+        let moved: Vec<_> = face.mesh.positions.iter().map(|p| [p[0] + 1.0, p[1], p[2]]).collect();
+        let again = source_glb(&src, &m, &moved).unwrap();
+        let (m2, _) = crate::mesh::gltf_in::parse(&again, &Default::default(), None).unwrap();
+        assert!((m2.positions[5][0] - moved[5][0]).abs() < 1e-5);
+    }
+}

@@ -23,5 +23,5 @@ pub mod gltf_out;
 pub mod laplacian;
 pub mod mesh;
 pub mod sample;
-// pub mod service;
+pub mod service;
 pub mod transfer;

@@ -1,4 +1,4 @@
-//! The `visage` binary: `visage [serve]`, `visage bench`, `visage demo`.
+//! The `visage` binary: `visage [serve]`, `visage bench`.
 
 use clap::{Parser, Subcommand};
 
@@ -7,15 +7,22 @@ use clap::{Parser, Subcommand};
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
+    #[command(flatten)]
+    config: visage::service::Config,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the HTTP service (the default).
+    Serve,
     /// Print the engine benchmark table (procedural faces, then each mesh file).
     Bench {
         /// Procedural face sizes (approximate vertex counts).
         #[arg(long, value_delimiter = ',', default_value = "5000,13000,50000,200000")]
         sizes: Vec<usize>,
+        /// Also run the HTTP load benchmark (frames per second, 2 clients, binary output).
+        #[arg(long)]
+        http: bool,
         /// Mesh files (OBJ, GLB, glTF, JSON) to add to the table.
         files: Vec<String>,
     },
@@ -24,7 +31,30 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     match cli.command {
-        Some(Command::Bench { sizes, files }) => print!("{}", visage::bench::run(&files, &sizes)),
-        None => {}
+        Some(Command::Bench { sizes, files, http }) => {
+            print!("{}", visage::bench::run(&files, &sizes));
+            if http {
+                match visage::bench::http_load(2, 600) {
+                    Ok(s) => print!("{s}"),
+                    Err(e) => eprintln!("http bench failed: {e}"),
+                }
+            }
+        }
+        Some(Command::Serve) | None => {
+            tracing_subscriber::fmt()
+                .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,tower_http=warn".into()))
+                .init();
+            let rt = match tokio::runtime::Runtime::new() {
+                Ok(rt) => rt,
+                Err(e) => {
+                    eprintln!("cannot start the runtime: {e}");
+                    std::process::exit(1);
+                }
+            };
+            if let Err(e) = rt.block_on(visage::service::serve(cli.config)) {
+                eprintln!("visage: {e}");
+                std::process::exit(1);
+            }
+        }
     }
 }

@@ -209,8 +209,18 @@ impl Mesh {
                 }
             }
         }
-        acc.into_iter()
-            .map(|n| normalize_or(n, [0.0, 0.0, 1.0]).map(|x| x as f32))
+        // Seam copies (identical positions) share one normal, so welded
+        // seams do not show a crease.
+        let mut by_pos: std::collections::HashMap<[u64; 3], [f64; 3]> = std::collections::HashMap::new();
+        for (p, n) in positions.iter().zip(&acc) {
+            let e = by_pos.entry(p.map(f64::to_bits)).or_insert([0.0; 3]);
+            for k in 0..3 {
+                e[k] += n[k];
+            }
+        }
+        positions
+            .iter()
+            .map(|p| normalize_or(by_pos[&p.map(f64::to_bits)], [0.0, 0.0, 1.0]).map(|x| x as f32))
             .collect()
     }
 }

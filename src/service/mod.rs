@@ -1,0 +1,270 @@
+//! The HTTP service: a thin axum layer over the engine.
+//!
+//! * [`app`] builds the router from an [`AppState`] (tests drive it on a real
+//!   socket at `127.0.0.1:0`).
+//! * [`error::ApiError`] is the one error type; every rejection, including
+//!   unknown routes, wrong methods, over-limit bodies and timeouts, leaves as
+//!   RFC 9457 `application/problem+json`.
+//! * CPU-heavy work (import, factorisation, solves, GLB encoding) runs on the
+//!   blocking pool behind a semaphore, so health checks answer while big
+//!   sessions build; past the queue bound requests get 503 + `Retry-After`.
+
+pub mod error;
+mod handlers;
+pub mod metrics;
+pub mod negotiate;
+pub mod store;
+
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
+use error::ApiError;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+use tokio::sync::Semaphore;
+
+/// Service configuration (flags and environment).
+#[derive(Debug, Clone, clap::Args)]
+pub struct Config {
+    /// Address to listen on.
+    #[arg(long, env = "VISAGE_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: String,
+    /// Largest request body, bytes.
+    #[arg(long, env = "VISAGE_MAX_BODY_BYTES", default_value_t = 64 << 20)]
+    pub max_body_bytes: usize,
+    /// Largest mesh, vertices.
+    #[arg(long, env = "VISAGE_MAX_VERTICES", default_value_t = 2_000_000)]
+    pub max_vertices: usize,
+    /// Memory budget for all sessions, bytes; least-recently-used sessions are evicted past it.
+    #[arg(long, env = "VISAGE_MAX_SESSION_BYTES", default_value_t = 2 << 30)]
+    pub max_session_bytes: usize,
+    /// CPU-heavy jobs (builds, solves) running at once; 0 = number of cores.
+    #[arg(long, env = "VISAGE_MAX_CONCURRENT_SOLVES", default_value_t = 0)]
+    pub max_concurrent_solves: usize,
+    /// Jobs allowed to wait for a slot before requests get 503.
+    #[arg(long, env = "VISAGE_MAX_QUEUE", default_value_t = 256)]
+    pub max_queue: usize,
+    /// Request timeout, seconds.
+    #[arg(long, env = "VISAGE_REQUEST_TIMEOUT_SECS", default_value_t = 120)]
+    pub request_timeout_secs: u64,
+    /// Vertex count of the built-in sample face.
+    #[arg(long, env = "VISAGE_SAMPLE_VERTICES", default_value_t = 13_000)]
+    pub sample_vertices: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            addr: "127.0.0.1:8080".into(),
+            max_body_bytes: 64 << 20,
+            max_vertices: 2_000_000,
+            max_session_bytes: 2 << 30,
+            max_concurrent_solves: 0,
+            max_queue: 256,
+            request_timeout_secs: 120,
+            sample_vertices: 13_000,
+        }
+    }
+}
+
+/// Shared state of all handlers.
+#[derive(Debug)]
+pub struct Shared {
+    /// Configuration in force.
+    pub config: Config,
+    /// Live sessions.
+    pub store: store::SessionStore,
+    /// Prometheus metrics.
+    pub metrics: metrics::Metrics,
+    /// Bounds CPU-heavy jobs to the cores we have, so a burst of builds
+    /// cannot starve frames or the async workers.
+    pub jobs: Semaphore,
+    /// Jobs waiting for a permit; past `max_queue` new jobs get 503.
+    pub waiting: AtomicUsize,
+    /// The built-in sample face, generated on first use.
+    pub sample: OnceLock<Arc<crate::sample::SampleFace>>,
+    /// Cleared when shutdown starts, so `/readyz` drains traffic.
+    pub ready: AtomicBool,
+}
+
+/// Handle to the shared state.
+pub type AppState = Arc<Shared>;
+
+impl Shared {
+    /// State for `config`.
+    pub fn new(config: Config) -> AppState {
+        let permits = if config.max_concurrent_solves == 0 {
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)
+        } else {
+            config.max_concurrent_solves
+        };
+        Arc::new(Shared {
+            store: store::SessionStore::new(config.max_session_bytes),
+            metrics: metrics::Metrics::default(),
+            jobs: Semaphore::new(permits),
+            waiting: AtomicUsize::new(0),
+            sample: OnceLock::new(),
+            ready: AtomicBool::new(true),
+            config,
+        })
+    }
+
+    /// The sample face (built once).
+    pub fn sample(&self) -> Arc<crate::sample::SampleFace> {
+        self.sample.get_or_init(|| Arc::new(crate::sample::SampleFace::new(self.config.sample_vertices))).clone()
+    }
+
+    /// Runs CPU-heavy `f` on the blocking pool once a job slot is free.
+    ///
+    /// # Errors
+    /// 503 when the queue is full; 500 if the job panicked.
+    pub async fn run_job<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+        let queued = self.waiting.fetch_add(1, Ordering::SeqCst);
+        if queued >= self.config.max_queue {
+            self.waiting.fetch_sub(1, Ordering::SeqCst);
+            return Err(ApiError::busy(format!("{queued} jobs are already waiting for a CPU slot; retry shortly"), 1));
+        }
+        let permit = self.jobs.acquire().await;
+        self.waiting.fetch_sub(1, Ordering::SeqCst);
+        let _permit = permit.map_err(ApiError::internal)?;
+        tokio::task::spawn_blocking(f).await.map_err(ApiError::internal)
+    }
+
+    fn refresh_gauges(&self) {
+        let (n, bytes) = self.store.usage();
+        self.metrics.sessions.set(n as i64);
+        self.metrics.session_bytes.set(bytes as i64);
+    }
+}
+
+/// Records request metrics and turns any bare error response (unknown
+/// route, wrong method, body limit, timeout) into problem+json.
+async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_owned()).unwrap_or_else(|| "unmatched".into());
+    let method = req.method().to_string();
+    let t = Instant::now();
+    let mut resp = next.run(req).await;
+    let status = resp.status();
+    let is_problem = resp.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
+    if (status.is_client_error() || status.is_server_error()) && !is_problem {
+        let detail = match status {
+            StatusCode::NOT_FOUND => "no such route; see /openapi.yaml".to_string(),
+            StatusCode::METHOD_NOT_ALLOWED => format!("{method} is not allowed on {route}"),
+            StatusCode::PAYLOAD_TOO_LARGE => format!("the request body is larger than the limit of {} bytes", state.config.max_body_bytes),
+            StatusCode::REQUEST_TIMEOUT => format!("the request took longer than {} s", state.config.request_timeout_secs),
+            s => s.canonical_reason().unwrap_or("error").to_string(),
+        };
+        let headers = resp.headers().clone();
+        resp = ApiError::new(status, detail).into_response();
+        if let Some(allow) = headers.get(header::ALLOW) {
+            resp.headers_mut().insert(header::ALLOW, allow.clone());
+        }
+    }
+    state.metrics.requests.get_or_create(&metrics::RequestLabels { route: route.clone(), method, status: status.as_u16() }).inc();
+    state.metrics.latency.get_or_create(&metrics::RouteLabels { route }).observe(t.elapsed().as_secs_f64());
+    resp
+}
+
+async fn healthz() -> impl IntoResponse {
+    axum::Json(serde_json::json!({"status": "ok"}))
+}
+
+async fn readyz(State(state): State<AppState>) -> Response {
+    if state.ready.load(Ordering::SeqCst) {
+        let (sessions, bytes) = state.store.usage();
+        axum::Json(serde_json::json!({"status": "ready", "sessions": sessions, "session_bytes": bytes})).into_response()
+    } else {
+        ApiError::busy("shutting down", 5).into_response()
+    }
+}
+
+async fn metrics_text(State(state): State<AppState>) -> Response {
+    state.refresh_gauges();
+    let mut r = state.metrics.encode().into_response();
+    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"));
+    r
+}
+
+/// The OpenAPI document, embedded at build time.
+pub const OPENAPI_YAML: &str = include_str!("../../openapi/openapi.yaml");
+
+async fn openapi() -> Response {
+    let mut r = OPENAPI_YAML.into_response();
+    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/yaml"));
+    r
+}
+
+/// Every route of the service as (method, path template), for the spec test.
+pub const ROUTES: &[(&str, &str)] = &[
+    ("get", "/healthz"),
+    ("get", "/readyz"),
+    ("get", "/metrics"),
+    ("get", "/openapi.yaml"),
+    ("post", "/v1/sessions"),
+    ("get", "/v1/sessions"),
+    ("get", "/v1/sessions/{id}"),
+    ("delete", "/v1/sessions/{id}"),
+    ("get", "/v1/sessions/{id}/mesh"),
+    ("post", "/v1/sessions/{id}/frames"),
+];
+
+/// Builds the router.
+pub fn app(state: AppState) -> Router {
+    use axum::routing::post;
+    let timeout = Duration::from_secs(state.config.request_timeout_secs.max(1));
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics_text))
+        .route("/openapi.yaml", get(openapi))
+        .route("/v1/sessions", post(handlers::create_session).get(handlers::list_sessions))
+        .route("/v1/sessions/{id}", get(handlers::get_session).delete(handlers::delete_session))
+        .route("/v1/sessions/{id}/mesh", get(handlers::get_mesh))
+        .route("/v1/sessions/{id}/frames", post(handlers::post_frame))
+        .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
+        .layer(middleware::from_fn_with_state(state.clone(), observe))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Binds `config.addr` and serves until SIGTERM or Ctrl-C, finishing
+/// requests in flight.
+///
+/// # Errors
+/// When the address cannot be bound.
+pub async fn serve(config: Config) -> std::io::Result<()> {
+    let listener = tokio::net::TcpListener::bind(&config.addr).await?;
+    tracing::info!(addr = %listener.local_addr()?, "visage listening");
+    let state = Shared::new(config);
+    let s2 = state.clone();
+    axum::serve(listener, app(state))
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            s2.ready.store(false, Ordering::SeqCst);
+            tracing::info!("shutting down: finishing requests in flight");
+        })
+        .await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

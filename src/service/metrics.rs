@@ -1,0 +1,90 @@
+//! Prometheus metrics (text exposition at `/metrics`). Names follow
+//! Prometheus conventions; labels are route templates, never session ids.
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::registry::Registry;
+
+/// Labels of request metrics.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct RequestLabels {
+    /// Route template, e.g. `/v1/sessions/{id}/frames`.
+    pub route: String,
+    /// HTTP method.
+    pub method: String,
+    /// Status code.
+    pub status: u16,
+}
+
+/// Labels of latency histograms.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct RouteLabels {
+    /// Route template.
+    pub route: String,
+}
+
+fn latency_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(0.0005, 2.0, 16))
+}
+
+/// All service metrics and their registry.
+pub struct Metrics {
+    registry: Registry,
+    /// `visage_http_requests_total{route,method,status}`
+    pub requests: Family<RequestLabels, Counter>,
+    /// `visage_http_request_duration_seconds{route}`
+    pub latency: Family<RouteLabels, Histogram, fn() -> Histogram>,
+    /// `visage_sessions_active`
+    pub sessions: Gauge,
+    /// `visage_session_bytes`
+    pub session_bytes: Gauge,
+    /// `visage_solve_duration_seconds`
+    pub solve: Histogram,
+    /// `visage_solve_iterations`
+    pub iterations: Histogram,
+    /// `visage_session_build_duration_seconds`
+    pub build: Histogram,
+    /// `visage_sessions_evicted_total`
+    pub evicted: Counter,
+}
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Metrics")
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        let mut registry = Registry::default();
+        let requests = Family::<RequestLabels, Counter>::default();
+        let latency = Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram as fn() -> Histogram);
+        let sessions = Gauge::default();
+        let session_bytes = Gauge::default();
+        let solve = Histogram::new(exponential_buckets(0.0005, 2.0, 14));
+        let iterations = Histogram::new([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0, 30.0, 50.0].into_iter());
+        let build = Histogram::new(exponential_buckets(0.005, 2.0, 14));
+        let evicted = Counter::default();
+        registry.register("visage_http_requests", "HTTP requests by route, method and status", requests.clone());
+        registry.register("visage_http_request_duration_seconds", "HTTP request latency by route", latency.clone());
+        registry.register("visage_sessions_active", "Live deformation sessions", sessions.clone());
+        registry.register("visage_session_bytes", "Bytes held by live sessions", session_bytes.clone());
+        registry.register("visage_solve_duration_seconds", "Time to solve one frame", solve.clone());
+        registry.register("visage_solve_iterations", "Linear solves per frame", iterations.clone());
+        registry.register("visage_session_build_duration_seconds", "Time to import, build and factor a session", build.clone());
+        registry.register("visage_sessions_evicted", "Sessions evicted to stay within the memory budget", evicted.clone());
+        Metrics { registry, requests, latency, sessions, session_bytes, solve, iterations, build, evicted }
+    }
+}
+
+impl Metrics {
+    /// Text exposition format.
+    pub fn encode(&self) -> String {
+        let mut s = String::new();
+        let _ = prometheus_client::encoding::text::encode(&mut s, &self.registry);
+        s
+    }
+}

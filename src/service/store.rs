@@ -1,0 +1,191 @@
+//! The session store: factored sessions by id, bounded by total bytes with
+//! least-recently-used eviction.
+
+use crate::deform::{DeformationSession, WarmStart, Workspace};
+use crate::mesh::gltf_in::GltfSource;
+use crate::mesh::Mesh;
+use crate::transfer::Transfer;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::{Arc, Mutex};
+
+/// One live session and what its outputs need.
+#[derive(Debug)]
+pub struct SessionEntry {
+    /// Random, unguessable id.
+    pub id: String,
+    /// The factored system.
+    pub session: DeformationSession,
+    /// 2D→3D mapping (absent when no reference points were given).
+    pub transfer: Option<Transfer>,
+    /// Mesh units per pixel given explicitly, when there are no reference points.
+    pub scale: Option<f64>,
+    /// The uploaded mesh (triangles and UVs for GLB output).
+    pub mesh: Mesh,
+    /// The uploaded glTF asset, when the upload was glTF.
+    pub gltf: Option<GltfSource>,
+    /// Summary returned by the API.
+    pub summary: serde_json::Value,
+    /// Bytes charged against the store budget.
+    pub bytes: usize,
+    /// Recent solver streams: each slot holds the last targets, converged
+    /// state and workspace of one stream of frames. A new frame continues the
+    /// free slot whose targets are nearest to its own, so interleaved
+    /// clients each keep their temporal coherence (warm start and motion
+    /// prediction) without state of their own. A warm start only changes the
+    /// start point, never the answer beyond the tolerance.
+    pub streams: Mutex<Vec<Stream>>,
+}
+
+/// One stream of frames on a session.
+#[derive(Debug, Default)]
+pub struct Stream {
+    /// Displacements of the stream's last frame.
+    pub last: Vec<[f64; 3]>,
+    /// Its converged state.
+    pub warm: Option<WarmStart>,
+    /// Its workspace, `None` while a solve is using it.
+    pub ws: Option<Workspace>,
+    /// Use counter for replacement.
+    pub used: u64,
+}
+
+const MAX_STREAMS: usize = 8;
+
+impl SessionEntry {
+    /// Takes the free stream nearest to `d` (or starts one): its slot index,
+    /// warm state and workspace.
+    pub fn take_stream(&self, d: &[[f64; 3]]) -> (usize, Option<WarmStart>, Workspace) {
+        let Ok(mut g) = self.streams.lock() else { return (usize::MAX, None, Workspace::default()) };
+        let dist = |s: &Stream| -> f64 { s.last.iter().zip(d).map(|(a, b)| crate::geom::norm(crate::geom::sub(*a, *b))).sum() };
+        let best = g.iter().enumerate().filter(|(_, s)| s.ws.is_some()).min_by(|a, b| dist(a.1).total_cmp(&dist(b.1))).map(|(i, _)| i);
+        match best {
+            Some(i) => {
+                let s = &mut g[i];
+                (i, s.warm.clone(), s.ws.take().unwrap_or_default())
+            }
+            None if g.len() < MAX_STREAMS => {
+                g.push(Stream::default());
+                (g.len() - 1, None, Workspace::default())
+            }
+            None => (usize::MAX, None, Workspace::default()),
+        }
+    }
+
+    /// Returns a stream after its frame.
+    pub fn put_stream(&self, slot: usize, d: Vec<[f64; 3]>, warm: Option<WarmStart>, ws: Workspace) {
+        let Ok(mut g) = self.streams.lock() else { return };
+        let tick = g.iter().map(|s| s.used).max().unwrap_or(0) + 1;
+        if let Some(s) = g.get_mut(slot) {
+            *s = Stream { last: d, warm, ws: Some(ws), used: tick };
+        }
+    }
+}
+
+/// Why a lookup failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Missing {
+    /// Never existed (or deleted).
+    Unknown,
+    /// Evicted to stay within the memory budget.
+    Evicted,
+}
+
+#[derive(Debug, Default)]
+struct Inner {
+    map: HashMap<String, (Arc<SessionEntry>, u64)>,
+    tick: u64,
+    bytes: usize,
+    evicted: VecDeque<String>,
+    evicted_set: HashSet<String>,
+}
+
+/// Sessions by id. The mutex guards only map operations, never a solve.
+#[derive(Debug)]
+pub struct SessionStore {
+    inner: Mutex<Inner>,
+    budget: usize,
+}
+
+const EVICTED_MEMORY: usize = 10_000;
+
+impl SessionStore {
+    /// A store holding at most `budget` bytes of sessions.
+    pub fn new(budget: usize) -> SessionStore {
+        SessionStore { inner: Mutex::new(Inner::default()), budget }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Inserts, evicting least-recently-used sessions to make room.
+    /// Returns the ids evicted, or `Err(budget)` when the entry alone is
+    /// larger than the whole budget (nothing is evicted then).
+    pub fn insert(&self, entry: Arc<SessionEntry>) -> Result<Vec<String>, usize> {
+        if entry.bytes > self.budget {
+            return Err(self.budget);
+        }
+        let mut g = self.lock();
+        let mut out = Vec::new();
+        while g.bytes + entry.bytes > self.budget {
+            let Some(victim) = g.map.iter().min_by_key(|(_, v)| v.1).map(|(k, _)| k.clone()) else { break };
+            if let Some((e, _)) = g.map.remove(&victim) {
+                g.bytes -= e.bytes;
+            }
+            if g.evicted.len() >= EVICTED_MEMORY
+                && let Some(old) = g.evicted.pop_front()
+            {
+                g.evicted_set.remove(&old);
+            }
+            g.evicted.push_back(victim.clone());
+            g.evicted_set.insert(victim.clone());
+            out.push(victim);
+        }
+        g.tick += 1;
+        let t = g.tick;
+        g.bytes += entry.bytes;
+        g.map.insert(entry.id.clone(), (entry, t));
+        Ok(out)
+    }
+
+    /// Looks a session up and marks it recently used.
+    ///
+    /// # Errors
+    /// [`Missing`] saying whether it was evicted.
+    pub fn get(&self, id: &str) -> Result<Arc<SessionEntry>, Missing> {
+        let mut g = self.lock();
+        g.tick += 1;
+        let t = g.tick;
+        if let Some(v) = g.map.get_mut(id) {
+            v.1 = t;
+            return Ok(v.0.clone());
+        }
+        Err(if g.evicted_set.contains(id) { Missing::Evicted } else { Missing::Unknown })
+    }
+
+    /// Removes a session; `false` when absent.
+    pub fn remove(&self, id: &str) -> bool {
+        let mut g = self.lock();
+        match g.map.remove(id) {
+            Some((e, _)) => {
+                g.bytes -= e.bytes;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// All sessions, most recently used first.
+    pub fn list(&self) -> Vec<Arc<SessionEntry>> {
+        let g = self.lock();
+        let mut v: Vec<_> = g.map.values().cloned().collect();
+        v.sort_by_key(|e| std::cmp::Reverse(e.1));
+        v.into_iter().map(|e| e.0).collect()
+    }
+
+    /// (live sessions, bytes held).
+    pub fn usage(&self) -> (usize, usize) {
+        let g = self.lock();
+        (g.map.len(), g.bytes)
+    }
+}
