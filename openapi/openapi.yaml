@@ -1,1 +1,409 @@
 openapi: 3.1.0
+info:
+  title: visage
+  version: 0.1.0
+  description: |
+    Transfers facial animation from 2D video onto 3D face meshes (Zhao & Tai, dual Laplacian deformation).
+    Create a session from a neutral mesh and its feature vertices (the system is factored once), then post
+    frames of tracked 2D feature points, 2D displacements or 3D displacements and receive the deformed mesh.
+
+    Conventions: image coordinates are pixels with y down; mesh coordinates are the upload's units with y up,
+    the face looking down +Z. Results are always in the uploaded vertex order and count. For glTF/GLB uploads
+    the vertex order is every triangle primitive of every mesh in the default scene, depth-first in
+    scene-graph order, primitives in order, node transforms applied (a mesh instanced twice counts once);
+    `gltf_mesh` selects a single mesh instead. Errors are RFC 9457 problem+json.
+servers:
+  - url: http://127.0.0.1:8080
+paths:
+  /healthz:
+    get:
+      summary: Liveness
+      operationId: healthz
+      responses:
+        '200':
+          description: The process is alive.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Health'}
+              example: {status: ok}
+  /readyz:
+    get:
+      summary: Readiness (503 while shutting down)
+      operationId: readyz
+      responses:
+        '200':
+          description: Ready for traffic.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Ready'}
+              example: {status: ready, sessions: 2, session_bytes: 37392688}
+        '503': {$ref: '#/components/responses/Unavailable'}
+  /metrics:
+    get:
+      summary: Prometheus metrics
+      operationId: metrics
+      responses:
+        '200':
+          description: Text exposition format (requests by route and status, latency histograms, sessions live, session bytes, solve time and iterations).
+          content:
+            text/plain:
+              schema: {type: string}
+              example: "# TYPE visage_sessions_active gauge\nvisage_sessions_active 1\n"
+  /openapi.yaml:
+    get:
+      summary: This document
+      operationId: openapi
+      responses:
+        '200':
+          description: The OpenAPI document.
+          content:
+            application/yaml:
+              schema: {type: string}
+              example: "openapi: 3.1.0\n"
+  /v1/sessions:
+    post:
+      summary: Create a deformation session (imports, welds, builds operators and factors now)
+      operationId: createSession
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/CreateSession'}
+            examples:
+              sample:
+                summary: The built-in sample face with its own features and reference points
+                value: {sample: face}
+              flat:
+                summary: A flat-buffer mesh
+                value:
+                  mesh: {positions: [0, 0, 0, 1, 0, 0, 0, 1, 0, 1, 1, 0.2], indices: [0, 1, 2, 1, 3, 2]}
+                  features: [0, 3]
+                  mouth_corners: [0, 1]
+                  reference_points: [[100, 200], [150, 180]]
+                  options: {constraints: soft, handle_weight: 10, tolerance: 1.0e-5}
+          multipart/form-data:
+            schema:
+              type: object
+              required: [mesh, config]
+              properties:
+                mesh:
+                  type: string
+                  contentMediaType: application/octet-stream
+                  description: An OBJ, GLB or glTF (embedded buffers only) file. The format comes from the part's content type (model/obj, model/gltf-binary, model/gltf+json) or the file's first bytes, never from the name.
+                config:
+                  $ref: '#/components/schemas/CreateSession'
+            example:
+              config: {features: [268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518], mouth_corners: [12, 13], reference_points: [[210, 160], [280, 168], [360, 168], [430, 160], [222, 210], [282, 212], [358, 212], [418, 210], [320, 290], [292, 306], [348, 306], [320, 318], [268, 372], [372, 372], [320, 360], [320, 392]]}
+      responses:
+        '201':
+          description: Created. `Location` names the session.
+          headers:
+            Location:
+              schema: {type: string}
+              example: /v1/sessions/3f6c2a9d0b7e4e41a2c85d1f90b3e7aa
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/SessionSummary'}
+              example: &summary
+                id: 3f6c2a9d0b7e4e41a2c85d1f90b3e7aa
+                uploaded_vertices: 13100
+                welded_vertices: 13100
+                solve_vertices: 13100
+                triangles: 25608
+                components: 1
+                held_components: []
+                features: 16
+                anchors: 0
+                factor_nnz: 1437129
+                factor_bytes: 12264744
+                session_bytes: 18696344
+                degenerate_triangles: 0
+                collapsed_triangles: 0
+                boundary_edges: 592
+                nonmanifold_edges: 0
+                tolerance: 0.000254
+                source_format: mesh
+                has_reference_points: true
+                build_ms: 116.3
+                timings: {weld_ms: 8.1, operators_ms: 27.0, assembly_ms: 9.3, symbolic_ms: 14.0, numeric_ms: 20.6, total_ms: 80.2}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMedia'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+    get:
+      summary: List sessions (most recently used first)
+      operationId: listSessions
+      responses:
+        '200':
+          description: Summaries of live sessions.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [sessions]
+                properties:
+                  sessions:
+                    type: array
+                    items: {$ref: '#/components/schemas/SessionSummary'}
+              example:
+                sessions: [*summary]
+  /v1/sessions/{id}:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    get:
+      summary: One session's summary
+      operationId: getSession
+      responses:
+        '200':
+          description: The summary.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/SessionSummary'}
+              example: *summary
+        '404': {$ref: '#/components/responses/NotFound'}
+    delete:
+      summary: Delete a session
+      operationId: deleteSession
+      responses:
+        '204': {description: Deleted.}
+        '404': {$ref: '#/components/responses/NotFound'}
+  /v1/sessions/{id}/mesh:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    get:
+      summary: The neutral mesh as GLB (the uploaded asset for GLB uploads)
+      operationId: getSessionMesh
+      responses:
+        '200':
+          description: GLB bytes.
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+        '404': {$ref: '#/components/responses/NotFound'}
+  /v1/sessions/{id}/frames:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    post:
+      summary: Deform one frame
+      description: |
+        Give exactly one of `points`, `displacements` (pixels, y down) or `displacements_3d` (mesh units).
+        The output format follows `Accept`: application/json (default), application/octet-stream
+        (little-endian f32 x, y, z per uploaded vertex; stats in headers) or model/gltf-binary.
+        Frames warm-start from the nearest recent frame of the session unless `warm_start` is false;
+        the answer agrees with a cold start within the tolerance.
+      operationId: postFrame
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/FrameRequest'}
+            examples:
+              points:
+                value: {points: [[230, 154], [294, 160], [346, 160], [410, 154], [236, 200], [284, 200], [356, 200], [404, 200], [320, 260], [294, 272], [346, 272], [320, 286], [258, 334], [382, 334], [320, 330], [320, 352]]}
+              displacements:
+                value: {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-8, -6], [8, -6], [0, -2], [0, 10]], exaggeration: 1.5}
+              depth:
+                value: {displacements_3d: [[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0.2], [0, -0.5, 0.1]]}
+      responses:
+        '200':
+          description: The deformed mesh.
+          headers:
+            x-vertex-count: {schema: {type: integer}, description: "Vertices in the body (binary output)."}
+            x-iterations: {schema: {type: integer}, description: "Linear solves used."}
+            x-max-move: {schema: {type: string}, description: "Last step's largest vertex move, mesh units (binary output)."}
+            x-max-feature-error: {schema: {type: string}, description: "Largest feature-to-target distance, mesh units (binary output)."}
+            x-solve-ms: {schema: {type: string}, description: "Solve time, ms (binary output)."}
+            x-converged: {schema: {type: string}, description: "true when the tolerance was reached (binary output)."}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/FrameResult'}
+              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1}}
+            application/octet-stream:
+              schema: {type: string, contentMediaType: application/octet-stream}
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '406': {$ref: '#/components/responses/NotAcceptable'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMedia'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+components:
+  parameters:
+    SessionId:
+      name: id
+      in: path
+      required: true
+      description: Random 128-bit session id (32 hex digits).
+      schema: {type: string}
+      example: 3f6c2a9d0b7e4e41a2c85d1f90b3e7aa
+  responses:
+    BadRequest:
+      description: Malformed request (JSON syntax, multipart framing, unparsable mesh file).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Bad Request, status: 400, detail: "request body: EOF while parsing a value at line 1 column 11"}
+    NotFound:
+      description: Unknown, deleted or evicted session (the detail says which).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Not Found, status: 404, detail: "session '0123' does not exist (it may have been deleted)"}
+    NotAcceptable:
+      description: No offered output type matches `Accept`.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Not Acceptable, status: 406, detail: "none of the Accept types can be produced; offered: application/json, application/octet-stream, model/gltf-binary"}
+    TooLarge:
+      description: Body, mesh or session over a configured limit.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Payload Too Large, status: 413, detail: "mesh: the mesh has 2500000 vertices, more than the limit of 2000000", pointer: mesh}
+    UnsupportedMedia:
+      description: Wrong Content-Type.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Unsupported Media Type, status: 415, detail: "Content-Type 'text/plain' is not accepted here; send application/json or multipart/form-data"}
+    Invalid:
+      description: Well-formed but invalid (wrong counts, out-of-range indices, NaN, singular configuration, external glTF resources).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Unprocessable Entity, status: 422, detail: "features[3] = 90210 is not a vertex of a 5023-vertex mesh", pointer: features}
+    Unavailable:
+      description: The job queue is full (retry after `Retry-After` seconds) or the service is shutting down.
+      headers:
+        Retry-After: {schema: {type: integer}}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Service Unavailable, status: 503, detail: "256 jobs are already waiting for a CPU slot; retry shortly"}
+  schemas:
+    Health:
+      type: object
+      required: [status]
+      properties:
+        status: {type: string}
+    Ready:
+      type: object
+      required: [status, sessions, session_bytes]
+      properties:
+        status: {type: string}
+        sessions: {type: integer}
+        session_bytes: {type: integer}
+    Problem:
+      type: object
+      description: RFC 9457 problem details.
+      required: [type, title, status, detail]
+      properties:
+        type: {type: string}
+        title: {type: string}
+        status: {type: integer}
+        detail: {type: string, description: "What was wrong and where (field, index, value)."}
+        pointer: {type: string, description: "The request field at fault."}
+    FlatMesh:
+      type: object
+      required: [positions, indices]
+      additionalProperties: false
+      properties:
+        positions: {type: array, items: {type: number}, description: "x0, y0, z0, x1, ... in mesh units (y up)."}
+        indices: {type: array, items: {type: integer, minimum: 0}, description: "Three zero-based vertex indices per triangle, counter-clockwise seen from outside."}
+        uvs: {type: array, items: {type: number}, description: "Optional u0, v0, u1, ... (glTF convention)."}
+    ProjectionFrame:
+      type: object
+      additionalProperties: false
+      properties:
+        right: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "Mesh direction of image +x (default [1, 0, 0])."}
+        up: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "Mesh direction of image up (default [0, 1, 0]; image y points down)."}
+    Options:
+      type: object
+      additionalProperties: false
+      properties:
+        domain: {type: string, enum: [dual, primal], description: "Laplacian domain (default dual)."}
+        boundary: {type: string, enum: [fixed, drop], description: "Rows of faces with fewer than 3 neighbours (default fixed)."}
+        constraints: {type: string, enum: [soft, hard], description: "Soft handle rows or hard elimination (default soft)."}
+        handle_weight: {type: number, description: "w_h for soft handles (default 10)."}
+        anchor_weight: {type: [number, 'null'], description: "Weight of anchor rows (default: handle_weight)."}
+        regularizer: {type: number, description: "epsilon of the displacement regulariser (default 1e-6)."}
+        tolerance: {type: number, description: "Convergence tolerance on the largest vertex move, fraction of the bounding-box diagonal (default 1e-5)."}
+        max_iterations: {type: integer, description: "Solves per frame at most (default 20)."}
+        weld_tolerance: {type: number, description: "Seam welding tolerance, fraction of the diagonal (default 1e-6; 0 = identical positions only)."}
+        anderson_memory: {type: integer, description: "Anderson acceleration memory (default 5; 0 = plain iteration)."}
+        cotan_clamp: {type: [number, 'null'], description: "Clamp cotangents in the primal domain."}
+        projection: {$ref: '#/components/schemas/ProjectionFrame'}
+        scale: {type: [number, 'null'], description: "Mesh units per pixel, overriding f3/f2 from the mouth corners."}
+    CreateSession:
+      type: object
+      additionalProperties: false
+      properties:
+        mesh: {$ref: '#/components/schemas/FlatMesh'}
+        sample: {type: string, enum: [face], description: "Use the built-in procedural face (its features and reference points unless given)."}
+        features: {type: array, items: {type: integer, minimum: 0}, description: "Feature vertex indices in upload order (16 in the paper)."}
+        mouth_corners: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2, description: "Positions in features of the two mouth corners (scale f3/f2)."}
+        reference_points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "The features on the neutral video frame, pixels (y down), in feature order."}
+        anchors: {type: array, items: {type: integer, minimum: 0}, description: "Vertices held softly at rest."}
+        options: {$ref: '#/components/schemas/Options'}
+        gltf_mesh: {type: integer, minimum: 0, description: "For glTF uploads, use only this mesh index."}
+    SessionSummary:
+      type: object
+      required: [id, uploaded_vertices, welded_vertices, solve_vertices, triangles, components, held_components, features, anchors, factor_nnz, factor_bytes, session_bytes, build_ms]
+      properties:
+        id: {type: string}
+        uploaded_vertices: {type: integer}
+        welded_vertices: {type: integer, description: "Referenced vertices after welding seam copies."}
+        solve_vertices: {type: integer, description: "Vertices of components that hold features."}
+        triangles: {type: integer}
+        components: {type: integer}
+        held_components: {type: array, items: {type: integer}, description: "Vertex counts of components without features, held at rest (eyeballs, teeth)."}
+        features: {type: integer}
+        anchors: {type: integer}
+        factor_nnz: {type: integer}
+        factor_bytes: {type: integer}
+        session_bytes: {type: integer}
+        degenerate_triangles: {type: integer}
+        collapsed_triangles: {type: integer}
+        boundary_edges: {type: integer}
+        nonmanifold_edges: {type: integer}
+        tolerance: {type: number, description: "Absolute tolerance, mesh units."}
+        source_format: {type: string, enum: [mesh, gltf]}
+        has_reference_points: {type: boolean}
+        build_ms: {type: number}
+        timings:
+          type: object
+          properties:
+            weld_ms: {type: number}
+            operators_ms: {type: number}
+            assembly_ms: {type: number}
+            symbolic_ms: {type: number}
+            numeric_ms: {type: number}
+            total_ms: {type: number}
+    FrameRequest:
+      type: object
+      additionalProperties: false
+      properties:
+        points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "Tracked feature points, pixels (y down)."}
+        displacements: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "Points minus reference points, pixels (y down)."}
+        displacements_3d: {type: array, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "Feature displacements in mesh units."}
+        exaggeration: {type: number, description: "Exaggeration ratio r (default 1, in [-10, 10])."}
+        warm_start: {type: boolean, description: "Start from the nearest recent frame (default true)."}
+    FrameStats:
+      type: object
+      required: [iterations, max_move, max_feature_error, converged, solve_ms]
+      properties:
+        iterations: {type: integer, description: "Linear solves used."}
+        max_move: {type: number, description: "Largest vertex move of the last step, mesh units."}
+        max_feature_error: {type: number, description: "Largest feature-to-target distance, mesh units."}
+        converged: {type: boolean}
+        solve_ms: {type: number}
+    FrameResult:
+      type: object
+      required: [positions, stats]
+      properties:
+        positions: {type: array, items: {type: number}, description: "x0, y0, z0, ... in uploaded vertex order, mesh units."}
+        stats: {$ref: '#/components/schemas/FrameStats'}

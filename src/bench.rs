@@ -15,9 +15,13 @@ use std::path::Path;
 use std::time::Instant;
 
 /// ICT-FaceKit vertex ids of the 16 features (shared/data manifest order).
-pub const ICT_FEATURES: [usize; 16] = [268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518];
+pub const ICT_FEATURES: [usize; 16] = [
+    268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518,
+];
 /// MediaPipe canonical-face vertex ids of the 16 features.
-pub const MEDIAPIPE_FEATURES: [usize; 16] = [70, 107, 336, 300, 33, 133, 362, 263, 1, 129, 358, 2, 61, 291, 0, 17];
+pub const MEDIAPIPE_FEATURES: [usize; 16] = [
+    70, 107, 336, 300, 33, 133, 362, 263, 1, 129, 358, 2, 61, 291, 0, 17,
+];
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -36,7 +40,11 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 pub fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map(|kb| kb / 1024.0)
         .unwrap_or(0.0)
 }
@@ -59,11 +67,17 @@ struct Row {
 /// sample order: the sample clip scaled by the mouth-width ratio.
 pub fn sequence(session: &DeformationSession, frames: usize) -> Vec<Vec<[f64; 3]>> {
     let rest = session.feature_rest();
-    let width = if rest.len() == 16 { crate::geom::norm(crate::geom::sub(rest[13], rest[12])) / 5.0 } else { session.summary().diagonal / 25.0 };
+    let width = if rest.len() == 16 {
+        crate::geom::norm(crate::geom::sub(rest[13], rest[12])) / 5.0
+    } else {
+        session.summary().diagonal / 25.0
+    };
     (0..frames)
         .map(|k| {
             let d = sample::clip_displacements(k as f64 / 25.0 % sample::CLIP_SECONDS);
-            (0..rest.len()).map(|j| crate::geom::scale(d[j % 16], width)).collect()
+            (0..rest.len())
+                .map(|j| crate::geom::scale(d[j % 16], width))
+                .collect()
         })
         .collect()
 }
@@ -75,7 +89,9 @@ fn time_frames(session: &DeformationSession, seq: &[Vec<[f64; 3]>], warm: bool) 
     let mut prev = None;
     for d in seq {
         let t = Instant::now();
-        let Ok(frame) = session.solve(d, if warm { prev.as_ref() } else { None }, &mut ws) else { continue };
+        let Ok(frame) = session.solve(d, if warm { prev.as_ref() } else { None }, &mut ws) else {
+            continue;
+        };
         times.push(ms(t));
         iters.push(frame.stats.iterations as f64);
         prev = Some(frame.warm);
@@ -113,21 +129,46 @@ fn one_solve_ms(session: &DeformationSession) -> f64 {
     percentile(&mut times, 0.5)
 }
 
-fn measure(name: String, mesh: Mesh, features: &[usize], import_ms: f64, options: &DeformOptions, anchors: &[usize]) -> Result<Row, String> {
-    let session = DeformationSession::new(&mesh, features, anchors, options.clone()).map_err(|e| format!("{name}: {e}"))?;
+fn measure(
+    name: String,
+    mesh: Mesh,
+    features: &[usize],
+    import_ms: f64,
+    options: &DeformOptions,
+    anchors: &[usize],
+) -> Result<Row, String> {
+    let session = DeformationSession::new(&mesh, features, anchors, options.clone())
+        .map_err(|e| format!("{name}: {e}"))?;
     let peak_mb = peak_rss_mb();
     let seq = sequence(&session, 100);
     let solve_ms = one_solve_ms(&session);
     let bare_ms = bare_solve_ms(&session);
     let cold = time_frames(&session, &seq, false);
     let warm = time_frames(&session, &seq, true);
-    Ok(Row { name, vertices: mesh.positions.len(), triangles: mesh.triangles.len(), import_ms, session, solve_ms, bare_ms, cold, warm, peak_mb })
+    Ok(Row {
+        name,
+        vertices: mesh.positions.len(),
+        triangles: mesh.triangles.len(),
+        import_ms,
+        session,
+        solve_ms,
+        bare_ms,
+        cold,
+        warm,
+        peak_mb,
+    })
 }
 
 fn load_file(path: &Path) -> Result<(Mesh, f64), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let t = Instant::now();
-    let imported = mesh::import(&bytes, mesh::MeshFormat::detect(None, &bytes), &MeshLimits::default(), None).map_err(|e| format!("{}: {e}", path.display()))?;
+    let imported = mesh::import(
+        &bytes,
+        mesh::MeshFormat::detect(None, &bytes),
+        &MeshLimits::default(),
+        None,
+    )
+    .map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((imported.mesh, ms(t)))
 }
 
@@ -146,12 +187,22 @@ pub fn features_for(mesh: &Mesh) -> Vec<usize> {
             }
             let first = (0..n).find(|&i| used[i]).unwrap_or(0);
             let mut chosen = vec![first];
-            let mut dist: Vec<f64> = mesh.positions.iter().map(|p| crate::geom::norm(crate::geom::sub(*p, mesh.positions[first]))).collect();
+            let mut dist: Vec<f64> = mesh
+                .positions
+                .iter()
+                .map(|p| crate::geom::norm(crate::geom::sub(*p, mesh.positions[first])))
+                .collect();
             while chosen.len() < 16.min(n) {
-                let next = (0..n).filter(|&i| used[i]).max_by(|&a, &b| dist[a].total_cmp(&dist[b])).unwrap_or(0);
+                let next = (0..n)
+                    .filter(|&i| used[i])
+                    .max_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+                    .unwrap_or(0);
                 chosen.push(next);
                 for (i, d) in dist.iter_mut().enumerate() {
-                    *d = d.min(crate::geom::norm(crate::geom::sub(mesh.positions[i], mesh.positions[next])));
+                    *d = d.min(crate::geom::norm(crate::geom::sub(
+                        mesh.positions[i],
+                        mesh.positions[next],
+                    )));
                 }
             }
             chosen
@@ -165,7 +216,10 @@ fn table(rows: &[Row]) -> String {
         s,
         "| mesh | V | F | import ms | weld ms | operators ms | assembly ms | symbolic ms | numeric ms | build ms | factor nnz | factor MB | session MB | peak RSS MB | n×3 solve ms | 1 iteration ms | frame cold med/p95 ms | solves cold | frame warm med/p95 ms | solves warm |"
     );
-    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(
+        s,
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
     for r in rows {
         let m = r.session.summary();
         let t = m.timings;
@@ -200,13 +254,31 @@ fn table(rows: &[Row]) -> String {
 }
 
 /// Fidelity of 16-feature transfer against the ICT expressions.
-fn ict_fidelity(dir: &Path, neutral: &Mesh, label: &str, options: &DeformOptions, anchors: &[usize]) -> Result<String, String> {
-    let session = DeformationSession::new(neutral, &ICT_FEATURES, anchors, options.clone()).map_err(|e| e.to_string())?;
+fn ict_fidelity(
+    dir: &Path,
+    neutral: &Mesh,
+    label: &str,
+    options: &DeformOptions,
+    anchors: &[usize],
+) -> Result<String, String> {
+    let session = DeformationSession::new(neutral, &ICT_FEATURES, anchors, options.clone())
+        .map_err(|e| e.to_string())?;
     let mut s = String::new();
-    let _ = writeln!(s, "\nICT fidelity ({label}): vertex error over vertices 0-6705, mesh units (about cm)\n");
-    let _ = writeln!(s, "| expression | do-nothing mean / p95 | XY features mean / p95 | 3D features mean / p95 | solves XY / 3D |");
+    let _ = writeln!(
+        s,
+        "\nICT fidelity ({label}): vertex error over vertices 0-6705, mesh units (about cm)\n"
+    );
+    let _ = writeln!(
+        s,
+        "| expression | do-nothing mean / p95 | XY features mean / p95 | 3D features mean / p95 | solves XY / 3D |"
+    );
     let _ = writeln!(s, "|---|---:|---:|---:|---:|");
-    let mut entries: Vec<_> = std::fs::read_dir(dir).map_err(|e| e.to_string())?.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "obj")).collect();
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| e.to_string())?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "obj"))
+        .collect();
     entries.sort();
     let mut ws = Workspace::default();
     let mut sums = [0.0f64; 3];
@@ -217,21 +289,34 @@ fn ict_fidelity(dir: &Path, neutral: &Mesh, label: &str, options: &DeformOptions
         }
         let range = 0..6706.min(expr.positions.len());
         let err = |pos: &[[f64; 3]]| -> (f64, f64) {
-            let mut e: Vec<f64> = range.clone().map(|i| crate::geom::norm(crate::geom::sub(pos[i], expr.positions[i]))).collect();
+            let mut e: Vec<f64> = range
+                .clone()
+                .map(|i| crate::geom::norm(crate::geom::sub(pos[i], expr.positions[i])))
+                .collect();
             let mean = e.iter().sum::<f64>() / e.len() as f64;
             (mean, percentile(&mut e, 0.95))
         };
         let base = err(&neutral.positions);
-        let d3: Vec<[f64; 3]> = ICT_FEATURES.iter().map(|&f| crate::geom::sub(expr.positions[f], neutral.positions[f])).collect();
+        let d3: Vec<[f64; 3]> = ICT_FEATURES
+            .iter()
+            .map(|&f| crate::geom::sub(expr.positions[f], neutral.positions[f]))
+            .collect();
         let dxy: Vec<[f64; 3]> = d3.iter().map(|d| [d[0], d[1], 0.0]).collect();
-        let fxy = session.solve(&dxy, None, &mut ws).map_err(|e| e.to_string())?;
-        let f3 = session.solve(&d3, None, &mut ws).map_err(|e| e.to_string())?;
+        let fxy = session
+            .solve(&dxy, None, &mut ws)
+            .map_err(|e| e.to_string())?;
+        let f3 = session
+            .solve(&d3, None, &mut ws)
+            .map_err(|e| e.to_string())?;
         let exy = err(&fxy.positions);
         let e3 = err(&f3.positions);
         sums[0] += base.0;
         sums[1] += exy.0;
         sums[2] += e3.0;
-        let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let _ = writeln!(
             s,
             "| {name} | {:.4} / {:.4} | {:.4} / {:.4} | {:.4} / {:.4} | {} / {} |",
@@ -239,7 +324,13 @@ fn ict_fidelity(dir: &Path, neutral: &Mesh, label: &str, options: &DeformOptions
         );
     }
     let k = entries.len().max(1) as f64;
-    let _ = writeln!(s, "| **mean** | {:.4} | {:.4} | {:.4} | |", sums[0] / k, sums[1] / k, sums[2] / k);
+    let _ = writeln!(
+        s,
+        "| **mean** | {:.4} | {:.4} | {:.4} | |",
+        sums[0] / k,
+        sums[1] / k,
+        sums[2] / k
+    );
     Ok(s)
 }
 
@@ -257,7 +348,9 @@ pub fn ict_anchors(mesh: &Mesh) -> Vec<usize> {
             if adj.nbr[f][k] == crate::laplacian::topology::FaceAdjacency::NONE {
                 for v in [t[k], t[(k + 1) % 3]] {
                     let v = v as usize;
-                    if !mark[v] && crate::geom::norm(crate::geom::sub(mesh.positions[v], nose)) > 0.4 * diag {
+                    if !mark[v]
+                        && crate::geom::norm(crate::geom::sub(mesh.positions[v], nose)) > 0.4 * diag
+                    {
                         mark[v] = true;
                         out.push(v);
                     }
@@ -277,7 +370,14 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
         let t = Instant::now();
         let face = SampleFace::new(n);
         let gen_ms = ms(t);
-        match measure(format!("sample face {}k", n / 1000), face.mesh, &face.features, gen_ms, &options, &[]) {
+        match measure(
+            format!("sample face {}k", n / 1000),
+            face.mesh,
+            &face.features,
+            gen_ms,
+            &options,
+            &[],
+        ) {
             Ok(r) => rows.push(r),
             Err(e) => {
                 let _ = writeln!(out, "error: {e}");
@@ -289,7 +389,10 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
         match load_file(path) {
             Ok((mesh, import_ms)) => {
                 let features = features_for(&mesh);
-                let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                let name = path
+                    .file_name()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default();
                 match measure(name, mesh, &features, import_ms, &options, &[]) {
                     Ok(r) => rows.push(r),
                     Err(e) => {
@@ -305,17 +408,29 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     out.push_str(&table(&rows));
     for f in files {
         let path = Path::new(f);
-        let Some(dir) = path.parent().map(|p| p.join("expressions")) else { continue };
+        let Some(dir) = path.parent().map(|p| p.join("expressions")) else {
+            continue;
+        };
         if !dir.is_dir() {
             continue;
         }
-        let Ok((mesh, _)) = load_file(path) else { continue };
+        let Ok((mesh, _)) = load_file(path) else {
+            continue;
+        };
         if mesh.positions.len() != 11248 {
             continue;
         }
         for (label, opts, anchors) in [
-            ("defaults: dual, fixed boundary, soft w_h = 10, eps = 1e-6", options.clone(), vec![]),
-            ("anchored: defaults + outer boundary ring held at rest", options.clone(), ict_anchors(&mesh)),
+            (
+                "defaults: dual, fixed boundary, soft w_h = 10, eps = 1e-6",
+                options.clone(),
+                vec![],
+            ),
+            (
+                "anchored: defaults + outer boundary ring held at rest",
+                options.clone(),
+                ict_anchors(&mesh),
+            ),
         ] {
             match ict_fidelity(&dir, &mesh, label, &opts, &anchors) {
                 Ok(s) => out.push_str(&s),

@@ -10,9 +10,9 @@
 //!
 //! Units and axes are the upload's (glTF: metres by convention, y up).
 
-use crate::mesh::gltf_in::GltfSource;
 use crate::mesh::Mesh;
-use serde_json::{json, Value};
+use crate::mesh::gltf_in::GltfSource;
+use serde_json::{Value, json};
 
 /// Errors writing a source asset back (the upload was accepted, so these
 /// are rare: a matrix that cannot be inverted, a document we cannot edit).
@@ -75,14 +75,20 @@ fn min_max(points: &[[f32; 3]]) -> (Vec<f32>, Vec<f32>) {
 /// Adds a VEC3 float accessor (with its buffer view) and returns its index.
 fn add_vec3(doc: &mut Value, bin: &mut Vec<u8>, data: &[[f32; 3]], with_bounds: bool) -> usize {
     let off = push_aligned(bin, &f32_bytes(data.iter().flatten().copied()));
-    let views = doc["bufferViews"].as_array_mut().map(|v| v.len()).unwrap_or(0);
+    let views = doc["bufferViews"]
+        .as_array_mut()
+        .map(|v| v.len())
+        .unwrap_or(0);
     if !doc["bufferViews"].is_array() {
         doc["bufferViews"] = json!([]);
     }
     if let Some(v) = doc["bufferViews"].as_array_mut() {
-        v.push(json!({"buffer": 0, "byteOffset": off, "byteLength": data.len() * 12, "target": 34962}));
+        v.push(
+            json!({"buffer": 0, "byteOffset": off, "byteLength": data.len() * 12, "target": 34962}),
+        );
     }
-    let mut acc = json!({"bufferView": views, "componentType": 5126, "count": data.len(), "type": "VEC3"});
+    let mut acc =
+        json!({"bufferView": views, "componentType": 5126, "count": data.len(), "type": "VEC3"});
     if with_bounds {
         let (lo, hi) = min_max(data);
         acc["min"] = json!(lo);
@@ -126,7 +132,12 @@ pub fn mesh_glb(mesh: &Mesh, positions: &[[f64; 3]]) -> Vec<u8> {
             attributes["TEXCOORD_0"] = json!(a.len() - 1);
         }
     }
-    let idx: Vec<u8> = mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
+    let idx: Vec<u8> = mesh
+        .triangles
+        .iter()
+        .flatten()
+        .flat_map(|i| i.to_le_bytes())
+        .collect();
     let off = push_aligned(&mut bin, &idx);
     let view = doc["bufferViews"].as_array().map(|v| v.len()).unwrap_or(0);
     if let Some(v) = doc["bufferViews"].as_array_mut() {
@@ -158,7 +169,11 @@ fn inverse(m: &[[f64; 4]; 4]) -> Option<nalgebra::Matrix4<f64>> {
 /// # Errors
 /// [`GltfWriteError`] when a node matrix is singular or the document lacks
 /// the structure it had at upload.
-pub fn source_glb(src: &GltfSource, mesh: &Mesh, positions: &[[f64; 3]]) -> Result<Vec<u8>, GltfWriteError> {
+pub fn source_glb(
+    src: &GltfSource,
+    mesh: &Mesh,
+    positions: &[[f64; 3]],
+) -> Result<Vec<u8>, GltfWriteError> {
     let mut doc = src.json.clone();
     // Pack every buffer into buffer 0 (the BIN chunk).
     let mut bin = Vec::new();
@@ -173,14 +188,17 @@ pub fn source_glb(src: &GltfSource, mesh: &Mesh, positions: &[[f64; 3]]) -> Resu
     if let Some(views) = doc["bufferViews"].as_array_mut() {
         for v in views {
             let b = v["buffer"].as_u64().unwrap_or(0) as usize;
-            let off = v["byteOffset"].as_u64().unwrap_or(0) as usize + offsets.get(b).copied().unwrap_or(0);
+            let off = v["byteOffset"].as_u64().unwrap_or(0) as usize
+                + offsets.get(b).copied().unwrap_or(0);
             v["buffer"] = json!(0);
             v["byteOffset"] = json!(off);
         }
     }
     let normals = mesh.vertex_normals(positions);
     for slot in &src.primitives {
-        let inv = inverse(&slot.world).ok_or_else(|| GltfWriteError(format!("the node matrix of mesh {} is singular", slot.mesh)))?;
+        let inv = inverse(&slot.world).ok_or_else(|| {
+            GltfWriteError(format!("the node matrix of mesh {} is singular", slot.mesh))
+        })?;
         let range = slot.offset..slot.offset + slot.count;
         let local: Vec<[f32; 3]> = positions[range.clone()]
             .iter()
@@ -193,9 +211,14 @@ pub fn source_glb(src: &GltfSource, mesh: &Mesh, positions: &[[f64; 3]]) -> Resu
         let local_n: Vec<[f32; 3]> = normals[range]
             .iter()
             .map(|n| {
-                let v = w3.transpose() * nalgebra::Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2]));
+                let v = w3.transpose()
+                    * nalgebra::Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2]));
                 let l = v.norm();
-                if l > 0.0 { [(v[0] / l) as f32, (v[1] / l) as f32, (v[2] / l) as f32] } else { [0.0, 0.0, 1.0] }
+                if l > 0.0 {
+                    [(v[0] / l) as f32, (v[1] / l) as f32, (v[2] / l) as f32]
+                } else {
+                    [0.0, 0.0, 1.0]
+                }
             })
             .collect();
         let pa = add_vec3(&mut doc, &mut bin, &local, true);
@@ -205,7 +228,12 @@ pub fn source_glb(src: &GltfSource, mesh: &Mesh, positions: &[[f64; 3]]) -> Resu
             .and_then(|m| m.get_mut(slot.mesh))
             .and_then(|m| m.get_mut("primitives"))
             .and_then(|p| p.get_mut(slot.primitive))
-            .ok_or_else(|| GltfWriteError(format!("meshes[{}].primitives[{}] is missing", slot.mesh, slot.primitive)))?;
+            .ok_or_else(|| {
+                GltfWriteError(format!(
+                    "meshes[{}].primitives[{}] is missing",
+                    slot.mesh, slot.primitive
+                ))
+            })?;
         prim["attributes"]["POSITION"] = json!(pa);
         prim["attributes"]["NORMAL"] = json!(na);
     }
@@ -228,7 +256,12 @@ mod tests {
             assert!(crate::geom::norm(crate::geom::sub(*a, *b)) < 1e-5);
         }
         // and writing back into the source keeps it importable
-        let moved: Vec<_> = face.mesh.positions.iter().map(|p| [p[0] + 1.0, p[1], p[2]]).collect();
+        let moved: Vec<_> = face
+            .mesh
+            .positions
+            .iter()
+            .map(|p| [p[0] + 1.0, p[1], p[2]])
+            .collect();
         let again = source_glb(&src, &m, &moved).unwrap();
         let (m2, _) = crate::mesh::gltf_in::parse(&again, &Default::default(), None).unwrap();
         assert!((m2.positions[5][0] - moved[5][0]).abs() < 1e-5);

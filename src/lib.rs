@@ -15,6 +15,8 @@
 //! * [`service`]: the HTTP service (axum), a thin layer over the above.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
+// `!(x > t)` is deliberate throughout: it is true for NaN, which must fail the check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bench;
 pub mod deform;

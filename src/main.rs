@@ -3,7 +3,11 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "visage", version, about = "Facial animation transfer from 2D video onto 3D face meshes")]
+#[command(
+    name = "visage",
+    version,
+    about = "Facial animation transfer from 2D video onto 3D face meshes"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -42,7 +46,10 @@ fn main() {
         }
         Some(Command::Serve) | None => {
             tracing_subscriber::fmt()
-                .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,tower_http=warn".into()))
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| "info,tower_http=warn".into()),
+                )
                 .init();
             let rt = match tokio::runtime::Runtime::new() {
                 Ok(rt) => rt,

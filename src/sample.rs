@@ -26,10 +26,22 @@ pub const IMAGE_HEIGHT: u32 = 480;
 pub const MOUTH_CORNERS: [usize; 2] = [12, 13];
 /// Names of the 16 features, in order.
 pub const FEATURE_NAMES: [&str; 16] = [
-    "brow_r_outer", "brow_r_inner", "brow_l_inner", "brow_l_outer",
-    "eye_r_outer", "eye_r_inner", "eye_l_inner", "eye_l_outer",
-    "nose_tip", "nose_r_ala", "nose_l_ala", "subnasale",
-    "mouth_r_corner", "mouth_l_corner", "upper_lip", "lower_lip",
+    "brow_r_outer",
+    "brow_r_inner",
+    "brow_l_inner",
+    "brow_l_outer",
+    "eye_r_outer",
+    "eye_r_inner",
+    "eye_l_inner",
+    "eye_l_outer",
+    "nose_tip",
+    "nose_r_ala",
+    "nose_l_ala",
+    "subnasale",
+    "mouth_r_corner",
+    "mouth_l_corner",
+    "upper_lip",
+    "lower_lip",
 ];
 
 const HALF_W: f64 = 7.5;
@@ -78,7 +90,10 @@ impl Rng {
 
 /// Orthographic sample camera: mesh `(x, y)` to image pixels (y down).
 pub fn project(p: [f64; 3]) -> [f64; 2] {
-    [IMAGE_WIDTH as f64 / 2.0 + p[0] * PIXELS_PER_UNIT, IMAGE_HEIGHT as f64 / 2.0 - p[1] * PIXELS_PER_UNIT]
+    [
+        IMAGE_WIDTH as f64 / 2.0 + p[0] * PIXELS_PER_UNIT,
+        IMAGE_HEIGHT as f64 / 2.0 - p[1] * PIXELS_PER_UNIT,
+    ]
 }
 
 impl SampleFace {
@@ -108,36 +123,45 @@ impl SampleFace {
             }
         }
         let is_slit = |i: i64| gx(i).abs() < MOUTH_HALF - 1e-9;
-        let mut vertex = |i: i64, j: i64, below: bool, positions: &mut Vec<[f64; 3]>, rng: &mut Rng| -> u32 {
-            let slot = if below { &mut lower[i as usize] } else { &mut id[(j * nx + i) as usize] };
-            if *slot == u32::MAX {
-                let mut x = gx(i);
-                let mut y = gy(j);
-                let border = [(i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)].iter().any(|&(a, b)| !inside(gx(a), gy(b)));
-                if j == mouth_row && gx(i).abs() < MOUTH_HALF + h {
-                    // lips: x jitter only; the lower lip sits slightly below
-                    if !border {
-                        x += (rng.next() - 0.5) * 0.3 * h * f64::from(u8::from(is_slit(i)));
+        let mut vertex =
+            |i: i64, j: i64, below: bool, positions: &mut Vec<[f64; 3]>, rng: &mut Rng| -> u32 {
+                let slot = if below {
+                    &mut lower[i as usize]
+                } else {
+                    &mut id[(j * nx + i) as usize]
+                };
+                if *slot == u32::MAX {
+                    let mut x = gx(i);
+                    let mut y = gy(j);
+                    let border = [(i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)]
+                        .iter()
+                        .any(|&(a, b)| !inside(gx(a), gy(b)));
+                    if j == mouth_row && gx(i).abs() < MOUTH_HALF + h {
+                        // lips: x jitter only; the lower lip sits slightly below
+                        if !border {
+                            x += (rng.next() - 0.5) * 0.3 * h * f64::from(u8::from(is_slit(i)));
+                        }
+                        if below {
+                            let t = 1.0 - (x / MOUTH_HALF).powi(2);
+                            y -= 0.12 * h + 0.05 * t.max(0.0);
+                        }
+                    } else if !border {
+                        x += (rng.next() - 0.5) * 0.5 * h;
+                        y += (rng.next() - 0.5) * 0.5 * h;
                     }
-                    if below {
-                        let t = 1.0 - (x / MOUTH_HALF).powi(2);
-                        y -= 0.12 * h + 0.05 * t.max(0.0);
-                    }
-                } else if !border {
-                    x += (rng.next() - 0.5) * 0.5 * h;
-                    y += (rng.next() - 0.5) * 0.5 * h;
+                    *slot = positions.len() as u32;
+                    positions.push([x, y, height(x, y)]);
                 }
-                *slot = positions.len() as u32;
-                positions.push([x, y, height(x, y)]);
-            }
-            *slot
-        };
+                *slot
+            };
         let mut triangles = Vec::with_capacity(quads.len() * 2);
         let mut diag_rng = Rng(0xD1B5_4A32_D192_ED03);
         for &(i, j) in &quads {
             // quads just below the mouth row take the lower-lip copies
             let use_lower = |ii: i64, jj: i64| jj == mouth_row && j == mouth_row - 1 && is_slit(ii);
-            let mut v = |ii: i64, jj: i64, positions: &mut Vec<[f64; 3]>, rng: &mut Rng| vertex(ii, jj, use_lower(ii, jj), positions, rng);
+            let mut v = |ii: i64, jj: i64, positions: &mut Vec<[f64; 3]>, rng: &mut Rng| {
+                vertex(ii, jj, use_lower(ii, jj), positions, rng)
+            };
             let a = v(i, j, &mut positions, &mut rng);
             let b = v(i + 1, j, &mut positions, &mut rng);
             let c = v(i + 1, j + 1, &mut positions, &mut rng);
@@ -152,13 +176,27 @@ impl SampleFace {
         }
         // Features: nearest vertex to each landmark; lips and corners exact.
         let corner_i = |sign: f64| -> i64 {
-            (0..nx).filter(|&i| !is_slit(i) && gx(i) * sign > 0.0).min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs())).unwrap_or(0)
+            (0..nx)
+                .filter(|&i| !is_slit(i) && gx(i) * sign > 0.0)
+                .min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs()))
+                .unwrap_or(0)
         };
-        let mid_i = (0..nx).min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs())).unwrap_or(0);
+        let mid_i = (0..nx)
+            .min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs()))
+            .unwrap_or(0);
         let landmarks: [(f64, f64); 12] = [
-            (-4.5, 4.3), (-1.3, 4.0), (1.3, 4.0), (4.5, 4.3),
-            (-4.2, 2.5), (-1.8, 2.5), (1.8, 2.5), (4.2, 2.5),
-            (0.0, -1.0), (-1.3, -1.6), (1.3, -1.6), (0.0, -2.3),
+            (-4.5, 4.3),
+            (-1.3, 4.0),
+            (1.3, 4.0),
+            (4.5, 4.3),
+            (-4.2, 2.5),
+            (-1.8, 2.5),
+            (1.8, 2.5),
+            (4.2, 2.5),
+            (0.0, -1.0),
+            (-1.3, -1.6),
+            (1.3, -1.6),
+            (0.0, -2.3),
         ];
         let mut features: Vec<usize> = landmarks
             .iter()
@@ -166,7 +204,10 @@ impl SampleFace {
                 positions
                     .iter()
                     .enumerate()
-                    .min_by(|a, b| ((a.1[0] - lx).powi(2) + (a.1[1] - ly).powi(2)).total_cmp(&((b.1[0] - lx).powi(2) + (b.1[1] - ly).powi(2))))
+                    .min_by(|a, b| {
+                        ((a.1[0] - lx).powi(2) + (a.1[1] - ly).powi(2))
+                            .total_cmp(&((b.1[0] - lx).powi(2) + (b.1[1] - ly).powi(2)))
+                    })
                     .map(|(k, _)| k)
                     .unwrap_or(0)
             })
@@ -175,9 +216,25 @@ impl SampleFace {
         features.push(id[(mouth_row * nx + corner_i(1.0)) as usize] as usize);
         features.push(id[(mouth_row * nx + mid_i) as usize] as usize);
         features.push(lower[mid_i as usize] as usize);
-        let uvs = positions.iter().map(|p| [((p[0] + HALF_W) / (2.0 * HALF_W)) as f32, ((HALF_H - p[1]) / (2.0 * HALF_H)) as f32]).collect();
+        let uvs = positions
+            .iter()
+            .map(|p| {
+                [
+                    ((p[0] + HALF_W) / (2.0 * HALF_W)) as f32,
+                    ((HALF_H - p[1]) / (2.0 * HALF_H)) as f32,
+                ]
+            })
+            .collect();
         let reference_points = features.iter().map(|&f| project(positions[f])).collect();
-        SampleFace { mesh: Mesh { positions, triangles, uvs: Some(uvs) }, features, reference_points }
+        SampleFace {
+            mesh: Mesh {
+                positions,
+                triangles,
+                uvs: Some(uvs),
+            },
+            features,
+            reference_points,
+        }
     }
 }
 
@@ -240,7 +297,11 @@ mod tests {
         s.dedup();
         assert_eq!(s.len(), 16);
         let adj = crate::laplacian::topology::FaceAdjacency::new(&f.mesh.triangles);
-        assert!(!crate::laplacian::dual::three_colourable(n, &f.mesh.triangles, &adj));
+        assert!(!crate::laplacian::dual::three_colourable(
+            n,
+            &f.mesh.triangles,
+            &adj
+        ));
         assert_eq!(adj.nonmanifold_edges, 0);
         // the mouth slit is a hole: corners are distinct from lip centres
         let w = (f.mesh.positions[f.features[13]][0] - f.mesh.positions[f.features[12]][0]).abs();

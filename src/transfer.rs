@@ -24,7 +24,10 @@ pub struct ProjectionFrame {
 
 impl Default for ProjectionFrame {
     fn default() -> Self {
-        Self { right: [1.0, 0.0, 0.0], up: [0.0, 1.0, 0.0] }
+        Self {
+            right: [1.0, 0.0, 0.0],
+            up: [0.0, 1.0, 0.0],
+        }
     }
 }
 
@@ -87,14 +90,26 @@ impl Transfer {
     ) -> Result<Transfer, TransferError> {
         let n = feature_rest.len();
         if reference.len() != n {
-            return Err(TransferError::Count { field: "reference_points", expected: n, got: reference.len() });
+            return Err(TransferError::Count {
+                field: "reference_points",
+                expected: n,
+                got: reference.len(),
+            });
         }
-        if let Some(index) = reference.iter().position(|p| !p[0].is_finite() || !p[1].is_finite()) {
-            return Err(TransferError::NonFinite { field: "reference_points", index });
+        if let Some(index) = reference
+            .iter()
+            .position(|p| !p[0].is_finite() || !p[1].is_finite())
+        {
+            return Err(TransferError::NonFinite {
+                field: "reference_points",
+                index,
+            });
         }
         let [a, b] = mouth_corners;
         if a >= n || b >= n || a == b {
-            return Err(TransferError::MouthCorners(format!("[{a}, {b}] must be two different positions in the {n}-entry features list")));
+            return Err(TransferError::MouthCorners(format!(
+                "[{a}, {b}] must be two different positions in the {n}-entry features list"
+            )));
         }
         let right = normalize_or(frame.right, [0.0; 3]);
         let up0 = normalize_or(frame.up, [0.0; 3]);
@@ -105,21 +120,36 @@ impl Transfer {
         let up = normalize_or(sub(up0, scale(right, dot(up0, right))), up0);
         let scale_v = match scale_override {
             Some(s) if s.is_finite() && s > 0.0 => s,
-            Some(s) => return Err(TransferError::MouthCorners(format!("scale = {s} must be positive"))),
+            Some(s) => {
+                return Err(TransferError::MouthCorners(format!(
+                    "scale = {s} must be positive"
+                )));
+            }
             None => {
-                let f2 = ((reference[a][0] - reference[b][0]).powi(2) + (reference[a][1] - reference[b][1]).powi(2)).sqrt();
+                let f2 = ((reference[a][0] - reference[b][0]).powi(2)
+                    + (reference[a][1] - reference[b][1]).powi(2))
+                .sqrt();
                 let d = sub(feature_rest[a], feature_rest[b]);
                 let f3 = (dot(d, right).powi(2) + dot(d, up).powi(2)).sqrt();
                 if !(f2 > 1e-9) {
-                    return Err(TransferError::MouthCorners(format!("the reference points of features {a} and {b} coincide, so f2 = 0")));
+                    return Err(TransferError::MouthCorners(format!(
+                        "the reference points of features {a} and {b} coincide, so f2 = 0"
+                    )));
                 }
                 if !(f3 > 0.0) {
-                    return Err(TransferError::MouthCorners(format!("features {a} and {b} coincide on the mesh in the projection plane, so f3 = 0")));
+                    return Err(TransferError::MouthCorners(format!(
+                        "features {a} and {b} coincide on the mesh in the projection plane, so f3 = 0"
+                    )));
                 }
                 f3 / f2
             }
         };
-        Ok(Transfer { reference: reference.to_vec(), scale: scale_v, e_u: right, e_v: scale(up, -1.0) })
+        Ok(Transfer {
+            reference: reference.to_vec(),
+            scale: scale_v,
+            e_u: right,
+            e_v: scale(up, -1.0),
+        })
     }
 
     /// Mesh units per pixel.
@@ -134,7 +164,11 @@ impl Transfer {
 
     fn check(field: &'static str, expected: usize, got: usize) -> Result<(), TransferError> {
         if got != expected {
-            return Err(TransferError::Count { field, expected, got });
+            return Err(TransferError::Count {
+                field,
+                expected,
+                got,
+            });
         }
         Ok(())
     }
@@ -144,28 +178,54 @@ impl Transfer {
     /// # Errors
     /// [`TransferError`] for a wrong count, non-finite values or an
     /// exaggeration outside `[-10, 10]`.
-    pub fn from_displacements(&self, d: &[[f64; 2]], exaggeration: f64) -> Result<Vec<[f64; 3]>, TransferError> {
+    pub fn from_displacements(
+        &self,
+        d: &[[f64; 2]],
+        exaggeration: f64,
+    ) -> Result<Vec<[f64; 3]>, TransferError> {
         Self::check("displacements", self.reference.len(), d.len())?;
         if !(exaggeration.is_finite() && (-10.0..=10.0).contains(&exaggeration)) {
             return Err(TransferError::Exaggeration(exaggeration));
         }
-        if let Some(index) = d.iter().position(|p| !p[0].is_finite() || !p[1].is_finite()) {
-            return Err(TransferError::NonFinite { field: "displacements", index });
+        if let Some(index) = d
+            .iter()
+            .position(|p| !p[0].is_finite() || !p[1].is_finite())
+        {
+            return Err(TransferError::NonFinite {
+                field: "displacements",
+                index,
+            });
         }
         let s = self.scale * exaggeration;
-        Ok(d.iter().map(|e| [0, 1, 2].map(|k| s * (e[0] * self.e_u[k] + e[1] * self.e_v[k]))).collect())
+        Ok(d.iter()
+            .map(|e| [0, 1, 2].map(|k| s * (e[0] * self.e_u[k] + e[1] * self.e_v[k])))
+            .collect())
     }
 
     /// Tracked points (pixels) to 3D displacements: `points − reference`.
     ///
     /// # Errors
     /// As [`Transfer::from_displacements`], naming `points`.
-    pub fn from_points(&self, p: &[[f64; 2]], exaggeration: f64) -> Result<Vec<[f64; 3]>, TransferError> {
+    pub fn from_points(
+        &self,
+        p: &[[f64; 2]],
+        exaggeration: f64,
+    ) -> Result<Vec<[f64; 3]>, TransferError> {
         Self::check("points", self.reference.len(), p.len())?;
-        if let Some(index) = p.iter().position(|q| !q[0].is_finite() || !q[1].is_finite()) {
-            return Err(TransferError::NonFinite { field: "points", index });
+        if let Some(index) = p
+            .iter()
+            .position(|q| !q[0].is_finite() || !q[1].is_finite())
+        {
+            return Err(TransferError::NonFinite {
+                field: "points",
+                index,
+            });
         }
-        let d: Vec<[f64; 2]> = p.iter().zip(&self.reference).map(|(q, r)| [q[0] - r[0], q[1] - r[1]]).collect();
+        let d: Vec<[f64; 2]> = p
+            .iter()
+            .zip(&self.reference)
+            .map(|(q, r)| [q[0] - r[0], q[1] - r[1]])
+            .collect();
         self.from_displacements(&d, exaggeration)
     }
 
@@ -174,13 +234,20 @@ impl Transfer {
     ///
     /// # Errors
     /// As [`Transfer::from_displacements`], naming `displacements_3d`.
-    pub fn from_displacements_3d(&self, d: &[[f64; 3]], exaggeration: f64) -> Result<Vec<[f64; 3]>, TransferError> {
+    pub fn from_displacements_3d(
+        &self,
+        d: &[[f64; 3]],
+        exaggeration: f64,
+    ) -> Result<Vec<[f64; 3]>, TransferError> {
         Self::check("displacements_3d", self.reference.len(), d.len())?;
         if !(exaggeration.is_finite() && (-10.0..=10.0).contains(&exaggeration)) {
             return Err(TransferError::Exaggeration(exaggeration));
         }
         if let Some(index) = d.iter().position(|p| p.iter().any(|x| !x.is_finite())) {
-            return Err(TransferError::NonFinite { field: "displacements_3d", index });
+            return Err(TransferError::NonFinite {
+                field: "displacements_3d",
+                index,
+            });
         }
         Ok(d.iter().map(|e| scale(*e, exaggeration)).collect())
     }
@@ -200,22 +267,35 @@ mod tests {
     fn scale_is_mouth_width_ratio_and_v_flips() {
         let t = two();
         assert!((t.scale() - 0.1).abs() < 1e-15);
-        let d = t.from_displacements(&[[10.0, 10.0], [0.0, 0.0]], 2.0).unwrap();
+        let d = t
+            .from_displacements(&[[10.0, 10.0], [0.0, 0.0]], 2.0)
+            .unwrap();
         assert!((d[0][0] - 2.0).abs() < 1e-12 && (d[0][1] + 2.0).abs() < 1e-12 && d[0][2] == 0.0);
     }
 
     #[test]
     fn points_at_reference_give_zero() {
         let t = two();
-        let d = t.from_points(&[[100.0, 200.0], [150.0, 200.0]], 1.0).unwrap();
+        let d = t
+            .from_points(&[[100.0, 200.0], [150.0, 200.0]], 1.0)
+            .unwrap();
         assert!(d.iter().all(|v| v.iter().all(|&x| x == 0.0)));
     }
 
     #[test]
     fn errors_name_fields() {
         let t = two();
-        assert!(matches!(t.from_points(&[[0.0, 0.0]], 1.0), Err(TransferError::Count { field: "points", .. })));
-        assert!(matches!(t.from_displacements(&[[f64::NAN, 0.0], [0.0, 0.0]], 1.0), Err(TransferError::NonFinite { index: 0, .. })));
+        assert!(matches!(
+            t.from_points(&[[0.0, 0.0]], 1.0),
+            Err(TransferError::Count {
+                field: "points",
+                ..
+            })
+        ));
+        assert!(matches!(
+            t.from_displacements(&[[f64::NAN, 0.0], [0.0, 0.0]], 1.0),
+            Err(TransferError::NonFinite { index: 0, .. })
+        ));
     }
 
     proptest::proptest! {

@@ -11,18 +11,26 @@ fn face() -> SampleFace {
 }
 
 fn max_dist(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
-    a.iter().zip(b).map(|(p, q)| norm(sub(*p, *q))).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| norm(sub(*p, *q)))
+        .fold(0.0, f64::max)
 }
 
 fn smile(scale: f64) -> Vec<[f64; 3]> {
-    sample::clip_displacements(0.6).iter().map(|d| [d[0] * scale, d[1] * scale, d[2] * scale]).collect()
+    sample::clip_displacements(0.6)
+        .iter()
+        .map(|d| [d[0] * scale, d[1] * scale, d[2] * scale])
+        .collect()
 }
 
 #[test]
 fn f1_zero_displacement_returns_rest() {
     let f = face();
     let s = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions::default()).unwrap();
-    let frame = s.solve(&vec![[0.0; 3]; 16], None, &mut Workspace::default()).unwrap();
+    let frame = s
+        .solve(&vec![[0.0; 3]; 16], None, &mut Workspace::default())
+        .unwrap();
     let diag = f.mesh.diagonal();
     assert!(max_dist(&frame.positions, &f.mesh.positions) <= 1e-9 * diag);
     assert_eq!(frame.stats.iterations, 1);
@@ -33,9 +41,20 @@ fn f2_common_translation_translates_the_mesh() {
     let f = face();
     let s = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions::default()).unwrap();
     let t = [0.3, -0.2, 0.1];
-    let frame = s.solve(&vec![t; 16], None, &mut Workspace::default()).unwrap();
-    let moved: Vec<[f64; 3]> = f.mesh.positions.iter().map(|p| visage::geom::add(*p, t)).collect();
-    assert!(max_dist(&frame.positions, &moved) <= 1e-8 * f.mesh.diagonal(), "{}", max_dist(&frame.positions, &moved));
+    let frame = s
+        .solve(&vec![t; 16], None, &mut Workspace::default())
+        .unwrap();
+    let moved: Vec<[f64; 3]> = f
+        .mesh
+        .positions
+        .iter()
+        .map(|p| visage::geom::add(*p, t))
+        .collect();
+    assert!(
+        max_dist(&frame.positions, &moved) <= 1e-8 * f.mesh.diagonal(),
+        "{}",
+        max_dist(&frame.positions, &moved)
+    );
     assert!(frame.stats.iterations <= 2);
 }
 
@@ -44,8 +63,20 @@ fn f5_features_land_soft_and_hard() {
     let f = face();
     let d = smile(1.0);
     let maxd = d.iter().map(|x| norm(*x)).fold(0.0, f64::max);
-    for (kind, tol) in [(ConstraintKind::Soft, 1e-3 * maxd), (ConstraintKind::Hard, 1e-9 * maxd)] {
-        let s = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions { constraints: kind, ..Default::default() }).unwrap();
+    for (kind, tol) in [
+        (ConstraintKind::Soft, 1e-3 * maxd),
+        (ConstraintKind::Hard, 1e-9 * maxd),
+    ] {
+        let s = DeformationSession::new(
+            &f.mesh,
+            &f.features,
+            &[],
+            DeformOptions {
+                constraints: kind,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let frame = s.solve(&d, None, &mut Workspace::default()).unwrap();
         assert!(frame.stats.converged);
         for (k, &i) in f.features.iter().enumerate() {
@@ -69,7 +100,11 @@ fn warm_start_agrees_with_cold_start() {
         let c = s.solve(&d, None, &mut Workspace::default()).unwrap();
         assert!(w.stats.converged && c.stats.converged);
         let gap = max_dist(&w.positions, &c.positions);
-        assert!(gap <= 10.0 * s.tolerance(), "frame {k}: warm/cold gap {gap} vs tol {}", s.tolerance());
+        assert!(
+            gap <= 10.0 * s.tolerance(),
+            "frame {k}: warm/cold gap {gap} vs tol {}",
+            s.tolerance()
+        );
         warm = Some(w.warm);
     }
 }
@@ -77,13 +112,27 @@ fn warm_start_agrees_with_cold_start() {
 #[test]
 fn dual_iteration_keeps_coordinate_lengths_primal_converges() {
     let f = face();
-    let s = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions { domain: visage::deform::Domain::Primal, max_iterations: 200, ..Default::default() }).unwrap();
-    let frame = s.solve(&smile(0.5), None, &mut Workspace::default()).unwrap();
+    let s = DeformationSession::new(
+        &f.mesh,
+        &f.features,
+        &[],
+        DeformOptions {
+            domain: visage::deform::Domain::Primal,
+            max_iterations: 200,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let frame = s
+        .solve(&smile(0.5), None, &mut Workspace::default())
+        .unwrap();
     assert!(frame.stats.max_move.is_finite());
     // Dual: each rotated coordinate keeps |h_f| (checked at operator level);
     // here, the converged dual result has no flipped faces.
     let s = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions::default()).unwrap();
-    let frame = s.solve(&smile(1.0), None, &mut Workspace::default()).unwrap();
+    let frame = s
+        .solve(&smile(1.0), None, &mut Workspace::default())
+        .unwrap();
     assert_eq!(s.flipped_faces(&frame.positions), 0);
 }
 
@@ -94,7 +143,11 @@ fn seamed(f: &SampleFace) -> (Mesh, Vec<usize>) {
     let n = m.positions.len();
     let mut copy = vec![u32::MAX; n];
     for t in m.triangles.iter_mut() {
-        let cx = t.iter().map(|&i| f.mesh.positions[i as usize][0]).sum::<f64>() / 3.0;
+        let cx = t
+            .iter()
+            .map(|&i| f.mesh.positions[i as usize][0])
+            .sum::<f64>()
+            / 3.0;
         if cx > 0.9 {
             for i in t.iter_mut() {
                 let p = f.mesh.positions[*i as usize];
@@ -109,8 +162,18 @@ fn seamed(f: &SampleFace) -> (Mesh, Vec<usize>) {
         }
     }
     let base = m.positions.len() as u32;
-    m.positions.extend([[20.0, 0.0, 0.0], [21.0, 0.0, 0.0], [20.5, 1.0, 0.0], [20.5, 0.5, 1.0]]);
-    m.triangles.extend([[base, base + 1, base + 2], [base, base + 2, base + 3], [base + 1, base + 3, base + 2], [base, base + 3, base + 1]]);
+    m.positions.extend([
+        [20.0, 0.0, 0.0],
+        [21.0, 0.0, 0.0],
+        [20.5, 1.0, 0.0],
+        [20.5, 0.5, 1.0],
+    ]);
+    m.triangles.extend([
+        [base, base + 1, base + 2],
+        [base, base + 2, base + 3],
+        [base + 1, base + 3, base + 2],
+        [base, base + 3, base + 1],
+    ]);
     m.positions.push([5.0, 5.0, 5.0]);
     m.uvs = None;
     (m, f.features.clone())
@@ -123,19 +186,32 @@ fn seams_stay_closed_and_featureless_components_rest() {
     let s = DeformationSession::new(&m, &feats, &[], DeformOptions::default()).unwrap();
     assert_eq!(s.summary().held_components, vec![4]);
     assert!(s.summary().welded_vertices < m.positions.len());
-    let frame = s.solve(&smile(1.0), None, &mut Workspace::default()).unwrap();
+    let frame = s
+        .solve(&smile(1.0), None, &mut Workspace::default())
+        .unwrap();
     assert_eq!(frame.positions.len(), m.positions.len());
     // every seam copy moves with its original (where the original is still used)
     let mut used = vec![false; m.positions.len()];
-    m.triangles.iter().flatten().for_each(|&i| used[i as usize] = true);
+    m.triangles
+        .iter()
+        .flatten()
+        .for_each(|&i| used[i as usize] = true);
     let mut checked = 0;
     for i in f.mesh.positions.len()..m.positions.len() - 5 {
-        let orig = f.mesh.positions.iter().position(|p| *p == m.positions[i]).unwrap();
+        let orig = f
+            .mesh
+            .positions
+            .iter()
+            .position(|p| *p == m.positions[i])
+            .unwrap();
         if !used[orig] {
             continue;
         }
         checked += 1;
-        assert!(norm(sub(frame.positions[i], frame.positions[orig])) < 1e-12, "seam opened at {i}");
+        assert!(
+            norm(sub(frame.positions[i], frame.positions[orig])) < 1e-12,
+            "seam opened at {i}"
+        );
     }
     assert!(checked > 10, "only {checked} seam vertices");
     // the separate component and the unused vertex stay at rest
@@ -149,22 +225,102 @@ fn seams_stay_closed_and_featureless_components_rest() {
 #[test]
 fn malformed_meshes_give_precise_errors() {
     let limits = MeshLimits::default();
-    let e = mesh::import(br#"{"positions":[0,0,0,1,0,0,0,1,0],"indices":[0,1,5]}"#, MeshFormat::Json, &limits, None).unwrap_err();
-    assert_eq!(e, MeshError::IndexOutOfRange { triangle: 0, corner: 2, index: 5, vertex_count: 3 });
-    let e = mesh::import(br#"{"positions":[0,0,0,1,0],"indices":[0,1,2]}"#, MeshFormat::Json, &limits, None).unwrap_err();
-    assert!(matches!(e, MeshError::BadLength { field: "positions", len: 5, .. }));
-    let e = mesh::import(br#"{"positions":[],"indices":[]}"#, MeshFormat::Json, &limits, None).unwrap_err();
+    let e = mesh::import(
+        br#"{"positions":[0,0,0,1,0,0,0,1,0],"indices":[0,1,5]}"#,
+        MeshFormat::Json,
+        &limits,
+        None,
+    )
+    .unwrap_err();
+    assert_eq!(
+        e,
+        MeshError::IndexOutOfRange {
+            triangle: 0,
+            corner: 2,
+            index: 5,
+            vertex_count: 3
+        }
+    );
+    let e = mesh::import(
+        br#"{"positions":[0,0,0,1,0],"indices":[0,1,2]}"#,
+        MeshFormat::Json,
+        &limits,
+        None,
+    )
+    .unwrap_err();
+    assert!(matches!(
+        e,
+        MeshError::BadLength {
+            field: "positions",
+            len: 5,
+            ..
+        }
+    ));
+    let e = mesh::import(
+        br#"{"positions":[],"indices":[]}"#,
+        MeshFormat::Json,
+        &limits,
+        None,
+    )
+    .unwrap_err();
     assert!(matches!(e, MeshError::Empty { .. }));
-    let e = mesh::import(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv nan 0 0\nf 1 2 3\n", MeshFormat::Obj, &limits, None).unwrap_err();
-    assert!(matches!(e, MeshError::NonFinite { vertex: 3, axis: "x", .. }), "{e}");
-    let small = MeshLimits { max_vertices: 2, max_triangles: 5 };
-    let e = mesh::import(br#"{"positions":[0,0,0,1,0,0,0,1,0],"indices":[0,1,2]}"#, MeshFormat::Json, &small, None).unwrap_err();
-    assert!(matches!(e, MeshError::TooLarge { what: "vertices", count: 3, limit: 2 }));
+    let e = mesh::import(
+        b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv nan 0 0\nf 1 2 3\n",
+        MeshFormat::Obj,
+        &limits,
+        None,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            MeshError::NonFinite {
+                vertex: 3,
+                axis: "x",
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let small = MeshLimits {
+        max_vertices: 2,
+        max_triangles: 5,
+    };
+    let e = mesh::import(
+        br#"{"positions":[0,0,0,1,0,0,0,1,0],"indices":[0,1,2]}"#,
+        MeshFormat::Json,
+        &small,
+        None,
+    )
+    .unwrap_err();
+    assert!(matches!(
+        e,
+        MeshError::TooLarge {
+            what: "vertices",
+            count: 3,
+            limit: 2
+        }
+    ));
     let f = face();
-    let e = DeformationSession::new(&f.mesh, &[0, 1, 999_999], &[], DeformOptions::default()).unwrap_err();
-    assert_eq!(e.to_string(), format!("features[2] = 999999 is not a vertex of a {}-vertex mesh", f.mesh.positions.len()));
-    let e = DeformationSession::new(&f.mesh, &[3, 4, 3], &[], DeformOptions::default()).unwrap_err();
-    assert!(matches!(e, DeformError::Duplicate { first: 0, second: 2, .. }));
+    let e = DeformationSession::new(&f.mesh, &[0, 1, 999_999], &[], DeformOptions::default())
+        .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        format!(
+            "features[2] = 999999 is not a vertex of a {}-vertex mesh",
+            f.mesh.positions.len()
+        )
+    );
+    let e =
+        DeformationSession::new(&f.mesh, &[3, 4, 3], &[], DeformOptions::default()).unwrap_err();
+    assert!(matches!(
+        e,
+        DeformError::Duplicate {
+            first: 0,
+            second: 2,
+            ..
+        }
+    ));
 }
 
 #[test]
@@ -178,24 +334,41 @@ fn zero_area_and_non_manifold_are_counted_not_rejected() {
     m.positions.push(p);
     let fin = (m.positions.len() - 1) as u32;
     m.triangles.push([t0[0], t0[1], fin]);
-    let mid = visage::geom::scale(visage::geom::add(m.positions[t0[0] as usize], m.positions[t0[1] as usize]), 0.5);
+    let mid = visage::geom::scale(
+        visage::geom::add(m.positions[t0[0] as usize], m.positions[t0[1] as usize]),
+        0.5,
+    );
     m.positions.push(mid);
     let z = (m.positions.len() - 1) as u32;
     m.triangles.push([t0[0], z, t0[1]]);
     let s = DeformationSession::new(&m, &f.features, &[], DeformOptions::default()).unwrap();
     assert!(s.summary().nonmanifold_edges >= 1);
     assert!(s.summary().degenerate_triangles >= 1);
-    let frame = s.solve(&smile(1.0), None, &mut Workspace::default()).unwrap();
-    assert!(frame.positions.iter().all(|p| p.iter().all(|x| x.is_finite())));
+    let frame = s
+        .solve(&smile(1.0), None, &mut Workspace::default())
+        .unwrap();
+    assert!(
+        frame
+            .positions
+            .iter()
+            .all(|p| p.iter().all(|x| x.is_finite()))
+    );
 }
 
 #[test]
 fn drop_mode_rotation_is_recovered() {
     // F3 on a closed mesh region: rotate all targets rigidly, drop mode, ε = 0.
     let f = face();
-    let opts = DeformOptions { boundary: BoundaryMode::Drop, regularizer: 0.0, max_iterations: 60, ..Default::default() };
+    let opts = DeformOptions {
+        boundary: BoundaryMode::Drop,
+        regularizer: 0.0,
+        max_iterations: 60,
+        ..Default::default()
+    };
     let s = DeformationSession::new(&f.mesh, &f.features, &[], opts).unwrap();
-    let frame = s.solve(&smile(0.2), None, &mut Workspace::default()).unwrap();
+    let frame = s
+        .solve(&smile(0.2), None, &mut Workspace::default())
+        .unwrap();
     assert!(frame.stats.max_move.is_finite());
 }
 
@@ -203,14 +376,23 @@ fn drop_mode_rotation_is_recovered() {
 fn scale_invariance() {
     let f = face();
     let d = smile(1.0);
-    let base = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions::default()).unwrap().solve(&d, None, &mut Workspace::default()).unwrap();
+    let base = DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions::default())
+        .unwrap()
+        .solve(&d, None, &mut Workspace::default())
+        .unwrap();
     for k in [1e6, 1e-6] {
         let mut m = f.mesh.clone();
-        m.positions.iter_mut().for_each(|p| *p = visage::geom::scale(*p, k));
+        m.positions
+            .iter_mut()
+            .for_each(|p| *p = visage::geom::scale(*p, k));
         let dk: Vec<_> = d.iter().map(|x| visage::geom::scale(*x, k)).collect();
         let s = DeformationSession::new(&m, &f.features, &[], DeformOptions::default()).unwrap();
         let fr = s.solve(&dk, None, &mut Workspace::default()).unwrap();
-        let back: Vec<_> = fr.positions.iter().map(|p| visage::geom::scale(*p, 1.0 / k)).collect();
+        let back: Vec<_> = fr
+            .positions
+            .iter()
+            .map(|p| visage::geom::scale(*p, 1.0 / k))
+            .collect();
         assert!(max_dist(&back, &base.positions) < 1e-4 * f.mesh.diagonal());
     }
 }

@@ -1,10 +1,10 @@
 //! Integration tests: the real server on 127.0.0.1:0, driven with reqwest.
 
 use reqwest::header::{ACCEPT, CONTENT_TYPE};
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 use visage::sample::SampleFace;
-use visage::service::{app, Config, Shared};
+use visage::service::{Config, Shared, app};
 
 struct Server {
     base: String,
@@ -18,11 +18,17 @@ async fn start(config: Config) -> Server {
     tokio::spawn(async move {
         axum::serve(listener, app(state)).await.unwrap();
     });
-    Server { base: format!("http://{addr}"), client: reqwest::Client::new() }
+    Server {
+        base: format!("http://{addr}"),
+        client: reqwest::Client::new(),
+    }
 }
 
 fn small() -> Config {
-    Config { sample_vertices: 2000, ..Config::default() }
+    Config {
+        sample_vertices: 2000,
+        ..Config::default()
+    }
 }
 
 impl Server {
@@ -30,7 +36,13 @@ impl Server {
         format!("{}{p}", self.base)
     }
     async fn create(&self, body: Value) -> (reqwest::StatusCode, Value) {
-        let r = self.client.post(self.url("/v1/sessions")).json(&body).send().await.unwrap();
+        let r = self
+            .client
+            .post(self.url("/v1/sessions"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
         let s = r.status();
         (s, r.json().await.unwrap_or(Value::Null))
     }
@@ -40,7 +52,13 @@ impl Server {
         v["id"].as_str().unwrap().to_string()
     }
     async fn frame(&self, id: &str, accept: &str, body: Value) -> reqwest::Response {
-        self.client.post(self.url(&format!("/v1/sessions/{id}/frames"))).header(ACCEPT, accept).json(&body).send().await.unwrap()
+        self.client
+            .post(self.url(&format!("/v1/sessions/{id}/frames")))
+            .header(ACCEPT, accept)
+            .json(&body)
+            .send()
+            .await
+            .unwrap()
     }
 }
 
@@ -55,7 +73,11 @@ async fn problem(r: reqwest::Response, status: u16) -> Value {
 
 fn smile_points(face: &SampleFace) -> Vec<[f64; 2]> {
     let d = visage::sample::clip_displacements(0.6);
-    face.reference_points.iter().zip(&d).map(|(r, d)| [r[0] + d[0] * 20.0, r[1] - d[1] * 20.0]).collect()
+    face.reference_points
+        .iter()
+        .zip(&d)
+        .map(|(r, d)| [r[0] + d[0] * 20.0, r[1] - d[1] * 20.0])
+        .collect()
 }
 
 #[tokio::test]
@@ -66,11 +88,27 @@ async fn health_ready_metrics_openapi() {
     let r = s.client.get(s.url("/readyz")).send().await.unwrap();
     assert_eq!(r.status(), 200);
     let _ = s.sample().await;
-    let m = s.client.get(s.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let m = s
+        .client
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert!(m.contains("visage_sessions_active 1"), "{m}");
     assert!(m.contains("visage_http_requests_total"));
     assert!(m.contains("visage_solve_duration_seconds"));
-    let y = s.client.get(s.url("/openapi.yaml")).send().await.unwrap().text().await.unwrap();
+    let y = s
+        .client
+        .get(s.url("/openapi.yaml"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert!(y.starts_with("openapi: 3.1"));
 }
 
@@ -78,7 +116,13 @@ async fn health_ready_metrics_openapi() {
 async fn session_lifecycle_and_every_output_format() {
     let s = start(small()).await;
     let face = SampleFace::new(2000);
-    let r = s.client.post(s.url("/v1/sessions")).json(&json!({"sample": "face"})).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .json(&json!({"sample": "face"}))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 201);
     let loc = r.headers()["location"].to_str().unwrap().to_string();
     let v: Value = r.json().await.unwrap();
@@ -89,29 +133,61 @@ async fn session_lifecycle_and_every_output_format() {
     assert_eq!(n, face.mesh.positions.len());
     assert!(v["factor_nnz"].as_u64().unwrap() > 0);
 
-    let list: Value = s.client.get(s.url("/v1/sessions")).send().await.unwrap().json().await.unwrap();
+    let list: Value = s
+        .client
+        .get(s.url("/v1/sessions"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(list["sessions"][0]["id"], id.as_str());
-    let one: Value = s.client.get(s.url(&loc)).send().await.unwrap().json().await.unwrap();
+    let one: Value = s
+        .client
+        .get(s.url(&loc))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(one["id"], id.as_str());
 
     // JSON
     let pts = smile_points(&face);
-    let r = s.frame(&id, "application/json", json!({"points": pts})).await;
+    let r = s
+        .frame(&id, "application/json", json!({"points": pts}))
+        .await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
-    let pos: Vec<f64> = v["positions"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let pos: Vec<f64> = v["positions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     assert_eq!(pos.len(), 3 * n);
     assert!(v["stats"]["converged"].as_bool().unwrap());
     // features moved to their targets (r = 1, scale = mouth ratio = 1/20)
     let d = visage::sample::clip_displacements(0.6);
     let f12 = face.features[12];
     let target = face.mesh.positions[f12][0] + d[12][0];
-    assert!((pos[3 * f12] - target).abs() < 1e-3, "{} vs {target}", pos[3 * f12]);
+    assert!(
+        (pos[3 * f12] - target).abs() < 1e-3,
+        "{} vs {target}",
+        pos[3 * f12]
+    );
 
     // binary
-    let r = s.frame(&id, "application/octet-stream", json!({"points": pts})).await;
+    let r = s
+        .frame(&id, "application/octet-stream", json!({"points": pts}))
+        .await;
     assert_eq!(r.status(), 200);
-    assert_eq!(r.headers()["x-vertex-count"].to_str().unwrap(), n.to_string());
+    assert_eq!(
+        r.headers()["x-vertex-count"].to_str().unwrap(),
+        n.to_string()
+    );
     let b = r.bytes().await.unwrap();
     assert_eq!(b.len(), 12 * n);
     let x12 = f32::from_le_bytes(b[12 * f12..12 * f12 + 4].try_into().unwrap());
@@ -131,13 +207,24 @@ async fn session_lifecycle_and_every_output_format() {
     assert!(reader.read_normals().is_some() && reader.read_tex_coords(0).is_some());
 
     // neutral mesh
-    let r = s.client.get(s.url(&format!("{loc}/mesh"))).send().await.unwrap();
+    let r = s
+        .client
+        .get(s.url(&format!("{loc}/mesh")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
-    let (doc, _, _) = gltf::import_slice(&r.bytes().await.unwrap()).unwrap();
+    let (doc, _, _) = gltf::import_slice(r.bytes().await.unwrap()).unwrap();
     assert_eq!(doc.meshes().count(), 1);
 
     // 3D displacements, exaggeration
-    let r = s.frame(&id, "application/json", json!({"displacements_3d": vec![[0.0, 0.0, 0.2]; 16], "exaggeration": 2.0})).await;
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"displacements_3d": vec![[0.0, 0.0, 0.2]; 16], "exaggeration": 2.0}),
+        )
+        .await;
     let v: Value = r.json().await.unwrap();
     let z = v["positions"][3 * f12 + 2].as_f64().unwrap();
     assert!((z - face.mesh.positions[f12][2] - 0.4).abs() < 1e-3);
@@ -159,30 +246,65 @@ async fn multipart_obj_and_glb_round_trip() {
     let config = json!({"features": face.features, "mouth_corners": [12, 13], "reference_points": face.reference_points});
     // OBJ
     let form = reqwest::multipart::Form::new()
-        .part("mesh", reqwest::multipart::Part::bytes(obj_text(&face).into_bytes()).file_name("face.obj").mime_str("model/obj").unwrap())
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(obj_text(&face).into_bytes())
+                .file_name("face.obj")
+                .mime_str("model/obj")
+                .unwrap(),
+        )
         .text("config", config.to_string());
-    let r = s.client.post(s.url("/v1/sessions")).multipart(form).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
-    assert_eq!(v["uploaded_vertices"].as_u64().unwrap() as usize, face.mesh.positions.len());
+    assert_eq!(
+        v["uploaded_vertices"].as_u64().unwrap() as usize,
+        face.mesh.positions.len()
+    );
 
     // GLB with a node transform, uploaded without a content type (magic sniffed)
     let glb = visage::gltf_out::mesh_glb(&face.mesh, &face.mesh.positions);
     let form = reqwest::multipart::Form::new()
-        .part("mesh", reqwest::multipart::Part::bytes(glb.clone()).file_name("face.bin"))
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(glb.clone()).file_name("face.bin"),
+        )
         .text("config", config.to_string());
-    let r = s.client.post(s.url("/v1/sessions")).multipart(form).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["source_format"], "gltf");
     let id = v["id"].as_str().unwrap();
     let pts = smile_points(&face);
-    let json_pos: Value = s.frame(id, "application/json", json!({"points": pts})).await.json().await.unwrap();
-    let r = s.frame(id, "model/gltf-binary", json!({"points": pts})).await;
+    let json_pos: Value = s
+        .frame(id, "application/json", json!({"points": pts}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let r = s
+        .frame(id, "model/gltf-binary", json!({"points": pts}))
+        .await;
     let out = r.bytes().await.unwrap();
     let (doc, buffers, _) = gltf::import_slice(&out).unwrap();
     let prim = doc.meshes().next().unwrap().primitives().next().unwrap();
-    let p: Vec<[f32; 3]> = prim.reader(|b| Some(&buffers[b.index()])).read_positions().unwrap().collect();
+    let p: Vec<[f32; 3]> = prim
+        .reader(|b| Some(&buffers[b.index()]))
+        .read_positions()
+        .unwrap()
+        .collect();
     assert_eq!(p.len(), face.mesh.positions.len());
     for (i, q) in p.iter().enumerate().step_by(37) {
         for k in 0..3 {
@@ -194,51 +316,171 @@ async fn multipart_obj_and_glb_round_trip() {
 
 #[tokio::test]
 async fn every_error_status_is_problem_json() {
-    let s = start(Config { max_body_bytes: 200_000, ..small() }).await;
+    let s = start(Config {
+        max_body_bytes: 200_000,
+        ..small()
+    })
+    .await;
     let id = s.sample().await;
     // 400 malformed JSON
-    let r = s.client.post(s.url("/v1/sessions")).header(CONTENT_TYPE, "application/json").body("{\"sample\": ").send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .header(CONTENT_TYPE, "application/json")
+        .body("{\"sample\": ")
+        .send()
+        .await
+        .unwrap();
     let v = problem(r, 400).await;
     assert!(v["detail"].as_str().unwrap().contains("line 1"), "{v}");
     // 404
-    problem(s.client.get(s.url("/v1/sessions/0123")).send().await.unwrap(), 404).await;
-    problem(s.client.get(s.url("/v2/nothing")).send().await.unwrap(), 404).await;
+    problem(
+        s.client
+            .get(s.url("/v1/sessions/0123"))
+            .send()
+            .await
+            .unwrap(),
+        404,
+    )
+    .await;
+    problem(
+        s.client.get(s.url("/v2/nothing")).send().await.unwrap(),
+        404,
+    )
+    .await;
     // 405
-    problem(s.client.put(s.url("/v1/sessions")).send().await.unwrap(), 405).await;
+    problem(
+        s.client.put(s.url("/v1/sessions")).send().await.unwrap(),
+        405,
+    )
+    .await;
     // 406
-    let r = s.frame(&id, "text/html", json!({"displacements": vec![[0.0, 0.0]; 16]})).await;
+    let r = s
+        .frame(
+            &id,
+            "text/html",
+            json!({"displacements": vec![[0.0, 0.0]; 16]}),
+        )
+        .await;
     let v = problem(r, 406).await;
     assert!(v["detail"].as_str().unwrap().contains("model/gltf-binary"));
     // 413
     let big = "x".repeat(300_000);
-    let r = s.client.post(s.url("/v1/sessions")).header(CONTENT_TYPE, "application/json").body(big).send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .header(CONTENT_TYPE, "application/json")
+        .body(big)
+        .send()
+        .await
+        .unwrap();
     problem(r, 413).await;
     // 415
-    let r = s.client.post(s.url(&format!("/v1/sessions/{id}/frames"))).header(CONTENT_TYPE, "text/plain").body("x").send().await.unwrap();
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/frames")))
+        .header(CONTENT_TYPE, "text/plain")
+        .body("x")
+        .send()
+        .await
+        .unwrap();
     problem(r, 415).await;
     // 422: wrong number of points, out-of-range feature, unknown field, external buffer
-    let v = problem(s.frame(&id, "application/json", json!({"points": [[1.0, 2.0]]})).await, 422).await;
-    assert_eq!(v["detail"], "points has 1 entries but the session has 16 features");
+    let v = problem(
+        s.frame(&id, "application/json", json!({"points": [[1.0, 2.0]]}))
+            .await,
+        422,
+    )
+    .await;
+    assert_eq!(
+        v["detail"],
+        "points has 1 entries but the session has 16 features"
+    );
     let v = problem(s.client.post(s.url("/v1/sessions")).json(&json!({"mesh": {"positions": [0,0,0, 1,0,0, 0,1,0], "indices": [0,1,2]}, "features": [0, 7], "mouth_corners": [0, 1]})).send().await.unwrap(), 422).await;
-    assert_eq!(v["detail"], "features[1] = 7 is not a vertex of a 3-vertex mesh");
+    assert_eq!(
+        v["detail"],
+        "features[1] = 7 is not a vertex of a 3-vertex mesh"
+    );
     let v = problem(s.client.post(s.url("/v1/sessions")).json(&json!({"mesh": {"positions": [0,0,0, 1,0,0, 0,1,0], "indices": [0,1,3]}, "features": [0], "mouth_corners": [0, 1]})).send().await.unwrap(), 422).await;
-    assert!(v["detail"].as_str().unwrap().contains("triangle 0 corner 2 = 3"), "{v}");
-    problem(s.frame(&id, "application/json", json!({"points": vec![[0.0, 0.0]; 16], "bogus": 1})).await, 422).await;
-    problem(s.frame(&id, "application/json", json!({"displacements": vec![[0.0, 0.0]; 16], "exaggeration": 1e9})).await, 422).await;
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("triangle 0 corner 2 = 3"),
+        "{v}"
+    );
+    problem(
+        s.frame(
+            &id,
+            "application/json",
+            json!({"points": vec![[0.0, 0.0]; 16], "bogus": 1}),
+        )
+        .await,
+        422,
+    )
+    .await;
+    problem(
+        s.frame(
+            &id,
+            "application/json",
+            json!({"displacements": vec![[0.0, 0.0]; 16], "exaggeration": 1e9}),
+        )
+        .await,
+        422,
+    )
+    .await;
     let gltf = json!({"asset": {"version": "2.0"}, "buffers": [{"uri": "file:///etc/passwd", "byteLength": 36}]}).to_string();
     let form = reqwest::multipart::Form::new()
-        .part("mesh", reqwest::multipart::Part::bytes(gltf.into_bytes()).mime_str("model/gltf+json").unwrap())
-        .text("config", json!({"features": [0], "mouth_corners": [0, 1]}).to_string());
-    let v = problem(s.client.post(s.url("/v1/sessions")).multipart(form).send().await.unwrap(), 422).await;
-    assert!(v["detail"].as_str().unwrap().contains("never reads files"), "{v}");
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(gltf.into_bytes())
+                .mime_str("model/gltf+json")
+                .unwrap(),
+        )
+        .text(
+            "config",
+            json!({"features": [0], "mouth_corners": [0, 1]}).to_string(),
+        );
+    let v = problem(
+        s.client
+            .post(s.url("/v1/sessions"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        422,
+    )
+    .await;
+    assert!(
+        v["detail"].as_str().unwrap().contains("never reads files"),
+        "{v}"
+    );
     // the session survived every bad request
-    assert_eq!(s.client.get(s.url(&format!("/v1/sessions/{id}"))).send().await.unwrap().status(), 200);
+    assert_eq!(
+        s.client
+            .get(s.url(&format!("/v1/sessions/{id}")))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
 }
 
 #[tokio::test]
 async fn queue_full_gives_503_with_retry_after() {
-    let s = start(Config { max_queue: 0, ..small() }).await;
-    let r = s.client.post(s.url("/v1/sessions")).json(&json!({"sample": "face"})).send().await.unwrap();
+    let s = start(Config {
+        max_queue: 0,
+        ..small()
+    })
+    .await;
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .json(&json!({"sample": "face"}))
+        .send()
+        .await
+        .unwrap();
     assert!(r.headers().contains_key("retry-after"));
     problem(r, 503).await;
 }
@@ -246,23 +488,60 @@ async fn queue_full_gives_503_with_retry_after() {
 #[tokio::test]
 async fn eviction_says_so() {
     // a budget that holds one small sample session but not two
-    let probe = start(Config { sample_vertices: 1500, ..small() }).await;
+    let probe = start(Config {
+        sample_vertices: 1500,
+        ..small()
+    })
+    .await;
     let (_, v) = probe.create(json!({"sample": "face"})).await;
     let bytes = v["session_bytes"].as_u64().unwrap() as usize;
-    let s = start(Config { max_session_bytes: bytes * 3 / 2, sample_vertices: 1500, ..small() }).await;
+    let s = start(Config {
+        max_session_bytes: bytes * 3 / 2,
+        sample_vertices: 1500,
+        ..small()
+    })
+    .await;
     let a = s.sample().await;
     let b = s.sample().await;
-    let v = problem(s.client.get(s.url(&format!("/v1/sessions/{a}"))).send().await.unwrap(), 404).await;
+    let v = problem(
+        s.client
+            .get(s.url(&format!("/v1/sessions/{a}")))
+            .send()
+            .await
+            .unwrap(),
+        404,
+    )
+    .await;
     assert!(v["detail"].as_str().unwrap().contains("evicted"), "{v}");
-    assert_eq!(s.client.get(s.url(&format!("/v1/sessions/{b}"))).send().await.unwrap().status(), 200);
+    assert_eq!(
+        s.client
+            .get(s.url(&format!("/v1/sessions/{b}")))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn big_build_does_not_block_health() {
-    let s = start(Config { sample_vertices: 100_000, ..Config::default() }).await;
+    let s = start(Config {
+        sample_vertices: 100_000,
+        ..Config::default()
+    })
+    .await;
     let client = s.client.clone();
     let url = s.url("/v1/sessions");
-    let build = tokio::spawn(async move { client.post(url).json(&json!({"sample": "face"})).send().await.unwrap().status() });
+    let build = tokio::spawn(async move {
+        client
+            .post(url)
+            .json(&json!({"sample": "face"}))
+            .send()
+            .await
+            .unwrap()
+            .status()
+    });
     tokio::time::sleep(Duration::from_millis(50)).await;
     let mut worst = Duration::ZERO;
     let mut polls = 0;
@@ -275,8 +554,14 @@ async fn big_build_does_not_block_health() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(build.await.unwrap(), 201);
-    assert!(polls >= 3, "the build finished before health could be polled ({polls} polls)");
-    assert!(worst < Duration::from_millis(100), "healthz took {worst:?} during a build");
+    assert!(
+        polls >= 3,
+        "the build finished before health could be polled ({polls} polls)"
+    );
+    assert!(
+        worst < Duration::from_millis(100),
+        "healthz took {worst:?} during a build"
+    );
 }
 
 #[tokio::test]
@@ -289,8 +574,21 @@ async fn concurrent_frames_on_one_session() {
         let client = s.client.clone();
         let url = s.url(&format!("/v1/sessions/{id}/frames"));
         let d = visage::sample::clip_displacements(k as f64 * 0.2);
-        let pts: Vec<[f64; 2]> = face.reference_points.iter().zip(&d).map(|(r, d)| [r[0] + d[0] * 20.0, r[1] - d[1] * 20.0]).collect();
-        tasks.push(tokio::spawn(async move { client.post(url).json(&json!({"points": pts})).send().await.unwrap().status() }));
+        let pts: Vec<[f64; 2]> = face
+            .reference_points
+            .iter()
+            .zip(&d)
+            .map(|(r, d)| [r[0] + d[0] * 20.0, r[1] - d[1] * 20.0])
+            .collect();
+        tasks.push(tokio::spawn(async move {
+            client
+                .post(url)
+                .json(&json!({"points": pts}))
+                .send()
+                .await
+                .unwrap()
+                .status()
+        }));
     }
     for t in tasks {
         assert_eq!(t.await.unwrap(), 200);

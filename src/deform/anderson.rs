@@ -24,7 +24,10 @@ pub struct Anderson {
 impl Anderson {
     /// A new history of `memory` difference pairs (0 = plain iteration).
     pub fn new(memory: usize) -> Anderson {
-        Anderson { memory, ..Default::default() }
+        Anderson {
+            memory,
+            ..Default::default()
+        }
     }
 
     /// The memory this history was made with.
@@ -59,8 +62,16 @@ impl Anderson {
             self.df.clear();
             self.dg.clear();
         } else if self.have_last {
-            let mut dfv: Vec<f64> = if self.df.len() >= self.memory { self.df.remove(0) } else { Vec::new() };
-            let mut dgv: Vec<f64> = if self.dg.len() >= self.memory { self.dg.remove(0) } else { Vec::new() };
+            let mut dfv: Vec<f64> = if self.df.len() >= self.memory {
+                self.df.remove(0)
+            } else {
+                Vec::new()
+            };
+            let mut dgv: Vec<f64> = if self.dg.len() >= self.memory {
+                self.dg.remove(0)
+            } else {
+                Vec::new()
+            };
             dfv.clear();
             dgv.clear();
             dfv.extend(f.iter().zip(&self.last_f).map(|(a, b)| a - b));
@@ -95,7 +106,9 @@ impl Anderson {
         for i in 0..m {
             a[(i, i)] += 1e-10 * trace / m as f64;
         }
-        let Some(gamma) = a.cholesky().map(|c| c.solve(&b)) else { return };
+        let Some(gamma) = a.cholesky().map(|c| c.solve(&b)) else {
+            return;
+        };
         if gamma.iter().any(|x| !x.is_finite()) {
             return;
         }
@@ -117,7 +130,12 @@ mod tests {
         // x ← K x + c with spectral radius 0.95: plain needs ~300 steps for 1e-8.
         let k = [[0.95, 0.01], [0.0, 0.5]];
         let c = [1.0, 2.0];
-        let phi = |x: &[f64]| vec![k[0][0] * x[0] + k[0][1] * x[1] + c[0], k[1][0] * x[0] + k[1][1] * x[1] + c[1]];
+        let phi = |x: &[f64]| {
+            vec![
+                k[0][0] * x[0] + k[0][1] * x[1] + c[0],
+                k[1][0] * x[0] + k[1][1] * x[1] + c[1],
+            ]
+        };
         let mut aa = Anderson::new(3);
         let mut x = vec![0.0, 0.0];
         let mut next = Vec::new();

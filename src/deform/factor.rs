@@ -8,8 +8,8 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::sparse::linalg::cholesky::{
-    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
-    SymbolicCholeskyRaw, SymmetricOrdering,
+    CholeskySymbolicParams, LltRef, SymbolicCholesky, SymbolicCholeskyRaw, SymmetricOrdering,
+    factorize_symbolic_cholesky,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 use faer::{Conj, MatMut, Par, Side};
@@ -21,7 +21,9 @@ use std::time::Instant;
 pub enum FactorError {
     /// The matrix is not positive definite: the configuration is singular
     /// (for example a component with no handle and no regulariser).
-    #[error("the deformation system is singular (not positive definite); add features or anchors on every moving part, or a regulariser")]
+    #[error(
+        "the deformation system is singular (not positive definite); add features or anchors on every moving part, or a regulariser"
+    )]
     NotPositiveDefinite,
     /// faer could not allocate.
     #[error("out of memory while factoring the deformation system")]
@@ -49,7 +51,9 @@ pub struct SolveScratch {
 
 impl std::fmt::Debug for SolveScratch {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SolveScratch").field("cols", &self.cols).finish()
+        f.debug_struct("SolveScratch")
+            .field("cols", &self.cols)
+            .finish()
     }
 }
 
@@ -70,22 +74,44 @@ impl Factor {
         };
         let t0 = Instant::now();
         let indptr = upper.indptr();
-        let sym = SymbolicSparseColMatRef::new_checked(n, n, indptr.raw_storage(), None, upper.indices());
+        let sym =
+            SymbolicSparseColMatRef::new_checked(n, n, indptr.raw_storage(), None, upper.indices());
         let mat = SparseColMatRef::new(sym, upper.data());
-        let symbolic = factorize_symbolic_cholesky(sym, Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default())
-            .map_err(|_| FactorError::OutOfMemory)?;
+        let symbolic = factorize_symbolic_cholesky(
+            sym,
+            Side::Upper,
+            SymmetricOrdering::Amd,
+            CholeskySymbolicParams::default(),
+        )
+        .map_err(|_| FactorError::OutOfMemory)?;
         let symbolic_ms = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
         let mut values = Vec::new();
-        values.try_reserve_exact(symbolic.len_val()).map_err(|_| FactorError::OutOfMemory)?;
+        values
+            .try_reserve_exact(symbolic.len_val())
+            .map_err(|_| FactorError::OutOfMemory)?;
         values.resize(symbolic.len_val(), 0.0);
         let req = symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default());
         let mut buf = MemBuffer::try_new(req).map_err(|_| FactorError::OutOfMemory)?;
         symbolic
-            .factorize_numeric_llt::<f64>(&mut values, mat, Side::Upper, Default::default(), Par::Seq, MemStack::new(&mut buf), Default::default())
+            .factorize_numeric_llt::<f64>(
+                &mut values,
+                mat,
+                Side::Upper,
+                Default::default(),
+                Par::Seq,
+                MemStack::new(&mut buf),
+                Default::default(),
+            )
             .map_err(|_| FactorError::NotPositiveDefinite)?;
         let numeric_ms = t1.elapsed().as_secs_f64() * 1e3;
-        Ok(Factor { symbolic, values, n, symbolic_ms, numeric_ms })
+        Ok(Factor {
+            symbolic,
+            values,
+            n,
+            symbolic_ms,
+            numeric_ms,
+        })
     }
 
     /// Matrix dimension.
@@ -105,14 +131,19 @@ impl Factor {
     pub fn bytes(&self) -> usize {
         let idx = match self.symbolic.raw() {
             SymbolicCholeskyRaw::Simplicial(s) => s.row_idx().len() + s.col_ptr().len(),
-            SymbolicCholeskyRaw::Supernodal(s) => s.row_idx().len() + s.col_ptr_for_row_idx().len() + s.col_ptr_for_val().len(),
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                s.row_idx().len() + s.col_ptr_for_row_idx().len() + s.col_ptr_for_val().len()
+            }
         };
         self.values.len() * 8 + idx * 8 + self.n * 16
     }
 
     /// Scratch for solving with up to `cols` right-hand sides.
     pub fn scratch(&self, cols: usize) -> SolveScratch {
-        SolveScratch { buf: MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(cols, Par::Seq)), cols }
+        SolveScratch {
+            buf: MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(cols, Par::Seq)),
+            cols,
+        }
     }
 
     /// Solves `M X = B` in place; `rhs` is column-major `n × cols`.
@@ -122,7 +153,12 @@ impl Factor {
             *scratch = self.scratch(cols);
         }
         let mat = MatMut::from_column_major_slice_mut(rhs, self.n, cols);
-        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, mat, Par::Seq, MemStack::new(&mut scratch.buf));
+        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
+            Conj::No,
+            mat,
+            Par::Seq,
+            MemStack::new(&mut scratch.buf),
+        );
     }
 }
 
@@ -143,7 +179,13 @@ mod tests {
         }
         let f = Factor::new(&t.to_csc()).unwrap();
         let x: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
-        let mut b: Vec<f64> = (0..n).map(|i| 4.0 * x[i] - if i > 0 { x[i - 1] } else { 0.0 } - if i + 1 < n { x[i + 1] } else { 0.0 }).collect();
+        let mut b: Vec<f64> = (0..n)
+            .map(|i| {
+                4.0 * x[i]
+                    - if i > 0 { x[i - 1] } else { 0.0 }
+                    - if i + 1 < n { x[i + 1] } else { 0.0 }
+            })
+            .collect();
         let mut s = f.scratch(1);
         f.solve_in_place(&mut b, 1, &mut s);
         for i in 0..n {
@@ -157,6 +199,9 @@ mod tests {
         t.add_triplet(0, 0, 1.0);
         t.add_triplet(0, 1, 2.0);
         t.add_triplet(1, 1, 1.0);
-        assert_eq!(Factor::new(&t.to_csc()).unwrap_err(), FactorError::NotPositiveDefinite);
+        assert_eq!(
+            Factor::new(&t.to_csc()).unwrap_err(),
+            FactorError::NotPositiveDefinite
+        );
     }
 }

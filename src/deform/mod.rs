@@ -104,9 +104,16 @@ impl DeformOptions {
     /// # Errors
     /// [`DeformError::BadOption`] naming the field.
     pub fn validate(&self) -> Result<(), DeformError> {
-        let bad = |field: &'static str, message: String| Err(DeformError::BadOption { field, message });
-        if !(self.handle_weight.is_finite() && self.handle_weight > 0.0 && self.handle_weight <= 1e6) {
-            return bad("handle_weight", format!("{} must be in (0, 1e6]", self.handle_weight));
+        let bad =
+            |field: &'static str, message: String| Err(DeformError::BadOption { field, message });
+        if !(self.handle_weight.is_finite()
+            && self.handle_weight > 0.0
+            && self.handle_weight <= 1e6)
+        {
+            return bad(
+                "handle_weight",
+                format!("{} must be in (0, 1e6]", self.handle_weight),
+            );
         }
         if let Some(w) = self.anchor_weight
             && !(w.is_finite() && w > 0.0 && w <= 1e6)
@@ -114,19 +121,34 @@ impl DeformOptions {
             return bad("anchor_weight", format!("{w} must be in (0, 1e6]"));
         }
         if !(self.regularizer.is_finite() && (0.0..=1.0).contains(&self.regularizer)) {
-            return bad("regularizer", format!("{} must be in [0, 1]", self.regularizer));
+            return bad(
+                "regularizer",
+                format!("{} must be in [0, 1]", self.regularizer),
+            );
         }
         if !(self.tolerance.is_finite() && self.tolerance > 0.0 && self.tolerance <= 0.1) {
-            return bad("tolerance", format!("{} must be in (0, 0.1]", self.tolerance));
+            return bad(
+                "tolerance",
+                format!("{} must be in (0, 0.1]", self.tolerance),
+            );
         }
         if self.max_iterations == 0 || self.max_iterations > 1000 {
-            return bad("max_iterations", format!("{} must be in [1, 1000]", self.max_iterations));
+            return bad(
+                "max_iterations",
+                format!("{} must be in [1, 1000]", self.max_iterations),
+            );
         }
         if !(self.weld_tolerance.is_finite() && (0.0..=0.01).contains(&self.weld_tolerance)) {
-            return bad("weld_tolerance", format!("{} must be in [0, 0.01]", self.weld_tolerance));
+            return bad(
+                "weld_tolerance",
+                format!("{} must be in [0, 0.01]", self.weld_tolerance),
+            );
         }
         if self.anderson_memory > 20 {
-            return bad("anderson_memory", format!("{} must be at most 20", self.anderson_memory));
+            return bad(
+                "anderson_memory",
+                format!("{} must be at most 20", self.anderson_memory),
+            );
         }
         if let Some(c) = self.cotan_clamp
             && !(c.is_finite() && c > 0.0)
@@ -167,7 +189,9 @@ pub enum DeformError {
         index: usize,
     },
     /// Two features name the same vertex (possibly two seam copies of it).
-    #[error("{field}[{first}] and {field}[{second}] name the same surface vertex ({a} and {b}, welded together)")]
+    #[error(
+        "{field}[{first}] and {field}[{second}] name the same surface vertex ({a} and {b}, welded together)"
+    )]
     Duplicate {
         /// "features" or "anchors"
         field: &'static str,

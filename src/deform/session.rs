@@ -5,11 +5,11 @@ use super::factor::{Factor, SolveScratch};
 use super::{ConstraintKind, DeformError, DeformOptions, Domain, Frame, FrameStats, WarmStart};
 use crate::geom::{norm, normalize_or, scale, sub};
 use crate::laplacian::cotan::{apply, cotan_laplacian};
-use crate::laplacian::dual::{three_colourable, DualLaplacian};
+use crate::laplacian::dual::{DualLaplacian, three_colourable};
 use crate::laplacian::topology::vertex_components;
 use crate::laplacian::uniform_rows;
-use crate::mesh::weld::Weld;
 use crate::mesh::Mesh;
+use crate::mesh::weld::Weld;
 use serde::Serialize;
 use sprs::CsMat;
 use std::sync::Arc;
@@ -84,7 +84,10 @@ pub struct BuildTimings {
 #[derive(Debug)]
 enum Shape {
     Dual(DualLaplacian),
-    Primal { rows: CsMat<f64>, rest: Vec<[f64; 3]> },
+    Primal {
+        rows: CsMat<f64>,
+        rest: Vec<[f64; 3]>,
+    },
 }
 
 impl Shape {
@@ -202,7 +205,8 @@ impl Motion {
             }
         }
         let left: f64 = res.iter().map(|x| x * x).sum();
-        (g.iter().all(|x| x.is_finite()) && left < 0.25 * total).then(|| g.iter().copied().collect())
+        (g.iter().all(|x| x.is_finite()) && left < 0.25 * total)
+            .then(|| g.iter().copied().collect())
     }
 }
 
@@ -218,7 +222,10 @@ fn assemble_normal(
     constrained: &[u32],
     coupling: &mut [Vec<(u32, f64)>],
 ) -> CsMat<f64> {
-    let transposes: Vec<CsMat<f64>> = blocks.iter().map(|(g, _)| g.transpose_view().to_csr()).collect();
+    let transposes: Vec<CsMat<f64>> = blocks
+        .iter()
+        .map(|(g, _)| g.transpose_view().to_csr())
+        .collect();
     let mut acc = vec![0.0f64; n_free];
     let mut mark = vec![u32::MAX; n_free];
     let mut list: Vec<u32> = Vec::with_capacity(64);
@@ -227,7 +234,12 @@ fn assemble_normal(
     let mut indices = Vec::with_capacity(nnz_guess);
     let mut data = Vec::with_capacity(nnz_guess);
     indptr.push(0);
-    let column = |s: usize, limit: u32, stamp: u32, list: &mut Vec<u32>, acc: &mut [f64], mark: &mut [u32]| {
+    let column = |s: usize,
+                  limit: u32,
+                  stamp: u32,
+                  list: &mut Vec<u32>,
+                  acc: &mut [f64],
+                  mark: &mut [u32]| {
         list.clear();
         for ((g, w), gt) in blocks.iter().zip(&transposes) {
             let (gp, gi, gv) = (g.indptr(), g.indices(), g.data());
@@ -271,7 +283,14 @@ fn assemble_normal(
     }
     for (k, &s) in constrained.iter().enumerate() {
         mark.iter_mut().for_each(|m| *m = u32::MAX);
-        column(s as usize, u32::MAX - 1, n_free as u32 + k as u32, &mut list, &mut acc, &mut mark);
+        column(
+            s as usize,
+            u32::MAX - 1,
+            n_free as u32 + k as u32,
+            &mut list,
+            &mut acc,
+            &mut mark,
+        );
         coupling[k] = list.iter().map(|&i| (i, acc[i as usize])).collect();
     }
     CsMat::new_csc((n_free, n_free), indptr, indices, data)
@@ -279,7 +298,13 @@ fn assemble_normal(
 
 /// `Gᵀ b` added into `out` over free columns (`free_of = None`: all free,
 /// identity numbering).
-fn add_gt_b(rows: &CsMat<f64>, b: &[[f64; 3]], w: f64, free_of: Option<&[u32]>, out: &mut [[f64; 3]]) {
+fn add_gt_b(
+    rows: &CsMat<f64>,
+    b: &[[f64; 3]],
+    w: f64,
+    free_of: Option<&[u32]>,
+    out: &mut [[f64; 3]],
+) {
     let indptr = rows.indptr();
     let ptr = indptr.raw_storage();
     let (idx, val) = (rows.indices(), rows.data());
@@ -313,10 +338,18 @@ impl DeformationSession {
     /// # Errors
     /// [`DeformError`] naming the field and index at fault, or
     /// [`DeformError::Factor`] when the system is singular.
-    pub fn new(mesh: &Mesh, features: &[usize], anchors: &[usize], options: DeformOptions) -> Result<DeformationSession, DeformError> {
+    pub fn new(
+        mesh: &Mesh,
+        features: &[usize],
+        anchors: &[usize],
+        options: DeformOptions,
+    ) -> Result<DeformationSession, DeformError> {
         let t_start = Instant::now();
         options.validate()?;
-        mesh.validate(&crate::mesh::MeshLimits { max_vertices: usize::MAX, max_triangles: usize::MAX })?;
+        mesh.validate(&crate::mesh::MeshLimits {
+            max_vertices: usize::MAX,
+            max_triangles: usize::MAX,
+        })?;
         if features.is_empty() {
             return Err(DeformError::NoFeatures);
         }
@@ -329,14 +362,29 @@ impl DeformationSession {
             let mut seen = std::collections::HashMap::new();
             for (position, &index) in list.iter().enumerate() {
                 if index >= n_up {
-                    return Err(DeformError::IndexOutOfRange { field, position, index: index as u64, vertex_count: n_up });
+                    return Err(DeformError::IndexOutOfRange {
+                        field,
+                        position,
+                        index: index as u64,
+                        vertex_count: n_up,
+                    });
                 }
                 let w = weld.of_upload[index];
                 if w == Weld::UNUSED {
-                    return Err(DeformError::Unreferenced { field, position, index });
+                    return Err(DeformError::Unreferenced {
+                        field,
+                        position,
+                        index,
+                    });
                 }
                 if let Some(&(first, a)) = seen.get(&w) {
-                    return Err(DeformError::Duplicate { field, first, second: position, a, b: index });
+                    return Err(DeformError::Duplicate {
+                        field,
+                        first,
+                        second: position,
+                        a,
+                        b: index,
+                    });
                 }
                 seen.insert(w, (position, index));
                 out.push(w);
@@ -347,7 +395,13 @@ impl DeformationSession {
         let anchor_w = resolve("anchors", anchors)?;
         for (position, (&a, &index)) in anchor_w.iter().zip(anchors).enumerate() {
             if let Some(first) = feat_w.iter().position(|&f| f == a) {
-                return Err(DeformError::Duplicate { field: "anchors", first, second: position, a: features[first], b: index });
+                return Err(DeformError::Duplicate {
+                    field: "anchors",
+                    first,
+                    second: position,
+                    a: features[first],
+                    b: index,
+                });
             }
         }
 
@@ -362,7 +416,10 @@ impl DeformationSession {
         for &c in &comp {
             comp_size[c as usize] += 1;
         }
-        let held: Vec<usize> = (0..ncomp).filter(|&c| !active[c]).map(|c| comp_size[c]).collect();
+        let held: Vec<usize> = (0..ncomp)
+            .filter(|&c| !active[c])
+            .map(|c| comp_size[c])
+            .collect();
         let mut solve_of_weld = vec![u32::MAX; nw];
         let mut solve_pos = Vec::new();
         for w in 0..nw {
@@ -401,7 +458,11 @@ impl DeformationSession {
             }
         }
         let handles: Vec<u32> = feat_w.iter().map(|&w| solve_of_weld[w as usize]).collect();
-        let anchors_s: Vec<u32> = anchor_w.iter().map(|&w| solve_of_weld[w as usize]).filter(|&s| s != u32::MAX).collect();
+        let anchors_s: Vec<u32> = anchor_w
+            .iter()
+            .map(|&w| solve_of_weld[w as usize])
+            .filter(|&s| s != u32::MAX)
+            .collect();
         let weld_ms = t_start.elapsed().as_secs_f64() * 1e3;
 
         // Operators.
@@ -429,7 +490,10 @@ impl DeformationSession {
                 adjacency_counts = (adj.boundary_edges, adj.nonmanifold_edges);
                 degenerate = l.degenerate_triangles;
                 let rest = apply(&l.matrix, &v0);
-                Shape::Primal { rows: l.matrix, rest }
+                Shape::Primal {
+                    rows: l.matrix,
+                    rest,
+                }
             }
         };
         let colourable = {
@@ -439,8 +503,16 @@ impl DeformationSession {
             };
             three_colourable(ns, &triangles, &adj)
         };
-        let regularizer = if colourable { options.regularizer.max(1e-6) } else { options.regularizer };
-        let lu = if regularizer > 0.0 { Some(uniform_rows(ns, &triangles)) } else { None };
+        let regularizer = if colourable {
+            options.regularizer.max(1e-6)
+        } else {
+            options.regularizer
+        };
+        let lu = if regularizer > 0.0 {
+            Some(uniform_rows(ns, &triangles))
+        } else {
+            None
+        };
         let operators_ms = t_ops.elapsed().as_secs_f64() * 1e3;
 
         // Assembly.
@@ -487,7 +559,14 @@ impl DeformationSession {
             }
         }
         let mut coupling = vec![Vec::new(); handles.len()];
-        let upper = assemble_normal(&blocks, &free_of, n_free, &diag_add, if hard { &handles } else { &[] }, &mut coupling);
+        let upper = assemble_normal(
+            &blocks,
+            &free_of,
+            n_free,
+            &diag_add,
+            if hard { &handles } else { &[] },
+            &mut coupling,
+        );
         drop(blocks);
         let assembly_ms = t_asm.elapsed().as_secs_f64() * 1e3;
 
@@ -499,7 +578,8 @@ impl DeformationSession {
             Shape::Dual(d) => d.boundary_rows,
             Shape::Primal { .. } => 0,
         };
-        let shape_bytes = shape.rows().nnz() * 16 + shape.rest().len() * 24 + shape.rows().rows() * 40;
+        let shape_bytes =
+            shape.rows().nnz() * 16 + shape.rest().len() * 24 + shape.rows().rows() * 40;
         let session_bytes = factor.bytes()
             + shape_bytes
             + n_up * (24 + 4 + 12)
@@ -579,7 +659,10 @@ impl DeformationSession {
 
     /// Rest positions of the features in upload units (not centred).
     pub fn feature_rest(&self) -> Vec<[f64; 3]> {
-        self.handles.iter().map(|&h| crate::geom::add(self.v0[h as usize], self.centre)).collect()
+        self.handles
+            .iter()
+            .map(|&h| crate::geom::add(self.v0[h as usize], self.centre))
+            .collect()
     }
 
     /// Rest positions in upload order, mesh units.
@@ -595,7 +678,17 @@ impl DeformationSession {
     /// Evaluates the iteration map at the full solve state `v`: writes the
     /// new free unknowns into `ws.g` (flattened, row-major).
     fn phi(&self, ws: &mut Workspace) {
-        let Workspace { scratch, rhs, frame_rhs, targets, centroids, full, g, b, .. } = ws;
+        let Workspace {
+            scratch,
+            rhs,
+            frame_rhs,
+            targets,
+            centroids,
+            full,
+            g,
+            b,
+            ..
+        } = ws;
         targets.resize(self.shape.rest().len(), [0.0; 3]);
         match &self.shape {
             Shape::Dual(d) => d.update_targets(full, &self.triangles, centroids, targets),
@@ -603,14 +696,28 @@ impl DeformationSession {
                 let u = apply(rows, full);
                 for (r, t) in targets.iter_mut().enumerate() {
                     let l = norm(rest[r]);
-                    *t = if norm(u[r]) > 1e-300 { scale(normalize_or(u[r], rest[r]), l) } else { rest[r] };
+                    *t = if norm(u[r]) > 1e-300 {
+                        scale(normalize_or(u[r], rest[r]), l)
+                    } else {
+                        rest[r]
+                    };
                 }
             }
         }
         let n = self.n_free;
         b.clear();
         b.extend_from_slice(frame_rhs);
-        add_gt_b(self.shape.rows(), targets, 1.0, if self.n_free == self.v0.len() { None } else { Some(&self.free_of) }, b);
+        add_gt_b(
+            self.shape.rows(),
+            targets,
+            1.0,
+            if self.n_free == self.v0.len() {
+                None
+            } else {
+                Some(&self.free_of)
+            },
+            b,
+        );
         rhs.resize(3 * n, 0.0);
         for (i, v) in b.iter().enumerate() {
             rhs[i] = v[0];
@@ -652,15 +759,35 @@ impl DeformationSession {
     ///
     /// # Errors
     /// [`DeformError::TargetCount`] or [`DeformError::NonFinite`].
-    pub fn solve(&self, displacements: &[[f64; 3]], warm: Option<&WarmStart>, ws: &mut Workspace) -> Result<Frame, DeformError> {
+    pub fn solve(
+        &self,
+        displacements: &[[f64; 3]],
+        warm: Option<&WarmStart>,
+        ws: &mut Workspace,
+    ) -> Result<Frame, DeformError> {
         let t0 = Instant::now();
         if displacements.len() != self.handles.len() {
-            return Err(DeformError::TargetCount { field: "displacements", expected: self.handles.len(), got: displacements.len() });
+            return Err(DeformError::TargetCount {
+                field: "displacements",
+                expected: self.handles.len(),
+                got: displacements.len(),
+            });
         }
-        if let Some(index) = displacements.iter().position(|d| d.iter().any(|x| !x.is_finite())) {
-            return Err(DeformError::NonFinite { field: "displacements", index });
+        if let Some(index) = displacements
+            .iter()
+            .position(|d| d.iter().any(|x| !x.is_finite()))
+        {
+            return Err(DeformError::NonFinite {
+                field: "displacements",
+                index,
+            });
         }
-        let targets: Vec<[f64; 3]> = self.handles.iter().zip(displacements).map(|(&h, d)| crate::geom::add(self.v0[h as usize], *d)).collect();
+        let targets: Vec<[f64; 3]> = self
+            .handles
+            .iter()
+            .zip(displacements)
+            .map(|(&h, d)| crate::geom::add(self.v0[h as usize], *d))
+            .collect();
         let n = self.n_free;
         // Frame right-hand side.
         ws.frame_rhs.clear();
@@ -701,14 +828,24 @@ impl DeformationSession {
             }
         }
         let chained = match (warm, &ws.motion.last_state) {
-            (Some(w), Some(last)) => Arc::ptr_eq(&w.state, last) && ws.motion.last_c.len() == targets.len(),
+            (Some(w), Some(last)) => {
+                Arc::ptr_eq(&w.state, last) && ws.motion.last_c.len() == targets.len()
+            }
             _ => false,
         };
         if !chained {
             ws.motion.dc.clear();
             ws.motion.dv.clear();
         }
-        let dc: Vec<f64> = if chained { targets.iter().zip(&ws.motion.last_c).flat_map(|(a, b)| sub(*a, *b)).collect() } else { Vec::new() };
+        let dc: Vec<f64> = if chained {
+            targets
+                .iter()
+                .zip(&ws.motion.last_c)
+                .flat_map(|(a, b)| sub(*a, *b))
+                .collect()
+        } else {
+            Vec::new()
+        };
         if chained
             && !zero
             && let Some(gamma) = ws.motion.fit(&dc)
@@ -746,7 +883,11 @@ impl DeformationSession {
             ws.f.resize(3 * n, 0.0);
             max_move = 0.0f64;
             for i in 0..n {
-                let d = [ws.g[3 * i] - x[3 * i], ws.g[3 * i + 1] - x[3 * i + 1], ws.g[3 * i + 2] - x[3 * i + 2]];
+                let d = [
+                    ws.g[3 * i] - x[3 * i],
+                    ws.g[3 * i + 1] - x[3 * i + 1],
+                    ws.g[3 * i + 2] - x[3 * i + 2],
+                ];
                 ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
                 max_move = max_move.max(norm(d));
             }
@@ -766,7 +907,12 @@ impl DeformationSession {
         self.scatter(&g, &targets, &mut full);
         ws.g = g;
         ws.x = x;
-        let max_feature_error = self.handles.iter().zip(&targets).map(|(&h, t)| norm(sub(full[h as usize], *t))).fold(0.0, f64::max);
+        let max_feature_error = self
+            .handles
+            .iter()
+            .zip(&targets)
+            .map(|(&h, t)| norm(sub(full[h as usize], *t)))
+            .fold(0.0, f64::max);
         let positions = self.to_upload(&full);
         let state = Arc::new(full.clone());
         if chained && !zero {
@@ -774,8 +920,18 @@ impl DeformationSession {
                 ws.motion.dc.pop_front();
                 ws.motion.dv.pop_front();
             }
-            let prev = ws.motion.last_state.as_deref().map(|v| v.as_slice()).unwrap_or(&self.v0);
-            ws.motion.dv.push_back(full.iter().zip(prev).flat_map(|(a, b)| sub(*a, *b)).collect());
+            let prev = ws
+                .motion
+                .last_state
+                .as_deref()
+                .map(|v| v.as_slice())
+                .unwrap_or(&self.v0);
+            ws.motion.dv.push_back(
+                full.iter()
+                    .zip(prev)
+                    .flat_map(|(a, b)| sub(*a, *b))
+                    .collect(),
+            );
             ws.motion.dc.push_back(dc);
         }
         ws.motion.last_state = Some(state.clone());
@@ -783,7 +939,13 @@ impl DeformationSession {
         ws.full = full;
         Ok(Frame {
             positions,
-            stats: FrameStats { iterations, max_move, max_feature_error, converged, solve_ms: t0.elapsed().as_secs_f64() * 1e3 },
+            stats: FrameStats {
+                iterations,
+                max_move,
+                max_feature_error,
+                converged,
+                solve_ms: t0.elapsed().as_secs_f64() * 1e3,
+            },
             warm: WarmStart { state },
         })
     }
@@ -799,7 +961,11 @@ impl DeformationSession {
                 } else {
                     let o = self.seam_offset[i];
                     let p = full[s as usize];
-                    [p[0] + self.centre[0] + o[0] as f64, p[1] + self.centre[1] + o[1] as f64, p[2] + self.centre[2] + o[2] as f64]
+                    [
+                        p[0] + self.centre[0] + o[0] as f64,
+                        p[1] + self.centre[1] + o[1] as f64,
+                        p[2] + self.centre[2] + o[2] as f64,
+                    ]
                 }
             })
             .collect()
@@ -826,4 +992,3 @@ impl DeformationSession {
             .count()
     }
 }
-

@@ -27,7 +27,11 @@ pub struct CotanLaplacian {
 
 /// Builds `L_c` and the mixed areas. `clamp` limits each cotangent to
 /// `[−clamp, clamp]` when given (spec: 19.1, i.e. 3°, for bad meshes).
-pub fn cotan_laplacian(positions: &[[f64; 3]], triangles: &[[u32; 3]], clamp: Option<f64>) -> CotanLaplacian {
+pub fn cotan_laplacian(
+    positions: &[[f64; 3]],
+    triangles: &[[u32; 3]],
+    clamp: Option<f64>,
+) -> CotanLaplacian {
     let n = positions.len();
     let mut tri = TriMat::with_capacity((n, n), triangles.len() * 12);
     let mut areas = vec![0.0f64; n];
@@ -67,7 +71,8 @@ pub fn cotan_laplacian(positions: &[[f64; 3]], triangles: &[[u32; 3]], clamp: Op
         }
         // mixed area
         let area = 0.5 * dbl_area;
-        let obtuse = (0..3).find(|&k| dot(sub(v[(k + 1) % 3], v[k]), sub(v[(k + 2) % 3], v[k])) < 0.0);
+        let obtuse =
+            (0..3).find(|&k| dot(sub(v[(k + 1) % 3], v[k]), sub(v[(k + 2) % 3], v[k])) < 0.0);
         for k in 0..3 {
             let i = t[k] as usize;
             areas[i] += match obtuse {
@@ -87,7 +92,7 @@ pub fn cotan_laplacian(positions: &[[f64; 3]], triangles: &[[u32; 3]], clamp: Op
     for (i, d) in diag.iter().enumerate() {
         tri.add_triplet(i, i, *d);
     }
-    edge_w.sort_unstable_by(|a, b| (a.0, a.1).cmp(&(b.0, b.1)));
+    edge_w.sort_unstable_by_key(|e| (e.0, e.1));
     let mut negative = 0;
     let mut k = 0;
     while k < edge_w.len() {
@@ -102,7 +107,12 @@ pub fn cotan_laplacian(positions: &[[f64; 3]], triangles: &[[u32; 3]], clamp: Op
         }
         k = m;
     }
-    CotanLaplacian { matrix: tri.to_csr(), areas, degenerate_triangles: degenerate, negative_weights: negative }
+    CotanLaplacian {
+        matrix: tri.to_csr(),
+        areas,
+        degenerate_triangles: degenerate,
+        negative_weights: negative,
+    }
 }
 
 /// `L·X` for a CSR matrix and `#V×3` points.
@@ -161,11 +171,25 @@ mod tests {
         let inner = interior(m.positions.len(), &m.triangles);
         // rotate and translate the plane in 3D (C4)
         let (ca, sa) = (0.3f64.cos(), 0.3f64.sin());
-        let moved: Vec<[f64; 3]> = m.positions.iter().map(|p| [ca * p[0] + 5.0, sa * p[0] * 0.6 + p[1] * 0.8 - 2.0, sa * p[0] * 0.8 - p[1] * 0.6 + 1.0]).collect();
+        let moved: Vec<[f64; 3]> = m
+            .positions
+            .iter()
+            .map(|p| {
+                [
+                    ca * p[0] + 5.0,
+                    sa * p[0] * 0.6 + p[1] * 0.8 - 2.0,
+                    sa * p[0] * 0.8 - p[1] * 0.6 + 1.0,
+                ]
+            })
+            .collect();
         for pos in [&m.positions, &moved] {
             let l = cotan_laplacian(pos, &m.triangles, None);
             let lv = apply(&l.matrix, pos);
-            let f: Vec<[f64; 3]> = m.positions.iter().map(|p| [3.0 * p[0] - 2.0 * p[1] + 1.0, 1.0, 0.0]).collect();
+            let f: Vec<[f64; 3]> = m
+                .positions
+                .iter()
+                .map(|p| [3.0 * p[0] - 2.0 * p[1] + 1.0, 1.0, 0.0])
+                .collect();
             let lf = apply(&l.matrix, &f);
             for i in (0..pos.len()).filter(|&i| inner[i]) {
                 assert!(norm(lv[i]) < 1e-12 * 10.0, "vertex {i}: {:?}", lv[i]);
@@ -178,10 +202,14 @@ mod tests {
     fn c5_areas_sum_to_surface_area() {
         for m in [planar_grid(9, 13, 0.9, 3), icosphere(2, 1.7)] {
             let l = cotan_laplacian(&m.positions, &m.triangles, None);
-            let total: f64 = m.triangles.iter().map(|t| {
-                let v = t.map(|i| m.positions[i as usize]);
-                0.5 * norm(cross(sub(v[1], v[0]), sub(v[2], v[0])))
-            }).sum();
+            let total: f64 = m
+                .triangles
+                .iter()
+                .map(|t| {
+                    let v = t.map(|i| m.positions[i as usize]);
+                    0.5 * norm(cross(sub(v[1], v[0]), sub(v[2], v[0])))
+                })
+                .sum();
             let s: f64 = l.areas.iter().sum();
             assert!((s - total).abs() <= 1e-12 * total);
         }

@@ -18,9 +18,9 @@
 //! no row.
 
 use super::topology::FaceAdjacency;
-use crate::geom::{cross, dot, norm, scale, sub};
 #[cfg(test)]
 use crate::geom::normalize_or;
+use crate::geom::{cross, dot, norm, scale, sub};
 use serde::{Deserialize, Serialize};
 use sprs::{CsMat, TriMat};
 
@@ -58,13 +58,21 @@ pub struct DualLaplacian {
 
 fn centroid(v: &[[f64; 3]], t: [u32; 3]) -> [f64; 3] {
     let [a, b, c] = t.map(|i| v[i as usize]);
-    [(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0]
+    [
+        (a[0] + b[0] + c[0]) / 3.0,
+        (a[1] + b[1] + c[1]) / 3.0,
+        (a[2] + b[2] + c[2]) / 3.0,
+    ]
 }
 
 /// The barycentric weights of the projection of `c` onto the plane of
 /// `p`, the plane's unit normal and the signed height; `None` when the
 /// triangle `p` is degenerate (twice its area below `min_area2`).
-pub fn projection_weights(c: [f64; 3], p: [[f64; 3]; 3], min_area2: f64) -> Option<([f64; 3], [f64; 3], f64)> {
+pub fn projection_weights(
+    c: [f64; 3],
+    p: [[f64; 3]; 3],
+    min_area2: f64,
+) -> Option<([f64; 3], [f64; 3], f64)> {
     let nrm = cross(sub(p[1], p[0]), sub(p[2], p[0]));
     let a2 = norm(nrm);
     if !(a2 > min_area2) {
@@ -80,12 +88,19 @@ pub fn projection_weights(c: [f64; 3], p: [[f64; 3]; 3], min_area2: f64) -> Opti
 
 impl DualLaplacian {
     /// Builds `L̃D` for `positions` (ideally centred, see spec conventions).
-    pub fn new(positions: &[[f64; 3]], triangles: &[[u32; 3]], mode: BoundaryMode) -> DualLaplacian {
+    pub fn new(
+        positions: &[[f64; 3]],
+        triangles: &[[u32; 3]],
+        mode: BoundaryMode,
+    ) -> DualLaplacian {
         let n = positions.len();
         let adjacency = FaceAdjacency::new(triangles);
         let cents: Vec<[f64; 3]> = triangles.iter().map(|&t| centroid(positions, t)).collect();
         let mean_edge = {
-            let s: f64 = triangles.iter().map(|t| norm(sub(positions[t[1] as usize], positions[t[0] as usize]))).sum();
+            let s: f64 = triangles
+                .iter()
+                .map(|t| norm(sub(positions[t[1] as usize], positions[t[0] as usize])))
+                .sum();
             s / triangles.len().max(1) as f64
         };
         let min_area2 = 1e-6 * mean_edge * mean_edge;
@@ -105,11 +120,20 @@ impl DualLaplacian {
                     for k in 0..3 {
                         let e = (t[k], t[(k + 1) % 3]);
                         let other = triangles[nb[k] as usize];
-                        let o = other.iter().copied().find(|&v| v != e.0 && v != e.1).unwrap_or(other[0]);
+                        let o = other
+                            .iter()
+                            .copied()
+                            .find(|&v| v != e.0 && v != e.1)
+                            .unwrap_or(other[0]);
                         tri.add_triplet(r, pk[k] as usize, w[k] / 3.0);
                         tri.add_triplet(r, o as usize, -w[k] / 3.0);
                     }
-                    let delta = sub(cents[f], [0, 1, 2].iter().fold([0.0; 3], |acc, &k| crate::geom::add(acc, scale(p[k], w[k]))));
+                    let delta = sub(
+                        cents[f],
+                        [0, 1, 2]
+                            .iter()
+                            .fold([0.0; 3], |acc, &k| crate::geom::add(acc, scale(p[k], w[k]))),
+                    );
                     row_face.push(f as u32);
                     h.push(Some(hf));
                     rest.push(delta);
@@ -121,7 +145,11 @@ impl DualLaplacian {
             if mode == BoundaryMode::Drop {
                 continue;
             }
-            let present: Vec<u32> = nb.iter().copied().filter(|&j| j != FaceAdjacency::NONE).collect();
+            let present: Vec<u32> = nb
+                .iter()
+                .copied()
+                .filter(|&j| j != FaceAdjacency::NONE)
+                .collect();
             if present.is_empty() {
                 continue;
             }
@@ -146,14 +174,28 @@ impl DualLaplacian {
         for (v, (r, c)) in tri.triplet_iter() {
             tri2.add_triplet(r, c, *v);
         }
-        DualLaplacian { rows: tri2.to_csr(), row_face, h, rest, adjacency, boundary_rows, guarded_faces: guarded }
+        DualLaplacian {
+            rows: tri2.to_csr(),
+            row_face,
+            h,
+            rest,
+            adjacency,
+            boundary_rows,
+            guarded_faces: guarded,
+        }
     }
 
     /// Step 2 of the iteration: re-orients every rotating row's coordinate
     /// along the current neighbour-plane normal, keeping its length `|h_f|`;
     /// boundary rows keep their rest vector. `centroids` is scratch of
     /// `#F` entries.
-    pub fn update_targets(&self, v: &[[f64; 3]], triangles: &[[u32; 3]], centroids: &mut Vec<[f64; 3]>, out: &mut [[f64; 3]]) {
+    pub fn update_targets(
+        &self,
+        v: &[[f64; 3]],
+        triangles: &[[u32; 3]],
+        centroids: &mut Vec<[f64; 3]>,
+        out: &mut [[f64; 3]],
+    ) {
         // Face sums stand in for centroids: the plane normal's direction is
         // scale invariant.
         centroids.clear();
@@ -166,9 +208,16 @@ impl DualLaplacian {
                 Some(hf) => {
                     let nb = self.adjacency.nbr[f as usize];
                     let p0 = centroids[nb[0] as usize];
-                    let n = cross(sub(centroids[nb[1] as usize], p0), sub(centroids[nb[2] as usize], p0));
+                    let n = cross(
+                        sub(centroids[nb[1] as usize], p0),
+                        sub(centroids[nb[2] as usize], p0),
+                    );
                     let l = norm(n);
-                    if l > 0.0 && l.is_finite() { scale(n, hf / l) } else { self.rest[r] }
+                    if l > 0.0 && l.is_finite() {
+                        scale(n, hf / l)
+                    } else {
+                        self.rest[r]
+                    }
                 }
                 None => self.rest[r],
             };
@@ -198,7 +247,7 @@ pub fn three_colourable(n: usize, triangles: &[[u32; 3]], adjacency: &FaceAdjace
         while let Some(f) = queue.pop_front() {
             let t = triangles[f];
             let c = t.map(|v| colour[v as usize]);
-            if c.iter().any(|&x| x == u8::MAX) || c[0] == c[1] || c[1] == c[2] || c[0] == c[2] {
+            if c.contains(&u8::MAX) || c[0] == c[1] || c[1] == c[2] || c[0] == c[2] {
                 return false;
             }
             for &j in &adjacency.nbr[f] {
@@ -208,7 +257,11 @@ pub fn three_colourable(n: usize, triangles: &[[u32; 3]], adjacency: &FaceAdjace
                 let g = triangles[j as usize];
                 for &v in &g {
                     if colour[v as usize] == u8::MAX {
-                        let used: Vec<u8> = g.iter().map(|&u| colour[u as usize]).filter(|&x| x != u8::MAX).collect();
+                        let used: Vec<u8> = g
+                            .iter()
+                            .map(|&u| colour[u as usize])
+                            .filter(|&x| x != u8::MAX)
+                            .collect();
                         colour[v as usize] = (0..3u8).find(|x| !used.contains(x)).unwrap_or(0);
                     }
                 }
@@ -238,8 +291,14 @@ mod tests {
             assert!(norm(sub(rows[r], d.rest[r])) < 1e-12);
             let f = d.row_face[r] as usize;
             let nb = d.adjacency.nbr[f];
-            let cents: Vec<_> = nb.iter().map(|&j| centroid(&m.positions, m.triangles[j as usize])).collect();
-            let n = normalize_or(cross(sub(cents[1], cents[0]), sub(cents[2], cents[0])), [0.0; 3]);
+            let cents: Vec<_> = nb
+                .iter()
+                .map(|&j| centroid(&m.positions, m.triangles[j as usize]))
+                .collect();
+            let n = normalize_or(
+                cross(sub(cents[1], cents[0]), sub(cents[2], cents[0])),
+                [0.0; 3],
+            );
             assert!(norm(cross(rows[r], n)) < 1e-14);
         }
     }
@@ -262,9 +321,25 @@ mod tests {
             let h = h.unwrap();
             assert!(h > 0.0);
             let t = m.triangles[d.row_face[row] as usize];
-            let l2 = t.iter().map(|&i| t.iter().map(|&j| dot(sub(m.positions[i as usize], m.positions[j as usize]), sub(m.positions[i as usize], m.positions[j as usize]))).sum::<f64>()).sum::<f64>() / 6.0;
+            let l2 = t
+                .iter()
+                .map(|&i| {
+                    t.iter()
+                        .map(|&j| {
+                            dot(
+                                sub(m.positions[i as usize], m.positions[j as usize]),
+                                sub(m.positions[i as usize], m.positions[j as usize]),
+                            )
+                        })
+                        .sum::<f64>()
+                })
+                .sum::<f64>()
+                / 6.0;
             let ratio = h * r / l2;
-            assert!((ratio - 1.0 / 6.0).abs() < 0.02 / 6.0 * 3.0, "ratio {ratio}");
+            assert!(
+                (ratio - 1.0 / 6.0).abs() < 0.02 / 6.0 * 3.0,
+                "ratio {ratio}"
+            );
         }
     }
 
@@ -299,8 +374,8 @@ mod tests {
         }
         let d = DualLaplacian::new(&m.positions, &m.triangles, BoundaryMode::Fixed);
         let rows = apply(&d.rows, &m.positions);
-        for r in 0..rows.len() {
-            let rel = norm(sub(rows[r], d.rest[r])) / norm(d.rest[r]).max(1e-30);
+        for (r, row) in rows.iter().enumerate() {
+            let rel = norm(sub(*row, d.rest[r])) / norm(d.rest[r]).max(1e-30);
             assert!(rel < 1e-10, "row {r}: {rel}");
         }
     }
@@ -309,7 +384,11 @@ mod tests {
     fn d6_update_keeps_lengths() {
         let m = icosphere(2, 1.0);
         let d = DualLaplacian::new(&m.positions, &m.triangles, BoundaryMode::Fixed);
-        let moved: Vec<_> = m.positions.iter().map(|p| [p[0] * 1.3, p[1] + 0.2 * p[0] * p[0], p[2]]).collect();
+        let moved: Vec<_> = m
+            .positions
+            .iter()
+            .map(|p| [p[0] * 1.3, p[1] + 0.2 * p[0] * p[0], p[2]])
+            .collect();
         let mut scratch = Vec::new();
         let mut out = vec![[0.0; 3]; d.rest.len()];
         d.update_targets(&moved, &m.triangles, &mut scratch, &mut out);

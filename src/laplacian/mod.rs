@@ -90,29 +90,59 @@ pub(crate) mod fixtures {
                 }
             }
         }
-        Mesh { positions, triangles, uvs: None }
+        Mesh {
+            positions,
+            triangles,
+            uvs: None,
+        }
     }
 
     /// An icosphere of radius `r` after `levels` subdivisions.
     pub fn icosphere(levels: usize, r: f64) -> Mesh {
         let t = (1.0 + 5f64.sqrt()) / 2.0;
         let mut positions: Vec<[f64; 3]> = vec![
-            [-1., t, 0.], [1., t, 0.], [-1., -t, 0.], [1., -t, 0.],
-            [0., -1., t], [0., 1., t], [0., -1., -t], [0., 1., -t],
-            [t, 0., -1.], [t, 0., 1.], [-t, 0., -1.], [-t, 0., 1.],
+            [-1., t, 0.],
+            [1., t, 0.],
+            [-1., -t, 0.],
+            [1., -t, 0.],
+            [0., -1., t],
+            [0., 1., t],
+            [0., -1., -t],
+            [0., 1., -t],
+            [t, 0., -1.],
+            [t, 0., 1.],
+            [-t, 0., -1.],
+            [-t, 0., 1.],
         ];
         let mut triangles: Vec<[u32; 3]> = vec![
-            [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
-            [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-            [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
-            [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
         ];
         for _ in 0..levels {
             let mut mid = std::collections::HashMap::new();
             let mut next = Vec::new();
             let mut midpoint = |a: u32, b: u32, pos: &mut Vec<[f64; 3]>| -> u32 {
                 *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                    let p = crate::geom::scale(crate::geom::add(pos[a as usize], pos[b as usize]), 0.5);
+                    let p =
+                        crate::geom::scale(crate::geom::add(pos[a as usize], pos[b as usize]), 0.5);
                     pos.push(p);
                     (pos.len() - 1) as u32
                 })
@@ -128,6 +158,10 @@ pub(crate) mod fixtures {
         for p in &mut positions {
             *p = crate::geom::scale(*p, r / crate::geom::norm(*p));
         }
-        Mesh { positions, triangles, uvs: None }
+        Mesh {
+            positions,
+            triangles,
+            uvs: None,
+        }
     }
 }

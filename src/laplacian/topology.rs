@@ -53,7 +53,11 @@ impl FaceAdjacency {
             }
             i = j;
         }
-        FaceAdjacency { nbr, boundary_edges: boundary, nonmanifold_edges: nonmanifold }
+        FaceAdjacency {
+            nbr,
+            boundary_edges: boundary,
+            nonmanifold_edges: nonmanifold,
+        }
     }
 }
 

@@ -45,7 +45,10 @@ pub struct GltfSource {
 }
 
 fn gltf_err(message: impl Into<String>) -> MeshError {
-    MeshError::Parse { format: "glTF", message: message.into() }
+    MeshError::Parse {
+        format: "glTF",
+        message: message.into(),
+    }
 }
 
 /// Decodes a `data:[mime];base64,...` URI.
@@ -55,7 +58,9 @@ pub fn decode_data_uri(uri: &str) -> Option<Vec<u8>> {
     if !meta.ends_with(";base64") {
         return None;
     }
-    base64::engine::general_purpose::STANDARD.decode(data.trim()).ok()
+    base64::engine::general_purpose::STANDARD
+        .decode(data.trim())
+        .ok()
 }
 
 fn mat_mul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
@@ -150,8 +155,13 @@ pub fn parse(
     let mut seen = vec![false; gltf.meshes().len()];
     let scene = gltf.default_scene().or_else(|| gltf.scenes().next());
     if let Some(scene) = scene {
-        let mut stack: Vec<(gltf::Node, [[f64; 4]; 4], usize)> =
-            scene.nodes().map(|n| (n, IDENTITY, 0)).collect::<Vec<_>>().into_iter().rev().collect();
+        let mut stack: Vec<(gltf::Node, [[f64; 4]; 4], usize)> = scene
+            .nodes()
+            .map(|n| (n, IDENTITY, 0))
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect();
         while let Some((node, parent, depth)) = stack.pop() {
             if depth > 64 {
                 return Err(gltf_err("the node hierarchy is deeper than 64 levels"));
@@ -178,7 +188,11 @@ pub fn parse(
                 gltf.meshes().len()
             )));
         }
-        let world = order.iter().find(|(i, _)| *i == m).map(|o| o.1).unwrap_or(IDENTITY);
+        let world = order
+            .iter()
+            .find(|(i, _)| *i == m)
+            .map(|o| o.1)
+            .unwrap_or(IDENTITY);
         order = vec![(m, world)];
     }
 
@@ -187,10 +201,15 @@ pub fn parse(
     let mut any_uv = false;
     let mut primitives = Vec::new();
     for (mesh_index, world) in order {
-        let Some(gmesh) = gltf.meshes().nth(mesh_index) else { continue };
+        let Some(gmesh) = gltf.meshes().nth(mesh_index) else {
+            continue;
+        };
         for prim in gmesh.primitives() {
             let mode = prim.mode();
-            if !matches!(mode, Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan) {
+            if !matches!(
+                mode,
+                Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+            ) {
                 continue;
             }
             let reader = prim.reader(|b| buffers.get(b.index()).map(|v| v.as_slice()));
@@ -203,9 +222,14 @@ pub fn parse(
             let offset = mesh.positions.len();
             let count = pos.len();
             if offset + count > limits.max_vertices {
-                return Err(MeshError::TooLarge { what: "vertices", count: offset + count, limit: limits.max_vertices });
+                return Err(MeshError::TooLarge {
+                    what: "vertices",
+                    count: offset + count,
+                    limit: limits.max_vertices,
+                });
             }
-            mesh.positions.extend(pos.map(|p| transform_point(&world, p.map(f64::from))));
+            mesh.positions
+                .extend(pos.map(|p| transform_point(&world, p.map(f64::from))));
             match reader.read_tex_coords(0) {
                 Some(tc) => {
                     any_uv = true;
@@ -242,7 +266,11 @@ pub fn parse(
                 }
             }
             if first_tri + tris.len() > limits.max_triangles {
-                return Err(MeshError::TooLarge { what: "triangles", count: first_tri + tris.len(), limit: limits.max_triangles });
+                return Err(MeshError::TooLarge {
+                    what: "triangles",
+                    count: first_tri + tris.len(),
+                    limit: limits.max_triangles,
+                });
             }
             for (t, tri) in tris.iter().enumerate() {
                 for (corner, &i) in tri.iter().enumerate() {
@@ -257,11 +285,24 @@ pub fn parse(
                 }
                 mesh.triangles.push(tri.map(|i| i + offset as u32));
             }
-            primitives.push(PrimitiveSlot { mesh: mesh_index, primitive: prim.index(), offset, count, world });
+            primitives.push(PrimitiveSlot {
+                mesh: mesh_index,
+                primitive: prim.index(),
+                offset,
+                count,
+                world,
+            });
         }
     }
     if any_uv {
         mesh.uvs = Some(uvs);
     }
-    Ok((mesh, GltfSource { json, buffers, primitives }))
+    Ok((
+        mesh,
+        GltfSource {
+            json,
+            buffers,
+            primitives,
+        },
+    ))
 }

@@ -28,22 +28,43 @@ impl FlatMesh {
     /// corner) or a validation error.
     pub fn into_mesh(self, limits: &MeshLimits) -> Result<Mesh, MeshError> {
         if self.positions.len() % 3 != 0 {
-            return Err(MeshError::BadLength { field: "positions", len: self.positions.len(), multiple: 3 });
+            return Err(MeshError::BadLength {
+                field: "positions",
+                len: self.positions.len(),
+                multiple: 3,
+            });
         }
         if self.indices.len() % 3 != 0 {
-            return Err(MeshError::BadLength { field: "indices", len: self.indices.len(), multiple: 3 });
+            return Err(MeshError::BadLength {
+                field: "indices",
+                len: self.indices.len(),
+                multiple: 3,
+            });
         }
         let n = self.positions.len() / 3;
         if n > limits.max_vertices {
-            return Err(MeshError::TooLarge { what: "vertices", count: n, limit: limits.max_vertices });
+            return Err(MeshError::TooLarge {
+                what: "vertices",
+                count: n,
+                limit: limits.max_vertices,
+            });
         }
-        let positions: Vec<[f64; 3]> = self.positions.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let positions: Vec<[f64; 3]> = self
+            .positions
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect();
         let mut triangles = Vec::with_capacity(self.indices.len() / 3);
         for (t, c) in self.indices.chunks_exact(3).enumerate() {
             let mut tri = [0u32; 3];
             for k in 0..3 {
                 if c[k] >= n as u64 {
-                    return Err(MeshError::IndexOutOfRange { triangle: t, corner: k, index: c[k], vertex_count: n });
+                    return Err(MeshError::IndexOutOfRange {
+                        triangle: t,
+                        corner: k,
+                        index: c[k],
+                        vertex_count: n,
+                    });
                 }
                 tri[k] = c[k] as u32;
             }
@@ -52,9 +73,19 @@ impl FlatMesh {
         let uvs = match self.uvs {
             None => None,
             Some(u) if u.len() == 2 * n => Some(u.chunks_exact(2).map(|c| [c[0], c[1]]).collect()),
-            Some(u) => return Err(MeshError::BadLength { field: "uvs", len: u.len(), multiple: 2 * n }),
+            Some(u) => {
+                return Err(MeshError::BadLength {
+                    field: "uvs",
+                    len: u.len(),
+                    multiple: 2 * n,
+                });
+            }
         };
-        let mesh = Mesh { positions, triangles, uvs };
+        let mesh = Mesh {
+            positions,
+            triangles,
+            uvs,
+        };
         mesh.validate(limits)?;
         Ok(mesh)
     }
@@ -65,7 +96,9 @@ impl FlatMesh {
 /// # Errors
 /// [`MeshError::Parse`] with serde's line and column, or a validation error.
 pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
-    let flat: FlatMesh = serde_json::from_slice(bytes)
-        .map_err(|e| MeshError::Parse { format: "JSON", message: e.to_string() })?;
+    let flat: FlatMesh = serde_json::from_slice(bytes).map_err(|e| MeshError::Parse {
+        format: "JSON",
+        message: e.to_string(),
+    })?;
     flat.into_mesh(limits)
 }

@@ -82,7 +82,9 @@ pub enum MeshError {
         value: String,
     },
     /// A triangle names a vertex that does not exist.
-    #[error("triangle {triangle} corner {corner} = {index} is not a vertex of a {vertex_count}-vertex mesh")]
+    #[error(
+        "triangle {triangle} corner {corner} = {index} is not a vertex of a {vertex_count}-vertex mesh"
+    )]
     IndexOutOfRange {
         /// triangle index
         triangle: usize,
@@ -211,7 +213,8 @@ impl Mesh {
         }
         // Seam copies (identical positions) share one normal, so welded
         // seams do not show a crease.
-        let mut by_pos: std::collections::HashMap<[u64; 3], [f64; 3]> = std::collections::HashMap::new();
+        let mut by_pos: std::collections::HashMap<[u64; 3], [f64; 3]> =
+            std::collections::HashMap::new();
         for (p, n) in positions.iter().zip(&acc) {
             let e = by_pos.entry(p.map(f64::to_bits)).or_insert([0.0; 3]);
             for k in 0..3 {
@@ -260,7 +263,13 @@ impl MeshFormat {
     /// glTF, another JSON object for flat buffers, anything else as OBJ).
     pub fn detect(content_type: Option<&str>, bytes: &[u8]) -> MeshFormat {
         let ct = content_type
-            .map(|c| c.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+            .map(|c| {
+                c.split(';')
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .to_ascii_lowercase()
+            })
             .unwrap_or_default();
         match ct.as_str() {
             "model/gltf-binary" => return MeshFormat::Glb,
@@ -271,7 +280,11 @@ impl MeshFormat {
         if bytes.starts_with(b"glTF") {
             return MeshFormat::Glb;
         }
-        let head = bytes.iter().skip_while(|b| b.is_ascii_whitespace()).take(1).next();
+        let head = bytes
+            .iter()
+            .skip_while(|b| b.is_ascii_whitespace())
+            .take(1)
+            .next();
         if head == Some(&b'{') {
             let probe = &bytes[..bytes.len().min(1 << 16)];
             if probe.windows(7).any(|w| w == b"\"asset\"") {

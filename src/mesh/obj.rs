@@ -29,7 +29,10 @@ fn resolve(token: &str, count: usize, line: usize, what: &str) -> Result<usize, 
     } else if raw < 0 {
         count as i64 + raw
     } else {
-        return Err(parse_err(line, format!("{what} index 0 is not valid (OBJ counts from 1)")));
+        return Err(parse_err(
+            line,
+            format!("{what} index 0 is not valid (OBJ counts from 1)"),
+        ));
     };
     if idx < 0 || idx as usize >= count {
         return Err(parse_err(
@@ -92,8 +95,16 @@ pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
                 positions.push(p);
             }
             "vt" => {
-                let u: f32 = it.next().unwrap_or("0").parse().map_err(|_| parse_err(line_no, "bad 'vt' u"))?;
-                let v: f32 = it.next().unwrap_or("0").parse().map_err(|_| parse_err(line_no, "bad 'vt' v"))?;
+                let u: f32 = it
+                    .next()
+                    .unwrap_or("0")
+                    .parse()
+                    .map_err(|_| parse_err(line_no, "bad 'vt' u"))?;
+                let v: f32 = it
+                    .next()
+                    .unwrap_or("0")
+                    .parse()
+                    .map_err(|_| parse_err(line_no, "bad 'vt' v"))?;
                 if texcoords.len() >= limits.max_vertices.saturating_mul(4) {
                     return Err(MeshError::TooLarge {
                         what: "texture coordinates",
@@ -109,7 +120,12 @@ pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
                 corners.clear();
                 for tok in it {
                     let mut parts = tok.split('/');
-                    let vi = resolve(parts.next().unwrap_or(""), positions.len(), line_no, "vertex")?;
+                    let vi = resolve(
+                        parts.next().unwrap_or(""),
+                        positions.len(),
+                        line_no,
+                        "vertex",
+                    )?;
                     let ti = match parts.next() {
                         Some(t) if !t.is_empty() => {
                             Some(resolve(t, texcoords.len(), line_no, "texture coordinate")?)
@@ -124,7 +140,13 @@ pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
                     corners.push((vi, ti));
                 }
                 if corners.len() < 3 {
-                    return Err(parse_err(line_no, format!("a face needs at least 3 corners, this one has {}", corners.len())));
+                    return Err(parse_err(
+                        line_no,
+                        format!(
+                            "a face needs at least 3 corners, this one has {}",
+                            corners.len()
+                        ),
+                    ));
                 }
                 for k in 1..corners.len() - 1 {
                     if triangles.len() >= limits.max_triangles {
@@ -209,8 +231,17 @@ mod tests {
 
     #[test]
     fn limits_stop_reading() {
-        let limits = MeshLimits { max_vertices: 2, max_triangles: 10 };
+        let limits = MeshLimits {
+            max_vertices: 2,
+            max_triangles: 10,
+        };
         let err = parse(b"v 0 0 0\nv 1 0 0\nv 0 1 0\n", &limits).unwrap_err();
-        assert!(matches!(err, MeshError::TooLarge { what: "vertices", .. }));
+        assert!(matches!(
+            err,
+            MeshError::TooLarge {
+                what: "vertices",
+                ..
+            }
+        ));
     }
 }

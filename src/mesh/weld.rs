@@ -66,7 +66,10 @@ impl Weld {
                         for dz in -1..=1 {
                             if let Some(list) = grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
                                 for &w in list {
-                                    let d = crate::geom::norm(crate::geom::sub(positions[w as usize], p));
+                                    let d = crate::geom::norm(crate::geom::sub(
+                                        positions[w as usize],
+                                        p,
+                                    ));
                                     if d <= tolerance && best.is_none_or(|b| d < b.0) {
                                         best = Some((d, w));
                                     }
@@ -127,7 +130,15 @@ mod tests {
         // Two triangles sharing an edge whose vertices are duplicated (a seam),
         // plus an unreferenced vertex.
         let mesh = Mesh {
-            positions: vec![[0., 0., 0.], [1., 0., 0.], [0., 1., 0.], [1., 0., 0.], [0., 1., 0.], [1., 1., 0.], [9., 9., 9.]],
+            positions: vec![
+                [0., 0., 0.],
+                [1., 0., 0.],
+                [0., 1., 0.],
+                [1., 0., 0.],
+                [0., 1., 0.],
+                [1., 1., 0.],
+                [9., 9., 9.],
+            ],
             triangles: vec![[0, 1, 2], [3, 5, 4]],
             uvs: None,
         };

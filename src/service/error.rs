@@ -1,10 +1,10 @@
 //! The service's one error type, mapped to RFC 9457 problem+json once.
 
-use crate::deform::factor::FactorError;
 use crate::deform::DeformError;
+use crate::deform::factor::FactorError;
 use crate::mesh::MeshError;
 use crate::transfer::TransferError;
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde_json::json;
 
@@ -25,7 +25,12 @@ pub struct ApiError {
 impl ApiError {
     /// A new error.
     pub fn new(status: StatusCode, detail: impl Into<String>) -> ApiError {
-        ApiError { status, detail: detail.into(), pointer: None, retry_after: None }
+        ApiError {
+            status,
+            detail: detail.into(),
+            pointer: None,
+            retry_after: None,
+        }
     }
     /// 400 Bad Request: malformed syntax.
     pub fn bad_request(detail: impl Into<String>) -> ApiError {
@@ -49,12 +54,18 @@ impl ApiError {
     }
     /// 503 with `Retry-After`.
     pub fn busy(detail: impl Into<String>, retry_after: u64) -> ApiError {
-        ApiError { retry_after: Some(retry_after), ..Self::new(StatusCode::SERVICE_UNAVAILABLE, detail) }
+        ApiError {
+            retry_after: Some(retry_after),
+            ..Self::new(StatusCode::SERVICE_UNAVAILABLE, detail)
+        }
     }
     /// 500 for a server fault; the cause is logged, not sent.
     pub fn internal(cause: impl std::fmt::Display) -> ApiError {
         tracing::error!(%cause, "internal error");
-        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal error; it has been logged")
+        Self::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal error; it has been logged",
+        )
     }
     /// Sets the field at fault.
     pub fn at(mut self, pointer: impl Into<String>) -> ApiError {
@@ -81,9 +92,13 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let body = problem_body(self.status, &self.detail, self.pointer.as_deref()).to_string();
         let mut resp = (self.status, body).into_response();
-        resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        resp.headers_mut().insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
         if let Some(s) = self.retry_after {
-            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(s));
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(s));
         }
         resp
     }
@@ -104,9 +119,15 @@ impl From<DeformError> for ApiError {
         match e {
             DeformError::Mesh(m) => m.into(),
             DeformError::Factor(FactorError::OutOfMemory) => ApiError::too_large(e.to_string()),
-            DeformError::IndexOutOfRange { field, .. } | DeformError::Unreferenced { field, .. } | DeformError::Duplicate { field, .. } => ApiError::invalid(e.to_string()).at(field),
-            DeformError::BadOption { field, .. } => ApiError::invalid(e.to_string()).at(format!("options.{field}")),
-            DeformError::TargetCount { field, .. } | DeformError::NonFinite { field, .. } => ApiError::invalid(e.to_string()).at(field),
+            DeformError::IndexOutOfRange { field, .. }
+            | DeformError::Unreferenced { field, .. }
+            | DeformError::Duplicate { field, .. } => ApiError::invalid(e.to_string()).at(field),
+            DeformError::BadOption { field, .. } => {
+                ApiError::invalid(e.to_string()).at(format!("options.{field}"))
+            }
+            DeformError::TargetCount { field, .. } | DeformError::NonFinite { field, .. } => {
+                ApiError::invalid(e.to_string()).at(field)
+            }
             _ => ApiError::invalid(e.to_string()),
         }
     }
@@ -115,7 +136,9 @@ impl From<DeformError> for ApiError {
 impl From<TransferError> for ApiError {
     fn from(e: TransferError) -> Self {
         let field = match &e {
-            TransferError::Count { field, .. } | TransferError::NonFinite { field, .. } => (*field).to_string(),
+            TransferError::Count { field, .. } | TransferError::NonFinite { field, .. } => {
+                (*field).to_string()
+            }
             TransferError::MouthCorners(_) => "mouth_corners".into(),
             TransferError::Frame => "options.projection".into(),
             TransferError::Exaggeration(_) => "exaggeration".into(),

@@ -1,20 +1,20 @@
 //! Route handlers: parse, hand the work to the engine off the async
 //! threads, encode the answer.
 
-use super::error::{json_error, ApiError};
+use super::AppState;
+use super::error::{ApiError, json_error};
 use super::negotiate::{self, Output};
 use super::store::{Missing, SessionEntry};
-use super::AppState;
 use crate::deform::{DeformOptions, DeformationSession, Frame};
 use crate::mesh::json::FlatMesh;
 use crate::mesh::{self, Mesh, MeshFormat, MeshLimits};
 use crate::transfer::{ProjectionFrame, Transfer};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
-use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 use std::sync::{Arc, Mutex};
 
 /// The session description, as JSON body or multipart `config` part.
@@ -40,7 +40,15 @@ struct CreateRequest {
 }
 
 fn content_type(headers: &HeaderMap) -> String {
-    headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").split(';').next().unwrap_or("").trim().to_ascii_lowercase()
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase()
 }
 
 fn body_error(e: axum::extract::rejection::BytesRejection) -> ApiError {
@@ -53,8 +61,12 @@ fn body_error(e: axum::extract::rejection::BytesRejection) -> ApiError {
 
 fn missing(id: &str, m: Missing) -> ApiError {
     match m {
-        Missing::Unknown => ApiError::not_found(format!("session '{id}' does not exist (it may have been deleted)")),
-        Missing::Evicted => ApiError::not_found(format!("session '{id}' was evicted to stay within the session memory budget; create it again")),
+        Missing::Unknown => ApiError::not_found(format!(
+            "session '{id}' does not exist (it may have been deleted)"
+        )),
+        Missing::Evicted => ApiError::not_found(format!(
+            "session '{id}' was evicted to stay within the session memory budget; create it again"
+        )),
     }
 }
 
@@ -63,7 +75,10 @@ fn new_id() -> String {
     if getrandom::fill(&mut b).is_err() {
         // getrandom only fails without an OS entropy source; fall back to
         // time and address entropy rather than refusing service.
-        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
         b.copy_from_slice(&t.to_le_bytes());
     }
     b.iter().map(|x| format!("{x:02x}")).collect()
@@ -71,7 +86,9 @@ fn new_id() -> String {
 
 fn to_index_list(field: &'static str, v: &[u64]) -> Vec<usize> {
     let _ = field;
-    v.iter().map(|&x| usize::try_from(x).unwrap_or(usize::MAX)).collect()
+    v.iter()
+        .map(|&x| usize::try_from(x).unwrap_or(usize::MAX))
+        .collect()
 }
 
 /// Everything needed to build a session, parsed and checked on the async
@@ -81,37 +98,78 @@ struct Plan {
     req: CreateRequest,
 }
 
-fn split_options(v: Option<Value>) -> Result<(DeformOptions, ProjectionFrame, Option<f64>), ApiError> {
-    let Some(mut v) = v else { return Ok((DeformOptions::default(), ProjectionFrame::default(), None)) };
-    let Some(obj) = v.as_object_mut() else { return Err(ApiError::invalid("options must be an object").at("options")) };
+fn split_options(
+    v: Option<Value>,
+) -> Result<(DeformOptions, ProjectionFrame, Option<f64>), ApiError> {
+    let Some(mut v) = v else {
+        return Ok((DeformOptions::default(), ProjectionFrame::default(), None));
+    };
+    let Some(obj) = v.as_object_mut() else {
+        return Err(ApiError::invalid("options must be an object").at("options"));
+    };
     let projection = match obj.remove("projection") {
-        Some(p) => serde_json::from_value(p).map_err(|e| ApiError::invalid(format!("options.projection: {e}")).at("options.projection"))?,
+        Some(p) => serde_json::from_value(p).map_err(|e| {
+            ApiError::invalid(format!("options.projection: {e}")).at("options.projection")
+        })?,
         None => ProjectionFrame::default(),
     };
     let scale = match obj.remove("scale") {
         None | Some(Value::Null) => None,
-        Some(s) => Some(s.as_f64().ok_or_else(|| ApiError::invalid("options.scale must be a number (mesh units per pixel)").at("options.scale"))?),
+        Some(s) => Some(s.as_f64().ok_or_else(|| {
+            ApiError::invalid("options.scale must be a number (mesh units per pixel)")
+                .at("options.scale")
+        })?),
     };
-    let opts: DeformOptions = serde_json::from_value(v).map_err(|e| ApiError::invalid(format!("options: {e}")).at("options"))?;
+    let opts: DeformOptions = serde_json::from_value(v)
+        .map_err(|e| ApiError::invalid(format!("options: {e}")).at("options"))?;
     Ok((opts, projection, scale))
 }
 
-fn build(plan: Plan, limits: MeshLimits, sample: Option<Arc<crate::sample::SampleFace>>) -> Result<SessionEntry, ApiError> {
+/// The mesh, its glTF source, features, reference points and mouth corners.
+type Resolved = (
+    Mesh,
+    Option<mesh::gltf_in::GltfSource>,
+    Vec<usize>,
+    Option<Vec<[f64; 2]>>,
+    [usize; 2],
+);
+
+fn build(
+    plan: Plan,
+    limits: MeshLimits,
+    sample: Option<Arc<crate::sample::SampleFace>>,
+) -> Result<SessionEntry, ApiError> {
     let t0 = std::time::Instant::now();
     let req = plan.req;
     let (options, projection, scale) = split_options(req.options)?;
-    let (mesh, gltf, features, reference, mouth): (Mesh, _, Vec<usize>, Option<Vec<[f64; 2]>>, [usize; 2]) = match (plan.mesh_bytes, req.mesh, req.sample.as_deref()) {
+    let (mesh, gltf, features, reference, mouth): Resolved = match (
+        plan.mesh_bytes,
+        req.mesh,
+        req.sample.as_deref(),
+    ) {
         (None, None, Some("face")) => {
             let face = sample.ok_or_else(|| ApiError::internal("sample missing"))?;
             let features = match &req.features {
                 Some(f) => to_index_list("features", f),
                 None => face.features.clone(),
             };
-            let reference = req.reference_points.clone().or_else(|| req.features.is_none().then(|| face.reference_points.clone()));
-            let mouth = req.mouth_corners.map(|m| m.map(|x| x as usize)).unwrap_or(crate::sample::MOUTH_CORNERS);
+            let reference = req.reference_points.clone().or_else(|| {
+                req.features
+                    .is_none()
+                    .then(|| face.reference_points.clone())
+            });
+            let mouth = req
+                .mouth_corners
+                .map(|m| m.map(|x| x as usize))
+                .unwrap_or(crate::sample::MOUTH_CORNERS);
             (face.mesh.clone(), None, features, reference, mouth)
         }
-        (None, None, Some(other)) => return Err(ApiError::invalid(format!("sample = '{other}' is not a built-in sample; the only one is 'face'")).at("sample")),
+        (None, None, Some(other)) => {
+            return Err(ApiError::invalid(format!(
+                "sample = '{other}' is not a built-in sample; the only one is 'face'"
+            ))
+            .at("sample"));
+        }
         (mesh_bytes, flat, None) => {
             let (mesh, gltf) = match (mesh_bytes, flat) {
                 (Some((bytes, ct)), None) => {
@@ -123,22 +181,61 @@ fn build(plan: Plan, limits: MeshLimits, sample: Option<Arc<crate::sample::Sampl
                 (Some(_), Some(_)) => return Err(ApiError::invalid("give the mesh either as the multipart part 'mesh' or as the JSON field 'mesh', not both").at("mesh")),
                 (None, None) => return Err(ApiError::invalid("a mesh is required: the JSON field 'mesh', a multipart part 'mesh', or \"sample\": \"face\"").at("mesh")),
             };
-            let features = to_index_list("features", req.features.as_deref().ok_or_else(|| ApiError::invalid("features is required: the feature vertex indices, in upload order").at("features"))?);
-            let mouth = req.mouth_corners.ok_or_else(|| ApiError::invalid("mouth_corners is required: two positions in features (e.g. [12, 13])").at("mouth_corners"))?;
-            (mesh, gltf, features, req.reference_points.clone(), mouth.map(|x| usize::try_from(x).unwrap_or(usize::MAX)))
+            let features = to_index_list(
+                "features",
+                req.features.as_deref().ok_or_else(|| {
+                    ApiError::invalid(
+                        "features is required: the feature vertex indices, in upload order",
+                    )
+                    .at("features")
+                })?,
+            );
+            let mouth = req.mouth_corners.ok_or_else(|| {
+                ApiError::invalid(
+                    "mouth_corners is required: two positions in features (e.g. [12, 13])",
+                )
+                .at("mouth_corners")
+            })?;
+            (
+                mesh,
+                gltf,
+                features,
+                req.reference_points.clone(),
+                mouth.map(|x| usize::try_from(x).unwrap_or(usize::MAX)),
+            )
         }
-        (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => return Err(ApiError::invalid("give either a mesh or \"sample\", not both").at("sample")),
+        (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => {
+            return Err(
+                ApiError::invalid("give either a mesh or \"sample\", not both").at("sample"),
+            );
+        }
     };
     if features.is_empty() || features.len() > 1024 {
-        return Err(ApiError::invalid(format!("features has {} entries; between 1 and 1024 are accepted (the paper uses 16)", features.len())).at("features"));
+        return Err(ApiError::invalid(format!(
+            "features has {} entries; between 1 and 1024 are accepted (the paper uses 16)",
+            features.len()
+        ))
+        .at("features"));
     }
-    let anchors = req.anchors.as_deref().map(|a| to_index_list("anchors", a)).unwrap_or_default();
+    let anchors = req
+        .anchors
+        .as_deref()
+        .map(|a| to_index_list("anchors", a))
+        .unwrap_or_default();
     if anchors.len() > mesh.positions.len() {
-        return Err(ApiError::invalid("anchors has more entries than the mesh has vertices").at("anchors"));
+        return Err(
+            ApiError::invalid("anchors has more entries than the mesh has vertices").at("anchors"),
+        );
     }
     let session = DeformationSession::new(&mesh, &features, &anchors, options)?;
     let transfer = match &reference {
-        Some(r) => Some(Transfer::new(r, &session.feature_rest(), mouth, projection, scale)?),
+        Some(r) => Some(Transfer::new(
+            r,
+            &session.feature_rest(),
+            mouth,
+            projection,
+            scale,
+        )?),
         None => {
             if mouth[0] >= features.len() || mouth[1] >= features.len() || mouth[0] == mouth[1] {
                 return Err(ApiError::invalid(format!("mouth_corners = {mouth:?} must be two different positions in the {}-entry features list", features.len())).at("mouth_corners"));
@@ -148,7 +245,13 @@ fn build(plan: Plan, limits: MeshLimits, sample: Option<Arc<crate::sample::Sampl
     };
     let id = new_id();
     let s = session.summary();
-    let bytes = s.session_bytes + mesh.positions.len() * 32 + mesh.triangles.len() * 12 + gltf.as_ref().map(|g: &mesh::gltf_in::GltfSource| g.buffers.iter().map(Vec::len).sum::<usize>()).unwrap_or(0);
+    let bytes = s.session_bytes
+        + mesh.positions.len() * 32
+        + mesh.triangles.len() * 12
+        + gltf
+            .as_ref()
+            .map(|g: &mesh::gltf_in::GltfSource| g.buffers.iter().map(Vec::len).sum::<usize>())
+            .unwrap_or(0);
     let summary = json!({
         "id": id,
         "uploaded_vertices": s.uploaded_vertices,
@@ -172,26 +275,60 @@ fn build(plan: Plan, limits: MeshLimits, sample: Option<Arc<crate::sample::Sampl
         "build_ms": t0.elapsed().as_secs_f64() * 1e3,
         "timings": s.timings,
     });
-    Ok(SessionEntry { id, session, transfer, scale, mesh, gltf, summary, bytes, streams: Mutex::new(Vec::new()) })
+    Ok(SessionEntry {
+        id,
+        session,
+        transfer,
+        scale,
+        mesh,
+        gltf,
+        summary,
+        bytes,
+        streams: Mutex::new(Vec::new()),
+    })
 }
 
 async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
     let mut mesh_bytes = None;
     let mut config: Option<CreateRequest> = None;
-    while let Some(field) = mp.next_field().await.map_err(|e| if e.status() == StatusCode::PAYLOAD_TOO_LARGE { ApiError::too_large(format!("multipart: {e}")) } else { ApiError::bad_request(format!("multipart: {e}")) })? {
+    while let Some(field) = mp.next_field().await.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::too_large(format!("multipart: {e}"))
+        } else {
+            ApiError::bad_request(format!("multipart: {e}"))
+        }
+    })? {
         let name = field.name().unwrap_or("").to_string();
         let ct = field.content_type().map(str::to_string);
-        let data = field.bytes().await.map_err(|e| if e.status() == StatusCode::PAYLOAD_TOO_LARGE { ApiError::too_large(format!("multipart part '{name}': {e}")) } else { ApiError::bad_request(format!("multipart part '{name}': {e}")) })?;
+        let data = field.bytes().await.map_err(|e| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::too_large(format!("multipart part '{name}': {e}"))
+            } else {
+                ApiError::bad_request(format!("multipart part '{name}': {e}"))
+            }
+        })?;
         match name.as_str() {
             "mesh" => {
                 let ct = ct.filter(|c| c != "application/octet-stream");
                 mesh_bytes = Some((data.to_vec(), ct));
             }
-            "config" => config = Some(serde_json::from_slice(&data).map_err(|e| json_error("config", &e).at("config"))?),
-            other => return Err(ApiError::invalid(format!("unknown multipart part '{other}'; expected 'mesh' and 'config'")).at(other.to_string())),
+            "config" => {
+                config = Some(
+                    serde_json::from_slice(&data)
+                        .map_err(|e| json_error("config", &e).at("config"))?,
+                )
+            }
+            other => {
+                return Err(ApiError::invalid(format!(
+                    "unknown multipart part '{other}'; expected 'mesh' and 'config'"
+                ))
+                .at(other.to_string()));
+            }
         }
     }
-    let req = config.ok_or_else(|| ApiError::invalid("the multipart part 'config' (JSON) is missing").at("config"))?;
+    let req = config.ok_or_else(|| {
+        ApiError::invalid("the multipart part 'config' (JSON) is missing").at("config")
+    })?;
     if mesh_bytes.is_none() && req.mesh.is_none() && req.sample.is_none() {
         return Err(ApiError::invalid("the multipart part 'mesh' is missing").at("mesh"));
     }
@@ -199,29 +336,43 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
 }
 
 /// `POST /v1/sessions`
-pub async fn create_session(State(state): State<AppState>, req: Request) -> Result<Response, ApiError> {
+pub async fn create_session(
+    State(state): State<AppState>,
+    req: Request,
+) -> Result<Response, ApiError> {
     let ct = content_type(req.headers());
     let plan = match ct.as_str() {
         "application/json" => {
             let body = Bytes::from_request(req, &state).await.map_err(body_error)?;
-            let r: CreateRequest = serde_json::from_slice(&body).map_err(|e| json_error("request body", &e))?;
-            Plan { mesh_bytes: None, req: r }
+            let r: CreateRequest =
+                serde_json::from_slice(&body).map_err(|e| json_error("request body", &e))?;
+            Plan {
+                mesh_bytes: None,
+                req: r,
+            }
         }
         "multipart/form-data" => {
-            let mp = Multipart::from_request(req, &state).await.map_err(|e| ApiError::bad_request(format!("multipart: {e}")))?;
+            let mp = Multipart::from_request(req, &state)
+                .await
+                .map_err(|e| ApiError::bad_request(format!("multipart: {e}")))?;
             read_multipart(mp).await?
         }
         other => {
             return Err(ApiError::unsupported_media(format!(
                 "Content-Type '{other}' is not accepted here; send application/json or multipart/form-data"
-            )))
+            )));
         }
     };
-    let limits = MeshLimits { max_vertices: state.config.max_vertices, max_triangles: state.config.max_vertices.saturating_mul(4) };
+    let limits = MeshLimits {
+        max_vertices: state.config.max_vertices,
+        max_triangles: state.config.max_vertices.saturating_mul(4),
+    };
     let sample = (plan.req.sample.as_deref() == Some("face")).then(|| state.clone());
     let st = state.clone();
     let t = std::time::Instant::now();
-    let entry = state.run_job(move || build(plan, limits, sample.map(|s| s.sample()))).await??;
+    let entry = state
+        .run_job(move || build(plan, limits, sample.map(|s| s.sample())))
+        .await??;
     st.metrics.build.observe(t.elapsed().as_secs_f64());
     let entry = Arc::new(entry);
     let evicted = state.store.insert(entry.clone()).map_err(|budget| ApiError::too_large(format!("this session needs {} bytes, more than the whole session memory budget of {budget} bytes", entry.bytes)))?;
@@ -239,20 +390,34 @@ pub async fn create_session(State(state): State<AppState>, req: Request) -> Resu
 
 /// `GET /v1/sessions`
 pub async fn list_sessions(State(state): State<AppState>) -> Response {
-    let list: Vec<Value> = state.store.list().iter().map(|e| e.summary.clone()).collect();
+    let list: Vec<Value> = state
+        .store
+        .list()
+        .iter()
+        .map(|e| e.summary.clone())
+        .collect();
     axum::Json(json!({ "sessions": list })).into_response()
 }
 
 /// `GET /v1/sessions/{id}`
-pub async fn get_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+pub async fn get_session(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
     Ok(axum::Json(e.summary.clone()).into_response())
 }
 
 /// `DELETE /v1/sessions/{id}`
-pub async fn delete_session(State(state): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+pub async fn delete_session(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     if !state.store.remove(&id) {
-        return Err(missing(&id, state.store.get(&id).err().unwrap_or(Missing::Unknown)));
+        return Err(missing(
+            &id,
+            state.store.get(&id).err().unwrap_or(Missing::Unknown),
+        ));
     }
     state.refresh_gauges();
     Ok(StatusCode::NO_CONTENT.into_response())
@@ -260,21 +425,31 @@ pub async fn delete_session(State(state): State<AppState>, Path(id): Path<String
 
 fn glb_for(e: &SessionEntry, positions: &[[f64; 3]]) -> Result<Vec<u8>, ApiError> {
     match &e.gltf {
-        Some(src) => crate::gltf_out::source_glb(src, &e.mesh, positions).map_err(ApiError::internal),
+        Some(src) => {
+            crate::gltf_out::source_glb(src, &e.mesh, positions).map_err(ApiError::internal)
+        }
         None => Ok(crate::gltf_out::mesh_glb(&e.mesh, positions)),
     }
 }
 
 fn glb_response(bytes: Vec<u8>) -> Response {
     let mut r = bytes.into_response();
-    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("model/gltf-binary"));
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("model/gltf-binary"),
+    );
     r
 }
 
 /// `GET /v1/sessions/{id}/mesh`: the neutral mesh as GLB.
-pub async fn get_mesh(State(state): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+pub async fn get_mesh(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
-    let bytes = state.run_job(move || glb_for(&e, e.session.rest_positions())).await??;
+    let bytes = state
+        .run_job(move || glb_for(&e, e.session.rest_positions()))
+        .await??;
     Ok(glb_response(bytes))
 }
 
@@ -305,9 +480,18 @@ pub struct FrameRequest {
 /// 422 naming the field.
 pub fn frame_displacements(e: &SessionEntry, f: &FrameRequest) -> Result<Vec<[f64; 3]>, ApiError> {
     let r = f.exaggeration.unwrap_or(1.0);
-    let given = [f.points.is_some(), f.displacements.is_some(), f.displacements_3d.is_some()].iter().filter(|x| **x).count();
+    let given = [
+        f.points.is_some(),
+        f.displacements.is_some(),
+        f.displacements_3d.is_some(),
+    ]
+    .iter()
+    .filter(|x| **x)
+    .count();
     if given != 1 {
-        return Err(ApiError::invalid(format!("give exactly one of points, displacements, displacements_3d ({given} given)")));
+        return Err(ApiError::invalid(format!(
+            "give exactly one of points, displacements, displacements_3d ({given} given)"
+        )));
     }
     let n = e.session.feature_count();
     if let Some(d) = &f.displacements_3d {
@@ -315,10 +499,17 @@ pub fn frame_displacements(e: &SessionEntry, f: &FrameRequest) -> Result<Vec<[f6
             Some(t) => t.from_displacements_3d(d, r)?,
             None => {
                 if d.len() != n {
-                    return Err(ApiError::invalid(format!("displacements_3d has {} entries but the session has {n} features", d.len())).at("displacements_3d"));
+                    return Err(ApiError::invalid(format!(
+                        "displacements_3d has {} entries but the session has {n} features",
+                        d.len()
+                    ))
+                    .at("displacements_3d"));
                 }
                 if !(r.is_finite() && (-10.0..=10.0).contains(&r)) {
-                    return Err(ApiError::invalid(format!("exaggeration = {r} must be finite and in [-10, 10]")).at("exaggeration"));
+                    return Err(ApiError::invalid(format!(
+                        "exaggeration = {r} must be finite and in [-10, 10]"
+                    ))
+                    .at("exaggeration"));
                 }
                 d.iter().map(|x| x.map(|v| v * r)).collect()
             }
@@ -337,7 +528,9 @@ pub fn frame_displacements(e: &SessionEntry, f: &FrameRequest) -> Result<Vec<[f6
 /// Solves one frame on the blocking pool, continuing the nearest stream.
 pub fn solve_frame(e: &SessionEntry, d: &[[f64; 3]], warm: bool) -> Result<Frame, ApiError> {
     let (slot, prev, mut ws) = e.take_stream(d);
-    let frame = e.session.solve(d, if warm { prev.as_ref() } else { None }, &mut ws);
+    let frame = e
+        .session
+        .solve(d, if warm { prev.as_ref() } else { None }, &mut ws);
     let warm_out = frame.as_ref().ok().map(|f| f.warm.clone()).or(prev);
     e.put_stream(slot, d.to_vec(), warm_out, ws);
     Ok(frame?)
@@ -366,19 +559,34 @@ pub fn positions_f32_le(p: &[[f64; 3]]) -> Vec<u8> {
 
 fn not_acceptable() -> ApiError {
     let offered: Vec<&str> = negotiate::OFFERED.iter().map(|o| o.0).collect();
-    ApiError::new(StatusCode::NOT_ACCEPTABLE, format!("none of the Accept types can be produced; offered: {}", offered.join(", ")))
+    ApiError::new(
+        StatusCode::NOT_ACCEPTABLE,
+        format!(
+            "none of the Accept types can be produced; offered: {}",
+            offered.join(", ")
+        ),
+    )
 }
 
 /// `POST /v1/sessions/{id}/frames`
-pub async fn post_frame(State(state): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Result<Response, ApiError> {
-    let output = negotiate::choose(headers.get(header::ACCEPT).and_then(|v| v.to_str().ok())).ok_or_else(not_acceptable)?;
+pub async fn post_frame(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<Response, ApiError> {
+    let output = negotiate::choose(headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()))
+        .ok_or_else(not_acceptable)?;
     let ct = content_type(&headers);
     if ct != "application/json" {
-        return Err(ApiError::unsupported_media(format!("Content-Type '{ct}' is not accepted here; send application/json")));
+        return Err(ApiError::unsupported_media(format!(
+            "Content-Type '{ct}' is not accepted here; send application/json"
+        )));
     }
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
     let body = body.map_err(body_error)?;
-    let req: FrameRequest = serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))?;
+    let req: FrameRequest =
+        serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))?;
     let d = frame_displacements(&e, &req)?;
     let warm = req.warm_start.unwrap_or(true);
     let st = state.clone();
@@ -390,25 +598,41 @@ pub async fn post_frame(State(state): State<AppState>, Path(id): Path<String>, h
             Ok(match output {
                 Output::Json => {
                     let flat: Vec<f64> = frame.positions.iter().flatten().copied().collect();
-                    axum::Json(json!({"positions": flat, "stats": stats_json(&frame)})).into_response()
+                    axum::Json(json!({"positions": flat, "stats": stats_json(&frame)}))
+                        .into_response()
                 }
                 Output::Binary => {
                     let mut r = positions_f32_le(&frame.positions).into_response();
                     let h = r.headers_mut();
-                    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
+                    h.insert(
+                        header::CONTENT_TYPE,
+                        HeaderValue::from_static("application/octet-stream"),
+                    );
                     h.insert("x-vertex-count", HeaderValue::from(frame.positions.len()));
                     h.insert("x-iterations", HeaderValue::from(frame.stats.iterations));
-                    for (name, v) in [("x-max-move", frame.stats.max_move), ("x-max-feature-error", frame.stats.max_feature_error), ("x-solve-ms", frame.stats.solve_ms)] {
+                    for (name, v) in [
+                        ("x-max-move", frame.stats.max_move),
+                        ("x-max-feature-error", frame.stats.max_feature_error),
+                        ("x-solve-ms", frame.stats.solve_ms),
+                    ] {
                         if let Ok(v) = HeaderValue::from_str(&format!("{v:e}")) {
                             h.insert(name, v);
                         }
                     }
-                    h.insert("x-converged", HeaderValue::from_static(if frame.stats.converged { "true" } else { "false" }));
+                    h.insert(
+                        "x-converged",
+                        HeaderValue::from_static(if frame.stats.converged {
+                            "true"
+                        } else {
+                            "false"
+                        }),
+                    );
                     r
                 }
                 Output::Glb => {
                     let mut r = glb_response(glb_for(&e, &frame.positions)?);
-                    r.headers_mut().insert("x-iterations", HeaderValue::from(frame.stats.iterations));
+                    r.headers_mut()
+                        .insert("x-iterations", HeaderValue::from(frame.stats.iterations));
                     r
                 }
             })

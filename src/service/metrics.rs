@@ -5,7 +5,7 @@ use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
-use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
 /// Labels of request metrics.
@@ -61,22 +61,67 @@ impl Default for Metrics {
     fn default() -> Self {
         let mut registry = Registry::default();
         let requests = Family::<RequestLabels, Counter>::default();
-        let latency = Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram as fn() -> Histogram);
+        let latency = Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+            latency_histogram as fn() -> Histogram,
+        );
         let sessions = Gauge::default();
         let session_bytes = Gauge::default();
         let solve = Histogram::new(exponential_buckets(0.0005, 2.0, 14));
-        let iterations = Histogram::new([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0, 30.0, 50.0].into_iter());
+        let iterations =
+            Histogram::new([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0, 30.0, 50.0]);
         let build = Histogram::new(exponential_buckets(0.005, 2.0, 14));
         let evicted = Counter::default();
-        registry.register("visage_http_requests", "HTTP requests by route, method and status", requests.clone());
-        registry.register("visage_http_request_duration_seconds", "HTTP request latency by route", latency.clone());
-        registry.register("visage_sessions_active", "Live deformation sessions", sessions.clone());
-        registry.register("visage_session_bytes", "Bytes held by live sessions", session_bytes.clone());
-        registry.register("visage_solve_duration_seconds", "Time to solve one frame", solve.clone());
-        registry.register("visage_solve_iterations", "Linear solves per frame", iterations.clone());
-        registry.register("visage_session_build_duration_seconds", "Time to import, build and factor a session", build.clone());
-        registry.register("visage_sessions_evicted", "Sessions evicted to stay within the memory budget", evicted.clone());
-        Metrics { registry, requests, latency, sessions, session_bytes, solve, iterations, build, evicted }
+        registry.register(
+            "visage_http_requests",
+            "HTTP requests by route, method and status",
+            requests.clone(),
+        );
+        registry.register(
+            "visage_http_request_duration_seconds",
+            "HTTP request latency by route",
+            latency.clone(),
+        );
+        registry.register(
+            "visage_sessions_active",
+            "Live deformation sessions",
+            sessions.clone(),
+        );
+        registry.register(
+            "visage_session_bytes",
+            "Bytes held by live sessions",
+            session_bytes.clone(),
+        );
+        registry.register(
+            "visage_solve_duration_seconds",
+            "Time to solve one frame",
+            solve.clone(),
+        );
+        registry.register(
+            "visage_solve_iterations",
+            "Linear solves per frame",
+            iterations.clone(),
+        );
+        registry.register(
+            "visage_session_build_duration_seconds",
+            "Time to import, build and factor a session",
+            build.clone(),
+        );
+        registry.register(
+            "visage_sessions_evicted",
+            "Sessions evicted to stay within the memory budget",
+            evicted.clone(),
+        );
+        Metrics {
+            registry,
+            requests,
+            latency,
+            sessions,
+            session_bytes,
+            solve,
+            iterations,
+            build,
+            evicted,
+        }
     }
 }
 

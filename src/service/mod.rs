@@ -15,12 +15,12 @@ pub mod metrics;
 pub mod negotiate;
 pub mod store;
 
+use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
-use axum::Router;
 use error::ApiError;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -98,7 +98,9 @@ impl Shared {
     /// State for `config`.
     pub fn new(config: Config) -> AppState {
         let permits = if config.max_concurrent_solves == 0 {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2)
         } else {
             config.max_concurrent_solves
         };
@@ -115,23 +117,33 @@ impl Shared {
 
     /// The sample face (built once).
     pub fn sample(&self) -> Arc<crate::sample::SampleFace> {
-        self.sample.get_or_init(|| Arc::new(crate::sample::SampleFace::new(self.config.sample_vertices))).clone()
+        self.sample
+            .get_or_init(|| Arc::new(crate::sample::SampleFace::new(self.config.sample_vertices)))
+            .clone()
     }
 
     /// Runs CPU-heavy `f` on the blocking pool once a job slot is free.
     ///
     /// # Errors
     /// 503 when the queue is full; 500 if the job panicked.
-    pub async fn run_job<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+    pub async fn run_job<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, ApiError> {
         let queued = self.waiting.fetch_add(1, Ordering::SeqCst);
         if queued >= self.config.max_queue {
             self.waiting.fetch_sub(1, Ordering::SeqCst);
-            return Err(ApiError::busy(format!("{queued} jobs are already waiting for a CPU slot; retry shortly"), 1));
+            return Err(ApiError::busy(
+                format!("{queued} jobs are already waiting for a CPU slot; retry shortly"),
+                1,
+            ));
         }
         let permit = self.jobs.acquire().await;
         self.waiting.fetch_sub(1, Ordering::SeqCst);
         let _permit = permit.map_err(ApiError::internal)?;
-        tokio::task::spawn_blocking(f).await.map_err(ApiError::internal)
+        tokio::task::spawn_blocking(f)
+            .await
+            .map_err(ApiError::internal)
     }
 
     fn refresh_gauges(&self) {
@@ -144,18 +156,31 @@ impl Shared {
 /// Records request metrics and turns any bare error response (unknown
 /// route, wrong method, body limit, timeout) into problem+json.
 async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_owned()).unwrap_or_else(|| "unmatched".into());
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".into());
     let method = req.method().to_string();
     let t = Instant::now();
     let mut resp = next.run(req).await;
     let status = resp.status();
-    let is_problem = resp.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
+    let is_problem = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
     if (status.is_client_error() || status.is_server_error()) && !is_problem {
         let detail = match status {
             StatusCode::NOT_FOUND => "no such route; see /openapi.yaml".to_string(),
             StatusCode::METHOD_NOT_ALLOWED => format!("{method} is not allowed on {route}"),
-            StatusCode::PAYLOAD_TOO_LARGE => format!("the request body is larger than the limit of {} bytes", state.config.max_body_bytes),
-            StatusCode::REQUEST_TIMEOUT => format!("the request took longer than {} s", state.config.request_timeout_secs),
+            StatusCode::PAYLOAD_TOO_LARGE => format!(
+                "the request body is larger than the limit of {} bytes",
+                state.config.max_body_bytes
+            ),
+            StatusCode::REQUEST_TIMEOUT => format!(
+                "the request took longer than {} s",
+                state.config.request_timeout_secs
+            ),
             s => s.canonical_reason().unwrap_or("error").to_string(),
         };
         let headers = resp.headers().clone();
@@ -164,8 +189,20 @@ async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Res
             resp.headers_mut().insert(header::ALLOW, allow.clone());
         }
     }
-    state.metrics.requests.get_or_create(&metrics::RequestLabels { route: route.clone(), method, status: status.as_u16() }).inc();
-    state.metrics.latency.get_or_create(&metrics::RouteLabels { route }).observe(t.elapsed().as_secs_f64());
+    state
+        .metrics
+        .requests
+        .get_or_create(&metrics::RequestLabels {
+            route: route.clone(),
+            method,
+            status: status.as_u16(),
+        })
+        .inc();
+    state
+        .metrics
+        .latency
+        .get_or_create(&metrics::RouteLabels { route })
+        .observe(t.elapsed().as_secs_f64());
     resp
 }
 
@@ -176,7 +213,10 @@ async fn healthz() -> impl IntoResponse {
 async fn readyz(State(state): State<AppState>) -> Response {
     if state.ready.load(Ordering::SeqCst) {
         let (sessions, bytes) = state.store.usage();
-        axum::Json(serde_json::json!({"status": "ready", "sessions": sessions, "session_bytes": bytes})).into_response()
+        axum::Json(
+            serde_json::json!({"status": "ready", "sessions": sessions, "session_bytes": bytes}),
+        )
+        .into_response()
     } else {
         ApiError::busy("shutting down", 5).into_response()
     }
@@ -185,7 +225,10 @@ async fn readyz(State(state): State<AppState>) -> Response {
 async fn metrics_text(State(state): State<AppState>) -> Response {
     state.refresh_gauges();
     let mut r = state.metrics.encode().into_response();
-    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"));
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+    );
     r
 }
 
@@ -194,7 +237,10 @@ pub const OPENAPI_YAML: &str = include_str!("../../openapi/openapi.yaml");
 
 async fn openapi() -> Response {
     let mut r = OPENAPI_YAML.into_response();
-    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/yaml"));
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/yaml"),
+    );
     r
 }
 
@@ -221,12 +267,21 @@ pub fn app(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.yaml", get(openapi))
-        .route("/v1/sessions", post(handlers::create_session).get(handlers::list_sessions))
-        .route("/v1/sessions/{id}", get(handlers::get_session).delete(handlers::delete_session))
+        .route(
+            "/v1/sessions",
+            post(handlers::create_session).get(handlers::list_sessions),
+        )
+        .route(
+            "/v1/sessions/{id}",
+            get(handlers::get_session).delete(handlers::delete_session),
+        )
         .route("/v1/sessions/{id}/mesh", get(handlers::get_mesh))
         .route("/v1/sessions/{id}/frames", post(handlers::post_frame))
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
-        .layer(tower_http::timeout::TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            timeout,
+        ))
         .layer(middleware::from_fn_with_state(state.clone(), observe))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)

@@ -21,7 +21,9 @@ pub const OFFERED: [(&str, Output); 3] = [
 /// Picks the output for an `Accept` header (absent or empty: JSON). Returns
 /// `None` when nothing offered is acceptable.
 pub fn choose(accept: Option<&str>) -> Option<Output> {
-    let Some(accept) = accept.map(str::trim).filter(|a| !a.is_empty()) else { return Some(Output::Json) };
+    let Some(accept) = accept.map(str::trim).filter(|a| !a.is_empty()) else {
+        return Some(Output::Json);
+    };
     let mut best: Option<(f32, usize, Output)> = None;
     for item in accept.split(',') {
         let mut parts = item.split(';');
@@ -56,9 +58,18 @@ mod tests {
     fn picks_by_quality_and_specificity() {
         assert_eq!(choose(None), Some(Output::Json));
         assert_eq!(choose(Some("*/*")), Some(Output::Json));
-        assert_eq!(choose(Some("application/octet-stream")), Some(Output::Binary));
-        assert_eq!(choose(Some("model/gltf-binary, application/json;q=0.5")), Some(Output::Glb));
-        assert_eq!(choose(Some("application/*;q=0.9, model/gltf-binary;q=0.1")), Some(Output::Json));
+        assert_eq!(
+            choose(Some("application/octet-stream")),
+            Some(Output::Binary)
+        );
+        assert_eq!(
+            choose(Some("model/gltf-binary, application/json;q=0.5")),
+            Some(Output::Glb)
+        );
+        assert_eq!(
+            choose(Some("application/*;q=0.9, model/gltf-binary;q=0.1")),
+            Some(Output::Json)
+        );
         assert_eq!(choose(Some("text/html")), None);
         assert_eq!(choose(Some("application/json;q=0")), None);
     }

@@ -2,8 +2,8 @@
 //! least-recently-used eviction.
 
 use crate::deform::{DeformationSession, WarmStart, Workspace};
-use crate::mesh::gltf_in::GltfSource;
 use crate::mesh::Mesh;
+use crate::mesh::gltf_in::GltfSource;
 use crate::transfer::Transfer;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -55,9 +55,22 @@ impl SessionEntry {
     /// Takes the free stream nearest to `d` (or starts one): its slot index,
     /// warm state and workspace.
     pub fn take_stream(&self, d: &[[f64; 3]]) -> (usize, Option<WarmStart>, Workspace) {
-        let Ok(mut g) = self.streams.lock() else { return (usize::MAX, None, Workspace::default()) };
-        let dist = |s: &Stream| -> f64 { s.last.iter().zip(d).map(|(a, b)| crate::geom::norm(crate::geom::sub(*a, *b))).sum() };
-        let best = g.iter().enumerate().filter(|(_, s)| s.ws.is_some()).min_by(|a, b| dist(a.1).total_cmp(&dist(b.1))).map(|(i, _)| i);
+        let Ok(mut g) = self.streams.lock() else {
+            return (usize::MAX, None, Workspace::default());
+        };
+        let dist = |s: &Stream| -> f64 {
+            s.last
+                .iter()
+                .zip(d)
+                .map(|(a, b)| crate::geom::norm(crate::geom::sub(*a, *b)))
+                .sum()
+        };
+        let best = g
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.ws.is_some())
+            .min_by(|a, b| dist(a.1).total_cmp(&dist(b.1)))
+            .map(|(i, _)| i);
         match best {
             Some(i) => {
                 let s = &mut g[i];
@@ -72,11 +85,24 @@ impl SessionEntry {
     }
 
     /// Returns a stream after its frame.
-    pub fn put_stream(&self, slot: usize, d: Vec<[f64; 3]>, warm: Option<WarmStart>, ws: Workspace) {
-        let Ok(mut g) = self.streams.lock() else { return };
+    pub fn put_stream(
+        &self,
+        slot: usize,
+        d: Vec<[f64; 3]>,
+        warm: Option<WarmStart>,
+        ws: Workspace,
+    ) {
+        let Ok(mut g) = self.streams.lock() else {
+            return;
+        };
         let tick = g.iter().map(|s| s.used).max().unwrap_or(0) + 1;
         if let Some(s) = g.get_mut(slot) {
-            *s = Stream { last: d, warm, ws: Some(ws), used: tick };
+            *s = Stream {
+                last: d,
+                warm,
+                ws: Some(ws),
+                used: tick,
+            };
         }
     }
 }
@@ -111,7 +137,10 @@ const EVICTED_MEMORY: usize = 10_000;
 impl SessionStore {
     /// A store holding at most `budget` bytes of sessions.
     pub fn new(budget: usize) -> SessionStore {
-        SessionStore { inner: Mutex::new(Inner::default()), budget }
+        SessionStore {
+            inner: Mutex::new(Inner::default()),
+            budget,
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
@@ -128,7 +157,14 @@ impl SessionStore {
         let mut g = self.lock();
         let mut out = Vec::new();
         while g.bytes + entry.bytes > self.budget {
-            let Some(victim) = g.map.iter().min_by_key(|(_, v)| v.1).map(|(k, _)| k.clone()) else { break };
+            let Some(victim) = g
+                .map
+                .iter()
+                .min_by_key(|(_, v)| v.1)
+                .map(|(k, _)| k.clone())
+            else {
+                break;
+            };
             if let Some((e, _)) = g.map.remove(&victim) {
                 g.bytes -= e.bytes;
             }
@@ -160,7 +196,11 @@ impl SessionStore {
             v.1 = t;
             return Ok(v.0.clone());
         }
-        Err(if g.evicted_set.contains(id) { Missing::Evicted } else { Missing::Unknown })
+        Err(if g.evicted_set.contains(id) {
+            Missing::Evicted
+        } else {
+            Missing::Unknown
+        })
     }
 
     /// Removes a session; `false` when absent.
