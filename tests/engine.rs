@@ -356,20 +356,40 @@ fn zero_area_and_non_manifold_are_counted_not_rejected() {
 }
 
 #[test]
-fn drop_mode_rotation_is_recovered() {
-    // F3 on a closed mesh region: rotate all targets rigidly, drop mode, ε = 0.
+fn f3_drop_mode_recovers_a_rigid_rotation() {
+    // F3: rotate all handle targets rigidly by 10° about z; in drop mode with
+    // ε = 0 the rotated mesh is a zero-energy fixed point of the iteration.
     let f = face();
     let opts = DeformOptions {
         boundary: BoundaryMode::Drop,
         regularizer: 0.0,
-        max_iterations: 60,
+        max_iterations: 100,
+        tolerance: 1e-8,
         ..Default::default()
     };
     let s = DeformationSession::new(&f.mesh, &f.features, &[], opts).unwrap();
-    let frame = s
-        .solve(&smile(0.2), None, &mut Workspace::default())
-        .unwrap();
-    assert!(frame.stats.max_move.is_finite());
+    let n = f.mesh.positions.len() as f64;
+    let c = f.mesh.positions.iter().fold([0.0; 3], |a, p| {
+        visage::geom::add(a, visage::geom::scale(*p, 1.0 / n))
+    });
+    let (ca, sa) = (10f64.to_radians().cos(), 10f64.to_radians().sin());
+    let rot = |p: [f64; 3]| {
+        let q = sub(p, c);
+        visage::geom::add(c, [ca * q[0] - sa * q[1], sa * q[0] + ca * q[1], q[2]])
+    };
+    let d: Vec<[f64; 3]> = f
+        .features
+        .iter()
+        .map(|&i| sub(rot(f.mesh.positions[i]), f.mesh.positions[i]))
+        .collect();
+    let frame = s.solve(&d, None, &mut Workspace::default()).unwrap();
+    let expected: Vec<[f64; 3]> = f.mesh.positions.iter().map(|p| rot(*p)).collect();
+    let err = max_dist(&frame.positions, &expected);
+    assert!(
+        err <= 1e-4 * f.mesh.diagonal(),
+        "rotation error {err} after {} solves",
+        frame.stats.iterations
+    );
 }
 
 #[test]
