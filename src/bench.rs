@@ -494,14 +494,13 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
         let mut tasks = Vec::new();
         for c in 0..clients {
             let id = id.clone();
-            let reference = face.reference_points.clone();
+            let face = face.clone();
             tasks.push(tokio::spawn(async move {
                 let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
                 let mut lat = Vec::new();
                 for k in 0..per {
                     let tt = (c * per + k) as f64 / 25.0 % sample::CLIP_SECONDS;
-                    let d = sample::clip_displacements(tt);
-                    let pts: Vec<[f64; 2]> = reference.iter().zip(&d).map(|(r, d)| [r[0] + d[0] * sample::PIXELS_PER_UNIT, r[1] - d[1] * sample::PIXELS_PER_UNIT]).collect();
+                    let pts = face.clip_points(tt);
                     let body = serde_json::json!({ "points": pts }).to_string();
                     let t1 = Instant::now();
                     let (status, b) = request(&mut s, "POST", &format!("/v1/sessions/{id}/frames"), "application/octet-stream", &body).await?;

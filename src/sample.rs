@@ -238,6 +238,19 @@ impl SampleFace {
     }
 }
 
+impl SampleFace {
+    /// The features' image positions (pixels, y down) at clip time `t`
+    /// seconds: the reference layout moved by [`clip_displacements`] through
+    /// the sample camera.
+    pub fn clip_points(&self, t: f64) -> Vec<[f64; 2]> {
+        self.reference_points
+            .iter()
+            .zip(clip_displacements(t))
+            .map(|(r, d)| [r[0] + d[0] * PIXELS_PER_UNIT, r[1] - d[1] * PIXELS_PER_UNIT])
+            .collect()
+    }
+}
+
 fn bump(t: f64, start: f64, len: f64) -> f64 {
     if t <= start || t >= start + len {
         0.0

@@ -58,52 +58,74 @@ pub enum TransferError {
     /// The projection frame is degenerate.
     #[error("projection: right and up must be non-zero and not parallel")]
     Frame,
+    /// The session lacks what this input needs (reference points or a scale).
+    #[error(
+        "this session was created without reference_points, so {0} frames are not possible; send displacements_3d, or create the session with reference_points (or options.scale for pixel displacements)"
+    )]
+    Missing(&'static str),
     /// Exaggeration out of range.
     #[error("exaggeration = {0} must be finite and in [-10, 10]")]
     Exaggeration(f64),
 }
 
 /// The per-session 2D→3D map.
+///
+/// Without reference points only displacements work: 3D ones always, 2D
+/// ones when an explicit scale was given.
 #[derive(Debug, Clone)]
 pub struct Transfer {
-    reference: Vec<[f64; 2]>,
-    /// Mesh units per pixel (`f3/f2`).
-    scale: f64,
+    features: usize,
+    reference: Option<Vec<[f64; 2]>>,
+    /// Mesh units per pixel (`f3/f2`, or the explicit override).
+    scale: Option<f64>,
     e_u: [f64; 3],
     e_v: [f64; 3],
 }
 
+/// Checks an input list: its length, finiteness, and the exaggeration.
+fn check_input<const K: usize>(
+    field: &'static str,
+    expected: usize,
+    v: &[[f64; K]],
+    exaggeration: Option<f64>,
+) -> Result<(), TransferError> {
+    if v.len() != expected {
+        return Err(TransferError::Count {
+            field,
+            expected,
+            got: v.len(),
+        });
+    }
+    if let Some(index) = v.iter().position(|p| p.iter().any(|x| !x.is_finite())) {
+        return Err(TransferError::NonFinite { field, index });
+    }
+    if let Some(r) = exaggeration
+        && !(r.is_finite() && (-10.0..=10.0).contains(&r))
+    {
+        return Err(TransferError::Exaggeration(r));
+    }
+    Ok(())
+}
+
 impl Transfer {
-    /// Builds the map from the features' neutral image positions (pixels),
-    /// their rest positions on the mesh (mesh units), the two mouth-corner
-    /// positions within the feature list, the projection frame and an
-    /// optional explicit scale (mesh units per pixel) overriding `f3/f2`.
+    /// Builds the map from the features' neutral image positions (pixels,
+    /// optional), their rest positions on the mesh (mesh units), the two
+    /// mouth-corner positions within the feature list, the projection frame
+    /// and an optional explicit scale (mesh units per pixel) overriding
+    /// `f3/f2`.
     ///
     /// # Errors
     /// [`TransferError`] naming the field.
     pub fn new(
-        reference: &[[f64; 2]],
+        reference: Option<&[[f64; 2]]>,
         feature_rest: &[[f64; 3]],
         mouth_corners: [usize; 2],
         frame: ProjectionFrame,
         scale_override: Option<f64>,
     ) -> Result<Transfer, TransferError> {
         let n = feature_rest.len();
-        if reference.len() != n {
-            return Err(TransferError::Count {
-                field: "reference_points",
-                expected: n,
-                got: reference.len(),
-            });
-        }
-        if let Some(index) = reference
-            .iter()
-            .position(|p| !p[0].is_finite() || !p[1].is_finite())
-        {
-            return Err(TransferError::NonFinite {
-                field: "reference_points",
-                index,
-            });
+        if let Some(r) = reference {
+            check_input("reference_points", n, r, None)?;
         }
         let [a, b] = mouth_corners;
         if a >= n || b >= n || a == b {
@@ -118,14 +140,15 @@ impl Transfer {
         }
         // Orthonormalise up against right.
         let up = normalize_or(sub(up0, scale(right, dot(up0, right))), up0);
-        let scale_v = match scale_override {
-            Some(s) if s.is_finite() && s > 0.0 => s,
-            Some(s) => {
+        let scale_v = match (scale_override, reference) {
+            (Some(s), _) if s.is_finite() && s > 0.0 => Some(s),
+            (Some(s), _) => {
                 return Err(TransferError::MouthCorners(format!(
                     "scale = {s} must be positive"
                 )));
             }
-            None => {
+            (None, None) => None,
+            (None, Some(reference)) => {
                 let f2 = ((reference[a][0] - reference[b][0]).powi(2)
                     + (reference[a][1] - reference[b][1]).powi(2))
                 .sqrt();
@@ -141,62 +164,40 @@ impl Transfer {
                         "features {a} and {b} coincide on the mesh in the projection plane, so f3 = 0"
                     )));
                 }
-                f3 / f2
+                Some(f3 / f2)
             }
         };
         Ok(Transfer {
-            reference: reference.to_vec(),
+            features: n,
+            reference: reference.map(<[_]>::to_vec),
             scale: scale_v,
             e_u: right,
             e_v: scale(up, -1.0),
         })
     }
 
-    /// Mesh units per pixel.
-    pub fn scale(&self) -> f64 {
+    /// Mesh units per pixel, when known.
+    pub fn scale(&self) -> Option<f64> {
         self.scale
     }
 
-    /// The neutral reference points, pixels.
-    pub fn reference(&self) -> &[[f64; 2]] {
-        &self.reference
-    }
-
-    fn check(field: &'static str, expected: usize, got: usize) -> Result<(), TransferError> {
-        if got != expected {
-            return Err(TransferError::Count {
-                field,
-                expected,
-                got,
-            });
-        }
-        Ok(())
+    /// The neutral reference points, pixels, when given.
+    pub fn reference(&self) -> Option<&[[f64; 2]]> {
+        self.reference.as_deref()
     }
 
     /// Pixel displacements to 3D displacements (mesh units).
     ///
     /// # Errors
-    /// [`TransferError`] for a wrong count, non-finite values or an
-    /// exaggeration outside `[-10, 10]`.
+    /// [`TransferError`] for a wrong count, non-finite values, an
+    /// exaggeration outside `[-10, 10]`, or an unknown scale.
     pub fn from_displacements(
         &self,
         d: &[[f64; 2]],
         exaggeration: f64,
     ) -> Result<Vec<[f64; 3]>, TransferError> {
-        Self::check("displacements", self.reference.len(), d.len())?;
-        if !(exaggeration.is_finite() && (-10.0..=10.0).contains(&exaggeration)) {
-            return Err(TransferError::Exaggeration(exaggeration));
-        }
-        if let Some(index) = d
-            .iter()
-            .position(|p| !p[0].is_finite() || !p[1].is_finite())
-        {
-            return Err(TransferError::NonFinite {
-                field: "displacements",
-                index,
-            });
-        }
-        let s = self.scale * exaggeration;
+        check_input("displacements", self.features, d, Some(exaggeration))?;
+        let s = self.scale.ok_or(TransferError::Missing("displacements"))? * exaggeration;
         Ok(d.iter()
             .map(|e| [0, 1, 2].map(|k| s * (e[0] * self.e_u[k] + e[1] * self.e_v[k])))
             .collect())
@@ -211,19 +212,14 @@ impl Transfer {
         p: &[[f64; 2]],
         exaggeration: f64,
     ) -> Result<Vec<[f64; 3]>, TransferError> {
-        Self::check("points", self.reference.len(), p.len())?;
-        if let Some(index) = p
-            .iter()
-            .position(|q| !q[0].is_finite() || !q[1].is_finite())
-        {
-            return Err(TransferError::NonFinite {
-                field: "points",
-                index,
-            });
-        }
+        check_input("points", self.features, p, Some(exaggeration))?;
+        let reference = self
+            .reference
+            .as_deref()
+            .ok_or(TransferError::Missing("points"))?;
         let d: Vec<[f64; 2]> = p
             .iter()
-            .zip(&self.reference)
+            .zip(reference)
             .map(|(q, r)| [q[0] - r[0], q[1] - r[1]])
             .collect();
         self.from_displacements(&d, exaggeration)
@@ -239,16 +235,7 @@ impl Transfer {
         d: &[[f64; 3]],
         exaggeration: f64,
     ) -> Result<Vec<[f64; 3]>, TransferError> {
-        Self::check("displacements_3d", self.reference.len(), d.len())?;
-        if !(exaggeration.is_finite() && (-10.0..=10.0).contains(&exaggeration)) {
-            return Err(TransferError::Exaggeration(exaggeration));
-        }
-        if let Some(index) = d.iter().position(|p| p.iter().any(|x| !x.is_finite())) {
-            return Err(TransferError::NonFinite {
-                field: "displacements_3d",
-                index,
-            });
-        }
+        check_input("displacements_3d", self.features, d, Some(exaggeration))?;
         Ok(d.iter().map(|e| scale(*e, exaggeration)).collect())
     }
 }
@@ -260,13 +247,20 @@ mod tests {
     fn two() -> Transfer {
         let rest = [[-2.5, 0.0, 1.0], [2.5, 0.0, 1.0]];
         let reference = [[100.0, 200.0], [150.0, 200.0]];
-        Transfer::new(&reference, &rest, [0, 1], ProjectionFrame::default(), None).unwrap()
+        Transfer::new(
+            Some(&reference),
+            &rest,
+            [0, 1],
+            ProjectionFrame::default(),
+            None,
+        )
+        .unwrap()
     }
 
     #[test]
     fn scale_is_mouth_width_ratio_and_v_flips() {
         let t = two();
-        assert!((t.scale() - 0.1).abs() < 1e-15);
+        assert!((t.scale().unwrap() - 0.1).abs() < 1e-15);
         let d = t
             .from_displacements(&[[10.0, 10.0], [0.0, 0.0]], 2.0)
             .unwrap();

@@ -1,66 +1,13 @@
 //! Integration tests: the real server on 127.0.0.1:0, driven with reqwest.
 
-use reqwest::header::{ACCEPT, CONTENT_TYPE};
+use reqwest::header::CONTENT_TYPE;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 use visage::sample::SampleFace;
-use visage::service::{Config, Shared, app};
+use visage::service::Config;
 
-struct Server {
-    base: String,
-    client: reqwest::Client,
-}
-
-async fn start(config: Config) -> Server {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let state = Shared::new(config);
-    tokio::spawn(async move {
-        axum::serve(listener, app(state)).await.unwrap();
-    });
-    Server {
-        base: format!("http://{addr}"),
-        client: reqwest::Client::new(),
-    }
-}
-
-fn small() -> Config {
-    Config {
-        sample_vertices: 2000,
-        ..Config::default()
-    }
-}
-
-impl Server {
-    fn url(&self, p: &str) -> String {
-        format!("{}{p}", self.base)
-    }
-    async fn create(&self, body: Value) -> (reqwest::StatusCode, Value) {
-        let r = self
-            .client
-            .post(self.url("/v1/sessions"))
-            .json(&body)
-            .send()
-            .await
-            .unwrap();
-        let s = r.status();
-        (s, r.json().await.unwrap_or(Value::Null))
-    }
-    async fn sample(&self) -> String {
-        let (s, v) = self.create(json!({"sample": "face"})).await;
-        assert_eq!(s, 201, "{v}");
-        v["id"].as_str().unwrap().to_string()
-    }
-    async fn frame(&self, id: &str, accept: &str, body: Value) -> reqwest::Response {
-        self.client
-            .post(self.url(&format!("/v1/sessions/{id}/frames")))
-            .header(ACCEPT, accept)
-            .json(&body)
-            .send()
-            .await
-            .unwrap()
-    }
-}
+mod common;
+use common::{small, start};
 
 async fn problem(r: reqwest::Response, status: u16) -> Value {
     assert_eq!(r.status().as_u16(), status);
@@ -72,12 +19,7 @@ async fn problem(r: reqwest::Response, status: u16) -> Value {
 }
 
 fn smile_points(face: &SampleFace) -> Vec<[f64; 2]> {
-    let d = visage::sample::clip_displacements(0.6);
-    face.reference_points
-        .iter()
-        .zip(&d)
-        .map(|(r, d)| [r[0] + d[0] * 20.0, r[1] - d[1] * 20.0])
-        .collect()
+    face.clip_points(0.6)
 }
 
 #[tokio::test]
@@ -254,13 +196,7 @@ async fn multipart_obj_and_glb_round_trip() {
                 .unwrap(),
         )
         .text("config", config.to_string());
-    let r = s
-        .client
-        .post(s.url("/v1/sessions"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let r = s.create_multipart(form).await;
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
     assert_eq!(
@@ -276,13 +212,7 @@ async fn multipart_obj_and_glb_round_trip() {
             reqwest::multipart::Part::bytes(glb.clone()).file_name("face.bin"),
         )
         .text("config", config.to_string());
-    let r = s
-        .client
-        .post(s.url("/v1/sessions"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let r = s.create_multipart(form).await;
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["source_format"], "gltf");
@@ -441,16 +371,7 @@ async fn every_error_status_is_problem_json() {
             "config",
             json!({"features": [0], "mouth_corners": [0, 1]}).to_string(),
         );
-    let v = problem(
-        s.client
-            .post(s.url("/v1/sessions"))
-            .multipart(form)
-            .send()
-            .await
-            .unwrap(),
-        422,
-    )
-    .await;
+    let v = problem(s.create_multipart(form).await, 422).await;
     assert!(
         v["detail"].as_str().unwrap().contains("never reads files"),
         "{v}"
@@ -573,13 +494,7 @@ async fn concurrent_frames_on_one_session() {
     for k in 0..8 {
         let client = s.client.clone();
         let url = s.url(&format!("/v1/sessions/{id}/frames"));
-        let d = visage::sample::clip_displacements(k as f64 * 0.2);
-        let pts: Vec<[f64; 2]> = face
-            .reference_points
-            .iter()
-            .zip(&d)
-            .map(|(r, d)| [r[0] + d[0] * 20.0, r[1] - d[1] * 20.0])
-            .collect();
+        let pts = face.clip_points(k as f64 * 0.2);
         tasks.push(tokio::spawn(async move {
             client
                 .post(url)

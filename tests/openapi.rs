@@ -4,6 +4,8 @@
 use serde_json::Value;
 use std::collections::BTreeSet;
 
+mod common;
+
 fn spec() -> Value {
     serde_yaml::from_str(visage::service::OPENAPI_YAML).expect("openapi.yaml parses")
 }
@@ -178,28 +180,13 @@ fn every_example_validates_against_its_schema() {
 fn real_responses_match_the_schemas() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let state = visage::service::Shared::new(visage::service::Config {
+        let srv = common::start(visage::service::Config {
             sample_vertices: 1500,
             ..Default::default()
-        });
-        tokio::spawn(async move {
-            axum::serve(listener, visage::service::app(state))
-                .await
-                .unwrap()
-        });
-        let c = reqwest::Client::new();
+        })
+        .await;
         let s = spec();
-        let summary: Value = c
-            .post(format!("http://{addr}/v1/sessions"))
-            .json(&serde_json::json!({"sample": "face"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let (_, summary) = srv.create(serde_json::json!({"sample": "face"})).await;
         check(
             &s,
             &s["components"]["schemas"]["SessionSummary"],
@@ -208,12 +195,13 @@ fn real_responses_match_the_schemas() {
         )
         .unwrap();
         let id = summary["id"].as_str().unwrap();
-        let frame: Value = c
-            .post(format!("http://{addr}/v1/sessions/{id}/frames"))
-            .json(&serde_json::json!({"displacements": vec![[1.0, 0.5]; 16]}))
-            .send()
+        let frame: Value = srv
+            .frame(
+                id,
+                "application/json",
+                serde_json::json!({"displacements": vec![[1.0, 0.5]; 16]}),
+            )
             .await
-            .unwrap()
             .json()
             .await
             .unwrap();
@@ -224,8 +212,9 @@ fn real_responses_match_the_schemas() {
             "frame",
         )
         .unwrap();
-        let err: Value = c
-            .get(format!("http://{addr}/v1/sessions/nope"))
+        let err: Value = srv
+            .client
+            .get(srv.url("/v1/sessions/nope"))
             .send()
             .await
             .unwrap()

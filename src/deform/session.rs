@@ -467,28 +467,10 @@ impl DeformationSession {
 
         // Operators.
         let t_ops = Instant::now();
-        let adjacency_counts;
-        let degenerate;
         let shape = match options.domain {
-            Domain::Dual => {
-                let d = DualLaplacian::new(&v0, &triangles, options.boundary);
-                adjacency_counts = (d.adjacency.boundary_edges, d.adjacency.nonmanifold_edges);
-                degenerate = triangles
-                    .iter()
-                    .filter(|t| {
-                        let v = t.map(|i| v0[i as usize]);
-                        let e = [sub(v[1], v[0]), sub(v[2], v[0])];
-                        let l = norm(e[0]).max(norm(e[1]));
-                        norm(crate::geom::cross(e[0], e[1])) <= 1e-12 * l * l
-                    })
-                    .count();
-                Shape::Dual(d)
-            }
+            Domain::Dual => Shape::Dual(DualLaplacian::new(&v0, &triangles, options.boundary)),
             Domain::Primal => {
                 let l = cotan_laplacian(&v0, &triangles, options.cotan_clamp);
-                let adj = crate::laplacian::topology::FaceAdjacency::new(&triangles);
-                adjacency_counts = (adj.boundary_edges, adj.nonmanifold_edges);
-                degenerate = l.degenerate_triangles;
                 let rest = apply(&l.matrix, &v0);
                 Shape::Primal {
                     rows: l.matrix,
@@ -496,13 +478,20 @@ impl DeformationSession {
                 }
             }
         };
-        let colourable = {
-            let adj = match &shape {
-                Shape::Dual(d) => d.adjacency.clone(),
-                Shape::Primal { .. } => crate::laplacian::topology::FaceAdjacency::new(&triangles),
-            };
-            three_colourable(ns, &triangles, &adj)
+        let primal_adjacency;
+        let adjacency = match &shape {
+            Shape::Dual(d) => &d.adjacency,
+            Shape::Primal { .. } => {
+                primal_adjacency = crate::laplacian::topology::FaceAdjacency::new(&triangles);
+                &primal_adjacency
+            }
         };
+        let adjacency_counts = (adjacency.boundary_edges, adjacency.nonmanifold_edges);
+        let degenerate = triangles
+            .iter()
+            .filter(|t| crate::laplacian::is_degenerate(t.map(|i| v0[i as usize])))
+            .count();
+        let colourable = three_colourable(ns, &triangles, adjacency);
         let regularizer = if colourable {
             options.regularizer.max(1e-6)
         } else {
@@ -971,8 +960,8 @@ impl DeformationSession {
             .collect()
     }
 
-    /// Dual-coordinate length drift and flipped faces of `positions`
-    /// (upload order) relative to rest: quality metrics of spec §5.5.
+    /// Faces of `positions` (upload order) whose normal turned by 90° or more
+    /// against rest (spec §5.5: must be 0).
     pub fn flipped_faces(&self, positions: &[[f64; 3]]) -> usize {
         let mut rep = vec![0usize; self.v0.len()];
         for (i, &s) in self.solve_of_upload.iter().enumerate() {

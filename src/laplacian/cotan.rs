@@ -41,14 +41,11 @@ pub fn cotan_laplacian(
     let mut edge_w: Vec<(u32, u32, f64)> = Vec::with_capacity(triangles.len() * 3);
     for t in triangles {
         let v = t.map(|i| positions[i as usize]);
-        let e = [sub(v[2], v[1]), sub(v[0], v[2]), sub(v[1], v[0])]; // e[k] opposite corner k
-        let l2 = e.map(|x| dot(x, x));
-        let lmax2 = l2[0].max(l2[1]).max(l2[2]);
-        let dbl_area = norm(cross(e[0], e[1]));
-        if !(dbl_area > 1e-12 * lmax2) || !dbl_area.is_finite() {
+        if super::is_degenerate(v) {
             degenerate += 1;
             continue;
         }
+        let dbl_area = norm(cross(sub(v[1], v[0]), sub(v[2], v[0])));
         let mut cot = [0.0; 3];
         for k in 0..3 {
             // angle at corner k between edges to the other two corners

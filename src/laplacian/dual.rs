@@ -104,7 +104,7 @@ impl DualLaplacian {
             s / triangles.len().max(1) as f64
         };
         let min_area2 = 1e-6 * mean_edge * mean_edge;
-        let mut tri = TriMat::with_capacity((triangles.len(), n), triangles.len() * 6);
+        let mut entries: Vec<(usize, usize, f64)> = Vec::with_capacity(triangles.len() * 6);
         let (mut row_face, mut h, mut rest) = (Vec::new(), Vec::new(), Vec::new());
         let (mut boundary_rows, mut guarded) = (0, 0);
         for (f, t) in triangles.iter().enumerate() {
@@ -125,8 +125,8 @@ impl DualLaplacian {
                             .copied()
                             .find(|&v| v != e.0 && v != e.1)
                             .unwrap_or(other[0]);
-                        tri.add_triplet(r, pk[k] as usize, w[k] / 3.0);
-                        tri.add_triplet(r, o as usize, -w[k] / 3.0);
+                        entries.push((r, pk[k] as usize, w[k] / 3.0));
+                        entries.push((r, o as usize, -w[k] / 3.0));
                     }
                     let delta = sub(
                         cents[f],
@@ -155,12 +155,12 @@ impl DualLaplacian {
             }
             let k = present.len() as f64;
             for &v in t {
-                tri.add_triplet(r, v as usize, 1.0 / 3.0);
+                entries.push((r, v as usize, 1.0 / 3.0));
             }
             let mut avg = [0.0; 3];
             for &j in &present {
                 for &v in &triangles[j as usize] {
-                    tri.add_triplet(r, v as usize, -1.0 / (3.0 * k));
+                    entries.push((r, v as usize, -1.0 / (3.0 * k)));
                 }
                 avg = crate::geom::add(avg, scale(cents[j as usize], 1.0 / k));
             }
@@ -170,12 +170,12 @@ impl DualLaplacian {
             boundary_rows += 1;
         }
         let rows_n = row_face.len();
-        let mut tri2 = TriMat::with_capacity((rows_n, n), tri.nnz());
-        for (v, (r, c)) in tri.triplet_iter() {
-            tri2.add_triplet(r, c, *v);
+        let mut tri = TriMat::with_capacity((rows_n, n), entries.len());
+        for (r, c, v) in entries {
+            tri.add_triplet(r, c, v);
         }
         DualLaplacian {
-            rows: tri2.to_csr(),
+            rows: tri.to_csr(),
             row_face,
             h,
             rest,

@@ -142,6 +142,7 @@ impl From<TransferError> for ApiError {
             TransferError::MouthCorners(_) => "mouth_corners".into(),
             TransferError::Frame => "options.projection".into(),
             TransferError::Exaggeration(_) => "exaggeration".into(),
+            TransferError::Missing(_) => "reference_points".into(),
         };
         ApiError::invalid(e.to_string()).at(field)
     }

@@ -84,8 +84,7 @@ fn new_id() -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
-fn to_index_list(field: &'static str, v: &[u64]) -> Vec<usize> {
-    let _ = field;
+fn to_index_list(v: &[u64]) -> Vec<usize> {
     v.iter()
         .map(|&x| usize::try_from(x).unwrap_or(usize::MAX))
         .collect()
@@ -150,7 +149,7 @@ fn build(
         (None, None, Some("face")) => {
             let face = sample.ok_or_else(|| ApiError::internal("sample missing"))?;
             let features = match &req.features {
-                Some(f) => to_index_list("features", f),
+                Some(f) => to_index_list(f),
                 None => face.features.clone(),
             };
             let reference = req.reference_points.clone().or_else(|| {
@@ -181,15 +180,12 @@ fn build(
                 (Some(_), Some(_)) => return Err(ApiError::invalid("give the mesh either as the multipart part 'mesh' or as the JSON field 'mesh', not both").at("mesh")),
                 (None, None) => return Err(ApiError::invalid("a mesh is required: the JSON field 'mesh', a multipart part 'mesh', or \"sample\": \"face\"").at("mesh")),
             };
-            let features = to_index_list(
-                "features",
-                req.features.as_deref().ok_or_else(|| {
-                    ApiError::invalid(
-                        "features is required: the feature vertex indices, in upload order",
-                    )
-                    .at("features")
-                })?,
-            );
+            let features = to_index_list(req.features.as_deref().ok_or_else(|| {
+                ApiError::invalid(
+                    "features is required: the feature vertex indices, in upload order",
+                )
+                .at("features")
+            })?);
             let mouth = req.mouth_corners.ok_or_else(|| {
                 ApiError::invalid(
                     "mouth_corners is required: two positions in features (e.g. [12, 13])",
@@ -220,7 +216,7 @@ fn build(
     let anchors = req
         .anchors
         .as_deref()
-        .map(|a| to_index_list("anchors", a))
+        .map(to_index_list)
         .unwrap_or_default();
     if anchors.len() > mesh.positions.len() {
         return Err(
@@ -228,21 +224,13 @@ fn build(
         );
     }
     let session = DeformationSession::new(&mesh, &features, &anchors, options)?;
-    let transfer = match &reference {
-        Some(r) => Some(Transfer::new(
-            r,
-            &session.feature_rest(),
-            mouth,
-            projection,
-            scale,
-        )?),
-        None => {
-            if mouth[0] >= features.len() || mouth[1] >= features.len() || mouth[0] == mouth[1] {
-                return Err(ApiError::invalid(format!("mouth_corners = {mouth:?} must be two different positions in the {}-entry features list", features.len())).at("mouth_corners"));
-            }
-            None
-        }
-    };
+    let transfer = Transfer::new(
+        reference.as_deref(),
+        &session.feature_rest(),
+        mouth,
+        projection,
+        scale,
+    )?;
     let id = new_id();
     let s = session.summary();
     let bytes = s.session_bytes
@@ -279,7 +267,6 @@ fn build(
         id,
         session,
         transfer,
-        scale,
         mesh,
         gltf,
         summary,
@@ -480,49 +467,19 @@ pub struct FrameRequest {
 /// 422 naming the field.
 pub fn frame_displacements(e: &SessionEntry, f: &FrameRequest) -> Result<Vec<[f64; 3]>, ApiError> {
     let r = f.exaggeration.unwrap_or(1.0);
-    let given = [
-        f.points.is_some(),
-        f.displacements.is_some(),
-        f.displacements_3d.is_some(),
-    ]
-    .iter()
-    .filter(|x| **x)
-    .count();
-    if given != 1 {
-        return Err(ApiError::invalid(format!(
-            "give exactly one of points, displacements, displacements_3d ({given} given)"
-        )));
-    }
-    let n = e.session.feature_count();
-    if let Some(d) = &f.displacements_3d {
-        let t = match &e.transfer {
-            Some(t) => t.from_displacements_3d(d, r)?,
-            None => {
-                if d.len() != n {
-                    return Err(ApiError::invalid(format!(
-                        "displacements_3d has {} entries but the session has {n} features",
-                        d.len()
-                    ))
-                    .at("displacements_3d"));
-                }
-                if !(r.is_finite() && (-10.0..=10.0).contains(&r)) {
-                    return Err(ApiError::invalid(format!(
-                        "exaggeration = {r} must be finite and in [-10, 10]"
-                    ))
-                    .at("exaggeration"));
-                }
-                d.iter().map(|x| x.map(|v| v * r)).collect()
-            }
-        };
-        return Ok(t);
-    }
-    let Some(t) = &e.transfer else {
-        return Err(ApiError::invalid("this session was created without reference_points, so only displacements_3d frames are possible").at("reference_points"));
-    };
-    if let Some(p) = &f.points {
-        return Ok(t.from_points(p, r)?);
-    }
-    Ok(t.from_displacements(f.displacements.as_deref().unwrap_or(&[]), r)?)
+    let t = &e.transfer;
+    Ok(match (&f.points, &f.displacements, &f.displacements_3d) {
+        (Some(p), None, None) => t.from_points(p, r)?,
+        (None, Some(d), None) => t.from_displacements(d, r)?,
+        (None, None, Some(d)) => t.from_displacements_3d(d, r)?,
+        (p, d, d3) => {
+            let given =
+                usize::from(p.is_some()) + usize::from(d.is_some()) + usize::from(d3.is_some());
+            return Err(ApiError::invalid(format!(
+                "give exactly one of points, displacements, displacements_3d ({given} given)"
+            )));
+        }
+    })
 }
 
 /// Solves one frame on the blocking pool, continuing the nearest stream.

@@ -15,10 +15,8 @@ pub struct SessionEntry {
     pub id: String,
     /// The factored system.
     pub session: DeformationSession,
-    /// 2D→3D mapping (absent when no reference points were given).
-    pub transfer: Option<Transfer>,
-    /// Mesh units per pixel given explicitly, when there are no reference points.
-    pub scale: Option<f64>,
+    /// 2D→3D mapping (3D displacements only when no reference points were given).
+    pub transfer: Transfer,
     /// The uploaded mesh (triangles and UVs for GLB output).
     pub mesh: Mesh,
     /// The uploaded glTF asset, when the upload was glTF.
