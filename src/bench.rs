@@ -253,6 +253,22 @@ fn table(rows: &[Row]) -> String {
     s
 }
 
+/// AMD against geometric nested dissection on the procedural faces up to
+/// 50k vertices (the orderings compete; AMD is the default).
+fn ordering_table(sizes: &[usize]) -> String {
+    use crate::deform::Ordering;
+    let mut s = String::from("\nFill-reducing ordering (procedural faces up to 50k)\n\n| mesh | ordering | symbolic ms | numeric ms | factor nnz | n×3 solve ms |\n|---|---|---:|---:|---:|---:|\n");
+    for &n in sizes.iter().filter(|&&n| n <= 50_000) {
+        let face = SampleFace::new(n);
+        for ordering in [Ordering::Amd, Ordering::NestedDissection] {
+            let Ok(session) = DeformationSession::new(&face.mesh, &face.features, &[], DeformOptions { ordering, ..Default::default() }) else { continue };
+            let f = session.factor();
+            let _ = writeln!(s, "| sample face {}k | {ordering:?} | {:.1} | {:.1} | {} | {:.2} |", n / 1000, f.symbolic_ms, f.numeric_ms, f.nnz(), bare_solve_ms(&session));
+        }
+    }
+    s
+}
+
 /// Fidelity of 16-feature transfer against the ICT expressions.
 fn ict_fidelity(
     dir: &Path,
@@ -406,6 +422,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
         }
     }
     out.push_str(&table(&rows));
+    out.push_str(&ordering_table(sizes));
     for f in files {
         let path = Path::new(f);
         let Some(dir) = path.parent().map(|p| p.join("expressions")) else {

@@ -143,7 +143,7 @@ impl SampleFace {
                         }
                         if below {
                             let t = 1.0 - (x / MOUTH_HALF).powi(2);
-                            y -= 0.12 * h + 0.05 * t.max(0.0);
+                            y -= h * (0.12 + 0.25 * t.max(0.0));
                         }
                     } else if !border {
                         x += (rng.next() - 0.5) * 0.5 * h;
@@ -298,6 +298,18 @@ pub fn clip_displacements(t: f64) -> Vec<[f64; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn height_field_has_no_folded_triangle_at_any_resolution() {
+        for n in [600, 5000, 40_000] {
+            let f = SampleFace::new(n);
+            for t in &f.mesh.triangles {
+                let v = t.map(|i| f.mesh.positions[i as usize]);
+                let nz = (v[1][0] - v[0][0]) * (v[2][1] - v[0][1]) - (v[1][1] - v[0][1]) * (v[2][0] - v[0][0]);
+                assert!(nz > 0.0, "{n} vertices: triangle {t:?} is folded or flat in XY");
+            }
+        }
+    }
 
     #[test]
     fn face_is_valid_irregular_and_has_distinct_features() {

@@ -64,6 +64,15 @@ impl Factor {
     /// [`FactorError`] when the matrix is not positive definite or memory
     /// runs out.
     pub fn new(upper: &CsMat<f64>) -> Result<Factor, FactorError> {
+        Self::with_ordering(upper, None)
+    }
+
+    /// Factors with a caller-chosen fill-reducing permutation (`perm[new] =
+    /// old`), or faer's AMD when `None`.
+    ///
+    /// # Errors
+    /// As [`Factor::new`].
+    pub fn with_ordering(upper: &CsMat<f64>, perm: Option<&[usize]>) -> Result<Factor, FactorError> {
         let n = upper.rows();
         let csc;
         let upper = if upper.is_csc() {
@@ -77,10 +86,21 @@ impl Factor {
         let sym =
             SymbolicSparseColMatRef::new_checked(n, n, indptr.raw_storage(), None, upper.indices());
         let mat = SparseColMatRef::new(sym, upper.data());
+        let inverse: Option<Vec<usize>> = perm.map(|p| {
+            let mut inv = vec![0; p.len()];
+            for (new, &old) in p.iter().enumerate() {
+                inv[old] = new;
+            }
+            inv
+        });
+        let ordering = match (perm, &inverse) {
+            (Some(p), Some(inv)) if p.len() == n => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(p, inv, n)),
+            _ => SymmetricOrdering::Amd,
+        };
         let symbolic = factorize_symbolic_cholesky(
             sym,
             Side::Upper,
-            SymmetricOrdering::Amd,
+            ordering,
             CholeskySymbolicParams::default(),
         )
         .map_err(|_| FactorError::OutOfMemory)?;

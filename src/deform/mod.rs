@@ -19,6 +19,7 @@
 
 mod anderson;
 pub mod factor;
+pub mod ordering;
 mod session;
 
 pub use session::{DeformationSession, SessionSummary, Workspace};
@@ -47,6 +48,17 @@ pub enum ConstraintKind {
     Soft,
     /// Handles eliminated from the unknowns: features land exactly.
     Hard,
+}
+
+/// Fill-reducing ordering of the normal matrix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Ordering {
+    /// faer's approximate minimum degree.
+    #[default]
+    Amd,
+    /// Geometric nested dissection on the vertex positions.
+    NestedDissection,
 }
 
 /// Session options; every field has the spec's default.
@@ -78,6 +90,8 @@ pub struct DeformOptions {
     pub anderson_memory: usize,
     /// Clamp cotangents to `[−c, c]` in the primal domain (spec: 19.1).
     pub cotan_clamp: Option<f64>,
+    /// Fill-reducing ordering for the factorisation.
+    pub ordering: Ordering,
 }
 
 impl Default for DeformOptions {
@@ -94,6 +108,7 @@ impl Default for DeformOptions {
             weld_tolerance: 1e-6,
             anderson_memory: 5,
             cotan_clamp: None,
+            ordering: Ordering::Amd,
         }
     }
 }

@@ -559,7 +559,13 @@ impl DeformationSession {
         drop(blocks);
         let assembly_ms = t_asm.elapsed().as_secs_f64() * 1e3;
 
-        let factor = Factor::new(&upper)?;
+        let factor = match options.ordering {
+            super::Ordering::Amd => Factor::new(&upper)?,
+            super::Ordering::NestedDissection => {
+                let coords: Vec<[f64; 3]> = free_of.iter().zip(&v0).filter(|(f, _)| **f != u32::MAX).map(|(_, p)| *p).collect();
+                Factor::with_ordering(&upper, Some(&super::ordering::nested_dissection(&upper, &coords)))?
+            }
+        };
         drop(upper);
         let tolerance = options.tolerance * diagonal;
         let (boundary_edges, nonmanifold_edges) = adjacency_counts;
