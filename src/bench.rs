@@ -257,13 +257,33 @@ fn table(rows: &[Row]) -> String {
 /// 50k vertices (the orderings compete; AMD is the default).
 fn ordering_table(sizes: &[usize]) -> String {
     use crate::deform::Ordering;
-    let mut s = String::from("\nFill-reducing ordering (procedural faces up to 50k)\n\n| mesh | ordering | symbolic ms | numeric ms | factor nnz | n×3 solve ms |\n|---|---|---:|---:|---:|---:|\n");
+    let mut s = String::from(
+        "\nFill-reducing ordering (procedural faces up to 50k)\n\n| mesh | ordering | symbolic ms | numeric ms | factor nnz | n×3 solve ms |\n|---|---|---:|---:|---:|---:|\n",
+    );
     for &n in sizes.iter().filter(|&&n| n <= 50_000) {
         let face = SampleFace::new(n);
         for ordering in [Ordering::Amd, Ordering::NestedDissection] {
-            let Ok(session) = DeformationSession::new(&face.mesh, &face.features, &[], DeformOptions { ordering, ..Default::default() }) else { continue };
+            let Ok(session) = DeformationSession::new(
+                &face.mesh,
+                &face.features,
+                &[],
+                DeformOptions {
+                    ordering,
+                    ..Default::default()
+                },
+            ) else {
+                continue;
+            };
             let f = session.factor();
-            let _ = writeln!(s, "| sample face {}k | {ordering:?} | {:.1} | {:.1} | {} | {:.2} |", n / 1000, f.symbolic_ms, f.numeric_ms, f.nnz(), bare_solve_ms(&session));
+            let _ = writeln!(
+                s,
+                "| sample face {}k | {ordering:?} | {:.1} | {:.1} | {} | {:.2} |",
+                n / 1000,
+                f.symbolic_ms,
+                f.numeric_ms,
+                f.nnz(),
+                bare_solve_ms(&session)
+            );
         }
     }
     s
@@ -476,29 +496,35 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
         tokio::spawn(async move {
             let _ = axum::serve(listener, crate::service::app(state)).await;
         });
-        async fn request(stream: &mut BufReader<tokio::net::TcpStream>, method: &str, path: &str, accept: &str, body: &str) -> Result<(u16, Vec<u8>), String> {
+        async fn request(stream: &mut BufReader<tokio::net::TcpStream>, method: &str, path: &str, accept: &str, body: &str) -> Result<(u16, Vec<u8>, f64, f64), String> {
             let req = format!("{method} {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nAccept: {accept}\r\nContent-Length: {}\r\n\r\n{body}", body.len());
             stream.get_mut().write_all(req.as_bytes()).await.map_err(|e| e.to_string())?;
             let mut line = String::new();
             stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
             let status: u16 = line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).ok_or("bad status line")?;
             let mut len = 0usize;
+            let (mut iters, mut solve_ms) = (0.0, 0.0);
             loop {
                 line.clear();
                 stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
                 if line == "\r\n" || line.is_empty() {
                     break;
                 }
-                if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                let lower = line.to_ascii_lowercase();
+                if let Some(v) = lower.strip_prefix("content-length:") {
                     len = v.trim().parse().unwrap_or(0);
+                } else if let Some(v) = lower.strip_prefix("x-iterations:") {
+                    iters = v.trim().parse().unwrap_or(0.0);
+                } else if let Some(v) = lower.strip_prefix("x-solve-ms:") {
+                    solve_ms = v.trim().parse().unwrap_or(0.0);
                 }
             }
             let mut body = vec![0u8; len];
             stream.read_exact(&mut body).await.map_err(|e| e.to_string())?;
-            Ok((status, body))
+            Ok((status, body, iters, solve_ms))
         }
         let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
-        let (status, body) = request(&mut s, "POST", "/v1/sessions", "application/json", r#"{"sample":"face"}"#).await?;
+        let (status, body, _, _) = request(&mut s, "POST", "/v1/sessions", "application/json", r#"{"sample":"face"}"#).await?;
         if status != 201 {
             return Err(format!("create: {status} {}", String::from_utf8_lossy(&body)));
         }
@@ -515,30 +541,38 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
             tasks.push(tokio::spawn(async move {
                 let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
                 let mut lat = Vec::new();
+                let mut solves = Vec::new();
                 for k in 0..per {
                     let tt = (c * per + k) as f64 / 25.0 % sample::CLIP_SECONDS;
                     let pts = face.clip_points(tt);
                     let body = serde_json::json!({ "points": pts }).to_string();
                     let t1 = Instant::now();
-                    let (status, b) = request(&mut s, "POST", &format!("/v1/sessions/{id}/frames"), "application/octet-stream", &body).await?;
+                    let (status, b, iters, solve_ms) = request(&mut s, "POST", &format!("/v1/sessions/{id}/frames"), "application/octet-stream", &body).await?;
                     if status != 200 {
                         return Err(format!("frame: {status} {}", String::from_utf8_lossy(&b)));
                     }
                     lat.push(ms(t1));
+                    solves.push((iters, solve_ms));
                 }
-                Ok::<Vec<f64>, String>(lat)
+                Ok::<(Vec<f64>, Vec<(f64, f64)>), String>((lat, solves))
             }));
         }
         let mut all = Vec::new();
+        let mut solves = Vec::new();
         for t in tasks {
-            all.extend(t.await.map_err(|e| e.to_string())??);
+            let (l, s) = t.await.map_err(|e| e.to_string())??;
+            all.extend(l);
+            solves.extend(s);
         }
+        let mean_iters = solves.iter().map(|s| s.0).sum::<f64>() / solves.len().max(1) as f64;
+        let mut solve_ms: Vec<f64> = solves.iter().map(|s| s.1).collect();
+        let solve_med = percentile(&mut solve_ms, 0.5);
         let secs = t.elapsed().as_secs_f64();
         let n = all.len();
         let med = percentile(&mut all.clone(), 0.5);
         let p95 = percentile(&mut all, 0.95);
         Ok(format!(
-            "\nHTTP load: sample face ({vertices} vertices), {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| frames | seconds | frames/s | latency median ms | latency p95 ms |\n|---:|---:|---:|---:|---:|\n| {n} | {secs:.2} | {:.0} | {med:.2} | {p95:.2} |\n",
+            "\nHTTP load: sample face ({vertices} vertices), {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| frames | seconds | frames/s | latency median ms | latency p95 ms | solves per frame | server solve median ms |\n|---:|---:|---:|---:|---:|---:|---:|\n| {n} | {secs:.2} | {:.0} | {med:.2} | {p95:.2} | {mean_iters:.2} | {solve_med:.2} |\n",
             n as f64 / secs
         ))
     })

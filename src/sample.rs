@@ -305,8 +305,12 @@ mod tests {
             let f = SampleFace::new(n);
             for t in &f.mesh.triangles {
                 let v = t.map(|i| f.mesh.positions[i as usize]);
-                let nz = (v[1][0] - v[0][0]) * (v[2][1] - v[0][1]) - (v[1][1] - v[0][1]) * (v[2][0] - v[0][0]);
-                assert!(nz > 0.0, "{n} vertices: triangle {t:?} is folded or flat in XY");
+                let nz = (v[1][0] - v[0][0]) * (v[2][1] - v[0][1])
+                    - (v[1][1] - v[0][1]) * (v[2][0] - v[0][0]);
+                assert!(
+                    nz > 0.0,
+                    "{n} vertices: triangle {t:?} is folded or flat in XY"
+                );
             }
         }
     }

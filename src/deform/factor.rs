@@ -72,7 +72,10 @@ impl Factor {
     ///
     /// # Errors
     /// As [`Factor::new`].
-    pub fn with_ordering(upper: &CsMat<f64>, perm: Option<&[usize]>) -> Result<Factor, FactorError> {
+    pub fn with_ordering(
+        upper: &CsMat<f64>,
+        perm: Option<&[usize]>,
+    ) -> Result<Factor, FactorError> {
         let n = upper.rows();
         let csc;
         let upper = if upper.is_csc() {
@@ -94,7 +97,9 @@ impl Factor {
             inv
         });
         let ordering = match (perm, &inverse) {
-            (Some(p), Some(inv)) if p.len() == n => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(p, inv, n)),
+            (Some(p), Some(inv)) if p.len() == n => {
+                SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(p, inv, n))
+            }
             _ => SymmetricOrdering::Amd,
         };
         let symbolic = factorize_symbolic_cholesky(

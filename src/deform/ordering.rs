@@ -78,9 +78,13 @@ pub fn nested_dissection(upper: &CsMat<f64>, coords: &[[f64; 3]]) -> Vec<usize> 
                 hi[k] = hi[k].max(p[k]);
             }
         }
-        let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
+        let axis = (0..3)
+            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+            .unwrap_or(0);
         let mid = set.len() / 2;
-        set.select_nth_unstable_by(mid, |&a, &b| coords[a as usize][axis].total_cmp(&coords[b as usize][axis]));
+        set.select_nth_unstable_by(mid, |&a, &b| {
+            coords[a as usize][axis].total_cmp(&coords[b as usize][axis])
+        });
         let right = set.split_off(mid);
         let mut left = set;
         let (id_l, id_r) = (next_id, next_id + 1);
@@ -91,10 +95,18 @@ pub fn nested_dissection(upper: &CsMat<f64>, coords: &[[f64; 3]]) -> Vec<usize> 
         for &v in &right {
             part[v as usize] = id_r;
         }
-        let touches = |v: u32, other: u32, part: &[u32]| adj[start[v as usize]..start[v as usize + 1]].iter().any(|&u| part[u as usize] == other);
+        let touches = |v: u32, other: u32, part: &[u32]| {
+            adj[start[v as usize]..start[v as usize + 1]]
+                .iter()
+                .any(|&u| part[u as usize] == other)
+        };
         let sep_l = left.iter().filter(|&&v| touches(v, id_r, &part)).count();
         let sep_r = right.iter().filter(|&&v| touches(v, id_l, &part)).count();
-        let (mut from, keep, other) = if sep_l <= sep_r { (left, right, id_r) } else { (right, std::mem::take(&mut left), id_l) };
+        let (mut from, keep, other) = if sep_l <= sep_r {
+            (left, right, id_r)
+        } else {
+            (right, std::mem::take(&mut left), id_l)
+        };
         let mut sep = Vec::new();
         from.retain(|&v| {
             let s = touches(v, other, &part);
@@ -112,7 +124,14 @@ pub fn nested_dissection(upper: &CsMat<f64>, coords: &[[f64; 3]]) -> Vec<usize> 
 }
 
 /// Orders a leaf part with faer's AMD on its induced subgraph.
-fn amd_leaf(set: &[u32], start: &[usize], adj: &[u32], part: &mut [u32], next_id: &mut u32, out: &mut Vec<usize>) {
+fn amd_leaf(
+    set: &[u32],
+    start: &[usize],
+    adj: &[u32],
+    part: &mut [u32],
+    next_id: &mut u32,
+    out: &mut Vec<usize>,
+) {
     use faer::dyn_stack::{MemBuffer, MemStack};
     let id = *next_id;
     *next_id += 1;
@@ -125,7 +144,12 @@ fn amd_leaf(set: &[u32], start: &[usize], adj: &[u32], part: &mut [u32], next_id
     let mut col_ptr = vec![0usize; m + 1];
     let mut rows: Vec<usize> = Vec::new();
     for (j, &v) in set.iter().enumerate() {
-        let mut c: Vec<usize> = adj[start[v as usize]..start[v as usize + 1]].iter().filter(|&&u| part[u as usize] == id).filter_map(|u| local.get(u).copied()).filter(|&i| i < j).collect();
+        let mut c: Vec<usize> = adj[start[v as usize]..start[v as usize + 1]]
+            .iter()
+            .filter(|&&u| part[u as usize] == id)
+            .filter_map(|u| local.get(u).copied())
+            .filter(|&i| i < j)
+            .collect();
         c.push(j);
         c.sort_unstable();
         c.dedup();
@@ -135,8 +159,17 @@ fn amd_leaf(set: &[u32], start: &[usize], adj: &[u32], part: &mut [u32], next_id
     let sym = faer::sparse::SymbolicSparseColMatRef::new_checked(m, m, &col_ptr, None, &rows);
     let mut perm = vec![0usize; m];
     let mut inv = vec![0usize; m];
-    let mut buf = MemBuffer::new(faer::sparse::linalg::amd::order_scratch::<usize>(m, rows.len()));
-    match faer::sparse::linalg::amd::order(&mut perm, &mut inv, sym, Default::default(), MemStack::new(&mut buf)) {
+    let mut buf = MemBuffer::new(faer::sparse::linalg::amd::order_scratch::<usize>(
+        m,
+        rows.len(),
+    ));
+    match faer::sparse::linalg::amd::order(
+        &mut perm,
+        &mut inv,
+        sym,
+        Default::default(),
+        MemStack::new(&mut buf),
+    ) {
         Ok(_) => out.extend(perm.iter().map(|&k| set[k] as usize)),
         Err(_) => out.extend(set.iter().map(|&v| v as usize)),
     }
@@ -174,7 +207,17 @@ mod tests {
             inv[b] = a;
         }
         let wrong = crate::deform::factor::Factor::with_ordering(&upper, Some(&inv)).unwrap();
-        assert!(nd.nnz() * 2 < wrong.nnz(), "nd {} inverse {}", nd.nnz(), wrong.nnz());
-        assert!(nd.nnz() * 2 < amd.nnz() * 3, "nd {} amd {}", nd.nnz(), amd.nnz());
+        assert!(
+            nd.nnz() * 2 < wrong.nnz(),
+            "nd {} inverse {}",
+            nd.nnz(),
+            wrong.nnz()
+        );
+        assert!(
+            nd.nnz() * 2 < amd.nnz() * 3,
+            "nd {} amd {}",
+            nd.nnz(),
+            amd.nnz()
+        );
     }
 }

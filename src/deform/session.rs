@@ -562,8 +562,16 @@ impl DeformationSession {
         let factor = match options.ordering {
             super::Ordering::Amd => Factor::new(&upper)?,
             super::Ordering::NestedDissection => {
-                let coords: Vec<[f64; 3]> = free_of.iter().zip(&v0).filter(|(f, _)| **f != u32::MAX).map(|(_, p)| *p).collect();
-                Factor::with_ordering(&upper, Some(&super::ordering::nested_dissection(&upper, &coords)))?
+                let coords: Vec<[f64; 3]> = free_of
+                    .iter()
+                    .zip(&v0)
+                    .filter(|(f, _)| **f != u32::MAX)
+                    .map(|(_, p)| *p)
+                    .collect();
+                Factor::with_ordering(
+                    &upper,
+                    Some(&super::ordering::nested_dissection(&upper, &coords)),
+                )?
             }
         };
         drop(upper);
@@ -845,11 +853,16 @@ impl DeformationSession {
             && !zero
             && let Some(gamma) = ws.motion.fit(&dc)
         {
-            for (k, dv) in ws.motion.dv.iter().enumerate() {
-                for (s, &f) in self.free_of.iter().enumerate() {
-                    if f != u32::MAX {
-                        for a in 0..3 {
-                            ws.x[3 * f as usize + a] += gamma[k] * dv[3 * s + a];
+            for (g, dv) in gamma.iter().zip(&ws.motion.dv) {
+                if n == self.v0.len() {
+                    // all vertices free: the unknowns are the solve vertices in order
+                    ws.x.iter_mut().zip(dv).for_each(|(x, d)| *x += g * d);
+                } else {
+                    for (s, &f) in self.free_of.iter().enumerate() {
+                        if f != u32::MAX {
+                            for a in 0..3 {
+                                ws.x[3 * f as usize + a] += g * dv[3 * s + a];
+                            }
                         }
                     }
                 }
