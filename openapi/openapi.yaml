@@ -230,6 +230,62 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
+  /v1/sessions/{id}/animations:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    post:
+      summary: Deform a whole clip and return it as one animated GLB
+      description: |
+        Frames are solved in order with warm starts (long clips in one warm-chained chunk per core). Output by
+        `Accept` (default model/gltf-binary): one GLB holding the neutral mesh (the uploaded asset for GLB
+        uploads) with morph targets and an animation of the morph weights at `fps`, linear between keys;
+        application/octet-stream (every frame's little-endian f32 x, y, z per vertex, back to back; `x-frame-count`);
+        or application/json. Encoding `frames` stores one morph target per frame (exact); `basis` (default)
+        a truncated SVD whose largest vertex error stays within `tolerance` × bounding-box diagonal, reported in
+        `x-max-error`. Targets whose vertices mostly do not move use sparse accessors; meshes that do not move at
+        all get no targets.
+      operationId: postAnimation
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/AnimationRequest'}
+            example:
+              fps: 25
+              encoding: basis
+              tolerance: 1.0e-4
+              frames:
+                - {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-4, -3], [4, -3], [0, -1], [0, 5]]}
+                - {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-8, -6], [8, -6], [0, -2], [0, 10]], exaggeration: 1.5}
+      responses:
+        '200':
+          description: The clip.
+          headers:
+            x-frame-count: {schema: {type: integer}, description: "Frames in the clip."}
+            x-vertex-count: {schema: {type: integer}, description: "Vertices per frame (binary output)."}
+            x-morph-targets: {schema: {type: integer}, description: "Morph targets in the GLB."}
+            x-encoding: {schema: {type: string}, description: "frames or basis."}
+            x-max-error: {schema: {type: string}, description: "Largest vertex error of the GLB against the solved frames, mesh units."}
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+            application/octet-stream:
+              schema: {type: string, contentMediaType: application/octet-stream}
+            application/json:
+              schema:
+                type: object
+                required: [fps, frames]
+                properties:
+                  fps: {type: number}
+                  frames: {type: array, items: {$ref: '#/components/schemas/FrameResult'}}
+              example: {fps: 25, frames: [{positions: [0.0, 0.0, 0.0], stats: {iterations: 1, max_move: 1.0e-6, max_feature_error: 2.0e-6, converged: true, solve_ms: 3.4}}]}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '406': {$ref: '#/components/responses/NotAcceptable'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMedia'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
 components:
   parameters:
     SessionId:
@@ -392,6 +448,16 @@ components:
         displacements_3d: {type: array, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "Feature displacements in mesh units."}
         exaggeration: {type: number, description: "Exaggeration ratio r (default 1, in [-10, 10])."}
         warm_start: {type: boolean, description: "Start from the nearest recent frame (default true)."}
+    AnimationRequest:
+      type: object
+      required: [frames]
+      additionalProperties: false
+      properties:
+        fps: {type: number, description: "Frames per second (default 25)."}
+        frames: {type: array, items: {$ref: '#/components/schemas/FrameRequest'}, description: "At most VISAGE_MAX_ANIMATION_FRAMES (default 3000) entries."}
+        encoding: {type: string, enum: [frames, basis], description: "Morph-target encoding (default basis)."}
+        tolerance: {type: number, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
+        exaggeration: {type: number, description: "Exaggeration for frames that give none (default 1)."}
     FrameStats:
       type: object
       required: [iterations, max_move, max_feature_error, converged, solve_ms]

@@ -253,6 +253,64 @@ fn table(rows: &[Row]) -> String {
     s
 }
 
+/// Animated GLB of a clip of the sample face: solve time, encoding time,
+/// size and largest vertex error of both encodings.
+pub fn animation_table(vertices: usize, frames: usize) -> String {
+    use crate::animation::{MorphSet, solve_clip};
+    let face = SampleFace::new(vertices);
+    let Ok(session) =
+        DeformationSession::new(&face.mesh, &face.features, &[], DeformOptions::default())
+    else {
+        return String::new();
+    };
+    let disps: Vec<Vec<[f64; 3]>> = (0..frames)
+        .map(|k| sample::clip_displacements(k as f64 / 25.0 % sample::CLIP_SECONDS))
+        .collect();
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let t = Instant::now();
+    let Ok(solved) = solve_clip(&session, &disps, threads) else {
+        return String::new();
+    };
+    let solve_ms = ms(t);
+    let t1 = Instant::now();
+    let Ok(_) = solve_clip(&session, &disps, 1) else {
+        return String::new();
+    };
+    let solve1_ms = ms(t1);
+    let positions: Vec<Vec<[f64; 3]>> = solved.into_iter().map(|f| f.positions).collect();
+    let rest = session.rest_positions();
+    let diag = session.summary().diagonal;
+    let mut s = format!(
+        "\nAnimation: sample face {} vertices, {frames} frames at 25 fps; solving the clip took {solve1_ms:.0} ms on 1 thread, {solve_ms:.0} ms on {threads}\n\n| encoding | morph targets | encode + GLB ms | GLB MB | max vertex error (mesh units) | error / diagonal |\n|---|---:|---:|---:|---:|---:|\n",
+        face.mesh.positions.len()
+    );
+    for (name, build) in [
+        ("frames", None),
+        ("basis (tolerance 1e-4 diag)", Some(1e-4 * diag)),
+    ] {
+        let t = Instant::now();
+        let morph = match build {
+            None => MorphSet::frames(rest, &positions),
+            Some(tol) => MorphSet::basis(rest, &positions, tol),
+        };
+        let Ok(glb) = crate::gltf_out::animated_glb(None, &face.mesh, rest, &morph, 25.0) else {
+            continue;
+        };
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {:.0} | {:.2} | {:.2e} | {:.1e} |",
+            morph.targets.len(),
+            ms(t),
+            glb.len() as f64 / 1e6,
+            morph.max_error,
+            morph.max_error / diag
+        );
+    }
+    s
+}
+
 /// AMD against geometric nested dissection on the procedural faces up to
 /// 50k vertices (the orderings compete; AMD is the default).
 fn ordering_table(sizes: &[usize]) -> String {
@@ -443,6 +501,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     }
     out.push_str(&table(&rows));
     out.push_str(&ordering_table(sizes));
+    out.push_str(&animation_table(13_000, 250));
     for f in files {
         let path = Path::new(f);
         let Some(dir) = path.parent().map(|p| p.join("expressions")) else {

@@ -11,7 +11,7 @@
 //! Units and axes are the upload's (glTF: metres by convention, y up).
 
 use crate::mesh::Mesh;
-use crate::mesh::gltf_in::GltfSource;
+use crate::mesh::gltf_in::{GltfSource, IDENTITY, PrimitiveSlot};
 use serde_json::{Value, json};
 
 /// Errors writing a source asset back (the upload was accepted, so these
@@ -34,9 +34,17 @@ fn f32_bytes(v: impl Iterator<Item = f32>) -> Vec<u8> {
     v.flat_map(f32::to_le_bytes).collect()
 }
 
-/// Serialises a GLB container from a JSON document and a BIN chunk.
-pub fn write_glb(json: &Value, bin: &[u8]) -> Vec<u8> {
-    let mut j = serde_json::to_vec(json).unwrap_or_default();
+/// Serialises a GLB container from a JSON document and its BIN chunk
+/// (buffer 0, whose declared length is set here).
+pub fn write_glb(mut json: Value, bin: &[u8]) -> Vec<u8> {
+    if bin.is_empty() {
+        if let Some(o) = json.as_object_mut() {
+            o.remove("buffers");
+        }
+    } else {
+        json["buffers"] = json!([{"byteLength": padded(bin.len())}]);
+    }
+    let mut j = serde_json::to_vec(&json).unwrap_or_default();
     while j.len() % 4 != 0 {
         j.push(b' ');
     }
@@ -107,6 +115,38 @@ fn add_vec3(doc: &mut Value, bin: &mut Vec<u8>, data: &[[f32; 3]], with_bounds: 
 /// A self-contained GLB of `mesh` with `positions` (upload order), normals
 /// recomputed, the mesh's UVs if it has any.
 pub fn mesh_glb(mesh: &Mesh, positions: &[[f64; 3]]) -> Vec<u8> {
+    let (doc, bin) = mesh_doc(mesh, positions);
+    write_glb(doc, &bin)
+}
+
+/// The GLB for a session's output: the source asset with `positions`
+/// written in when there is one, else a self-contained mesh.
+///
+/// # Errors
+/// As [`source_glb`].
+pub fn glb(
+    src: Option<&GltfSource>,
+    mesh: &Mesh,
+    positions: &[[f64; 3]],
+) -> Result<Vec<u8>, GltfWriteError> {
+    match src {
+        Some(src) => source_glb(src, mesh, positions),
+        None => Ok(mesh_glb(mesh, positions)),
+    }
+}
+
+/// The single primitive of a [`mesh_doc`] document.
+fn own_slot(n: usize) -> PrimitiveSlot {
+    PrimitiveSlot {
+        mesh: 0,
+        primitive: 0,
+        offset: 0,
+        count: n,
+        world: IDENTITY,
+    }
+}
+
+fn mesh_doc(mesh: &Mesh, positions: &[[f64; 3]]) -> (Value, Vec<u8>) {
     let pos: Vec<[f32; 3]> = positions.iter().map(|p| p.map(|x| x as f32)).collect();
     let nrm = mesh.vertex_normals(positions);
     let mut bin = Vec::new();
@@ -148,8 +188,7 @@ pub fn mesh_glb(mesh: &Mesh, positions: &[[f64; 3]]) -> Vec<u8> {
         a.len() - 1
     });
     doc["meshes"] = json!([{"name": "face", "primitives": [{"attributes": attributes, "indices": ia, "mode": 4}]}]);
-    doc["buffers"] = json!([{"byteLength": padded(bin.len())}]);
-    write_glb(&doc, &bin)
+    (doc, bin)
 }
 
 fn padded(n: usize) -> usize {
@@ -174,6 +213,15 @@ pub fn source_glb(
     mesh: &Mesh,
     positions: &[[f64; 3]],
 ) -> Result<Vec<u8>, GltfWriteError> {
+    let (doc, bin) = source_doc(src, mesh, positions)?;
+    Ok(write_glb(doc, &bin))
+}
+
+fn source_doc(
+    src: &GltfSource,
+    mesh: &Mesh,
+    positions: &[[f64; 3]],
+) -> Result<(Value, Vec<u8>), GltfWriteError> {
     let mut doc = src.json.clone();
     // Pack every buffer into buffer 0 (the BIN chunk).
     let mut bin = Vec::new();
@@ -237,8 +285,215 @@ pub fn source_glb(
         prim["attributes"]["POSITION"] = json!(pa);
         prim["attributes"]["NORMAL"] = json!(na);
     }
-    doc["buffers"] = json!([{"byteLength": padded(bin.len())}]);
-    Ok(write_glb(&doc, &bin))
+    Ok((doc, bin))
+}
+
+fn push_view(doc: &mut Value, bin: &mut Vec<u8>, bytes: &[u8], target: Option<u32>) -> usize {
+    let off = push_aligned(bin, bytes);
+    let mut view = json!({"buffer": 0, "byteOffset": off, "byteLength": bytes.len()});
+    if let Some(t) = target {
+        view["target"] = json!(t);
+    }
+    push(doc, "bufferViews", view)
+}
+
+fn push(doc: &mut Value, array: &str, item: Value) -> usize {
+    if !doc[array].is_array() {
+        doc[array] = json!([]);
+    }
+    match doc[array].as_array_mut() {
+        Some(a) => {
+            a.push(item);
+            a.len() - 1
+        }
+        None => 0,
+    }
+}
+
+/// A morph-target accessor: sparse when fewer than half the vertices move.
+fn add_target(doc: &mut Value, bin: &mut Vec<u8>, deltas: &[[f32; 3]]) -> usize {
+    let moving: Vec<u32> = (0..deltas.len() as u32)
+        .filter(|&i| deltas[i as usize] != [0.0; 3])
+        .collect();
+    if moving.len() * 2 >= deltas.len() {
+        return add_vec3(doc, bin, deltas, true);
+    }
+    let (lo, hi) = min_max(deltas);
+    let mut acc =
+        json!({"componentType": 5126, "count": deltas.len(), "type": "VEC3", "min": lo, "max": hi});
+    if !moving.is_empty() {
+        let idx: Vec<u8> = moving.iter().flat_map(|i| i.to_le_bytes()).collect();
+        let vals = f32_bytes(moving.iter().flat_map(|&i| deltas[i as usize]));
+        let iv = push_view(doc, bin, &idx, None);
+        let vv = push_view(doc, bin, &vals, None);
+        acc["sparse"] = json!({"count": moving.len(), "indices": {"bufferView": iv, "componentType": 5125}, "values": {"bufferView": vv}});
+    }
+    push(doc, "accessors", acc)
+}
+
+fn add_scalars(doc: &mut Value, bin: &mut Vec<u8>, v: &[f32], bounds: bool) -> usize {
+    let view = push_view(doc, bin, &f32_bytes(v.iter().copied()), None);
+    let mut acc =
+        json!({"bufferView": view, "componentType": 5126, "count": v.len(), "type": "SCALAR"});
+    if bounds {
+        let lo = v.iter().copied().fold(f32::INFINITY, f32::min);
+        let hi = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        acc["min"] = json!([lo]);
+        acc["max"] = json!([hi]);
+    }
+    push(doc, "accessors", acc)
+}
+
+/// One GLB holding the neutral mesh (the source asset when there is one)
+/// with `morph`'s targets on the deformed primitives and an animation of
+/// the morph weights at `fps`, linear between keys, so a viewer plays the
+/// clip as is. Morph deltas are mapped into each primitive's local frame.
+///
+/// # Errors
+/// As [`source_glb`].
+pub fn animated_glb(
+    src: Option<&GltfSource>,
+    mesh: &Mesh,
+    rest: &[[f64; 3]],
+    morph: &crate::animation::MorphSet,
+    fps: f64,
+) -> Result<Vec<u8>, GltfWriteError> {
+    let (mut doc, mut bin, slots) = match src {
+        Some(s) => {
+            let (d, b) = source_doc(s, mesh, rest)?;
+            (d, b, s.primitives.clone())
+        }
+        None => {
+            let (d, b) = mesh_doc(mesh, rest);
+            (d, b, vec![own_slot(rest.len())])
+        }
+    };
+    let k = morph.targets.len();
+    // meshes none of whose vertices move (eyeballs, teeth) get no targets
+    let moves = |s: &PrimitiveSlot| {
+        morph.targets.iter().any(|t| {
+            t[s.offset..s.offset + s.count]
+                .iter()
+                .any(|d| *d != [0.0; 3])
+        })
+    };
+    let moving: Vec<usize> = slots.iter().filter(|s| moves(s)).map(|s| s.mesh).collect();
+    let slots: Vec<PrimitiveSlot> = slots
+        .into_iter()
+        .filter(|s| moving.contains(&s.mesh))
+        .collect();
+    let mut touched: Vec<usize> = slots.iter().map(|s| s.mesh).collect();
+    touched.sort_unstable();
+    touched.dedup();
+    // existing targets per touched mesh (all primitives of a mesh agree)
+    let existing: Vec<usize> = touched
+        .iter()
+        .map(|&m| {
+            doc["meshes"][m]["primitives"][0]["targets"]
+                .as_array()
+                .map(|t| t.len())
+                .unwrap_or(0)
+        })
+        .collect();
+    for slot in &slots {
+        let inv = inverse(&slot.world).ok_or_else(|| {
+            GltfWriteError(format!("the node matrix of mesh {} is singular", slot.mesh))
+        })?;
+        let lin = inv.fixed_view::<3, 3>(0, 0).into_owned();
+        let mut accs = Vec::with_capacity(k);
+        for t in &morph.targets {
+            let local: Vec<[f32; 3]> = t[slot.offset..slot.offset + slot.count]
+                .iter()
+                .map(|d| {
+                    if *d == [0.0; 3] {
+                        return [0.0; 3];
+                    }
+                    let v = lin
+                        * nalgebra::Vector3::new(f64::from(d[0]), f64::from(d[1]), f64::from(d[2]));
+                    [v[0] as f32, v[1] as f32, v[2] as f32]
+                })
+                .collect();
+            accs.push(add_target(&mut doc, &mut bin, &local));
+        }
+        let prim = &mut doc["meshes"][slot.mesh]["primitives"][slot.primitive];
+        if !prim["targets"].is_array() {
+            prim["targets"] = json!([]);
+        }
+        if let Some(ts) = prim["targets"].as_array_mut() {
+            ts.extend(accs.into_iter().map(|a| json!({"POSITION": a})));
+        }
+    }
+    // primitives of touched meshes that are not deformed (points, lines) get zero targets
+    for &m in &touched {
+        let nprims = doc["meshes"][m]["primitives"]
+            .as_array()
+            .map(|p| p.len())
+            .unwrap_or(0);
+        for p in 0..nprims {
+            if slots.iter().any(|s| s.mesh == m && s.primitive == p) {
+                continue;
+            }
+            let count = doc["meshes"][m]["primitives"][p]["attributes"]["POSITION"]
+                .as_u64()
+                .and_then(|a| doc["accessors"][a as usize]["count"].as_u64())
+                .unwrap_or(0);
+            let zeros: Vec<Value> = (0..k).map(|_| json!({"POSITION": push(&mut doc, "accessors", json!({"componentType": 5126, "count": count, "type": "VEC3", "min": [0.0, 0.0, 0.0], "max": [0.0, 0.0, 0.0]}))})).collect();
+            let prim = &mut doc["meshes"][m]["primitives"][p];
+            if !prim["targets"].is_array() {
+                prim["targets"] = json!([]);
+            }
+            if let Some(ts) = prim["targets"].as_array_mut() {
+                ts.extend(zeros);
+            }
+        }
+    }
+    let frames = morph.weights.len();
+    let times: Vec<f32> = (0..frames).map(|f| (f as f64 / fps) as f32).collect();
+    let input = add_scalars(&mut doc, &mut bin, &times, true);
+    let mut samplers = Vec::new();
+    let mut channels = Vec::new();
+    for (&m, &e) in touched.iter().zip(&existing) {
+        let mut w = doc["meshes"][m]["weights"]
+            .as_array()
+            .cloned()
+            .unwrap_or_else(|| vec![json!(0.0); e]);
+        w.extend((0..k).map(|_| json!(0.0)));
+        doc["meshes"][m]["weights"] = json!(w);
+        let nodes: Vec<usize> = doc["nodes"]
+            .as_array()
+            .map(|ns| {
+                ns.iter()
+                    .enumerate()
+                    .filter(|(_, n)| n["mesh"].as_u64() == Some(m as u64))
+                    .map(|(i, _)| i)
+                    .collect()
+            })
+            .unwrap_or_default();
+        if nodes.is_empty() {
+            continue;
+        }
+        let out: Vec<f32> = morph
+            .weights
+            .iter()
+            .flat_map(|fw| std::iter::repeat_n(0.0f32, e).chain(fw.iter().copied()))
+            .collect();
+        let output = add_scalars(&mut doc, &mut bin, &out, false);
+        samplers.push(json!({"input": input, "output": output, "interpolation": "LINEAR"}));
+        let si = samplers.len() - 1;
+        channels.extend(
+            nodes
+                .into_iter()
+                .map(|node| json!({"sampler": si, "target": {"node": node, "path": "weights"}})),
+        );
+    }
+    if !samplers.is_empty() {
+        push(
+            &mut doc,
+            "animations",
+            json!({"name": "visage clip", "samplers": samplers, "channels": channels}),
+        );
+    }
+    Ok(write_glb(doc, &bin))
 }
 
 #[cfg(test)]

@@ -10,6 +10,7 @@
 //! * [`deform`]: [`deform::DeformationSession`], factor once, solve per frame.
 //! * [`transfer`]: 2D image measurements (pixels, y down) to 3D handle displacements (mesh units, y up).
 //! * [`sample`]: the procedural sample face with its 16 features.
+//! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
 //! * [`gltf_out`]: GLB writing (single frames, source-asset round trips).
 //! * [`bench`]: the `visage bench` table.
 //! * [`service`]: the HTTP service (axum), a thin layer over the above.
@@ -18,6 +19,7 @@
 // `!(x > t)` is deliberate throughout: it is true for NaN, which must fail the check.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod animation;
 pub mod bench;
 pub mod deform;
 pub mod geom;

@@ -597,3 +597,145 @@ pub async fn post_frame(
         .await??;
     Ok(resp)
 }
+
+/// A whole clip.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnimationRequest {
+    /// Frames per second of the clip (default 25).
+    #[serde(default)]
+    pub fps: Option<f64>,
+    /// The frames, each as `/frames` takes it.
+    pub frames: Vec<FrameRequest>,
+    /// `basis` (default) or `frames`.
+    #[serde(default)]
+    pub encoding: crate::animation::Encoding,
+    /// Largest vertex error of the basis encoding, as a fraction of the
+    /// bounding-box diagonal (default 1e-4).
+    #[serde(default)]
+    pub tolerance: Option<f64>,
+    /// Exaggeration for frames that give none (default 1).
+    #[serde(default)]
+    pub exaggeration: Option<f64>,
+}
+
+/// `POST /v1/sessions/{id}/animations`
+pub async fn post_animation(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<Response, ApiError> {
+    let output = negotiate::choose_from(
+        headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()),
+        &negotiate::OFFERED_GLB_FIRST,
+    )
+    .ok_or_else(not_acceptable)?;
+    let ct = content_type(&headers);
+    if ct != "application/json" {
+        return Err(ApiError::unsupported_media(format!(
+            "Content-Type '{ct}' is not accepted here; send application/json"
+        )));
+    }
+    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let body = body.map_err(body_error)?;
+    let req: AnimationRequest =
+        serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))?;
+    let fps = req.fps.unwrap_or(25.0);
+    if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
+        return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
+    }
+    let limit = state.config.max_animation_frames;
+    if req.frames.len() > limit {
+        return Err(ApiError::too_large(format!(
+            "frames has {} entries, more than the limit of {limit} per request",
+            req.frames.len()
+        ))
+        .at("frames"));
+    }
+    if req.frames.is_empty() {
+        return Err(ApiError::invalid("frames is empty").at("frames"));
+    }
+    let tol = req.tolerance.unwrap_or(1e-4);
+    if !(tol.is_finite() && tol > 0.0 && tol <= 0.1) {
+        return Err(ApiError::invalid(format!(
+            "tolerance = {tol} must be in (0, 0.1] (a fraction of the bounding-box diagonal)"
+        ))
+        .at("tolerance"));
+    }
+    let n = e.session.rest_positions().len();
+    let raw = req.frames.len() * n * 12;
+    let max_out = state.config.max_output_bytes;
+    if raw > max_out
+        && (output != Output::Glb || req.encoding == crate::animation::Encoding::Frames)
+    {
+        return Err(ApiError::too_large(format!("{} frames of {n} vertices make about {raw} bytes, more than the output limit of {max_out} bytes", req.frames.len())).at("frames"));
+    }
+    let mut disps = Vec::with_capacity(req.frames.len());
+    for (k, f) in req.frames.iter().enumerate() {
+        let f = FrameRequest {
+            exaggeration: f.exaggeration.or(req.exaggeration),
+            points: f.points.clone(),
+            displacements: f.displacements.clone(),
+            displacements_3d: f.displacements_3d.clone(),
+            warm_start: None,
+        };
+        disps.push(frame_displacements(&e, &f).map_err(|err| ApiError {
+            detail: format!("frames[{k}]: {}", err.detail),
+            ..err
+        })?);
+    }
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let st = state.clone();
+    state
+        .run_job(move || -> Result<Response, ApiError> {
+            let frames = crate::animation::solve_clip(&e.session, &disps, threads)?;
+            for f in &frames {
+                st.metrics.solve.observe(f.stats.solve_ms / 1e3);
+                st.metrics.iterations.observe(f.stats.iterations as f64);
+            }
+            let count = frames.len();
+            Ok(match output {
+                Output::Json => {
+                    let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
+                    axum::Json(json!({"fps": fps, "frames": list})).into_response()
+                }
+                Output::Binary => {
+                    let mut bytes = Vec::with_capacity(count * n * 12);
+                    for f in &frames {
+                        bytes.extend(positions_f32_le(&f.positions));
+                    }
+                    let mut r = bytes.into_response();
+                    let h = r.headers_mut();
+                    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
+                    h.insert("x-frame-count", HeaderValue::from(count));
+                    h.insert("x-vertex-count", HeaderValue::from(n));
+                    r
+                }
+                Output::Glb => {
+                    let positions: Vec<Vec<[f64; 3]>> = frames.into_iter().map(|f| f.positions).collect();
+                    let rest = e.session.rest_positions();
+                    let morph = match req.encoding {
+                        crate::animation::Encoding::Frames => crate::animation::MorphSet::frames(rest, &positions),
+                        crate::animation::Encoding::Basis => crate::animation::MorphSet::basis(rest, &positions, tol * e.session.summary().diagonal),
+                    };
+                    let glb = crate::gltf_out::animated_glb(e.gltf.as_ref(), &e.mesh, rest, &morph, fps).map_err(ApiError::internal)?;
+                    if glb.len() > max_out {
+                        return Err(ApiError::too_large(format!("the animation GLB would be {} bytes, more than the output limit of {max_out} bytes; use encoding basis or fewer frames", glb.len())));
+                    }
+                    let mut r = glb_response(glb);
+                    let h = r.headers_mut();
+                    h.insert("x-frame-count", HeaderValue::from(count));
+                    h.insert("x-morph-targets", HeaderValue::from(morph.targets.len()));
+                    h.insert("x-encoding", HeaderValue::from_static(match req.encoding { crate::animation::Encoding::Frames => "frames", crate::animation::Encoding::Basis => "basis" }));
+                    if let Ok(v) = HeaderValue::from_str(&format!("{:e}", morph.max_error)) {
+                        h.insert("x-max-error", v);
+                    }
+                    r
+                }
+            })
+        })
+        .await?
+}

@@ -51,6 +51,12 @@ pub struct Config {
     /// Request timeout, seconds.
     #[arg(long, env = "VISAGE_REQUEST_TIMEOUT_SECS", default_value_t = 120)]
     pub request_timeout_secs: u64,
+    /// Most frames in one animation request.
+    #[arg(long, env = "VISAGE_MAX_ANIMATION_FRAMES", default_value_t = 3000)]
+    pub max_animation_frames: usize,
+    /// Largest response body an animation may produce, bytes.
+    #[arg(long, env = "VISAGE_MAX_OUTPUT_BYTES", default_value_t = 512 << 20)]
+    pub max_output_bytes: usize,
     /// Vertex count of the built-in sample face.
     #[arg(long, env = "VISAGE_SAMPLE_VERTICES", default_value_t = 13_000)]
     pub sample_vertices: usize,
@@ -66,6 +72,8 @@ impl Default for Config {
             max_concurrent_solves: 0,
             max_queue: 256,
             request_timeout_secs: 120,
+            max_animation_frames: 3000,
+            max_output_bytes: 512 << 20,
             sample_vertices: 13_000,
         }
     }
@@ -256,6 +264,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("delete", "/v1/sessions/{id}"),
     ("get", "/v1/sessions/{id}/mesh"),
     ("post", "/v1/sessions/{id}/frames"),
+    ("post", "/v1/sessions/{id}/animations"),
 ];
 
 /// Builds the router.
@@ -277,6 +286,10 @@ pub fn app(state: AppState) -> Router {
         )
         .route("/v1/sessions/{id}/mesh", get(handlers::get_mesh))
         .route("/v1/sessions/{id}/frames", post(handlers::post_frame))
+        .route(
+            "/v1/sessions/{id}/animations",
+            post(handlers::post_animation),
+        )
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,

@@ -18,11 +18,24 @@ pub const OFFERED: [(&str, Output); 3] = [
     ("model/gltf-binary", Output::Glb),
 ];
 
+/// The same formats with GLB first (the default of whole clips).
+pub const OFFERED_GLB_FIRST: [(&str, Output); 3] = [
+    ("model/gltf-binary", Output::Glb),
+    ("application/json", Output::Json),
+    ("application/octet-stream", Output::Binary),
+];
+
 /// Picks the output for an `Accept` header (absent or empty: JSON). Returns
 /// `None` when nothing offered is acceptable.
 pub fn choose(accept: Option<&str>) -> Option<Output> {
+    choose_from(accept, &OFFERED)
+}
+
+/// Picks from `offered` (in preference order; the first is the default and
+/// wins ties between wildcards).
+pub fn choose_from(accept: Option<&str>, offered: &[(&str, Output)]) -> Option<Output> {
     let Some(accept) = accept.map(str::trim).filter(|a| !a.is_empty()) else {
-        return Some(Output::Json);
+        return offered.first().map(|o| o.1);
     };
     let mut best: Option<(f32, usize, Output)> = None;
     for item in accept.split(',') {
@@ -37,7 +50,7 @@ pub fn choose(accept: Option<&str>) -> Option<Output> {
         if q <= 0.0 {
             continue;
         }
-        for (rank, (name, out)) in OFFERED.iter().enumerate() {
+        for (rank, (name, out)) in offered.iter().enumerate() {
             let (major, _) = name.split_once('/').unwrap_or((name, ""));
             let matches = ty == *name || ty == "*/*" || ty == format!("{major}/*");
             // exact matches beat wildcards at equal q
@@ -72,5 +85,10 @@ mod tests {
         );
         assert_eq!(choose(Some("text/html")), None);
         assert_eq!(choose(Some("application/json;q=0")), None);
+        assert_eq!(choose_from(None, &OFFERED_GLB_FIRST), Some(Output::Glb));
+        assert_eq!(
+            choose_from(Some("*/*"), &OFFERED_GLB_FIRST),
+            Some(Output::Glb)
+        );
     }
 }

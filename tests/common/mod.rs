@@ -69,3 +69,57 @@ impl Server {
             .unwrap()
     }
 }
+
+/// Validates GLB bytes with the Khronos glTF validator (npm package
+/// `gltf-validator`, installed into `target/gltf-validator` on first use)
+/// and returns its report. Panics when node or npm is missing: the check is
+/// part of the test suite, not optional.
+pub fn gltf_validate(glb: &[u8]) -> Value {
+    use std::process::Command;
+    use std::sync::Mutex;
+    static INSTALL: Mutex<()> = Mutex::new(());
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = root.join("target").join("gltf-validator");
+    {
+        let _g = INSTALL.lock().unwrap_or_else(|p| p.into_inner());
+        if !dir.join("node_modules").join("gltf-validator").exists() {
+            std::fs::create_dir_all(&dir).unwrap();
+            let st = Command::new("npm")
+                .args(["install", "--no-audit", "--no-fund", "--silent", "--prefix"])
+                .arg(&dir)
+                .arg("gltf-validator@2.0.0-dev.3.10")
+                .status()
+                .expect("npm is needed to install the Khronos glTF validator");
+            assert!(st.success(), "npm install gltf-validator failed");
+        }
+    }
+    let file = dir.join(
+        format!(
+            "check-{}-{:?}.glb",
+            std::process::id(),
+            std::thread::current().id()
+        )
+        .replace(['(', ')'], ""),
+    );
+    std::fs::write(&file, glb).unwrap();
+    let out = Command::new("node")
+        .arg(root.join("tests").join("support").join("validate-gltf.js"))
+        .arg(&dir)
+        .arg(&file)
+        .output()
+        .expect("node is needed to run the Khronos glTF validator");
+    let _ = std::fs::remove_file(&file);
+    assert!(
+        out.status.success(),
+        "validator failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Asserts a validator report has no errors and no warnings.
+pub fn assert_valid(glb: &[u8], what: &str) {
+    let r = gltf_validate(glb);
+    assert_eq!(r["errors"], 0, "{what}: {r}");
+    assert_eq!(r["warnings"], 0, "{what}: {r}");
+}

@@ -1,0 +1,276 @@
+//! Clips: many frames solved in order, and their encoding as glTF morph
+//! targets.
+//!
+//! * [`solve_clip`] solves frames in order with warm starts; long clips are
+//!   cut into one contiguous chunk per thread, each chunk warm-chained
+//!   (the first frame of a chunk starts cold; every frame still converges
+//!   to the same tolerance).
+//! * [`MorphSet::frames`]: one morph target per frame (displacement from
+//!   rest), weights one-hot per key: exact.
+//! * [`MorphSet::basis`]: a truncated SVD of the `3#V × #frames`
+//!   displacement matrix, with the smallest rank whose largest vertex error
+//!   (after rounding to f32, as stored) is within the tolerance.
+//!
+//! Displacements and errors are in mesh units.
+
+use crate::deform::{DeformError, DeformationSession, Frame, Workspace};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par, Side};
+
+/// Solves `displacements` (per frame, per feature, mesh units) in order.
+///
+/// # Errors
+/// The first frame's [`DeformError`], if any.
+pub fn solve_clip(
+    session: &DeformationSession,
+    displacements: &[Vec<[f64; 3]>],
+    threads: usize,
+) -> Result<Vec<Frame>, DeformError> {
+    let chunks = threads
+        .clamp(1, 8)
+        .min(displacements.len().div_ceil(16))
+        .max(1);
+    let per = displacements.len().div_ceil(chunks).max(1);
+    let results: Vec<Result<Vec<Frame>, DeformError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = displacements
+            .chunks(per)
+            .map(|chunk| {
+                s.spawn(move || {
+                    let mut ws = Workspace::default();
+                    let mut out: Vec<Frame> = Vec::with_capacity(chunk.len());
+                    for d in chunk {
+                        let f = session.solve(d, out.last().map(|f| &f.warm), &mut ws)?;
+                        out.push(f);
+                    }
+                    Ok(out)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or(Err(DeformError::NoFeatures)))
+            .collect()
+    });
+    let mut all = Vec::with_capacity(displacements.len());
+    for r in results {
+        all.extend(r?);
+    }
+    Ok(all)
+}
+
+/// How a clip becomes morph targets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Encoding {
+    /// One target per frame.
+    Frames,
+    /// A truncated SVD basis (default).
+    #[default]
+    Basis,
+}
+
+/// Morph targets over one vertex set and per-frame weights.
+#[derive(Debug, Clone)]
+pub struct MorphSet {
+    /// Per target, per vertex displacement (mesh units).
+    pub targets: Vec<Vec<[f32; 3]>>,
+    /// Per frame, one weight per target.
+    pub weights: Vec<Vec<f32>>,
+    /// Largest vertex error of `rest + Σ w·target` against the frames, mesh units.
+    pub max_error: f64,
+}
+
+fn max_error(
+    rest: &[[f64; 3]],
+    frames: &[Vec<[f64; 3]>],
+    targets: &[Vec<[f32; 3]>],
+    weights: &[Vec<f32>],
+) -> f64 {
+    let mut worst = 0.0f64;
+    for (f, w) in frames.iter().zip(weights) {
+        for (i, p) in f.iter().enumerate() {
+            let mut q = rest[i];
+            for (t, &wk) in targets.iter().zip(w) {
+                if wk == 0.0 {
+                    continue;
+                }
+                for a in 0..3 {
+                    q[a] += f64::from(wk) * f64::from(t[i][a]);
+                }
+            }
+            worst = worst.max(crate::geom::norm(crate::geom::sub(*p, q)));
+        }
+    }
+    worst
+}
+
+impl MorphSet {
+    /// One target per frame; exact up to f32 rounding.
+    pub fn frames(rest: &[[f64; 3]], frames: &[Vec<[f64; 3]>]) -> MorphSet {
+        let targets: Vec<Vec<[f32; 3]>> = frames
+            .iter()
+            .map(|f| {
+                f.iter()
+                    .zip(rest)
+                    .map(|(p, r)| [0, 1, 2].map(|a| (p[a] - r[a]) as f32))
+                    .collect()
+            })
+            .collect();
+        let weights: Vec<Vec<f32>> = (0..frames.len())
+            .map(|k| {
+                (0..frames.len())
+                    .map(|j| if j == k { 1.0 } else { 0.0 })
+                    .collect()
+            })
+            .collect();
+        let max_error = max_error(rest, frames, &targets, &weights);
+        MorphSet {
+            targets,
+            weights,
+            max_error,
+        }
+    }
+
+    /// The smallest truncated-SVD basis whose largest vertex error is at most
+    /// `tolerance` (mesh units); the full rank when none is.
+    pub fn basis(rest: &[[f64; 3]], frames: &[Vec<[f64; 3]>], tolerance: f64) -> MorphSet {
+        let n = rest.len();
+        let nf = frames.len();
+        if nf == 0 {
+            return MorphSet {
+                targets: vec![],
+                weights: vec![],
+                max_error: 0.0,
+            };
+        }
+        let d = Mat::<f64>::from_fn(3 * n, nf, |r, c| {
+            frames[c][r / 3][r % 3] - rest[r / 3][r % 3]
+        });
+        let mut g = Mat::<f64>::zeros(nf, nf);
+        matmul(
+            g.as_mut(),
+            Accum::Replace,
+            d.transpose(),
+            d.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        let Ok(eig) = g.self_adjoint_eigen(Side::Lower) else {
+            return Self::frames(rest, frames);
+        };
+        let s = eig.S().column_vector();
+        let u = eig.U();
+        // descending eigenvalues; keep the numerically non-zero ones
+        let order: Vec<usize> = (0..nf)
+            .rev()
+            .filter(|&j| s[j] > 1e-24 * s[nf - 1].max(1e-300))
+            .collect();
+        let build = |k: usize| -> MorphSet {
+            let cols = &order[..k.min(order.len())];
+            // U_k = D V_k / σ, W = σ V_kᵀ  (σ = sqrt(eigenvalue))
+            let vk =
+                Mat::<f64>::from_fn(nf, cols.len(), |r, c| u[(r, cols[c])] / s[cols[c]].sqrt());
+            let mut uk = Mat::<f64>::zeros(3 * n, cols.len());
+            matmul(
+                uk.as_mut(),
+                Accum::Replace,
+                d.as_ref(),
+                vk.as_ref(),
+                1.0,
+                Par::Seq,
+            );
+            let targets: Vec<Vec<[f32; 3]>> = (0..cols.len())
+                .map(|c| {
+                    (0..n)
+                        .map(|i| [0, 1, 2].map(|a| uk[(3 * i + a, c)] as f32))
+                        .collect()
+                })
+                .collect();
+            let weights: Vec<Vec<f32>> = (0..nf)
+                .map(|f| {
+                    cols.iter()
+                        .map(|&j| (u[(f, j)] * s[j].sqrt()) as f32)
+                        .collect()
+                })
+                .collect();
+            let max_error = max_error(rest, frames, &targets, &weights);
+            MorphSet {
+                targets,
+                weights,
+                max_error,
+            }
+        };
+        let rank = order.len();
+        if rank == 0 {
+            return MorphSet {
+                targets: vec![],
+                weights: vec![vec![]; nf],
+                max_error: max_error(rest, frames, &[], &vec![vec![]; nf]),
+            };
+        }
+        let mut lo = 0usize; // known too small (0 targets)
+        let mut k = 1usize;
+        let mut best = build(k);
+        while best.max_error > tolerance && k < rank {
+            lo = k;
+            k = (2 * k).min(rank);
+            best = build(k);
+        }
+        if best.max_error > tolerance {
+            return best;
+        }
+        // bisect in (lo, k]
+        let mut hi = k;
+        while hi - lo > 1 {
+            let mid = (lo + hi) / 2;
+            let m = build(mid);
+            if m.max_error <= tolerance {
+                hi = mid;
+                best = m;
+            } else {
+                lo = mid;
+            }
+        }
+        best
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn clip() -> (Vec<[f64; 3]>, Vec<Vec<[f64; 3]>>) {
+        let rest: Vec<[f64; 3]> = (0..50)
+            .map(|i| [i as f64, (i * i % 7) as f64, 0.0])
+            .collect();
+        // frames in a 2-dimensional motion space
+        let frames = (0..30)
+            .map(|k| {
+                let (a, b) = ((k as f64 * 0.3).sin(), (k as f64 * 0.17).cos());
+                rest.iter()
+                    .enumerate()
+                    .map(|(i, p)| [p[0] + a * 0.1 * i as f64, p[1] + b * 0.05, p[2] + a * b])
+                    .collect()
+            })
+            .collect();
+        (rest, frames)
+    }
+
+    #[test]
+    fn frames_encoding_is_exact() {
+        let (rest, frames) = clip();
+        let m = MorphSet::frames(&rest, &frames);
+        assert_eq!(m.targets.len(), 30);
+        assert!(m.max_error < 1e-5);
+    }
+
+    #[test]
+    fn basis_finds_the_low_rank_and_meets_the_tolerance() {
+        let (rest, frames) = clip();
+        let m = MorphSet::basis(&rest, &frames, 1e-4);
+        assert!(m.targets.len() <= 4, "{} targets", m.targets.len());
+        assert!(m.max_error <= 1e-4, "{}", m.max_error);
+        let loose = MorphSet::basis(&rest, &frames, 10.0);
+        assert!(loose.targets.len() <= m.targets.len());
+    }
+}
