@@ -92,6 +92,10 @@ paths:
                   description: An OBJ, GLB or glTF (embedded buffers only) file. The format comes from the part's content type (model/obj, model/gltf-binary, model/gltf+json) or the file's first bytes, never from the name.
                 config:
                   $ref: '#/components/schemas/CreateSession'
+                reference_image:
+                  type: string
+                  contentMediaType: image/png
+                  description: Optional neutral video frame (PNG or JPEG) for image tracks.
             example:
               config: {features: [268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518], mouth_corners: [12, 13], reference_points: [[210, 160], [280, 168], [360, 168], [430, 160], [222, 210], [282, 212], [358, 212], [418, 210], [320, 290], [292, 306], [348, 306], [320, 318], [268, 372], [372, 372], [320, 360], [320, 392]]}
       responses:
@@ -286,6 +290,143 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
+  /v1/sessions/{id}/tracks:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    post:
+      summary: Start an image track (an independent video stream) on a session
+      description: The session must have a reference_image. The track starts at the reference points on it.
+      operationId: createTrack
+      responses:
+        '201':
+          description: Created; `Location` names the track.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/TrackSummary'}
+              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 0, points: [[230, 154], [294, 160]], status: [tracked, tracked]}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409':
+          description: Too many tracks on this session (64).
+          content:
+            application/problem+json:
+              schema: {$ref: '#/components/schemas/Problem'}
+        '422': {$ref: '#/components/responses/Invalid'}
+  /v1/sessions/{id}/tracks/{track}:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+      - $ref: '#/components/parameters/TrackId'
+    get:
+      summary: A track's state
+      operationId: getTrack
+      responses:
+        '200':
+          description: Frames processed, last good points and their status.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/TrackSummary'}
+              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 30, points: [[231.2, 150.8]], status: [tracked]}
+        '404': {$ref: '#/components/responses/NotFound'}
+    delete:
+      summary: Delete a track
+      operationId: deleteTrack
+      responses:
+        '204': {description: Deleted.}
+        '404': {$ref: '#/components/responses/NotFound'}
+  /v1/sessions/{id}/tracks/{track}/frames:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+      - $ref: '#/components/parameters/TrackId'
+    post:
+      summary: Track video frames and deform the mesh
+      description: |
+        One `image/png` or `image/jpeg` body (same size as the reference image), or a `multipart/form-data` body of
+        several images in order. Each frame is tracked from the previous one (pyramidal Lucas-Kanade, 21x21 window,
+        4 levels, forward-backward check); a lost feature keeps its last good position. Frames of one track are
+        processed one at a time in arrival order. Output follows `Accept` as for `/frames`; a batch answers JSON
+        (`frames` array) or concatenated binary buffers.
+      operationId: postTrackFrames
+      requestBody:
+        required: true
+        content:
+          image/png:
+            schema: {type: string, contentMediaType: image/png}
+          image/jpeg:
+            schema: {type: string, contentMediaType: image/jpeg}
+          multipart/form-data:
+            schema:
+              type: object
+              additionalProperties: {type: string, contentMediaType: image/png}
+      responses:
+        '200':
+          description: The deformed mesh with the tracked points.
+          headers:
+            x-frame-count: {schema: {type: integer}, description: "Frames in the body (binary output)."}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/TrackedFrame'}
+              example: {frame: 1, positions: [0.0, 0.0, 0.0], stats: {iterations: 1, max_move: 1.0e-6, max_feature_error: 2.0e-6, converged: true, solve_ms: 3.1}, points: [[231.2, 150.8]], status: [tracked]}
+            application/octet-stream:
+              schema: {type: string, contentMediaType: application/octet-stream}
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '406': {$ref: '#/components/responses/NotAcceptable'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMedia'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+  /v1/samples/face/reference.png:
+    get:
+      summary: The built-in sample face's neutral frame (640x480)
+      operationId: sampleReference
+      responses:
+        '200':
+          description: PNG.
+          content:
+            image/png:
+              schema: {type: string, contentMediaType: image/png}
+  /v1/samples/face/frames/{file}:
+    parameters:
+      - name: file
+        in: path
+        required: true
+        description: "`N.png` for frame N of the scripted clip, 0 to 99 (25 fps: smile, open mouth, raised brows, blink, speech)."
+        schema: {type: string}
+        example: 12.png
+    get:
+      summary: One rendered frame of the sample clip
+      operationId: sampleFrame
+      responses:
+        '200':
+          description: PNG.
+          content:
+            image/png:
+              schema: {type: string, contentMediaType: image/png}
+        '404': {$ref: '#/components/responses/NotFound'}
+  /v1/samples/face/points:
+    get:
+      summary: Ground-truth feature positions of every frame of the sample clip
+      operationId: samplePoints
+      responses:
+        '200':
+          description: Pixels, y down, in feature order.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [fps, frames, points, reference_points]
+                properties:
+                  fps: {type: number}
+                  frames: {type: integer}
+                  width: {type: integer}
+                  height: {type: integer}
+                  feature_names: {type: array, items: {type: string}}
+                  reference_points: {type: array, items: {type: array, items: {type: number}}}
+                  points: {type: array, items: {type: array, items: {type: array, items: {type: number}}}}
+              example: {fps: 25, frames: 100, width: 640, height: 480, feature_names: [brow_r_outer], reference_points: [[230, 154]], points: [[[230, 154]]]}
 components:
   parameters:
     SessionId:
@@ -295,6 +436,13 @@ components:
       description: Random 128-bit session id (32 hex digits).
       schema: {type: string}
       example: 3f6c2a9d0b7e4e41a2c85d1f90b3e7aa
+    TrackId:
+      name: track
+      in: path
+      required: true
+      description: Random track id (32 hex digits).
+      schema: {type: string}
+      example: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c
   responses:
     BadRequest:
       description: Malformed request (JSON syntax, multipart framing, unparsable mesh file).
@@ -406,6 +554,7 @@ components:
         anchors: {type: array, items: {type: integer, minimum: 0}, description: "Vertices held softly at rest."}
         options: {$ref: '#/components/schemas/Options'}
         gltf_mesh: {type: integer, minimum: 0, description: "For glTF uploads, use only this mesh index."}
+        reference_image: {type: string, description: "The neutral video frame (PNG or JPEG) in base64, for image tracks; as multipart, a part 'reference_image'. The sample face brings its own."}
     SessionSummary:
       type: object
       required: [id, uploaded_vertices, welded_vertices, solve_vertices, triangles, components, held_components, features, anchors, factor_nnz, factor_bytes, session_bytes, build_ms]
@@ -429,6 +578,7 @@ components:
         tolerance: {type: number, description: "Absolute tolerance, mesh units."}
         source_format: {type: string, enum: [mesh, gltf]}
         has_reference_points: {type: boolean}
+        has_reference_image: {type: boolean}
         build_ms: {type: number}
         timings:
           type: object
@@ -458,6 +608,26 @@ components:
         encoding: {type: string, enum: [frames, basis], description: "Morph-target encoding (default basis)."}
         tolerance: {type: number, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
         exaggeration: {type: number, description: "Exaggeration for frames that give none (default 1)."}
+    TrackSummary:
+      type: object
+      required: [id, frames, points, status]
+      properties:
+        id: {type: string}
+        frames: {type: integer}
+        points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
+        status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
+    PointStatus:
+      type: string
+      enum: [tracked, lost_out_of_image, lost_flat, lost_diverged]
+    TrackedFrame:
+      type: object
+      required: [frame, positions, stats, points, status]
+      properties:
+        frame: {type: integer, description: "Frames of the track processed so far, this one included."}
+        positions: {type: array, items: {type: number}}
+        stats: {$ref: '#/components/schemas/FrameStats'}
+        points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
+        status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
     FrameStats:
       type: object
       required: [iterations, max_move, max_feature_error, converged, solve_ms]

@@ -311,6 +311,102 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
     s
 }
 
+/// Tracker speed (16 points, 640×480, single thread, decode excluded),
+/// decode times, and accuracy on the rendered sample clip against ground truth.
+pub fn tracking_table() -> String {
+    use crate::track::{GrayImage, PointStatus, Tracker, TrackerParams, decode};
+    let face = std::sync::Arc::new(SampleFace::new(13_000));
+    let Ok(clip) = sample::SampleClip::new(face.clone()) else {
+        return String::new();
+    };
+    let gray = |img: &image::RgbImage| GrayImage {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        data: img
+            .pixels()
+            .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
+            .collect(),
+    };
+    let mut s = String::from(
+        "\nTracking: 16 points on 640×480 frames of the rendered sample clip (100 frames, sequential, single thread)\n\n| tracker | track ms median / p95 (decode excluded) | pyramid ms median | mean error px | worst px | lost points |\n|---|---:|---:|---:|---:|---:|\n",
+    );
+    let frames: Vec<image::RgbImage> = (0..sample::CLIP_FRAMES)
+        .filter_map(|n| clip.frame_image(n))
+        .collect();
+    for (name, params) in [
+        ("defaults + forward-backward", TrackerParams::default()),
+        (
+            "defaults, no forward-backward",
+            TrackerParams {
+                forward_backward: None,
+                ..Default::default()
+            },
+        ),
+    ] {
+        let tr = Tracker::new(params);
+        let mut prev = tr.pyramid(gray(&clip.reference_image()));
+        let mut pts = face.reference_points.clone();
+        let (mut times, mut pyr_times) = (Vec::new(), Vec::new());
+        let (mut sum, mut count, mut worst, mut lost) = (0.0, 0, 0.0f64, 0);
+        for (n, img) in frames.iter().enumerate() {
+            let g = gray(img);
+            let t0 = Instant::now();
+            let next = tr.pyramid(g);
+            pyr_times.push(ms(t0));
+            let t1 = Instant::now();
+            let out = tr.track(&prev, &next, &pts, None);
+            times.push(ms(t1));
+            for (k, o) in out.iter().enumerate() {
+                if o.status == PointStatus::Tracked {
+                    pts[k] = o.position;
+                } else {
+                    lost += 1;
+                }
+                let e = ((pts[k][0] - clip.points[n][k][0]).powi(2)
+                    + (pts[k][1] - clip.points[n][k][1]).powi(2))
+                .sqrt();
+                sum += e;
+                count += 1;
+                worst = worst.max(e);
+            }
+            prev = next;
+        }
+        let _ = writeln!(
+            s,
+            "| {name} | {:.2} / {:.2} | {:.2} | {:.3} | {:.3} | {lost} |",
+            percentile(&mut times.clone(), 0.5),
+            percentile(&mut times, 0.95),
+            percentile(&mut pyr_times, 0.5),
+            sum / f64::from(count.max(1)),
+            worst
+        );
+    }
+    let frame = &frames[frames.len() / 2];
+    let mut png = Vec::new();
+    let mut jpg = Vec::new();
+    let _ = frame.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png);
+    let _ = frame.write_to(
+        &mut std::io::Cursor::new(&mut jpg),
+        image::ImageFormat::Jpeg,
+    );
+    for (name, bytes) in [("PNG", &png), ("JPEG", &jpg)] {
+        let mut t: Vec<f64> = (0..10)
+            .map(|_| {
+                let t0 = Instant::now();
+                let _ = decode(bytes, 1 << 26);
+                ms(t0)
+            })
+            .collect();
+        let _ = writeln!(
+            s,
+            "\n{name} decode of a 640×480 frame ({} KB): {:.2} ms median",
+            bytes.len() / 1024,
+            percentile(&mut t, 0.5)
+        );
+    }
+    s
+}
+
 /// AMD against geometric nested dissection on the procedural faces up to
 /// 50k vertices (the orderings compete; AMD is the default).
 fn ordering_table(sizes: &[usize]) -> String {
@@ -502,6 +598,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     out.push_str(&table(&rows));
     out.push_str(&ordering_table(sizes));
     out.push_str(&animation_table(13_000, 250));
+    out.push_str(&tracking_table());
     for f in files {
         let path = Path::new(f);
         let Some(dir) = path.parent().map(|p| p.join("expressions")) else {

@@ -9,10 +9,12 @@
 //! * [`laplacian`]: cotangent (primal) and dual Laplacian operators.
 //! * [`deform`]: [`deform::DeformationSession`], factor once, solve per frame.
 //! * [`transfer`]: 2D image measurements (pixels, y down) to 3D handle displacements (mesh units, y up).
+//! * [`render`]: software renderer for the sample video.
 //! * [`sample`]: the procedural sample face with its 16 features.
 //! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
 //! * [`gltf_out`]: GLB writing (single frames, source-asset round trips).
 //! * [`bench`]: the `visage bench` table.
+//! * [`track`]: image pyramid and pyramidal Lucas–Kanade tracking (pixels, y down).
 //! * [`service`]: the HTTP service (axum), a thin layer over the above.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
@@ -26,6 +28,8 @@ pub mod geom;
 pub mod gltf_out;
 pub mod laplacian;
 pub mod mesh;
+pub mod render;
 pub mod sample;
 pub mod service;
+pub mod track;
 pub mod transfer;

@@ -11,7 +11,8 @@
 //! Feature order (R = the subject's right = mesh −X): brow R outer, brow R
 //! inner, brow L inner, brow L outer, eye R outer, eye R inner, eye L inner,
 //! eye L outer, nose tip, nose R ala, nose L ala, subnasale, mouth R corner,
-//! mouth L corner, upper lip centre, lower lip centre. Mouth corners are
+//! mouth L corner, upper lip centre, lower lip centre (on the outer lip
+//! contour, iBUG points 51 and 57). Mouth corners are
 //! features 12 and 13.
 
 use crate::mesh::Mesh;
@@ -181,9 +182,6 @@ impl SampleFace {
                 .min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs()))
                 .unwrap_or(0)
         };
-        let mid_i = (0..nx)
-            .min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs()))
-            .unwrap_or(0);
         let landmarks: [(f64, f64); 12] = [
             (-4.5, 4.3),
             (-1.3, 4.0),
@@ -198,24 +196,23 @@ impl SampleFace {
             (1.3, -1.6),
             (0.0, -2.3),
         ];
-        let mut features: Vec<usize> = landmarks
-            .iter()
-            .map(|&(lx, ly)| {
-                positions
-                    .iter()
-                    .enumerate()
-                    .min_by(|a, b| {
-                        ((a.1[0] - lx).powi(2) + (a.1[1] - ly).powi(2))
-                            .total_cmp(&((b.1[0] - lx).powi(2) + (b.1[1] - ly).powi(2)))
-                    })
-                    .map(|(k, _)| k)
-                    .unwrap_or(0)
-            })
-            .collect();
+        let nearest = |lx: f64, ly: f64| -> usize {
+            positions
+                .iter()
+                .enumerate()
+                .min_by(|a, b| {
+                    ((a.1[0] - lx).powi(2) + (a.1[1] - ly).powi(2))
+                        .total_cmp(&((b.1[0] - lx).powi(2) + (b.1[1] - ly).powi(2)))
+                })
+                .map(|(k, _)| k)
+                .unwrap_or(0)
+        };
+        let mut features: Vec<usize> = landmarks.iter().map(|&(lx, ly)| nearest(lx, ly)).collect();
         features.push(id[(mouth_row * nx + corner_i(-1.0)) as usize] as usize);
         features.push(id[(mouth_row * nx + corner_i(1.0)) as usize] as usize);
-        features.push(id[(mouth_row * nx + mid_i) as usize] as usize);
-        features.push(lower[mid_i as usize] as usize);
+        // lip centres on the outer lip contour (iBUG 51 and 57), clear of the slit
+        features.push(nearest(0.0, MOUTH_Y + 0.65));
+        features.push(nearest(0.0, MOUTH_Y - 0.65));
         let uvs = positions
             .iter()
             .map(|p| {
@@ -249,6 +246,70 @@ impl SampleFace {
             .map(|(r, d)| [r[0] + d[0] * PIXELS_PER_UNIT, r[1] - d[1] * PIXELS_PER_UNIT])
             .collect()
     }
+}
+
+/// Hash-based value in [0, 1) for an integer lattice point.
+fn lattice(i: i64, j: i64, seed: u64) -> f64 {
+    let mut h = (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ seed;
+    h ^= h >> 31;
+    h = h.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    h ^= h >> 29;
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Smooth value noise at `(x, y)` with lattice spacing `cell`, in [0, 1).
+fn value_noise(x: f64, y: f64, cell: f64, seed: u64) -> f64 {
+    let (gx, gy) = (x / cell, y / cell);
+    let (i, j) = (gx.floor(), gy.floor());
+    let (fx, fy) = (gx - i, gy - j);
+    let s = |t: f64| t * t * (3.0 - 2.0 * t);
+    let (i, j) = (i as i64, j as i64);
+    let a = lattice(i, j, seed) + s(fx) * (lattice(i + 1, j, seed) - lattice(i, j, seed));
+    let b =
+        lattice(i, j + 1, seed) + s(fx) * (lattice(i + 1, j + 1, seed) - lattice(i, j + 1, seed));
+    a + s(fy) * (b - a)
+}
+
+/// The sample face's skin (linear RGB, 0–1) at a rest position: a skin tone
+/// with freckle-scale texture everywhere (so every feature window has
+/// structure), dark eyes and eyebrows, dark nostrils, red lips with dark
+/// corners.
+pub fn skin(p: [f64; 3]) -> [f32; 3] {
+    let (x, y) = (p[0], p[1]);
+    let fine = value_noise(x, y, 0.22, 1) - 0.5;
+    let mid = value_noise(x, y, 0.6, 2) - 0.5;
+    let mut c = [0.86, 0.66, 0.55].map(|v: f64| v * (1.0 + 0.45 * fine + 0.25 * mid));
+    let mut darken = |amount: f64, tint: [f64; 3]| {
+        for k in 0..3 {
+            c[k] = c[k] * (1.0 - amount) + tint[k] * amount;
+        }
+    };
+    for sx in [-1.0, 1.0] {
+        let eye = ((x - 3.0 * sx) / 1.3).powi(2) + ((y - 2.5) / 0.45).powi(2);
+        if eye < 1.0 {
+            darken(0.85 * (1.0 - eye).sqrt(), [0.12, 0.09, 0.08]);
+        }
+        let brow = ((x - 3.0 * sx) / 1.8).powi(2)
+            + ((y - 4.25 + 0.08 * (x - 3.0 * sx).powi(2)) / 0.22).powi(2);
+        if brow < 1.0 {
+            darken(0.8, [0.2, 0.13, 0.09]);
+        }
+        let nostril = ((x - 0.75 * sx) / 0.3).powi(2) + ((y + 1.85) / 0.18).powi(2);
+        if nostril < 1.0 {
+            darken(0.8, [0.15, 0.07, 0.06]);
+        }
+        let corner = ((x - MOUTH_HALF * sx) / 0.35).powi(2) + ((y - MOUTH_Y) / 0.25).powi(2);
+        if corner < 1.0 {
+            darken(0.7, [0.25, 0.08, 0.08]);
+        }
+    }
+    let lips = (x / (MOUTH_HALF + 0.2)).powi(2) + ((y - MOUTH_Y) / 0.6).powi(2);
+    if lips < 1.0 {
+        darken(0.5, [0.72, 0.25, 0.27]);
+    }
+    c.map(|v| v as f32)
 }
 
 fn bump(t: f64, start: f64, len: f64) -> f64 {
@@ -337,4 +398,90 @@ mod tests {
         assert!((4.5..5.5).contains(&w), "mouth width {w}");
         assert!(f.mesh.positions[f.features[14]][1] > f.mesh.positions[f.features[15]][1]);
     }
+}
+
+/// Frames in the scripted sample clip (at 25 fps).
+pub const CLIP_FRAMES: usize = 100;
+
+/// The scripted clip solved on the sample face: per-frame vertex positions
+/// and the ground-truth image positions of the 16 features.
+#[derive(Debug, Clone)]
+pub struct SampleClip {
+    /// The face (rest mesh, features, reference layout).
+    pub face: std::sync::Arc<SampleFace>,
+    frames: Vec<Vec<[f32; 3]>>,
+    /// Per frame, the features projected by the sample camera, pixels.
+    pub points: Vec<Vec<[f64; 2]>>,
+}
+
+impl SampleClip {
+    /// Solves the [`CLIP_FRAMES`] frames of [`clip_displacements`] on `face`
+    /// (warm-chained, default options).
+    ///
+    /// # Errors
+    /// A deformation error (not expected for the generated face).
+    pub fn new(face: std::sync::Arc<SampleFace>) -> Result<SampleClip, crate::deform::DeformError> {
+        let session = crate::deform::DeformationSession::new(
+            &face.mesh,
+            &face.features,
+            &[],
+            Default::default(),
+        )?;
+        let disps: Vec<Vec<[f64; 3]>> = (0..CLIP_FRAMES)
+            .map(|k| clip_displacements(k as f64 / 25.0))
+            .collect();
+        let threads = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        let solved = crate::animation::solve_clip(&session, &disps, threads)?;
+        let points = solved
+            .iter()
+            .map(|f| {
+                face.features
+                    .iter()
+                    .map(|&i| project(f.positions[i]))
+                    .collect()
+            })
+            .collect();
+        let frames = solved
+            .into_iter()
+            .map(|f| f.positions.iter().map(|p| p.map(|x| x as f32)).collect())
+            .collect();
+        Ok(SampleClip {
+            face,
+            frames,
+            points,
+        })
+    }
+
+    /// Renders frame `n` (`None` past the end).
+    pub fn frame_image(&self, n: usize) -> Option<image::RgbImage> {
+        let f = self.frames.get(n)?;
+        let pos: Vec<[f64; 3]> = f.iter().map(|p| p.map(f64::from)).collect();
+        Some(crate::render::render(
+            &self.face.mesh,
+            &pos,
+            &skin,
+            IMAGE_WIDTH,
+            IMAGE_HEIGHT,
+        ))
+    }
+
+    /// Renders the neutral face (the reference frame).
+    pub fn reference_image(&self) -> image::RgbImage {
+        crate::render::render(
+            &self.face.mesh,
+            &self.face.mesh.positions,
+            &skin,
+            IMAGE_WIDTH,
+            IMAGE_HEIGHT,
+        )
+    }
+}
+
+/// Encodes an RGB image as PNG.
+pub fn png(img: &image::RgbImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    let _ = img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png);
+    out
 }

@@ -37,9 +37,12 @@ struct CreateRequest {
     options: Option<Value>,
     #[serde(default)]
     gltf_mesh: Option<usize>,
+    /// The neutral video frame (PNG or JPEG), base64, for image tracks.
+    #[serde(default)]
+    reference_image: Option<String>,
 }
 
-fn content_type(headers: &HeaderMap) -> String {
+pub(super) fn content_type(headers: &HeaderMap) -> String {
     headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
@@ -51,7 +54,7 @@ fn content_type(headers: &HeaderMap) -> String {
         .to_ascii_lowercase()
 }
 
-fn body_error(e: axum::extract::rejection::BytesRejection) -> ApiError {
+pub(super) fn body_error(e: axum::extract::rejection::BytesRejection) -> ApiError {
     if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
         ApiError::too_large(format!("the request body is too large: {e}"))
     } else {
@@ -59,7 +62,7 @@ fn body_error(e: axum::extract::rejection::BytesRejection) -> ApiError {
     }
 }
 
-fn missing(id: &str, m: Missing) -> ApiError {
+pub(super) fn missing(id: &str, m: Missing) -> ApiError {
     match m {
         Missing::Unknown => ApiError::not_found(format!(
             "session '{id}' does not exist (it may have been deleted)"
@@ -70,7 +73,7 @@ fn missing(id: &str, m: Missing) -> ApiError {
     }
 }
 
-fn new_id() -> String {
+pub(super) fn new_id() -> String {
     let mut b = [0u8; 16];
     if getrandom::fill(&mut b).is_err() {
         // getrandom only fails without an OS entropy source; fall back to
@@ -94,7 +97,22 @@ fn to_index_list(v: &[u64]) -> Vec<usize> {
 /// side (cheap), built on the blocking pool (expensive).
 struct Plan {
     mesh_bytes: Option<(Vec<u8>, Option<String>)>,
+    image_bytes: Option<Vec<u8>>,
     req: CreateRequest,
+}
+
+/// Largest image accepted (pixels), for the reference image and frames.
+pub const MAX_IMAGE_PIXELS: u64 = 40_000_000;
+
+pub(super) fn decode_image(bytes: &[u8], field: &str) -> Result<crate::track::GrayImage, ApiError> {
+    crate::track::decode(bytes, MAX_IMAGE_PIXELS).map_err(|e| match e {
+        crate::track::DecodeError::TooLarge { .. } => {
+            ApiError::too_large(format!("{field}: {e}")).at(field.to_string())
+        }
+        crate::track::DecodeError::Corrupt(_) => {
+            ApiError::bad_request(format!("{field}: {e}")).at(field.to_string())
+        }
+    })
 }
 
 fn split_options(
@@ -147,7 +165,9 @@ fn build(
         req.sample.as_deref(),
     ) {
         (None, None, Some("face")) => {
-            let face = sample.ok_or_else(|| ApiError::internal("sample missing"))?;
+            let face = sample
+                .clone()
+                .ok_or_else(|| ApiError::internal("sample missing"))?;
             let features = match &req.features {
                 Some(f) => to_index_list(f),
                 None => face.features.clone(),
@@ -231,6 +251,51 @@ fn build(
         projection,
         scale,
     )?;
+    let image_bytes = match (plan.image_bytes, &req.reference_image) {
+        (Some(b), _) => Some(b),
+        (None, Some(b64)) => {
+            use base64::Engine as _;
+            Some(
+                base64::engine::general_purpose::STANDARD
+                    .decode(b64.trim())
+                    .map_err(|e| {
+                        ApiError::bad_request(format!("reference_image is not valid base64: {e}"))
+                            .at("reference_image")
+                    })?,
+            )
+        }
+        (None, None) => None,
+    };
+    let reference_pyramid = match (image_bytes, &sample) {
+        (Some(b), _) => Some(decode_image(&b, "reference_image")?),
+        (None, Some(face)) if req.sample.is_some() && req.features.is_none() => {
+            let img = crate::render::render(
+                &face.mesh,
+                &face.mesh.positions,
+                &crate::sample::skin,
+                crate::sample::IMAGE_WIDTH,
+                crate::sample::IMAGE_HEIGHT,
+            );
+            Some(crate::track::GrayImage {
+                width: img.width() as usize,
+                height: img.height() as usize,
+                data: img
+                    .pixels()
+                    .map(|p| {
+                        0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2])
+                    })
+                    .collect(),
+            })
+        }
+        _ => None,
+    }
+    .map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
+    if reference_pyramid.is_some() && reference.is_none() {
+        return Err(ApiError::invalid(
+            "reference_image needs reference_points: the features' positions on it",
+        )
+        .at("reference_points"));
+    }
     let id = new_id();
     let s = session.summary();
     let bytes = s.session_bytes
@@ -260,6 +325,7 @@ fn build(
         "tolerance": s.tolerance,
         "source_format": if gltf.is_some() { "gltf" } else { "mesh" },
         "has_reference_points": reference.is_some(),
+        "has_reference_image": reference_pyramid.is_some(),
         "build_ms": t0.elapsed().as_secs_f64() * 1e3,
         "timings": s.timings,
     });
@@ -272,11 +338,14 @@ fn build(
         summary,
         bytes,
         streams: Mutex::new(Vec::new()),
+        reference: reference_pyramid,
+        tracks: Mutex::new(std::collections::HashMap::new()),
     })
 }
 
 async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
     let mut mesh_bytes = None;
+    let mut image_bytes = None;
     let mut config: Option<CreateRequest> = None;
     while let Some(field) = mp.next_field().await.map_err(|e| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
@@ -299,6 +368,7 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
                 let ct = ct.filter(|c| c != "application/octet-stream");
                 mesh_bytes = Some((data.to_vec(), ct));
             }
+            "reference_image" => image_bytes = Some(data.to_vec()),
             "config" => {
                 config = Some(
                     serde_json::from_slice(&data)
@@ -307,7 +377,7 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
             }
             other => {
                 return Err(ApiError::invalid(format!(
-                    "unknown multipart part '{other}'; expected 'mesh' and 'config'"
+                    "unknown multipart part '{other}'; expected 'mesh', 'config' and optionally 'reference_image'"
                 ))
                 .at(other.to_string()));
             }
@@ -319,7 +389,11 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
     if mesh_bytes.is_none() && req.mesh.is_none() && req.sample.is_none() {
         return Err(ApiError::invalid("the multipart part 'mesh' is missing").at("mesh"));
     }
-    Ok(Plan { mesh_bytes, req })
+    Ok(Plan {
+        mesh_bytes,
+        image_bytes,
+        req,
+    })
 }
 
 /// `POST /v1/sessions`
@@ -335,6 +409,7 @@ pub async fn create_session(
                 serde_json::from_slice(&body).map_err(|e| json_error("request body", &e))?;
             Plan {
                 mesh_bytes: None,
+                image_bytes: None,
                 req: r,
             }
         }
@@ -410,7 +485,7 @@ pub async fn delete_session(
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-fn glb_for(e: &SessionEntry, positions: &[[f64; 3]]) -> Result<Vec<u8>, ApiError> {
+pub(super) fn glb_for(e: &SessionEntry, positions: &[[f64; 3]]) -> Result<Vec<u8>, ApiError> {
     match &e.gltf {
         Some(src) => {
             crate::gltf_out::source_glb(src, &e.mesh, positions).map_err(ApiError::internal)
@@ -419,7 +494,7 @@ fn glb_for(e: &SessionEntry, positions: &[[f64; 3]]) -> Result<Vec<u8>, ApiError
     }
 }
 
-fn glb_response(bytes: Vec<u8>) -> Response {
+pub(super) fn glb_response(bytes: Vec<u8>) -> Response {
     let mut r = bytes.into_response();
     r.headers_mut().insert(
         header::CONTENT_TYPE,
@@ -493,7 +568,7 @@ pub fn solve_frame(e: &SessionEntry, d: &[[f64; 3]], warm: bool) -> Result<Frame
     Ok(frame?)
 }
 
-fn stats_json(f: &Frame) -> Value {
+pub(super) fn stats_json(f: &Frame) -> Value {
     json!({
         "iterations": f.stats.iterations,
         "max_move": f.stats.max_move,
@@ -514,7 +589,7 @@ pub fn positions_f32_le(p: &[[f64; 3]]) -> Vec<u8> {
     out
 }
 
-fn not_acceptable() -> ApiError {
+pub(super) fn not_acceptable() -> ApiError {
     let offered: Vec<&str> = negotiate::OFFERED.iter().map(|o| o.0).collect();
     ApiError::new(
         StatusCode::NOT_ACCEPTABLE,

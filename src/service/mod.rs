@@ -14,6 +14,7 @@ mod handlers;
 pub mod metrics;
 pub mod negotiate;
 pub mod store;
+mod tracks;
 
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
@@ -95,6 +96,8 @@ pub struct Shared {
     pub waiting: AtomicUsize,
     /// The built-in sample face, generated on first use.
     pub sample: OnceLock<Arc<crate::sample::SampleFace>>,
+    /// The sample clip (solved frames and ground truth), built on first use.
+    pub sample_clip: OnceLock<Arc<crate::sample::SampleClip>>,
     /// Cleared when shutdown starts, so `/readyz` drains traffic.
     pub ready: AtomicBool,
 }
@@ -118,6 +121,7 @@ impl Shared {
             jobs: Semaphore::new(permits),
             waiting: AtomicUsize::new(0),
             sample: OnceLock::new(),
+            sample_clip: OnceLock::new(),
             ready: AtomicBool::new(true),
             config,
         })
@@ -265,6 +269,13 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/sessions/{id}/mesh"),
     ("post", "/v1/sessions/{id}/frames"),
     ("post", "/v1/sessions/{id}/animations"),
+    ("post", "/v1/sessions/{id}/tracks"),
+    ("get", "/v1/sessions/{id}/tracks/{track}"),
+    ("delete", "/v1/sessions/{id}/tracks/{track}"),
+    ("post", "/v1/sessions/{id}/tracks/{track}/frames"),
+    ("get", "/v1/samples/face/reference.png"),
+    ("get", "/v1/samples/face/frames/{file}"),
+    ("get", "/v1/samples/face/points"),
 ];
 
 /// Builds the router.
@@ -290,6 +301,21 @@ pub fn app(state: AppState) -> Router {
             "/v1/sessions/{id}/animations",
             post(handlers::post_animation),
         )
+        .route("/v1/sessions/{id}/tracks", post(tracks::create_track))
+        .route(
+            "/v1/sessions/{id}/tracks/{track}",
+            get(tracks::get_track).delete(tracks::delete_track),
+        )
+        .route(
+            "/v1/sessions/{id}/tracks/{track}/frames",
+            post(tracks::post_track_frames),
+        )
+        .route(
+            "/v1/samples/face/reference.png",
+            get(tracks::sample_reference),
+        )
+        .route("/v1/samples/face/frames/{file}", get(tracks::sample_frame))
+        .route("/v1/samples/face/points", get(tracks::sample_points))
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,

@@ -32,6 +32,38 @@ pub struct SessionEntry {
     /// prediction) without state of their own. A warm start only changes the
     /// start point, never the answer beyond the tolerance.
     pub streams: Mutex<Vec<Stream>>,
+    /// Pyramid of the neutral video frame, built once (tracks start from it).
+    pub reference: Option<Arc<crate::track::Pyramid>>,
+    /// Image tracks on this session, by id.
+    pub tracks: Mutex<HashMap<String, Arc<Track>>>,
+}
+
+/// One video stream on a session: its previous frame and points.
+#[derive(Debug)]
+pub struct Track {
+    /// Random id.
+    pub id: String,
+    /// The stream's state. An async mutex, held for a whole frame, so
+    /// frames of one track are processed one at a time in arrival order
+    /// (tokio's mutex is fair: waiters are served first come, first served).
+    pub state: Arc<tokio::sync::Mutex<TrackState>>,
+}
+
+/// What a track carries from frame to frame.
+#[derive(Debug)]
+pub struct TrackState {
+    /// Pyramid of the last frame (the reference before the first).
+    pub prev: Arc<crate::track::Pyramid>,
+    /// Last good position of each feature, pixels.
+    pub points: Vec<[f64; 2]>,
+    /// Status of each feature in the last frame.
+    pub status: Vec<crate::track::PointStatus>,
+    /// Frames processed.
+    pub frames: usize,
+    /// Converged deformation state of the last frame.
+    pub warm: Option<WarmStart>,
+    /// Solver scratch of this stream.
+    pub ws: Workspace,
 }
 
 /// One stream of frames on a session.

@@ -1,0 +1,323 @@
+//! Image tracks (video streams on a session) and the built-in sample clip.
+
+use super::AppState;
+use super::error::ApiError;
+use super::handlers::{
+    body_error, content_type, decode_image, glb_for, glb_response, missing, new_id, not_acceptable,
+    positions_f32_le, stats_json,
+};
+use super::negotiate::{self, Output};
+use super::store::{SessionEntry, Track, TrackState};
+use crate::track::{PointStatus, Tracker};
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde_json::{Value, json};
+use std::sync::Arc;
+
+fn track_json(t: &Track, s: &TrackState) -> Value {
+    json!({"id": t.id, "frames": s.frames, "points": s.points, "status": s.status})
+}
+
+fn find_track(e: &SessionEntry, id: &str, track: &str) -> Result<Arc<Track>, ApiError> {
+    e.tracks
+        .lock()
+        .ok()
+        .and_then(|g| g.get(track).cloned())
+        .ok_or_else(|| {
+            ApiError::not_found(format!("track '{track}' does not exist on session '{id}'"))
+        })
+}
+
+/// `POST /v1/sessions/{id}/tracks`
+pub async fn create_track(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let Some(reference) = e.reference.clone() else {
+        return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
+    };
+    let points = e
+        .transfer
+        .reference()
+        .map(<[_]>::to_vec)
+        .unwrap_or_default();
+    let n = points.len();
+    let track = Arc::new(Track {
+        id: new_id(),
+        state: Arc::new(tokio::sync::Mutex::new(TrackState {
+            prev: reference,
+            points,
+            status: vec![PointStatus::Tracked; n],
+            frames: 0,
+            warm: None,
+            ws: Default::default(),
+        })),
+    });
+    let body = track_json(&track, &*track.state.lock().await);
+    if let Ok(mut g) = e.tracks.lock() {
+        if g.len() >= 64 {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "this session already has 64 tracks; delete some first",
+            ));
+        }
+        g.insert(track.id.clone(), track.clone());
+    }
+    let mut r = (StatusCode::CREATED, axum::Json(body)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&format!("/v1/sessions/{id}/tracks/{}", track.id)) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    Ok(r)
+}
+
+/// `GET /v1/sessions/{id}/tracks/{track}`
+pub async fn get_track(
+    State(state): State<AppState>,
+    Path((id, track)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let t = find_track(&e, &id, &track)?;
+    let body = track_json(&t, &*t.state.lock().await);
+    Ok(axum::Json(body).into_response())
+}
+
+/// `DELETE /v1/sessions/{id}/tracks/{track}`
+pub async fn delete_track(
+    State(state): State<AppState>,
+    Path((id, track)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let removed = e.tracks.lock().ok().and_then(|mut g| g.remove(&track));
+    match removed {
+        Some(_) => Ok(StatusCode::NO_CONTENT.into_response()),
+        None => Err(ApiError::not_found(format!(
+            "track '{track}' does not exist on session '{id}'"
+        ))),
+    }
+}
+
+/// One tracked and deformed frame.
+struct TrackedFrame {
+    index: usize,
+    frame: crate::deform::Frame,
+    points: Vec<[f64; 2]>,
+    status: Vec<PointStatus>,
+}
+
+fn process(
+    e: &SessionEntry,
+    s: &mut TrackState,
+    bytes: &[u8],
+    index: usize,
+) -> Result<TrackedFrame, ApiError> {
+    let field = format!("frames[{index}]");
+    let img = decode_image(bytes, &field)?;
+    let (w, h) = s.prev.size();
+    if (img.width, img.height) != (w, h) {
+        return Err(ApiError::invalid(format!(
+            "{field} is {}×{} pixels but the reference image is {w}×{h}",
+            img.width, img.height
+        ))
+        .at(field));
+    }
+    let tracker = Tracker::default();
+    let next = Arc::new(tracker.pyramid(img));
+    let out = tracker.track(&s.prev, &next, &s.points, None);
+    for (k, o) in out.iter().enumerate() {
+        // a lost point keeps its last good position, so the mesh never jumps
+        if o.status == PointStatus::Tracked {
+            s.points[k] = o.position;
+        }
+        s.status[k] = o.status;
+    }
+    let d = e.transfer.from_points(&s.points, 1.0)?;
+    let frame = e.session.solve(&d, s.warm.as_ref(), &mut s.ws)?;
+    s.prev = next;
+    s.frames += 1;
+    s.warm = Some(frame.warm.clone());
+    Ok(TrackedFrame {
+        index: s.frames,
+        frame,
+        points: s.points.clone(),
+        status: s.status.clone(),
+    })
+}
+
+fn frame_json(t: &TrackedFrame) -> Value {
+    json!({"frame": t.index, "positions": t.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status})
+}
+
+/// `POST /v1/sessions/{id}/tracks/{track}/frames`: one `image/png` or
+/// `image/jpeg` body, or a `multipart/form-data` batch of images in order.
+pub async fn post_track_frames(
+    State(state): State<AppState>,
+    Path((id, track)): Path<(String, String)>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let accept = req
+        .headers()
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let output = negotiate::choose(accept.as_deref()).ok_or_else(not_acceptable)?;
+    let ct = content_type(req.headers());
+    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let t = find_track(&e, &id, &track)?;
+    let (images, batch) = match ct.as_str() {
+        "image/png" | "image/jpeg" => (
+            vec![Bytes::from_request(req, &state).await.map_err(body_error)?],
+            false,
+        ),
+        "multipart/form-data" => {
+            let mut mp = Multipart::from_request(req, &state)
+                .await
+                .map_err(|err| ApiError::bad_request(format!("multipart: {err}")))?;
+            let mut v = Vec::new();
+            while let Some(f) = mp
+                .next_field()
+                .await
+                .map_err(|err| ApiError::bad_request(format!("multipart: {err}")))?
+            {
+                v.push(f.bytes().await.map_err(|err| {
+                    if err.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                        ApiError::too_large(format!("multipart: {err}"))
+                    } else {
+                        ApiError::bad_request(format!("multipart: {err}"))
+                    }
+                })?);
+            }
+            if v.is_empty() {
+                return Err(ApiError::invalid("the multipart body holds no images").at("frames"));
+            }
+            (v, true)
+        }
+        other => {
+            return Err(ApiError::unsupported_media(format!(
+                "Content-Type '{other}' is not accepted here; send image/png, image/jpeg or multipart/form-data with several images"
+            )));
+        }
+    };
+    if batch && output == Output::Glb {
+        return Err(ApiError::new(
+            StatusCode::NOT_ACCEPTABLE,
+            "a batch of frames is offered as application/json or application/octet-stream; post frames one by one for GLB",
+        ));
+    }
+    // frames of one track run one at a time, in arrival order
+    let guard = t.state.clone().lock_owned().await;
+    state
+        .run_job(move || -> Result<Response, ApiError> {
+            let mut guard = guard;
+            let mut done = Vec::with_capacity(images.len());
+            for (k, img) in images.iter().enumerate() {
+                done.push(process(&e, &mut guard, img, k)?);
+            }
+            Ok(match output {
+                Output::Json if batch => {
+                    axum::Json(json!({"frames": done.iter().map(frame_json).collect::<Vec<_>>()}))
+                        .into_response()
+                }
+                Output::Json => axum::Json(frame_json(&done[0])).into_response(),
+                Output::Binary => {
+                    let bytes: Vec<u8> = done
+                        .iter()
+                        .flat_map(|d| positions_f32_le(&d.frame.positions))
+                        .collect();
+                    let mut r = bytes.into_response();
+                    let h = r.headers_mut();
+                    h.insert(
+                        header::CONTENT_TYPE,
+                        HeaderValue::from_static("application/octet-stream"),
+                    );
+                    h.insert("x-frame-count", HeaderValue::from(done.len()));
+                    h.insert(
+                        "x-vertex-count",
+                        HeaderValue::from(e.session.rest_positions().len()),
+                    );
+                    r
+                }
+                Output::Glb => glb_response(glb_for(&e, &done[0].frame.positions)?),
+            })
+        })
+        .await?
+}
+
+fn png_response(bytes: Vec<u8>) -> Response {
+    let mut r = bytes.into_response();
+    r.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/png"));
+    r
+}
+
+async fn clip(state: &AppState) -> Result<Arc<crate::sample::SampleClip>, ApiError> {
+    let st = state.clone();
+    state
+        .run_job(
+            move || -> Result<Arc<crate::sample::SampleClip>, ApiError> {
+                if let Some(c) = st.sample_clip.get() {
+                    return Ok(c.clone());
+                }
+                let c = Arc::new(crate::sample::SampleClip::new(st.sample())?);
+                Ok(st.sample_clip.get_or_init(|| c).clone())
+            },
+        )
+        .await?
+}
+
+/// `GET /v1/samples/face/reference.png`
+pub async fn sample_reference(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let face = state.sample();
+    let png = state
+        .run_job(move || {
+            crate::sample::png(&crate::render::render(
+                &face.mesh,
+                &face.mesh.positions,
+                &crate::sample::skin,
+                crate::sample::IMAGE_WIDTH,
+                crate::sample::IMAGE_HEIGHT,
+            ))
+        })
+        .await?;
+    Ok(png_response(png))
+}
+
+/// `GET /v1/samples/face/frames/{n}.png`
+pub async fn sample_frame(
+    State(state): State<AppState>,
+    Path(file): Path<String>,
+) -> Result<Response, ApiError> {
+    let n: usize = file
+        .strip_suffix(".png")
+        .and_then(|n| n.parse().ok())
+        .filter(|&n| n < crate::sample::CLIP_FRAMES)
+        .ok_or_else(|| {
+            ApiError::not_found(format!(
+                "frame '{file}' does not exist; the clip has frames 0.png to {}.png",
+                crate::sample::CLIP_FRAMES - 1
+            ))
+        })?;
+    let c = clip(&state).await?;
+    let png = state
+        .run_job(move || c.frame_image(n).map(|i| crate::sample::png(&i)))
+        .await?
+        .ok_or_else(|| ApiError::not_found("no such frame"))?;
+    Ok(png_response(png))
+}
+
+/// `GET /v1/samples/face/points`
+pub async fn sample_points(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let c = clip(&state).await?;
+    Ok(axum::Json(json!({
+        "fps": 25,
+        "frames": crate::sample::CLIP_FRAMES,
+        "width": crate::sample::IMAGE_WIDTH,
+        "height": crate::sample::IMAGE_HEIGHT,
+        "feature_names": crate::sample::FEATURE_NAMES,
+        "reference_points": c.face.reference_points,
+        "points": c.points,
+    }))
+    .into_response())
+}

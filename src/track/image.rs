@@ -1,0 +1,166 @@
+//! Grey images and decoding.
+
+/// A grey image, row-major, intensities in 8-bit units (0–255).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrayImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `width × height` intensities, row by row from the top.
+    pub data: Vec<f32>,
+}
+
+impl GrayImage {
+    /// A `width × height` image from a function of the pixel centre `(x, y)`.
+    pub fn from_fn(width: usize, height: usize, f: impl Fn(f64, f64) -> f64) -> GrayImage {
+        let mut data = Vec::with_capacity(width * height);
+        for y in 0..height {
+            for x in 0..width {
+                data.push(f(x as f64, y as f64) as f32);
+            }
+        }
+        GrayImage {
+            width,
+            height,
+            data,
+        }
+    }
+
+    /// Intensity at integer `(x, y)` with reflect-101 borders.
+    #[inline]
+    pub fn at_reflect(&self, x: isize, y: isize) -> f32 {
+        let rx = reflect101(x, self.width);
+        let ry = reflect101(y, self.height);
+        self.data[ry * self.width + rx]
+    }
+
+    /// Bilinear sample at `(x, y)` with reflect-101 borders.
+    #[inline]
+    pub fn bilinear(&self, x: f64, y: f64) -> f32 {
+        let (x0, y0) = (x.floor(), y.floor());
+        let (ax, ay) = ((x - x0) as f32, (y - y0) as f32);
+        let (xi, yi) = (x0 as isize, y0 as isize);
+        if xi >= 0 && yi >= 0 && (xi as usize) + 1 < self.width && (yi as usize) + 1 < self.height {
+            let i = yi as usize * self.width + xi as usize;
+            let d = &self.data;
+            let top = d[i] * (1.0 - ax) + d[i + 1] * ax;
+            let bot = d[i + self.width] * (1.0 - ax) + d[i + self.width + 1] * ax;
+            return top * (1.0 - ay) + bot * ay;
+        }
+        let p = |dx, dy| self.at_reflect(xi + dx, yi + dy);
+        (p(0, 0) * (1.0 - ax) + p(1, 0) * ax) * (1.0 - ay)
+            + (p(0, 1) * (1.0 - ax) + p(1, 1) * ax) * ay
+    }
+}
+
+/// Reflect-101 (`…2 1 | 0 1 2 … n−1 | n−2 …`), as OpenCV's `BORDER_REFLECT_101`.
+#[inline]
+pub fn reflect101(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    if n == 1 {
+        return 0;
+    }
+    let period = 2 * (n - 1);
+    let mut i = i.rem_euclid(period);
+    if i >= n {
+        i = period - i;
+    }
+    i as usize
+}
+
+/// Why an image could not be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecodeError {
+    /// Corrupt, truncated or unsupported bytes.
+    #[error("the image could not be decoded: {0}")]
+    Corrupt(String),
+    /// Larger than the caller allows.
+    #[error("the image is {width}×{height} pixels, more than the limit of {limit} pixels")]
+    TooLarge {
+        /// width
+        width: u32,
+        /// height
+        height: u32,
+        /// pixel limit
+        limit: u64,
+    },
+}
+
+/// Decodes PNG or JPEG (any colour type) to grey with the BT.601 weights
+/// `Y = 0.299R + 0.587G + 0.114B`. The header is read first, so an image
+/// over `max_pixels` is refused before its pixels are allocated.
+///
+/// # Errors
+/// [`DecodeError`].
+pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<GrayImage, DecodeError> {
+    use ::image::ImageReader;
+    let reader = ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    if u64::from(w) * u64::from(h) > max_pixels {
+        return Err(DecodeError::TooLarge {
+            width: w,
+            height: h,
+            limit: max_pixels,
+        });
+    }
+    let reader = ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let img = reader
+        .decode()
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let rgb = img.to_rgb32f();
+    let data = rgb
+        .pixels()
+        .map(|p| 255.0 * (0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2]))
+        .collect();
+    Ok(GrayImage {
+        width: w as usize,
+        height: h as usize,
+        data,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reflect_101_matches_opencv() {
+        let got: Vec<usize> = (-3..8).map(|i| reflect101(i, 5)).collect();
+        assert_eq!(got, vec![3, 2, 1, 0, 1, 2, 3, 4, 3, 2, 1]);
+    }
+
+    #[test]
+    fn corrupt_and_truncated_images_are_refused() {
+        assert!(matches!(
+            decode(b"not an image", 1 << 24),
+            Err(DecodeError::Corrupt(_))
+        ));
+        let img = ::image::RgbImage::from_fn(8, 8, |x, y| {
+            ::image::Rgb([(x * 30) as u8, (y * 30) as u8, 7])
+        });
+        let mut png = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut png),
+            ::image::ImageFormat::Png,
+        )
+        .unwrap();
+        let g = decode(&png, 1 << 24).unwrap();
+        assert_eq!((g.width, g.height), (8, 8));
+        assert!((g.data[9] - (0.299 * 30.0 + 0.587 * 30.0 + 0.114 * 7.0)).abs() < 0.01);
+        assert!(matches!(
+            decode(&png[..png.len() / 2], 1 << 24),
+            Err(DecodeError::Corrupt(_))
+        ));
+        assert!(matches!(
+            decode(&png, 10),
+            Err(DecodeError::TooLarge { .. })
+        ));
+    }
+}

@@ -1,0 +1,253 @@
+//! Image tracks over HTTP on the built-in sample clip: rendered frames in,
+//! tracked points and deformed meshes out.
+
+use serde_json::{Value, json};
+use std::time::Duration;
+
+mod common;
+use common::{Server, small, start};
+
+async fn png(s: &Server, path: &str) -> Vec<u8> {
+    let r = s.client.get(s.url(path)).send().await.unwrap();
+    assert_eq!(r.status(), 200, "{path}");
+    assert_eq!(r.headers()["content-type"], "image/png");
+    r.bytes().await.unwrap().to_vec()
+}
+
+async fn post_image(
+    s: &Server,
+    id: &str,
+    track: &str,
+    bytes: Vec<u8>,
+    accept: &str,
+) -> reqwest::Response {
+    s.client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames")))
+        .header("content-type", "image/png")
+        .header("accept", accept)
+        .body(bytes)
+        .send()
+        .await
+        .unwrap()
+}
+
+async fn new_track(s: &Server, id: &str) -> String {
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().await.unwrap();
+    v["id"].as_str().unwrap().to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tracking_the_sample_clip_follows_the_ground_truth() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let truth: Value = s
+        .client
+        .get(s.url("/v1/samples/face/points"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(truth["frames"], 100);
+    let track = new_track(&s, &id).await;
+    let (mut sum, mut count) = (0.0, 0);
+    for n in 0..30 {
+        let img = png(&s, &format!("/v1/samples/face/frames/{n}.png")).await;
+        let r = post_image(&s, &id, &track, img, "application/json").await;
+        assert_eq!(r.status(), 200);
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["frame"], n + 1);
+        assert_eq!(v["positions"].as_array().unwrap().len() % 3, 0);
+        for k in 0..16 {
+            assert_eq!(v["status"][k], "tracked", "frame {n} feature {k}");
+            let p = [
+                v["points"][k][0].as_f64().unwrap(),
+                v["points"][k][1].as_f64().unwrap(),
+            ];
+            let t = [
+                truth["points"][n][k][0].as_f64().unwrap(),
+                truth["points"][n][k][1].as_f64().unwrap(),
+            ];
+            sum += ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2)).sqrt();
+            count += 1;
+        }
+    }
+    let mean = sum / f64::from(count);
+    assert!(mean <= 0.5, "mean tracking error {mean} px");
+    let t: Value = s
+        .client
+        .get(s.url(&format!("/v1/sessions/{id}/tracks/{track}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(t["frames"], 30);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batches_order_and_errors() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let track = new_track(&s, &id).await;
+    let frames: Vec<Vec<u8>> = futures_frames(&s, 4).await;
+    // multipart batch of three, in order
+    let mut form = reqwest::multipart::Form::new();
+    for (k, f) in frames[..3].iter().enumerate() {
+        form = form.part(
+            format!("frame{k}"),
+            reqwest::multipart::Part::bytes(f.clone())
+                .mime_str("image/png")
+                .unwrap(),
+        );
+    }
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames")))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    let got: Vec<u64> = v["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["frame"].as_u64().unwrap())
+        .collect();
+    assert_eq!(got, vec![1, 2, 3]);
+    // binary output of one frame
+    let r = post_image(
+        &s,
+        &id,
+        &track,
+        frames[3].clone(),
+        "application/octet-stream",
+    )
+    .await;
+    assert_eq!(r.headers()["x-frame-count"], "1");
+    // two frames posted back to back on a new track are processed in order
+    let t2 = new_track(&s, &id).await;
+    let (a, b) = (frames[0].clone(), frames[1].clone());
+    let (s1, s2) = (
+        Server {
+            base: s.base.clone(),
+            client: s.client.clone(),
+        },
+        Server {
+            base: s.base.clone(),
+            client: s.client.clone(),
+        },
+    );
+    let (id1, id2, tr1, tr2) = (id.clone(), id.clone(), t2.clone(), t2.clone());
+    let first = tokio::spawn(async move {
+        post_image(&s1, &id1, &tr1, a, "application/json")
+            .await
+            .json::<Value>()
+            .await
+            .unwrap()
+    });
+    tokio::time::sleep(Duration::from_millis(2)).await;
+    let second = tokio::spawn(async move {
+        post_image(&s2, &id2, &tr2, b, "application/json")
+            .await
+            .json::<Value>()
+            .await
+            .unwrap()
+    });
+    let (first, second) = (first.await.unwrap(), second.await.unwrap());
+    assert_eq!(
+        (first["frame"].as_u64(), second["frame"].as_u64()),
+        (Some(1), Some(2))
+    );
+    // errors
+    let r = post_image(
+        &s,
+        &id,
+        &track,
+        b"definitely not a png".to_vec(),
+        "application/json",
+    )
+    .await;
+    assert_eq!(r.status(), 400);
+    let small_png = visage::sample::png(&image::RgbImage::new(32, 32));
+    let r = post_image(&s, &id, &track, small_png, "application/json").await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("32×32 pixels but the reference image is 640×480"),
+        "{v}"
+    );
+    let r = post_image(&s, &id, "nope", frames[0].clone(), "application/json").await;
+    assert_eq!(r.status(), 404);
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames")))
+        .header("content-type", "text/plain")
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415);
+    // a session without a reference image cannot track
+    let (_, v) = s.create(json!({"sample": "face", "features": [0, 1], "mouth_corners": [0, 1], "reference_points": [[0, 0], [10, 0]]})).await;
+    let r = s
+        .client
+        .post(s.url(&format!(
+            "/v1/sessions/{}/tracks",
+            v["id"].as_str().unwrap()
+        )))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    // delete
+    let r = s
+        .client
+        .delete(s.url(&format!("/v1/sessions/{id}/tracks/{track}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    assert_eq!(
+        s.client
+            .get(s.url(&format!("/v1/sessions/{id}/tracks/{track}")))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        404
+    );
+    assert_eq!(
+        s.client
+            .get(s.url("/v1/samples/face/frames/100.png"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        404
+    );
+    let reference = png(&s, "/v1/samples/face/reference.png").await;
+    assert!(reference.starts_with(b"\x89PNG"));
+}
+
+async fn futures_frames(s: &Server, n: usize) -> Vec<Vec<u8>> {
+    let mut v = Vec::new();
+    for k in 0..n {
+        v.push(png(s, &format!("/v1/samples/face/frames/{k}.png")).await);
+    }
+    v
+}
