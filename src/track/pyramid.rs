@@ -24,31 +24,35 @@ pub struct Pyramid {
 /// `pyrDown`: 5-tap `[1 4 6 4 1]/16` separable filter, reflect-101 borders,
 /// even samples kept; size `((w+1)/2, (h+1)/2)`.
 pub fn pyr_down(src: &GrayImage) -> GrayImage {
-    const K: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
     let (w, h) = (src.width, src.height);
     let (dw, dh) = (w.div_ceil(2), h.div_ceil(2));
+    let d = &src.data;
     // horizontal pass at even columns
     let mut tmp = vec![0.0f32; dw * h];
     for y in 0..h {
-        for x in 0..dw {
-            let cx = 2 * x as isize;
-            let mut acc = 0.0;
-            for (a, k) in K.iter().enumerate() {
-                acc += k * src.at_reflect(cx + a as isize - 2, y as isize);
-            }
-            tmp[y * dw + x] = acc;
+        let row = &d[y * w..(y + 1) * w];
+        let out = &mut tmp[y * dw..(y + 1) * dw];
+        for (x, o) in out.iter_mut().enumerate() {
+            let cx = 2 * x;
+            *o = if cx >= 2 && cx + 2 < w {
+                (row[cx - 2] + row[cx + 2] + 4.0 * (row[cx - 1] + row[cx + 1]) + 6.0 * row[cx])
+                    * (1.0 / 16.0)
+            } else {
+                let p = |k: isize| row[super::image::reflect101(cx as isize + k, w)];
+                (p(-2) + p(2) + 4.0 * (p(-1) + p(1)) + 6.0 * p(0)) * (1.0 / 16.0)
+            };
         }
     }
     let mut data = vec![0.0f32; dw * dh];
     for y in 0..dh {
         let cy = 2 * y as isize;
-        for x in 0..dw {
-            let mut acc = 0.0;
-            for (a, k) in K.iter().enumerate() {
-                let ry = super::image::reflect101(cy + a as isize - 2, h);
-                acc += k * tmp[ry * dw + x];
-            }
-            data[y * dw + x] = acc;
+        let r = |k: isize| super::image::reflect101(cy + k, h) * dw;
+        let (r0, r1, r2, r3, r4) = (r(-2), r(-1), r(0), r(1), r(2));
+        let out = &mut data[y * dw..(y + 1) * dw];
+        for (x, o) in out.iter_mut().enumerate() {
+            *o =
+                (tmp[r0 + x] + tmp[r4 + x] + 4.0 * (tmp[r1 + x] + tmp[r3 + x]) + 6.0 * tmp[r2 + x])
+                    * (1.0 / 16.0);
         }
     }
     GrayImage {
@@ -63,21 +67,50 @@ pub fn scharr(img: &GrayImage) -> (Vec<f32>, Vec<f32>) {
     let (w, h) = (img.width, img.height);
     let mut ix = vec![0.0f32; w * h];
     let mut iy = vec![0.0f32; w * h];
-    for y in 0..h as isize {
-        for x in 0..w as isize {
-            let p = |dx: isize, dy: isize| img.at_reflect(x + dx, y + dy);
-            let gx = 3.0 * (p(1, -1) - p(-1, -1))
-                + 10.0 * (p(1, 0) - p(-1, 0))
-                + 3.0 * (p(1, 1) - p(-1, 1));
-            let gy = 3.0 * (p(-1, 1) - p(-1, -1))
-                + 10.0 * (p(0, 1) - p(0, -1))
-                + 3.0 * (p(1, 1) - p(1, -1));
-            let i = y as usize * w + x as usize;
-            ix[i] = gx / 32.0;
-            iy[i] = gy / 32.0;
+    let d = &img.data;
+    for y in 0..h {
+        let up = super::image::reflect101(y as isize - 1, h) * w;
+        let mid = y * w;
+        let down = super::image::reflect101(y as isize + 1, h) * w;
+        for x in 0..w {
+            let (l, r) = if x >= 1 && x + 1 < w {
+                (x - 1, x + 1)
+            } else {
+                (
+                    super::image::reflect101(x as isize - 1, w),
+                    super::image::reflect101(x as isize + 1, w),
+                )
+            };
+            let gx = 3.0 * (d[up + r] - d[up + l])
+                + 10.0 * (d[mid + r] - d[mid + l])
+                + 3.0 * (d[down + r] - d[down + l]);
+            let gy = 3.0 * (d[down + l] - d[up + l])
+                + 10.0 * (d[down + x] - d[up + x])
+                + 3.0 * (d[down + r] - d[up + r]);
+            ix[mid + x] = gx * (1.0 / 32.0);
+            iy[mid + x] = gy * (1.0 / 32.0);
         }
     }
     (ix, iy)
+}
+
+#[cfg(test)]
+fn pyr_down_reference(src: &GrayImage) -> GrayImage {
+    const K: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
+    let (dw, dh) = (src.width.div_ceil(2), src.height.div_ceil(2));
+    GrayImage::from_fn(dw, dh, |x, y| {
+        let mut acc = 0.0f64;
+        for (a, ka) in K.iter().enumerate() {
+            for (b, kb) in K.iter().enumerate() {
+                acc += f64::from(ka * kb)
+                    * f64::from(src.at_reflect(
+                        2 * x as isize + b as isize - 2,
+                        2 * y as isize + a as isize - 2,
+                    ));
+            }
+        }
+        acc
+    })
 }
 
 impl Pyramid {
@@ -123,6 +156,17 @@ mod tests {
         let d = pyr_down(&img);
         assert_eq!((d.width, d.height), (321, 240));
         assert!(d.data.iter().all(|&v| (v - 77.0).abs() < 1e-4));
+    }
+
+    #[test]
+    fn l7_pyr_down_matches_the_5x5_formula() {
+        let img = GrayImage::from_fn(37, 23, |x, y| ((x * 7.0 + y * 13.0) % 17.0) * 10.0);
+        let a = pyr_down(&img);
+        let b = pyr_down_reference(&img);
+        assert_eq!((a.width, a.height), (19, 12));
+        for (p, q) in a.data.iter().zip(&b.data) {
+            assert!((p - q).abs() < 1e-3, "{p} vs {q}");
+        }
     }
 
     #[test]
