@@ -13,6 +13,7 @@
 //! * [`sample`]: the procedural sample face with its 16 features.
 //! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
 //! * [`gltf_out`]: GLB writing (single frames, source-asset round trips).
+//! * [`demo`]: `visage demo`, the whole pipeline offline on the sample clip.
 //! * [`bench`]: the `visage bench` table.
 //! * [`track`]: image pyramid and pyramidal Lucas–Kanade tracking (pixels, y down).
 //! * [`service`]: the HTTP service (axum), a thin layer over the above.
@@ -24,6 +25,7 @@
 pub mod animation;
 pub mod bench;
 pub mod deform;
+pub mod demo;
 pub mod geom;
 pub mod gltf_out;
 pub mod laplacian;

@@ -30,6 +30,15 @@ enum Command {
         /// Mesh files (OBJ, GLB, glTF, JSON) to add to the table.
         files: Vec<String>,
     },
+    /// Run the whole pipeline offline on the built-in sample clip: render, track, transfer, write outputs.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "visage-demo")]
+        out: std::path::PathBuf,
+        /// Vertex count of the sample face.
+        #[arg(long, default_value_t = 13_000)]
+        vertices: usize,
+    },
 }
 
 fn main() {
@@ -44,6 +53,13 @@ fn main() {
                 }
             }
         }
+        Some(Command::Demo { out, vertices }) => match visage::demo::run(&out, vertices) {
+            Ok(report) => print!("{report}"),
+            Err(e) => {
+                eprintln!("visage demo: {e}");
+                std::process::exit(1);
+            }
+        },
         Some(Command::Serve) | None => {
             tracing_subscriber::fmt()
                 .with_env_filter(

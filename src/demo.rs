@@ -1,0 +1,180 @@
+//! `visage demo`: the whole pipeline offline on the built-in sample clip.
+//!
+//! Renders the scripted clip, tracks the 16 features frame to frame from the
+//! reference image, transfers the tracked displacements onto the sample
+//! face, and writes into the output folder: `frames.bin` (little-endian f32
+//! x, y, z per vertex, frame after frame), `clip.glb` (the animated GLB,
+//! basis encoding), `contact_sheet.png` (source frames above renders of the
+//! deformed mesh, every 10th frame) and `report.txt` (tracking error against
+//! ground truth, solves per frame).
+
+use crate::animation::MorphSet;
+use crate::deform::{DeformationSession, Workspace};
+use crate::sample::{self, SampleClip, SampleFace};
+use crate::track::{GrayImage, PointStatus, Tracker};
+use crate::transfer::{ProjectionFrame, Transfer};
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+fn gray(img: &image::RgbImage) -> GrayImage {
+    GrayImage {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        data: img
+            .pixels()
+            .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
+            .collect(),
+    }
+}
+
+/// Runs the demo into `out` (created if missing) with a face of about
+/// `vertices` vertices; returns the report text.
+///
+/// # Errors
+/// I/O or engine errors, as text.
+pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let face = Arc::new(SampleFace::new(vertices));
+    let clip = SampleClip::new(face.clone()).map_err(|e| e.to_string())?;
+    let session = DeformationSession::new(&face.mesh, &face.features, &[], Default::default())
+        .map_err(|e| e.to_string())?;
+    let transfer = Transfer::new(
+        Some(&face.reference_points),
+        &session.feature_rest(),
+        sample::MOUTH_CORNERS,
+        ProjectionFrame::default(),
+        None,
+    )
+    .map_err(|e| e.to_string())?;
+    let tracker = Tracker::default();
+    let mut prev = tracker.pyramid(gray(&clip.reference_image()));
+    let mut points = face.reference_points.clone();
+    let mut ws = Workspace::default();
+    let mut warm = None;
+    let (mut err_sum, mut err_n, mut lost, mut solves) = (0.0, 0usize, 0usize, 0usize);
+    let mut frames: Vec<Vec<[f64; 3]>> = Vec::new();
+    let mut sources = Vec::new();
+    let mut bin = Vec::new();
+    for n in 0..sample::CLIP_FRAMES {
+        let img = clip.frame_image(n).ok_or("missing frame")?;
+        let next = tracker.pyramid(gray(&img));
+        for (k, t) in tracker
+            .track(&prev, &next, &points, None)
+            .iter()
+            .enumerate()
+        {
+            if t.status == PointStatus::Tracked {
+                points[k] = t.position;
+            } else {
+                lost += 1;
+            }
+            err_sum += ((points[k][0] - clip.points[n][k][0]).powi(2)
+                + (points[k][1] - clip.points[n][k][1]).powi(2))
+            .sqrt();
+            err_n += 1;
+        }
+        prev = next;
+        let d = transfer
+            .from_points(&points, 1.0)
+            .map_err(|e| e.to_string())?;
+        let f = session
+            .solve(&d, warm.as_ref(), &mut ws)
+            .map_err(|e| e.to_string())?;
+        solves += f.stats.iterations;
+        for p in &f.positions {
+            for x in p {
+                bin.extend_from_slice(&(*x as f32).to_le_bytes());
+            }
+        }
+        if n % 10 == 0 {
+            sources.push((img, f.positions.clone()));
+        }
+        warm = Some(f.warm);
+        frames.push(f.positions);
+    }
+    std::fs::write(out.join("frames.bin"), &bin).map_err(|e| e.to_string())?;
+    let morph = MorphSet::basis(
+        &face.mesh.positions,
+        &frames,
+        1e-4 * session.summary().diagonal,
+    );
+    let glb = crate::gltf_out::animated_glb(None, &face.mesh, &face.mesh.positions, &morph, 25.0)
+        .map_err(|e| e.to_string())?;
+    std::fs::write(out.join("clip.glb"), &glb).map_err(|e| e.to_string())?;
+    // contact sheet: source frame above the render of the deformed mesh
+    let (w, h) = (sample::IMAGE_WIDTH / 2, sample::IMAGE_HEIGHT / 2);
+    let mut sheet = image::RgbImage::new(w * sources.len() as u32, 2 * h);
+    for (i, (src, pos)) in sources.iter().enumerate() {
+        let rendered = crate::render::render(
+            &face.mesh,
+            pos,
+            &|_| [0.75, 0.75, 0.78],
+            sample::IMAGE_WIDTH,
+            sample::IMAGE_HEIGHT,
+        );
+        for (row, img) in [(0, src), (1, &rendered)] {
+            let small = image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
+            image::imageops::replace(
+                &mut sheet,
+                &small,
+                i64::from(w) * i as i64,
+                i64::from(h) * row,
+            );
+        }
+    }
+    sheet
+        .save(out.join("contact_sheet.png"))
+        .map_err(|e| e.to_string())?;
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "visage demo: {} frames of the sample clip, face of {} vertices",
+        sample::CLIP_FRAMES,
+        face.mesh.positions.len()
+    );
+    let _ = writeln!(
+        report,
+        "tracking: mean error {:.3} px against ground truth, {lost} lost point-frames",
+        err_sum / err_n.max(1) as f64
+    );
+    let _ = writeln!(
+        report,
+        "deformation: {:.2} solves per frame (warm-started)",
+        solves as f64 / sample::CLIP_FRAMES as f64
+    );
+    let _ = writeln!(
+        report,
+        "clip.glb: {} morph targets, {:.2} MB, max vertex error {:.2e} mesh units",
+        morph.targets.len(),
+        glb.len() as f64 / 1e6,
+        morph.max_error
+    );
+    let _ = writeln!(
+        report,
+        "wrote frames.bin, clip.glb, contact_sheet.png to {}",
+        out.display()
+    );
+    std::fs::write(out.join("report.txt"), &report).map_err(|e| e.to_string())?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn demo_writes_its_outputs_and_tracks_well() {
+        let dir = std::env::temp_dir().join(format!("visage-demo-{}", std::process::id()));
+        let report = super::run(&dir, 1500).unwrap();
+        for f in ["frames.bin", "clip.glb", "contact_sheet.png", "report.txt"] {
+            assert!(dir.join(f).exists(), "{f} missing");
+        }
+        let err: f64 = report
+            .split("mean error ")
+            .nth(1)
+            .and_then(|s| s.split(' ').next())
+            .and_then(|s| s.parse().ok())
+            .unwrap();
+        assert!(err < 0.5, "{report}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
