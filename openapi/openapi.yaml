@@ -378,6 +378,54 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
+  /v1/sessions/{id}/tracks/{track}/animation:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+      - $ref: '#/components/parameters/TrackId'
+      - {name: fps, in: query, required: false, schema: {type: number}, description: "Frames per second (default 25).", example: 25}
+      - {name: encoding, in: query, required: false, schema: {type: string, enum: [frames, basis]}, description: "Morph-target encoding (default basis).", example: basis}
+      - {name: tolerance, in: query, required: false, schema: {type: number}, description: "Basis tolerance, fraction of the diagonal (default 1e-4).", example: 0.0001}
+    post:
+      summary: Track a batch of video frames and return the whole clip as one animated GLB
+      description: A multipart/form-data body of frame images in order (or one image/png or image/jpeg body). Frames continue the track. Output as for `/animations` (default model/gltf-binary).
+      operationId: postTrackAnimation
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              additionalProperties: {type: string, contentMediaType: image/png}
+          image/png:
+            schema: {type: string, contentMediaType: image/png}
+          image/jpeg:
+            schema: {type: string, contentMediaType: image/jpeg}
+      responses:
+        '200':
+          description: The clip.
+          headers:
+            x-frame-count: {schema: {type: integer}, description: "Frames in the clip."}
+            x-morph-targets: {schema: {type: integer}, description: "Morph targets in the GLB."}
+            x-max-error: {schema: {type: string}, description: "Largest vertex error against the solved frames, mesh units."}
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+            application/octet-stream:
+              schema: {type: string, contentMediaType: application/octet-stream}
+            application/json:
+              schema:
+                type: object
+                required: [fps, frames]
+                properties:
+                  fps: {type: number}
+                  frames: {type: array, items: {$ref: '#/components/schemas/FrameResult'}}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '406': {$ref: '#/components/responses/NotAcceptable'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMedia'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
   /v1/samples/face/reference.png:
     get:
       summary: The built-in sample face's neutral frame (640x480)

@@ -5,7 +5,7 @@ use serde_json::{Value, json};
 use std::time::Duration;
 
 mod common;
-use common::{Server, small, start};
+use common::{Server, assert_valid, small, start};
 
 async fn png(s: &Server, path: &str) -> Vec<u8> {
     let r = s.client.get(s.url(path)).send().await.unwrap();
@@ -250,4 +250,59 @@ async fn futures_frames(s: &Server, n: usize) -> Vec<Vec<u8>> {
         v.push(png(s, &format!("/v1/samples/face/frames/{k}.png")).await);
     }
     v
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_of_frames_becomes_one_animated_glb() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let track = new_track(&s, &id).await;
+    let frames = futures_frames(&s, 6).await;
+    let mut form = reqwest::multipart::Form::new();
+    for (k, f) in frames.iter().enumerate() {
+        form = form.part(
+            format!("frame{k}"),
+            reqwest::multipart::Part::bytes(f.clone())
+                .mime_str("image/png")
+                .unwrap(),
+        );
+    }
+    let r = s
+        .client
+        .post(s.url(&format!(
+            "/v1/sessions/{id}/tracks/{track}/animation?encoding=frames&fps=25"
+        )))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "model/gltf-binary");
+    assert_eq!(r.headers()["x-frame-count"], "6");
+    assert_eq!(r.headers()["x-morph-targets"], "6");
+    let glb = r.bytes().await.unwrap();
+    assert_valid(&glb, "track animation");
+    let (doc, _, _) = gltf::import_slice(&glb).unwrap();
+    assert_eq!(doc.animations().count(), 1);
+    let t: Value = s
+        .client
+        .get(s.url(&format!("/v1/sessions/{id}/tracks/{track}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(t["frames"], 6);
+    let r = s
+        .client
+        .post(s.url(&format!(
+            "/v1/sessions/{id}/tracks/{track}/animation?bogus=1"
+        )))
+        .header("content-type", "image/png")
+        .body(frames[0].clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
 }

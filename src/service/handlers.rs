@@ -771,46 +771,84 @@ pub async fn post_animation(
                 st.metrics.solve.observe(f.stats.solve_ms / 1e3);
                 st.metrics.iterations.observe(f.stats.iterations as f64);
             }
-            let count = frames.len();
-            Ok(match output {
-                Output::Json => {
-                    let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
-                    axum::Json(json!({"fps": fps, "frames": list})).into_response()
-                }
-                Output::Binary => {
-                    let mut bytes = Vec::with_capacity(count * n * 12);
-                    for f in &frames {
-                        bytes.extend(positions_f32_le(&f.positions));
-                    }
-                    let mut r = bytes.into_response();
-                    let h = r.headers_mut();
-                    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
-                    h.insert("x-frame-count", HeaderValue::from(count));
-                    h.insert("x-vertex-count", HeaderValue::from(n));
-                    r
-                }
-                Output::Glb => {
-                    let positions: Vec<Vec<[f64; 3]>> = frames.into_iter().map(|f| f.positions).collect();
-                    let rest = e.session.rest_positions();
-                    let morph = match req.encoding {
-                        crate::animation::Encoding::Frames => crate::animation::MorphSet::frames(rest, &positions),
-                        crate::animation::Encoding::Basis => crate::animation::MorphSet::basis(rest, &positions, tol * e.session.summary().diagonal),
-                    };
-                    let glb = crate::gltf_out::animated_glb(e.gltf.as_ref(), &e.mesh, rest, &morph, fps).map_err(ApiError::internal)?;
-                    if glb.len() > max_out {
-                        return Err(ApiError::too_large(format!("the animation GLB would be {} bytes, more than the output limit of {max_out} bytes; use encoding basis or fewer frames", glb.len())));
-                    }
-                    let mut r = glb_response(glb);
-                    let h = r.headers_mut();
-                    h.insert("x-frame-count", HeaderValue::from(count));
-                    h.insert("x-morph-targets", HeaderValue::from(morph.targets.len()));
-                    h.insert("x-encoding", HeaderValue::from_static(match req.encoding { crate::animation::Encoding::Frames => "frames", crate::animation::Encoding::Basis => "basis" }));
-                    if let Ok(v) = HeaderValue::from_str(&format!("{:e}", morph.max_error)) {
-                        h.insert("x-max-error", v);
-                    }
-                    r
-                }
-            })
+            clip_response(&e, frames, output, req.encoding, tol, fps, max_out)
         })
         .await?
+}
+
+/// Encodes a solved clip by `output`: JSON frames, concatenated binary
+/// buffers, or one animated GLB (`encoding`, basis `tolerance` as a fraction
+/// of the diagonal), bounded by `max_out` bytes.
+///
+/// # Errors
+/// 413 when the GLB is over `max_out`.
+pub(super) fn clip_response(
+    e: &SessionEntry,
+    frames: Vec<Frame>,
+    output: Output,
+    encoding: crate::animation::Encoding,
+    tol: f64,
+    fps: f64,
+    max_out: usize,
+) -> Result<Response, ApiError> {
+    let count = frames.len();
+    let n = e.session.rest_positions().len();
+    Ok(match output {
+        Output::Json => {
+            let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
+            axum::Json(json!({"fps": fps, "frames": list})).into_response()
+        }
+        Output::Binary => {
+            let mut bytes = Vec::with_capacity(count * n * 12);
+            for f in &frames {
+                bytes.extend(positions_f32_le(&f.positions));
+            }
+            let mut r = bytes.into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert("x-frame-count", HeaderValue::from(count));
+            h.insert("x-vertex-count", HeaderValue::from(n));
+            r
+        }
+        Output::Glb => {
+            let positions: Vec<Vec<[f64; 3]>> = frames.into_iter().map(|f| f.positions).collect();
+            let rest = e.session.rest_positions();
+            let morph = match encoding {
+                crate::animation::Encoding::Frames => {
+                    crate::animation::MorphSet::frames(rest, &positions)
+                }
+                crate::animation::Encoding::Basis => crate::animation::MorphSet::basis(
+                    rest,
+                    &positions,
+                    tol * e.session.summary().diagonal,
+                ),
+            };
+            let glb = crate::gltf_out::animated_glb(e.gltf.as_ref(), &e.mesh, rest, &morph, fps)
+                .map_err(ApiError::internal)?;
+            if glb.len() > max_out {
+                return Err(ApiError::too_large(format!(
+                    "the animation GLB would be {} bytes, more than the output limit of {max_out} bytes; use encoding basis or fewer frames",
+                    glb.len()
+                )));
+            }
+            let mut r = glb_response(glb);
+            let h = r.headers_mut();
+            h.insert("x-frame-count", HeaderValue::from(count));
+            h.insert("x-morph-targets", HeaderValue::from(morph.targets.len()));
+            h.insert(
+                "x-encoding",
+                HeaderValue::from_static(match encoding {
+                    crate::animation::Encoding::Frames => "frames",
+                    crate::animation::Encoding::Basis => "basis",
+                }),
+            );
+            if let Ok(v) = HeaderValue::from_str(&format!("{:e}", morph.max_error)) {
+                h.insert("x-max-error", v);
+            }
+            r
+        }
+    })
 }

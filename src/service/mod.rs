@@ -273,6 +273,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/sessions/{id}/tracks/{track}"),
     ("delete", "/v1/sessions/{id}/tracks/{track}"),
     ("post", "/v1/sessions/{id}/tracks/{track}/frames"),
+    ("post", "/v1/sessions/{id}/tracks/{track}/animation"),
     ("get", "/v1/samples/face/reference.png"),
     ("get", "/v1/samples/face/frames/{file}"),
     ("get", "/v1/samples/face/points"),
@@ -309,6 +310,10 @@ pub fn app(state: AppState) -> Router {
         .route(
             "/v1/sessions/{id}/tracks/{track}/frames",
             post(tracks::post_track_frames),
+        )
+        .route(
+            "/v1/sessions/{id}/tracks/{track}/animation",
+            post(tracks::post_track_animation),
         )
         .route(
             "/v1/samples/face/reference.png",

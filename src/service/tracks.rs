@@ -166,40 +166,7 @@ pub async fn post_track_frames(
     let ct = content_type(req.headers());
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
     let t = find_track(&e, &id, &track)?;
-    let (images, batch) = match ct.as_str() {
-        "image/png" | "image/jpeg" => (
-            vec![Bytes::from_request(req, &state).await.map_err(body_error)?],
-            false,
-        ),
-        "multipart/form-data" => {
-            let mut mp = Multipart::from_request(req, &state)
-                .await
-                .map_err(|err| ApiError::bad_request(format!("multipart: {err}")))?;
-            let mut v = Vec::new();
-            while let Some(f) = mp
-                .next_field()
-                .await
-                .map_err(|err| ApiError::bad_request(format!("multipart: {err}")))?
-            {
-                v.push(f.bytes().await.map_err(|err| {
-                    if err.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                        ApiError::too_large(format!("multipart: {err}"))
-                    } else {
-                        ApiError::bad_request(format!("multipart: {err}"))
-                    }
-                })?);
-            }
-            if v.is_empty() {
-                return Err(ApiError::invalid("the multipart body holds no images").at("frames"));
-            }
-            (v, true)
-        }
-        other => {
-            return Err(ApiError::unsupported_media(format!(
-                "Content-Type '{other}' is not accepted here; send image/png, image/jpeg or multipart/form-data with several images"
-            )));
-        }
-    };
+    let (images, batch) = read_images(&ct, req, &state).await?;
     if batch && output == Output::Glb {
         return Err(ApiError::new(
             StatusCode::NOT_ACCEPTABLE,
@@ -243,6 +210,48 @@ pub async fn post_track_frames(
             })
         })
         .await?
+}
+
+/// Reads one image body, or a multipart batch of images in order.
+async fn read_images(
+    ct: &str,
+    req: Request,
+    state: &AppState,
+) -> Result<(Vec<Bytes>, bool), ApiError> {
+    Ok(match ct {
+        "image/png" | "image/jpeg" => (
+            vec![Bytes::from_request(req, state).await.map_err(body_error)?],
+            false,
+        ),
+        "multipart/form-data" => {
+            let mut mp = Multipart::from_request(req, state)
+                .await
+                .map_err(|err| ApiError::bad_request(format!("multipart: {err}")))?;
+            let mut v = Vec::new();
+            while let Some(f) = mp
+                .next_field()
+                .await
+                .map_err(|err| ApiError::bad_request(format!("multipart: {err}")))?
+            {
+                v.push(f.bytes().await.map_err(|err| {
+                    if err.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                        ApiError::too_large(format!("multipart: {err}"))
+                    } else {
+                        ApiError::bad_request(format!("multipart: {err}"))
+                    }
+                })?);
+            }
+            if v.is_empty() {
+                return Err(ApiError::invalid("the multipart body holds no images").at("frames"));
+            }
+            (v, true)
+        }
+        other => {
+            return Err(ApiError::unsupported_media(format!(
+                "Content-Type '{other}' is not accepted here; send image/png, image/jpeg or multipart/form-data with several images"
+            )));
+        }
+    })
 }
 
 fn png_response(bytes: Vec<u8>) -> Response {
@@ -320,4 +329,78 @@ pub async fn sample_points(State(state): State<AppState>) -> Result<Response, Ap
         "points": c.points,
     }))
     .into_response())
+}
+
+/// Clip options of a track animation (query string).
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnimationQuery {
+    /// Frames per second (default 25).
+    pub fps: Option<f64>,
+    /// `basis` (default) or `frames`.
+    pub encoding: Option<crate::animation::Encoding>,
+    /// Basis tolerance, fraction of the diagonal (default 1e-4).
+    pub tolerance: Option<f64>,
+}
+
+/// `POST /v1/sessions/{id}/tracks/{track}/animation`: a multipart body of
+/// frame images (or one image), tracked in order, returned as one clip
+/// (animated GLB by default).
+pub async fn post_track_animation(
+    State(state): State<AppState>,
+    Path((id, track)): Path<(String, String)>,
+    query: Result<axum::extract::Query<AnimationQuery>, axum::extract::rejection::QueryRejection>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let axum::extract::Query(q) =
+        query.map_err(|err| ApiError::bad_request(format!("query string: {err}")))?;
+    let accept = req
+        .headers()
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let output = negotiate::choose_from(accept.as_deref(), &negotiate::OFFERED_GLB_FIRST)
+        .ok_or_else(not_acceptable)?;
+    let fps = q.fps.unwrap_or(25.0);
+    if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
+        return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
+    }
+    let tol = q.tolerance.unwrap_or(1e-4);
+    if !(tol.is_finite() && tol > 0.0 && tol <= 0.1) {
+        return Err(
+            ApiError::invalid(format!("tolerance = {tol} must be in (0, 0.1]")).at("tolerance"),
+        );
+    }
+    let ct = content_type(req.headers());
+    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let t = find_track(&e, &id, &track)?;
+    let (images, _) = read_images(&ct, req, &state).await?;
+    let limit = state.config.max_animation_frames;
+    if images.len() > limit {
+        return Err(ApiError::too_large(format!(
+            "the body holds {} frames, more than the limit of {limit} per request",
+            images.len()
+        ))
+        .at("frames"));
+    }
+    let max_out = state.config.max_output_bytes;
+    let guard = t.state.clone().lock_owned().await;
+    state
+        .run_job(move || -> Result<Response, ApiError> {
+            let mut guard = guard;
+            let mut frames = Vec::with_capacity(images.len());
+            for (k, img) in images.iter().enumerate() {
+                frames.push(process(&e, &mut guard, img, k)?.frame);
+            }
+            super::handlers::clip_response(
+                &e,
+                frames,
+                output,
+                q.encoding.unwrap_or_default(),
+                tol,
+                fps,
+                max_out,
+            )
+        })
+        .await?
 }
