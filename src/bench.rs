@@ -98,7 +98,11 @@ fn time_frames(session: &DeformationSession, seq: &[Vec<[f64; 3]>], warm: bool) 
     }
     let med = percentile(&mut times.clone(), 0.5);
     let p95 = percentile(&mut times, 0.95);
-    (med, p95, percentile(&mut iters, 0.5))
+    (
+        med,
+        p95,
+        iters.iter().sum::<f64>() / iters.len().max(1) as f64,
+    )
 }
 
 fn bare_solve_ms(session: &DeformationSession) -> f64 {
@@ -214,7 +218,7 @@ fn table(rows: &[Row]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| mesh | V | F | import ms | weld ms | operators ms | assembly ms | symbolic ms | numeric ms | build ms | factor nnz | factor MB | session MB | peak RSS MB | n×3 solve ms | 1 iteration ms | frame cold med/p95 ms | solves cold | frame warm med/p95 ms | solves warm |"
+        "| mesh | V | F | import ms | weld ms | operators ms | assembly ms | symbolic ms | numeric ms | build ms | factor nnz | factor MB | session MB | peak RSS MB | n×3 solve ms | 1 iteration ms | frame cold med/p95 ms | solves cold (mean) | frame warm med/p95 ms | solves warm (mean) |"
     );
     let _ = writeln!(
         s,
@@ -225,7 +229,7 @@ fn table(rows: &[Row]) -> String {
         let t = m.timings;
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} | {:.2} / {:.2} | {:.0} | {:.2} / {:.2} | {:.0} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} | {:.2} / {:.2} | {:.2} | {:.2} / {:.2} | {:.2} |",
             r.name,
             r.vertices,
             r.triangles,
