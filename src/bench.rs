@@ -323,14 +323,6 @@ pub fn tracking_table() -> String {
     let Ok(clip) = sample::SampleClip::new(face.clone()) else {
         return String::new();
     };
-    let gray = |img: &image::RgbImage| GrayImage {
-        width: img.width() as usize,
-        height: img.height() as usize,
-        data: img
-            .pixels()
-            .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
-            .collect(),
-    };
     let mut s = String::from(
         "\nTracking: 16 points on 640×480 frames of the rendered sample clip (100 frames, sequential, single thread)\n\n| tracker | track ms median / p95 (decode excluded) | pyramid ms median | mean error px | worst px | lost points |\n|---|---:|---:|---:|---:|---:|\n",
     );
@@ -348,12 +340,12 @@ pub fn tracking_table() -> String {
         ),
     ] {
         let tr = Tracker::new(params);
-        let mut prev = tr.pyramid(gray(&clip.reference_image()));
+        let mut prev = tr.pyramid(GrayImage::from_rgb(&clip.reference_image()));
         let mut pts = face.reference_points.clone();
         let (mut times, mut pyr_times) = (Vec::new(), Vec::new());
         let (mut sum, mut count, mut worst, mut lost) = (0.0, 0, 0.0f64, 0);
         for (n, img) in frames.iter().enumerate() {
-            let g = gray(img);
+            let g = GrayImage::from_rgb(img);
             let t0 = Instant::now();
             let next = tr.pyramid(g);
             pyr_times.push(ms(t0));

@@ -17,17 +17,6 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
 
-fn gray(img: &image::RgbImage) -> GrayImage {
-    GrayImage {
-        width: img.width() as usize,
-        height: img.height() as usize,
-        data: img
-            .pixels()
-            .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
-            .collect(),
-    }
-}
-
 /// Runs the demo into `out` (created if missing) with a face of about
 /// `vertices` vertices; returns the report text.
 ///
@@ -48,7 +37,7 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
     )
     .map_err(|e| e.to_string())?;
     let tracker = Tracker::default();
-    let mut prev = tracker.pyramid(gray(&clip.reference_image()));
+    let mut prev = tracker.pyramid(GrayImage::from_rgb(&clip.reference_image()));
     let mut points = face.reference_points.clone();
     let mut ws = Workspace::default();
     let mut warm = None;
@@ -58,7 +47,7 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
     let mut bin = Vec::new();
     for n in 0..sample::CLIP_FRAMES {
         let img = clip.frame_image(n).ok_or("missing frame")?;
-        let next = tracker.pyramid(gray(&img));
+        let next = tracker.pyramid(GrayImage::from_rgb(&img));
         for (k, t) in tracker
             .track(&prev, &next, &points, None)
             .iter()

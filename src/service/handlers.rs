@@ -276,16 +276,7 @@ fn build(
                 crate::sample::IMAGE_WIDTH,
                 crate::sample::IMAGE_HEIGHT,
             );
-            Some(crate::track::GrayImage {
-                width: img.width() as usize,
-                height: img.height() as usize,
-                data: img
-                    .pixels()
-                    .map(|p| {
-                        0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2])
-                    })
-                    .collect(),
-            })
+            Some(crate::track::GrayImage::from_rgb(&img))
         }
         _ => None,
     }
@@ -600,6 +591,22 @@ pub(super) fn not_acceptable() -> ApiError {
     )
 }
 
+/// Checks that the body is JSON and parses it: 415 for another content
+/// type, 400/422 for bad JSON, 413 past the body limit.
+fn json_body<T: serde::de::DeserializeOwned>(
+    headers: &HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<T, ApiError> {
+    let ct = content_type(headers);
+    if ct != "application/json" {
+        return Err(ApiError::unsupported_media(format!(
+            "Content-Type '{ct}' is not accepted here; send application/json"
+        )));
+    }
+    let body = body.map_err(body_error)?;
+    serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))
+}
+
 /// `POST /v1/sessions/{id}/frames`
 pub async fn post_frame(
     State(state): State<AppState>,
@@ -609,16 +616,8 @@ pub async fn post_frame(
 ) -> Result<Response, ApiError> {
     let output = negotiate::choose(headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()))
         .ok_or_else(not_acceptable)?;
-    let ct = content_type(&headers);
-    if ct != "application/json" {
-        return Err(ApiError::unsupported_media(format!(
-            "Content-Type '{ct}' is not accepted here; send application/json"
-        )));
-    }
+    let req: FrameRequest = json_body(&headers, body)?;
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
-    let body = body.map_err(body_error)?;
-    let req: FrameRequest =
-        serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))?;
     let d = frame_displacements(&e, &req)?;
     let warm = req.warm_start.unwrap_or(true);
     let st = state.clone();
@@ -706,16 +705,8 @@ pub async fn post_animation(
         &negotiate::OFFERED_GLB_FIRST,
     )
     .ok_or_else(not_acceptable)?;
-    let ct = content_type(&headers);
-    if ct != "application/json" {
-        return Err(ApiError::unsupported_media(format!(
-            "Content-Type '{ct}' is not accepted here; send application/json"
-        )));
-    }
+    let req: AnimationRequest = json_body(&headers, body)?;
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
-    let body = body.map_err(body_error)?;
-    let req: AnimationRequest =
-        serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))?;
     let fps = req.fps.unwrap_or(25.0);
     if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
         return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));

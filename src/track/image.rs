@@ -27,6 +27,20 @@ impl GrayImage {
         }
     }
 
+    /// Grey version of an 8-bit RGB image (BT.601: `0.299R + 0.587G + 0.114B`).
+    pub fn from_rgb(img: &::image::RgbImage) -> GrayImage {
+        GrayImage {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            data: img
+                .pixels()
+                .map(|p| {
+                    0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2])
+                })
+                .collect(),
+        }
+    }
+
     /// Intensity at integer `(x, y)` with reflect-101 borders.
     #[inline]
     pub fn at_reflect(&self, x: isize, y: isize) -> f32 {
