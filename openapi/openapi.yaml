@@ -588,6 +588,8 @@ components:
         weld_tolerance: {type: number, description: "Seam welding tolerance, fraction of the diagonal (default 1e-6; 0 = identical positions only)."}
         anderson_memory: {type: integer, description: "Anderson acceleration memory (default 5; 0 = plain iteration)."}
         cotan_clamp: {type: [number, 'null'], description: "Clamp cotangents in the primal domain."}
+        ordering: {type: string, enum: [amd, nested_dissection], description: "Fill-reducing ordering of the factorisation (default amd)."}
+        factor_precision: {type: string, enum: [single, double], description: "Storage of the Cholesky factor (default single: the f64 factor rounded to f32, applied only to corrections from f64 residuals, so answers are the f64 fixed point; double stores and applies f64)."}
         projection: {$ref: '#/components/schemas/ProjectionFrame'}
         scale: {type: [number, 'null'], description: "Mesh units per pixel, overriding f3/f2 from the mouth corners."}
     CreateSession:

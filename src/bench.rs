@@ -7,6 +7,7 @@
 //! solves per frame and memory. For the ICT-FaceKit face it also prints the
 //! fidelity against the twelve real expressions. Single thread, wall clock.
 
+use crate::deform::factor::Solve3Scratch;
 use crate::deform::{DeformOptions, DeformationSession, Workspace};
 use crate::mesh::{self, Mesh, MeshLimits};
 use crate::sample::{self, SampleFace};
@@ -57,7 +58,7 @@ struct Row {
     import_ms: f64,
     session: DeformationSession,
     solve_ms: f64,
-    bare_ms: f64,
+    bare_ms: (f64, f64),
     cold: (f64, f64, f64),
     warm: (f64, f64, f64),
     peak_mb: f64,
@@ -105,18 +106,26 @@ fn time_frames(session: &DeformationSession, seq: &[Vec<[f64; 3]>], warm: bool) 
     )
 }
 
-fn bare_solve_ms(session: &DeformationSession) -> f64 {
+/// Median ms of one n×3 solve with the session's own solve (visage's
+/// kernel), and with faer's solve on the same factor (NaN for an f32
+/// factor, which faer cannot apply), alternated so both see the same load.
+fn bare_solve_ms(session: &DeformationSession) -> (f64, f64) {
     let f = session.factor();
-    let mut s = f.scratch(3);
-    let mut rhs = vec![1.0; 3 * f.dim()];
-    let mut times: Vec<f64> = (0..15)
-        .map(|_| {
-            let t = Instant::now();
-            f.solve_in_place(&mut rhs, 3, &mut s);
-            ms(t)
-        })
+    let mut s = Solve3Scratch::default();
+    let mut rhs: Vec<[f64; 3]> = (0..f.dim())
+        .map(|i| [1.0, (i % 7) as f64, -(i as f64).sqrt()])
         .collect();
-    percentile(&mut times, 0.5)
+    let (mut own, mut faer) = (Vec::new(), Vec::new());
+    for _ in 0..15 {
+        let t = Instant::now();
+        f.solve3(&mut rhs, &mut s);
+        own.push(ms(t));
+        let t = Instant::now();
+        if f.solve3_faer(&mut rhs, &mut s) {
+            faer.push(ms(t));
+        }
+    }
+    (percentile(&mut own, 0.5), percentile(&mut faer, 0.5))
 }
 
 fn one_solve_ms(session: &DeformationSession) -> f64 {
@@ -244,7 +253,7 @@ fn table(rows: &[Row]) -> String {
             m.factor_bytes as f64 / 1e6,
             m.session_bytes as f64 / 1e6,
             r.peak_mb,
-            r.bare_ms,
+            r.bare_ms.0,
             r.solve_ms,
             r.cold.0,
             r.cold.1,
@@ -403,6 +412,52 @@ pub fn tracking_table() -> String {
     s
 }
 
+/// Factor storage and solve kernel on the procedural faces: f64 values
+/// with faer's solve and with visage's kernel, against f32 storage with
+/// f64 residual correction (the default).
+fn precision_table(sizes: &[usize]) -> String {
+    use crate::deform::FactorPrecision;
+    let mut s = String::from(
+        "\nFactor storage and solve kernel (warm frames of the smooth clip)\n\n| mesh | factor | solve | factor MB | session MB | n×3 solve ms | frame warm med/p95 ms | solves warm (mean) |\n|---|---|---|---:|---:|---:|---:|---:|\n",
+    );
+    for &n in sizes {
+        let face = SampleFace::new(n);
+        for precision in [FactorPrecision::Double, FactorPrecision::Single] {
+            let Ok(session) = DeformationSession::new(
+                &face.mesh,
+                &face.features,
+                &[],
+                DeformOptions {
+                    factor_precision: precision,
+                    ..Default::default()
+                },
+            ) else {
+                continue;
+            };
+            let seq = sequence(&session, 100);
+            let (own, faer) = bare_solve_ms(&session);
+            let warm = time_frames(&session, &seq, true);
+            let m = session.summary();
+            let (mb, smb) = (m.factor_bytes as f64 / 1e6, m.session_bytes as f64 / 1e6);
+            let k = n / 1000;
+            if precision == FactorPrecision::Double {
+                let _ = writeln!(
+                    s,
+                    "| sample face {k}k | f64 | faer | {mb:.1} | {smb:.1} | {faer:.2} | – | – |\n| sample face {k}k | f64 | visage kernel | {mb:.1} | {smb:.1} | {own:.2} | {:.2} / {:.2} | {:.2} |",
+                    warm.0, warm.1, warm.2
+                );
+            } else {
+                let _ = writeln!(
+                    s,
+                    "| sample face {k}k | f32 + f64 residual | visage kernel | {mb:.1} | {smb:.1} | {own:.2} | {:.2} / {:.2} | {:.2} |",
+                    warm.0, warm.1, warm.2
+                );
+            }
+        }
+    }
+    s
+}
+
 /// AMD against geometric nested dissection on the procedural faces up to
 /// 50k vertices (the orderings compete; AMD is the default).
 fn ordering_table(sizes: &[usize]) -> String {
@@ -432,7 +487,7 @@ fn ordering_table(sizes: &[usize]) -> String {
                 f.symbolic_ms,
                 f.numeric_ms,
                 f.nnz(),
-                bare_solve_ms(&session)
+                bare_solve_ms(&session).0
             );
         }
     }
@@ -592,6 +647,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
         }
     }
     out.push_str(&table(&rows));
+    out.push_str(&precision_table(sizes));
     out.push_str(&ordering_table(sizes));
     out.push_str(&animation_table(13_000, 250));
     out.push_str(&tracking_table());

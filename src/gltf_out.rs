@@ -22,7 +22,7 @@ pub struct GltfWriteError(pub String);
 
 /// Appends `bytes` to `bin` at a 4-byte boundary and returns the offset.
 fn push_aligned(bin: &mut Vec<u8>, bytes: &[u8]) -> usize {
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let off = bin.len();
@@ -45,11 +45,11 @@ pub fn write_glb(mut json: Value, bin: &[u8]) -> Vec<u8> {
         json["buffers"] = json!([{"byteLength": padded(bin.len())}]);
     }
     let mut j = serde_json::to_vec(&json).unwrap_or_default();
-    while j.len() % 4 != 0 {
+    while !j.len().is_multiple_of(4) {
         j.push(b' ');
     }
     let mut b = bin.to_vec();
-    while b.len() % 4 != 0 {
+    while !b.len().is_multiple_of(4) {
         b.push(0);
     }
     let total = 12 + 8 + j.len() + if b.is_empty() { 0 } else { 8 + b.len() };

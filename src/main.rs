@@ -27,6 +27,9 @@ enum Command {
         /// Also run the HTTP load benchmark (frames per second, 2 clients, binary output).
         #[arg(long)]
         http: bool,
+        /// Run only the HTTP load benchmark.
+        #[arg(long)]
+        http_only: bool,
         /// Mesh files (OBJ, GLB, glTF, JSON) to add to the table.
         files: Vec<String>,
     },
@@ -44,9 +47,16 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     match cli.command {
-        Some(Command::Bench { sizes, files, http }) => {
-            print!("{}", visage::bench::run(&files, &sizes));
-            if http {
+        Some(Command::Bench {
+            sizes,
+            files,
+            http,
+            http_only,
+        }) => {
+            if !http_only {
+                print!("{}", visage::bench::run(&files, &sizes));
+            }
+            if http || http_only {
                 match visage::bench::http_load(2, 600) {
                     Ok(s) => print!("{s}"),
                     Err(e) => eprintln!("http bench failed: {e}"),

@@ -208,7 +208,7 @@ fn game_asset(face: &SampleFace) -> Vec<u8> {
     bin.extend(eye_pos.iter().flat_map(|x| x.to_le_bytes()));
     let off_i = bin.len();
     bin.extend(eye_idx.iter().flat_map(|x| x.to_le_bytes()));
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let views = doc["bufferViews"].as_array_mut().unwrap();

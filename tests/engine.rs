@@ -416,3 +416,62 @@ fn scale_invariance() {
         assert!(max_dist(&back, &base.positions) < 1e-4 * f.mesh.diagonal());
     }
 }
+
+#[test]
+fn single_precision_factor_gives_the_double_precision_answer() {
+    use visage::deform::FactorPrecision;
+    let f = face();
+    let build = |factor_precision, constraints| {
+        DeformationSession::new(
+            &f.mesh,
+            &f.features,
+            &[],
+            DeformOptions {
+                factor_precision,
+                constraints,
+                ..Default::default()
+            },
+        )
+        .unwrap()
+    };
+    for kind in [ConstraintKind::Soft, ConstraintKind::Hard] {
+        let single = build(FactorPrecision::Single, kind);
+        let double = build(FactorPrecision::Double, kind);
+        assert!(single.factor().is_single() && !double.factor().is_single());
+        assert!(single.summary().factor_bytes < double.summary().factor_bytes);
+        // Rest comes back to 1e-9 relative: the residual at rest is zero.
+        let rest = single
+            .solve(&vec![[0.0; 3]; 16], None, &mut Workspace::default())
+            .unwrap();
+        assert!(max_dist(&rest.positions, &f.mesh.positions) <= 1e-9 * f.mesh.diagonal());
+        let (mut ws1, mut ws2) = (Workspace::default(), Workspace::default());
+        let (mut w1, mut w2) = (None, None);
+        let (mut it1, mut it2) = (0, 0);
+        for k in 0..40 {
+            let d = sample::clip_displacements(k as f64 / 25.0);
+            let a = single.solve(&d, w1.as_ref(), &mut ws1).unwrap();
+            let b = double.solve(&d, w2.as_ref(), &mut ws2).unwrap();
+            assert!(a.stats.converged && b.stats.converged);
+            let gap = max_dist(&a.positions, &b.positions);
+            assert!(
+                gap <= 10.0 * single.tolerance(),
+                "{kind:?} frame {k}: single/double gap {gap}"
+            );
+            if kind == ConstraintKind::Hard {
+                for (j, &i) in f.features.iter().enumerate() {
+                    let t = visage::geom::add(f.mesh.positions[i], d[j]);
+                    assert!(norm(sub(a.positions[i], t)) <= 1e-9 * f.mesh.diagonal());
+                }
+            }
+            it1 += a.stats.iterations;
+            it2 += b.stats.iterations;
+            w1 = Some(a.warm);
+            w2 = Some(b.warm);
+        }
+        // The rounded factor costs no extra iterations worth speaking of.
+        assert!(
+            it1 <= it2 + 4,
+            "{kind:?}: {it1} solves single vs {it2} double"
+        );
+    }
+}

@@ -21,6 +21,7 @@ mod anderson;
 pub mod factor;
 pub mod ordering;
 mod session;
+mod sweeps;
 
 pub use session::{DeformationSession, SessionSummary, Workspace};
 
@@ -61,6 +62,19 @@ pub enum Ordering {
     NestedDissection,
 }
 
+/// How the Cholesky factor's values are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FactorPrecision {
+    /// Factored in f64, stored rounded to f32 and applied only to
+    /// corrections from f64 residuals `b − M x` (default): every frame's
+    /// answer is still the f64 fixed point, and a solve moves half the bytes.
+    #[default]
+    Single,
+    /// Stored in f64 and applied directly (`x = M⁻¹ b`).
+    Double,
+}
+
 /// Session options; every field has the spec's default.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -92,6 +106,8 @@ pub struct DeformOptions {
     pub cotan_clamp: Option<f64>,
     /// Fill-reducing ordering for the factorisation.
     pub ordering: Ordering,
+    /// Storage of the factor (f32 with f64 residual correction, or f64).
+    pub factor_precision: FactorPrecision,
 }
 
 impl Default for DeformOptions {
@@ -109,6 +125,7 @@ impl Default for DeformOptions {
             anderson_memory: 5,
             cotan_clamp: None,
             ordering: Ordering::Amd,
+            factor_precision: FactorPrecision::Single,
         }
     }
 }

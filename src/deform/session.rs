@@ -1,7 +1,7 @@
 //! [`DeformationSession`]: built once per (mesh, features, anchors, options).
 
 use super::anderson::Anderson;
-use super::factor::{Factor, SolveScratch};
+use super::factor::{Factor, Solve3Scratch};
 use super::{ConstraintKind, DeformError, DeformOptions, Domain, Frame, FrameStats, WarmStart};
 use crate::geom::{norm, normalize_or, scale, sub};
 use crate::laplacian::cotan::{apply, cotan_laplacian};
@@ -134,6 +134,9 @@ pub struct DeformationSession {
     /// Constant right-hand side (regulariser, anchors), free × 3.
     const_rhs: Vec<[f64; 3]>,
     factor: Factor,
+    /// Upper triangle of `M` (CSC) when the factor is stored in f32: the
+    /// residuals `b − M x` that the rounded factor is applied to.
+    normal: Option<CsMat<f64>>,
     tolerance: f64,
     summary: SessionSummary,
 }
@@ -141,8 +144,7 @@ pub struct DeformationSession {
 /// Per-thread scratch for solving frames; reuse it across frames.
 #[derive(Debug, Default)]
 pub struct Workspace {
-    scratch: Option<SolveScratch>,
-    rhs: Vec<f64>,
+    scratch: Solve3Scratch,
     frame_rhs: Vec<[f64; 3]>,
     b: Vec<[f64; 3]>,
     targets: Vec<[f64; 3]>,
@@ -294,6 +296,34 @@ fn assemble_normal(
         coupling[k] = list.iter().map(|&i| (i, acc[i as usize])).collect();
     }
     CsMat::new_csc((n_free, n_free), indptr, indices, data)
+}
+
+/// `b −= M x` for symmetric `M` given by its upper triangle (CSC), `x`
+/// flattened row-major `n × 3`.
+fn sub_symmetric_product(upper: &CsMat<f64>, x: &[f64], b: &mut [[f64; 3]]) {
+    let ptr = upper.indptr();
+    let ptr = ptr.raw_storage();
+    let (idx, val) = (upper.indices(), upper.data());
+    for (j, w) in ptr.windows(2).enumerate() {
+        let xj = [x[3 * j], x[3 * j + 1], x[3 * j + 2]];
+        let mut bj = [0.0; 3];
+        for k in w[0]..w[1] {
+            let (i, v) = (idx[k], val[k]);
+            let bi = &mut b[i];
+            bi[0] -= v * xj[0];
+            bi[1] -= v * xj[1];
+            bi[2] -= v * xj[2];
+            if i != j {
+                bj[0] += v * x[3 * i];
+                bj[1] += v * x[3 * i + 1];
+                bj[2] += v * x[3 * i + 2];
+            }
+        }
+        let b = &mut b[j];
+        b[0] -= bj[0];
+        b[1] -= bj[1];
+        b[2] -= bj[2];
+    }
 }
 
 /// `Gᵀ b` added into `out` over free columns (`free_of = None`: all free,
@@ -559,7 +589,7 @@ impl DeformationSession {
         drop(blocks);
         let assembly_ms = t_asm.elapsed().as_secs_f64() * 1e3;
 
-        let factor = match options.ordering {
+        let mut factor = match options.ordering {
             super::Ordering::Amd => Factor::new(&upper)?,
             super::Ordering::NestedDissection => {
                 let coords: Vec<[f64; 3]> = free_of
@@ -574,7 +604,8 @@ impl DeformationSession {
                 )?
             }
         };
-        drop(upper);
+        let single = options.factor_precision == super::FactorPrecision::Single;
+        let normal = (single && factor.into_single()).then_some(upper);
         let tolerance = options.tolerance * diagonal;
         let (boundary_edges, nonmanifold_edges) = adjacency_counts;
         let boundary_rows = match &shape {
@@ -584,6 +615,7 @@ impl DeformationSession {
         let shape_bytes =
             shape.rows().nnz() * 16 + shape.rest().len() * 24 + shape.rows().rows() * 40;
         let session_bytes = factor.bytes()
+            + normal.as_ref().map_or(0, |m| m.nnz() * 16 + m.cols() * 8)
             + shape_bytes
             + n_up * (24 + 4 + 12)
             + ns * (24 + 8 + 4)
@@ -635,6 +667,7 @@ impl DeformationSession {
             coupling,
             const_rhs,
             factor,
+            normal,
             tolerance,
             summary,
         })
@@ -678,12 +711,13 @@ impl DeformationSession {
         self.tolerance
     }
 
-    /// Evaluates the iteration map at the full solve state `v`: writes the
-    /// new free unknowns into `ws.g` (flattened, row-major).
-    fn phi(&self, ws: &mut Workspace) {
+    /// Evaluates the iteration map at the full solve state `ws.full` (free
+    /// unknowns `x`, flattened row-major): writes the new free unknowns into
+    /// `ws.g`. With an f32 factor `M̃` this is `x + M̃⁻¹(b − M x)`, whose
+    /// fixed points are exactly those of `M⁻¹ b`.
+    fn phi(&self, x: &[f64], ws: &mut Workspace) {
         let Workspace {
             scratch,
-            rhs,
             frame_rhs,
             targets,
             centroids,
@@ -707,7 +741,6 @@ impl DeformationSession {
                 }
             }
         }
-        let n = self.n_free;
         b.clear();
         b.extend_from_slice(frame_rhs);
         add_gt_b(
@@ -721,19 +754,18 @@ impl DeformationSession {
             },
             b,
         );
-        rhs.resize(3 * n, 0.0);
-        for (i, v) in b.iter().enumerate() {
-            rhs[i] = v[0];
-            rhs[n + i] = v[1];
-            rhs[2 * n + i] = v[2];
-        }
-        let s = scratch.get_or_insert_with(|| self.factor.scratch(3));
-        self.factor.solve_in_place(rhs, 3, s);
-        g.resize(3 * n, 0.0);
-        for i in 0..n {
-            g[3 * i] = rhs[i];
-            g[3 * i + 1] = rhs[n + i];
-            g[3 * i + 2] = rhs[2 * n + i];
+        match &self.normal {
+            Some(m) => {
+                sub_symmetric_product(m, x, b);
+                self.factor.solve3(b, scratch);
+                g.clear();
+                g.extend(b.iter().flatten().zip(x).map(|(d, x)| x + d));
+            }
+            None => {
+                self.factor.solve3(b, scratch);
+                g.clear();
+                g.extend(b.iter().flatten());
+            }
         }
     }
 
@@ -885,7 +917,7 @@ impl DeformationSession {
         loop {
             self.scatter(&x, &targets, &mut full);
             ws.full = std::mem::take(&mut full);
-            self.phi(ws);
+            self.phi(&x, ws);
             full = std::mem::take(&mut ws.full);
             iterations += 1;
             ws.f.resize(3 * n, 0.0);

@@ -27,14 +27,14 @@ impl FlatMesh {
     /// [`MeshError::IndexOutOfRange`] (naming `indices[k]`'s triangle and
     /// corner) or a validation error.
     pub fn into_mesh(self, limits: &MeshLimits) -> Result<Mesh, MeshError> {
-        if self.positions.len() % 3 != 0 {
+        if !self.positions.len().is_multiple_of(3) {
             return Err(MeshError::BadLength {
                 field: "positions",
                 len: self.positions.len(),
                 multiple: 3,
             });
         }
-        if self.indices.len() % 3 != 0 {
+        if !self.indices.len().is_multiple_of(3) {
             return Err(MeshError::BadLength {
                 field: "indices",
                 len: self.indices.len(),
