@@ -84,26 +84,44 @@ pub fn sequence(session: &DeformationSession, frames: usize) -> Vec<Vec<[f64; 3]
 }
 
 fn time_frames(session: &DeformationSession, seq: &[Vec<[f64; 3]>], warm: bool) -> (f64, f64, f64) {
-    let mut ws = Workspace::default();
-    let mut times = Vec::new();
-    let mut iters = Vec::new();
-    let mut prev = None;
+    time_frames_interleaved(&[session], seq, warm)[0]
+}
+
+/// Median and p95 ms per frame and mean solves, for each session, with the
+/// sessions' frames interleaved so all of them see the same machine load.
+fn time_frames_interleaved(
+    sessions: &[&DeformationSession],
+    seq: &[Vec<[f64; 3]>],
+    warm: bool,
+) -> Vec<(f64, f64, f64)> {
+    let k = sessions.len();
+    let mut ws: Vec<Workspace> = (0..k).map(|_| Workspace::default()).collect();
+    let mut times = vec![Vec::new(); k];
+    let mut iters = vec![Vec::new(); k];
+    let mut prev = vec![None; k];
     for d in seq {
-        let t = Instant::now();
-        let Ok(frame) = session.solve(d, if warm { prev.as_ref() } else { None }, &mut ws) else {
-            continue;
-        };
-        times.push(ms(t));
-        iters.push(frame.stats.iterations as f64);
-        prev = Some(frame.warm);
+        for (i, session) in sessions.iter().enumerate() {
+            let t = Instant::now();
+            let start = if warm { prev[i].as_ref() } else { None };
+            let Ok(frame) = session.solve(d, start, &mut ws[i]) else {
+                continue;
+            };
+            times[i].push(ms(t));
+            iters[i].push(frame.stats.iterations as f64);
+            prev[i] = Some(frame.warm);
+        }
     }
-    let med = percentile(&mut times.clone(), 0.5);
-    let p95 = percentile(&mut times, 0.95);
-    (
-        med,
-        p95,
-        iters.iter().sum::<f64>() / iters.len().max(1) as f64,
-    )
+    times
+        .iter_mut()
+        .zip(&iters)
+        .map(|(t, it)| {
+            (
+                percentile(&mut t.clone(), 0.5),
+                percentile(t, 0.95),
+                it.iter().sum::<f64>() / it.len().max(1) as f64,
+            )
+        })
+        .collect()
 }
 
 /// Median ms of one n×3 solve with the session's own solve (visage's
@@ -422,37 +440,45 @@ fn precision_table(sizes: &[usize]) -> String {
     );
     for &n in sizes {
         let face = SampleFace::new(n);
-        for precision in [FactorPrecision::Double, FactorPrecision::Single] {
-            let Ok(session) = DeformationSession::new(
+        let build = |factor_precision| {
+            DeformationSession::new(
                 &face.mesh,
                 &face.features,
                 &[],
                 DeformOptions {
-                    factor_precision: precision,
+                    factor_precision,
                     ..Default::default()
                 },
-            ) else {
-                continue;
-            };
-            let seq = sequence(&session, 100);
-            let (own, faer) = bare_solve_ms(&session);
-            let warm = time_frames(&session, &seq, true);
+            )
+        };
+        let (Ok(double), Ok(single)) = (
+            build(FactorPrecision::Double),
+            build(FactorPrecision::Single),
+        ) else {
+            continue;
+        };
+        let seq = sequence(&double, 100);
+        let (own64, faer) = bare_solve_ms(&double);
+        let (own32, _) = bare_solve_ms(&single);
+        let warm = time_frames_interleaved(&[&double, &single], &seq, true);
+        let k = n / 1000;
+        for (session, label, solve, w) in [
+            (&double, "f64", own64, warm[0]),
+            (&single, "f32 + f64 residual", own32, warm[1]),
+        ] {
             let m = session.summary();
             let (mb, smb) = (m.factor_bytes as f64 / 1e6, m.session_bytes as f64 / 1e6);
-            let k = n / 1000;
-            if precision == FactorPrecision::Double {
+            if label == "f64" {
                 let _ = writeln!(
                     s,
-                    "| sample face {k}k | f64 | faer | {mb:.1} | {smb:.1} | {faer:.2} | – | – |\n| sample face {k}k | f64 | visage kernel | {mb:.1} | {smb:.1} | {own:.2} | {:.2} / {:.2} | {:.2} |",
-                    warm.0, warm.1, warm.2
-                );
-            } else {
-                let _ = writeln!(
-                    s,
-                    "| sample face {k}k | f32 + f64 residual | visage kernel | {mb:.1} | {smb:.1} | {own:.2} | {:.2} / {:.2} | {:.2} |",
-                    warm.0, warm.1, warm.2
+                    "| sample face {k}k | f64 | faer | {mb:.1} | {smb:.1} | {faer:.2} | – | – |"
                 );
             }
+            let _ = writeln!(
+                s,
+                "| sample face {k}k | {label} | visage kernel | {mb:.1} | {smb:.1} | {solve:.2} | {:.2} / {:.2} | {:.2} |",
+                w.0, w.1, w.2
+            );
         }
     }
     s

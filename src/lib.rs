@@ -14,7 +14,7 @@
 //! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
 //! * [`gltf_out`]: GLB writing (single frames, source-asset round trips).
 //! * [`demo`]: `visage demo`, the whole pipeline offline on the sample clip.
-//! * [`bench`]: the `visage bench` table.
+//! * [`bench`](mod@bench): the `visage bench` table.
 //! * [`track`]: image pyramid and pyramidal Lucas–Kanade tracking (pixels, y down).
 //! * [`service`]: the HTTP service (axum), a thin layer over the above.
 #![forbid(unsafe_code)]

@@ -8,8 +8,8 @@
 //!
 //! The per-frame solve does not go through faer's generic solve: a frame
 //! always solves exactly three right-hand sides (x, y, z), and
-//! [`Factor::solve3`] walks faer's supernodal factor itself (see
-//! [`super::sweeps`]), about twice as fast as faer's solve on the same factor
+//! [`Factor::solve3`] walks faer's supernodal factor itself (module
+//! `deform::sweeps`), about twice as fast as faer's solve on the same factor
 //! (bench: "Factor storage and solve kernel"). After the f64 factorisation
 //! the values can be rounded to f32 ([`Factor::into_single`]), which halves
 //! the bytes a solve reads; the session then applies the factor only to f64
@@ -72,9 +72,9 @@ pub struct Factor {
     pub numeric_ms: f64,
 }
 
-/// Per-thread scratch for [`Factor::solve_in_place`], so hot loops do not
+/// faer's scratch for `Factor::solve_in_place`, so hot loops do not
 /// allocate.
-pub struct SolveScratch {
+struct SolveScratch {
     buf: MemBuffer,
     cols: usize,
 }

@@ -16,6 +16,14 @@
 //! the stopping test and the returned state `Φ(V)` are exactly those of the
 //! plain iteration, only the points at which `Φ` is evaluated differ, and
 //! `iterations` counts every solve.
+//!
+//! A solve is bound by the bytes of the factor it reads, so by default the
+//! f64 factor is stored rounded to f32 (`factor_precision`), and `Φ` is
+//! evaluated as `V + M̃⁻¹(b(V) − M V)`, the residual computed in f64 from
+//! the operator rows (no product with `M`): the rounded factor only ever
+//! solves for a correction, so the fixed point, the stopping test and the
+//! answer are those of the f64 system. The triangular sweeps are our own
+//! (module `sweeps`), about twice as fast as faer's generic solve for n×3.
 
 mod anderson;
 pub mod factor;
@@ -192,7 +200,7 @@ impl DeformOptions {
 }
 
 /// Errors of the deformation layer. All are the client's doing (422) except
-/// [`DeformError::Mesh`]'s own mapping and [`DeformError::OutOfMemory`].
+/// [`DeformError::Mesh`]'s own mapping and a [`factor::FactorError::OutOfMemory`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DeformError {
     /// The mesh itself is invalid.

@@ -134,11 +134,26 @@ pub struct DeformationSession {
     /// Constant right-hand side (regulariser, anchors), free × 3.
     const_rhs: Vec<[f64; 3]>,
     factor: Factor,
-    /// Upper triangle of `M` (CSC) when the factor is stored in f32: the
-    /// residuals `b − M x` that the rounded factor is applied to.
-    normal: Option<CsMat<f64>>,
+    /// When the factor is stored in f32: the pieces of `M` that the f64
+    /// residual `b − M x` is computed from, row block by row block.
+    residual: Option<ResidualTerms>,
     tolerance: f64,
     summary: SessionSummary,
+}
+
+/// What `b − M x` needs beyond the shape rows: `M = GᵀG + εL_uᵀL_u +
+/// w_h²S_HᵀS_H + w_a²S_AᵀS_A`, so `b − M x = Gᵀ(δ − G v) + εL_uᵀ(L_u v₀ −
+/// L_u v) + w_h²(c − v_H) + w_a²(v₀ − v)_A` at the full state `v` (hard
+/// handles sit at their targets inside `v`, which accounts for the
+/// coupling). Computing it this way costs one extra gather per row of the
+/// passes the right-hand side makes anyway, instead of a product with `M`.
+#[derive(Debug)]
+struct ResidualTerms {
+    /// `(L_u, ε, L_u v₀)` when the regulariser is on.
+    regularizer: Option<(CsMat<f64>, f64, Vec<[f64; 3]>)>,
+    /// Anchor solve indices and `w_a²`.
+    anchors: Vec<u32>,
+    anchor_w2: f64,
 }
 
 /// Per-thread scratch for solving frames; reuse it across frames.
@@ -298,31 +313,43 @@ fn assemble_normal(
     CsMat::new_csc((n_free, n_free), indptr, indices, data)
 }
 
-/// `b −= M x` for symmetric `M` given by its upper triangle (CSC), `x`
-/// flattened row-major `n × 3`.
-fn sub_symmetric_product(upper: &CsMat<f64>, x: &[f64], b: &mut [[f64; 3]]) {
-    let ptr = upper.indptr();
-    let ptr = ptr.raw_storage();
-    let (idx, val) = (upper.indices(), upper.data());
-    for (j, w) in ptr.windows(2).enumerate() {
-        let xj = [x[3 * j], x[3 * j + 1], x[3 * j + 2]];
-        let mut bj = [0.0; 3];
-        for k in w[0]..w[1] {
-            let (i, v) = (idx[k], val[k]);
-            let bi = &mut b[i];
-            bi[0] -= v * xj[0];
-            bi[1] -= v * xj[1];
-            bi[2] -= v * xj[2];
-            if i != j {
-                bj[0] += v * x[3 * i];
-                bj[1] += v * x[3 * i + 1];
-                bj[2] += v * x[3 * i + 2];
-            }
+/// `w Gᵀ(t − G v)` added into `out` over free columns: one pass over the
+/// rows of `G` (CSR), gathering `v` (the full state) and scattering into
+/// the free unknowns (`free_of = None`: all free, identity numbering).
+fn add_gt_residual(
+    rows: &CsMat<f64>,
+    t: &[[f64; 3]],
+    w: f64,
+    v: &[[f64; 3]],
+    free_of: Option<&[u32]>,
+    out: &mut [[f64; 3]],
+) {
+    let indptr = rows.indptr();
+    let ptr = indptr.raw_storage();
+    let (idx, val) = (rows.indices(), rows.data());
+    for (r, tr) in t.iter().enumerate().take(rows.rows()) {
+        let (ri, rv) = (&idx[ptr[r]..ptr[r + 1]], &val[ptr[r]..ptr[r + 1]]);
+        let mut s = *tr;
+        for (&i, &g) in ri.iter().zip(rv) {
+            let p = v[i];
+            s[0] -= g * p[0];
+            s[1] -= g * p[1];
+            s[2] -= g * p[2];
         }
-        let b = &mut b[j];
-        b[0] -= bj[0];
-        b[1] -= bj[1];
-        b[2] -= bj[2];
+        for (&i, &g) in ri.iter().zip(rv) {
+            let c = match free_of {
+                None => i,
+                Some(map) => match map[i] {
+                    u32::MAX => continue,
+                    f => f as usize,
+                },
+            };
+            let g = w * g;
+            let o = &mut out[c];
+            o[0] += g * s[0];
+            o[1] += g * s[1];
+            o[2] += g * s[2];
+        }
     }
 }
 
@@ -527,7 +554,7 @@ impl DeformationSession {
         } else {
             options.regularizer
         };
-        let lu = if regularizer > 0.0 {
+        let mut lu = if regularizer > 0.0 {
             Some(uniform_rows(ns, &triangles))
         } else {
             None
@@ -604,8 +631,16 @@ impl DeformationSession {
                 )?
             }
         };
+        drop(upper);
         let single = options.factor_precision == super::FactorPrecision::Single;
-        let normal = (single && factor.into_single()).then_some(upper);
+        let residual = (single && factor.into_single()).then(|| ResidualTerms {
+            regularizer: lu.take().map(|l| {
+                let t = apply(&l, &v0);
+                (l, regularizer, t)
+            }),
+            anchors: anchors_s.clone(),
+            anchor_w2: wa * wa,
+        });
         let tolerance = options.tolerance * diagonal;
         let (boundary_edges, nonmanifold_edges) = adjacency_counts;
         let boundary_rows = match &shape {
@@ -615,7 +650,12 @@ impl DeformationSession {
         let shape_bytes =
             shape.rows().nnz() * 16 + shape.rest().len() * 24 + shape.rows().rows() * 40;
         let session_bytes = factor.bytes()
-            + normal.as_ref().map_or(0, |m| m.nnz() * 16 + m.cols() * 8)
+            + residual.as_ref().map_or(0, |r| {
+                r.anchors.len() * 4
+                    + r.regularizer
+                        .as_ref()
+                        .map_or(0, |(l, _, t)| l.nnz() * 16 + l.rows() * 8 + t.len() * 24)
+            })
             + shape_bytes
             + n_up * (24 + 4 + 12)
             + ns * (24 + 8 + 4)
@@ -667,7 +707,7 @@ impl DeformationSession {
             coupling,
             const_rhs,
             factor,
-            normal,
+            residual,
             tolerance,
             summary,
         })
@@ -715,7 +755,7 @@ impl DeformationSession {
     /// unknowns `x`, flattened row-major): writes the new free unknowns into
     /// `ws.g`. With an f32 factor `M̃` this is `x + M̃⁻¹(b − M x)`, whose
     /// fixed points are exactly those of `M⁻¹ b`.
-    fn phi(&self, x: &[f64], ws: &mut Workspace) {
+    fn phi(&self, x: &[f64], handle_targets: &[[f64; 3]], ws: &mut Workspace) {
         let Workspace {
             scratch,
             frame_rhs,
@@ -741,27 +781,45 @@ impl DeformationSession {
                 }
             }
         }
+        let free_of = if self.n_free == self.v0.len() {
+            None
+        } else {
+            Some(&self.free_of[..])
+        };
         b.clear();
-        b.extend_from_slice(frame_rhs);
-        add_gt_b(
-            self.shape.rows(),
-            targets,
-            1.0,
-            if self.n_free == self.v0.len() {
-                None
-            } else {
-                Some(&self.free_of)
-            },
-            b,
-        );
-        match &self.normal {
-            Some(m) => {
-                sub_symmetric_product(m, x, b);
+        match &self.residual {
+            Some(terms) => {
+                // b − M x, then x + M̃⁻¹(b − M x).
+                b.resize(self.n_free, [0.0; 3]);
+                add_gt_residual(self.shape.rows(), targets, 1.0, full, free_of, b);
+                if let Some((l, eps, lv0)) = &terms.regularizer {
+                    add_gt_residual(l, lv0, *eps, full, free_of, b);
+                }
+                let mut pull = |s: u32, w2: f64, to: [f64; 3]| {
+                    let f = self.free_of[s as usize];
+                    if f != u32::MAX {
+                        let (o, v) = (&mut b[f as usize], full[s as usize]);
+                        for a in 0..3 {
+                            o[a] += w2 * (to[a] - v[a]);
+                        }
+                    }
+                };
+                if self.options.constraints == ConstraintKind::Soft {
+                    let wh2 = self.options.handle_weight * self.options.handle_weight;
+                    for (&h, &c) in self.handles.iter().zip(handle_targets) {
+                        pull(h, wh2, c);
+                    }
+                }
+                for &a in &terms.anchors {
+                    pull(a, terms.anchor_w2, self.v0[a as usize]);
+                }
                 self.factor.solve3(b, scratch);
                 g.clear();
                 g.extend(b.iter().flatten().zip(x).map(|(d, x)| x + d));
             }
             None => {
+                b.extend_from_slice(frame_rhs);
+                add_gt_b(self.shape.rows(), targets, 1.0, free_of, b);
                 self.factor.solve3(b, scratch);
                 g.clear();
                 g.extend(b.iter().flatten());
@@ -917,7 +975,7 @@ impl DeformationSession {
         loop {
             self.scatter(&x, &targets, &mut full);
             ws.full = std::mem::take(&mut full);
-            self.phi(&x, ws);
+            self.phi(&x, &targets, ws);
             full = std::mem::take(&mut ws.full);
             iterations += 1;
             ws.f.resize(3 * n, 0.0);
