@@ -57,7 +57,7 @@ fn main() {
                 print!("{}", visage::bench::run(&files, &sizes));
             }
             if http || http_only {
-                match visage::bench::http_load(2, 600) {
+                match visage::bench::http_load(2, 1500) {
                     Ok(s) => print!("{s}"),
                     Err(e) => eprintln!("http bench failed: {e}"),
                 }

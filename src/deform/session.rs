@@ -149,8 +149,10 @@ pub struct DeformationSession {
 /// passes the right-hand side makes anyway, instead of a product with `M`.
 #[derive(Debug)]
 struct ResidualTerms {
+    /// The shape rows `G`, packed.
+    shape: PackedRows,
     /// `(L_u, ε, L_u v₀)` when the regulariser is on.
-    regularizer: Option<(CsMat<f64>, f64, Vec<[f64; 3]>)>,
+    regularizer: Option<(PackedRows, f64, Vec<[f64; 3]>)>,
     /// Anchor solve indices and `w_a²`.
     anchors: Vec<u32>,
     anchor_w2: f64,
@@ -313,42 +315,77 @@ fn assemble_normal(
     CsMat::new_csc((n_free, n_free), indptr, indices, data)
 }
 
-/// `w Gᵀ(t − G v)` added into `out` over free columns: one pass over the
-/// rows of `G` (CSR), gathering `v` (the full state) and scattering into
-/// the free unknowns (`free_of = None`: all free, identity numbering).
-fn add_gt_residual(
-    rows: &CsMat<f64>,
-    t: &[[f64; 3]],
-    w: f64,
-    v: &[[f64; 3]],
-    free_of: Option<&[u32]>,
-    out: &mut [[f64; 3]],
-) {
-    let indptr = rows.indptr();
-    let ptr = indptr.raw_storage();
-    let (idx, val) = (rows.indices(), rows.data());
-    for (r, tr) in t.iter().enumerate().take(rows.rows()) {
-        let (ri, rv) = (&idx[ptr[r]..ptr[r + 1]], &val[ptr[r]..ptr[r + 1]]);
-        let mut s = *tr;
-        for (&i, &g) in ri.iter().zip(rv) {
-            let p = v[i];
-            s[0] -= g * p[0];
-            s[1] -= g * p[1];
-            s[2] -= g * p[2];
+/// Rows of a sparse operator (CSR) with u32 indices, for the per-iteration
+/// residual passes: half the index bytes of sprs's `usize` storage.
+#[derive(Debug)]
+struct PackedRows {
+    ptr: Vec<u32>,
+    idx: Vec<u32>,
+    val: Vec<f64>,
+}
+
+impl PackedRows {
+    /// Packs CSR `rows` (at most `u32::MAX` non-zeros: meshes are limited
+    /// far below that).
+    fn new(rows: &CsMat<f64>) -> PackedRows {
+        let csr;
+        let rows = if rows.is_csr() {
+            rows
+        } else {
+            csr = rows.to_csr();
+            &csr
+        };
+        PackedRows {
+            ptr: rows
+                .indptr()
+                .raw_storage()
+                .iter()
+                .map(|&p| p as u32)
+                .collect(),
+            idx: rows.indices().iter().map(|&i| i as u32).collect(),
+            val: rows.data().to_vec(),
         }
-        for (&i, &g) in ri.iter().zip(rv) {
-            let c = match free_of {
-                None => i,
-                Some(map) => match map[i] {
-                    u32::MAX => continue,
-                    f => f as usize,
-                },
-            };
-            let g = w * g;
-            let o = &mut out[c];
-            o[0] += g * s[0];
-            o[1] += g * s[1];
-            o[2] += g * s[2];
+    }
+
+    fn bytes(&self) -> usize {
+        self.ptr.len() * 4 + self.idx.len() * 4 + self.val.len() * 8
+    }
+
+    /// `w Gᵀ(t − G v)` added into `out` over free columns: one pass over
+    /// the rows, gathering `v` (the full state) and scattering into the free
+    /// unknowns (`free_of = None`: all free, identity numbering).
+    fn add_gt_residual(
+        &self,
+        t: &[[f64; 3]],
+        w: f64,
+        v: &[[f64; 3]],
+        free_of: Option<&[u32]>,
+        out: &mut [[f64; 3]],
+    ) {
+        for (row, tr) in self.ptr.windows(2).zip(t) {
+            let (lo, hi) = (row[0] as usize, row[1] as usize);
+            let (ri, rv) = (&self.idx[lo..hi], &self.val[lo..hi]);
+            let mut s = *tr;
+            for (&i, &g) in ri.iter().zip(rv) {
+                let p = v[i as usize];
+                s[0] -= g * p[0];
+                s[1] -= g * p[1];
+                s[2] -= g * p[2];
+            }
+            for (&i, &g) in ri.iter().zip(rv) {
+                let c = match free_of {
+                    None => i as usize,
+                    Some(map) => match map[i as usize] {
+                        u32::MAX => continue,
+                        f => f as usize,
+                    },
+                };
+                let g = w * g;
+                let o = &mut out[c];
+                o[0] += g * s[0];
+                o[1] += g * s[1];
+                o[2] += g * s[2];
+            }
         }
     }
 }
@@ -634,9 +671,10 @@ impl DeformationSession {
         drop(upper);
         let single = options.factor_precision == super::FactorPrecision::Single;
         let residual = (single && factor.into_single()).then(|| ResidualTerms {
+            shape: PackedRows::new(shape.rows()),
             regularizer: lu.take().map(|l| {
                 let t = apply(&l, &v0);
-                (l, regularizer, t)
+                (PackedRows::new(&l), regularizer, t)
             }),
             anchors: anchors_s.clone(),
             anchor_w2: wa * wa,
@@ -652,9 +690,10 @@ impl DeformationSession {
         let session_bytes = factor.bytes()
             + residual.as_ref().map_or(0, |r| {
                 r.anchors.len() * 4
+                    + r.shape.bytes()
                     + r.regularizer
                         .as_ref()
-                        .map_or(0, |(l, _, t)| l.nnz() * 16 + l.rows() * 8 + t.len() * 24)
+                        .map_or(0, |(l, _, t)| l.bytes() + t.len() * 24)
             })
             + shape_bytes
             + n_up * (24 + 4 + 12)
@@ -791,9 +830,9 @@ impl DeformationSession {
             Some(terms) => {
                 // b − M x, then x + M̃⁻¹(b − M x).
                 b.resize(self.n_free, [0.0; 3]);
-                add_gt_residual(self.shape.rows(), targets, 1.0, full, free_of, b);
+                terms.shape.add_gt_residual(targets, 1.0, full, free_of, b);
                 if let Some((l, eps, lv0)) = &terms.regularizer {
-                    add_gt_residual(l, lv0, *eps, full, free_of, b);
+                    l.add_gt_residual(lv0, *eps, full, free_of, b);
                 }
                 let mut pull = |s: u32, w2: f64, to: [f64; 3]| {
                     let f = self.free_of[s as usize];
