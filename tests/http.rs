@@ -75,25 +75,9 @@ async fn session_lifecycle_and_every_output_format() {
     assert_eq!(n, face.mesh.positions.len());
     assert!(v["factor_nnz"].as_u64().unwrap() > 0);
 
-    let list: Value = s
-        .client
-        .get(s.url("/v1/sessions"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = s.get_json("/v1/sessions").await;
     assert_eq!(list["sessions"][0]["id"], id.as_str());
-    let one: Value = s
-        .client
-        .get(s.url(&loc))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let one: Value = s.get_json(&loc).await;
     assert_eq!(one["id"], id.as_str());
 
     // JSON

@@ -212,15 +212,7 @@ fn real_responses_match_the_schemas() {
             "frame",
         )
         .unwrap();
-        let err: Value = srv
-            .client
-            .get(srv.url("/v1/sessions/nope"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let err: Value = srv.get_json("/v1/sessions/nope").await;
         check(&s, &s["components"]["schemas"]["Problem"], &err, "problem").unwrap();
     });
 }

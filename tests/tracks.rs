@@ -47,15 +47,7 @@ async fn new_track(s: &Server, id: &str) -> String {
 async fn tracking_the_sample_clip_follows_the_ground_truth() {
     let s = start(small()).await;
     let id = s.sample().await;
-    let truth: Value = s
-        .client
-        .get(s.url("/v1/samples/face/points"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let truth: Value = s.get_json("/v1/samples/face/points").await;
     assert_eq!(truth["frames"], 100);
     let track = new_track(&s, &id).await;
     let (mut sum, mut count) = (0.0, 0);
@@ -83,14 +75,8 @@ async fn tracking_the_sample_clip_follows_the_ground_truth() {
     let mean = sum / f64::from(count);
     assert!(mean <= 0.5, "mean tracking error {mean} px");
     let t: Value = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{id}/tracks/{track}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+        .await;
     assert_eq!(t["frames"], 30);
 }
 
@@ -285,14 +271,8 @@ async fn a_batch_of_frames_becomes_one_animated_glb() {
     let (doc, _, _) = gltf::import_slice(&glb).unwrap();
     assert_eq!(doc.animations().count(), 1);
     let t: Value = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{id}/tracks/{track}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+        .await;
     assert_eq!(t["frames"], 6);
     let r = s
         .client

@@ -921,25 +921,28 @@ impl DeformationSession {
             .map(|(&h, d)| crate::geom::add(self.v0[h as usize], *d))
             .collect();
         let n = self.n_free;
-        // Frame right-hand side.
-        ws.frame_rhs.clear();
-        ws.frame_rhs.extend_from_slice(&self.const_rhs);
-        match self.options.constraints {
-            ConstraintKind::Soft => {
-                let wh2 = self.options.handle_weight * self.options.handle_weight;
-                for (k, &h) in self.handles.iter().enumerate() {
-                    let r = &mut ws.frame_rhs[self.free_of[h as usize] as usize];
-                    for a in 0..3 {
-                        r[a] += wh2 * targets[k][a];
+        // Frame right-hand side (the f64-factor path; the residual path
+        // computes b − M x from the operator rows instead).
+        if self.residual.is_none() {
+            ws.frame_rhs.clear();
+            ws.frame_rhs.extend_from_slice(&self.const_rhs);
+            match self.options.constraints {
+                ConstraintKind::Soft => {
+                    let wh2 = self.options.handle_weight * self.options.handle_weight;
+                    for (k, &h) in self.handles.iter().enumerate() {
+                        let r = &mut ws.frame_rhs[self.free_of[h as usize] as usize];
+                        for a in 0..3 {
+                            r[a] += wh2 * targets[k][a];
+                        }
                     }
                 }
-            }
-            ConstraintKind::Hard => {
-                for (k, col) in self.coupling.iter().enumerate() {
-                    for &(r, v) in col {
-                        let o = &mut ws.frame_rhs[r as usize];
-                        for a in 0..3 {
-                            o[a] -= v * targets[k][a];
+                ConstraintKind::Hard => {
+                    for (k, col) in self.coupling.iter().enumerate() {
+                        for &(r, v) in col {
+                            let o = &mut ws.frame_rhs[r as usize];
+                            for a in 0..3 {
+                                o[a] -= v * targets[k][a];
+                            }
                         }
                     }
                 }

@@ -300,7 +300,7 @@ mod avx {
         ) {
             let simd = self.0;
             let rows = ld - from;
-            let [u0, u1, u2] = u;
+            let [u0, u1, u2] = &mut *u;
             let (u0, u1, u2) = (&mut u0[from..ld], &mut u1[from..ld], &mut u2[from..ld]);
             let mut nx = [[f64x4(0.0, 0.0, 0.0, 0.0); 3]; PANEL];
             for a in 0..PANEL {
@@ -331,17 +331,10 @@ mod avx {
                     store(acc, v);
                 }
             }
-            for r in 4 * n4..rows {
-                let l = [
-                    c[0][r].wide(),
-                    c[1][r].wide(),
-                    c[2][r].wide(),
-                    c[3][r].wide(),
-                ];
-                for (q, uq) in [&mut *u0, &mut *u1, &mut *u2].into_iter().enumerate() {
-                    uq[r] -= l[0] * x[0][q] + l[1] * x[1][q] + l[2] * x[2][q] + l[3] * x[3][q];
-                }
-            }
+            // The last rows % 4 rows: the portable kernel.
+            let done = 4 * n4;
+            let tail = [&c[0][done..], &c[1][done..], &c[2][done..], &c[3][done..]];
+            super::panel_update(&tail, x, u, from + done, ld);
         }
 
         #[inline(always)]
@@ -382,13 +375,12 @@ mod avx {
                     out[a][q] = (v.0 + v.1) + (v.2 + v.3);
                 }
             }
-            for r in 4 * v0.len()..rows {
-                let uu = [u0[r], u1[r], u2[r]];
-                for a in 0..PANEL {
-                    let l = c[a][r].wide();
-                    for q in 0..3 {
-                        out[a][q] += l * uu[q];
-                    }
+            let done = 4 * v0.len();
+            let tail = [&c[0][done..], &c[1][done..], &c[2][done..], &c[3][done..]];
+            let rest = super::panel_dots(&tail, u, from + done, ld);
+            for a in 0..PANEL {
+                for q in 0..3 {
+                    out[a][q] += rest[a][q];
                 }
             }
             out

@@ -46,6 +46,17 @@ impl Server {
         let s = r.status();
         (s, r.json().await.unwrap_or(Value::Null))
     }
+    /// GET `path` and parse the body as JSON.
+    pub async fn get_json(&self, path: &str) -> Value {
+        self.client
+            .get(self.url(path))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
     pub async fn sample(&self) -> String {
         let (s, v) = self.create(json!({"sample": "face"})).await;
         assert_eq!(s, 201, "{v}");
