@@ -475,3 +475,152 @@ fn single_precision_factor_gives_the_double_precision_answer() {
         );
     }
 }
+
+/// A missing point has exactly no influence: the frame equals that of a
+/// session built without it, for both factor precisions, cold and warm.
+#[test]
+fn missing_points_have_no_influence() {
+    use visage::deform::FactorPrecision;
+    let f = face();
+    let d = smile(1.0);
+    let missing = [3usize, 12, 15];
+    let kept: Vec<usize> = (0..16).filter(|k| !missing.contains(k)).collect();
+    for precision in [FactorPrecision::Double, FactorPrecision::Single] {
+        let opts = DeformOptions {
+            factor_precision: precision,
+            tolerance: 1e-8,
+            max_iterations: 200,
+            ..Default::default()
+        };
+        let full = DeformationSession::new(&f.mesh, &f.features, &[], opts.clone()).unwrap();
+        let feats: Vec<usize> = kept.iter().map(|&k| f.features[k]).collect();
+        let dk: Vec<[f64; 3]> = kept.iter().map(|&k| d[k]).collect();
+        let reduced = DeformationSession::new(&f.mesh, &feats, &[], opts).unwrap();
+        let truth = reduced.solve(&dk, None, &mut Workspace::default()).unwrap();
+        let present: Vec<bool> = (0..16).map(|k| !missing.contains(&k)).collect();
+        // the missing points' values must not matter
+        let mut garbage = d.clone();
+        for &k in &missing {
+            garbage[k] = [5.0, -7.0, 3.0];
+        }
+        let mut ws = Workspace::default();
+        let got = full
+            .solve_masked(&garbage, Some(&present), None, &mut ws)
+            .unwrap();
+        let diag = f.mesh.diagonal();
+        let err = max_dist(&got.positions, &truth.positions);
+        assert!(err <= 1e-6 * diag, "{precision:?}: {err}");
+        // the cached correction serves the next frame of the stream too
+        let again = full
+            .solve_masked(&garbage, Some(&present), Some(&got.warm), &mut ws)
+            .unwrap();
+        assert!(max_dist(&again.positions, &truth.positions) <= 1e-6 * diag);
+        // and all present again gives the full answer
+        let all = full
+            .solve_masked(&d, None, Some(&again.warm), &mut ws)
+            .unwrap();
+        let cold = full.solve(&d, None, &mut Workspace::default()).unwrap();
+        assert!(max_dist(&all.positions, &cold.positions) <= 1e-6 * diag);
+    }
+}
+
+#[test]
+fn missing_points_errors() {
+    let f = face();
+    let hard = DeformationSession::new(
+        &f.mesh,
+        &f.features,
+        &[],
+        DeformOptions {
+            constraints: ConstraintKind::Hard,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut present = vec![true; 16];
+    present[2] = false;
+    assert!(matches!(
+        hard.solve_masked(&smile(1.0), Some(&present), None, &mut Workspace::default()),
+        Err(DeformError::MissingHard)
+    ));
+    let soft =
+        DeformationSession::new(&f.mesh, &f.features, &[], DeformOptions::default()).unwrap();
+    let none = vec![false; 16];
+    assert!(matches!(
+        soft.solve_masked(&smile(1.0), Some(&none), None, &mut Workspace::default()),
+        Err(DeformError::TooFewPresent { present: 0, .. })
+    ));
+}
+
+/// A handle inside a triangle with weight 1 on a corner is that vertex's
+/// handle; a handle at a triangle's centroid lands there (hard-ish weight).
+#[test]
+fn barycentric_attachments() {
+    use visage::deform::Attachment;
+    let f = face();
+    let d = smile(1.0);
+    let opts = DeformOptions::default();
+    let by_vertex = DeformationSession::new(&f.mesh, &f.features, &[], opts.clone()).unwrap();
+    let tri_of = |v: usize| {
+        *f.mesh
+            .triangles
+            .iter()
+            .find(|t| t.contains(&(v as u32)))
+            .unwrap()
+    };
+    let atts: Vec<Attachment> = f
+        .features
+        .iter()
+        .map(|&v| {
+            let t = tri_of(v);
+            let k = t.iter().position(|&x| x as usize == v).unwrap();
+            let mut w = [0.0; 3];
+            w[k] = 1.0;
+            Attachment::Triangle {
+                vertices: t.map(|x| x as usize),
+                weights: w,
+            }
+        })
+        .collect();
+    let by_tri =
+        DeformationSession::with_attachments(&f.mesh, "landmarks", &atts, &[], opts.clone())
+            .unwrap();
+    let a = by_vertex
+        .solve(&d, None, &mut Workspace::default())
+        .unwrap();
+    let b = by_tri.solve(&d, None, &mut Workspace::default()).unwrap();
+    assert!(max_dist(&a.positions, &b.positions) <= 1e-9 * f.mesh.diagonal());
+    // centroid handles: the rest point is the centroid and it follows its target
+    let centroid: Vec<Attachment> = f
+        .features
+        .iter()
+        .map(|&v| Attachment::Triangle {
+            vertices: tri_of(v).map(|x| x as usize),
+            weights: [1.0 / 3.0; 3],
+        })
+        .collect();
+    let s =
+        DeformationSession::with_attachments(&f.mesh, "landmarks", &centroid, &[], opts).unwrap();
+    let rest = s.feature_rest();
+    let t = tri_of(f.features[0]);
+    let c: Vec<f64> = (0..3)
+        .map(|a| {
+            t.iter()
+                .map(|&i| f.mesh.positions[i as usize][a])
+                .sum::<f64>()
+                / 3.0
+        })
+        .collect();
+    assert!((rest[0][0] - c[0]).abs() < 1e-9 && (rest[0][1] - c[1]).abs() < 1e-9);
+    let fr = s.solve(&d, None, &mut Workspace::default()).unwrap();
+    assert!(fr.stats.max_feature_error < 0.05 * norm(d[12]).max(1e-3) + 1e-3);
+    // bad weights are refused with the position
+    let bad = [Attachment::Triangle {
+        vertices: t.map(|x| x as usize),
+        weights: [0.5, 0.6, 0.1],
+    }];
+    assert!(matches!(
+        DeformationSession::with_attachments(&f.mesh, "landmarks", &bad, &[], Default::default()),
+        Err(DeformError::BadWeights { position: 0, .. })
+    ));
+}

@@ -268,6 +268,32 @@ pub enum DeformError {
         /// entries given
         got: usize,
     },
+    /// A handle's barycentric weights are not finite, negative, or do not
+    /// sum to 1.
+    #[error("{field}[{position}]: barycentric weights must be finite, non-negative and sum to 1")]
+    BadWeights {
+        /// field name
+        field: &'static str,
+        /// entry index
+        position: usize,
+    },
+    /// Points marked missing with hard constraints (their unknowns are
+    /// eliminated from the factor).
+    #[error(
+        "points can be missing only with soft constraints; this session uses options.constraints = hard"
+    )]
+    MissingHard,
+    /// So many handles are missing that the system is singular (or the
+    /// correction too large).
+    #[error(
+        "only {present} of {total} points are present, too few to determine the face; send more points or add anchors"
+    )]
+    TooFewPresent {
+        /// handles present
+        present: usize,
+        /// handles in the session
+        total: usize,
+    },
     /// A frame target is NaN or infinite.
     #[error("{field}[{index}] is not finite")]
     NonFinite {
@@ -275,6 +301,21 @@ pub enum DeformError {
         field: &'static str,
         /// entry index
         index: usize,
+    },
+}
+
+/// Where a handle sits on the uploaded mesh (upload-order vertex ids).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Attachment {
+    /// At a vertex.
+    Vertex(usize),
+    /// Inside a triangle: `Σ weights[k] · p[vertices[k]]`, weights
+    /// non-negative and summing to 1.
+    Triangle {
+        /// the triangle's vertices
+        vertices: [usize; 3],
+        /// barycentric weights
+        weights: [f64; 3],
     },
 }
 

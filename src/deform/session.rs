@@ -2,7 +2,9 @@
 
 use super::anderson::Anderson;
 use super::factor::{Factor, Solve3Scratch};
-use super::{ConstraintKind, DeformError, DeformOptions, Domain, Frame, FrameStats, WarmStart};
+use super::{
+    Attachment, ConstraintKind, DeformError, DeformOptions, Domain, Frame, FrameStats, WarmStart,
+};
 use crate::geom::{norm, normalize_or, scale, sub};
 use crate::laplacian::cotan::{apply, cotan_laplacian};
 use crate::laplacian::dual::{DualLaplacian, three_colourable};
@@ -124,8 +126,10 @@ pub struct DeformationSession {
     v0: Vec<[f64; 3]>,
     triangles: Vec<[u32; 3]>,
     shape: Shape,
-    /// Handles, as solve indices, in feature order.
-    handles: Vec<u32>,
+    /// Handles in feature order: up to three solve vertices with
+    /// barycentric weights (a vertex handle is `[s, s, s]`, `[1, 0, 0]`; in
+    /// hard mode every handle is a vertex handle).
+    handles: Vec<Handle>,
     /// Per solve vertex: free-unknown index, or `u32::MAX` for a hard handle.
     free_of: Vec<u32>,
     n_free: usize,
@@ -173,6 +177,17 @@ pub struct Workspace {
     next: Vec<f64>,
     anderson: Option<Anderson>,
     motion: Motion,
+    /// The low-rank correction for the current frame's missing handles,
+    /// kept while the next frames miss the same ones.
+    missing: Option<MissingCorrection>,
+}
+
+impl Workspace {
+    /// Bytes held beyond the per-frame vectors (the missing-point
+    /// correction), for memory accounting.
+    pub fn extra_bytes(&self) -> usize {
+        self.missing.as_ref().map_or(0, MissingCorrection::bytes)
+    }
 }
 
 /// Recent frame-to-frame motion of one stream: pairs of target changes and
@@ -423,8 +438,176 @@ fn add_gt_b(
     }
 }
 
+/// Whether handle `k` is missing in the workspace's current frame.
+fn is_missing_k(ws: &Workspace, k: usize) -> bool {
+    ws.missing.as_ref().is_some_and(|m| m.is_missing(k))
+}
+
+/// One handle in solve indices: `Σ_j w_j v[v_j]`, the weights summing to 1.
+#[derive(Debug, Clone, Copy)]
+struct Handle {
+    v: [u32; 3],
+    w: [f64; 3],
+}
+
+impl Handle {
+    /// The handle's point in the solve state `p`.
+    fn at(&self, p: &[[f64; 3]]) -> [f64; 3] {
+        let mut out = [0.0; 3];
+        for j in 0..3 {
+            if self.w[j] != 0.0 {
+                let q = p[self.v[j] as usize];
+                for a in 0..3 {
+                    out[a] += self.w[j] * q[a];
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The soft handle rows `S_H` (handles × solve vertices, CSR): row `k`
+/// holds handle `k`'s barycentric weights.
+fn handle_rows(handles: &[Handle], ns: usize) -> CsMat<f64> {
+    let mut tri = sprs::TriMat::new((handles.len(), ns));
+    for (k, h) in handles.iter().enumerate() {
+        for j in 0..3 {
+            if h.w[j] != 0.0 {
+                tri.add_triplet(k, h.v[j] as usize, h.w[j]);
+            }
+        }
+    }
+    tri.to_csr()
+}
+
+/// The Woodbury correction for a frame in which the soft handles
+/// `handles` are missing: `Z = M̃⁻¹U` (one column per missing handle, `U`'s
+/// column the handle's weights over the free unknowns) and the Cholesky
+/// factor of `C = w⁻²I − UᵀZ`. Applying it to `y = M̃⁻¹r` gives `(M̃ −
+/// w²UUᵀ)⁻¹r = y + Z C⁻¹ (Uᵀy)`, the solve of the system without those
+/// rows. The three coordinates share the matrix, so `Z` is scalar.
+#[derive(Debug)]
+struct MissingCorrection {
+    /// Missing handle positions, ascending.
+    handles: Vec<u32>,
+    /// `U`'s columns: (free index, weight) per missing handle.
+    u: Vec<Vec<(u32, f64)>>,
+    /// `Z`, column-major, `handles.len()` columns of `n_free`.
+    z: Vec<f64>,
+    n_free: usize,
+    chol: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+}
+
+impl MissingCorrection {
+    fn is_missing(&self, k: usize) -> bool {
+        self.handles.binary_search(&(k as u32)).is_ok()
+    }
+
+    fn bytes(&self) -> usize {
+        self.z.len() * 8 + self.handles.len() * self.handles.len() * 8
+    }
+
+    /// `y ← y + Z C⁻¹ Uᵀ y`, for the three coordinates at once.
+    fn apply(&self, y: &mut [[f64; 3]]) {
+        let k = self.handles.len();
+        let mut t = nalgebra::DMatrix::<f64>::zeros(k, 3);
+        for (a, col) in self.u.iter().enumerate() {
+            for &(f, w) in col {
+                for c in 0..3 {
+                    t[(a, c)] += w * y[f as usize][c];
+                }
+            }
+        }
+        self.chol.solve_mut(&mut t);
+        for (a, z) in self.z.chunks_exact(self.n_free).enumerate() {
+            let s = [t[(a, 0)], t[(a, 1)], t[(a, 2)]];
+            for (yi, &zi) in y.iter_mut().zip(z) {
+                yi[0] += zi * s[0];
+                yi[1] += zi * s[1];
+                yi[2] += zi * s[2];
+            }
+        }
+    }
+}
+
+/// Largest `Z` a missing-point correction may hold (bytes).
+const MAX_CORRECTION_BYTES: usize = 256 << 20;
+
 impl DeformationSession {
-    /// Builds and factors a session.
+    /// The correction for the missing handles `handles` (soft mode):
+    /// `⌈k/3⌉` three-column solves with the session's factor.
+    fn missing_correction(
+        &self,
+        handles: Vec<u32>,
+        scratch: &mut Solve3Scratch,
+    ) -> Result<MissingCorrection, DeformError> {
+        let k = handles.len();
+        let n = self.n_free;
+        if k >= self.handles.len() || k.saturating_mul(n).saturating_mul(8) > MAX_CORRECTION_BYTES {
+            return Err(DeformError::TooFewPresent {
+                present: self.handles.len() - k,
+                total: self.handles.len(),
+            });
+        }
+        let u: Vec<Vec<(u32, f64)>> = handles
+            .iter()
+            .map(|&h| {
+                let h = self.handles[h as usize];
+                (0..3)
+                    .filter(|&j| h.w[j] != 0.0)
+                    .map(|j| (self.free_of[h.v[j] as usize], h.w[j]))
+                    .collect()
+            })
+            .collect();
+        let mut z = vec![0.0; k * n];
+        let mut rhs = vec![[0.0f64; 3]; n];
+        for (c0, cols) in u.chunks(3).enumerate() {
+            rhs.iter_mut().for_each(|r| *r = [0.0; 3]);
+            for (c, col) in cols.iter().enumerate() {
+                for &(f, w) in col {
+                    rhs[f as usize][c] += w;
+                }
+            }
+            self.factor.solve3(&mut rhs, scratch);
+            for c in 0..cols.len() {
+                let dst = &mut z[(3 * c0 + c) * n..(3 * c0 + c + 1) * n];
+                for (d, r) in dst.iter_mut().zip(&rhs) {
+                    *d = r[c];
+                }
+            }
+        }
+        let wh2 = self.options.handle_weight * self.options.handle_weight;
+        let mut cm = nalgebra::DMatrix::<f64>::zeros(k, k);
+        for a in 0..k {
+            for b in 0..k {
+                let zb = &z[b * n..(b + 1) * n];
+                let utz: f64 = u[a].iter().map(|&(f, w)| w * zb[f as usize]).sum();
+                cm[(a, b)] = if a == b { 1.0 / wh2 } else { 0.0 } - utz;
+            }
+        }
+        // symmetrise against rounding before the factorisation
+        let cm = (&cm + cm.transpose()) * 0.5;
+        let scale = (0..k).map(|a| cm[(a, a)].abs()).fold(0.0, f64::max);
+        let chol = nalgebra::Cholesky::new(cm.clone())
+            .filter(|c| {
+                let d = c.l_dirty();
+                (0..k).all(|a| d[(a, a)] * d[(a, a)] > 1e-10 * scale)
+            })
+            .ok_or(DeformError::TooFewPresent {
+                present: self.handles.len() - k,
+                total: self.handles.len(),
+            })?;
+        Ok(MissingCorrection {
+            handles,
+            u,
+            z,
+            n_free: n,
+            chol,
+        })
+    }
+
+    /// Builds and factors a session whose handles are the vertices
+    /// `features`.
     ///
     /// `features` and `anchors` are upload-order vertex indices. Components
     /// of the welded mesh that hold no feature stay at rest.
@@ -438,23 +621,52 @@ impl DeformationSession {
         anchors: &[usize],
         options: DeformOptions,
     ) -> Result<DeformationSession, DeformError> {
+        let attachments: Vec<Attachment> =
+            features.iter().map(|&v| Attachment::Vertex(v)).collect();
+        Self::build(mesh, "features", &attachments, anchors, options)
+    }
+
+    /// Builds and factors a session whose handles are surface points
+    /// (`attachments`, e.g. landmarks): vertices, or points inside triangles
+    /// given by barycentric weights. Several handles may share a vertex with
+    /// soft constraints; with hard constraints each handle is snapped to its
+    /// heaviest vertex and they must be distinct.
+    ///
+    /// # Errors
+    /// As [`DeformationSession::new`], naming `field`.
+    pub fn with_attachments(
+        mesh: &Mesh,
+        field: &'static str,
+        attachments: &[Attachment],
+        anchors: &[usize],
+        options: DeformOptions,
+    ) -> Result<DeformationSession, DeformError> {
+        Self::build(mesh, field, attachments, anchors, options)
+    }
+
+    fn build(
+        mesh: &Mesh,
+        field: &'static str,
+        attachments: &[Attachment],
+        anchors: &[usize],
+        options: DeformOptions,
+    ) -> Result<DeformationSession, DeformError> {
         let t_start = Instant::now();
         options.validate()?;
         mesh.validate(&crate::mesh::MeshLimits {
             max_vertices: usize::MAX,
             max_triangles: usize::MAX,
         })?;
-        if features.is_empty() {
+        if attachments.is_empty() {
             return Err(DeformError::NoFeatures);
         }
         let n_up = mesh.positions.len();
         let diag_up = mesh.diagonal().max(f64::MIN_POSITIVE);
         let weld = Weld::new(mesh, options.weld_tolerance * diag_up);
+        let hard = options.constraints == ConstraintKind::Hard;
 
-        let resolve = |field: &'static str, list: &[usize]| -> Result<Vec<u32>, DeformError> {
-            let mut out = Vec::with_capacity(list.len());
-            let mut seen = std::collections::HashMap::new();
-            for (position, &index) in list.iter().enumerate() {
+        let weld_of =
+            |field: &'static str, position: usize, index: usize| -> Result<u32, DeformError> {
                 if index >= n_up {
                     return Err(DeformError::IndexOutOfRange {
                         field,
@@ -471,31 +683,89 @@ impl DeformationSession {
                         index,
                     });
                 }
-                if let Some(&(first, a)) = seen.get(&w) {
+                Ok(w)
+            };
+        // Handles in weld indices, with their weights.
+        let mut feat_w: Vec<([u32; 3], [f64; 3])> = Vec::with_capacity(attachments.len());
+        let mut vertex_of_handle: Vec<Option<usize>> = Vec::with_capacity(attachments.len());
+        for (position, a) in attachments.iter().enumerate() {
+            match *a {
+                Attachment::Vertex(v) => {
+                    let w = weld_of(field, position, v)?;
+                    feat_w.push(([w; 3], [1.0, 0.0, 0.0]));
+                    vertex_of_handle.push(Some(v));
+                }
+                Attachment::Triangle { vertices, weights } => {
+                    let sum: f64 = weights.iter().sum();
+                    if weights.iter().any(|w| !(w.is_finite() && *w >= -1e-9))
+                        || !((sum - 1.0).abs() < 1e-6)
+                    {
+                        return Err(DeformError::BadWeights { field, position });
+                    }
+                    let mut ws = [0u32; 3];
+                    for k in 0..3 {
+                        ws[k] = weld_of(field, position, vertices[k])?;
+                    }
+                    let weights = weights.map(|w| w.max(0.0) / sum);
+                    if hard {
+                        let k = (0..3)
+                            .max_by(|&a, &b| weights[a].total_cmp(&weights[b]))
+                            .unwrap_or(0);
+                        feat_w.push(([ws[k]; 3], [1.0, 0.0, 0.0]));
+                        vertex_of_handle.push(Some(vertices[k]));
+                    } else {
+                        feat_w.push((ws, weights));
+                        vertex_of_handle.push(None);
+                    }
+                }
+            }
+        }
+        // Vertex handles must be distinct where they are unknowns removed
+        // (hard mode) or where the caller named vertices (`features`).
+        let mut seen = std::collections::HashMap::new();
+        for (position, (hw, vertex)) in feat_w.iter().zip(&vertex_of_handle).enumerate() {
+            let Some(index) = *vertex else { continue };
+            if !hard && field != "features" {
+                continue;
+            }
+            if let Some(&(first, a)) = seen.get(&hw.0[0]) {
+                return Err(DeformError::Duplicate {
+                    field,
+                    first,
+                    second: position,
+                    a,
+                    b: index,
+                });
+            }
+            seen.insert(hw.0[0], (position, index));
+        }
+        let mut anchor_w = Vec::with_capacity(anchors.len());
+        for (position, &index) in anchors.iter().enumerate() {
+            let w = weld_of("anchors", position, index)?;
+            if let Some(&(first, a)) = seen.get(&w) {
+                return Err(DeformError::Duplicate {
+                    field: "anchors",
+                    first,
+                    second: position,
+                    a,
+                    b: index,
+                });
+            }
+            anchor_w.push(w);
+        }
+        {
+            let mut seen_a = std::collections::HashMap::new();
+            for (position, (&w, &index)) in anchor_w.iter().zip(anchors).enumerate() {
+                if let Some(&(first, a)) = seen_a.get(&w) {
                     return Err(DeformError::Duplicate {
-                        field,
+                        field: "anchors",
                         first,
                         second: position,
                         a,
                         b: index,
                     });
                 }
-                seen.insert(w, (position, index));
-                out.push(w);
-            }
-            Ok(out)
-        };
-        let feat_w = resolve("features", features)?;
-        let anchor_w = resolve("anchors", anchors)?;
-        for (position, (&a, &index)) in anchor_w.iter().zip(anchors).enumerate() {
-            if let Some(first) = feat_w.iter().position(|&f| f == a) {
-                return Err(DeformError::Duplicate {
-                    field: "anchors",
-                    first,
-                    second: position,
-                    a: features[first],
-                    b: index,
-                });
+                seen_a.insert(w, (position, index));
             }
         }
 
@@ -503,8 +773,12 @@ impl DeformationSession {
         let nw = weld.positions.len();
         let (comp, ncomp) = vertex_components(nw, &weld.triangles);
         let mut active = vec![false; ncomp];
-        for &f in &feat_w {
-            active[comp[f as usize] as usize] = true;
+        for (hw, ww) in &feat_w {
+            for k in 0..3 {
+                if ww[k] > 0.0 {
+                    active[comp[hw[k] as usize] as usize] = true;
+                }
+            }
         }
         let mut comp_size = vec![0usize; ncomp];
         for &c in &comp {
@@ -551,7 +825,14 @@ impl DeformationSession {
                 seam_offset[i] = sub(mesh.positions[i], rep).map(|x| x as f32);
             }
         }
-        let handles: Vec<u32> = feat_w.iter().map(|&w| solve_of_weld[w as usize]).collect();
+        let handles: Vec<Handle> = feat_w
+            .iter()
+            .map(|(hw, ww)| Handle {
+                // a triangle's corners share its component, so all are solved
+                v: hw.map(|w| solve_of_weld[w as usize]),
+                w: *ww,
+            })
+            .collect();
         let anchors_s: Vec<u32> = anchor_w
             .iter()
             .map(|&w| solve_of_weld[w as usize])
@@ -600,11 +881,12 @@ impl DeformationSession {
 
         // Assembly.
         let t_asm = Instant::now();
-        let hard = options.constraints == ConstraintKind::Hard;
         let mut free_of = vec![0u32; ns];
         let mut handle_slot = vec![u32::MAX; ns];
-        for (k, &h) in handles.iter().enumerate() {
-            handle_slot[h as usize] = k as u32;
+        if hard {
+            for (k, h) in handles.iter().enumerate() {
+                handle_slot[h.v[0] as usize] = k as u32;
+            }
         }
         let mut n_free = 0u32;
         for s in 0..ns {
@@ -625,10 +907,9 @@ impl DeformationSession {
             add_gt_b(lu, &luv0, regularizer, Some(&free_of), &mut const_rhs);
         }
         let wh2 = options.handle_weight * options.handle_weight;
-        if !hard {
-            for &h in &handles {
-                diag_add[free_of[h as usize] as usize] += wh2;
-            }
+        let handle_rows = (!hard).then(|| handle_rows(&handles, ns));
+        if let Some(rows) = &handle_rows {
+            blocks.push((rows, wh2));
         }
         let wa = options.anchor_weight.unwrap_or(options.handle_weight);
         for &a in &anchors_s {
@@ -647,7 +928,11 @@ impl DeformationSession {
             &free_of,
             n_free,
             &diag_add,
-            if hard { &handles } else { &[] },
+            &if hard {
+                handles.iter().map(|h| h.v[0]).collect::<Vec<u32>>()
+            } else {
+                Vec::new()
+            },
             &mut coupling,
         );
         drop(blocks);
@@ -708,7 +993,7 @@ impl DeformationSession {
             triangles: mesh.triangles.len(),
             components: ncomp,
             held_components: held,
-            features: features.len(),
+            features: attachments.len(),
             anchors: anchors_s.len(),
             factor_nnz: factor.nnz(),
             factor_bytes: factor.bytes(),
@@ -776,8 +1061,30 @@ impl DeformationSession {
     pub fn feature_rest(&self) -> Vec<[f64; 3]> {
         self.handles
             .iter()
-            .map(|&h| crate::geom::add(self.v0[h as usize], self.centre))
+            .map(|h| crate::geom::add(h.at(&self.v0), self.centre))
             .collect()
+    }
+
+    /// Rest positions in upload order that are solved (`true`) or held at
+    /// rest / unused (`false`).
+    pub fn solved_mask(&self) -> Vec<bool> {
+        self.solve_of_upload
+            .iter()
+            .map(|&s| s != u32::MAX)
+            .collect()
+    }
+
+    /// The solve mesh (centred rest positions and triangles, solve indices)
+    /// and the solve index of every upload vertex (`None`: held or unused).
+    pub fn solve_mesh(&self) -> (&[[f64; 3]], &[[u32; 3]], Vec<Option<u32>>) {
+        (
+            &self.v0,
+            &self.triangles,
+            self.solve_of_upload
+                .iter()
+                .map(|&s| (s != u32::MAX).then_some(s))
+                .collect(),
+        )
     }
 
     /// Rest positions in upload order, mesh units.
@@ -803,8 +1110,10 @@ impl DeformationSession {
             full,
             g,
             b,
+            missing,
             ..
         } = ws;
+        let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
         targets.resize(self.shape.rest().len(), [0.0; 3]);
         match &self.shape {
             Shape::Dual(d) => d.update_targets(full, &self.triangles, centroids, targets),
@@ -845,14 +1154,29 @@ impl DeformationSession {
                 };
                 if self.options.constraints == ConstraintKind::Soft {
                     let wh2 = self.options.handle_weight * self.options.handle_weight;
-                    for (&h, &c) in self.handles.iter().zip(handle_targets) {
-                        pull(h, wh2, c);
+                    for (k, (h, &c)) in self.handles.iter().zip(handle_targets).enumerate() {
+                        if missing.as_ref().is_some_and(|m| m.is_missing(k)) {
+                            continue;
+                        }
+                        let r = sub(c, h.at(full));
+                        for j in 0..3 {
+                            if h.w[j] != 0.0 {
+                                pull(
+                                    h.v[j],
+                                    wh2 * h.w[j],
+                                    crate::geom::add(full[h.v[j] as usize], r),
+                                );
+                            }
+                        }
                     }
                 }
                 for &a in &terms.anchors {
                     pull(a, terms.anchor_w2, self.v0[a as usize]);
                 }
                 self.factor.solve3(b, scratch);
+                if let Some(m) = missing {
+                    m.apply(b);
+                }
                 g.clear();
                 g.extend(b.iter().flatten().zip(x).map(|(d, x)| x + d));
             }
@@ -860,6 +1184,9 @@ impl DeformationSession {
                 b.extend_from_slice(frame_rhs);
                 add_gt_b(self.shape.rows(), targets, 1.0, free_of, b);
                 self.factor.solve3(b, scratch);
+                if let Some(m) = missing {
+                    m.apply(b);
+                }
                 g.clear();
                 g.extend(b.iter().flatten());
             }
@@ -876,8 +1203,8 @@ impl DeformationSession {
             }
         }
         if self.options.constraints == ConstraintKind::Hard {
-            for (k, &h) in self.handles.iter().enumerate() {
-                full[h as usize] = targets[k];
+            for (k, h) in self.handles.iter().enumerate() {
+                full[h.v[0] as usize] = targets[k];
             }
         }
     }
@@ -897,7 +1224,54 @@ impl DeformationSession {
         warm: Option<&WarmStart>,
         ws: &mut Workspace,
     ) -> Result<Frame, DeformError> {
+        self.solve_masked(displacements, None, warm, ws)
+    }
+
+    /// Solves one frame in which only the handles with `present[k]` take
+    /// part (`None`: all do). A missing handle has no influence at all: the
+    /// answer is that of the system without its row, obtained from the one
+    /// factor by a low-rank (Woodbury) correction `(M − w²UUᵀ)⁻¹ = M⁻¹ +
+    /// Z(w⁻²I − UᵀZ)⁻¹Zᵀ`, `Z = M⁻¹U`, with `Z` and the small Cholesky
+    /// factor cached in the workspace while the missing set stays the same.
+    /// Its displacement is ignored.
+    ///
+    /// # Errors
+    /// As [`DeformationSession::solve`]; [`DeformError::MissingHard`] with
+    /// hard constraints, [`DeformError::TooFewPresent`] when the remaining
+    /// handles leave the system singular.
+    pub fn solve_masked(
+        &self,
+        displacements: &[[f64; 3]],
+        present: Option<&[bool]>,
+        warm: Option<&WarmStart>,
+        ws: &mut Workspace,
+    ) -> Result<Frame, DeformError> {
         let t0 = Instant::now();
+        let missing_list: Vec<u32> = match present {
+            Some(p) if p.len() != self.handles.len() => {
+                return Err(DeformError::TargetCount {
+                    field: "presence",
+                    expected: self.handles.len(),
+                    got: p.len(),
+                });
+            }
+            Some(p) => (0..p.len() as u32).filter(|&k| !p[k as usize]).collect(),
+            None => Vec::new(),
+        };
+        if !missing_list.is_empty() && self.options.constraints == ConstraintKind::Hard {
+            return Err(DeformError::MissingHard);
+        }
+        let same_missing = ws
+            .missing
+            .as_ref()
+            .map_or(missing_list.is_empty(), |m| m.handles == missing_list);
+        if !same_missing {
+            ws.missing = if missing_list.is_empty() {
+                None
+            } else {
+                Some(self.missing_correction(missing_list, &mut ws.scratch)?)
+            };
+        }
         if displacements.len() != self.handles.len() {
             return Err(DeformError::TargetCount {
                 field: "displacements",
@@ -914,11 +1288,20 @@ impl DeformationSession {
                 index,
             });
         }
+        let is_missing = |k: usize| is_missing_k(ws, k);
         let targets: Vec<[f64; 3]> = self
             .handles
             .iter()
             .zip(displacements)
-            .map(|(&h, d)| crate::geom::add(self.v0[h as usize], *d))
+            .enumerate()
+            .map(|(k, (h, d))| {
+                let rest = h.at(&self.v0);
+                if is_missing(k) {
+                    rest
+                } else {
+                    crate::geom::add(rest, *d)
+                }
+            })
             .collect();
         let n = self.n_free;
         // Frame right-hand side (the f64-factor path; the residual path
@@ -929,10 +1312,18 @@ impl DeformationSession {
             match self.options.constraints {
                 ConstraintKind::Soft => {
                     let wh2 = self.options.handle_weight * self.options.handle_weight;
-                    for (k, &h) in self.handles.iter().enumerate() {
-                        let r = &mut ws.frame_rhs[self.free_of[h as usize] as usize];
-                        for a in 0..3 {
-                            r[a] += wh2 * targets[k][a];
+                    for (k, h) in self.handles.iter().enumerate() {
+                        if ws.missing.as_ref().is_some_and(|m| m.is_missing(k)) {
+                            continue;
+                        }
+                        for j in 0..3 {
+                            if h.w[j] == 0.0 {
+                                continue;
+                            }
+                            let r = &mut ws.frame_rhs[self.free_of[h.v[j] as usize] as usize];
+                            for a in 0..3 {
+                                r[a] += wh2 * h.w[j] * targets[k][a];
+                            }
                         }
                     }
                 }
@@ -949,7 +1340,10 @@ impl DeformationSession {
             }
         }
         // Start point.
-        let zero = displacements.iter().all(|d| d.iter().all(|&x| x == 0.0));
+        let zero = displacements
+            .iter()
+            .enumerate()
+            .all(|(k, d)| is_missing_k(ws, k) || d.iter().all(|&x| x == 0.0));
         let start: &[[f64; 3]] = match warm {
             Some(w) if !zero && w.state.len() == self.v0.len() => &w.state,
             _ => &self.v0,
@@ -964,7 +1358,9 @@ impl DeformationSession {
         }
         let chained = match (warm, &ws.motion.last_state) {
             (Some(w), Some(last)) => {
-                Arc::ptr_eq(&w.state, last) && ws.motion.last_c.len() == targets.len()
+                same_missing
+                    && Arc::ptr_eq(&w.state, last)
+                    && ws.motion.last_c.len() == targets.len()
             }
             _ => false,
         };
@@ -1004,7 +1400,7 @@ impl DeformationSession {
         if aa.memory() != self.options.anderson_memory {
             aa = Anderson::new(self.options.anderson_memory);
         }
-        if warm.is_some() && !zero {
+        if warm.is_some() && !zero && same_missing {
             aa.new_frame();
         } else {
             aa.reset();
@@ -1051,7 +1447,9 @@ impl DeformationSession {
             .handles
             .iter()
             .zip(&targets)
-            .map(|(&h, t)| norm(sub(full[h as usize], *t)))
+            .enumerate()
+            .filter(|(k, _)| !is_missing_k(ws, *k))
+            .map(|(_, (h, t))| norm(sub(h.at(&full), *t)))
             .fold(0.0, f64::max);
         let positions = self.to_upload(&full);
         let state = Arc::new(full.clone());
