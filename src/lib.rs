@@ -9,6 +9,7 @@
 //! * [`laplacian`]: cotangent (primal) and dual Laplacian operators.
 //! * [`deform`]: [`deform::DeformationSession`], factor once, solve per frame.
 //! * [`transfer`]: 2D image measurements (pixels, y down) to 3D handle displacements (mesh units, y up).
+//! * [`pose`]: robust head-pose fits (weak perspective, perspective, 3D similarity).
 //! * [`render`]: software renderer for the sample video.
 //! * [`sample`]: the procedural sample face with its 16 features.
 //! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
@@ -30,6 +31,7 @@ pub mod geom;
 pub mod gltf_out;
 pub mod laplacian;
 pub mod mesh;
+pub mod pose;
 pub mod render;
 pub mod sample;
 pub mod service;
