@@ -79,8 +79,16 @@ impl Pose {
 
     /// Rotation angle, degrees.
     pub fn angle_deg(&self) -> f64 {
-        self.rotation.angle().to_degrees()
+        rotation_angle(&self.rotation).to_degrees()
     }
+}
+
+/// The angle of a rotation, radians, robust near 0 (through the
+/// quaternion: `2·atan2(|v|, |w|)`; the matrix trace formula loses half the
+/// digits there and can give NaN).
+pub fn rotation_angle(r: &Rotation3<f64>) -> f64 {
+    let q = UnitQuaternion::from_rotation_matrix(r);
+    2.0 * q.imag().norm().atan2(q.w.abs())
 }
 
 /// Why a pose could not be fitted.
@@ -710,7 +718,8 @@ mod tests {
             })
             .collect();
         let fit = fit_3d(&m, &pts, &vec![1.0; m.len()], &FitSettings::default()).unwrap();
-        assert!((fit.pose.rotation.inverse() * truth.rotation).angle() < 1e-6);
+        let a = rotation_angle(&(fit.pose.rotation.inverse() * truth.rotation));
+        assert!(a < 1e-6, "{a} {} {}", fit.pose.scale, fit.pose.translation);
         // move point 15 down by 1 mesh unit in the head frame
         let y = truth.scale
             * (truth.rotation * (Vector3::from(m[15]) + Vector3::new(0.0, -1.0, 0.0)))
