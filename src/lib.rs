@@ -6,10 +6,13 @@
 //! # Layout
 //! * [`geom`]: small `[f64; 3]` helpers.
 //! * [`mesh`]: the [`mesh::Mesh`] type, validation, OBJ / glTF / JSON import, welding.
+//! * [`landmarks`]: landmark schemes (MediaPipe, iBUG 68, custom) and the automatic MediaPipe correspondence.
 //! * [`laplacian`]: cotangent (primal) and dual Laplacian operators.
 //! * [`deform`]: [`deform::DeformationSession`], factor once, solve per frame.
 //! * [`transfer`]: 2D image measurements (pixels, y down) to 3D handle displacements (mesh units, y up).
 //! * [`pose`]: robust head-pose fits (weak perspective, perspective, 3D similarity).
+//! * [`pipeline`]: one frame from input to vertices: smoothing, head pose, transfer, solve ([`pipeline::Rig`]).
+//! * [`smoothing`]: the One-Euro filter for point streams.
 //! * [`render`]: software renderer for the sample video.
 //! * [`sample`]: the procedural sample face with its 16 features.
 //! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
@@ -29,11 +32,14 @@ pub mod deform;
 pub mod demo;
 pub mod geom;
 pub mod gltf_out;
+pub mod landmarks;
 pub mod laplacian;
 pub mod mesh;
+pub mod pipeline;
 pub mod pose;
 pub mod render;
 pub mod sample;
 pub mod service;
+pub mod smoothing;
 pub mod track;
 pub mod transfer;

@@ -561,34 +561,39 @@ pub fn head_displacement_3d(pose: &Pose, x: [f64; 3], y: [f64; 3]) -> [f64; 3] {
     [d.x, d.y, d.z]
 }
 
+/// Which fit a pose came from (their translations differ in meaning).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseKind {
+    /// [`fit_2d`] with [`Projection::Weak`]: translation = image offset, pixels.
+    Weak,
+    /// [`fit_2d`] with [`Projection::Perspective`]: translation = `T`, mesh units.
+    Perspective,
+    /// [`fit_3d`]: translation in the `(x, −y, −z)` pixel frame.
+    Similarity3d,
+}
+
 /// The pose of a frame relative to the reference frame's: the rotation
-/// `R_rel = R_ref⁻¹·R` and translation (mesh units) such that the head
-/// posed by `R_rel·p + t` and seen through the reference frame's camera
-/// lands where the frame shows it (weak perspective: the depth component
-/// is 0; perspective: the full relative translation).
-pub fn relative(
-    reference: &Pose,
-    frame: &Pose,
-    projection: Projection,
-    depth: bool,
-) -> (Rotation3<f64>, [f64; 3]) {
-    let r_rel = reference.rotation.inverse() * frame.rotation;
-    let t = match projection {
-        Projection::Perspective { .. } => {
-            reference.rotation.inverse() * (frame.translation - reference.translation)
-        }
-        Projection::Weak => {
-            // image offsets (pixels, y down) to the camera frame, then into
-            // the reference's head frame, mesh units
+/// `R_rel = R_ref⁻¹·R` (head frame, mesh axes), the translation `t` in mesh
+/// units such that the head posed by `R_rel·p + t` and seen through the
+/// reference frame's camera lands where the frame shows it (weak
+/// perspective: no depth component), and the image scale relative to the
+/// reference (1 at the reference; larger when the head comes closer).
+pub fn relative(reference: &Pose, frame: &Pose, kind: PoseKind) -> (Rotation3<f64>, [f64; 3], f64) {
+    let inv = reference.rotation.inverse();
+    let r_rel = inv * frame.rotation;
+    let t = match kind {
+        PoseKind::Perspective => inv * (frame.translation - reference.translation),
+        PoseKind::Weak => {
             let mut dc = frame.translation - reference.translation;
             dc.y = -dc.y;
-            if !depth {
-                dc.z = 0.0;
-            }
-            reference.rotation.inverse() * dc / reference.scale
+            dc.z = 0.0;
+            inv * dc / reference.scale
+        }
+        PoseKind::Similarity3d => {
+            inv * (frame.translation - reference.translation) / reference.scale
         }
     };
-    (r_rel, [t.x, t.y, t.z])
+    (r_rel, [t.x, t.y, t.z], frame.scale / reference.scale)
 }
 
 #[cfg(test)]

@@ -25,6 +25,7 @@
 //! answer are those of the f64 system. The triangular sweeps are our own
 //! (module `sweeps`), about twice as fast as faer's generic solve for n×3.
 
+pub mod anchors;
 mod anderson;
 pub mod factor;
 pub mod ordering;

@@ -1,0 +1,373 @@
+//! The frame pipeline with synthetic truth: a procedural face, a scripted
+//! expression, and known head poses projected orthographically and through
+//! a pinhole. The head pose must come back, and the expression alone must
+//! reach the mesh.
+
+use nalgebra::{Rotation3, Vector3};
+use visage::deform::DeformOptions;
+use visage::pipeline::{
+    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, Rig, RigConfig, Stream,
+};
+use visage::pose::{Camera, rotation_angle};
+use visage::sample::{self, SampleFace};
+
+fn face() -> SampleFace {
+    SampleFace::new(2500)
+}
+
+#[derive(Clone, Copy)]
+enum Cam {
+    Ortho,
+    Pinhole { f: f64, depth: f64 },
+}
+
+/// Image points of the face's handles displaced by `d` (mesh units), posed
+/// by `r` about the handles' centroid, scaled by `s` and shifted by `t`
+/// pixels.
+fn shoot(
+    rest: &[[f64; 3]],
+    d: &[[f64; 3]],
+    r: &Rotation3<f64>,
+    s: f64,
+    t: [f64; 2],
+    cam: Cam,
+) -> Vec<Option<[f64; 2]>> {
+    let n = rest.len() as f64;
+    let c = rest
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + Vector3::from(*p))
+        / n;
+    rest.iter()
+        .zip(d)
+        .map(|(p, d)| {
+            let q = r * (Vector3::from(*p) + Vector3::from(*d) - c);
+            Some(match cam {
+                Cam::Ortho => [320.0 + t[0] + s * 20.0 * q.x, 240.0 + t[1] - s * 20.0 * q.y],
+                Cam::Pinhole { f, depth } => {
+                    let z = depth / s - q.z;
+                    [320.0 + t[0] + f * q.x / z, 240.0 + t[1] - f * q.y / z]
+                }
+            })
+        })
+        .collect()
+}
+
+fn rig(f: &SampleFace, cam: Cam) -> Rig {
+    let probe = visage::deform::DeformationSession::new(
+        &f.mesh,
+        &f.features,
+        &[],
+        DeformOptions::default(),
+    )
+    .unwrap();
+    let rest = probe.feature_rest();
+    let zero = vec![[0.0; 3]; 16];
+    let reference: Vec<Option<Vec<f64>>> =
+        shoot(&rest, &zero, &Rotation3::identity(), 1.0, [0.0; 2], cam)
+            .into_iter()
+            .map(|p| p.map(|p| p.to_vec()))
+            .collect();
+    let camera = match cam {
+        Cam::Ortho => None,
+        Cam::Pinhole { f, .. } => Some(Camera {
+            focal_px: f,
+            center: Some([320.0, 240.0]),
+        }),
+    };
+    Rig::new(
+        &f.mesh,
+        &HandleSpec {
+            field: "features",
+            attachments: f
+                .features
+                .iter()
+                .map(|&v| Some(visage::deform::Attachment::Vertex(v)))
+                .collect(),
+            reference: Some(reference),
+            mouth_corners: sample::MOUTH_CORNERS,
+        },
+        &Anchors::Auto,
+        DeformOptions::default(),
+        RigConfig {
+            camera,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+fn rel_rms(a: &[[f64; 3]], b: &[[f64; 3]], rest: &[[f64; 3]]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(p, q)| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>())
+        .sum();
+    let den: f64 = b
+        .iter()
+        .zip(rest)
+        .map(|(p, q)| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>())
+        .sum();
+    (num / den.max(1e-300)).sqrt()
+}
+
+fn poses() -> Vec<(f64, f64, f64, f64, [f64; 2])> {
+    let mut v = Vec::new();
+    for &yaw in &[-30.0, -15.0, 0.0, 15.0, 30.0] {
+        for &pitch in &[-20.0, 0.0, 20.0] {
+            for &roll in &[-15.0, 15.0] {
+                let s = 1.0 + 0.1 * (yaw / 30.0);
+                v.push((
+                    yaw,
+                    pitch,
+                    roll,
+                    s,
+                    [12.0 * pitch / 20.0, -9.0 * roll / 15.0],
+                ));
+            }
+        }
+    }
+    v
+}
+
+fn check(cam: Cam) {
+    let f = face();
+    let rig = rig(&f, cam);
+    let rest = rig.session.feature_rest();
+    // the clip's smile into an open mouth, with raised brows; the eye
+    // corners and the nose hold still (features 4–11), as they do to first
+    // order in real expressions. (When they move too, a pose fit from 16
+    // points cannot tell a small nod from the motion; the bench measures
+    // that case on the real ICT expressions.)
+    let mut expression = sample::clip_displacements(1.0);
+    for d in expression.iter_mut().take(12).skip(4) {
+        *d = [0.0; 3];
+    }
+    for d in expression.iter_mut().take(4) {
+        d[1] += 0.4;
+    }
+    let still = {
+        let pts = shoot(
+            &rest,
+            &expression,
+            &Rotation3::identity(),
+            1.0,
+            [0.0; 2],
+            cam,
+        );
+        rig.frame(
+            &FrameInput::new(Measurement::Points2d(pts)),
+            &mut Stream::default(),
+        )
+        .unwrap()
+    };
+    let mut errs = Vec::new();
+    let mut worst_rel: f64 = 0.0;
+    for (yaw, pitch, roll, s, t) in poses() {
+        let r =
+            Rotation3::from_euler_angles(pitch.to_radians(), yaw.to_radians(), roll.to_radians());
+        let pts = shoot(&rest, &expression, &r, s, t, cam);
+        let out = rig
+            .frame(
+                &FrameInput::new(Measurement::Points2d(pts)),
+                &mut Stream::default(),
+            )
+            .unwrap();
+        let hp = out.head_pose.expect("a pose");
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            hp.rotation[3],
+            hp.rotation[0],
+            hp.rotation[1],
+            hp.rotation[2],
+        ));
+        let err = rotation_angle(&(q.to_rotation_matrix().inverse() * r)).to_degrees();
+        errs.push(err);
+        let rel = rel_rms(
+            &out.frame.positions,
+            &still.frame.positions,
+            &f.mesh.positions,
+        );
+        worst_rel = worst_rel.max(rel);
+    }
+    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+    let max = errs.iter().copied().fold(0.0, f64::max);
+    assert!(
+        mean <= 1.0 && max <= 2.0,
+        "rotation error mean {mean}° max {max}°"
+    );
+    assert!(worst_rel <= 0.05, "expression rel RMS {worst_rel}");
+}
+
+#[test]
+fn orthographic_poses_come_back_and_leave_the_expression() {
+    check(Cam::Ortho);
+}
+
+#[test]
+fn perspective_poses_come_back_with_the_camera_given() {
+    check(Cam::Pinhole {
+        f: 1200.0,
+        depth: 60.0,
+    });
+}
+
+#[test]
+fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
+    let f = face();
+    let r = rig(&f, Cam::Ortho);
+    let rest = r.session.feature_rest();
+    let zero = vec![[0.0; 3]; 16];
+    let pts = shoot(
+        &rest,
+        &zero,
+        &Rotation3::identity(),
+        1.0,
+        [0.0; 2],
+        Cam::Ortho,
+    );
+    let out = r
+        .frame(
+            &FrameInput::new(Measurement::Points2d(pts.clone())),
+            &mut Stream::default(),
+        )
+        .unwrap();
+    let diag = f.mesh.diagonal();
+    let moved = out
+        .frame
+        .positions
+        .iter()
+        .zip(&f.mesh.positions)
+        .map(|(a, b)| visage::geom::norm(visage::geom::sub(*a, *b)))
+        .fold(0.0, f64::max);
+    assert!(moved <= 1e-6 * diag, "{moved}");
+    let hp = out.head_pose.unwrap();
+    assert!((hp.rotation[3] - 1.0).abs() < 1e-9 && (hp.scale - 1.0).abs() < 1e-9);
+    // a pure head turn: with head_pose = ignore it all becomes expression
+    let turn = Rotation3::from_euler_angles(0.0, 0.3, 0.0);
+    let turned = shoot(&rest, &zero, &turn, 1.0, [0.0; 2], Cam::Ortho);
+    let kept = r
+        .frame(
+            &FrameInput::new(Measurement::Points2d(turned.clone())),
+            &mut Stream::default(),
+        )
+        .unwrap();
+    assert!(
+        kept.quality.max_displacement < 1e-3 * diag,
+        "{}",
+        kept.quality.max_displacement
+    );
+    let paper = Rig::new(
+        &f.mesh,
+        &HandleSpec {
+            field: "features",
+            attachments: f
+                .features
+                .iter()
+                .map(|&v| Some(visage::deform::Attachment::Vertex(v)))
+                .collect(),
+            reference: Some(pts.iter().map(|p| p.map(|p| p.to_vec())).collect()),
+            mouth_corners: sample::MOUTH_CORNERS,
+        },
+        &Anchors::List(vec![]),
+        DeformOptions::default(),
+        RigConfig {
+            head_pose: HeadPoseMode::Ignore,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let fake = paper
+        .frame(
+            &FrameInput::new(Measurement::Points2d(turned)),
+            &mut Stream::default(),
+        )
+        .unwrap();
+    assert!(fake.head_pose.is_none());
+    assert!(fake.quality.max_displacement > 0.5);
+}
+
+#[test]
+fn missing_points_are_reported_and_ignored() {
+    let f = face();
+    let r = rig(&f, Cam::Ortho);
+    let rest = r.session.feature_rest();
+    let expression = sample::clip_displacements(1.0);
+    let mut pts = shoot(
+        &rest,
+        &expression,
+        &Rotation3::identity(),
+        1.0,
+        [0.0; 2],
+        Cam::Ortho,
+    );
+    pts[15] = None;
+    let out = r
+        .frame(
+            &FrameInput::new(Measurement::Points2d(pts)),
+            &mut Stream::default(),
+        )
+        .unwrap();
+    assert_eq!(out.quality.missing, vec![15]);
+    assert_eq!(out.displacements[15], [0.0; 3]);
+    // too few points for a pose
+    let none: Vec<Option<[f64; 2]>> = (0..16).map(|k| (k < 3).then_some([1.0, 2.0])).collect();
+    assert!(
+        r.frame(
+            &FrameInput::new(Measurement::Points2d(none)),
+            &mut Stream::default()
+        )
+        .is_err()
+    );
+}
+
+#[test]
+fn smoothing_reduces_jitter_on_a_still_face() {
+    let f = face();
+    let r = rig(&f, Cam::Ortho);
+    let rest = r.session.feature_rest();
+    let zero = vec![[0.0; 3]; 16];
+    let base = shoot(
+        &rest,
+        &zero,
+        &Rotation3::identity(),
+        1.0,
+        [0.0; 2],
+        Cam::Ortho,
+    );
+    let mut jitter = [0.0f64; 2];
+    for (k, smoothing) in [None, Some(visage::smoothing::OneEuro::default())]
+        .into_iter()
+        .enumerate()
+    {
+        let mut stream = Stream::default();
+        let mut seed = 7u64;
+        let mut prev: Option<Vec<[f64; 3]>> = None;
+        for n in 0..40 {
+            let pts: Vec<Option<[f64; 2]>> = base
+                .iter()
+                .map(|p| {
+                    let p = p.unwrap();
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    let a = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    let b = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
+                    Some([p[0] + a, p[1] + b])
+                })
+                .collect();
+            let mut input = FrameInput::new(Measurement::Points2d(pts));
+            input.smoothing = Some(smoothing);
+            let out = r.frame(&input, &mut stream).unwrap();
+            if n > 10
+                && let Some(p) = &prev
+            {
+                jitter[k] += out
+                    .displacements
+                    .iter()
+                    .zip(p)
+                    .map(|(a, b)| visage::geom::norm(visage::geom::sub(*a, *b)))
+                    .sum::<f64>();
+            }
+            prev = Some(out.displacements);
+        }
+    }
+    assert!(jitter[1] < 0.5 * jitter[0], "{jitter:?}");
+}
