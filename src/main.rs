@@ -30,6 +30,12 @@ enum Command {
         /// Run only the HTTP load benchmark.
         #[arg(long)]
         http_only: bool,
+        /// Run only the realism tables (landmarks, head pose, the real clip, smoothing).
+        #[arg(long)]
+        realism_only: bool,
+        /// Folder of the shared data (ICT-FaceKit, MediaPipe, the Megamind clip) for the realism tables.
+        #[arg(long, default_value = "../shared/data")]
+        data: std::path::PathBuf,
         /// Mesh files (OBJ, GLB, glTF, JSON) to add to the table.
         files: Vec<String>,
     },
@@ -52,9 +58,14 @@ fn main() {
             files,
             http,
             http_only,
+            realism_only,
+            data,
         }) => {
-            if !http_only {
+            if !http_only && !realism_only {
                 print!("{}", visage::bench::run(&files, &sizes));
+            }
+            if !http_only {
+                print!("{}", visage::bench::realism::run(&data));
             }
             if http || http_only {
                 match visage::bench::http_load(2, 1500) {

@@ -4,7 +4,7 @@
 //! geodesic distance (Dijkstra over the welded mesh's edges, so UV seams do
 //! not cut paths) to the nearest handle is more than `factor × r` is
 //! anchored, with `r` the handle layout's radius: the largest distance of a
-//! handle from the handles' centroid. With the default factor (0.6,
+//! handle from the handles' centroid. With the default factor (1.0,
 //! measured on the ICT face in `visage bench`) the whole face between and
 //! around the handles stays free, and the back of the head, the scalp above
 //! the brows' reach and the neck are held.
@@ -19,7 +19,7 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 /// Default radius factor of `anchors: "auto"`.
-pub const AUTO_ANCHOR_FACTOR: f64 = 0.6;
+pub const AUTO_ANCHOR_FACTOR: f64 = 1.0;
 
 /// Upload vertices to anchor, given the handle vertices (upload ids, with
 /// their rest positions `handle_points`), and the weld tolerance (fraction

@@ -7,6 +7,8 @@
 //! solves per frame and memory. For the ICT-FaceKit face it also prints the
 //! fidelity against the twelve real expressions. Single thread, wall clock.
 
+pub mod realism;
+
 use crate::deform::factor::Solve3Scratch;
 use crate::deform::{DeformOptions, DeformationSession, Workspace};
 use crate::mesh::{self, Mesh, MeshLimits};
