@@ -81,6 +81,20 @@ paths:
                   mouth_corners: [0, 1]
                   reference_points: [[100, 200], [150, 180]]
                   options: {constraints: soft, handle_weight: 10, tolerance: 1.0e-5}
+              mediapipe:
+                summary: The sample face driven by MediaPipe's 478 landmarks (correspondence found automatically); reference truncated here, a real request gives 478 points
+                value:
+                  sample: face
+                  landmarks: {scheme: mediapipe, reference: [[360.2, 301.5, -20.1], [361.0, 280.4, -35.2]]}
+                  smoothing: {min_cutoff: 1.0, beta: 0.01}
+              ibug68:
+                summary: dlib's 68 points with explicit vertices (truncated), a perspective camera and no anchors
+                value:
+                  sample: face
+                  landmarks: {scheme: ibug68, vertices: [10, 20], reference: [[100, 200], [110, 210]]}
+                  camera: {focal_px: 1400, center: [320, 240]}
+                  anchors: []
+                  head_pose: remove
           multipart/form-data:
             schema:
               type: object
@@ -117,7 +131,7 @@ paths:
                 components: 1
                 held_components: []
                 features: 16
-                anchors: 0
+                anchors: 4210
                 factor_nnz: 1437129
                 factor_bytes: 12264744
                 session_bytes: 18696344
@@ -128,6 +142,10 @@ paths:
                 tolerance: 0.000254
                 source_format: mesh
                 has_reference_points: true
+                points: 16
+                anchors_mode: auto
+                head_pose: remove
+                landmarks: null
                 build_ms: 116.3
                 timings: {weld_ms: 8.1, operators_ms: 27.0, assembly_ms: 9.3, symbolic_ms: 14.0, numeric_ms: 20.6, total_ms: 80.2}
         '400': {$ref: '#/components/responses/BadRequest'}
@@ -191,11 +209,20 @@ paths:
     post:
       summary: Deform one frame
       description: |
-        Give exactly one of `points`, `displacements` (pixels, y down) or `displacements_3d` (mesh units).
+        Give exactly one of `points` (pixels, y down), `landmarks` (pixels, `[x, y]` or `[x, y, z]`
+        with MediaPipe's z, `null` for a missed point), `displacements` (pixels, y down) or
+        `displacements_3d` (mesh units), one entry per session point (the features, or the landmark
+        scheme's points). `presence` marks points as missing; a missing point has no influence on the
+        frame (an exact low-rank correction of the factored system, soft constraints only).
+        With `head_pose: remove` (the session default) the head's rigid motion is fitted to
+        `points`/`landmarks` and removed before the transfer; `stats.head_pose` reports it relative to
+        the reference frame, and GLB output carries it as the transform of a root node `head_pose`.
+        `displacements` and `displacements_3d` never get a pose fit.
         The output format follows `Accept`: application/json (default), application/octet-stream
         (little-endian f32 x, y, z per uploaded vertex; stats in headers) or model/gltf-binary.
-        Frames warm-start from the nearest recent frame of the session unless `warm_start` is false;
-        the answer agrees with a cold start within the tolerance.
+        Frames warm-start from the recent frame of the same `stream` key, else the nearest recent frame,
+        unless `warm_start` is false; without smoothing the answer agrees with a cold start within the
+        tolerance.
       operationId: postFrame
       requestBody:
         required: true
@@ -209,6 +236,9 @@ paths:
                 value: {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-8, -6], [8, -6], [0, -2], [0, 10]], exaggeration: 1.5}
               depth:
                 value: {displacements_3d: [[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0.2], [0, -0.5, 0.1]]}
+              landmarks:
+                summary: Detector points with one missed, smoothed in a named stream
+                value: {landmarks: [[230, 154], [294, 160], [346, 160], [410, 154], [236, 200], [284, 200], [356, 200], [404, 200], [320, 260], [294, 272], [346, 272], [320, 286], [258, 334], [382, 334], null, [320, 352]], smoothing: {min_cutoff: 1.0, beta: 0.01}, stream: webcam-1, time: 0.033}
       responses:
         '200':
           description: The deformed mesh.
@@ -219,10 +249,15 @@ paths:
             x-max-feature-error: {schema: {type: string}, description: "Largest feature-to-target distance, mesh units (binary output)."}
             x-solve-ms: {schema: {type: string}, description: "Solve time, ms (binary output)."}
             x-converged: {schema: {type: string}, description: "true when the tolerance was reached (binary output)."}
+            x-head-pose: {schema: {type: string}, description: "The head pose as compact JSON {rotation, translation, scale} (binary and GLB output, when fitted)."}
+            x-pose-rms-px: {schema: {type: string}, description: "Pose-fit RMS over the rigid points, pixels (when fitted)."}
+            x-implausible: {schema: {type: string}, description: "true when the largest displacement is implausibly large (tracking has probably failed)."}
+            x-max-displacement: {schema: {type: string}, description: "Largest handle displacement, mesh units."}
+            x-missing-points: {schema: {type: integer}, description: "Points missing in this frame (when any)."}
           content:
             application/json:
               schema: {$ref: '#/components/schemas/FrameResult'}
-              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1}}
+              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1, head_pose: {rotation: [0.01, 0.13, 0.0, 0.99], translation: [0.4, -0.1, 0.0], scale: 1.02}, pose_rms_px: 0.6, outliers: [14, 15], missing: [], max_displacement: 0.8, implausible: false}}
             application/octet-stream:
               schema: {type: string, contentMediaType: application/octet-stream}
             model/gltf-binary:
@@ -601,10 +636,56 @@ components:
         features: {type: array, items: {type: integer, minimum: 0}, description: "Feature vertex indices in upload order (16 in the paper)."}
         mouth_corners: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2, description: "Positions in features of the two mouth corners (scale f3/f2)."}
         reference_points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "The features on the neutral video frame, pixels (y down), in feature order."}
-        anchors: {type: array, items: {type: integer, minimum: 0}, description: "Vertices held softly at rest."}
+        anchors:
+          description: "\"auto\" (default): hold the skull, scalp and neck at rest (vertices geodesically farther from every handle than the handle layout's radius); or a list of vertices held softly at rest ([] holds nothing, the behaviour before auto)."
+          oneOf:
+            - {type: string, enum: [auto]}
+            - {type: array, items: {type: integer, minimum: 0}}
+        landmarks: {$ref: '#/components/schemas/Landmarks'}
+        head_pose: {type: string, enum: [remove, ignore], description: "remove (default): fit the head's rigid motion to each frame of points and transfer expression only; ignore: the paper's behaviour."}
+        camera: {$ref: '#/components/schemas/Camera'}
+        smoothing: {$ref: '#/components/schemas/Smoothing'}
+        implausible_fraction: {type: number, exclusiveMinimum: 0, maximum: 10, description: "A frame is flagged implausible when a handle moves more than this fraction of the handles' bounding-box diagonal (default 0.25)."}
         options: {$ref: '#/components/schemas/Options'}
         gltf_mesh: {type: integer, minimum: 0, description: "For glTF uploads, use only this mesh index."}
         reference_image: {type: string, description: "The neutral video frame (PNG or JPEG) in base64, for image tracks; as multipart, a part 'reference_image'. The sample face brings its own."}
+    Landmarks:
+      type: object
+      additionalProperties: false
+      required: [scheme, reference]
+      description: "A detector's points become the session's handles. mediapipe: 478 points (the 10 iris points are ignored), found on the mesh automatically from the 16 features unless vertices are given; ibug68 (68 points) and custom need vertices."
+      properties:
+        scheme: {type: string, enum: [mediapipe, ibug68, custom]}
+        vertices: {type: array, items: {type: [integer, 'null'], minimum: 0}, description: "Per point, its vertex (null: not attached)."}
+        reference: {type: array, items: {type: [array, 'null'], items: {type: number}, minItems: 2, maxItems: 3}, description: "The neutral frame's points: [x, y] or [x, y, z] pixels, y down, z in pixels negative toward the camera (MediaPipe: x = x_norm·width, y = y_norm·height, z = z_norm·width)."}
+        mouth_corners: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2, description: "The mouth corners as point ids (custom only; mediapipe uses 61 and 291, ibug68 48 and 54)."}
+    Camera:
+      type: object
+      additionalProperties: false
+      required: [focal_px]
+      description: "A pinhole camera: the pose fit becomes full perspective."
+      properties:
+        focal_px: {type: number, exclusiveMinimum: 0, description: "Focal length, pixels."}
+        center: {type: array, items: {type: number}, minItems: 2, maxItems: 2, description: "Principal point, pixels (default: the reference image's centre; required without a reference image)."}
+    Smoothing:
+      description: "One-Euro filter settings for point and landmark input (off by default, so that a frame is a pure function of its input); true = the recommended settings, false = off."
+      oneOf:
+        - type: boolean
+        - type: object
+          additionalProperties: false
+          properties:
+            min_cutoff: {type: number, description: "Hz (default 1.0)."}
+            beta: {type: number, description: "Hz per pixel/s (default 0.01)."}
+            d_cutoff: {type: number, description: "Hz (default 1.0)."}
+            rate: {type: number, description: "Frames per second when frames carry no time (default 30)."}
+    HeadPose:
+      type: object
+      required: [rotation, translation, scale]
+      description: "The head's rigid motion relative to the reference frame: the posed head is R·p + t in mesh coordinates."
+      properties:
+        rotation: {type: array, items: {type: number}, minItems: 4, maxItems: 4, description: "Unit quaternion [x, y, z, w]."}
+        translation: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "Mesh units (weak perspective: no depth component)."}
+        scale: {type: number, description: "Image scale relative to the reference frame."}
     SessionSummary:
       type: object
       required: [id, uploaded_vertices, welded_vertices, solve_vertices, triangles, components, held_components, features, anchors, factor_nnz, factor_bytes, session_bytes, build_ms]
@@ -629,6 +710,31 @@ components:
         source_format: {type: string, enum: [mesh, gltf]}
         has_reference_points: {type: boolean}
         has_reference_image: {type: boolean}
+        points: {type: integer, description: "Points a frame gives (features, or the landmark scheme's points)."}
+        anchors_mode: {type: string, enum: [auto, list]}
+        head_pose: {type: string, enum: [remove, ignore]}
+        landmarks:
+          type: [object, 'null']
+          properties:
+            scheme: {type: string, enum: [mediapipe, ibug68, custom]}
+            points: {type: integer}
+            attached: {type: integer}
+            dropped: {type: integer, description: "Points that fell off the mesh."}
+            ignored: {type: integer, description: "Points the scheme ignores (MediaPipe's irises)."}
+            fit:
+              type: [object, 'null']
+              description: "The automatic correspondence: RMS distance of the fitted canonical face to its attachment points and of the 16 features after the similarity alone (mesh units), and its time."
+              properties:
+                residual_rms: {type: number}
+                alignment_rms: {type: number}
+                ms: {type: number}
+            attachments:
+              type: array
+              items:
+                oneOf:
+                  - {type: 'null'}
+                  - {type: object, required: [vertex], properties: {vertex: {type: integer}}}
+                  - {type: object, required: [triangle, weights], properties: {triangle: {type: array, items: {type: integer}}, weights: {type: array, items: {type: number}}}}
         build_ms: {type: number}
         timings:
           type: object
@@ -646,8 +752,13 @@ components:
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "Tracked feature points, pixels (y down)."}
         displacements: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "Points minus reference points, pixels (y down)."}
         displacements_3d: {type: array, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "Feature displacements in mesh units."}
+        landmarks: {type: array, items: {type: [array, 'null'], items: {type: number}, minItems: 2, maxItems: 3}, description: "Detector points, [x, y] or [x, y, z] pixels (all with depth or none), null when missed."}
+        presence: {type: array, items: {type: boolean}, description: "Per point, false when the detector missed it (with points or landmarks)."}
         exaggeration: {type: number, description: "Exaggeration ratio r (default 1, in [-10, 10])."}
-        warm_start: {type: boolean, description: "Start from the nearest recent frame (default true)."}
+        warm_start: {type: boolean, description: "Start from the stream's recent frame (default true)."}
+        smoothing: {$ref: '#/components/schemas/Smoothing'}
+        time: {type: number, description: "Capture time, seconds (for smoothing; default one frame period after the last)."}
+        stream: {type: string, maxLength: 128, description: "A client's stream key: frames with the same key share warm starts and smoothing state."}
     AnimationRequest:
       type: object
       required: [frames]
@@ -687,6 +798,12 @@ components:
         max_feature_error: {type: number, description: "Largest feature-to-target distance, mesh units."}
         converged: {type: boolean}
         solve_ms: {type: number}
+        head_pose: {oneOf: [{type: 'null'}, {$ref: '#/components/schemas/HeadPose'}]}
+        pose_rms_px: {type: [number, 'null'], description: "Pose-fit RMS over the rigid points, pixels."}
+        outliers: {type: array, items: {type: integer}, description: "Points the pose fit treated as outliers (usually those that moved with expression)."}
+        missing: {type: array, items: {type: integer}, description: "Points missing in this frame."}
+        max_displacement: {type: number, description: "Largest handle displacement, mesh units."}
+        implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}
     FrameResult:
       type: object
       required: [positions, stats]

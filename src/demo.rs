@@ -9,10 +9,10 @@
 //! ground truth, solves per frame).
 
 use crate::animation::MorphSet;
-use crate::deform::{DeformationSession, Workspace};
+use crate::deform::Attachment;
+use crate::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
 use crate::sample::{self, SampleClip, SampleFace};
 use crate::track::{GrayImage, PointStatus, Tracker};
-use crate::transfer::{ProjectionFrame, Transfer};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
@@ -26,50 +26,51 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let face = Arc::new(SampleFace::new(vertices));
     let clip = SampleClip::new(face.clone()).map_err(|e| e.to_string())?;
-    let session = DeformationSession::new(&face.mesh, &face.features, &[], Default::default())
-        .map_err(|e| e.to_string())?;
-    let transfer = Transfer::new(
-        Some(&face.reference_points),
-        &session.feature_rest(),
-        sample::MOUTH_CORNERS,
-        ProjectionFrame::default(),
-        None,
+    let rig = Rig::new(
+        &face.mesh,
+        &HandleSpec {
+            field: "features",
+            attachments: face
+                .features
+                .iter()
+                .map(|&v| Some(Attachment::Vertex(v)))
+                .collect(),
+            reference: Some(
+                face.reference_points
+                    .iter()
+                    .map(|p| Some(p.to_vec()))
+                    .collect(),
+            ),
+            mouth_corners: sample::MOUTH_CORNERS,
+        },
+        &Anchors::Auto,
+        Default::default(),
+        RigConfig::default(),
     )
     .map_err(|e| e.to_string())?;
+    let session = &rig.session;
     let tracker = Tracker::default();
-    let mut prev = tracker.pyramid(GrayImage::from_rgb(&clip.reference_image()));
-    let mut points = face.reference_points.clone();
-    let mut ws = Workspace::default();
-    let mut warm = None;
+    let reference = Arc::new(tracker.pyramid(GrayImage::from_rgb(&clip.reference_image())));
+    let mut track = rig.start_track(reference).map_err(|e| e.to_string())?;
     let (mut err_sum, mut err_n, mut lost, mut solves) = (0.0, 0usize, 0usize, 0usize);
     let mut frames: Vec<Vec<[f64; 3]>> = Vec::new();
     let mut sources = Vec::new();
     let mut bin = Vec::new();
     for n in 0..sample::CLIP_FRAMES {
         let img = clip.frame_image(n).ok_or("missing frame")?;
-        let next = tracker.pyramid(GrayImage::from_rgb(&img));
-        for (k, t) in tracker
-            .track(&prev, &next, &points, None)
-            .iter()
-            .enumerate()
-        {
-            if t.status == PointStatus::Tracked {
-                points[k] = t.position;
-            } else {
+        let f = rig
+            .track_frame(&tracker, &mut track, GrayImage::from_rgb(&img), "frame")
+            .map_err(|e| e.to_string())?;
+        for (k, p) in track.points.iter().enumerate() {
+            if track.status[k] != PointStatus::Tracked {
                 lost += 1;
             }
-            err_sum += ((points[k][0] - clip.points[n][k][0]).powi(2)
-                + (points[k][1] - clip.points[n][k][1]).powi(2))
+            err_sum += ((p[0] - clip.points[n][k][0]).powi(2)
+                + (p[1] - clip.points[n][k][1]).powi(2))
             .sqrt();
             err_n += 1;
         }
-        prev = next;
-        let d = transfer
-            .from_points(&points, 1.0)
-            .map_err(|e| e.to_string())?;
-        let f = session
-            .solve(&d, warm.as_ref(), &mut ws)
-            .map_err(|e| e.to_string())?;
+        let f = f.frame;
         solves += f.stats.iterations;
         for p in &f.positions {
             for x in p {
@@ -79,7 +80,6 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
         if n % 10 == 0 {
             sources.push((img, f.positions.clone()));
         }
-        warm = Some(f.warm);
         frames.push(f.positions);
     }
     std::fs::write(out.join("frames.bin"), &bin).map_err(|e| e.to_string())?;
@@ -88,8 +88,9 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
         &frames,
         1e-4 * session.summary().diagonal,
     );
-    let glb = crate::gltf_out::animated_glb(None, &face.mesh, &face.mesh.positions, &morph, 25.0)
-        .map_err(|e| e.to_string())?;
+    let glb =
+        crate::gltf_out::animated_glb(None, &face.mesh, &face.mesh.positions, &morph, 25.0, None)
+            .map_err(|e| e.to_string())?;
     std::fs::write(out.join("clip.glb"), &glb).map_err(|e| e.to_string())?;
     // contact sheet: source frame above the render of the deformed mesh
     let (w, h) = (sample::IMAGE_WIDTH / 2, sample::IMAGE_HEIGHT / 2);

@@ -135,6 +135,44 @@ pub fn glb(
     }
 }
 
+/// [`glb`] with the head pose as the transform of a new root node that
+/// holds the default scene (`pose = None`: no such node).
+///
+/// # Errors
+/// As [`source_glb`].
+pub fn posed_glb(
+    src: Option<&GltfSource>,
+    mesh: &Mesh,
+    positions: &[[f64; 3]],
+    pose: Option<&crate::pipeline::HeadPose>,
+) -> Result<Vec<u8>, GltfWriteError> {
+    let (mut doc, bin) = match src {
+        Some(src) => source_doc(src, mesh, positions)?,
+        None => mesh_doc(mesh, positions),
+    };
+    if let Some(p) = pose
+        && let Some(node) = wrap_scene(&mut doc)
+    {
+        doc["nodes"][node]["rotation"] = json!(p.rotation);
+        doc["nodes"][node]["translation"] = json!(p.translation);
+    }
+    Ok(write_glb(doc, &bin))
+}
+
+/// Puts the default scene's root nodes under a new node `head_pose`
+/// (the head's rigid motion; a neck bone in an engine) and returns it.
+fn wrap_scene(doc: &mut Value) -> Option<usize> {
+    let scene = doc["scene"].as_u64().unwrap_or(0) as usize;
+    let roots = doc["scenes"].get(scene)?["nodes"].clone();
+    let node = push(
+        doc,
+        "nodes",
+        json!({"name": "head_pose", "children": roots}),
+    );
+    doc["scenes"][scene]["nodes"] = json!([node]);
+    Some(node)
+}
+
 /// The single primitive of a [`mesh_doc`] document.
 fn own_slot(n: usize) -> PrimitiveSlot {
     PrimitiveSlot {
@@ -357,6 +395,7 @@ pub fn animated_glb(
     rest: &[[f64; 3]],
     morph: &crate::animation::MorphSet,
     fps: f64,
+    poses: Option<&[crate::pipeline::HeadPose]>,
 ) -> Result<Vec<u8>, GltfWriteError> {
     let (mut doc, mut bin, slots) = match src {
         Some(s) => {
@@ -485,6 +524,43 @@ pub fn animated_glb(
                 .into_iter()
                 .map(|node| json!({"sampler": si, "target": {"node": node, "path": "weights"}})),
         );
+    }
+    if let Some(poses) = poses.filter(|p| p.len() == frames)
+        && let Some(node) = wrap_scene(&mut doc)
+    {
+        // quaternions kept in one hemisphere so LINEAR interpolation takes
+        // the short way
+        let mut rot: Vec<f32> = Vec::with_capacity(4 * frames);
+        let mut last = [0.0f64, 0.0, 0.0, 1.0];
+        for p in poses {
+            let mut q = p.rotation;
+            if q.iter().zip(&last).map(|(a, b)| a * b).sum::<f64>() < 0.0 {
+                q = q.map(|x| -x);
+            }
+            last = q;
+            rot.extend(q.iter().map(|&x| x as f32));
+        }
+        let tr: Vec<f32> = poses
+            .iter()
+            .flat_map(|p| p.translation.map(|x| x as f32))
+            .collect();
+        if let (Some(r0), Some(t0)) = (rot.get(..4), tr.get(..3)) {
+            doc["nodes"][node]["rotation"] = json!(r0);
+            doc["nodes"][node]["translation"] = json!(t0);
+        }
+        for (data, kind, path) in [(&rot, "VEC4", "rotation"), (&tr, "VEC3", "translation")] {
+            let view = push_view(&mut doc, &mut bin, &f32_bytes(data.iter().copied()), None);
+            let width = if kind == "VEC4" { 4 } else { 3 };
+            let acc = push(
+                &mut doc,
+                "accessors",
+                json!({"bufferView": view, "componentType": 5126, "count": data.len() / width, "type": kind}),
+            );
+            samplers.push(json!({"input": input, "output": acc, "interpolation": "LINEAR"}));
+            channels.push(
+                json!({"sampler": samplers.len() - 1, "target": {"node": node, "path": path}}),
+            );
+        }
     }
     if !samplers.is_empty() {
         push(

@@ -41,9 +41,10 @@ use crate::geom::norm;
 use crate::mesh::Mesh;
 use crate::pose::{self, Camera, FitSettings, Pose, PoseError, PoseKind, Projection};
 use crate::smoothing::{OneEuro, OneEuroState};
+use crate::track::{GrayImage, PointStatus, Pyramid, Tracker};
 use crate::transfer::{ProjectionFrame, Transfer, TransferError};
 use serde::{Deserialize, Serialize};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 /// Whether head motion is taken out of the input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -280,6 +281,22 @@ impl Stream {
     }
 }
 
+/// An image track: the previous frame's pyramid, the tracked points and
+/// the pipeline stream.
+#[derive(Debug)]
+pub struct ImageTrack {
+    /// Pyramid of the last frame (the reference before the first).
+    pub prev: Arc<Pyramid>,
+    /// Last good position of each point, pixels (y down).
+    pub points: Vec<[f64; 2]>,
+    /// Status of each point in the last frame.
+    pub status: Vec<PointStatus>,
+    /// Frames processed.
+    pub frames: usize,
+    /// Warm start, solver scratch and smoothing of this track.
+    pub stream: Stream,
+}
+
 /// The neutral frame, fitted once.
 #[derive(Debug, Clone)]
 struct Neutral {
@@ -329,6 +346,9 @@ pub struct Rig {
     /// Bounding-box diagonal of the handles' rest positions, mesh units.
     face_size: f64,
     anchors: usize,
+    /// Per input point: its neutral image position, pixels (tracks start
+    /// here).
+    reference_px: Option<Vec<Option<[f64; 2]>>>,
     pool: Mutex<Vec<PoolSlot>>,
 }
 
@@ -520,7 +540,13 @@ impl Rig {
             toward[2],
         );
         let model_cam: Vec<[f64; 3]> = model.iter().map(|&p| mat_apply(&basis, p)).collect();
+        let reference_px = handles.reference.as_ref().map(|r| {
+            r.iter()
+                .map(|p| p.as_ref().filter(|p| p.len() >= 2).map(|p| [p[0], p[1]]))
+                .collect()
+        });
         let mut rig = Rig {
+            reference_px,
             anchors: session.summary().anchors,
             basis,
             model_cam,
@@ -607,6 +633,95 @@ impl Rig {
     /// Per input point, its handle (`None`: not attached).
     pub fn handle_of_point(&self) -> &[Option<usize>] {
         &self.handle_of_point
+    }
+
+    /// Per input point, its position in the neutral frame, pixels (y down),
+    /// when the session has one.
+    pub fn reference_px(&self) -> Option<&[Option<[f64; 2]>]> {
+        self.reference_px.as_deref()
+    }
+
+    /// Starts an image track at the reference frame's pyramid.
+    ///
+    /// # Errors
+    /// [`RigError::Input`] when the rig has no reference points.
+    pub fn start_track(&self, reference: Arc<Pyramid>) -> Result<ImageTrack, RigError> {
+        let r = self.reference_px().ok_or_else(|| {
+            input(
+                "reference_points",
+                "an image track needs the points' positions in the reference image",
+            )
+        })?;
+        Ok(ImageTrack {
+            prev: reference,
+            points: r.iter().map(|p| p.unwrap_or([0.0; 2])).collect(),
+            status: r
+                .iter()
+                .map(|p| {
+                    if p.is_some() {
+                        PointStatus::Tracked
+                    } else {
+                        PointStatus::LostFlat
+                    }
+                })
+                .collect(),
+            frames: 0,
+            stream: Stream::default(),
+        })
+    }
+
+    /// Tracks one video frame (pyramidal Lucas–Kanade from the previous
+    /// frame) and runs it through [`Rig::frame`]: a lost point is missing
+    /// for the mesh (no influence), and the tracker continues from its
+    /// last good position.
+    ///
+    /// # Errors
+    /// [`RigError::Input`] for a frame of another size than the reference;
+    /// otherwise as [`Rig::frame`].
+    pub fn track_frame(
+        &self,
+        tracker: &Tracker,
+        track: &mut ImageTrack,
+        image: GrayImage,
+        field: &str,
+    ) -> Result<RigFrame, RigError> {
+        let (w, h) = track.prev.size();
+        if (image.width, image.height) != (w, h) {
+            return Err(input(
+                field,
+                format!(
+                    "is {}×{} pixels but the reference image is {w}×{h}",
+                    image.width, image.height
+                ),
+            ));
+        }
+        let has_ref: Vec<bool> = match self.reference_px() {
+            Some(r) => r.iter().map(Option::is_some).collect(),
+            None => vec![false; track.points.len()],
+        };
+        let next = Arc::new(tracker.pyramid(image));
+        let out = tracker.track(&track.prev, &next, &track.points, None);
+        for (k, o) in out.iter().enumerate() {
+            if !has_ref[k] {
+                continue;
+            }
+            if o.status == PointStatus::Tracked {
+                track.points[k] = o.position;
+            }
+            track.status[k] = o.status;
+        }
+        let pts: Vec<Option<[f64; 2]>> = (0..track.points.len())
+            .map(|k| {
+                (has_ref[k] && track.status[k] == PointStatus::Tracked).then_some(track.points[k])
+            })
+            .collect();
+        let f = self.frame(
+            &FrameInput::new(Measurement::Points2d(pts)),
+            &mut track.stream,
+        )?;
+        track.prev = next;
+        track.frames += 1;
+        Ok(f)
     }
 
     /// Anchors held at rest.

@@ -118,7 +118,7 @@ pub struct FitSettings {
 impl Default for FitSettings {
     fn default() -> Self {
         Self {
-            rounds: 4,
+            rounds: 10,
             steps: 6,
             cauchy: 2.5,
             min_sigma: 0.75,
@@ -158,38 +158,47 @@ pub fn project(pose: &Pose, projection: Projection, x: [f64; 3]) -> [f64; 2] {
 }
 
 /// The head-frame displacement `d` (mesh units, `d_z = 0`) that moves the
-/// model point `x` onto the image point `u` under `pose`, to first order:
-/// the 2×2 system `J_xy d = u − project(x)`, with `J` the projection's
-/// Jacobian at `x`. Falls back to the least-norm 3D solution when the face
-/// is seen edge-on.
+/// model point `x` onto the image point `u` under `pose`: Newton steps on
+/// the 2×2 system `J_xy(x + d)·δ = u − project(x + d)` (one step is exact
+/// under weak perspective; three under perspective). Falls back to the
+/// least-norm 3D step when the face is seen edge-on.
 pub fn head_displacement(
     pose: &Pose,
     projection: Projection,
     x: [f64; 3],
     u: [f64; 2],
 ) -> [f64; 3] {
-    let j = jacobian_x(pose, projection, x);
-    let e = {
-        let p = project(pose, projection, x);
-        Vector2::new(u[0] - p[0], u[1] - p[1])
+    let steps = match projection {
+        Projection::Weak => 1,
+        Projection::Perspective { .. } => 3,
     };
-    let b = j.fixed_columns::<2>(0).into_owned();
-    let det = b.determinant();
-    let scale2 = j.norm_squared();
-    if det.abs() > 0.05 * scale2 {
-        if let Some(inv) = b.try_inverse() {
-            let d = inv * e;
-            return [d.x, d.y, 0.0];
+    let mut d = [0.0f64; 3];
+    for _ in 0..steps {
+        let at = [x[0] + d[0], x[1] + d[1], x[2] + d[2]];
+        let j = jacobian_x(pose, projection, at);
+        let p = project(pose, projection, at);
+        let e = Vector2::new(u[0] - p[0], u[1] - p[1]);
+        let b = j.fixed_columns::<2>(0).into_owned();
+        let step = if b.determinant().abs() > 0.05 * j.norm_squared()
+            && let Some(inv) = b.try_inverse()
+        {
+            let s = inv * e;
+            [s.x, s.y, 0.0]
+        } else {
+            let jt = j.transpose();
+            match (j * jt).try_inverse() {
+                Some(inv) => {
+                    let s = jt * inv * e;
+                    [s.x, s.y, s.z]
+                }
+                None => [0.0; 3],
+            }
+        };
+        for k in 0..3 {
+            d[k] += step[k];
         }
     }
-    let jt = j.transpose();
-    match (j * jt).try_inverse() {
-        Some(inv) => {
-            let d = jt * inv * e;
-            [d.x, d.y, d.z]
-        }
-        None => [0.0; 3],
-    }
+    d
 }
 
 /// `∂ project / ∂ x` (2×3) at the model point `x`.
@@ -284,13 +293,14 @@ pub fn fit_2d(
     }
     let mut weights = prior.to_vec();
     let mut robust = vec![1.0; n];
+    let mut settled = false;
     for round in 0..=settings.rounds {
         for _ in 0..settings.steps {
-            let step = gauss_newton_2d(&pose, projection, model, image, &weights);
-            let Some(delta) = step else { break };
-            let done = delta.norm() < 1e-10;
+            let Some(delta) = gauss_newton_2d(&pose, projection, model, image, &weights) else {
+                break;
+            };
             pose = apply_step(pose, projection, &delta);
-            if done {
+            if delta.norm() < 1e-10 {
                 break;
             }
         }
@@ -300,7 +310,8 @@ pub fn fit_2d(
                 ((p[0] - image[i][0]).powi(2) + (p[1] - image[i][1]).powi(2)).sqrt()
             })
             .collect();
-        if round == settings.rounds {
+        // stop at the last round, or one round after the weights settled
+        if round == settings.rounds || settled {
             return Ok(PoseFit {
                 rms_px: rms_of_rigid(&res, prior),
                 robust: robust
@@ -311,7 +322,9 @@ pub fn fit_2d(
                 pose,
             });
         }
-        robust = reweight(&res, prior, settings, settings.min_sigma);
+        let next = reweight(&res, prior, settings, settings.min_sigma);
+        settled = round > 0 && next.iter().zip(&robust).all(|(a, b)| (a - b).abs() < 1e-3);
+        robust = next;
         weights = robust.iter().zip(prior).map(|(r, p)| r * p).collect();
     }
     Err(PoseError::Degenerate)

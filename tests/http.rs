@@ -95,12 +95,15 @@ async fn session_lifecycle_and_every_output_format() {
         .collect();
     assert_eq!(pos.len(), 3 * n);
     assert!(v["stats"]["converged"].as_bool().unwrap());
-    // features moved to their targets (r = 1, scale = mouth ratio = 1/20)
+    // features moved to their targets (r = 1, the scale from the pose fit;
+    // the clip's smile also lifts the eye corners and alae a little, which
+    // the head-pose fit partly reads as head motion, hence 1e-2, 2 % of the
+    // displacement)
     let d = visage::sample::clip_displacements(0.6);
     let f12 = face.features[12];
     let target = face.mesh.positions[f12][0] + d[12][0];
     assert!(
-        (pos[3 * f12] - target).abs() < 1e-3,
+        (pos[3 * f12] - target).abs() < 1e-2,
         "{} vs {target}",
         pos[3 * f12]
     );
@@ -129,7 +132,8 @@ async fn session_lifecycle_and_every_output_format() {
     let reader = prim.reader(|b| Some(&buffers[b.index()]));
     let p: Vec<[f32; 3]> = reader.read_positions().unwrap().collect();
     assert_eq!(p.len(), n);
-    assert!((f64::from(p[f12][0]) - pos[3 * f12]).abs() < 1e-3);
+    // displacements take the paper's path (f3/f2, no pose fit): on target
+    assert!((f64::from(p[f12][0]) - target).abs() < 1e-3);
     assert!(reader.read_normals().is_some() && reader.read_tex_coords(0).is_some());
 
     // neutral mesh

@@ -44,8 +44,11 @@ fn shoot(
             Some(match cam {
                 Cam::Ortho => [320.0 + t[0] + s * 20.0 * q.x, 240.0 + t[1] - s * 20.0 * q.y],
                 Cam::Pinhole { f, depth } => {
-                    let z = depth / s - q.z;
-                    [320.0 + t[0] + f * q.x / z, 240.0 + t[1] - f * q.y / z]
+                    // a rigid move: `t` pixels' worth at the head's depth
+                    let d = depth / s;
+                    let q = q + Vector3::new(t[0] * d / f, -t[1] * d / f, 0.0);
+                    let z = d - q.z;
+                    [320.0 + f * q.x / z, 240.0 - f * q.y / z]
                 }
             })
         })

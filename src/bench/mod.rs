@@ -328,7 +328,8 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
             None => MorphSet::frames(rest, &positions),
             Some(tol) => MorphSet::basis(rest, &positions, tol),
         };
-        let Ok(glb) = crate::gltf_out::animated_glb(None, &face.mesh, rest, &morph, 25.0) else {
+        let Ok(glb) = crate::gltf_out::animated_glb(None, &face.mesh, rest, &morph, 25.0, None)
+        else {
             continue;
         };
         let _ = writeln!(

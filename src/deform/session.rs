@@ -1065,28 +1065,6 @@ impl DeformationSession {
             .collect()
     }
 
-    /// Rest positions in upload order that are solved (`true`) or held at
-    /// rest / unused (`false`).
-    pub fn solved_mask(&self) -> Vec<bool> {
-        self.solve_of_upload
-            .iter()
-            .map(|&s| s != u32::MAX)
-            .collect()
-    }
-
-    /// The solve mesh (centred rest positions and triangles, solve indices)
-    /// and the solve index of every upload vertex (`None`: held or unused).
-    pub fn solve_mesh(&self) -> (&[[f64; 3]], &[[u32; 3]], Vec<Option<u32>>) {
-        (
-            &self.v0,
-            &self.triangles,
-            self.solve_of_upload
-                .iter()
-                .map(|&s| (s != u32::MAX).then_some(s))
-                .collect(),
-        )
-    }
-
     /// Rest positions in upload order, mesh units.
     pub fn rest_positions(&self) -> &[[f64; 3]] {
         &self.rest_upload

@@ -148,6 +148,31 @@ impl From<TransferError> for ApiError {
     }
 }
 
+impl From<crate::pipeline::RigError> for ApiError {
+    fn from(e: crate::pipeline::RigError) -> Self {
+        use crate::pipeline::RigError;
+        match e {
+            RigError::Transfer(t) => t.into(),
+            RigError::Deform(d) => d.into(),
+            RigError::Pose(_) => ApiError::invalid(e.to_string()),
+            RigError::Input { ref field, .. } => {
+                let f = field.clone();
+                ApiError::invalid(e.to_string()).at(f)
+            }
+        }
+    }
+}
+
+impl From<crate::landmarks::LandmarkError> for ApiError {
+    fn from(e: crate::landmarks::LandmarkError) -> Self {
+        use crate::landmarks::LandmarkError;
+        match e {
+            LandmarkError::Canonical(_) => ApiError::internal(e),
+            _ => ApiError::invalid(format!("landmarks: {e}")).at("landmarks.vertices"),
+        }
+    }
+}
+
 /// Maps a JSON parse error to 400 (syntax) or 422 (shape), with position.
 pub fn json_error(what: &str, e: &serde_json::Error) -> ApiError {
     use serde_json::error::Category;

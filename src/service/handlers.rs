@@ -3,12 +3,15 @@
 
 use super::AppState;
 use super::error::{ApiError, json_error};
+use super::frames::{FrameRequest, stats_headers, stats_json, to_input};
 use super::negotiate::{self, Output};
 use super::store::{Missing, SessionEntry};
-use crate::deform::{DeformOptions, DeformationSession, Frame};
+use crate::deform::{Attachment, DeformOptions};
 use crate::mesh::json::FlatMesh;
 use crate::mesh::{self, Mesh, MeshFormat, MeshLimits};
-use crate::transfer::{ProjectionFrame, Transfer};
+use crate::pipeline::RigFrame;
+use crate::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
+use crate::transfer::ProjectionFrame;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
@@ -31,8 +34,24 @@ struct CreateRequest {
     mouth_corners: Option<[u64; 2]>,
     #[serde(default)]
     reference_points: Option<Vec<[f64; 2]>>,
+    /// `"auto"` (default), or a list of vertex ids (`[]`: none).
     #[serde(default)]
-    anchors: Option<Vec<u64>>,
+    anchors: Option<Value>,
+    /// A landmark scheme: the session's handles become its points.
+    #[serde(default)]
+    landmarks: Option<LandmarkConfig>,
+    /// `remove` (default) or `ignore` (the paper).
+    #[serde(default)]
+    head_pose: Option<crate::pipeline::HeadPoseMode>,
+    /// A pinhole camera for perspective pose fits.
+    #[serde(default)]
+    camera: Option<crate::pose::Camera>,
+    /// Default One-Euro smoothing of point input (off when absent).
+    #[serde(default)]
+    smoothing: Option<Value>,
+    /// Fraction of the face size past which a frame is flagged implausible.
+    #[serde(default)]
+    implausible_fraction: Option<f64>,
     #[serde(default)]
     options: Option<Value>,
     #[serde(default)]
@@ -40,6 +59,23 @@ struct CreateRequest {
     /// The neutral video frame (PNG or JPEG), base64, for image tracks.
     #[serde(default)]
     reference_image: Option<String>,
+}
+
+/// A landmark scheme at session creation.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LandmarkConfig {
+    scheme: crate::landmarks::Scheme,
+    /// Per point, its vertex (`null`: not attached). Required except for
+    /// `mediapipe`, which finds them itself.
+    #[serde(default)]
+    vertices: Option<Vec<Option<u64>>>,
+    /// The neutral frame's points, `[x, y]` or `[x, y, z]` pixels.
+    #[serde(default)]
+    reference: Option<Vec<Option<Vec<f64>>>>,
+    /// Mouth corners as point ids (`custom` only; the others know theirs).
+    #[serde(default)]
+    mouth_corners: Option<[u64; 2]>,
 }
 
 pub(super) fn content_type(headers: &HeaderMap) -> String {
@@ -233,24 +269,35 @@ fn build(
         ))
         .at("features"));
     }
-    let anchors = req
-        .anchors
-        .as_deref()
-        .map(to_index_list)
-        .unwrap_or_default();
-    if anchors.len() > mesh.positions.len() {
-        return Err(
-            ApiError::invalid("anchors has more entries than the mesh has vertices").at("anchors"),
-        );
-    }
-    let session = DeformationSession::new(&mesh, &features, &anchors, options)?;
-    let transfer = Transfer::new(
-        reference.as_deref(),
-        &session.feature_rest(),
-        mouth,
-        projection,
-        scale,
-    )?;
+    let anchors = match &req.anchors {
+        None => Anchors::Auto,
+        Some(Value::String(a)) if a == "auto" => Anchors::Auto,
+        Some(Value::Array(list)) => {
+            if list.len() > mesh.positions.len() {
+                return Err(ApiError::invalid(
+                    "anchors has more entries than the mesh has vertices",
+                )
+                .at("anchors"));
+            }
+            let mut out = Vec::with_capacity(list.len());
+            for (k, v) in list.iter().enumerate() {
+                let i = v.as_u64().ok_or_else(|| {
+                    ApiError::invalid(format!(
+                        "anchors[{k}] must be a vertex id (a non-negative integer)"
+                    ))
+                    .at(format!("anchors[{k}]"))
+                })?;
+                out.push(usize::try_from(i).unwrap_or(usize::MAX));
+            }
+            Anchors::List(out)
+        }
+        Some(_) => {
+            return Err(ApiError::invalid(
+                "anchors must be \"auto\" or a list of vertex ids ([] holds nothing)",
+            )
+            .at("anchors"));
+        }
+    };
     let image_bytes = match (plan.image_bytes, &req.reference_image) {
         (Some(b), _) => Some(b),
         (None, Some(b64)) => {
@@ -266,9 +313,11 @@ fn build(
         }
         (None, None) => None,
     };
-    let reference_pyramid = match (image_bytes, &sample) {
+    let reference_image = match (image_bytes, &sample) {
         (Some(b), _) => Some(decode_image(&b, "reference_image")?),
-        (None, Some(face)) if req.sample.is_some() && req.features.is_none() => {
+        (None, Some(face))
+            if req.sample.is_some() && req.features.is_none() && req.landmarks.is_none() =>
+        {
             let img = crate::render::render(
                 &face.mesh,
                 &face.mesh.positions,
@@ -279,16 +328,62 @@ fn build(
             Some(crate::track::GrayImage::from_rgb(&img))
         }
         _ => None,
-    }
-    .map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
-    if reference_pyramid.is_some() && reference.is_none() {
+    };
+    let image_size = reference_image
+        .as_ref()
+        .map(|i| (i.width as u32, i.height as u32));
+    // the handles: the features, or a landmark scheme's points
+    let (handles, landmark_summary) = match &req.landmarks {
+        None => (
+            HandleSpec {
+                field: "features",
+                attachments: features
+                    .iter()
+                    .map(|&v| Some(Attachment::Vertex(v)))
+                    .collect(),
+                reference: reference
+                    .as_ref()
+                    .map(|r| r.iter().map(|p| Some(p.to_vec())).collect()),
+                mouth_corners: mouth,
+            },
+            Value::Null,
+        ),
+        Some(lm) => landmark_handles(lm, &mesh, &features)?,
+    };
+    if reference_image.is_some() && handles.reference.is_none() {
         return Err(ApiError::invalid(
-            "reference_image needs reference_points: the features' positions on it",
+            "reference_image needs reference_points (or landmarks.reference): the points' positions on it",
         )
         .at("reference_points"));
     }
+    let smoothing = match &req.smoothing {
+        None => None,
+        Some(v) => super::frames::parse_smoothing(v, "smoothing")?,
+    };
+    let implausible_fraction = req.implausible_fraction.unwrap_or(0.25);
+    if !(implausible_fraction.is_finite()
+        && implausible_fraction > 0.0
+        && implausible_fraction <= 10.0)
+    {
+        return Err(ApiError::invalid(format!(
+            "implausible_fraction = {implausible_fraction} must be in (0, 10] (a fraction of the face size)"
+        ))
+        .at("implausible_fraction"));
+    }
+    let config = RigConfig {
+        head_pose: req.head_pose.unwrap_or_default(),
+        camera: req.camera,
+        image_size,
+        smoothing,
+        implausible_fraction,
+        projection,
+        scale,
+    };
+    let rig = Rig::new(&mesh, &handles, &anchors, options, config)?;
+    let reference_pyramid =
+        reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
     let id = new_id();
-    let s = session.summary();
+    let s = rig.session.summary();
     let bytes = s.session_bytes
         + mesh.positions.len() * 32
         + mesh.triangles.len() * 12
@@ -305,7 +400,11 @@ fn build(
         "components": s.components,
         "held_components": s.held_components,
         "features": s.features,
+        "points": rig.point_count(),
         "anchors": s.anchors,
+        "anchors_mode": if matches!(anchors, Anchors::Auto) { "auto" } else { "list" },
+        "head_pose": if rig.removes_head_pose() { "remove" } else { "ignore" },
+        "landmarks": landmark_summary,
         "factor_nnz": s.factor_nnz,
         "factor_bytes": s.factor_bytes,
         "session_bytes": bytes,
@@ -315,23 +414,148 @@ fn build(
         "nonmanifold_edges": s.nonmanifold_edges,
         "tolerance": s.tolerance,
         "source_format": if gltf.is_some() { "gltf" } else { "mesh" },
-        "has_reference_points": reference.is_some(),
+        "has_reference_points": handles.reference.is_some(),
         "has_reference_image": reference_pyramid.is_some(),
         "build_ms": t0.elapsed().as_secs_f64() * 1e3,
         "timings": s.timings,
     });
     Ok(SessionEntry {
         id,
-        session,
-        transfer,
+        rig,
         mesh,
         gltf,
         summary,
         bytes,
-        streams: Mutex::new(Vec::new()),
         reference: reference_pyramid,
         tracks: Mutex::new(std::collections::HashMap::new()),
     })
+}
+
+/// The handles of a landmark scheme and the summary's `landmarks` object.
+fn landmark_handles(
+    lm: &LandmarkConfig,
+    mesh: &Mesh,
+    features: &[usize],
+) -> Result<(HandleSpec, Value), ApiError> {
+    use crate::landmarks::{MEDIAPIPE_FACE_POINTS, Scheme};
+    let reference = lm.reference.clone().ok_or_else(|| {
+        ApiError::invalid(
+            "landmarks.reference is required: the neutral frame's points, [x, y] or [x, y, z] pixels",
+        )
+        .at("landmarks.reference")
+    })?;
+    let count = match (lm.scheme.points(), &lm.vertices) {
+        (Some(n), _) => n,
+        (None, Some(v)) => v.len(),
+        (None, None) => {
+            return Err(ApiError::invalid(
+                "landmarks.vertices is required for scheme custom: one vertex id (or null) per point",
+            )
+            .at("landmarks.vertices"));
+        }
+    };
+    if count == 0 || count > 4096 {
+        return Err(ApiError::invalid(format!(
+            "landmarks has {count} points; between 1 and 4096 are accepted"
+        ))
+        .at("landmarks.vertices"));
+    }
+    if reference.len() != count {
+        return Err(ApiError::invalid(format!(
+            "landmarks.reference has {} entries but scheme {:?} has {count} points",
+            reference.len(),
+            lm.scheme
+        ))
+        .at("landmarks.reference"));
+    }
+    let (attachments, fit) = match &lm.vertices {
+        Some(v) => {
+            let ok = v.len() == count
+                || (lm.scheme == Scheme::Mediapipe && v.len() == MEDIAPIPE_FACE_POINTS);
+            if !ok {
+                return Err(ApiError::invalid(format!(
+                    "landmarks.vertices has {} entries but scheme {:?} has {count} points",
+                    v.len(),
+                    lm.scheme
+                ))
+                .at("landmarks.vertices"));
+            }
+            let mut a: Vec<Option<Attachment>> = v
+                .iter()
+                .map(|x| x.map(|i| Attachment::Vertex(usize::try_from(i).unwrap_or(usize::MAX))))
+                .collect();
+            a.resize(count, None);
+            for (i, x) in a.iter_mut().enumerate() {
+                if lm.scheme.ignored(i) {
+                    *x = None;
+                }
+            }
+            (a, Value::Null)
+        }
+        None if lm.scheme == Scheme::Mediapipe => {
+            let c = crate::landmarks::correspond_mediapipe(mesh, features)?;
+            let fit = json!({
+                "residual_rms": c.residual_rms,
+                "alignment_rms": c.alignment_rms,
+                "ms": c.ms,
+            });
+            (c.attachments, fit)
+        }
+        None => {
+            return Err(ApiError::invalid(format!(
+                "landmarks.vertices is required for scheme {:?}: one vertex id (or null) per point; only mediapipe finds them automatically",
+                lm.scheme
+            ))
+            .at("landmarks.vertices"));
+        }
+    };
+    // a point without a reference position cannot be used
+    let mut attachments = attachments;
+    for (i, r) in reference.iter().enumerate() {
+        if r.is_none() {
+            attachments[i] = None;
+        }
+    }
+    let mouth = match (lm.mouth_corners, lm.scheme.mouth_corners()) {
+        (Some(m), _) => m.map(|x| usize::try_from(x).unwrap_or(usize::MAX)),
+        (None, Some(m)) => m,
+        (None, None) => {
+            return Err(ApiError::invalid(
+                "landmarks.mouth_corners is required for scheme custom: the two mouth-corner point ids",
+            )
+            .at("landmarks.mouth_corners"));
+        }
+    };
+    let listed: Vec<Value> = attachments
+        .iter()
+        .map(|a| match a {
+            None => Value::Null,
+            Some(Attachment::Vertex(v)) => json!({"vertex": v}),
+            Some(Attachment::Triangle { vertices, weights }) => {
+                json!({"triangle": vertices, "weights": weights})
+            }
+        })
+        .collect();
+    let attached = attachments.iter().filter(|a| a.is_some()).count();
+    let ignored = (0..count).filter(|&i| lm.scheme.ignored(i)).count();
+    let summary = json!({
+        "scheme": lm.scheme,
+        "points": count,
+        "attached": attached,
+        "dropped": count - attached - ignored,
+        "ignored": ignored,
+        "fit": fit,
+        "attachments": listed,
+    });
+    Ok((
+        HandleSpec {
+            field: "landmarks",
+            attachments,
+            reference: Some(reference),
+            mouth_corners: mouth,
+        },
+        summary,
+    ))
 }
 
 async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
@@ -476,13 +700,13 @@ pub async fn delete_session(
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-pub(super) fn glb_for(e: &SessionEntry, positions: &[[f64; 3]]) -> Result<Vec<u8>, ApiError> {
-    match &e.gltf {
-        Some(src) => {
-            crate::gltf_out::source_glb(src, &e.mesh, positions).map_err(ApiError::internal)
-        }
-        None => Ok(crate::gltf_out::mesh_glb(&e.mesh, positions)),
-    }
+pub(super) fn glb_for(
+    e: &SessionEntry,
+    positions: &[[f64; 3]],
+    pose: Option<&crate::pipeline::HeadPose>,
+) -> Result<Vec<u8>, ApiError> {
+    crate::gltf_out::posed_glb(e.gltf.as_ref(), &e.mesh, positions, pose)
+        .map_err(ApiError::internal)
 }
 
 pub(super) fn glb_response(bytes: Vec<u8>) -> Response {
@@ -501,72 +725,9 @@ pub async fn get_mesh(
 ) -> Result<Response, ApiError> {
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
     let bytes = state
-        .run_job(move || glb_for(&e, e.session.rest_positions()))
+        .run_job(move || glb_for(&e, e.session().rest_positions(), None))
         .await??;
     Ok(glb_response(bytes))
-}
-
-/// One frame's input.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FrameRequest {
-    /// Tracked feature points, pixels (y down).
-    #[serde(default)]
-    pub points: Option<Vec<[f64; 2]>>,
-    /// Feature displacements from the reference points, pixels (y down).
-    #[serde(default)]
-    pub displacements: Option<Vec<[f64; 2]>>,
-    /// Feature displacements in mesh units (x, y, z).
-    #[serde(default)]
-    pub displacements_3d: Option<Vec<[f64; 3]>>,
-    /// Exaggeration ratio r (default 1).
-    #[serde(default)]
-    pub exaggeration: Option<f64>,
-    /// Warm-start from the session's last frame (default true).
-    #[serde(default)]
-    pub warm_start: Option<bool>,
-}
-
-/// Converts a frame request into per-feature 3D displacements.
-///
-/// # Errors
-/// 422 naming the field.
-pub fn frame_displacements(e: &SessionEntry, f: &FrameRequest) -> Result<Vec<[f64; 3]>, ApiError> {
-    let r = f.exaggeration.unwrap_or(1.0);
-    let t = &e.transfer;
-    Ok(match (&f.points, &f.displacements, &f.displacements_3d) {
-        (Some(p), None, None) => t.from_points(p, r)?,
-        (None, Some(d), None) => t.from_displacements(d, r)?,
-        (None, None, Some(d)) => t.from_displacements_3d(d, r)?,
-        (p, d, d3) => {
-            let given =
-                usize::from(p.is_some()) + usize::from(d.is_some()) + usize::from(d3.is_some());
-            return Err(ApiError::invalid(format!(
-                "give exactly one of points, displacements, displacements_3d ({given} given)"
-            )));
-        }
-    })
-}
-
-/// Solves one frame on the blocking pool, continuing the nearest stream.
-pub fn solve_frame(e: &SessionEntry, d: &[[f64; 3]], warm: bool) -> Result<Frame, ApiError> {
-    let (slot, prev, mut ws) = e.take_stream(d);
-    let frame = e
-        .session
-        .solve(d, if warm { prev.as_ref() } else { None }, &mut ws);
-    let warm_out = frame.as_ref().ok().map(|f| f.warm.clone()).or(prev);
-    e.put_stream(slot, d.to_vec(), warm_out, ws);
-    Ok(frame?)
-}
-
-pub(super) fn stats_json(f: &Frame) -> Value {
-    json!({
-        "iterations": f.stats.iterations,
-        "max_move": f.stats.max_move,
-        "max_feature_error": f.stats.max_feature_error,
-        "converged": f.stats.converged,
-        "solve_ms": f.stats.solve_ms,
-    })
 }
 
 /// Little-endian f32 x, y, z per vertex.
@@ -607,6 +768,36 @@ fn json_body<T: serde::de::DeserializeOwned>(
     serde_json::from_slice(&body).map_err(|err| json_error("request body", &err))
 }
 
+/// One solved frame in the negotiated format.
+pub(super) fn frame_response(
+    e: &SessionEntry,
+    f: &RigFrame,
+    output: Output,
+) -> Result<Response, ApiError> {
+    Ok(match output {
+        Output::Json => {
+            let flat: Vec<f64> = f.frame.positions.iter().flatten().copied().collect();
+            axum::Json(json!({"positions": flat, "stats": stats_json(f)})).into_response()
+        }
+        Output::Binary => {
+            let mut r = positions_f32_le(&f.frame.positions).into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert("x-vertex-count", HeaderValue::from(f.frame.positions.len()));
+            stats_headers(h, f);
+            r
+        }
+        Output::Glb => {
+            let mut r = glb_response(glb_for(e, &f.frame.positions, f.head_pose.as_ref())?);
+            stats_headers(r.headers_mut(), f);
+            r
+        }
+    })
+}
+
 /// `POST /v1/sessions/{id}/frames`
 pub async fn post_frame(
     State(state): State<AppState>,
@@ -618,55 +809,16 @@ pub async fn post_frame(
         .ok_or_else(not_acceptable)?;
     let req: FrameRequest = json_body(&headers, body)?;
     let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
-    let d = frame_displacements(&e, &req)?;
-    let warm = req.warm_start.unwrap_or(true);
+    let input = to_input(&e.rig, &req, None)?;
     let st = state.clone();
     let resp = state
         .run_job(move || -> Result<Response, ApiError> {
-            let frame = solve_frame(&e, &d, warm)?;
-            st.metrics.solve.observe(frame.stats.solve_ms / 1e3);
-            st.metrics.iterations.observe(frame.stats.iterations as f64);
-            Ok(match output {
-                Output::Json => {
-                    let flat: Vec<f64> = frame.positions.iter().flatten().copied().collect();
-                    axum::Json(json!({"positions": flat, "stats": stats_json(&frame)}))
-                        .into_response()
-                }
-                Output::Binary => {
-                    let mut r = positions_f32_le(&frame.positions).into_response();
-                    let h = r.headers_mut();
-                    h.insert(
-                        header::CONTENT_TYPE,
-                        HeaderValue::from_static("application/octet-stream"),
-                    );
-                    h.insert("x-vertex-count", HeaderValue::from(frame.positions.len()));
-                    h.insert("x-iterations", HeaderValue::from(frame.stats.iterations));
-                    for (name, v) in [
-                        ("x-max-move", frame.stats.max_move),
-                        ("x-max-feature-error", frame.stats.max_feature_error),
-                        ("x-solve-ms", frame.stats.solve_ms),
-                    ] {
-                        if let Ok(v) = HeaderValue::from_str(&format!("{v:e}")) {
-                            h.insert(name, v);
-                        }
-                    }
-                    h.insert(
-                        "x-converged",
-                        HeaderValue::from_static(if frame.stats.converged {
-                            "true"
-                        } else {
-                            "false"
-                        }),
-                    );
-                    r
-                }
-                Output::Glb => {
-                    let mut r = glb_response(glb_for(&e, &frame.positions)?);
-                    r.headers_mut()
-                        .insert("x-iterations", HeaderValue::from(frame.stats.iterations));
-                    r
-                }
-            })
+            let f = e.rig.frame_pooled(&input, req.stream.as_deref())?;
+            st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
+            st.metrics
+                .iterations
+                .observe(f.frame.stats.iterations as f64);
+            frame_response(&e, &f, output)
         })
         .await??;
     Ok(resp)
@@ -729,7 +881,7 @@ pub async fn post_animation(
         ))
         .at("tolerance"));
     }
-    let n = e.session.rest_positions().len();
+    let n = e.session().rest_positions().len();
     let raw = req.frames.len() * n * 12;
     let max_out = state.config.max_output_bytes;
     if raw > max_out
@@ -737,19 +889,14 @@ pub async fn post_animation(
     {
         return Err(ApiError::too_large(format!("{} frames of {n} vertices make about {raw} bytes, more than the output limit of {max_out} bytes", req.frames.len())).at("frames"));
     }
-    let mut disps = Vec::with_capacity(req.frames.len());
+    let mut inputs = Vec::with_capacity(req.frames.len());
     for (k, f) in req.frames.iter().enumerate() {
-        let f = FrameRequest {
-            exaggeration: f.exaggeration.or(req.exaggeration),
-            points: f.points.clone(),
-            displacements: f.displacements.clone(),
-            displacements_3d: f.displacements_3d.clone(),
-            warm_start: None,
-        };
-        disps.push(frame_displacements(&e, &f).map_err(|err| ApiError {
-            detail: format!("frames[{k}]: {}", err.detail),
-            ..err
-        })?);
+        inputs.push(
+            to_input(&e.rig, f, req.exaggeration).map_err(|err| ApiError {
+                detail: format!("frames[{k}]: {}", err.detail),
+                ..err
+            })?,
+        );
     }
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
@@ -757,10 +904,19 @@ pub async fn post_animation(
     let st = state.clone();
     state
         .run_job(move || -> Result<Response, ApiError> {
-            let frames = crate::animation::solve_clip(&e.session, &disps, threads)?;
+            let frames =
+                crate::pipeline::solve_clip(&e.rig, &inputs, threads).map_err(|(k, err)| {
+                    let err = ApiError::from(err);
+                    ApiError {
+                        detail: format!("frames[{k}]: {}", err.detail),
+                        ..err
+                    }
+                })?;
             for f in &frames {
-                st.metrics.solve.observe(f.stats.solve_ms / 1e3);
-                st.metrics.iterations.observe(f.stats.iterations as f64);
+                st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
+                st.metrics
+                    .iterations
+                    .observe(f.frame.stats.iterations as f64);
             }
             clip_response(&e, frames, output, req.encoding, tol, fps, max_out)
         })
@@ -769,13 +925,14 @@ pub async fn post_animation(
 
 /// Encodes a solved clip by `output`: JSON frames, concatenated binary
 /// buffers, or one animated GLB (`encoding`, basis `tolerance` as a fraction
-/// of the diagonal), bounded by `max_out` bytes.
+/// of the diagonal; the head pose as the root node's rotation and
+/// translation channels), bounded by `max_out` bytes.
 ///
 /// # Errors
 /// 413 when the GLB is over `max_out`.
 pub(super) fn clip_response(
     e: &SessionEntry,
-    frames: Vec<Frame>,
+    frames: Vec<RigFrame>,
     output: Output,
     encoding: crate::animation::Encoding,
     tol: f64,
@@ -783,16 +940,16 @@ pub(super) fn clip_response(
     max_out: usize,
 ) -> Result<Response, ApiError> {
     let count = frames.len();
-    let n = e.session.rest_positions().len();
+    let n = e.session().rest_positions().len();
     Ok(match output {
         Output::Json => {
-            let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
+            let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
             axum::Json(json!({"fps": fps, "frames": list})).into_response()
         }
         Output::Binary => {
             let mut bytes = Vec::with_capacity(count * n * 12);
             for f in &frames {
-                bytes.extend(positions_f32_le(&f.positions));
+                bytes.extend(positions_f32_le(&f.frame.positions));
             }
             let mut r = bytes.into_response();
             let h = r.headers_mut();
@@ -805,8 +962,13 @@ pub(super) fn clip_response(
             r
         }
         Output::Glb => {
-            let positions: Vec<Vec<[f64; 3]>> = frames.into_iter().map(|f| f.positions).collect();
-            let rest = e.session.rest_positions();
+            let poses: Option<Vec<crate::pipeline::HeadPose>> = frames
+                .iter()
+                .map(|f| f.head_pose)
+                .collect::<Option<Vec<_>>>();
+            let positions: Vec<Vec<[f64; 3]>> =
+                frames.into_iter().map(|f| f.frame.positions).collect();
+            let rest = e.session().rest_positions();
             let morph = match encoding {
                 crate::animation::Encoding::Frames => {
                     crate::animation::MorphSet::frames(rest, &positions)
@@ -814,11 +976,18 @@ pub(super) fn clip_response(
                 crate::animation::Encoding::Basis => crate::animation::MorphSet::basis(
                     rest,
                     &positions,
-                    tol * e.session.summary().diagonal,
+                    tol * e.session().summary().diagonal,
                 ),
             };
-            let glb = crate::gltf_out::animated_glb(e.gltf.as_ref(), &e.mesh, rest, &morph, fps)
-                .map_err(ApiError::internal)?;
+            let glb = crate::gltf_out::animated_glb(
+                e.gltf.as_ref(),
+                &e.mesh,
+                rest,
+                &morph,
+                fps,
+                poses.as_deref(),
+            )
+            .map_err(ApiError::internal)?;
             if glb.len() > max_out {
                 return Err(ApiError::too_large(format!(
                     "the animation GLB would be {} bytes, more than the output limit of {max_out} bytes; use encoding basis or fewer frames",

@@ -10,6 +10,7 @@
 //!   sessions build; past the queue bound requests get 503 + `Retry-After`.
 
 pub mod error;
+mod frames;
 mod handlers;
 pub mod metrics;
 pub mod negotiate;

@@ -1,10 +1,10 @@
 //! The session store: factored sessions by id, bounded by total bytes with
 //! least-recently-used eviction.
 
-use crate::deform::{DeformationSession, WarmStart, Workspace};
+use crate::deform::DeformationSession;
 use crate::mesh::Mesh;
 use crate::mesh::gltf_in::GltfSource;
-use crate::transfer::Transfer;
+use crate::pipeline::Rig;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 
@@ -13,10 +13,9 @@ use std::sync::{Arc, Mutex};
 pub struct SessionEntry {
     /// Random, unguessable id.
     pub id: String,
-    /// The factored system.
-    pub session: DeformationSession,
-    /// 2D→3D mapping (3D displacements only when no reference points were given).
-    pub transfer: Transfer,
+    /// The factored system with its point map, pose model and transfer;
+    /// it also owns the pool of warm streams that stateless frames use.
+    pub rig: Rig,
     /// The uploaded mesh (triangles and UVs for GLB output).
     pub mesh: Mesh,
     /// The uploaded glTF asset, when the upload was glTF.
@@ -25,17 +24,17 @@ pub struct SessionEntry {
     pub summary: serde_json::Value,
     /// Bytes charged against the store budget.
     pub bytes: usize,
-    /// Recent solver streams: each slot holds the last targets, converged
-    /// state and workspace of one stream of frames. A new frame continues the
-    /// free slot whose targets are nearest to its own, so interleaved
-    /// clients each keep their temporal coherence (warm start and motion
-    /// prediction) without state of their own. A warm start only changes the
-    /// start point, never the answer beyond the tolerance.
-    pub streams: Mutex<Vec<Stream>>,
     /// Pyramid of the neutral video frame, built once (tracks start from it).
     pub reference: Option<Arc<crate::track::Pyramid>>,
     /// Image tracks on this session, by id.
     pub tracks: Mutex<HashMap<String, Arc<Track>>>,
+}
+
+impl SessionEntry {
+    /// The factored deformation system.
+    pub fn session(&self) -> &DeformationSession {
+        &self.rig.session
+    }
 }
 
 /// One video stream on a session: its previous frame and points.
@@ -49,93 +48,7 @@ pub struct Track {
     pub state: Arc<tokio::sync::Mutex<TrackState>>,
 }
 
-/// What a track carries from frame to frame.
-#[derive(Debug)]
-pub struct TrackState {
-    /// Pyramid of the last frame (the reference before the first).
-    pub prev: Arc<crate::track::Pyramid>,
-    /// Last good position of each feature, pixels.
-    pub points: Vec<[f64; 2]>,
-    /// Status of each feature in the last frame.
-    pub status: Vec<crate::track::PointStatus>,
-    /// Frames processed.
-    pub frames: usize,
-    /// Converged deformation state of the last frame.
-    pub warm: Option<WarmStart>,
-    /// Solver scratch of this stream.
-    pub ws: Workspace,
-}
-
-/// One stream of frames on a session.
-#[derive(Debug, Default)]
-pub struct Stream {
-    /// Displacements of the stream's last frame.
-    pub last: Vec<[f64; 3]>,
-    /// Its converged state.
-    pub warm: Option<WarmStart>,
-    /// Its workspace, `None` while a solve is using it.
-    pub ws: Option<Workspace>,
-    /// Use counter for replacement.
-    pub used: u64,
-}
-
-const MAX_STREAMS: usize = 8;
-
-impl SessionEntry {
-    /// Takes the free stream nearest to `d` (or starts one): its slot index,
-    /// warm state and workspace.
-    pub fn take_stream(&self, d: &[[f64; 3]]) -> (usize, Option<WarmStart>, Workspace) {
-        let Ok(mut g) = self.streams.lock() else {
-            return (usize::MAX, None, Workspace::default());
-        };
-        let dist = |s: &Stream| -> f64 {
-            s.last
-                .iter()
-                .zip(d)
-                .map(|(a, b)| crate::geom::norm(crate::geom::sub(*a, *b)))
-                .sum()
-        };
-        let best = g
-            .iter()
-            .enumerate()
-            .filter(|(_, s)| s.ws.is_some())
-            .min_by(|a, b| dist(a.1).total_cmp(&dist(b.1)))
-            .map(|(i, _)| i);
-        match best {
-            Some(i) => {
-                let s = &mut g[i];
-                (i, s.warm.clone(), s.ws.take().unwrap_or_default())
-            }
-            None if g.len() < MAX_STREAMS => {
-                g.push(Stream::default());
-                (g.len() - 1, None, Workspace::default())
-            }
-            None => (usize::MAX, None, Workspace::default()),
-        }
-    }
-
-    /// Returns a stream after its frame.
-    pub fn put_stream(
-        &self,
-        slot: usize,
-        d: Vec<[f64; 3]>,
-        warm: Option<WarmStart>,
-        ws: Workspace,
-    ) {
-        let Ok(mut g) = self.streams.lock() else {
-            return;
-        };
-        let tick = g.iter().map(|s| s.used).max().unwrap_or(0) + 1;
-        if let Some(s) = g.get_mut(slot) {
-            *s = Stream {
-                last: d,
-                warm,
-                ws: Some(ws),
-                used: tick,
-            };
-        }
-    }
-}
+pub use crate::pipeline::ImageTrack as TrackState;
 
 /// Why a lookup failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

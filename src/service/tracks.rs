@@ -2,12 +2,14 @@
 
 use super::AppState;
 use super::error::ApiError;
+use super::frames::stats_json;
 use super::handlers::{
     body_error, content_type, decode_image, glb_for, glb_response, missing, new_id, not_acceptable,
-    positions_f32_le, stats_json,
+    positions_f32_le,
 };
 use super::negotiate::{self, Output};
 use super::store::{SessionEntry, Track, TrackState};
+use crate::pipeline::RigFrame;
 use crate::track::{PointStatus, Tracker};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
@@ -39,22 +41,9 @@ pub async fn create_track(
     let Some(reference) = e.reference.clone() else {
         return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
     };
-    let points = e
-        .transfer
-        .reference()
-        .map(<[_]>::to_vec)
-        .unwrap_or_default();
-    let n = points.len();
     let track = Arc::new(Track {
         id: new_id(),
-        state: Arc::new(tokio::sync::Mutex::new(TrackState {
-            prev: reference,
-            points,
-            status: vec![PointStatus::Tracked; n],
-            frames: 0,
-            warm: None,
-            ws: Default::default(),
-        })),
+        state: Arc::new(tokio::sync::Mutex::new(e.rig.start_track(reference)?)),
     });
     let body = track_json(&track, &*track.state.lock().await);
     if let Ok(mut g) = e.tracks.lock() {
@@ -102,7 +91,7 @@ pub async fn delete_track(
 /// One tracked and deformed frame.
 struct TrackedFrame {
     index: usize,
-    frame: crate::deform::Frame,
+    frame: RigFrame,
     points: Vec<[f64; 2]>,
     status: Vec<PointStatus>,
 }
@@ -115,29 +104,7 @@ fn process(
 ) -> Result<TrackedFrame, ApiError> {
     let field = format!("frames[{index}]");
     let img = decode_image(bytes, &field)?;
-    let (w, h) = s.prev.size();
-    if (img.width, img.height) != (w, h) {
-        return Err(ApiError::invalid(format!(
-            "{field} is {}×{} pixels but the reference image is {w}×{h}",
-            img.width, img.height
-        ))
-        .at(field));
-    }
-    let tracker = Tracker::default();
-    let next = Arc::new(tracker.pyramid(img));
-    let out = tracker.track(&s.prev, &next, &s.points, None);
-    for (k, o) in out.iter().enumerate() {
-        // a lost point keeps its last good position, so the mesh never jumps
-        if o.status == PointStatus::Tracked {
-            s.points[k] = o.position;
-        }
-        s.status[k] = o.status;
-    }
-    let d = e.transfer.from_points(&s.points, 1.0)?;
-    let frame = e.session.solve(&d, s.warm.as_ref(), &mut s.ws)?;
-    s.prev = next;
-    s.frames += 1;
-    s.warm = Some(frame.warm.clone());
+    let frame = e.rig.track_frame(&Tracker::default(), s, img, &field)?;
     Ok(TrackedFrame {
         index: s.frames,
         frame,
@@ -147,7 +114,7 @@ fn process(
 }
 
 fn frame_json(t: &TrackedFrame) -> Value {
-    json!({"frame": t.index, "positions": t.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status})
+    json!({"frame": t.index, "positions": t.frame.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status})
 }
 
 /// `POST /v1/sessions/{id}/tracks/{track}/frames`: one `image/png` or
@@ -191,7 +158,7 @@ pub async fn post_track_frames(
                 Output::Binary => {
                     let bytes: Vec<u8> = done
                         .iter()
-                        .flat_map(|d| positions_f32_le(&d.frame.positions))
+                        .flat_map(|d| positions_f32_le(&d.frame.frame.positions))
                         .collect();
                     let mut r = bytes.into_response();
                     let h = r.headers_mut();
@@ -202,11 +169,14 @@ pub async fn post_track_frames(
                     h.insert("x-frame-count", HeaderValue::from(done.len()));
                     h.insert(
                         "x-vertex-count",
-                        HeaderValue::from(e.session.rest_positions().len()),
+                        HeaderValue::from(e.session().rest_positions().len()),
                     );
                     r
                 }
-                Output::Glb => glb_response(glb_for(&e, &done[0].frame.positions)?),
+                Output::Glb => {
+                    let f = &done[0].frame;
+                    glb_response(glb_for(&e, &f.frame.positions, f.head_pose.as_ref())?)
+                }
             })
         })
         .await?

@@ -1,0 +1,246 @@
+//! A frame request's JSON, its conversion into a pipeline input, and the
+//! frame's stats in JSON and headers.
+
+use super::error::ApiError;
+use crate::pipeline::{FrameInput, Measurement, Rig, RigFrame};
+use crate::smoothing::OneEuro;
+use axum::http::{HeaderMap, HeaderValue};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+/// One frame's input (exactly one of `points`, `displacements`,
+/// `displacements_3d`, `landmarks`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameRequest {
+    /// Tracked points, pixels (y down), one per session point.
+    #[serde(default)]
+    pub points: Option<Vec<[f64; 2]>>,
+    /// Displacements from the reference points, pixels (y down).
+    #[serde(default)]
+    pub displacements: Option<Vec<[f64; 2]>>,
+    /// Displacements in mesh units (x, y, z), head frame.
+    #[serde(default)]
+    pub displacements_3d: Option<Vec<[f64; 3]>>,
+    /// Detector points: `[x, y]` or `[x, y, z]` pixels (MediaPipe's
+    /// convention for z), `null` for a point the detector missed.
+    #[serde(default)]
+    pub landmarks: Option<Vec<Option<Vec<f64>>>>,
+    /// Per point, whether it was detected (`false` = missing), for
+    /// `points` or `landmarks`.
+    #[serde(default)]
+    pub presence: Option<Vec<bool>>,
+    /// Exaggeration ratio r (default 1).
+    #[serde(default)]
+    pub exaggeration: Option<f64>,
+    /// Warm-start from the stream's last frame (default true).
+    #[serde(default)]
+    pub warm_start: Option<bool>,
+    /// One-Euro smoothing for this frame: settings, or `false` to turn the
+    /// session's default off.
+    #[serde(default)]
+    pub smoothing: Option<Value>,
+    /// Capture time, seconds (smoothing).
+    #[serde(default)]
+    pub time: Option<f64>,
+    /// A client's stream key: frames with the same key share warm starts
+    /// and smoothing state.
+    #[serde(default)]
+    pub stream: Option<String>,
+}
+
+/// Parses a `smoothing` value: an object of One-Euro settings, or `false`
+/// / `null` for off.
+///
+/// # Errors
+/// 422 naming `field`.
+pub fn parse_smoothing(v: &Value, field: &str) -> Result<Option<OneEuro>, ApiError> {
+    match v {
+        Value::Bool(false) | Value::Null => Ok(None),
+        Value::Bool(true) => Ok(Some(OneEuro::default())),
+        Value::Object(_) => {
+            let s: OneEuro = serde_json::from_value(v.clone())
+                .map_err(|e| ApiError::invalid(format!("{field}: {e}")).at(field.to_string()))?;
+            s.validate()
+                .map_err(|e| ApiError::invalid(format!("{field}: {e}")).at(field.to_string()))?;
+            Ok(Some(s))
+        }
+        _ => Err(ApiError::invalid(format!(
+            "{field} must be an object {{\"min_cutoff\", \"beta\", \"d_cutoff\", \"rate\"}}, true or false"
+        ))
+        .at(field.to_string())),
+    }
+}
+
+/// The pipeline input of a frame request; `exaggeration` is the default
+/// when the frame gives none.
+///
+/// # Errors
+/// 422 naming the field and index at fault.
+pub fn to_input(
+    rig: &Rig,
+    f: &FrameRequest,
+    exaggeration: Option<f64>,
+) -> Result<FrameInput, ApiError> {
+    let given = usize::from(f.points.is_some())
+        + usize::from(f.displacements.is_some())
+        + usize::from(f.displacements_3d.is_some())
+        + usize::from(f.landmarks.is_some());
+    if given != 1 {
+        return Err(ApiError::invalid(format!(
+            "give exactly one of points, displacements, displacements_3d, landmarks ({given} given)"
+        )));
+    }
+    let n = rig.point_count();
+    if let Some(p) = &f.presence {
+        if p.len() != n {
+            return Err(ApiError::invalid(format!(
+                "presence has {} entries but the session takes {n} points",
+                p.len()
+            ))
+            .at("presence"));
+        }
+        if f.points.is_none() && f.landmarks.is_none() {
+            return Err(ApiError::invalid("presence goes with points or landmarks").at("presence"));
+        }
+    }
+    let here = |i: usize| f.presence.as_ref().is_none_or(|p| p[i]);
+    let measurement = if let Some(p) = &f.points {
+        Measurement::Points2d(
+            p.iter()
+                .enumerate()
+                .map(|(i, q)| here(i).then_some(*q))
+                .collect(),
+        )
+    } else if let Some(d) = &f.displacements {
+        Measurement::Displacements2d(d.clone())
+    } else if let Some(d) = &f.displacements_3d {
+        Measurement::Displacements3d(d.clone())
+    } else {
+        let lm = f.landmarks.as_deref().unwrap_or_default();
+        if lm.len() != n {
+            return Err(ApiError::invalid(format!(
+                "landmarks has {} entries but the session takes {n} points",
+                lm.len()
+            ))
+            .at("landmarks"));
+        }
+        let mut dim = None;
+        for (i, p) in lm.iter().enumerate() {
+            let Some(p) = p else { continue };
+            if !(p.len() == 2 || p.len() == 3) {
+                return Err(ApiError::invalid(format!(
+                    "landmarks[{i}] has {} numbers; give [x, y] or [x, y, z] (pixels), or null",
+                    p.len()
+                ))
+                .at(format!("landmarks[{i}]")));
+            }
+            if let Some(k) = p.iter().position(|x| !x.is_finite()) {
+                return Err(
+                    ApiError::invalid(format!("landmarks[{i}][{k}] is not finite"))
+                        .at(format!("landmarks[{i}]")),
+                );
+            }
+            match dim {
+                None => dim = Some(p.len()),
+                Some(d) if d != p.len() => {
+                    return Err(ApiError::invalid(format!(
+                        "landmarks[{i}] has {} numbers but earlier points have {d}; give all points with depth or none",
+                        p.len()
+                    ))
+                    .at(format!("landmarks[{i}]")));
+                }
+                _ => {}
+            }
+        }
+        if dim == Some(3) {
+            Measurement::Points3d(
+                lm.iter()
+                    .enumerate()
+                    .map(|(i, p)| p.as_ref().filter(|_| here(i)).map(|p| [p[0], p[1], p[2]]))
+                    .collect(),
+            )
+        } else {
+            Measurement::Points2d(
+                lm.iter()
+                    .enumerate()
+                    .map(|(i, p)| p.as_ref().filter(|_| here(i)).map(|p| [p[0], p[1]]))
+                    .collect(),
+            )
+        }
+    };
+    let smoothing = match &f.smoothing {
+        None => None,
+        Some(v) => Some(parse_smoothing(v, "smoothing")?),
+    };
+    if let Some(t) = f.time
+        && !t.is_finite()
+    {
+        return Err(ApiError::invalid("time must be finite (seconds)").at("time"));
+    }
+    if let Some(s) = &f.stream
+        && s.len() > 128
+    {
+        return Err(ApiError::invalid("stream must be at most 128 characters").at("stream"));
+    }
+    Ok(FrameInput {
+        measurement,
+        exaggeration: f.exaggeration.or(exaggeration).unwrap_or(1.0),
+        smoothing,
+        time: f.time,
+        warm_start: f.warm_start.unwrap_or(true),
+    })
+}
+
+/// A frame's stats as JSON: the solver's, the head pose and the quality.
+pub fn stats_json(f: &RigFrame) -> Value {
+    let s = &f.frame.stats;
+    json!({
+        "iterations": s.iterations,
+        "max_move": s.max_move,
+        "max_feature_error": s.max_feature_error,
+        "converged": s.converged,
+        "solve_ms": s.solve_ms,
+        "head_pose": f.head_pose,
+        "pose_rms_px": f.quality.pose_rms_px,
+        "outliers": f.quality.outliers,
+        "missing": f.quality.missing,
+        "max_displacement": f.quality.max_displacement,
+        "implausible": f.quality.implausible,
+    })
+}
+
+/// The same stats as `x-*` headers of a binary answer.
+pub fn stats_headers(h: &mut HeaderMap, f: &RigFrame) {
+    let s = &f.frame.stats;
+    h.insert("x-iterations", HeaderValue::from(s.iterations));
+    for (name, v) in [
+        ("x-max-move", s.max_move),
+        ("x-max-feature-error", s.max_feature_error),
+        ("x-solve-ms", s.solve_ms),
+        ("x-max-displacement", f.quality.max_displacement),
+    ] {
+        if let Ok(v) = HeaderValue::from_str(&format!("{v:e}")) {
+            h.insert(name, v);
+        }
+    }
+    let flag = |b: bool| HeaderValue::from_static(if b { "true" } else { "false" });
+    h.insert("x-converged", flag(s.converged));
+    h.insert("x-implausible", flag(f.quality.implausible));
+    if let Some(rms) = f.quality.pose_rms_px
+        && let Ok(v) = HeaderValue::from_str(&format!("{rms:e}"))
+    {
+        h.insert("x-pose-rms-px", v);
+    }
+    if let Some(p) = &f.head_pose
+        && let Ok(v) = HeaderValue::from_str(&json!(p).to_string())
+    {
+        h.insert("x-head-pose", v);
+    }
+    if !f.quality.missing.is_empty() {
+        h.insert(
+            "x-missing-points",
+            HeaderValue::from(f.quality.missing.len()),
+        );
+    }
+}
