@@ -1,0 +1,277 @@
+//! Landmark sessions over HTTP: MediaPipe's canonical face uploaded as the
+//! mesh (so landmark i must land on vertex i), frames of landmarks with a
+//! turned head and missed points, the head pose in every output, and the
+//! bad-input cases.
+
+mod common;
+
+use nalgebra::{Rotation3, Vector3};
+use serde_json::{Value, json};
+use visage::landmarks::{CANONICAL_OBJ, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
+
+/// 478 MediaPipe-convention points (pixels, y down, z negative toward the
+/// camera) of the canonical model turned by `r`, 20 px per unit, centred
+/// at (320, 240); the 10 iris points copy the eye corners.
+fn shoot(r: &Rotation3<f64>, depth: bool) -> Vec<Value> {
+    let model = visage::landmarks::canonical().unwrap();
+    let mut out: Vec<Value> = model
+        .positions
+        .iter()
+        .map(|p| {
+            let q = r * Vector3::from(*p);
+            let (x, y, z) = (320.0 + 20.0 * q.x, 240.0 - 20.0 * q.y, -20.0 * q.z);
+            if depth {
+                json!([x, y, z])
+            } else {
+                json!([x, y])
+            }
+        })
+        .collect();
+    while out.len() < MEDIAPIPE_POINTS {
+        out.push(out[33].clone());
+    }
+    out
+}
+
+fn form(config: Value) -> reqwest::multipart::Form {
+    reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(CANONICAL_OBJ.as_bytes().to_vec())
+                .mime_str("model/obj")
+                .unwrap(),
+        )
+        .text("config", config.to_string())
+}
+
+async fn create(s: &common::Server, landmarks: Value) -> (u16, Value) {
+    let r = s
+        .create_multipart(form(json!({
+            "features": MEDIAPIPE_FEATURES,
+            "mouth_corners": [12, 13],
+            "landmarks": landmarks,
+        })))
+        .await;
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap())
+}
+
+#[tokio::test]
+async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() {
+    let s = common::start(common::small()).await;
+    let reference = shoot(&Rotation3::identity(), true);
+    let (status, v) = create(&s, json!({"scheme": "mediapipe", "reference": reference})).await;
+    assert_eq!(status, 201, "{v}");
+    let lm = &v["landmarks"];
+    assert_eq!(lm["points"], 478);
+    assert_eq!(lm["attached"], 468);
+    assert_eq!(lm["ignored"], 10);
+    let atts = lm["attachments"].as_array().unwrap();
+    for (i, a) in atts.iter().take(468).enumerate() {
+        assert_eq!(a, &json!({"vertex": i}), "landmark {i}");
+    }
+    assert!(atts[470].is_null());
+    assert!(lm["fit"]["residual_rms"].as_f64().unwrap() < 1e-9);
+    assert_eq!(v["head_pose"], "remove");
+    let id = v["id"].as_str().unwrap().to_string();
+
+    // the head turns 20° and nods 10°, no expression: the pose comes back
+    // and the face barely moves
+    let turn = Rotation3::from_euler_angles(0.17, 0.35, 0.0);
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"landmarks": shoot(&turn, true)}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let f: Value = r.json().await.unwrap();
+    let st = &f["stats"];
+    let q = st["head_pose"]["rotation"].as_array().unwrap();
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[3].as_f64().unwrap(),
+        q[0].as_f64().unwrap(),
+        q[1].as_f64().unwrap(),
+        q[2].as_f64().unwrap(),
+    ));
+    let err = visage::pose::rotation_angle(&(q.to_rotation_matrix().inverse() * turn));
+    assert!(err.to_degrees() < 0.1, "{}", err.to_degrees());
+    assert!(st["max_displacement"].as_f64().unwrap() < 1e-3, "{st}");
+    assert_eq!(st["implausible"], false);
+
+    // X–Y only, with two points missed (null and presence)
+    let mut pts = shoot(&turn, false);
+    pts[61] = Value::Null;
+    let mut presence = vec![true; 478];
+    presence[291] = false;
+    let r = s
+        .frame(
+            &id,
+            "application/octet-stream",
+            json!({"landmarks": pts, "presence": presence}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["x-missing-points"], "2");
+    let hp: Value = serde_json::from_str(r.headers()["x-head-pose"].to_str().unwrap()).unwrap();
+    assert_eq!(hp["rotation"].as_array().unwrap().len(), 4);
+
+    // GLB: the pose is the root node's transform, and the file validates
+    let r = s
+        .frame(
+            &id,
+            "model/gltf-binary",
+            json!({"landmarks": shoot(&turn, true)}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let glb = r.bytes().await.unwrap();
+    let (doc, _, _) = gltf::import_slice(&glb).unwrap();
+    let root = doc.default_scene().unwrap().nodes().next().unwrap();
+    assert_eq!(root.name(), Some("head_pose"));
+    let (_, rot, _) = root.transform().decomposed();
+    assert!((f64::from(rot[1]) - q.j).abs() < 1e-4);
+    common::assert_valid(&glb, "posed frame GLB");
+
+    // a clip: rotation and translation channels on that node
+    let frames: Vec<Value> = (0..6)
+        .map(|k| {
+            let r = Rotation3::from_euler_angles(0.0, 0.05 * k as f64, 0.0);
+            json!({"landmarks": shoot(&r, true)})
+        })
+        .collect();
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/animations")))
+        .json(&json!({"frames": frames, "encoding": "frames"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let glb = r.bytes().await.unwrap();
+    let (doc, _, _) = gltf::import_slice(&glb).unwrap();
+    let paths: Vec<String> = doc
+        .animations()
+        .flat_map(|a| a.channels().map(|c| format!("{:?}", c.target().property())))
+        .collect();
+    assert!(
+        paths.iter().any(|p| p == "Rotation") && paths.iter().any(|p| p == "Translation"),
+        "{paths:?}"
+    );
+    common::assert_valid(&glb, "posed clip GLB");
+}
+
+#[tokio::test]
+async fn explicit_vertices_and_bad_landmark_input() {
+    let s = common::start(common::small()).await;
+    let reference = shoot(&Rotation3::identity(), false);
+    // ibug68 needs vertices
+    let (status, v) = create(
+        &s,
+        json!({"scheme": "ibug68", "reference": reference[..68]}),
+    )
+    .await;
+    assert_eq!(status, 422);
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("landmarks.vertices is required"),
+        "{v}"
+    );
+    // a missing reference
+    let (status, v) = create(&s, json!({"scheme": "mediapipe"})).await;
+    assert_eq!(status, 422);
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("landmarks.reference is required"),
+        "{v}"
+    );
+    // the wrong reference count
+    let (status, v) = create(
+        &s,
+        json!({"scheme": "mediapipe", "reference": reference[..400]}),
+    )
+    .await;
+    assert_eq!(status, 422);
+    assert!(
+        v["detail"].as_str().unwrap().contains("has 400 entries"),
+        "{v}"
+    );
+    // custom with explicit vertices and mouth corners: 20 points
+    let ids: Vec<usize> = (0..20).map(|k| k * 20).chain([61, 291]).collect();
+    let custom_ref: Vec<Value> = ids.iter().map(|&i| reference[i].clone()).collect();
+    let (status, v) = create(
+        &s,
+        json!({"scheme": "custom", "vertices": ids, "reference": custom_ref, "mouth_corners": [20, 21]}),
+    )
+    .await;
+    assert_eq!(status, 201, "{v}");
+    assert_eq!(v["points"], 22);
+    let id = v["id"].as_str().unwrap().to_string();
+    // frames: wrong count, NaN-like (a string is a 422 from JSON), mixed depth
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"landmarks": custom_ref[..5]}),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("has 5 entries but the session takes 22"),
+        "{v}"
+    );
+    let mut mixed = custom_ref.clone();
+    mixed[3] = json!([1.0, 2.0, 3.0]);
+    let r = s
+        .frame(&id, "application/json", json!({"landmarks": mixed}))
+        .await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["pointer"], "landmarks[3]", "{v}");
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"landmarks": custom_ref, "points": [[0, 0]]}),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+    // NaN cannot be written in JSON; an overflowing number is the same case
+    let body = format!(
+        "{{\"landmarks\": [{}]}}",
+        std::iter::repeat_n("[1e999, 2]", 22)
+            .collect::<Vec<_>>()
+            .join(",")
+    );
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/frames")))
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_client_error(), "{}", r.status());
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    // too few points for a pose
+    let sparse: Vec<Value> = custom_ref
+        .iter()
+        .enumerate()
+        .map(|(k, p)| if k < 2 { p.clone() } else { Value::Null })
+        .collect();
+    let r = s
+        .frame(&id, "application/json", json!({"landmarks": sparse}))
+        .await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert!(v["detail"].as_str().unwrap().contains("head pose"), "{v}");
+}
