@@ -257,7 +257,7 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/FrameResult'}
-              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1, head_pose: {rotation: [0.01, 0.13, 0.0, 0.99], translation: [0.4, -0.1, 0.0], scale: 1.02}, pose_rms_px: 0.6, outliers: [14, 15], missing: [], max_displacement: 0.8, implausible: false}}
+              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1, head_pose: {rotation: [0.01, 0.13, 0.0, 0.99], translation: [0.4, -0.1, 0.0], scale: 1.02}, pose_rms_px: 0.6, outliers: [14, 15], missing: [], max_displacement: 0.8, implausible: false, pose_held: false}}
             application/octet-stream:
               schema: {type: string, contentMediaType: application/octet-stream}
             model/gltf-binary:
@@ -804,6 +804,7 @@ components:
         missing: {type: array, items: {type: integer}, description: "Points missing in this frame."}
         max_displacement: {type: number, description: "Largest handle displacement, mesh units."}
         implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}
+        pose_held: {type: boolean, description: "This frame's pose fit was not trusted (fewer than 4 rigid points present, or more than 75° or a factor 4 of scale from the reference), so the stream's previous pose was used."}
     FrameResult:
       type: object
       required: [positions, stats]

@@ -245,6 +245,9 @@ pub struct Quality {
     pub missing: Vec<usize>,
     /// Largest handle displacement, mesh units.
     pub max_displacement: f64,
+    /// The frame's own pose fit was not trusted (too few rigid points, or
+    /// an implausible pose), so the stream's previous pose was used.
+    pub pose_held: bool,
     /// The largest displacement is over the plausible fraction of the face:
     /// tracking has probably failed.
     pub implausible: bool,
@@ -270,6 +273,9 @@ pub struct Stream {
     warm: Option<WarmStart>,
     ws: Workspace,
     filter: OneEuroState,
+    /// The last trusted poses of 2D and 3D frames.
+    last_pose2: Option<Pose>,
+    last_pose3: Option<Pose>,
     /// Frames this stream has solved.
     pub frames: u64,
 }
@@ -715,13 +721,13 @@ impl Rig {
                 (has_ref[k] && track.status[k] == PointStatus::Tracked).then_some(track.points[k])
             })
             .collect();
-        let f = self.frame(
-            &FrameInput::new(Measurement::Points2d(pts)),
-            &mut track.stream,
-        )?;
+        // the track advances whatever the deformation makes of the frame
         track.prev = next;
         track.frames += 1;
-        Ok(f)
+        self.frame(
+            &FrameInput::new(Measurement::Points2d(pts)),
+            &mut track.stream,
+        )
     }
 
     /// Anchors held at rest.
@@ -807,6 +813,7 @@ impl Rig {
             missing: Vec::new(),
             max_displacement: 0.0,
             implausible: false,
+            pose_held: false,
         };
         let mut head_pose = None;
         let per_handle = |i: usize| self.point_of_handle[i];
@@ -839,7 +846,19 @@ impl Rig {
                 self.transfer.from_points(&filled, 1.0)?
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
-                self.posed_displacements(&m, neutral, &mut present, &mut quality, &mut head_pose)?
+                let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
+                    &mut stream.last_pose3
+                } else {
+                    &mut stream.last_pose2
+                };
+                self.posed_displacements(
+                    &m,
+                    neutral,
+                    &mut present,
+                    &mut quality,
+                    &mut head_pose,
+                    last,
+                )?
             }
         };
         for (k, p) in present.iter().enumerate() {
@@ -877,6 +896,62 @@ impl Rig {
         })
     }
 
+    /// The pose to use for a frame: the fit when enough rigid points support
+    /// it and it is plausible (within 75° and a factor 4 of scale of the
+    /// reference), else the stream's last trusted pose (`pose_held`).
+    /// Records the fit's RMS.
+    #[allow(clippy::too_many_arguments)]
+    fn trusted(
+        &self,
+        fit: Result<pose::PoseFit, PoseError>,
+        present: &[bool],
+        reference: &Pose,
+        kind: PoseKind,
+        min_rigid: usize,
+        last: &mut Option<Pose>,
+        quality: &mut Quality,
+    ) -> Result<pose::PoseFit, RigError> {
+        let top = self.prior.iter().copied().fold(0.0, f64::max);
+        let rigid = present
+            .iter()
+            .zip(&self.prior)
+            .filter(|(p, w)| **p && **w >= 0.999 * top)
+            .count();
+        let fit = fit.and_then(|f| {
+            let (r, _, scale) = pose::relative(reference, &f.pose, kind);
+            let ok = rigid >= min_rigid
+                && pose::rotation_angle(&r).to_degrees() <= 75.0
+                && (0.25..=4.0).contains(&scale)
+                && f.pose.scale.is_finite();
+            if ok {
+                Ok(f)
+            } else {
+                Err(PoseError::Degenerate)
+            }
+        });
+        match (fit, *last) {
+            (Ok(f), _) => {
+                quality.pose_rms_px = Some(f.rms_px);
+                *last = Some(f.pose);
+                Ok(f)
+            }
+            (Err(_), Some(pose)) => {
+                quality.pose_held = true;
+                Ok(pose::PoseFit {
+                    pose,
+                    robust: vec![1.0; present.len()],
+                    rms_px: f64::NAN,
+                })
+            }
+            (Err(e), None) => Err(match e {
+                PoseError::TooFewPoints(n) => PoseError::TooFewPoints(n),
+                _ if rigid < min_rigid => PoseError::TooFewRigid(rigid, min_rigid),
+                e => e,
+            }
+            .into()),
+        }
+    }
+
     /// Pose fit and head-frame displacements of absolute points.
     fn posed_displacements(
         &self,
@@ -885,6 +960,7 @@ impl Rig {
         present: &mut [bool],
         quality: &mut Quality,
         head_pose: &mut Option<HeadPose>,
+        last: &mut Option<Pose>,
     ) -> Result<Vec<[f64; 3]>, RigError> {
         let h = present.len();
         let settings = FitSettings::default();
@@ -920,8 +996,16 @@ impl Rig {
                         q.unwrap_or([0.0; 3])
                     })
                     .collect();
-                let fit = pose::fit_3d(model3, &pts, &prior_of(present), &settings)?;
-                quality.pose_rms_px = Some(fit.rms_px);
+                let fit = pose::fit_3d(model3, &pts, &prior_of(present), &settings);
+                let fit = self.trusted(
+                    fit,
+                    present,
+                    pose3,
+                    PoseKind::Similarity3d,
+                    3,
+                    last,
+                    quality,
+                )?;
                 quality.outliers = outliers(&fit.robust, present);
                 *head_pose = Some(to_pose(pose::relative(
                     pose3,
@@ -957,8 +1041,16 @@ impl Rig {
                     &prior_of(present),
                     self.projection,
                     &settings,
+                );
+                let fit = self.trusted(
+                    fit,
+                    present,
+                    &neutral.pose2,
+                    neutral.kind2,
+                    4,
+                    last,
+                    quality,
                 )?;
-                quality.pose_rms_px = Some(fit.rms_px);
                 quality.outliers = outliers(&fit.robust, present);
                 *head_pose = Some(to_pose(pose::relative(
                     &neutral.pose2,

@@ -97,6 +97,12 @@ pub enum PoseError {
     /// Fewer than four usable points (three for 3D input).
     #[error("only {0} points are present; a head pose needs at least 4 (3 with depth)")]
     TooFewPoints(usize),
+    /// Too few of the points that do not move with expression (eye
+    /// corners, nose) are present to trust a fit.
+    #[error(
+        "only {0} of the rigid points (eye corners, nose) are present; a trusted head pose needs at least {1}"
+    )]
+    TooFewRigid(usize, usize),
     /// The points are degenerate (collinear, or all weights zero).
     #[error("the points are degenerate (collinear or coincident), so no head pose fits them")]
     Degenerate,

@@ -658,9 +658,10 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     );
     let _ = writeln!(
         s,
-        "| input | head pose | yaw range ° | pitch range ° | roll range ° | largest displacement median / p95 / max (mesh units) | jitter (mean per-frame change of the displacements) | frames implausible | ms per frame median |"
+        "| input | head pose | yaw range ° | pitch range ° | roll range ° | largest displacement median / p95 / max (mesh units) | jitter (mean per-frame change of the displacements) | frames implausible / pose held | ms per frame median | solves per frame mean (unconverged frames) |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---:|---:|---:|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---:|---:|---:|---:|");
+    let mut track_note = String::new();
     let configs: [(&str, bool, bool, crate::pipeline::HeadPoseMode); 5] = [
         (
             "478 landmarks, 3D",
@@ -733,6 +734,8 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
         let (mut yaw, mut pitch, mut roll) = (Vec::new(), Vec::new(), Vec::new());
         let mut largest = Vec::new();
         let mut times = Vec::new();
+        let (mut solves, mut unconverged) = (Vec::new(), 0usize);
+        let mut held = 0usize;
         let mut jitter = Vec::new();
         let mut implausible = 0;
         let mut prev: Option<Vec<[f64; 3]>> = None;
@@ -756,6 +759,8 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 continue;
             };
             times.push(ms(t));
+            solves.push(out.frame.stats.iterations as f64);
+            unconverged += usize::from(!out.frame.stats.converged);
             if let Some(hp) = out.head_pose {
                 let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
                     hp.rotation[3],
@@ -770,6 +775,7 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
             }
             largest.push(out.quality.max_displacement);
             implausible += usize::from(out.quality.implausible);
+            held += usize::from(out.quality.pose_held);
             if let Some(p) = &prev {
                 let n = out.displacements.len().max(1) as f64;
                 jitter.push(
@@ -797,7 +803,7 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
         let mean_j = jitter.iter().sum::<f64>() / jitter.len().max(1) as f64;
         let _ = writeln!(
             s,
-            "| {label} | {:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {mean_j:.4} | {implausible} | {:.2} |",
+            "| {label} | {:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {mean_j:.4} | {implausible} / {held} | {:.2} | {:.2} ({unconverged}) |",
             mode,
             range(&yaw),
             range(&pitch),
@@ -805,9 +811,151 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
             percentile(&mut largest.clone(), 0.5),
             percentile(&mut largest.clone(), 0.95),
             largest.iter().copied().fold(0.0, f64::max),
-            percentile(&mut times, 0.5)
+            percentile(&mut times, 0.5),
+            solves.iter().sum::<f64>() / solves.len().max(1) as f64
         );
     }
+    // the same clip through image tracks of the 16 features
+    let frames_dir = dir.join("frames");
+    let images: Vec<std::path::PathBuf> = (0..lms.len())
+        .map(|i| frames_dir.join(format!("{i:03}.jpg")))
+        .collect();
+    if images.iter().all(|p| p.exists()) {
+        for mode in [
+            crate::pipeline::HeadPoseMode::Remove,
+            crate::pipeline::HeadPoseMode::Ignore,
+        ] {
+            let reference_px: Vec<Option<Vec<f64>>> = MEDIAPIPE_FEATURES
+                .iter()
+                .map(|&i| Some(vec![reference[i][0], reference[i][1]]))
+                .collect();
+            let rig = Rig::new(
+                &ict.neutral,
+                &HandleSpec {
+                    field: "features",
+                    attachments: ICT_FEATURES
+                        .iter()
+                        .map(|&v| Some(Attachment::Vertex(v)))
+                        .collect(),
+                    reference: Some(reference_px),
+                    mouth_corners: [12, 13],
+                },
+                &Anchors::Auto,
+                DeformOptions::default(),
+                RigConfig {
+                    head_pose: mode,
+                    ..Default::default()
+                },
+            )
+            .map_err(|e| e.to_string())?;
+            let decode = |p: &Path| -> Result<crate::track::GrayImage, String> {
+                crate::track::decode(&std::fs::read(p).map_err(|e| e.to_string())?, 1 << 26)
+                    .map_err(|e| e.to_string())
+            };
+            let tracker = crate::track::Tracker::default();
+            let pyr = std::sync::Arc::new(tracker.pyramid(decode(&images[first])?));
+            let mut track = rig.start_track(pyr).map_err(|e| e.to_string())?;
+            let (mut largest, mut times, mut jitter, mut dist) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            let mut implausible = 0;
+            let (mut solves, mut unconverged) = (Vec::new(), 0usize);
+            let mut held = 0usize;
+            let mut prev: Option<Vec<[f64; 3]>> = None;
+            let (mut yaw, mut pitch, mut roll) = (Vec::new(), Vec::new(), Vec::new());
+            for (n, path) in images.iter().enumerate().skip(first + 1) {
+                let img = decode(path)?;
+                let t = Instant::now();
+                let Ok(out) = rig.track_frame(&tracker, &mut track, img, "frame") else {
+                    continue;
+                };
+                times.push(ms(t));
+                solves.push(out.frame.stats.iterations as f64);
+                unconverged += usize::from(!out.frame.stats.converged);
+                if let Some(hp) = out.head_pose {
+                    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                        hp.rotation[3],
+                        hp.rotation[0],
+                        hp.rotation[1],
+                        hp.rotation[2],
+                    ));
+                    let (r, p, y) = q.euler_angles();
+                    pitch.push(r.to_degrees());
+                    yaw.push(p.to_degrees());
+                    roll.push(y.to_degrees());
+                }
+                largest.push(out.quality.max_displacement);
+                implausible += usize::from(out.quality.implausible);
+                held += usize::from(out.quality.pose_held);
+                held += usize::from(out.quality.pose_held);
+                if let Some(p) = &prev {
+                    let k = out.displacements.len().max(1) as f64;
+                    jitter.push(
+                        out.displacements
+                            .iter()
+                            .zip(p)
+                            .map(|(a, b)| norm(sub(*a, *b)))
+                            .sum::<f64>()
+                            / k,
+                    );
+                }
+                prev = Some(out.displacements);
+                if let Some(lm) = &lms[n] {
+                    let d: f64 = MEDIAPIPE_FEATURES
+                        .iter()
+                        .zip(&track.points)
+                        .map(|(&i, p)| {
+                            ((lm[i][0] - p[0]).powi(2) + (lm[i][1] - p[1]).powi(2)).sqrt()
+                        })
+                        .sum::<f64>()
+                        / 16.0;
+                    dist.push((n, d));
+                }
+            }
+            let range = |v: &[f64]| {
+                if v.is_empty() {
+                    "–".to_string()
+                } else {
+                    format!(
+                        "{:.0} … {:.0}",
+                        v.iter().copied().fold(f64::INFINITY, f64::min),
+                        v.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+                    )
+                }
+            };
+            let mean_j = jitter.iter().sum::<f64>() / jitter.len().max(1) as f64;
+            let _ = writeln!(
+                s,
+                "| 16 features, image track (LK) | {:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {mean_j:.4} | {implausible} / {held} | {:.2} | {:.2} ({unconverged}) |",
+                mode,
+                range(&yaw),
+                range(&pitch),
+                range(&roll),
+                percentile(&mut largest.clone(), 0.5),
+                percentile(&mut largest.clone(), 0.95),
+                largest.iter().copied().fold(0.0, f64::max),
+                percentile(&mut times, 0.5),
+                solves.iter().sum::<f64>() / solves.len().max(1) as f64
+            );
+            if mode == crate::pipeline::HeadPoseMode::Remove {
+                let early: Vec<f64> = dist
+                    .iter()
+                    .filter(|(n, _)| *n <= first + 10)
+                    .map(|x| x.1)
+                    .collect();
+                let all: Vec<f64> = dist.iter().map(|x| x.1).collect();
+                let m = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+                track_note = format!(
+                    "\nImage track vs MediaPipe (16 features, frame-to-frame LK, the tracker of issue 4): mean distance {:.1} px over frames {}–{}, {:.1} px over the clip (ratio {:.2}); the drift correction of the tracking issue is not in yet.",
+                    m(&early),
+                    first + 1,
+                    first + 10,
+                    m(&all),
+                    m(&all) / m(&early).max(1e-9)
+                );
+            }
+        }
+    }
+    s.push_str(&track_note);
     let _ = writeln!(
         s,
         "\nFor scale: the largest real ICT expression displacement in the set is about 1.4 mesh units; the face is about 47 units across."

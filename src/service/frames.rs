@@ -207,6 +207,7 @@ pub fn stats_json(f: &RigFrame) -> Value {
         "missing": f.quality.missing,
         "max_displacement": f.quality.max_displacement,
         "implausible": f.quality.implausible,
+        "pose_held": f.quality.pose_held,
     })
 }
 
