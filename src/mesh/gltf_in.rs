@@ -221,12 +221,29 @@ pub fn parse(
             };
             let offset = mesh.positions.len();
             let count = pos.len();
-            if offset + count > limits.max_vertices {
+            if offset.saturating_add(count) > limits.max_vertices {
                 return Err(MeshError::TooLarge {
                     what: "vertices",
-                    count: offset + count,
+                    count: offset.saturating_add(count),
                     limit: limits.max_vertices,
                 });
+            }
+            // the index count decides the triangles: check it before a
+            // single index is read (a sparse accessor can declare any count
+            // without bytes behind it)
+            if let Some(acc) = prim.indices() {
+                let n = acc.count();
+                let tris = match mode {
+                    Mode::Triangles => n / 3,
+                    _ => n.saturating_sub(2),
+                };
+                if mesh.triangles.len().saturating_add(tris) > limits.max_triangles {
+                    return Err(MeshError::TooLarge {
+                        what: "triangles",
+                        count: mesh.triangles.len().saturating_add(tris),
+                        limit: limits.max_triangles,
+                    });
+                }
             }
             mesh.positions
                 .extend(pos.map(|p| transform_point(&world, p.map(f64::from))));

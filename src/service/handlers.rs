@@ -882,13 +882,8 @@ pub async fn post_animation(
         .at("tolerance"));
     }
     let n = e.session().rest_positions().len();
-    let raw = req.frames.len() * n * 12;
     let max_out = state.config.max_output_bytes;
-    if raw > max_out
-        && (output != Output::Glb || req.encoding == crate::animation::Encoding::Frames)
-    {
-        return Err(ApiError::too_large(format!("{} frames of {n} vertices make about {raw} bytes, more than the output limit of {max_out} bytes", req.frames.len())).at("frames"));
-    }
+    check_clip_size(req.frames.len(), n, output, max_out)?;
     let mut inputs = Vec::with_capacity(req.frames.len());
     for (k, f) in req.frames.iter().enumerate() {
         inputs.push(
@@ -921,6 +916,36 @@ pub async fn post_animation(
             clip_response(&e, frames, output, req.encoding, tol, fps, max_out)
         })
         .await?
+}
+
+/// Refuses, before any solve, a clip whose solved positions (f64, 24 bytes
+/// a vertex a frame, the encoders' working set) or whose encoded answer
+/// (JSON about 72 bytes a vertex a frame, binary 12) would pass the output
+/// limit. A GLB's encoded size is checked again after encoding.
+///
+/// # Errors
+/// 413 naming `frames`.
+pub(super) fn check_clip_size(
+    frames: usize,
+    n: usize,
+    output: Output,
+    max_out: usize,
+) -> Result<(), ApiError> {
+    let per = match output {
+        Output::Json => 72,
+        Output::Binary => 12,
+        Output::Glb => 0,
+    };
+    let working = frames.saturating_mul(n).saturating_mul(24);
+    let encoded = frames.saturating_mul(n).saturating_mul(per);
+    let need = working.max(encoded);
+    if need > max_out {
+        return Err(ApiError::too_large(format!(
+            "{frames} frames of {n} vertices need about {need} bytes (solved positions and the encoded answer), more than the output limit of {max_out} bytes; send fewer frames per request"
+        ))
+        .at("frames"));
+    }
+    Ok(())
 }
 
 /// Encodes a solved clip by `output`: JSON frames, concatenated binary

@@ -92,7 +92,7 @@ pub struct Shared {
     pub metrics: metrics::Metrics,
     /// Bounds CPU-heavy jobs to the cores we have, so a burst of builds
     /// cannot starve frames or the async workers.
-    pub jobs: Semaphore,
+    pub jobs: Arc<Semaphore>,
     /// Jobs waiting for a permit; past `max_queue` new jobs get 503.
     pub waiting: AtomicUsize,
     /// The built-in sample face, generated on first use.
@@ -119,7 +119,7 @@ impl Shared {
         Arc::new(Shared {
             store: store::SessionStore::new(config.max_session_bytes),
             metrics: metrics::Metrics::default(),
-            jobs: Semaphore::new(permits),
+            jobs: Arc::new(Semaphore::new(permits)),
             waiting: AtomicUsize::new(0),
             sample: OnceLock::new(),
             sample_clip: OnceLock::new(),
@@ -137,26 +137,45 @@ impl Shared {
 
     /// Runs CPU-heavy `f` on the blocking pool once a job slot is free.
     ///
+    /// The wait is counted by a drop guard, so a request that is dropped
+    /// while it waits (client gone, timeout) gives its place back; the
+    /// permit moves into the blocking task and lives exactly as long as
+    /// the CPU work, even when the request is cancelled meanwhile.
+    ///
     /// # Errors
     /// 503 when the queue is full; 500 if the job panicked.
     pub async fn run_job<T: Send + 'static>(
         &self,
         f: impl FnOnce() -> T + Send + 'static,
     ) -> Result<T, ApiError> {
+        /// Uncounts a waiting job however its wait ends.
+        struct Waiting<'a>(&'a AtomicUsize);
+        impl Drop for Waiting<'_> {
+            fn drop(&mut self) {
+                self.0.fetch_sub(1, Ordering::SeqCst);
+            }
+        }
         let queued = self.waiting.fetch_add(1, Ordering::SeqCst);
+        let waiting = Waiting(&self.waiting);
         if queued >= self.config.max_queue {
-            self.waiting.fetch_sub(1, Ordering::SeqCst);
             return Err(ApiError::busy(
                 format!("{queued} jobs are already waiting for a CPU slot; retry shortly"),
                 1,
             ));
         }
-        let permit = self.jobs.acquire().await;
-        self.waiting.fetch_sub(1, Ordering::SeqCst);
-        let _permit = permit.map_err(ApiError::internal)?;
-        tokio::task::spawn_blocking(f)
+        let permit = self
+            .jobs
+            .clone()
+            .acquire_owned()
             .await
-            .map_err(ApiError::internal)
+            .map_err(ApiError::internal)?;
+        drop(waiting);
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            f()
+        })
+        .await
+        .map_err(ApiError::internal)
     }
 
     fn refresh_gauges(&self) {

@@ -354,6 +354,12 @@ pub async fn post_track_animation(
         .at("frames"));
     }
     let max_out = state.config.max_output_bytes;
+    super::handlers::check_clip_size(
+        images.len(),
+        e.session().rest_positions().len(),
+        output,
+        max_out,
+    )?;
     let guard = t.state.clone().lock_owned().await;
     state
         .run_job(move || -> Result<Response, ApiError> {

@@ -1,0 +1,185 @@
+//! Hostile input that used to take the process down or wedge it: a tiny GLB
+//! declaring billions of indices, and requests dropped while they wait for
+//! a CPU slot.
+
+mod common;
+
+use serde_json::json;
+use std::time::{Duration, Instant};
+use visage::service::Config;
+
+/// A GLB: one triangle, and an indices accessor that is sparse, has no
+/// buffer view and declares `count` indices.
+fn glb_with_index_count(count: u64) -> Vec<u8> {
+    let mut bin: Vec<u8> = Vec::new();
+    for p in [[0.0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]] {
+        for x in p {
+            bin.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    bin.extend_from_slice(&0u32.to_le_bytes()); // sparse index
+    bin.extend_from_slice(&1u32.to_le_bytes()); // sparse value
+    let doc = json!({
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+        "buffers": [{"byteLength": bin.len()}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 36, "byteLength": 4},
+            {"buffer": 0, "byteOffset": 40, "byteLength": 4}
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0.0, 0.0, 0.0], "max": [1.0, 1.0, 0.0]},
+            {"componentType": 5125, "count": count, "type": "SCALAR",
+             "sparse": {"count": 1, "indices": {"bufferView": 1, "componentType": 5125},
+                        "values": {"bufferView": 2}}}
+        ]
+    });
+    let mut json = doc.to_string().into_bytes();
+    while json.len() % 4 != 0 {
+        json.push(b' ');
+    }
+    let total = 12 + 8 + json.len() + 8 + bin.len();
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"glTF");
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&(total as u32).to_le_bytes());
+    out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"BIN\0");
+    out.extend_from_slice(&bin);
+    out
+}
+
+#[tokio::test]
+async fn a_tiny_glb_declaring_billions_of_indices_is_refused_fast() {
+    let s = common::start(common::small()).await;
+    for count in [3_000_000_000u64, 1 << 30, u64::from(u32::MAX)] {
+        let glb = glb_with_index_count(count);
+        assert!(glb.len() < 1024);
+        let t = Instant::now();
+        let form = reqwest::multipart::Form::new()
+            .part(
+                "mesh",
+                reqwest::multipart::Part::bytes(glb)
+                    .mime_str("model/gltf-binary")
+                    .unwrap(),
+            )
+            .text(
+                "config",
+                json!({"features": [0], "mouth_corners": [0, 1]}).to_string(),
+            );
+        let r = s.create_multipart(form).await;
+        let status = r.status().as_u16();
+        let ct = r.headers()["content-type"].to_str().unwrap().to_string();
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert!(
+            (400..500).contains(&status),
+            "count {count}: {status} {body}"
+        );
+        assert_eq!(ct, "application/problem+json");
+        assert!(
+            t.elapsed() < Duration::from_secs(2),
+            "took {:?}",
+            t.elapsed()
+        );
+    }
+    // the server is still there
+    let r = s.client.get(s.url("/healthz")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+}
+
+/// Requests that give up while they wait for a slot must give their place
+/// in the queue back; otherwise the queue fills with ghosts and every job
+/// route answers 503 for ever.
+#[tokio::test]
+async fn dropped_waiting_requests_do_not_wedge_the_queue() {
+    let s = common::start(Config {
+        sample_vertices: 60_000,
+        max_concurrent_solves: 1,
+        max_queue: 4,
+        ..Config::default()
+    })
+    .await;
+    for _round in 0..2 {
+        // a slow job holds the only slot
+        let client = s.client.clone();
+        let url = s.url("/v1/sessions");
+        let slow = tokio::spawn(async move {
+            client
+                .post(url)
+                .json(&json!({"sample": "face"}))
+                .send()
+                .await
+                .map(|r| r.status().as_u16())
+        });
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        // impatient clients: they queue, then give up
+        let impatient = reqwest::Client::builder()
+            .timeout(Duration::from_millis(30))
+            .build()
+            .unwrap();
+        for _ in 0..4 {
+            let _ = impatient
+                .post(s.url("/v1/sessions"))
+                .json(&json!({"sample": "face"}))
+                .send()
+                .await;
+        }
+        assert_eq!(slow.await.unwrap().unwrap(), 201);
+    }
+    // 8 waiters were dropped over two rounds, twice the queue bound: a
+    // patient request is still served
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .json(&json!({"sample": "face"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201, "{}", r.text().await.unwrap_or_default());
+}
+
+/// The output limit holds for the encoded size in every format, checked
+/// before any frame is solved.
+#[tokio::test]
+async fn clip_output_limit_covers_json_and_the_working_set() {
+    let s = common::start(Config {
+        sample_vertices: 2000,
+        max_output_bytes: 1 << 20,
+        ..Config::default()
+    })
+    .await;
+    let id = s.sample().await;
+    let n = s.get_json(&format!("/v1/sessions/{id}")).await["uploaded_vertices"]
+        .as_u64()
+        .unwrap() as usize;
+    let frame = json!({"displacements_3d": vec![[0.0, 0.0, 0.01]; 16]});
+    // JSON: about 72 bytes a vertex a frame
+    let frames = (1 << 20) / (72 * n) + 1;
+    let body = json!({"frames": vec![frame.clone(); frames]});
+    let post = |accept: &'static str, body: serde_json::Value| {
+        s.client
+            .post(s.url(&format!("/v1/sessions/{id}/animations")))
+            .header("accept", accept)
+            .json(&body)
+            .send()
+    };
+    let r = post("application/json", body.clone()).await.unwrap();
+    assert_eq!(r.status(), 413, "{}", r.text().await.unwrap_or_default());
+    // the same frames as binary fit
+    let r = post("application/octet-stream", body).await.unwrap();
+    assert_eq!(r.status(), 200);
+    // GLB: the solved positions themselves (24 bytes a vertex a frame)
+    let frames = (1 << 20) / (24 * n) + 1;
+    let r = post("model/gltf-binary", json!({"frames": vec![frame; frames]}))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+}
