@@ -645,6 +645,21 @@ mod tests {
         Rotation3::from_euler_angles(pitch.to_radians(), yaw.to_radians(), roll.to_radians())
     }
 
+    fn fit_weak(m: &[[f64; 3]], img: &[[f64; 2]]) -> PoseFit {
+        fit_2d(
+            m,
+            img,
+            &vec![1.0; m.len()],
+            Projection::Weak,
+            &FitSettings::default(),
+        )
+        .unwrap()
+    }
+
+    fn degrees_between(a: &Pose, b: &Pose) -> f64 {
+        rotation_angle(&(a.rotation.inverse() * b.rotation)).to_degrees()
+    }
+
     #[test]
     fn weak_fit_recovers_a_known_pose() {
         let m = model();
@@ -657,17 +672,8 @@ mod tests {
             .iter()
             .map(|&x| project(&truth, Projection::Weak, x))
             .collect();
-        let fit = fit_2d(
-            &m,
-            &img,
-            &vec![1.0; m.len()],
-            Projection::Weak,
-            &FitSettings::default(),
-        )
-        .unwrap();
-        let err = (fit.pose.rotation.inverse() * truth.rotation)
-            .angle()
-            .to_degrees();
+        let fit = fit_weak(&m, &img);
+        let err = degrees_between(&fit.pose, &truth);
         assert!(err < 1e-6, "{err}");
         assert!((fit.pose.scale - 11.0).abs() < 1e-6);
         assert!(fit.rms_px < 1e-6);
@@ -711,17 +717,8 @@ mod tests {
         img[12][0] -= 8.0;
         img[13][0] += 8.0;
         img[0][1] -= 10.0;
-        let fit = fit_2d(
-            &m,
-            &img,
-            &vec![1.0; m.len()],
-            Projection::Weak,
-            &FitSettings::default(),
-        )
-        .unwrap();
-        let err = (fit.pose.rotation.inverse() * truth.rotation)
-            .angle()
-            .to_degrees();
+        let fit = fit_weak(&m, &img);
+        let err = degrees_between(&fit.pose, &truth);
         assert!(err < 1.0, "{err}");
         assert!(fit.robust[15] < 0.2);
     }

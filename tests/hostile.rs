@@ -40,7 +40,7 @@ fn glb_with_index_count(count: u64) -> Vec<u8> {
         ]
     });
     let mut json = doc.to_string().into_bytes();
-    while json.len() % 4 != 0 {
+    while !json.len().is_multiple_of(4) {
         json.push(b' ');
     }
     let total = 12 + 8 + json.len() + 8 + bin.len();

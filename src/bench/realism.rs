@@ -615,6 +615,87 @@ fn smoothing_table() -> String {
     s
 }
 
+/// Per-frame figures of a clip run, and their table row.
+#[derive(Default)]
+struct ClipStats {
+    yaw: Vec<f64>,
+    pitch: Vec<f64>,
+    roll: Vec<f64>,
+    largest: Vec<f64>,
+    times: Vec<f64>,
+    solves: Vec<f64>,
+    jitter: Vec<f64>,
+    unconverged: usize,
+    implausible: usize,
+    held: usize,
+    prev: Option<Vec<[f64; 3]>>,
+}
+
+impl ClipStats {
+    fn add(&mut self, out: &crate::pipeline::RigFrame, ms: f64) {
+        self.times.push(ms);
+        self.solves.push(out.frame.stats.iterations as f64);
+        self.unconverged += usize::from(!out.frame.stats.converged);
+        if let Some(hp) = out.head_pose {
+            let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                hp.rotation[3],
+                hp.rotation[0],
+                hp.rotation[1],
+                hp.rotation[2],
+            ));
+            let (r, p, y) = q.euler_angles();
+            self.pitch.push(r.to_degrees());
+            self.yaw.push(p.to_degrees());
+            self.roll.push(y.to_degrees());
+        }
+        self.largest.push(out.quality.max_displacement);
+        self.implausible += usize::from(out.quality.implausible);
+        self.held += usize::from(out.quality.pose_held);
+        if let Some(p) = &self.prev {
+            let n = out.displacements.len().max(1) as f64;
+            self.jitter.push(
+                out.displacements
+                    .iter()
+                    .zip(p)
+                    .map(|(a, b)| norm(sub(*a, *b)))
+                    .sum::<f64>()
+                    / n,
+            );
+        }
+        self.prev = Some(out.displacements.clone());
+    }
+
+    fn row(&self, label: &str, mode: crate::pipeline::HeadPoseMode) -> String {
+        let range = |v: &[f64]| {
+            if v.is_empty() {
+                "–".to_string()
+            } else {
+                format!(
+                    "{:.0} … {:.0}",
+                    v.iter().copied().fold(f64::INFINITY, f64::min),
+                    v.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+                )
+            }
+        };
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        format!(
+            "| {label} | {mode:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {:.4} | {} / {} | {:.2} | {:.2} ({}) |\n",
+            range(&self.yaw),
+            range(&self.pitch),
+            range(&self.roll),
+            percentile(&mut self.largest.clone(), 0.5),
+            percentile(&mut self.largest.clone(), 0.95),
+            self.largest.iter().copied().fold(0.0, f64::max),
+            mean(&self.jitter),
+            self.implausible,
+            self.held,
+            percentile(&mut self.times.clone(), 0.5),
+            mean(&self.solves),
+            self.unconverged
+        )
+    }
+}
+
 /// Parses the Megamind clip's landmarks: per frame, 478 points or `None`.
 fn megamind_landmarks(dir: &Path) -> Result<Vec<Option<Vec<[f64; 3]>>>, String> {
     let text = std::fs::read_to_string(dir.join("mediapipe_landmarks.jsonl"))
@@ -731,14 +812,7 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
         )
         .map_err(|e| e.to_string())?;
         let mut stream = Stream::default();
-        let (mut yaw, mut pitch, mut roll) = (Vec::new(), Vec::new(), Vec::new());
-        let mut largest = Vec::new();
-        let mut times = Vec::new();
-        let (mut solves, mut unconverged) = (Vec::new(), 0usize);
-        let mut held = 0usize;
-        let mut jitter = Vec::new();
-        let mut implausible = 0;
-        let mut prev: Option<Vec<[f64; 3]>> = None;
+        let mut stats = ClipStats::default();
         for lm in lms.iter().flatten() {
             let pts = pick(lm);
             let m = if depth {
@@ -755,65 +829,11 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 )
             };
             let t = Instant::now();
-            let Ok(out) = rig.frame(&FrameInput::new(m), &mut stream) else {
-                continue;
-            };
-            times.push(ms(t));
-            solves.push(out.frame.stats.iterations as f64);
-            unconverged += usize::from(!out.frame.stats.converged);
-            if let Some(hp) = out.head_pose {
-                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                    hp.rotation[3],
-                    hp.rotation[0],
-                    hp.rotation[1],
-                    hp.rotation[2],
-                ));
-                let (r, p, y) = q.euler_angles();
-                pitch.push(r.to_degrees());
-                yaw.push(p.to_degrees());
-                roll.push(y.to_degrees());
+            if let Ok(out) = rig.frame(&FrameInput::new(m), &mut stream) {
+                stats.add(&out, ms(t));
             }
-            largest.push(out.quality.max_displacement);
-            implausible += usize::from(out.quality.implausible);
-            held += usize::from(out.quality.pose_held);
-            if let Some(p) = &prev {
-                let n = out.displacements.len().max(1) as f64;
-                jitter.push(
-                    out.displacements
-                        .iter()
-                        .zip(p)
-                        .map(|(a, b)| norm(sub(*a, *b)))
-                        .sum::<f64>()
-                        / n,
-                );
-            }
-            prev = Some(out.displacements);
         }
-        let range = |v: &[f64]| {
-            if v.is_empty() {
-                "–".to_string()
-            } else {
-                format!(
-                    "{:.0} … {:.0}",
-                    v.iter().copied().fold(f64::INFINITY, f64::min),
-                    v.iter().copied().fold(f64::NEG_INFINITY, f64::max)
-                )
-            }
-        };
-        let mean_j = jitter.iter().sum::<f64>() / jitter.len().max(1) as f64;
-        let _ = writeln!(
-            s,
-            "| {label} | {:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {mean_j:.4} | {implausible} / {held} | {:.2} | {:.2} ({unconverged}) |",
-            mode,
-            range(&yaw),
-            range(&pitch),
-            range(&roll),
-            percentile(&mut largest.clone(), 0.5),
-            percentile(&mut largest.clone(), 0.95),
-            largest.iter().copied().fold(0.0, f64::max),
-            percentile(&mut times, 0.5),
-            solves.iter().sum::<f64>() / solves.len().max(1) as f64
-        );
+        s.push_str(&stats.row(label, mode));
     }
     // the same clip through image tracks of the 16 features
     let frames_dir = dir.join("frames");
@@ -855,50 +875,15 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
             let tracker = crate::track::Tracker::default();
             let pyr = std::sync::Arc::new(tracker.pyramid(decode(&images[first])?));
             let mut track = rig.start_track(pyr).map_err(|e| e.to_string())?;
-            let (mut largest, mut times, mut jitter, mut dist) =
-                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            let mut implausible = 0;
-            let (mut solves, mut unconverged) = (Vec::new(), 0usize);
-            let mut held = 0usize;
-            let mut prev: Option<Vec<[f64; 3]>> = None;
-            let (mut yaw, mut pitch, mut roll) = (Vec::new(), Vec::new(), Vec::new());
+            let mut stats = ClipStats::default();
+            let mut dist = Vec::new();
             for (n, path) in images.iter().enumerate().skip(first + 1) {
                 let img = decode(path)?;
                 let t = Instant::now();
                 let Ok(out) = rig.track_frame(&tracker, &mut track, img, "frame") else {
                     continue;
                 };
-                times.push(ms(t));
-                solves.push(out.frame.stats.iterations as f64);
-                unconverged += usize::from(!out.frame.stats.converged);
-                if let Some(hp) = out.head_pose {
-                    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                        hp.rotation[3],
-                        hp.rotation[0],
-                        hp.rotation[1],
-                        hp.rotation[2],
-                    ));
-                    let (r, p, y) = q.euler_angles();
-                    pitch.push(r.to_degrees());
-                    yaw.push(p.to_degrees());
-                    roll.push(y.to_degrees());
-                }
-                largest.push(out.quality.max_displacement);
-                implausible += usize::from(out.quality.implausible);
-                held += usize::from(out.quality.pose_held);
-                held += usize::from(out.quality.pose_held);
-                if let Some(p) = &prev {
-                    let k = out.displacements.len().max(1) as f64;
-                    jitter.push(
-                        out.displacements
-                            .iter()
-                            .zip(p)
-                            .map(|(a, b)| norm(sub(*a, *b)))
-                            .sum::<f64>()
-                            / k,
-                    );
-                }
-                prev = Some(out.displacements);
+                stats.add(&out, ms(t));
                 if let Some(lm) = &lms[n] {
                     let d: f64 = MEDIAPIPE_FEATURES
                         .iter()
@@ -911,31 +896,7 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                     dist.push((n, d));
                 }
             }
-            let range = |v: &[f64]| {
-                if v.is_empty() {
-                    "–".to_string()
-                } else {
-                    format!(
-                        "{:.0} … {:.0}",
-                        v.iter().copied().fold(f64::INFINITY, f64::min),
-                        v.iter().copied().fold(f64::NEG_INFINITY, f64::max)
-                    )
-                }
-            };
-            let mean_j = jitter.iter().sum::<f64>() / jitter.len().max(1) as f64;
-            let _ = writeln!(
-                s,
-                "| 16 features, image track (LK) | {:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {mean_j:.4} | {implausible} / {held} | {:.2} | {:.2} ({unconverged}) |",
-                mode,
-                range(&yaw),
-                range(&pitch),
-                range(&roll),
-                percentile(&mut largest.clone(), 0.5),
-                percentile(&mut largest.clone(), 0.95),
-                largest.iter().copied().fold(0.0, f64::max),
-                percentile(&mut times, 0.5),
-                solves.iter().sum::<f64>() / solves.len().max(1) as f64
-            );
+            s.push_str(&stats.row("16 features, image track (LK)", mode));
             if mode == crate::pipeline::HeadPoseMode::Remove {
                 let early: Vec<f64> = dist
                     .iter()
