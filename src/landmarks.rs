@@ -480,17 +480,22 @@ fn settle(model: &Mesh, warped: &[[f64; 3]], hits: &[Option<Hit>]) -> Option<Vec
 /// Prior weight of a handle for the head-pose fit, from its rest position
 /// (mesh units): points that move with expression weigh little. `mouth`
 /// is the mouth-corner midpoint, `width` the mouth width, `up` and `right`
-/// the mesh's up and right directions. Heights are in mouth widths above
-/// the mouth: below 0.38 (lips, chin, jaw) 0.02; above 1.6 (brows,
-/// forehead) 0.3; the lower cheeks (more than 1.1 widths to the side and
-/// below 1.0) 0.3; the rest (eyes' corners, nose, upper cheeks) 1.
+/// the mesh's up and right directions. Heights `h` and sideways offsets
+/// `x` are in mouth widths from the mouth: below `h` 0.38 (lips, chin,
+/// jaw) 0.02; the brow band (`h` 1.6–2.15), the lower cheeks (`x` > 1.1,
+/// `h` < 1) and the nose wings and nasolabial folds (`x` > 0.25, `h` < 0.8)
+/// 0.3; the rest, eye corners, nose bridge and tip, upper cheeks and the
+/// forehead above the brows, 1. (Measured on the ICT expressions in
+/// `visage bench`, "Head pose with synthetic truth".)
 pub fn rigidity(p: [f64; 3], mouth: [f64; 3], width: f64, up: [f64; 3], right: [f64; 3]) -> f64 {
     let d = sub(p, mouth);
     let h = dot(d, up) / width;
     let x = dot(d, right).abs() / width;
     if h < 0.38 {
         0.02
-    } else if h > 1.6 || (x > 1.1 && h < 1.0) {
+    } else if h > 2.15 {
+        1.0 // forehead
+    } else if h > 1.6 || (x > 1.1 && h < 1.0) || (x > 0.25 && h < 0.8) {
         0.3
     } else {
         1.0
