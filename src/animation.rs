@@ -17,7 +17,40 @@ use crate::deform::{DeformError, DeformationSession, Frame, Workspace};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par, Side};
 
-/// Solves `displacements` (per frame, per feature, mesh units) in order.
+/// Runs `f` over contiguous chunks of `items` on up to `threads` threads
+/// (at most 8, at least 16 items a chunk) and concatenates the results in
+/// order. `f` gets a chunk's first index and its items; a chunk whose
+/// thread panicked gives `on_panic(first index)`.
+///
+/// # Errors
+/// The first chunk's error, in order.
+pub fn in_chunks<I: Sync, T: Send, E: Send>(
+    items: &[I],
+    threads: usize,
+    f: impl Fn(usize, &[I]) -> Result<Vec<T>, E> + Sync,
+    on_panic: impl Fn(usize) -> E,
+) -> Result<Vec<T>, E> {
+    let chunks = threads.clamp(1, 8).min(items.len().div_ceil(16)).max(1);
+    let per = items.len().div_ceil(chunks).max(1);
+    let f = &f;
+    let results: Vec<(usize, std::thread::Result<Result<Vec<T>, E>>)> = std::thread::scope(|s| {
+        let handles: Vec<_> = items
+            .chunks(per)
+            .enumerate()
+            .map(|(c, chunk)| (c * per, s.spawn(move || f(c * per, chunk))))
+            .collect();
+        handles.into_iter().map(|(k, h)| (k, h.join())).collect()
+    });
+    let mut all = Vec::with_capacity(items.len());
+    for (k, r) in results {
+        all.extend(r.unwrap_or_else(|_| Err(on_panic(k)))?);
+    }
+    Ok(all)
+}
+
+/// Solves `displacements` (per frame, per feature, mesh units) in order,
+/// one warm-chained chunk per thread (the first frame of a chunk starts
+/// cold; every frame converges to the same tolerance).
 ///
 /// # Errors
 /// The first frame's [`DeformError`], if any.
@@ -26,36 +59,20 @@ pub fn solve_clip(
     displacements: &[Vec<[f64; 3]>],
     threads: usize,
 ) -> Result<Vec<Frame>, DeformError> {
-    let chunks = threads
-        .clamp(1, 8)
-        .min(displacements.len().div_ceil(16))
-        .max(1);
-    let per = displacements.len().div_ceil(chunks).max(1);
-    let results: Vec<Result<Vec<Frame>, DeformError>> = std::thread::scope(|s| {
-        let handles: Vec<_> = displacements
-            .chunks(per)
-            .map(|chunk| {
-                s.spawn(move || {
-                    let mut ws = Workspace::default();
-                    let mut out: Vec<Frame> = Vec::with_capacity(chunk.len());
-                    for d in chunk {
-                        let f = session.solve(d, out.last().map(|f| &f.warm), &mut ws)?;
-                        out.push(f);
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or(Err(DeformError::NoFeatures)))
-            .collect()
-    });
-    let mut all = Vec::with_capacity(displacements.len());
-    for r in results {
-        all.extend(r?);
-    }
-    Ok(all)
+    in_chunks(
+        displacements,
+        threads,
+        |_, chunk| {
+            let mut ws = Workspace::default();
+            let mut out: Vec<Frame> = Vec::with_capacity(chunk.len());
+            for d in chunk {
+                let f = session.solve(d, out.last().map(|f| &f.warm), &mut ws)?;
+                out.push(f);
+            }
+            Ok(out)
+        },
+        |_| DeformError::WorkerFailed,
+    )
 }
 
 /// How a clip becomes morph targets.

@@ -1199,41 +1199,17 @@ pub fn solve_clip(
     inputs: &[FrameInput],
     threads: usize,
 ) -> Result<Vec<RigFrame>, (usize, RigError)> {
-    let chunks = threads.clamp(1, 8).min(inputs.len().div_ceil(16)).max(1);
-    let per = inputs.len().div_ceil(chunks).max(1);
-    let results: Vec<Result<Vec<RigFrame>, (usize, RigError)>> = std::thread::scope(|s| {
-        let handles: Vec<_> = inputs
-            .chunks(per)
-            .enumerate()
-            .map(|(c, chunk)| {
-                s.spawn(move || {
-                    let mut stream = Stream::default();
-                    let mut out = Vec::with_capacity(chunk.len());
-                    for (k, f) in chunk.iter().enumerate() {
-                        out.push(rig.frame(f, &mut stream).map_err(|e| (c * per + k, e))?);
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join().unwrap_or_else(|_| {
-                    Err((
-                        0,
-                        input(
-                            "frames",
-                            "a clip worker thread failed; this is a server defect",
-                        ),
-                    ))
-                })
-            })
-            .collect()
-    });
-    let mut all = Vec::with_capacity(inputs.len());
-    for r in results {
-        all.extend(r?);
-    }
-    Ok(all)
+    crate::animation::in_chunks(
+        inputs,
+        threads,
+        |first, chunk| {
+            let mut stream = Stream::default();
+            let mut out = Vec::with_capacity(chunk.len());
+            for (k, f) in chunk.iter().enumerate() {
+                out.push(rig.frame(f, &mut stream).map_err(|e| (first + k, e))?);
+            }
+            Ok(out)
+        },
+        |first| (first, RigError::Deform(DeformError::WorkerFailed)),
+    )
 }

@@ -183,3 +183,39 @@ async fn clip_output_limit_covers_json_and_the_working_set() {
         .unwrap();
     assert_eq!(r.status(), 413);
 }
+
+#[tokio::test]
+async fn a_mesh_without_a_usable_triangle_is_refused() {
+    let s = common::start(common::small()).await;
+    // three collinear vertices, two triangles of zero area
+    let (status, v) = s
+        .create(json!({
+            "mesh": {"positions": [0, 0, 0, 1, 0, 0, 2, 0, 0, 3, 0, 0], "indices": [0, 1, 2, 1, 2, 3]},
+            "features": [0], "mouth_corners": [0, 1], "anchors": []
+        }))
+        .await;
+    assert_eq!(status, 422, "{v}");
+    assert!(
+        v["detail"].as_str().unwrap().contains("no usable triangle"),
+        "{v}"
+    );
+}
+
+#[tokio::test]
+async fn client_chosen_methods_are_not_metric_labels() {
+    let s = common::start(common::small()).await;
+    let m = reqwest::Method::from_bytes(b"BREW").unwrap();
+    let r = s.client.request(m, s.url("/healthz")).send().await.unwrap();
+    assert!(r.status().is_client_error());
+    let text = s
+        .client
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(!text.contains("BREW"));
+    assert!(text.contains("method=\"other\""), "{text}");
+}

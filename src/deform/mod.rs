@@ -295,6 +295,15 @@ pub enum DeformError {
         /// handles in the session
         total: usize,
     },
+    /// A clip worker thread failed (a server defect, not the input's).
+    #[error("a clip worker thread failed; this is a server defect and has been logged")]
+    WorkerFailed,
+    /// Every triangle of the mesh has zero area (or all vertices are
+    /// collinear): there is no surface to deform.
+    #[error(
+        "the mesh has no usable triangle: all {0} triangles have zero area (coincident or collinear vertices)"
+    )]
+    NoUsableTriangle(usize),
     /// A frame target is NaN or infinite.
     #[error("{field}[{index}] is not finite")]
     NonFinite {

@@ -866,6 +866,9 @@ impl DeformationSession {
             .iter()
             .filter(|t| crate::laplacian::is_degenerate(t.map(|i| v0[i as usize])))
             .count();
+        if !triangles.is_empty() && degenerate == triangles.len() {
+            return Err(DeformError::NoUsableTriangle(degenerate));
+        }
         let colourable = three_colourable(ns, &triangles, adjacency);
         let regularizer = if colourable {
             options.regularizer.max(1e-6)

@@ -118,6 +118,8 @@ impl From<DeformError> for ApiError {
     fn from(e: DeformError) -> Self {
         match e {
             DeformError::Mesh(m) => m.into(),
+            DeformError::WorkerFailed => ApiError::internal(e),
+            DeformError::NoUsableTriangle(_) => ApiError::invalid(format!("mesh: {e}")).at("mesh"),
             DeformError::Factor(FactorError::OutOfMemory) => ApiError::too_large(e.to_string()),
             DeformError::IndexOutOfRange { field, .. }
             | DeformError::Unreferenced { field, .. }
