@@ -33,7 +33,8 @@ pub fn in_chunks<I: Sync, T: Send, E: Send>(
     let chunks = threads.clamp(1, 8).min(items.len().div_ceil(16)).max(1);
     let per = items.len().div_ceil(chunks).max(1);
     let f = &f;
-    let results: Vec<(usize, std::thread::Result<Result<Vec<T>, E>>)> = std::thread::scope(|s| {
+    type Joined<T, E> = (usize, std::thread::Result<Result<Vec<T>, E>>);
+    let results: Vec<Joined<T, E>> = std::thread::scope(|s| {
         let handles: Vec<_> = items
             .chunks(per)
             .enumerate()
