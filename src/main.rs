@@ -95,7 +95,10 @@ fn main() {
                     std::process::exit(1);
                 }
             };
-            if let Err(e) = rt.block_on(visage::service::serve(cli.config)) {
+            let result = rt.block_on(visage::service::serve(cli.config));
+            // blocking jobs still running are abandoned, not waited for
+            rt.shutdown_timeout(std::time::Duration::from_secs(1));
+            if let Err(e) = result {
                 eprintln!("visage: {e}");
                 std::process::exit(1);
             }

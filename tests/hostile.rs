@@ -219,3 +219,78 @@ async fn client_chosen_methods_are_not_metric_labels() {
     assert!(!text.contains("BREW"));
     assert!(text.contains("method=\"other\""), "{text}");
 }
+
+/// The real accept loop (`serve_listener`), with a shutdown trigger.
+async fn start_real(
+    config: Config,
+) -> (
+    String,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<()>,
+) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let state = visage::service::Shared::new(config);
+    let task = tokio::spawn(async move {
+        visage::service::serve_listener(listener, state, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    (format!("http://{addr}"), tx, task)
+}
+
+#[tokio::test]
+async fn slow_headers_are_cut_off() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (base, _tx, _task) = start_real(Config {
+        header_timeout_secs: 1,
+        ..common::small()
+    })
+    .await;
+    let addr = base.trim_start_matches("http://").to_string();
+    let mut c = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    c.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    let t = Instant::now();
+    let mut buf = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(5), c.read_to_end(&mut buf)).await;
+    assert!(read.is_ok(), "the connection was still open after 5 s");
+    assert!(t.elapsed() < Duration::from_secs(4), "{:?}", t.elapsed());
+    // and the server still answers others
+    let r = reqwest::get(format!("{base}/healthz")).await.unwrap();
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn sigterm_drains_with_readyz_503_then_exits() {
+    let (base, tx, task) = start_real(Config {
+        drain_secs: 1,
+        shutdown_grace_secs: 2,
+        ..common::small()
+    })
+    .await;
+    let client = reqwest::Client::new();
+    assert_eq!(
+        client
+            .get(format!("{base}/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    tx.send(()).unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let r = client.get(format!("{base}/readyz")).send().await.unwrap();
+    assert_eq!(r.status(), 503, "readyz during the drain");
+    let t = Instant::now();
+    tokio::time::timeout(Duration::from_secs(6), task)
+        .await
+        .expect("the server exits after drain and grace")
+        .unwrap();
+    assert!(t.elapsed() < Duration::from_secs(5));
+}

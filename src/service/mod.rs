@@ -62,6 +62,22 @@ pub struct Config {
     /// Vertex count of the built-in sample face.
     #[arg(long, env = "VISAGE_SAMPLE_VERTICES", default_value_t = 13_000)]
     pub sample_vertices: usize,
+    /// Seconds a client has to send a request's headers (also closes idle
+    /// keep-alive connections).
+    #[arg(long, env = "VISAGE_HEADER_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_timeout_secs: u64,
+    /// Open connections at most (kept below the file-descriptor limit);
+    /// past it new connections wait in the listen backlog.
+    #[arg(long, env = "VISAGE_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds `/readyz` answers 503 after SIGTERM before the listener
+    /// closes, so an orchestrator sees the drain.
+    #[arg(long, env = "VISAGE_DRAIN_SECS", default_value_t = 5)]
+    pub drain_secs: u64,
+    /// Seconds requests in flight get after the drain before the process
+    /// exits anyway.
+    #[arg(long, env = "VISAGE_SHUTDOWN_GRACE_SECS", default_value_t = 20)]
+    pub shutdown_grace_secs: u64,
 }
 
 impl Default for Config {
@@ -77,6 +93,10 @@ impl Default for Config {
             max_animation_frames: 3000,
             max_output_bytes: 512 << 20,
             sample_vertices: 13_000,
+            header_timeout_secs: 10,
+            max_connections: 512,
+            drain_secs: 5,
+            shutdown_grace_secs: 20,
         }
     }
 }
@@ -370,15 +390,84 @@ pub fn app(state: AppState) -> Router {
 pub async fn serve(config: Config) -> std::io::Result<()> {
     let listener = tokio::net::TcpListener::bind(&config.addr).await?;
     tracing::info!(addr = %listener.local_addr()?, "visage listening");
-    let state = Shared::new(config);
-    let s2 = state.clone();
-    axum::serve(listener, app(state))
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            s2.ready.store(false, Ordering::SeqCst);
-            tracing::info!("shutting down: finishing requests in flight");
-        })
+    serve_listener(listener, Shared::new(config), shutdown_signal()).await
+}
+
+/// Serves `state` on `listener` until `shutdown` completes, then drains:
+/// `/readyz` answers 503 for `drain_secs` while connections are still
+/// accepted, the listener closes, and requests in flight get
+/// `shutdown_grace_secs` before this returns anyway.
+///
+/// Each connection gets a header-read timeout (a slow or idle client is
+/// closed after `header_timeout_secs`), and at most `max_connections` are
+/// open at once (the semaphore is taken before `accept`, so excess clients
+/// wait in the kernel's backlog instead of exhausting file descriptors).
+///
+/// # Errors
+/// Only from the listener's own accept errors that are not per-connection.
+pub async fn serve_listener(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> std::io::Result<()> {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    let router = app(state.clone());
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let connections = Arc::new(Semaphore::new(state.config.max_connections.max(1)));
+    let header_timeout = Duration::from_secs(state.config.header_timeout_secs.max(1));
+    let mut shutdown = std::pin::pin!(shutdown);
+    let mut drain_until: Option<tokio::time::Instant> = None;
+    loop {
+        let deadline = async {
+            match drain_until {
+                Some(t) => tokio::time::sleep_until(t).await,
+                None => std::future::pending().await,
+            }
+        };
+        let accept = async {
+            let permit = connections.clone().acquire_owned().await;
+            (permit, listener.accept().await)
+        };
+        tokio::select! {
+            () = &mut shutdown, if drain_until.is_none() => {
+                state.ready.store(false, Ordering::SeqCst);
+                tracing::info!(drain_secs = state.config.drain_secs, "SIGTERM: /readyz is 503; draining");
+                drain_until = Some(tokio::time::Instant::now() + Duration::from_secs(state.config.drain_secs));
+            }
+            () = deadline => break,
+            (permit, accepted) = accept => {
+                let Ok(permit) = permit else { break };
+                let (stream, _) = match accepted {
+                    Ok(s) => s,
+                    Err(e) => {
+                        // per-connection errors (e.g. EMFILE, reset): back off, go on
+                        tracing::warn!(error = %e, "accept failed");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    }
+                };
+                let service = hyper_util::service::TowerToHyperService::new(router.clone());
+                let mut builder = hyper::server::conn::http1::Builder::new();
+                builder.timer(TokioTimer::new()).header_read_timeout(header_timeout);
+                let conn = builder.serve_connection(TokioIo::new(stream), service);
+                let conn = graceful.watch(conn);
+                tokio::spawn(async move {
+                    let _permit = permit;
+                    let _ = conn.await;
+                });
+            }
+        }
+    }
+    drop(listener);
+    tracing::info!("listener closed; finishing requests in flight");
+    let grace = Duration::from_secs(state.config.shutdown_grace_secs);
+    if tokio::time::timeout(grace, graceful.shutdown())
         .await
+        .is_err()
+    {
+        tracing::warn!("requests still running after the grace period; exiting anyway");
+    }
+    Ok(())
 }
 
 async fn shutdown_signal() {
