@@ -143,6 +143,9 @@ paths:
                 source_format: mesh
                 has_reference_points: true
                 points: 16
+                feature_vertices: [1201, 1265, 1291, 1355, 2419, 2444, 2472, 2497, 5683, 6231, 6251, 6533, 8921, 8983, 8300, 9870]
+                mouth_corners: [12, 13]
+                reference_points: [[230, 154], [294, 160], [346, 160], [410, 154], [236, 200], [284, 200], [356, 200], [404, 200], [320, 260], [294, 272], [346, 272], [320, 286], [258, 334], [382, 334], [320, 330], [320, 352]]
                 anchors_mode: auto
                 head_pose: remove
                 landmarks: null
@@ -711,6 +714,9 @@ components:
         has_reference_points: {type: boolean}
         has_reference_image: {type: boolean}
         points: {type: integer, description: "Points a frame gives (features, or the landmark scheme's points)."}
+        feature_vertices: {type: array, items: {type: integer}, description: "The feature vertex ids (upload order), so a client can recreate the session."}
+        mouth_corners: {type: array, items: {type: integer}, minItems: 2, maxItems: 2, description: "Positions in feature_vertices of the mouth corners."}
+        reference_points: {type: [array, 'null'], items: {type: array, items: {type: number}}, description: "The features on the neutral frame, pixels (y down)."}
         anchors_mode: {type: string, enum: [auto, list]}
         head_pose: {type: string, enum: [remove, ignore]}
         landmarks:

@@ -90,12 +90,30 @@ pub enum Encoding {
 /// Morph targets over one vertex set and per-frame weights.
 #[derive(Debug, Clone)]
 pub struct MorphSet {
-    /// Per target, per vertex displacement (mesh units).
+    /// Per target, per vertex displacement (mesh units); deltas shorter
+    /// than the set's zero threshold are exactly zero, so targets stay
+    /// sparse.
     pub targets: Vec<Vec<[f32; 3]>>,
-    /// Per frame, one weight per target.
+    /// Per frame, one weight per target, in `[-1, 1]` (basis targets are
+    /// scaled by their coefficient range, so engines that clamp or map
+    /// weights to percent play them right).
     pub weights: Vec<Vec<f32>>,
     /// Largest vertex error of `rest + Σ w·target` against the frames, mesh units.
     pub max_error: f64,
+    /// Target names, for `extras.targetNames` (`frame_0000`…, `basis_00`…).
+    pub names: Vec<String>,
+}
+
+/// Sets deltas shorter than `below` (mesh units) to zero.
+fn zero_small(targets: &mut [Vec<[f32; 3]>], below: f64) {
+    let b2 = (below * below) as f32;
+    for t in targets {
+        for d in t.iter_mut() {
+            if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < b2 {
+                *d = [0.0; 3];
+            }
+        }
+    }
 }
 
 fn max_error(
@@ -106,14 +124,18 @@ fn max_error(
 ) -> f64 {
     let mut worst = 0.0f64;
     for (f, w) in frames.iter().zip(weights) {
+        // only the targets this frame uses: O(frames · vertices · used)
+        let used: Vec<(&Vec<[f32; 3]>, f64)> = targets
+            .iter()
+            .zip(w)
+            .filter(|(_, wk)| **wk != 0.0)
+            .map(|(t, &wk)| (t, f64::from(wk)))
+            .collect();
         for (i, p) in f.iter().enumerate() {
             let mut q = rest[i];
-            for (t, &wk) in targets.iter().zip(w) {
-                if wk == 0.0 {
-                    continue;
-                }
+            for (t, wk) in &used {
                 for a in 0..3 {
-                    q[a] += f64::from(wk) * f64::from(t[i][a]);
+                    q[a] += wk * f64::from(t[i][a]);
                 }
             }
             worst = worst.max(crate::geom::norm(crate::geom::sub(*p, q)));
@@ -123,9 +145,10 @@ fn max_error(
 }
 
 impl MorphSet {
-    /// One target per frame; exact up to f32 rounding.
-    pub fn frames(rest: &[[f64; 3]], frames: &[Vec<[f64; 3]>]) -> MorphSet {
-        let targets: Vec<Vec<[f32; 3]>> = frames
+    /// One target per frame; exact up to f32 rounding and the deltas
+    /// shorter than `zero_below` (mesh units), which are zero.
+    pub fn frames(rest: &[[f64; 3]], frames: &[Vec<[f64; 3]>], zero_below: f64) -> MorphSet {
+        let mut targets: Vec<Vec<[f32; 3]>> = frames
             .iter()
             .map(|f| {
                 f.iter()
@@ -134,6 +157,7 @@ impl MorphSet {
                     .collect()
             })
             .collect();
+        zero_small(&mut targets, zero_below);
         let weights: Vec<Vec<f32>> = (0..frames.len())
             .map(|k| {
                 (0..frames.len())
@@ -143,6 +167,9 @@ impl MorphSet {
             .collect();
         let max_error = max_error(rest, frames, &targets, &weights);
         MorphSet {
+            names: (0..targets.len())
+                .map(|k| format!("frame_{k:04}"))
+                .collect(),
             targets,
             weights,
             max_error,
@@ -150,7 +177,9 @@ impl MorphSet {
     }
 
     /// The smallest truncated-SVD basis whose largest vertex error is at most
-    /// `tolerance` (mesh units); the full rank when none is.
+    /// `tolerance` (mesh units); the full rank when none is. Each target is
+    /// scaled by its coefficient range so its weights stay in `[-1, 1]`;
+    /// deltas shorter than 1 % of the tolerance are zero.
     pub fn basis(rest: &[[f64; 3]], frames: &[Vec<[f64; 3]>], tolerance: f64) -> MorphSet {
         let n = rest.len();
         let nf = frames.len();
@@ -159,6 +188,7 @@ impl MorphSet {
                 targets: vec![],
                 weights: vec![],
                 max_error: 0.0,
+                names: vec![],
             };
         }
         let d = Mat::<f64>::from_fn(3 * n, nf, |r, c| {
@@ -174,7 +204,7 @@ impl MorphSet {
             Par::Seq,
         );
         let Ok(eig) = g.self_adjoint_eigen(Side::Lower) else {
-            return Self::frames(rest, frames);
+            return Self::frames(rest, frames, 0.01 * tolerance);
         };
         let s = eig.S().column_vector();
         let u = eig.U();
@@ -197,22 +227,37 @@ impl MorphSet {
                 1.0,
                 Par::Seq,
             );
-            let targets: Vec<Vec<[f32; 3]>> = (0..cols.len())
+            // coefficient range per target: weights in [-1, 1]
+            let range: Vec<f64> = cols
+                .iter()
+                .map(|&j| {
+                    (0..nf)
+                        .map(|f| (u[(f, j)] * s[j].sqrt()).abs())
+                        .fold(0.0, f64::max)
+                        .max(f64::MIN_POSITIVE)
+                })
+                .collect();
+            let mut targets: Vec<Vec<[f32; 3]>> = (0..cols.len())
                 .map(|c| {
                     (0..n)
-                        .map(|i| [0, 1, 2].map(|a| uk[(3 * i + a, c)] as f32))
+                        .map(|i| [0, 1, 2].map(|a| (uk[(3 * i + a, c)] * range[c]) as f32))
                         .collect()
                 })
                 .collect();
+            zero_small(&mut targets, 0.01 * tolerance);
             let weights: Vec<Vec<f32>> = (0..nf)
                 .map(|f| {
                     cols.iter()
-                        .map(|&j| (u[(f, j)] * s[j].sqrt()) as f32)
+                        .zip(&range)
+                        .map(|(&j, r)| (u[(f, j)] * s[j].sqrt() / r) as f32)
                         .collect()
                 })
                 .collect();
             let max_error = max_error(rest, frames, &targets, &weights);
             MorphSet {
+                names: (0..targets.len())
+                    .map(|k| format!("basis_{k:02}"))
+                    .collect(),
                 targets,
                 weights,
                 max_error,
@@ -224,6 +269,7 @@ impl MorphSet {
                 targets: vec![],
                 weights: vec![vec![]; nf],
                 max_error: max_error(rest, frames, &[], &vec![vec![]; nf]),
+                names: vec![],
             };
         }
         let mut lo = 0usize; // known too small (0 targets)
@@ -277,7 +323,7 @@ mod tests {
     #[test]
     fn frames_encoding_is_exact() {
         let (rest, frames) = clip();
-        let m = MorphSet::frames(&rest, &frames);
+        let m = MorphSet::frames(&rest, &frames, 0.0);
         assert_eq!(m.targets.len(), 30);
         assert!(m.max_error < 1e-5);
     }

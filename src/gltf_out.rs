@@ -225,7 +225,16 @@ fn mesh_doc(mesh: &Mesh, positions: &[[f64; 3]]) -> (Value, Vec<u8>) {
         a.push(json!({"bufferView": view, "componentType": 5125, "count": mesh.triangles.len() * 3, "type": "SCALAR"}));
         a.len() - 1
     });
-    doc["meshes"] = json!([{"name": "face", "primitives": [{"attributes": attributes, "indices": ia, "mode": 4}]}]);
+    // a default material: without one, loaders fall back to white metal
+    doc["materials"] = json!([{
+        "name": "skin",
+        "pbrMetallicRoughness": {
+            "baseColorFactor": [0.80, 0.62, 0.52, 1.0],
+            "metallicFactor": 0.0,
+            "roughnessFactor": 0.6
+        }
+    }]);
+    doc["meshes"] = json!([{"name": "face", "primitives": [{"attributes": attributes, "indices": ia, "mode": 4, "material": 0}]}]);
     (doc, bin)
 }
 
@@ -350,9 +359,14 @@ fn push(doc: &mut Value, array: &str, item: Value) -> usize {
 
 /// A morph-target accessor: sparse when fewer than half the vertices move.
 fn add_target(doc: &mut Value, bin: &mut Vec<u8>, deltas: &[[f32; 3]]) -> usize {
-    let moving: Vec<u32> = (0..deltas.len() as u32)
+    let mut moving: Vec<u32> = (0..deltas.len() as u32)
         .filter(|&i| deltas[i as usize] != [0.0; 3])
         .collect();
+    if moving.is_empty() && !deltas.is_empty() {
+        // an all-zero target: one explicit zero, since some readers
+        // (gltf-rs) refuse an accessor with neither bytes nor sparse values
+        moving.push(0);
+    }
     if moving.len() * 2 >= deltas.len() {
         return add_vec3(doc, bin, deltas, true);
     }
@@ -434,13 +448,51 @@ pub fn animated_glb(
                 .unwrap_or(0)
         })
         .collect();
+    // NORMAL deltas from the deformed geometry: normals of rest + target
+    // (the target at weight 1) minus the rest normals, in world axes
+    let rest_normals = mesh.vertex_normals(rest);
+    let target_normals: Vec<Vec<[f32; 3]>> = if slots.is_empty() {
+        Vec::new()
+    } else {
+        morph
+            .targets
+            .iter()
+            .map(|t| {
+                let posed: Vec<[f64; 3]> = rest
+                    .iter()
+                    .zip(t)
+                    .map(|(p, d)| [0, 1, 2].map(|a| p[a] + f64::from(d[a])))
+                    .collect();
+                mesh.vertex_normals(&posed)
+            })
+            .collect()
+    };
     for slot in &slots {
         let inv = inverse(&slot.world).ok_or_else(|| {
             GltfWriteError(format!("the node matrix of mesh {} is singular", slot.mesh))
         })?;
         let lin = inv.fixed_view::<3, 3>(0, 0).into_owned();
+        let w3t = nalgebra::Matrix3::from_fn(|r, c| slot.world[c][r]).transpose();
+        let local_normal = |n: [f32; 3]| {
+            let v = w3t * nalgebra::Vector3::new(f64::from(n[0]), f64::from(n[1]), f64::from(n[2]));
+            let l = v.norm();
+            if l > 0.0 { v / l } else { v }
+        };
         let mut accs = Vec::with_capacity(k);
-        for t in &morph.targets {
+        for (ti, t) in morph.targets.iter().enumerate() {
+            let normals: Vec<[f32; 3]> = (slot.offset..slot.offset + slot.count)
+                .map(|i| {
+                    if t[i] == [0.0; 3] {
+                        return [0.0; 3];
+                    }
+                    let d = local_normal(target_normals[ti][i]) - local_normal(rest_normals[i]);
+                    if d.norm() < 1e-6 {
+                        [0.0; 3]
+                    } else {
+                        [d[0] as f32, d[1] as f32, d[2] as f32]
+                    }
+                })
+                .collect();
             let local: Vec<[f32; 3]> = t[slot.offset..slot.offset + slot.count]
                 .iter()
                 .map(|d| {
@@ -452,14 +504,16 @@ pub fn animated_glb(
                     [v[0] as f32, v[1] as f32, v[2] as f32]
                 })
                 .collect();
-            accs.push(add_target(&mut doc, &mut bin, &local));
+            let pa = add_target(&mut doc, &mut bin, &local);
+            let na = add_target(&mut doc, &mut bin, &normals);
+            accs.push(json!({"POSITION": pa, "NORMAL": na}));
         }
         let prim = &mut doc["meshes"][slot.mesh]["primitives"][slot.primitive];
         if !prim["targets"].is_array() {
             prim["targets"] = json!([]);
         }
         if let Some(ts) = prim["targets"].as_array_mut() {
-            ts.extend(accs.into_iter().map(|a| json!({"POSITION": a})));
+            ts.extend(accs);
         }
     }
     // primitives of touched meshes that are not deformed (points, lines) get zero targets
@@ -498,6 +552,23 @@ pub fn animated_glb(
             .unwrap_or_else(|| vec![json!(0.0); e]);
         w.extend((0..k).map(|_| json!(0.0)));
         doc["meshes"][m]["weights"] = json!(w);
+        // extras.targetNames, the names three.js, Blender and Babylon read
+        let mut names: Vec<Value> = doc["meshes"][m]["extras"]["targetNames"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default();
+        names.resize(e, Value::Null);
+        for (j, n) in names.iter_mut().enumerate() {
+            if !n.is_string() {
+                *n = json!(format!("source_{j:02}"));
+            }
+        }
+        names.truncate(e);
+        names.extend(morph.names.iter().map(|n| json!(n)));
+        if !doc["meshes"][m]["extras"].is_object() {
+            doc["meshes"][m]["extras"] = json!({});
+        }
+        doc["meshes"][m]["extras"]["targetNames"] = json!(names);
         let nodes: Vec<usize> = doc["nodes"]
             .as_array()
             .map(|ns| {

@@ -371,3 +371,71 @@ fn the_validator_check_can_fail() {
     let r = common::gltf_validate(&glb);
     assert!(r["errors"].as_u64().unwrap() > 0, "{r}");
 }
+
+/// What engines need to take a clip as it comes: named targets, NORMAL
+/// deltas, basis weights in [-1, 1], a non-metal default material, and no
+/// stored noise for frames that do not move.
+#[tokio::test]
+async fn clips_are_engine_ready() {
+    let s = common::start(common::small()).await;
+    let id = s.sample().await;
+    let frames: Vec<serde_json::Value> = (0..30)
+        .map(|k| {
+            let d = visage::sample::clip_displacements(k as f64 * 0.1);
+            json!({"displacements_3d": if k == 0 { vec![[0.0; 3]; 16] } else { d }})
+        })
+        .collect();
+    for encoding in ["basis", "frames"] {
+        let r = s
+            .client
+            .post(s.url(&format!("/v1/sessions/{id}/animations")))
+            .json(&json!({"frames": frames, "encoding": encoding}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let glb = r.bytes().await.unwrap();
+        common::assert_valid(&glb, encoding);
+        let len = u32::from_le_bytes(glb[12..16].try_into().unwrap()) as usize;
+        let doc: serde_json::Value = serde_json::from_slice(&glb[20..20 + len]).unwrap();
+        let mesh = &doc["meshes"][0];
+        let targets = mesh["primitives"][0]["targets"].as_array().unwrap();
+        let names = mesh["extras"]["targetNames"].as_array().unwrap();
+        assert_eq!(names.len(), targets.len());
+        let prefix = if encoding == "basis" {
+            "basis_"
+        } else {
+            "frame_"
+        };
+        assert!(
+            names
+                .iter()
+                .all(|n| n.as_str().unwrap().starts_with(prefix))
+        );
+        assert!(
+            targets
+                .iter()
+                .all(|t| t["NORMAL"].is_u64() && t["POSITION"].is_u64())
+        );
+        let mat = &doc["materials"][0]["pbrMetallicRoughness"];
+        assert_eq!(mat["metallicFactor"], 0.0);
+        // weights: the animation's weight sampler output stays in [-1, 1]
+        let (gdoc, buffers, _) = gltf::import_slice(&glb).unwrap();
+        for anim in gdoc.animations() {
+            for ch in anim.channels() {
+                let reader = ch.reader(|b| Some(&buffers[b.index()]));
+                if let Some(gltf::animation::util::ReadOutputs::MorphTargetWeights(w)) =
+                    reader.read_outputs()
+                {
+                    let w: Vec<f32> = w.into_f32().collect();
+                    assert!(w.iter().all(|x| x.abs() <= 1.0 + 1e-6), "{encoding}");
+                }
+            }
+        }
+        if encoding == "frames" {
+            // the rest frame stores (almost) nothing: a sparse single zero
+            let a = &doc["accessors"][targets[0]["POSITION"].as_u64().unwrap() as usize];
+            assert_eq!(a["sparse"]["count"], 1, "{a}");
+        }
+    }
+}

@@ -325,7 +325,7 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
     ] {
         let t = Instant::now();
         let morph = match build {
-            None => MorphSet::frames(rest, &positions),
+            None => MorphSet::frames(rest, &positions, 0.0),
             Some(tol) => MorphSet::basis(rest, &positions, tol),
         };
         let Ok(glb) = crate::gltf_out::animated_glb(None, &face.mesh, rest, &morph, 25.0, None)

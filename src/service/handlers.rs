@@ -401,6 +401,9 @@ fn build(
         "held_components": s.held_components,
         "features": s.features,
         "points": rig.point_count(),
+        "feature_vertices": features,
+        "mouth_corners": mouth,
+        "reference_points": reference,
         "anchors": s.anchors,
         "anchors_mode": if matches!(anchors, Anchors::Auto) { "auto" } else { "list" },
         "head_pose": if rig.removes_head_pose() { "remove" } else { "ignore" },
@@ -995,9 +998,11 @@ pub(super) fn clip_response(
                 frames.into_iter().map(|f| f.frame.positions).collect();
             let rest = e.session().rest_positions();
             let morph = match encoding {
-                crate::animation::Encoding::Frames => {
-                    crate::animation::MorphSet::frames(rest, &positions)
-                }
+                crate::animation::Encoding::Frames => crate::animation::MorphSet::frames(
+                    rest,
+                    &positions,
+                    0.01 * tol * e.session().summary().diagonal,
+                ),
                 crate::animation::Encoding::Basis => crate::animation::MorphSet::basis(
                     rest,
                     &positions,
