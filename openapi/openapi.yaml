@@ -645,7 +645,7 @@ components:
             - {type: string, enum: [auto]}
             - {type: array, items: {type: integer, minimum: 0}}
         landmarks: {$ref: '#/components/schemas/Landmarks'}
-        head_pose: {type: string, enum: [remove, ignore], description: "remove (default): fit the head's rigid motion to each frame of points and transfer expression only; ignore: the paper's behaviour."}
+        head_pose: {type: string, enum: [remove, ignore], description: "remove (default): fit the head's rigid motion to each frame of points and transfer expression only; ignore: the paper's behaviour. Sessions with fewer than 4 points cannot fit a pose: there the default steps back to ignore (the summary says so), and an explicit remove is refused with 422."}
         camera: {$ref: '#/components/schemas/Camera'}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         implausible_fraction: {type: number, exclusiveMinimum: 0, maximum: 10, description: "A frame is flagged implausible when a handle moves more than this fraction of the handles' bounding-box diagonal (default 0.25)."}

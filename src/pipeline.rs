@@ -86,6 +86,10 @@ pub enum Anchors {
 pub struct RigConfig {
     /// Remove or ignore head motion.
     pub head_pose: HeadPoseMode,
+    /// Whether the client asked for `head_pose` (the default `remove` steps
+    /// back to `ignore` on sessions with fewer than 4 points; an explicit
+    /// `remove` is refused there).
+    pub head_pose_explicit: bool,
     /// A pinhole camera for perspective pose fits (`None`: weak
     /// perspective).
     pub camera: Option<Camera>,
@@ -106,6 +110,7 @@ impl Default for RigConfig {
     fn default() -> Self {
         Self {
             head_pose: HeadPoseMode::Remove,
+            head_pose_explicit: false,
             camera: None,
             image_size: None,
             smoothing: None,
@@ -571,7 +576,16 @@ impl Rig {
         if rig.config.head_pose == HeadPoseMode::Remove
             && let Some(r) = &reference
         {
-            rig.neutral = Some(rig.fit_neutral(r)?);
+            match rig.fit_neutral(r) {
+                Ok(n) => rig.neutral = Some(n),
+                // the default mode steps back to the paper's where a pose
+                // cannot be had (fewer than 4 points); an explicit request
+                // for it is refused
+                Err(_) if !rig.config.head_pose_explicit && rig.point_of_handle.len() < 4 => {
+                    rig.config.head_pose = HeadPoseMode::Ignore;
+                }
+                Err(e) => return Err(e),
+            }
         }
         Ok(rig)
     }

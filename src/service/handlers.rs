@@ -372,6 +372,7 @@ fn build(
     }
     let config = RigConfig {
         head_pose: req.head_pose.unwrap_or_default(),
+        head_pose_explicit: req.head_pose.is_some(),
         camera: req.camera,
         image_size,
         smoothing,
