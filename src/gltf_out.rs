@@ -135,6 +135,183 @@ pub fn glb(
     }
 }
 
+/// Drops accessors and buffer views that nothing references (the
+/// uploaded asset's replaced POSITION and NORMAL data) and their bytes, and
+/// renumbers the rest. Skipped for documents with extensions, which may
+/// reference either in ways this does not know.
+fn drop_unused(doc: &mut Value, bin: &mut Vec<u8>) {
+    if doc["extensionsUsed"]
+        .as_array()
+        .is_some_and(|a| !a.is_empty())
+    {
+        return;
+    }
+    let n_acc = doc["accessors"].as_array().map_or(0, Vec::len);
+    let mut used = vec![false; n_acc];
+    let mark = |v: &Value, used: &mut [bool]| {
+        if let Some(i) = v.as_u64().map(|i| i as usize)
+            && i < used.len()
+        {
+            used[i] = true;
+        }
+    };
+    for m in doc["meshes"].as_array().into_iter().flatten() {
+        for p in m["primitives"].as_array().into_iter().flatten() {
+            for a in p["attributes"]
+                .as_object()
+                .into_iter()
+                .flat_map(|o| o.values())
+            {
+                mark(a, &mut used);
+            }
+            mark(&p["indices"], &mut used);
+            for t in p["targets"].as_array().into_iter().flatten() {
+                for a in t.as_object().into_iter().flat_map(|o| o.values()) {
+                    mark(a, &mut used);
+                }
+            }
+        }
+    }
+    for sk in doc["skins"].as_array().into_iter().flatten() {
+        mark(&sk["inverseBindMatrices"], &mut used);
+    }
+    for an in doc["animations"].as_array().into_iter().flatten() {
+        for sm in an["samplers"].as_array().into_iter().flatten() {
+            mark(&sm["input"], &mut used);
+            mark(&sm["output"], &mut used);
+        }
+    }
+    let acc_map = renumber(doc, "accessors", &used);
+    let remap = |v: &mut Value, map: &[Option<usize>]| {
+        if let Some(i) = v.as_u64().map(|i| i as usize)
+            && let Some(Some(j)) = map.get(i)
+        {
+            *v = json!(j);
+        }
+    };
+    if let Some(ms) = doc.get_mut("meshes").and_then(Value::as_array_mut) {
+        for m in ms {
+            for p in m["primitives"].as_array_mut().into_iter().flatten() {
+                for a in p["attributes"]
+                    .as_object_mut()
+                    .into_iter()
+                    .flat_map(|o| o.values_mut())
+                {
+                    remap(a, &acc_map);
+                }
+                if !p["indices"].is_null() {
+                    remap(&mut p["indices"], &acc_map);
+                }
+                for t in p
+                    .get_mut("targets")
+                    .and_then(Value::as_array_mut)
+                    .into_iter()
+                    .flatten()
+                {
+                    for a in t.as_object_mut().into_iter().flat_map(|o| o.values_mut()) {
+                        remap(a, &acc_map);
+                    }
+                }
+            }
+        }
+    }
+    for sk in doc
+        .get_mut("skins")
+        .and_then(Value::as_array_mut)
+        .into_iter()
+        .flatten()
+    {
+        if !sk["inverseBindMatrices"].is_null() {
+            remap(&mut sk["inverseBindMatrices"], &acc_map);
+        }
+    }
+    for an in doc
+        .get_mut("animations")
+        .and_then(Value::as_array_mut)
+        .into_iter()
+        .flatten()
+    {
+        for sm in an["samplers"].as_array_mut().into_iter().flatten() {
+            remap(&mut sm["input"], &acc_map);
+            remap(&mut sm["output"], &acc_map);
+        }
+    }
+    // buffer views: those of the kept accessors (and sparse parts), images
+    let n_views = doc["bufferViews"].as_array().map_or(0, Vec::len);
+    let mut vused = vec![false; n_views];
+    for a in doc["accessors"].as_array().into_iter().flatten() {
+        mark(&a["bufferView"], &mut vused);
+        mark(&a["sparse"]["indices"]["bufferView"], &mut vused);
+        mark(&a["sparse"]["values"]["bufferView"], &mut vused);
+    }
+    for im in doc["images"].as_array().into_iter().flatten() {
+        mark(&im["bufferView"], &mut vused);
+    }
+    // repack the bytes of the kept views (all views live in buffer 0 here)
+    let mut packed = Vec::with_capacity(bin.len());
+    if let Some(views) = doc.get_mut("bufferViews").and_then(Value::as_array_mut) {
+        for (v, keep) in views.iter_mut().zip(&vused) {
+            if !keep {
+                continue;
+            }
+            let off = v["byteOffset"].as_u64().unwrap_or(0) as usize;
+            let len = v["byteLength"].as_u64().unwrap_or(0) as usize;
+            let Some(bytes) = bin.get(off..off.saturating_add(len)) else {
+                return; // inconsistent document: leave it as it is
+            };
+            let at = push_aligned(&mut packed, bytes);
+            v["byteOffset"] = json!(at);
+        }
+    }
+    let view_map = renumber(doc, "bufferViews", &vused);
+    for a in doc
+        .get_mut("accessors")
+        .and_then(Value::as_array_mut)
+        .into_iter()
+        .flatten()
+    {
+        if !a["bufferView"].is_null() {
+            remap(&mut a["bufferView"], &view_map);
+        }
+        if a["sparse"].is_object() {
+            remap(&mut a["sparse"]["indices"]["bufferView"], &view_map);
+            remap(&mut a["sparse"]["values"]["bufferView"], &view_map);
+        }
+    }
+    for im in doc
+        .get_mut("images")
+        .and_then(Value::as_array_mut)
+        .into_iter()
+        .flatten()
+    {
+        if !im["bufferView"].is_null() {
+            remap(&mut im["bufferView"], &view_map);
+        }
+    }
+    *bin = packed;
+}
+
+/// Keeps the `used` entries of `doc[array]`; returns old index → new.
+fn renumber(doc: &mut Value, array: &str, used: &[bool]) -> Vec<Option<usize>> {
+    let mut map = vec![None; used.len()];
+    let mut next = 0;
+    for (i, &u) in used.iter().enumerate() {
+        if u {
+            map[i] = Some(next);
+            next += 1;
+        }
+    }
+    if let Some(a) = doc.get_mut(array).and_then(Value::as_array_mut) {
+        let mut k = 0;
+        a.retain(|_| {
+            let keep = used.get(k).copied().unwrap_or(true);
+            k += 1;
+            keep
+        });
+    }
+    map
+}
+
 /// [`glb`] with the head pose as the transform of a new root node that
 /// holds the default scene (`pose = None`: no such node).
 ///
@@ -146,10 +323,11 @@ pub fn posed_glb(
     positions: &[[f64; 3]],
     pose: Option<&crate::pipeline::HeadPose>,
 ) -> Result<Vec<u8>, GltfWriteError> {
-    let (mut doc, bin) = match src {
+    let (mut doc, mut bin) = match src {
         Some(src) => source_doc(src, mesh, positions)?,
         None => mesh_doc(mesh, positions),
     };
+    drop_unused(&mut doc, &mut bin);
     if let Some(p) = pose
         && let Some(node) = wrap_scene(&mut doc)
     {
@@ -640,6 +818,7 @@ pub fn animated_glb(
             json!({"name": "visage clip", "samplers": samplers, "channels": channels}),
         );
     }
+    drop_unused(&mut doc, &mut bin);
     Ok(write_glb(doc, &bin))
 }
 

@@ -255,6 +255,30 @@ async fn uploaded_game_asset_keeps_its_materials_and_meshes() {
     );
     assert_eq!(v["held_components"], json!([4]));
     let id = v["id"].as_str().unwrap().to_string();
+    // a frame's round trip carries no dead data: the replaced accessors,
+    // views and bytes are gone, and it is no larger than the upload plus
+    // its new normals
+    let r = s
+        .frame(
+            &id,
+            "model/gltf-binary",
+            json!({"displacements_3d": vec![[0.0, 0.0, 0.1]; 16]}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let one = r.bytes().await.unwrap();
+    let report = common::gltf_validate(&one);
+    let unused: Vec<&Value> = report["messages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|m| {
+            let m = m.as_str().unwrap_or("");
+            m.contains("UNUSED_OBJECT") && (m.contains("/accessors") || m.contains("/bufferViews"))
+        })
+        .collect();
+    assert!(unused.is_empty(), "{unused:?}");
+    assert!(one.len() < game_asset(&face).len() + face.mesh.positions.len() * 12 + 4096);
     let frames = clip(&face, 12);
     let solved: Value = animate(&s, &id, "application/json", json!({"frames": frames}))
         .await
