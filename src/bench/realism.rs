@@ -743,9 +743,15 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---:|---:|---:|---:|");
     let mut track_note = String::new();
-    let configs: [(&str, bool, bool, crate::pipeline::HeadPoseMode); 5] = [
+    let configs: [(&str, bool, bool, crate::pipeline::HeadPoseMode); 6] = [
         (
             "478 landmarks, 3D",
+            true,
+            true,
+            crate::pipeline::HeadPoseMode::Remove,
+        ),
+        (
+            "478 landmarks, 3D, One-Euro (recommended settings)",
             true,
             true,
             crate::pipeline::HeadPoseMode::Remove,
@@ -829,7 +835,12 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 )
             };
             let t = Instant::now();
-            if let Ok(out) = rig.frame(&FrameInput::new(m), &mut stream) {
+            let mut input = FrameInput::new(m);
+            input.warm_start = std::env::var("VISAGE_BENCH_COLD").is_err();
+            if label.contains("One-Euro") {
+                input.smoothing = Some(Some(crate::smoothing::OneEuro::default()));
+            }
+            if let Ok(out) = rig.frame(&input, &mut stream) {
                 stats.add(&out, ms(t));
             }
         }
