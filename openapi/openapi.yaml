@@ -13,7 +13,8 @@ info:
     scene-graph order, primitives in order, node transforms applied (a mesh instanced twice counts once);
     `gltf_mesh` selects a single mesh instead. Errors are RFC 9457 problem+json.
 servers:
-  - url: http://127.0.0.1:8080
+  - url: /
+    description: The server this document was fetched from (`GET /openapi.yaml`); the address is VISAGE_ADDR.
 paths:
   /healthz:
     get:
@@ -98,6 +99,7 @@ paths:
           multipart/form-data:
             schema:
               type: object
+              additionalProperties: false
               required: [mesh, config]
               properties:
                 mesh:
@@ -754,13 +756,19 @@ components:
     FrameRequest:
       type: object
       additionalProperties: false
+      description: "Exactly one of points, displacements, displacements_3d, landmarks."
+      oneOf:
+        - {required: [points]}
+        - {required: [displacements]}
+        - {required: [displacements_3d]}
+        - {required: [landmarks]}
       properties:
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "Tracked feature points, pixels (y down)."}
         displacements: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "Points minus reference points, pixels (y down)."}
         displacements_3d: {type: array, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "Feature displacements in mesh units."}
         landmarks: {type: array, items: {type: [array, 'null'], items: {type: number}, minItems: 2, maxItems: 3}, description: "Detector points, [x, y] or [x, y, z] pixels (all with depth or none), null when missed."}
         presence: {type: array, items: {type: boolean}, description: "Per point, false when the detector missed it (with points or landmarks)."}
-        exaggeration: {type: number, description: "Exaggeration ratio r (default 1, in [-10, 10])."}
+        exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration ratio r (default 1, in [-10, 10])."}
         warm_start: {type: boolean, description: "Start from the stream's recent frame (default true)."}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         time: {type: number, description: "Capture time, seconds (for smoothing; default one frame period after the last)."}
@@ -770,11 +778,11 @@ components:
       required: [frames]
       additionalProperties: false
       properties:
-        fps: {type: number, description: "Frames per second (default 25)."}
-        frames: {type: array, items: {$ref: '#/components/schemas/FrameRequest'}, description: "At most VISAGE_MAX_ANIMATION_FRAMES (default 3000) entries."}
+        fps: {type: [number, 'null'], exclusiveMinimum: 0, maximum: 1000, description: "Frames per second (default 25)."}
+        frames: {type: array, minItems: 1, items: {$ref: '#/components/schemas/FrameRequest'}, description: "At most VISAGE_MAX_ANIMATION_FRAMES (default 3000) entries."}
         encoding: {type: string, enum: [frames, basis], description: "Morph-target encoding (default basis)."}
-        tolerance: {type: number, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
-        exaggeration: {type: number, description: "Exaggeration for frames that give none (default 1)."}
+        tolerance: {type: [number, 'null'], exclusiveMinimum: 0, maximum: 0.1, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
+        exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration for frames that give none (default 1)."}
     TrackSummary:
       type: object
       required: [id, frames, points, status]

@@ -216,3 +216,42 @@ fn real_responses_match_the_schemas() {
         check(&s, &s["components"]["schemas"]["Problem"], &err, "problem").unwrap();
     });
 }
+
+/// The real router answers every path and method the spec lists: nothing
+/// is a route-level 404 ("no such route") or a 405. Parameters get made-up
+/// values, so resource-level 404s (unknown session) are fine.
+#[tokio::test]
+async fn the_router_serves_every_path_of_the_spec() {
+    let s = spec();
+    let server = common::start(common::small()).await;
+    let mut asked = 0;
+    for (path, item) in s["paths"].as_object().unwrap() {
+        let concrete = path
+            .replace("{id}", "0123456789abcdef0123456789abcdef")
+            .replace("{track}", "fedcba9876543210fedcba9876543210")
+            .replace("{file}", "0.png");
+        for m in ["get", "post", "put", "delete", "patch"] {
+            if item.get(m).is_none() {
+                continue;
+            }
+            let method = reqwest::Method::from_bytes(m.to_uppercase().as_bytes()).unwrap();
+            let r = server
+                .client
+                .request(method, server.url(&concrete))
+                .header("content-type", "application/json")
+                .body("{}")
+                .send()
+                .await
+                .unwrap();
+            let status = r.status().as_u16();
+            let body = r.text().await.unwrap_or_default();
+            assert_ne!(status, 405, "{m} {path}: {body}");
+            assert!(
+                !(status == 404 && body.contains("no such route")),
+                "{m} {path} is not routed: {body}"
+            );
+            asked += 1;
+        }
+    }
+    assert!(asked >= 18, "{asked} operations");
+}
