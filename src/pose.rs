@@ -220,19 +220,26 @@ fn jacobian_x(pose: &Pose, projection: Projection, x: [f64; 3]) -> SMatrix<f64, 
             j
         }
         Projection::Perspective { focal_px, .. } => {
-            let q = pose.rotation * Vector3::from(x) + pose.translation;
-            let d = (-q.z).max(1e-9);
-            let dq = SMatrix::<f64, 2, 3>::new(
-                focal_px / d,
-                0.0,
-                focal_px * q.x / (d * d),
-                0.0,
-                -focal_px / d,
-                -focal_px * q.y / (d * d),
-            );
-            dq * r
+            pinhole_jacobian(
+                focal_px,
+                pose.rotation * Vector3::from(x) + pose.translation,
+            ) * r
         }
     }
+}
+
+/// `∂(u, v)/∂q` of the pinhole projection at the posed point `q` (camera
+/// at the origin looking down −Z; `v` points down).
+fn pinhole_jacobian(focal_px: f64, q: Vector3<f64>) -> SMatrix<f64, 2, 3> {
+    let d = (-q.z).max(1e-9);
+    SMatrix::<f64, 2, 3>::new(
+        focal_px / d,
+        0.0,
+        focal_px * q.x / (d * d),
+        0.0,
+        -focal_px / d,
+        -focal_px * q.y / (d * d),
+    )
 }
 
 fn skew(v: Vector3<f64>) -> Matrix3<f64> {
@@ -432,16 +439,7 @@ fn gauss_newton_2d(
                 j[(1, 5)] = 1.0;
             }
             Projection::Perspective { focal_px, .. } => {
-                let q = rx + pose.translation;
-                let d = (-q.z).max(1e-9);
-                let dq = SMatrix::<f64, 2, 3>::new(
-                    focal_px / d,
-                    0.0,
-                    focal_px * q.x / (d * d),
-                    0.0,
-                    -focal_px / d,
-                    -focal_px * q.y / (d * d),
-                );
+                let dq = pinhole_jacobian(focal_px, rx + pose.translation);
                 j.fixed_view_mut::<2, 3>(0, 0).copy_from(&(dq * drx));
                 j.fixed_view_mut::<2, 3>(0, 3).copy_from(&dq);
             }

@@ -207,15 +207,7 @@ async fn client_chosen_methods_are_not_metric_labels() {
     let m = reqwest::Method::from_bytes(b"BREW").unwrap();
     let r = s.client.request(m, s.url("/healthz")).send().await.unwrap();
     assert!(r.status().is_client_error());
-    let text = s
-        .client
-        .get(s.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = s.get_text("/metrics").await;
     assert!(!text.contains("BREW"));
     assert!(text.contains("method=\"other\""), "{text}");
 }

@@ -30,15 +30,7 @@ async fn health_ready_metrics_openapi() {
     let r = s.client.get(s.url("/readyz")).send().await.unwrap();
     assert_eq!(r.status(), 200);
     let _ = s.sample().await;
-    let m = s
-        .client
-        .get(s.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let m = s.get_text("/metrics").await;
     assert!(m.contains("visage_sessions_active 1"), "{m}");
     assert!(m.contains("visage_http_requests_total"));
     assert!(m.contains("visage_solve_duration_seconds"));

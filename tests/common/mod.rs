@@ -47,6 +47,17 @@ impl Server {
         (s, r.json().await.unwrap_or(Value::Null))
     }
     /// GET `path` and parse the body as JSON.
+    pub async fn get_text(&self, path: &str) -> String {
+        self.client
+            .get(self.url(path))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    }
+
     pub async fn get_json(&self, path: &str) -> Value {
         self.client
             .get(self.url(path))
