@@ -4,6 +4,7 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
 COPY openapi ./openapi
+COPY assets ./assets
 COPY tests ./tests
 RUN cargo build --release --locked --bin visage
 
