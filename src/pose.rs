@@ -325,15 +325,7 @@ pub fn fit_2d(
             .collect();
         // stop at the last round, or one round after the weights settled
         if round == settings.rounds || settled {
-            return Ok(PoseFit {
-                rms_px: rms_of_rigid(&res, prior),
-                robust: robust
-                    .iter()
-                    .zip(prior)
-                    .map(|(&r, &p)| if p > 0.0 { r } else { 0.0 })
-                    .collect(),
-                pose,
-            });
+            return Ok(PoseFit::new(pose, &res, &robust, prior));
         }
         let next = reweight(&res, prior, settings, settings.min_sigma);
         settled = round > 0 && next.iter().zip(&robust).all(|(a, b)| (a - b).abs() < 1e-3);
@@ -341,6 +333,22 @@ pub fn fit_2d(
         weights = robust.iter().zip(prior).map(|(r, p)| r * p).collect();
     }
     Err(PoseError::Degenerate)
+}
+
+impl PoseFit {
+    /// The fit's record from the final residuals and robust factors (0 for
+    /// absent points).
+    fn new(pose: Pose, res: &[f64], robust: &[f64], prior: &[f64]) -> PoseFit {
+        PoseFit {
+            rms_px: rms_of_rigid(res, prior),
+            robust: robust
+                .iter()
+                .zip(prior)
+                .map(|(&r, &p)| if p > 0.0 { r } else { 0.0 })
+                .collect(),
+            pose,
+        }
+    }
 }
 
 /// RMS of `res` over the points with the largest prior weight.
@@ -507,15 +515,7 @@ pub fn fit_3d(
             })
             .collect();
         if round == settings.rounds {
-            return Ok(PoseFit {
-                rms_px: rms_of_rigid(&res, prior),
-                robust: robust
-                    .iter()
-                    .zip(prior)
-                    .map(|(&r, &p)| if p > 0.0 { r } else { 0.0 })
-                    .collect(),
-                pose,
-            });
+            return Ok(PoseFit::new(pose, &res, &robust, prior));
         }
         robust = reweight(&res, prior, settings, settings.min_sigma);
         weights = robust.iter().zip(prior).map(|(r, p)| r * p).collect();
