@@ -739,10 +739,12 @@ impl DeformationSession {
             }
             seen.insert(hw.0[0], (position, index));
         }
+        // anchors: distinct from the vertex handles and from each other
         let mut anchor_w = Vec::with_capacity(anchors.len());
+        let mut seen_a = std::collections::HashMap::new();
         for (position, &index) in anchors.iter().enumerate() {
             let w = weld_of("anchors", position, index)?;
-            if let Some(&(first, a)) = seen.get(&w) {
+            if let Some(&(first, a)) = seen.get(&w).or_else(|| seen_a.get(&w)) {
                 return Err(DeformError::Duplicate {
                     field: "anchors",
                     first,
@@ -751,22 +753,8 @@ impl DeformationSession {
                     b: index,
                 });
             }
+            seen_a.insert(w, (position, index));
             anchor_w.push(w);
-        }
-        {
-            let mut seen_a = std::collections::HashMap::new();
-            for (position, (&w, &index)) in anchor_w.iter().zip(anchors).enumerate() {
-                if let Some(&(first, a)) = seen_a.get(&w) {
-                    return Err(DeformError::Duplicate {
-                        field: "anchors",
-                        first,
-                        second: position,
-                        a,
-                        b: index,
-                    });
-                }
-                seen_a.insert(w, (position, index));
-            }
         }
 
         // Components: those with a feature are solved, the rest stay at rest.
