@@ -466,9 +466,11 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
-  /v1/samples/face/reference.png:
+  /v1/samples/{sample}/reference.png:
+    parameters:
+      - {$ref: '#/components/parameters/SampleName'}
     get:
-      summary: The built-in sample face's neutral frame (640x480)
+      summary: A built-in sample face's neutral frame (640x480), the reference image of its sessions
       operationId: sampleReference
       responses:
         '200':
@@ -476,14 +478,17 @@ paths:
           content:
             image/png:
               schema: {type: string, contentMediaType: image/png}
-  /v1/samples/face/frames/{file}:
+        '404': {$ref: '#/components/responses/NotFound'}
+  /v1/samples/{sample}/frames/{file}:
     parameters:
+      - {$ref: '#/components/parameters/SampleName'}
       - name: file
         in: path
         required: true
         description: "`N.png` for frame N of the scripted clip, 0 to 99 (25 fps: smile, open mouth, raised brows, blink, speech)."
         schema: {type: string}
         example: 12.png
+      - {$ref: '#/components/parameters/SampleMotion'}
     get:
       summary: One rendered frame of the sample clip
       operationId: sampleFrame
@@ -493,8 +498,12 @@ paths:
           content:
             image/png:
               schema: {type: string, contentMediaType: image/png}
+        '400': {$ref: '#/components/responses/BadRequest'}
         '404': {$ref: '#/components/responses/NotFound'}
-  /v1/samples/face/points:
+  /v1/samples/{sample}/points:
+    parameters:
+      - {$ref: '#/components/parameters/SampleName'}
+      - {$ref: '#/components/parameters/SampleMotion'}
     get:
       summary: Ground-truth feature positions of every frame of the sample clip
       operationId: samplePoints
@@ -505,18 +514,37 @@ paths:
             application/json:
               schema:
                 type: object
-                required: [fps, frames, points, reference_points]
+                required: [sample, motion, fps, frames, points, reference_points, features]
                 properties:
+                  sample: {type: string, enum: [face, procedural]}
+                  motion: {type: string, enum: [none, head]}
+                  vertices: {type: integer, description: "Vertex count of the face."}
                   fps: {type: number}
                   frames: {type: integer}
                   width: {type: integer}
                   height: {type: integer}
                   feature_names: {type: array, items: {type: string}}
+                  features: {type: array, items: {type: integer}, description: "The 16 feature vertex ids."}
                   reference_points: {type: array, items: {type: array, items: {type: number}}}
                   points: {type: array, items: {type: array, items: {type: array, items: {type: number}}}}
-              example: {fps: 25, frames: 100, width: 640, height: 480, feature_names: [brow_r_outer], reference_points: [[230, 154]], points: [[[230, 154]]]}
+              example: {sample: face, motion: none, vertices: 11248, fps: 25, frames: 100, width: 640, height: 480, feature_names: [brow_r_outer], features: [268], reference_points: [[203.7, 179.9]], points: [[[203.7, 179.9]]]}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
 components:
   parameters:
+    SampleName:
+      name: sample
+      in: path
+      required: true
+      description: "`face`: the ICT-FaceKit face (11,248 vertices, MIT); `procedural`: the generated face at the server's configured size."
+      schema: {type: string, enum: [face, procedural]}
+      example: face
+    SampleMotion:
+      name: motion
+      in: query
+      required: false
+      description: "`head` turns the head (yaw ±20°, pitch ±8°, roll ±5°) and shifts it while the face performs the same expressions; `none` (default) keeps it still."
+      schema: {type: string, enum: [none, head], default: none}
     SessionId:
       name: id
       in: path
@@ -637,7 +665,8 @@ components:
       additionalProperties: false
       properties:
         mesh: {$ref: '#/components/schemas/FlatMesh'}
-        sample: {type: string, enum: [face], description: "Use the built-in procedural face (its features and reference points unless given)."}
+        sample: {type: string, enum: [face, procedural], description: "Use a built-in sample face, with its features, reference points and reference image unless given: `face` is the ICT-FaceKit face (11,248 vertices), `procedural` the generated face (see vertices)."}
+        vertices: {type: integer, minimum: 500, description: "Vertex count of `sample: procedural` (default: the server's VISAGE_SAMPLE_VERTICES, 13000); only with that sample. The generator lands within a few per cent."}
         features: {type: array, items: {type: integer, minimum: 0}, description: "Feature vertex indices in upload order (16 in the paper)."}
         mouth_corners: {type: array, items: {type: integer, minimum: 0}, minItems: 2, maxItems: 2, description: "Positions in features of the two mouth corners (scale f3/f2)."}
         reference_points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}, description: "The features on the neutral video frame, pixels (y down), in feature order."}

@@ -11,21 +11,20 @@
 use crate::animation::MorphSet;
 use crate::deform::Attachment;
 use crate::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
-use crate::sample::{self, SampleClip, SampleFace};
+use crate::sample::{self, ClipMotion, SampleClip, SampleFace};
 use crate::track::{GrayImage, PointStatus, Tracker};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
 
-/// Runs the demo into `out` (created if missing) with a face of about
-/// `vertices` vertices; returns the report text.
+/// Runs the demo into `out` (created if missing) on `face`, with the head
+/// still or moving; returns the report text.
 ///
 /// # Errors
 /// I/O or engine errors, as text.
-pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
+pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<String, String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    let face = Arc::new(SampleFace::new(vertices));
-    let clip = SampleClip::new(face.clone()).map_err(|e| e.to_string())?;
+    let clip = SampleClip::new(face.clone(), motion).map_err(|e| e.to_string())?;
     let rig = Rig::new(
         &face.mesh,
         &HandleSpec {
@@ -96,13 +95,8 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
     let (w, h) = (sample::IMAGE_WIDTH / 2, sample::IMAGE_HEIGHT / 2);
     let mut sheet = image::RgbImage::new(w * sources.len() as u32, 2 * h);
     for (i, (src, pos)) in sources.iter().enumerate() {
-        let rendered = crate::render::render(
-            &face.mesh,
-            pos,
-            &|_| [0.75, 0.75, 0.78],
-            sample::IMAGE_WIDTH,
-            sample::IMAGE_HEIGHT,
-        );
+        let rendered =
+            crate::render::render(&face.mesh, pos, &|_| [0.75, 0.75, 0.78], &face.camera);
         for (row, img) in [(0, src), (1, &rendered)] {
             let small = image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
             image::imageops::replace(
@@ -119,8 +113,9 @@ pub fn run(out: &Path, vertices: usize) -> Result<String, String> {
     let mut report = String::new();
     let _ = writeln!(
         report,
-        "visage demo: {} frames of the sample clip, face of {} vertices",
+        "visage demo: {} frames of the sample clip (head motion: {motion:?}), {} face of {} vertices",
         sample::CLIP_FRAMES,
+        face.kind.name(),
         face.mesh.positions.len()
     );
     let _ = writeln!(
@@ -154,7 +149,8 @@ mod tests {
     #[test]
     fn demo_writes_its_outputs_and_tracks_well() {
         let dir = std::env::temp_dir().join(format!("visage-demo-{}", std::process::id()));
-        let report = super::run(&dir, 1500).unwrap();
+        let face = std::sync::Arc::new(crate::sample::SampleFace::procedural(1500));
+        let report = super::run(&dir, face, crate::sample::ClipMotion::None).unwrap();
         for f in ["frames.bin", "clip.glb", "contact_sheet.png", "report.txt"] {
             assert!(dir.join(f).exists(), "{f} missing");
         }

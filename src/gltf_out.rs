@@ -828,7 +828,7 @@ mod tests {
 
     #[test]
     fn mesh_glb_reimports_with_same_positions() {
-        let face = crate::sample::SampleFace::new(800);
+        let face = crate::sample::SampleFace::procedural(800);
         let glb = mesh_glb(&face.mesh, &face.mesh.positions);
         let (m, src) = crate::mesh::gltf_in::parse(&glb, &Default::default(), None).unwrap();
         assert_eq!(m.positions.len(), face.mesh.positions.len());

@@ -14,7 +14,7 @@
 //! * [`pipeline`]: one frame from input to vertices: smoothing, head pose, transfer, solve ([`pipeline::Rig`]).
 //! * [`smoothing`]: the One-Euro filter for point streams.
 //! * [`render`]: software renderer for the sample video.
-//! * [`sample`]: the procedural sample face with its 16 features.
+//! * [`sample`]: the built-in sample faces (ICT-FaceKit, procedural) with their 16 features and clips.
 //! * [`animation`]: clips solved in order, encoded as morph targets (per frame, or an SVD basis).
 //! * [`gltf_out`]: GLB writing (single frames, source-asset round trips).
 //! * [`demo`]: `visage demo`, the whole pipeline offline on the sample clip.

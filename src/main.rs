@@ -44,10 +44,42 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "visage-demo")]
         out: std::path::PathBuf,
-        /// Vertex count of the sample face.
+        /// Which sample face: `face` (the ICT-FaceKit face) or `procedural`.
+        #[arg(long, default_value = "face")]
+        sample: String,
+        /// Vertex count of the procedural face.
         #[arg(long, default_value_t = 13_000)]
         vertices: usize,
+        /// Head motion in the clip: `none` or `head`.
+        #[arg(long, default_value = "none")]
+        motion: String,
     },
+}
+
+/// The demo's face and head motion from the command line.
+fn demo_face(
+    sample: &str,
+    vertices: usize,
+    motion: &str,
+) -> Result<
+    (
+        std::sync::Arc<visage::sample::SampleFace>,
+        visage::sample::ClipMotion,
+    ),
+    String,
+> {
+    use visage::sample::{ClipMotion, SampleFace, SampleKind};
+    let face = match SampleKind::parse(sample) {
+        Some(SampleKind::Face) => SampleFace::ict().map_err(|e| e.to_string())?,
+        Some(SampleKind::Procedural) => SampleFace::procedural(vertices),
+        None => return Err(format!("--sample {sample}: use 'face' or 'procedural'")),
+    };
+    let motion = match motion {
+        "none" => ClipMotion::None,
+        "head" => ClipMotion::Head,
+        other => return Err(format!("--motion {other}: use 'none' or 'head'")),
+    };
+    Ok((std::sync::Arc::new(face), motion))
 }
 
 fn main() {
@@ -74,7 +106,14 @@ fn main() {
                 }
             }
         }
-        Some(Command::Demo { out, vertices }) => match visage::demo::run(&out, vertices) {
+        Some(Command::Demo {
+            out,
+            sample,
+            vertices,
+            motion,
+        }) => match demo_face(&sample, vertices, &motion)
+            .and_then(|(face, motion)| visage::demo::run(&out, face, motion))
+        {
             Ok(report) => print!("{report}"),
             Err(e) => {
                 eprintln!("visage demo: {e}");

@@ -4,33 +4,30 @@
 //! Used for the built-in sample video: the texture is a function of the
 //! *rest* position of each surface point (interpolated barycentrically), so
 //! it moves with the skin when the mesh deforms and a tracker can follow it.
-//! Projection is the sample camera ([`crate::sample::project`]): orthographic,
+//! Projection is a sample camera ([`SampleCamera`]): orthographic,
 //! looking down −Z from +Z, image y down.
 
 use crate::mesh::Mesh;
+use crate::sample::SampleCamera;
 use image::RgbImage;
 
 /// Surface colour (linear 0–1 RGB) at a rest position.
 pub type Texture<'a> = &'a (dyn Fn([f64; 3]) -> [f32; 3] + Sync);
 
 /// Renders `mesh` at `positions` (upload order, mesh units) into a
-/// `width × height` image with the sample camera.
+/// image through `camera` (its size is the image's).
 pub fn render(
     mesh: &Mesh,
     positions: &[[f64; 3]],
     texture: Texture<'_>,
-    width: u32,
-    height: u32,
+    camera: &SampleCamera,
 ) -> RgbImage {
-    let (w, h) = (width as usize, height as usize);
+    let (w, h) = (camera.width as usize, camera.height as usize);
     let mut depth = vec![f64::NEG_INFINITY; w * h];
-    let mut img = RgbImage::from_pixel(width, height, image::Rgb([24, 26, 30]));
+    let mut img = RgbImage::from_pixel(camera.width, camera.height, image::Rgb([24, 26, 30]));
     let normals = mesh.vertex_normals(positions);
     let light = crate::geom::normalize_or([-0.35, 0.45, 1.0], [0.0, 0.0, 1.0]);
-    let proj: Vec<[f64; 2]> = positions
-        .iter()
-        .map(|p| crate::sample::project(*p))
-        .collect();
+    let proj: Vec<[f64; 2]> = positions.iter().map(|p| camera.project(*p)).collect();
     for t in &mesh.triangles {
         let [a, b, c] = t.map(|i| i as usize);
         let (pa, pb, pc) = (proj[a], proj[b], proj[c]);
@@ -87,25 +84,18 @@ pub fn render(
 
 #[cfg(test)]
 mod tests {
-    use super::*;
 
     #[test]
     fn renders_the_face_in_front_of_the_background() {
-        let face = crate::sample::SampleFace::new(3000);
-        let img = render(
-            &face.mesh,
-            &face.mesh.positions,
-            &crate::sample::skin,
-            640,
-            480,
-        );
+        let face = crate::sample::SampleFace::procedural(3000);
+        let img = face.render(&face.mesh.positions);
         let centre = img.get_pixel(320, 240);
         let corner = img.get_pixel(2, 2);
         assert_ne!(centre, corner);
         assert_eq!(*corner, image::Rgb([24, 26, 30]));
         // the eyes are darker than the cheeks
-        let eye = crate::sample::project([-3.0, 2.5, 0.0]);
-        let cheek = crate::sample::project([-4.0, -1.5, 0.0]);
+        let eye = face.camera.project([-3.0, 2.5, 0.0]);
+        let cheek = face.camera.project([-4.0, -1.5, 0.0]);
         let lum = |p: [f64; 2]| {
             img.get_pixel(p[0] as u32, p[1] as u32)
                 .0

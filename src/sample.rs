@@ -1,19 +1,29 @@
-//! The built-in sample: a procedural face with 16 features, its neutral 2D
-//! layout and a scripted expression clip.
+//! The built-in samples: a real face (ICT-FaceKit's neutral face, MIT) and
+//! a procedural face of any resolution, each with its 16 features, a sample
+//! camera, a skin texture and a scripted expression clip (optionally with
+//! head motion).
 //!
-//! The face is a height field over an ellipse (mesh units ≈ cm, y up, looking
-//! down +Z): a dome with eye sockets, a brow ridge, a nose with alae, lips
-//! and a mouth slit (the lower lip's vertices are copies of the upper lip's,
-//! slightly below, so the slit opens). The triangulation is a jittered grid
-//! with random diagonals: irregular, so the dual operator is not
-//! 3-colourable (spec §2.1). Resolution is configurable for benchmarks.
+//! * `{"sample": "face"}` is [`SampleFace::ict`]: 11,248 vertices, the face
+//!   and head of ICT-FaceKit's generic neutral mesh, triangulated, with
+//!   eye openings and a mouth slit (`assets/ict-facekit/`, with its notice).
+//!   Units are about cm, y up, looking down +Z.
+//! * `{"sample": "procedural", "vertices": N}` is [`SampleFace::procedural`]:
+//!   a height field over an ellipse (mesh units ≈ cm, y up, looking down +Z):
+//!   a dome with eye sockets, a brow ridge, a nose with alae, lips and a
+//!   mouth slit (the lower lip's vertices are copies of the upper lip's,
+//!   slightly below, so the slit opens). The triangulation is a jittered
+//!   grid with random diagonals: irregular, so the dual operator is not
+//!   3-colourable (spec §2.1). Resolution is configurable for benchmarks.
 //!
 //! Feature order (R = the subject's right = mesh −X): brow R outer, brow R
 //! inner, brow L inner, brow L outer, eye R outer, eye R inner, eye L inner,
 //! eye L outer, nose tip, nose R ala, nose L ala, subnasale, mouth R corner,
 //! mouth L corner, upper lip centre, lower lip centre (on the outer lip
-//! contour, iBUG points 51 and 57). Mouth corners are
-//! features 12 and 13.
+//! contour, iBUG points 51 and 57). Mouth corners are features 12 and 13.
+//!
+//! The skin ([`Skin`]) is placed from the features, so both faces get dark
+//! eyes, brows, nostrils, lips and mouth corners where their features are,
+//! over a freckle-scale texture that gives every tracking window structure.
 
 use crate::mesh::Mesh;
 
@@ -45,20 +55,88 @@ pub const FEATURE_NAMES: [&str; 16] = [
     "lower_lip",
 ];
 
+/// The ICT-FaceKit face (OBJ text), compiled in.
+pub const ICT_FACE_OBJ: &str = include_str!("../assets/ict-facekit/face_neutral_tri.obj");
+/// The 16 features on the ICT face (vertex ids, in [`FEATURE_NAMES`] order).
+pub const ICT_FEATURES: [usize; 16] = [
+    268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518,
+];
+
 const HALF_W: f64 = 7.5;
 const HALF_H: f64 = 10.0;
 const MOUTH_Y: f64 = -4.6;
 const MOUTH_HALF: f64 = 2.5;
+/// Mouth width the scripted clip's displacements are written for, mesh units.
+const CLIP_MOUTH_WIDTH: f64 = 2.0 * MOUTH_HALF;
 
-/// A generated face.
+/// Which built-in sample face.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SampleKind {
+    /// The ICT-FaceKit face, `{"sample": "face"}`.
+    Face,
+    /// The procedural face, `{"sample": "procedural"}`.
+    Procedural,
+}
+
+impl SampleKind {
+    /// Parses a sample name (`face`, `procedural`).
+    pub fn parse(name: &str) -> Option<SampleKind> {
+        match name {
+            "face" => Some(SampleKind::Face),
+            "procedural" => Some(SampleKind::Procedural),
+            _ => None,
+        }
+    }
+
+    /// The sample's name in the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            SampleKind::Face => "face",
+            SampleKind::Procedural => "procedural",
+        }
+    }
+}
+
+/// The sample camera: orthographic, looking down −Z from +Z, image y down.
+/// Mesh point `centre` (x, y) lands on the image centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleCamera {
+    /// Pixels per mesh unit.
+    pub px_per_unit: f64,
+    /// Mesh (x, y) at the image centre, mesh units.
+    pub centre: [f64; 2],
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+}
+
+impl SampleCamera {
+    /// Mesh point (mesh units, y up) to image pixels (y down).
+    pub fn project(&self, p: [f64; 3]) -> [f64; 2] {
+        [
+            f64::from(self.width) / 2.0 + (p[0] - self.centre[0]) * self.px_per_unit,
+            f64::from(self.height) / 2.0 - (p[1] - self.centre[1]) * self.px_per_unit,
+        ]
+    }
+}
+
+/// A generated or built-in face.
 #[derive(Debug, Clone)]
 pub struct SampleFace {
-    /// The mesh (with UVs from the orthographic front projection).
+    /// Which sample this is.
+    pub kind: SampleKind,
+    /// The mesh (with UVs from the orthographic front projection for the
+    /// procedural face; the ICT face carries none).
     pub mesh: Mesh,
     /// The 16 feature vertex indices.
     pub features: Vec<usize>,
     /// The features on the neutral sample image, pixels (y down).
     pub reference_points: Vec<[f64; 2]>,
+    /// The camera of the sample images.
+    pub camera: SampleCamera,
+    /// The skin texture, placed from the features.
+    pub skin: Skin,
 }
 
 fn gauss(x: f64, y: f64, cx: f64, cy: f64, sx: f64, sy: f64) -> f64 {
@@ -89,17 +167,10 @@ impl Rng {
     }
 }
 
-/// Orthographic sample camera: mesh `(x, y)` to image pixels (y down).
-pub fn project(p: [f64; 3]) -> [f64; 2] {
-    [
-        IMAGE_WIDTH as f64 / 2.0 + p[0] * PIXELS_PER_UNIT,
-        IMAGE_HEIGHT as f64 / 2.0 - p[1] * PIXELS_PER_UNIT,
-    ]
-}
-
 impl SampleFace {
-    /// Builds a face with about `target_vertices` vertices (at least ~500).
-    pub fn new(target_vertices: usize) -> SampleFace {
+    /// Builds the procedural face with about `target_vertices` vertices (at
+    /// least ~500).
+    pub fn procedural(target_vertices: usize) -> SampleFace {
         let target = target_vertices.max(500) as f64;
         let h = (std::f64::consts::PI * HALF_W * HALF_H / target).sqrt();
         let nx = (2.0 * HALF_W / h).ceil() as i64 + 1;
@@ -222,16 +293,87 @@ impl SampleFace {
                 ]
             })
             .collect();
-        let reference_points = features.iter().map(|&f| project(positions[f])).collect();
-        SampleFace {
-            mesh: Mesh {
+        SampleFace::assemble(
+            SampleKind::Procedural,
+            Mesh {
                 positions,
                 triangles,
                 uvs: Some(uvs),
             },
             features,
+            [0.0, 0.0],
+        )
+    }
+
+    /// The ICT-FaceKit neutral face with its 16 features (parsed from the
+    /// compiled-in OBJ; a few milliseconds).
+    ///
+    /// # Errors
+    /// Only if the compiled-in asset were broken (a test parses it).
+    pub fn ict() -> Result<SampleFace, crate::mesh::MeshError> {
+        let mesh = crate::mesh::obj::parse(ICT_FACE_OBJ.as_bytes(), &Default::default())?;
+        mesh.validate(&Default::default())?;
+        let features = ICT_FEATURES.to_vec();
+        // frame the face: brows to chin, centred between the eyes and mouth
+        let ys: Vec<f64> = features.iter().map(|&f| mesh.positions[f][1]).collect();
+        let (lo, hi) = ys
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &y| {
+                (a.min(y), b.max(y))
+            });
+        Ok(SampleFace::assemble(
+            SampleKind::Face,
+            mesh,
+            features,
+            [0.0, 0.5 * (lo + hi) - 1.0],
+        ))
+    }
+
+    fn assemble(
+        kind: SampleKind,
+        mesh: Mesh,
+        features: Vec<usize>,
+        centre: [f64; 2],
+    ) -> SampleFace {
+        let camera = SampleCamera {
+            px_per_unit: PIXELS_PER_UNIT,
+            centre,
+            width: IMAGE_WIDTH,
+            height: IMAGE_HEIGHT,
+        };
+        let rest: Vec<[f64; 3]> = features.iter().map(|&f| mesh.positions[f]).collect();
+        let skin = Skin::from_features(&rest);
+        let reference_points = rest.iter().map(|&p| camera.project(p)).collect();
+        SampleFace {
+            kind,
+            mesh,
+            features,
             reference_points,
+            camera,
+            skin,
         }
+    }
+
+    /// Width of the mouth (distance of the mouth corners), mesh units.
+    pub fn mouth_width(&self) -> f64 {
+        let [a, b] = MOUTH_CORNERS.map(|k| self.mesh.positions[self.features[k]]);
+        crate::geom::norm(crate::geom::sub(a, b))
+    }
+
+    /// The scripted clip's feature displacements at `t` seconds
+    /// ([`clip_displacements`]), scaled to this face's mouth width.
+    pub fn clip_displacements(&self, t: f64) -> Vec<[f64; 3]> {
+        let s = self.mouth_width() / CLIP_MOUTH_WIDTH;
+        clip_displacements(t)
+            .into_iter()
+            .map(|d| d.map(|x| x * s))
+            .collect()
+    }
+
+    /// Renders the face at `positions` (upload order, mesh units) with its
+    /// skin and camera.
+    pub fn render(&self, positions: &[[f64; 3]]) -> image::RgbImage {
+        crate::render::render(&self.mesh, positions, &|p| self.skin.at(p), &self.camera)
     }
 }
 
@@ -242,8 +384,13 @@ impl SampleFace {
     pub fn clip_points(&self, t: f64) -> Vec<[f64; 2]> {
         self.reference_points
             .iter()
-            .zip(clip_displacements(t))
-            .map(|(r, d)| [r[0] + d[0] * PIXELS_PER_UNIT, r[1] - d[1] * PIXELS_PER_UNIT])
+            .zip(self.clip_displacements(t))
+            .map(|(r, d)| {
+                [
+                    r[0] + d[0] * self.camera.px_per_unit,
+                    r[1] - d[1] * self.camera.px_per_unit,
+                ]
+            })
             .collect()
     }
 }
@@ -272,44 +419,115 @@ fn value_noise(x: f64, y: f64, cell: f64, seed: u64) -> f64 {
     a + s(fy) * (b - a)
 }
 
-/// The sample face's skin (linear RGB, 0–1) at a rest position: a skin tone
-/// with freckle-scale texture everywhere (so every feature window has
-/// structure), dark eyes and eyebrows, dark nostrils, red lips with dark
-/// corners.
-pub fn skin(p: [f64; 3]) -> [f32; 3] {
-    let (x, y) = (p[0], p[1]);
-    let fine = value_noise(x, y, 0.22, 1) - 0.5;
-    let mid = value_noise(x, y, 0.6, 2) - 0.5;
-    let mut c = [0.86, 0.66, 0.55].map(|v: f64| v * (1.0 + 0.45 * fine + 0.25 * mid));
-    let mut darken = |amount: f64, tint: [f64; 3]| {
-        for k in 0..3 {
-            c[k] = c[k] * (1.0 - amount) + tint[k] * amount;
-        }
-    };
-    for sx in [-1.0, 1.0] {
-        let eye = ((x - 3.0 * sx) / 1.3).powi(2) + ((y - 2.5) / 0.45).powi(2);
-        if eye < 1.0 {
-            darken(0.85 * (1.0 - eye).sqrt(), [0.12, 0.09, 0.08]);
-        }
-        let brow = ((x - 3.0 * sx) / 1.8).powi(2)
-            + ((y - 4.25 + 0.08 * (x - 3.0 * sx).powi(2)) / 0.22).powi(2);
-        if brow < 1.0 {
-            darken(0.8, [0.2, 0.13, 0.09]);
-        }
-        let nostril = ((x - 0.75 * sx) / 0.3).powi(2) + ((y + 1.85) / 0.18).powi(2);
-        if nostril < 1.0 {
-            darken(0.8, [0.15, 0.07, 0.06]);
-        }
-        let corner = ((x - MOUTH_HALF * sx) / 0.35).powi(2) + ((y - MOUTH_Y) / 0.25).powi(2);
-        if corner < 1.0 {
-            darken(0.7, [0.25, 0.08, 0.08]);
+/// A face's skin texture (linear RGB, 0–1) as a function of the rest
+/// position: a skin tone with freckle-scale texture everywhere (so every
+/// feature window has structure), dark eyes and eyebrows, dark nostrils, red
+/// lips with dark corners, all placed from the 16 features' rest positions
+/// and sized by the mouth width.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Skin {
+    /// Length scale: mouth width ÷ 5, so the procedural face has scale 1.
+    scale: f64,
+    /// Eye ellipses: centre and half axes (x, y), mesh units.
+    eyes: [([f64; 2], [f64; 2]); 2],
+    /// Brows: inner and outer ends (x, y).
+    brows: [([f64; 2], [f64; 2]); 2],
+    /// Nostril centres (x, y).
+    nostrils: [[f64; 2]; 2],
+    /// Mouth corners (x, y).
+    corners: [[f64; 2]; 2],
+    /// Lip ellipse: centre and half axes.
+    lips: ([f64; 2], [f64; 2]),
+}
+
+impl Skin {
+    /// Places the texture from the 16 features' rest positions (mesh units,
+    /// [`FEATURE_NAMES`] order).
+    pub fn from_features(f: &[[f64; 3]]) -> Skin {
+        let xy = |k: usize| f.get(k).map_or([0.0, 0.0], |p| [p[0], p[1]]);
+        let mid = |a: [f64; 2], b: [f64; 2]| [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])];
+        let half =
+            |a: [f64; 2], b: [f64; 2]| 0.5 * ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        let (mr, ml) = (xy(12), xy(13));
+        let scale = (2.0 * half(mr, ml) / CLIP_MOUTH_WIDTH).max(1e-3);
+        let eye = |outer: usize, inner: usize| {
+            let h = half(xy(outer), xy(inner));
+            (mid(xy(outer), xy(inner)), [1.08 * h, 0.375 * h])
+        };
+        let sub = xy(11);
+        let nostril = |ala: [f64; 2]| {
+            [
+                0.58 * ala[0] + 0.42 * sub[0],
+                0.5 * (ala[1] + sub[1]) - 0.1 * scale,
+            ]
+        };
+        let (upper, lower) = (xy(14), xy(15));
+        let lip_centre = [0.5 * (mr[0] + ml[0]), 0.5 * (upper[1] + lower[1])];
+        Skin {
+            scale,
+            eyes: [eye(4, 5), eye(7, 6)],
+            brows: [(xy(1), xy(0)), (xy(2), xy(3))],
+            nostrils: [nostril(xy(9)), nostril(xy(10))],
+            corners: [mr, ml],
+            lips: (
+                lip_centre,
+                [
+                    half(mr, ml) + 0.2 * scale,
+                    (0.46 * (upper[1] - lower[1]).abs()).max(0.3 * scale),
+                ],
+            ),
         }
     }
-    let lips = (x / (MOUTH_HALF + 0.2)).powi(2) + ((y - MOUTH_Y) / 0.6).powi(2);
-    if lips < 1.0 {
-        darken(0.5, [0.72, 0.25, 0.27]);
+
+    /// The colour at rest position `p` (mesh units).
+    pub fn at(&self, p: [f64; 3]) -> [f32; 3] {
+        let (x, y) = (p[0], p[1]);
+        let s = self.scale;
+        let fine = value_noise(x, y, 0.22 * s, 1) - 0.5;
+        let mid = value_noise(x, y, 0.6 * s, 2) - 0.5;
+        let mut c = [0.86, 0.66, 0.55].map(|v: f64| v * (1.0 + 0.45 * fine + 0.25 * mid));
+        let mut darken = |amount: f64, tint: [f64; 3]| {
+            for k in 0..3 {
+                c[k] = c[k] * (1.0 - amount) + tint[k] * amount;
+            }
+        };
+        let ellipse = |centre: [f64; 2], half: [f64; 2]| {
+            ((x - centre[0]) / half[0]).powi(2) + ((y - centre[1]) / half[1]).powi(2)
+        };
+        for (centre, half) in self.eyes {
+            let e = ellipse(centre, half);
+            if e < 1.0 {
+                darken(0.85 * (1.0 - e).sqrt(), [0.12, 0.09, 0.08]);
+            }
+        }
+        for (inner, outer) in self.brows {
+            // an arched band through both ends, 10 % past each
+            let (dx, dy) = (outer[0] - inner[0], outer[1] - inner[1]);
+            let len2 = (dx * dx + dy * dy).max(1e-12);
+            let t = ((x - inner[0]) * dx + (y - inner[1]) * dy) / len2;
+            if (-0.1..=1.1).contains(&t) {
+                let u = 2.0 * t - 1.0;
+                let line_y = inner[1] + t * dy + 0.25 * s * (1.0 - u * u);
+                if (y - line_y).abs() < 0.22 * s {
+                    darken(0.8, [0.2, 0.13, 0.09]);
+                }
+            }
+        }
+        for n in self.nostrils {
+            if ellipse(n, [0.3 * s, 0.18 * s]) < 1.0 {
+                darken(0.8, [0.15, 0.07, 0.06]);
+            }
+        }
+        for m in self.corners {
+            if ellipse(m, [0.35 * s, 0.25 * s]) < 1.0 {
+                darken(0.7, [0.25, 0.08, 0.08]);
+            }
+        }
+        if ellipse(self.lips.0, self.lips.1) < 1.0 {
+            darken(0.5, [0.72, 0.25, 0.27]);
+        }
+        c.map(|v| v as f32)
     }
-    c.map(|v| v as f32)
 }
 
 fn bump(t: f64, start: f64, len: f64) -> f64 {
@@ -363,7 +581,7 @@ mod tests {
     #[test]
     fn height_field_has_no_folded_triangle_at_any_resolution() {
         for n in [600, 5000, 40_000] {
-            let f = SampleFace::new(n);
+            let f = SampleFace::procedural(n);
             for t in &f.mesh.triangles {
                 let v = t.map(|i| f.mesh.positions[i as usize]);
                 let nz = (v[1][0] - v[0][0]) * (v[2][1] - v[0][1])
@@ -377,8 +595,30 @@ mod tests {
     }
 
     #[test]
+    fn the_ict_face_loads_framed_with_dark_eyes_and_lips() {
+        let f = SampleFace::ict().unwrap();
+        assert_eq!(f.mesh.positions.len(), 11_248);
+        assert_eq!(f.kind, SampleKind::Face);
+        for p in &f.reference_points {
+            assert!(
+                p[0] > 40.0 && p[0] < 600.0 && p[1] > 40.0 && p[1] < 440.0,
+                "{p:?}"
+            );
+        }
+        assert!((f.mouth_width() - 5.07).abs() < 0.01, "{}", f.mouth_width());
+        let rest = |k: usize| f.mesh.positions[f.features[k]];
+        let lum = |c: [f32; 3]| c.iter().sum::<f32>();
+        let eye = crate::geom::scale(crate::geom::add(rest(4), rest(5)), 0.5);
+        let cheek = [rest(4)[0], rest(9)[1], 0.0];
+        assert!(lum(f.skin.at(eye)) < 0.5 * lum(f.skin.at(cheek)));
+        let lip = [0.0, 0.5 * (rest(14)[1] + rest(15)[1]), 0.0];
+        let c = f.skin.at(lip);
+        assert!(c[0] > 1.5 * c[2], "lips are red: {c:?}");
+    }
+
+    #[test]
     fn face_is_valid_irregular_and_has_distinct_features() {
-        let f = SampleFace::new(3000);
+        let f = SampleFace::procedural(3000);
         f.mesh.validate(&Default::default()).unwrap();
         let n = f.mesh.positions.len();
         assert!((2000..4500).contains(&n), "{n} vertices");
@@ -403,52 +643,117 @@ mod tests {
 /// Frames in the scripted sample clip (at 25 fps).
 pub const CLIP_FRAMES: usize = 100;
 
-/// The scripted clip solved on the sample face: per-frame vertex positions
-/// and the ground-truth image positions of the 16 features.
+/// Whether the head moves in the sample clip.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClipMotion {
+    /// The head stays still (the paper's setting).
+    #[default]
+    None,
+    /// The head turns (yaw ±20°, pitch ±8°, roll ±5°) and shifts while the
+    /// face performs the same expressions.
+    Head,
+}
+
+/// The rigid head motion of [`ClipMotion::Head`] at `t` seconds: rotation
+/// (row-major 3×3) about `pivot`, then a translation, mesh units. Identity
+/// at `t = 0`, so the reference frame is the neutral, frontal face.
+pub fn head_motion(t: f64, pivot: [f64; 3], scale: f64) -> impl Fn([f64; 3]) -> [f64; 3] {
+    use std::f64::consts::PI;
+    let yaw = 20f64.to_radians() * (2.0 * PI * t / CLIP_SECONDS).sin();
+    let pitch = 8f64.to_radians() * (2.0 * PI * t / 2.5).sin();
+    let roll = 5f64.to_radians() * (2.0 * PI * t / 3.2).sin();
+    let shift = [
+        1.2 * scale * (2.0 * PI * t / 3.0).sin(),
+        0.5 * scale * (2.0 * PI * t / 2.0).sin(),
+        0.0,
+    ];
+    let r = nalgebra::Rotation3::from_euler_angles(pitch, yaw, roll);
+    move |p: [f64; 3]| {
+        let q = r * nalgebra::Vector3::from(crate::geom::sub(p, pivot));
+        [
+            q.x + pivot[0] + shift[0],
+            q.y + pivot[1] + shift[1],
+            q.z + pivot[2] + shift[2],
+        ]
+    }
+}
+
+/// The scripted clip solved on a sample face: per-frame vertex positions
+/// (with the head motion applied, if any) and the ground-truth image
+/// positions of the 16 features.
 #[derive(Debug, Clone)]
 pub struct SampleClip {
     /// The face (rest mesh, features, reference layout).
     pub face: std::sync::Arc<SampleFace>,
+    /// Whether the head moves.
+    pub motion: ClipMotion,
     frames: Vec<Vec<[f32; 3]>>,
     /// Per frame, the features projected by the sample camera, pixels.
     pub points: Vec<Vec<[f64; 2]>>,
 }
 
 impl SampleClip {
-    /// Solves the [`CLIP_FRAMES`] frames of [`clip_displacements`] on `face`
-    /// (warm-chained, default options).
+    /// Solves the [`CLIP_FRAMES`] frames of the face's scripted
+    /// displacements (warm-chained, default options, automatic anchors),
+    /// then applies the head motion.
     ///
     /// # Errors
-    /// A deformation error (not expected for the generated face).
-    pub fn new(face: std::sync::Arc<SampleFace>) -> Result<SampleClip, crate::deform::DeformError> {
-        let session = crate::deform::DeformationSession::new(
+    /// A deformation error (not expected for the built-in faces).
+    pub fn new(
+        face: std::sync::Arc<SampleFace>,
+        motion: ClipMotion,
+    ) -> Result<SampleClip, crate::deform::DeformError> {
+        let options = crate::deform::DeformOptions::default();
+        let rest: Vec<[f64; 3]> = face
+            .features
+            .iter()
+            .map(|&f| face.mesh.positions[f])
+            .collect();
+        let anchors = crate::deform::anchors::auto_anchors(
             &face.mesh,
             &face.features,
-            &[],
-            Default::default(),
-        )?;
+            &rest,
+            crate::deform::anchors::AUTO_ANCHOR_FACTOR,
+            options.weld_tolerance,
+        );
+        let session =
+            crate::deform::DeformationSession::new(&face.mesh, &face.features, &anchors, options)?;
         let disps: Vec<Vec<[f64; 3]>> = (0..CLIP_FRAMES)
-            .map(|k| clip_displacements(k as f64 / 25.0))
+            .map(|k| face.clip_displacements(k as f64 / 25.0))
             .collect();
         let threads = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);
         let solved = crate::animation::solve_clip(&session, &disps, threads)?;
-        let points = solved
-            .iter()
-            .map(|f| {
+        // the head turns about a point behind the nose, at the neck's depth
+        let n = rest.len().max(1) as f64;
+        let c = rest.iter().fold([0.0; 3], |a, p| {
+            crate::geom::add(a, crate::geom::scale(*p, 1.0 / n))
+        });
+        let s = face.mouth_width() / CLIP_MOUTH_WIDTH;
+        let pivot = [c[0], c[1] - 2.0 * s, c[2] - 8.0 * s];
+        let mut points = Vec::with_capacity(CLIP_FRAMES);
+        let mut frames = Vec::with_capacity(CLIP_FRAMES);
+        for (k, f) in solved.into_iter().enumerate() {
+            let posed: Vec<[f64; 3]> = match motion {
+                ClipMotion::None => f.positions,
+                ClipMotion::Head => {
+                    let m = head_motion(k as f64 / 25.0, pivot, s);
+                    f.positions.into_iter().map(m).collect()
+                }
+            };
+            points.push(
                 face.features
                     .iter()
-                    .map(|&i| project(f.positions[i]))
-                    .collect()
-            })
-            .collect();
-        let frames = solved
-            .into_iter()
-            .map(|f| f.positions.iter().map(|p| p.map(|x| x as f32)).collect())
-            .collect();
+                    .map(|&i| face.camera.project(posed[i]))
+                    .collect(),
+            );
+            frames.push(posed.iter().map(|p| p.map(|x| x as f32)).collect());
+        }
         Ok(SampleClip {
             face,
+            motion,
             frames,
             points,
         })
@@ -458,24 +763,12 @@ impl SampleClip {
     pub fn frame_image(&self, n: usize) -> Option<image::RgbImage> {
         let f = self.frames.get(n)?;
         let pos: Vec<[f64; 3]> = f.iter().map(|p| p.map(f64::from)).collect();
-        Some(crate::render::render(
-            &self.face.mesh,
-            &pos,
-            &skin,
-            IMAGE_WIDTH,
-            IMAGE_HEIGHT,
-        ))
+        Some(self.face.render(&pos))
     }
 
     /// Renders the neutral face (the reference frame).
     pub fn reference_image(&self) -> image::RgbImage {
-        crate::render::render(
-            &self.face.mesh,
-            &self.face.mesh.positions,
-            &skin,
-            IMAGE_WIDTH,
-            IMAGE_HEIGHT,
-        )
+        self.face.render(&self.face.mesh.positions)
     }
 }
 

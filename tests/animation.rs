@@ -93,7 +93,7 @@ fn max_gap(a: &[[f64; 3]], b: &[f64]) -> f64 {
 #[tokio::test]
 async fn both_encodings_replay_the_solved_frames_and_validate() {
     let s = start(small()).await;
-    let face = SampleFace::new(2000);
+    let face = SampleFace::procedural(2000);
     let id = s.sample().await;
     let n = face.mesh.positions.len();
     let frames = clip(&face, 30);
@@ -234,7 +234,7 @@ fn game_asset(face: &SampleFace) -> Vec<u8> {
 #[tokio::test]
 async fn uploaded_game_asset_keeps_its_materials_and_meshes() {
     let s = start(small()).await;
-    let face = SampleFace::new(1500);
+    let face = SampleFace::procedural(1500);
     let asset = game_asset(&face);
     assert_valid(&asset, "test asset");
     let config = json!({"features": face.features, "mouth_corners": [12, 13], "reference_points": face.reference_points});
@@ -352,7 +352,7 @@ async fn clip_limits_are_413() {
     })
     .await;
     let id = s.sample().await;
-    let face = SampleFace::new(2000);
+    let face = SampleFace::procedural(2000);
     let r = animate(
         &s,
         &id,
@@ -383,7 +383,7 @@ async fn clip_limits_are_413() {
 
 #[test]
 fn the_validator_check_can_fail() {
-    let face = SampleFace::new(600);
+    let face = SampleFace::procedural(600);
     let mut glb = visage::gltf_out::mesh_glb(&face.mesh, &face.mesh.positions);
     // point the index accessor past the end of its buffer view
     let parsed = gltf::binary::Glb::from_slice(&glb).unwrap();

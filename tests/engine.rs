@@ -7,7 +7,7 @@ use visage::mesh::{self, Mesh, MeshError, MeshFormat, MeshLimits};
 use visage::sample::{self, SampleFace};
 
 fn face() -> SampleFace {
-    SampleFace::new(2500)
+    SampleFace::procedural(2500)
 }
 
 fn max_dist(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {

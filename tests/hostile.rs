@@ -114,7 +114,7 @@ async fn dropped_waiting_requests_do_not_wedge_the_queue() {
         let slow = tokio::spawn(async move {
             client
                 .post(url)
-                .json(&json!({"sample": "face"}))
+                .json(&json!({"sample": "procedural"}))
                 .send()
                 .await
                 .map(|r| r.status().as_u16())
@@ -128,7 +128,7 @@ async fn dropped_waiting_requests_do_not_wedge_the_queue() {
         for _ in 0..4 {
             let _ = impatient
                 .post(s.url("/v1/sessions"))
-                .json(&json!({"sample": "face"}))
+                .json(&json!({"sample": "procedural"}))
                 .send()
                 .await;
         }
@@ -139,7 +139,7 @@ async fn dropped_waiting_requests_do_not_wedge_the_queue() {
     let r = s
         .client
         .post(s.url("/v1/sessions"))
-        .json(&json!({"sample": "face"}))
+        .json(&json!({"sample": "procedural"}))
         .send()
         .await
         .unwrap();

@@ -49,11 +49,11 @@ async fn health_ready_metrics_openapi() {
 #[tokio::test]
 async fn session_lifecycle_and_every_output_format() {
     let s = start(small()).await;
-    let face = SampleFace::new(2000);
+    let face = SampleFace::procedural(2000);
     let r = s
         .client
         .post(s.url("/v1/sessions"))
-        .json(&json!({"sample": "face"}))
+        .json(&json!({"sample": "procedural"}))
         .send()
         .await
         .unwrap();
@@ -91,7 +91,7 @@ async fn session_lifecycle_and_every_output_format() {
     // the clip's smile also lifts the eye corners and alae a little, which
     // the head-pose fit partly reads as head motion, hence 1e-2, 2 % of the
     // displacement)
-    let d = visage::sample::clip_displacements(0.6);
+    let d = face.clip_displacements(0.6);
     let f12 = face.features[12];
     let target = face.mesh.positions[f12][0] + d[12][0];
     assert!(
@@ -164,7 +164,7 @@ fn obj_text(face: &SampleFace) -> String {
 #[tokio::test]
 async fn multipart_obj_and_glb_round_trip() {
     let s = start(small()).await;
-    let face = SampleFace::new(1500);
+    let face = SampleFace::procedural(1500);
     let config = json!({"features": face.features, "mouth_corners": [12, 13], "reference_points": face.reference_points});
     // OBJ
     let form = reqwest::multipart::Form::new()
@@ -378,7 +378,7 @@ async fn queue_full_gives_503_with_retry_after() {
     let r = s
         .client
         .post(s.url("/v1/sessions"))
-        .json(&json!({"sample": "face"}))
+        .json(&json!({"sample": "procedural"}))
         .send()
         .await
         .unwrap();
@@ -394,7 +394,7 @@ async fn eviction_says_so() {
         ..small()
     })
     .await;
-    let (_, v) = probe.create(json!({"sample": "face"})).await;
+    let (_, v) = probe.create(json!({"sample": "procedural"})).await;
     let bytes = v["session_bytes"].as_u64().unwrap() as usize;
     let s = start(Config {
         max_session_bytes: bytes * 3 / 2,
@@ -437,7 +437,7 @@ async fn big_build_does_not_block_health() {
     let build = tokio::spawn(async move {
         client
             .post(url)
-            .json(&json!({"sample": "face"}))
+            .json(&json!({"sample": "procedural"}))
             .send()
             .await
             .unwrap()
@@ -469,7 +469,7 @@ async fn big_build_does_not_block_health() {
 async fn concurrent_frames_on_one_session() {
     let s = start(small()).await;
     let id = s.sample().await;
-    let face = SampleFace::new(2000);
+    let face = SampleFace::procedural(2000);
     let mut tasks = Vec::new();
     for k in 0..8 {
         let client = s.client.clone();

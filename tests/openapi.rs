@@ -186,7 +186,9 @@ fn real_responses_match_the_schemas() {
         })
         .await;
         let s = spec();
-        let (_, summary) = srv.create(serde_json::json!({"sample": "face"})).await;
+        let (_, summary) = srv
+            .create(serde_json::json!({"sample": "procedural"}))
+            .await;
         check(
             &s,
             &s["components"]["schemas"]["SessionSummary"],

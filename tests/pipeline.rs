@@ -12,7 +12,7 @@ use visage::pose::{Camera, rotation_angle};
 use visage::sample::{self, SampleFace};
 
 fn face() -> SampleFace {
-    SampleFace::new(2500)
+    SampleFace::procedural(2500)
 }
 
 #[derive(Clone, Copy)]

@@ -47,12 +47,12 @@ async fn new_track(s: &Server, id: &str) -> String {
 async fn tracking_the_sample_clip_follows_the_ground_truth() {
     let s = start(small()).await;
     let id = s.sample().await;
-    let truth: Value = s.get_json("/v1/samples/face/points").await;
+    let truth: Value = s.get_json("/v1/samples/procedural/points").await;
     assert_eq!(truth["frames"], 100);
     let track = new_track(&s, &id).await;
     let (mut sum, mut count) = (0.0, 0);
     for n in 0..30 {
-        let img = png(&s, &format!("/v1/samples/face/frames/{n}.png")).await;
+        let img = png(&s, &format!("/v1/samples/procedural/frames/{n}.png")).await;
         let r = post_image(&s, &id, &track, img, "application/json").await;
         assert_eq!(r.status(), 200);
         let v: Value = r.json().await.unwrap();
@@ -189,7 +189,7 @@ async fn batches_order_and_errors() {
         .unwrap();
     assert_eq!(r.status(), 415);
     // a session without a reference image cannot track
-    let (_, v) = s.create(json!({"sample": "face", "features": [0, 1], "mouth_corners": [0, 1], "reference_points": [[0, 0], [10, 0]]})).await;
+    let (_, v) = s.create(json!({"sample": "procedural", "features": [0, 1], "mouth_corners": [0, 1], "reference_points": [[0, 0], [10, 0]]})).await;
     let r = s
         .client
         .post(s.url(&format!(
@@ -219,21 +219,21 @@ async fn batches_order_and_errors() {
     );
     assert_eq!(
         s.client
-            .get(s.url("/v1/samples/face/frames/100.png"))
+            .get(s.url("/v1/samples/procedural/frames/100.png"))
             .send()
             .await
             .unwrap()
             .status(),
         404
     );
-    let reference = png(&s, "/v1/samples/face/reference.png").await;
+    let reference = png(&s, "/v1/samples/procedural/reference.png").await;
     assert!(reference.starts_with(b"\x89PNG"));
 }
 
 async fn futures_frames(s: &Server, n: usize) -> Vec<Vec<u8>> {
     let mut v = Vec::new();
     for k in 0..n {
-        v.push(png(s, &format!("/v1/samples/face/frames/{k}.png")).await);
+        v.push(png(s, &format!("/v1/samples/procedural/frames/{k}.png")).await);
     }
     v
 }

@@ -17,10 +17,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
-/// ICT-FaceKit vertex ids of the 16 features (shared/data manifest order).
-pub const ICT_FEATURES: [usize; 16] = [
-    268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518,
-];
+pub use crate::sample::ICT_FEATURES;
 /// MediaPipe canonical-face vertex ids of the 16 features.
 pub const MEDIAPIPE_FEATURES: [usize; 16] = [
     70, 107, 336, 300, 33, 133, 362, 263, 1, 129, 358, 2, 61, 291, 0, 17,
@@ -290,7 +287,7 @@ fn table(rows: &[Row]) -> String {
 /// size and largest vertex error of both encodings.
 pub fn animation_table(vertices: usize, frames: usize) -> String {
     use crate::animation::{MorphSet, solve_clip};
-    let face = SampleFace::new(vertices);
+    let face = SampleFace::procedural(vertices);
     let Ok(session) =
         DeformationSession::new(&face.mesh, &face.features, &[], DeformOptions::default())
     else {
@@ -349,8 +346,8 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
 /// decode times, and accuracy on the rendered sample clip against ground truth.
 pub fn tracking_table() -> String {
     use crate::track::{GrayImage, PointStatus, Tracker, TrackerParams, decode};
-    let face = std::sync::Arc::new(SampleFace::new(13_000));
-    let Ok(clip) = sample::SampleClip::new(face.clone()) else {
+    let face = std::sync::Arc::new(SampleFace::procedural(13_000));
+    let Ok(clip) = sample::SampleClip::new(face.clone(), sample::ClipMotion::None) else {
         return String::new();
     };
     let mut s = String::from(
@@ -442,7 +439,7 @@ fn precision_table(sizes: &[usize]) -> String {
         "\nFactor storage and solve kernel (warm frames of the smooth clip)\n\n| mesh | factor | solve | factor MB | session MB | n×3 solve ms | frame warm med/p95 ms | solves warm (mean) |\n|---|---|---|---:|---:|---:|---:|---:|\n",
     );
     for &n in sizes {
-        let face = SampleFace::new(n);
+        let face = SampleFace::procedural(n);
         let build = |factor_precision| {
             DeformationSession::new(
                 &face.mesh,
@@ -495,7 +492,7 @@ fn ordering_table(sizes: &[usize]) -> String {
         "\nFill-reducing ordering (procedural faces up to 50k)\n\n| mesh | ordering | symbolic ms | numeric ms | factor nnz | n×3 solve ms |\n|---|---|---:|---:|---:|---:|\n",
     );
     for &n in sizes.iter().filter(|&&n| n <= 50_000) {
-        let face = SampleFace::new(n);
+        let face = SampleFace::procedural(n);
         for ordering in [Ordering::Amd, Ordering::NestedDissection] {
             let Ok(session) = DeformationSession::new(
                 &face.mesh,
@@ -638,7 +635,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     let mut rows = Vec::new();
     for &n in sizes {
         let t = Instant::now();
-        let face = SampleFace::new(n);
+        let face = SampleFace::procedural(n);
         let gen_ms = ms(t);
         match measure(
             format!("sample face {}k", n / 1000),
@@ -652,6 +649,41 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
             Err(e) => {
                 let _ = writeln!(out, "error: {e}");
             }
+        }
+    }
+    // the default sample, as a session builds it (auto anchors)
+    let t = Instant::now();
+    match SampleFace::ict() {
+        Ok(face) => {
+            let parse_ms = ms(t);
+            let rest: Vec<[f64; 3]> = face
+                .features
+                .iter()
+                .map(|&f| face.mesh.positions[f])
+                .collect();
+            let anchors = crate::deform::anchors::auto_anchors(
+                &face.mesh,
+                &face.features,
+                &rest,
+                crate::deform::anchors::AUTO_ANCHOR_FACTOR,
+                options.weld_tolerance,
+            );
+            match measure(
+                "built-in face (ICT, auto anchors)".into(),
+                face.mesh,
+                &face.features,
+                parse_ms,
+                &options,
+                &anchors,
+            ) {
+                Ok(r) => rows.push(r),
+                Err(e) => {
+                    let _ = writeln!(out, "error: {e}");
+                }
+            }
+        }
+        Err(e) => {
+            let _ = writeln!(out, "error: built-in face: {e}");
         }
     }
     for f in files {
@@ -760,15 +792,20 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
             stream.read_exact(&mut body).await.map_err(|e| e.to_string())?;
             Ok((status, body, iters, solve_ms))
         }
+        let mut out = format!("\nHTTP load: the built-in samples, {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| sample | vertices | frames | seconds | frames/s | latency median ms | latency p95 ms | solves per frame | server solve median ms |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        for (name, face) in [
+            ("procedural", SampleFace::procedural(13_000)),
+            ("face (ICT)", SampleFace::ict().map_err(|e| e.to_string())?),
+        ] {
         let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
-        let (status, body, _, _) = request(&mut s, "POST", "/v1/sessions", "application/json", r#"{"sample":"face"}"#).await?;
+        let body = serde_json::json!({"sample": face.kind.name()}).to_string();
+        let (status, body, _, _) = request(&mut s, "POST", "/v1/sessions", "application/json", &body).await?;
         if status != 201 {
             return Err(format!("create: {status} {}", String::from_utf8_lossy(&body)));
         }
         let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| e.to_string())?;
         let id = v["id"].as_str().unwrap_or("").to_string();
         let vertices = v["uploaded_vertices"].as_u64().unwrap_or(0);
-        let face = SampleFace::new(13_000);
         let per = frames / clients;
         let t = Instant::now();
         let mut tasks = Vec::new();
@@ -808,9 +845,12 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
         let n = all.len();
         let med = percentile(&mut all.clone(), 0.5);
         let p95 = percentile(&mut all, 0.95);
-        Ok(format!(
-            "\nHTTP load: sample face ({vertices} vertices), {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| frames | seconds | frames/s | latency median ms | latency p95 ms | solves per frame | server solve median ms |\n|---:|---:|---:|---:|---:|---:|---:|\n| {n} | {secs:.2} | {:.0} | {med:.2} | {p95:.2} | {mean_iters:.2} | {solve_med:.2} |\n",
+        let _ = writeln!(
+            out,
+            "| {name} | {vertices} | {n} | {secs:.2} | {:.0} | {med:.2} | {p95:.2} | {mean_iters:.2} | {solve_med:.2} |",
             n as f64 / secs
-        ))
+        );
+        }
+        Ok(out)
     })
 }

@@ -181,7 +181,7 @@ mod tests {
 
     #[test]
     fn is_a_permutation_with_fill_close_to_amd() {
-        let face = crate::sample::SampleFace::new(6000);
+        let face = crate::sample::SampleFace::procedural(6000);
         let lu = crate::laplacian::uniform_rows(face.mesh.positions.len(), &face.mesh.triangles);
         // upper triangle of L_uᵀL_u + I (2-ring pattern, SPD)
         let m = &(&lu.transpose_view().to_csr() * &lu) + &CsMat::<f64>::eye(lu.rows());

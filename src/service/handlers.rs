@@ -28,6 +28,9 @@ struct CreateRequest {
     mesh: Option<FlatMesh>,
     #[serde(default)]
     sample: Option<String>,
+    /// Vertex count of `"sample": "procedural"`.
+    #[serde(default)]
+    vertices: Option<u64>,
     #[serde(default)]
     features: Option<Vec<u64>>,
     #[serde(default)]
@@ -200,7 +203,7 @@ fn build(
         req.mesh,
         req.sample.as_deref(),
     ) {
-        (None, None, Some("face")) => {
+        (None, None, Some(_)) => {
             let face = sample
                 .clone()
                 .ok_or_else(|| ApiError::internal("sample missing"))?;
@@ -218,12 +221,6 @@ fn build(
                 .map(|m| m.map(|x| x as usize))
                 .unwrap_or(crate::sample::MOUTH_CORNERS);
             (face.mesh.clone(), None, features, reference, mouth)
-        }
-        (None, None, Some(other)) => {
-            return Err(ApiError::invalid(format!(
-                "sample = '{other}' is not a built-in sample; the only one is 'face'"
-            ))
-            .at("sample"));
         }
         (mesh_bytes, flat, None) => {
             let (mesh, gltf) = match (mesh_bytes, flat) {
@@ -318,13 +315,7 @@ fn build(
         (None, Some(face))
             if req.sample.is_some() && req.features.is_none() && req.landmarks.is_none() =>
         {
-            let img = crate::render::render(
-                &face.mesh,
-                &face.mesh.positions,
-                &crate::sample::skin,
-                crate::sample::IMAGE_WIDTH,
-                crate::sample::IMAGE_HEIGHT,
-            );
+            let img = face.render(&face.mesh.positions);
             Some(crate::track::GrayImage::from_rgb(&img))
         }
         _ => None,
@@ -394,6 +385,7 @@ fn build(
             .unwrap_or(0);
     let summary = json!({
         "id": id,
+        "sample": sample.as_ref().map(|f| f.kind.name()),
         "uploaded_vertices": s.uploaded_vertices,
         "welded_vertices": s.welded_vertices,
         "solve_vertices": s.solve_vertices,
@@ -615,6 +607,55 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
     })
 }
 
+/// Which built-in sample a create asks for, with the procedural face's
+/// vertex count when it differs from the configured one.
+fn sample_request(
+    req: &CreateRequest,
+    limits: &MeshLimits,
+) -> Result<Option<(crate::sample::SampleKind, Option<usize>)>, ApiError> {
+    use crate::sample::SampleKind;
+    let Some(name) = req.sample.as_deref() else {
+        return match req.vertices {
+            None => Ok(None),
+            Some(_) => Err(ApiError::invalid(
+                "vertices applies only to \"sample\": \"procedural\"",
+            )
+            .at("vertices")),
+        };
+    };
+    let kind = SampleKind::parse(name).ok_or_else(|| {
+        ApiError::invalid(format!(
+            "sample = '{name}' is not a built-in sample; they are 'face' (the ICT-FaceKit face) and 'procedural'"
+        ))
+        .at("sample")
+    })?;
+    match (kind, req.vertices) {
+        (_, None) => Ok(Some((kind, None))),
+        (SampleKind::Face, Some(_)) => Err(ApiError::invalid(
+            "vertices applies only to \"sample\": \"procedural\"; the ICT face has 11,248",
+        )
+        .at("vertices")),
+        (SampleKind::Procedural, Some(n)) => {
+            let n = usize::try_from(n).unwrap_or(usize::MAX);
+            if n < 500 {
+                return Err(ApiError::invalid(format!(
+                    "vertices = {n}: the procedural face needs at least 500"
+                ))
+                .at("vertices"));
+            }
+            // the generator lands within a few per cent of the target
+            if n.saturating_add(n / 10) > limits.max_vertices {
+                return Err(ApiError::too_large(format!(
+                    "vertices = {n} is over this server's limit of {} vertices",
+                    limits.max_vertices
+                ))
+                .at("vertices"));
+            }
+            Ok(Some((kind, Some(n))))
+        }
+    }
+}
+
 /// `POST /v1/sessions`
 pub async fn create_session(
     State(state): State<AppState>,
@@ -648,11 +689,19 @@ pub async fn create_session(
         max_vertices: state.config.max_vertices,
         max_triangles: state.config.max_vertices.saturating_mul(4),
     };
-    let sample = (plan.req.sample.as_deref() == Some("face")).then(|| state.clone());
+    let sample = sample_request(&plan.req, &limits)?;
     let st = state.clone();
     let t = std::time::Instant::now();
+    let job_state = state.clone();
     let entry = state
-        .run_job(move || build(plan, limits, sample.map(|s| s.sample())))
+        .run_job(move || {
+            let face = match sample {
+                None => None,
+                Some((kind, None)) => Some(job_state.sample(kind)?),
+                Some((_, Some(n))) => Some(Arc::new(crate::sample::SampleFace::procedural(n))),
+            };
+            build(plan, limits, face)
+        })
         .await??;
     st.metrics.build.observe(t.elapsed().as_secs_f64());
     let entry = Arc::new(entry);

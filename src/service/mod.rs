@@ -17,6 +17,7 @@ pub mod negotiate;
 pub mod store;
 mod tracks;
 
+use crate::sample::{ClipMotion, SampleClip, SampleFace, SampleKind};
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -59,7 +60,7 @@ pub struct Config {
     /// Largest response body an animation may produce, bytes.
     #[arg(long, env = "VISAGE_MAX_OUTPUT_BYTES", default_value_t = 512 << 20)]
     pub max_output_bytes: usize,
-    /// Vertex count of the built-in sample face.
+    /// Default vertex count of `{"sample": "procedural"}`.
     #[arg(long, env = "VISAGE_SAMPLE_VERTICES", default_value_t = 13_000)]
     pub sample_vertices: usize,
     /// Seconds a client has to send a request's headers (also closes idle
@@ -115,10 +116,12 @@ pub struct Shared {
     pub jobs: Arc<Semaphore>,
     /// Jobs waiting for a permit; past `max_queue` new jobs get 503.
     pub waiting: AtomicUsize,
-    /// The built-in sample face, generated on first use.
-    pub sample: OnceLock<Arc<crate::sample::SampleFace>>,
-    /// The sample clip (solved frames and ground truth), built on first use.
-    pub sample_clip: OnceLock<Arc<crate::sample::SampleClip>>,
+    /// The built-in sample faces (ICT, procedural at the configured size),
+    /// built on first use.
+    samples: [OnceLock<Arc<SampleFace>>; 2],
+    /// The sample clips (solved frames and ground truth) per face and head
+    /// motion, built on first use.
+    clips: [OnceLock<Arc<SampleClip>>; 4],
     /// Cleared when shutdown starts, so `/readyz` drains traffic.
     pub ready: AtomicBool,
 }
@@ -141,18 +144,48 @@ impl Shared {
             metrics: metrics::Metrics::default(),
             jobs: Arc::new(Semaphore::new(permits)),
             waiting: AtomicUsize::new(0),
-            sample: OnceLock::new(),
-            sample_clip: OnceLock::new(),
+            samples: Default::default(),
+            clips: Default::default(),
             ready: AtomicBool::new(true),
             config,
         })
     }
 
-    /// The sample face (built once).
-    pub fn sample(&self) -> Arc<crate::sample::SampleFace> {
-        self.sample
-            .get_or_init(|| Arc::new(crate::sample::SampleFace::new(self.config.sample_vertices)))
-            .clone()
+    /// A built-in sample face (built once; the procedural one at
+    /// `config.sample_vertices`). CPU work of up to ~100 ms on first use.
+    ///
+    /// # Errors
+    /// 500 if the compiled-in ICT asset did not parse (a test guards it).
+    pub fn sample(&self, kind: SampleKind) -> Result<Arc<SampleFace>, ApiError> {
+        let slot = &self.samples[kind as usize];
+        if let Some(f) = slot.get() {
+            return Ok(f.clone());
+        }
+        let face = match kind {
+            SampleKind::Face => SampleFace::ict().map_err(|e| {
+                ApiError::internal(format!("the built-in ICT face did not load: {e}"))
+            })?,
+            SampleKind::Procedural => SampleFace::procedural(self.config.sample_vertices),
+        };
+        Ok(slot.get_or_init(|| Arc::new(face)).clone())
+    }
+
+    /// A sample clip (built once per face and motion; CPU work of about a
+    /// second on the ICT face, so call it from a job).
+    ///
+    /// # Errors
+    /// As [`Shared::sample`], or a deformation error.
+    pub fn sample_clip(
+        &self,
+        kind: SampleKind,
+        motion: ClipMotion,
+    ) -> Result<Arc<SampleClip>, ApiError> {
+        let slot = &self.clips[kind as usize * 2 + motion as usize];
+        if let Some(c) = slot.get() {
+            return Ok(c.clone());
+        }
+        let clip = SampleClip::new(self.sample(kind)?, motion)?;
+        Ok(slot.get_or_init(|| Arc::new(clip)).clone())
     }
 
     /// Runs CPU-heavy `f` on the blocking pool once a job slot is free.
@@ -325,9 +358,9 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("delete", "/v1/sessions/{id}/tracks/{track}"),
     ("post", "/v1/sessions/{id}/tracks/{track}/frames"),
     ("post", "/v1/sessions/{id}/tracks/{track}/animation"),
-    ("get", "/v1/samples/face/reference.png"),
-    ("get", "/v1/samples/face/frames/{file}"),
-    ("get", "/v1/samples/face/points"),
+    ("get", "/v1/samples/{sample}/reference.png"),
+    ("get", "/v1/samples/{sample}/frames/{file}"),
+    ("get", "/v1/samples/{sample}/points"),
 ];
 
 /// Builds the router.
@@ -367,11 +400,14 @@ pub fn app(state: AppState) -> Router {
             post(tracks::post_track_animation),
         )
         .route(
-            "/v1/samples/face/reference.png",
+            "/v1/samples/{sample}/reference.png",
             get(tracks::sample_reference),
         )
-        .route("/v1/samples/face/frames/{file}", get(tracks::sample_frame))
-        .route("/v1/samples/face/points", get(tracks::sample_points))
+        .route(
+            "/v1/samples/{sample}/frames/{file}",
+            get(tracks::sample_frame),
+        )
+        .route("/v1/samples/{sample}/points", get(tracks::sample_points))
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,

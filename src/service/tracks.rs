@@ -231,43 +231,65 @@ fn png_response(bytes: Vec<u8>) -> Response {
     r
 }
 
-async fn clip(state: &AppState) -> Result<Arc<crate::sample::SampleClip>, ApiError> {
-    let st = state.clone();
-    state
-        .run_job(
-            move || -> Result<Arc<crate::sample::SampleClip>, ApiError> {
-                if let Some(c) = st.sample_clip.get() {
-                    return Ok(c.clone());
-                }
-                let c = Arc::new(crate::sample::SampleClip::new(st.sample())?);
-                Ok(st.sample_clip.get_or_init(|| c).clone())
-            },
-        )
-        .await?
+/// A query string as parsed by axum, or why not.
+type QueryResult<T> = Result<axum::extract::Query<T>, axum::extract::rejection::QueryRejection>;
+
+/// The parsed query, or a 400 problem naming what was wrong.
+fn query<T>(q: QueryResult<T>) -> Result<T, ApiError> {
+    q.map(|axum::extract::Query(v)| v)
+        .map_err(|err| ApiError::bad_request(format!("query string: {err}")))
 }
 
-/// `GET /v1/samples/face/reference.png`
-pub async fn sample_reference(State(state): State<AppState>) -> Result<Response, ApiError> {
-    let face = state.sample();
+/// Query of the sample clip routes: `?motion=head` turns the head.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SampleQuery {
+    /// `none` (default) or `head`.
+    #[serde(default)]
+    pub motion: crate::sample::ClipMotion,
+}
+
+fn sample_kind(name: &str) -> Result<crate::sample::SampleKind, ApiError> {
+    crate::sample::SampleKind::parse(name).ok_or_else(|| {
+        ApiError::not_found(format!(
+            "there is no built-in sample '{name}'; the samples are 'face' (the ICT-FaceKit face) and 'procedural'"
+        ))
+    })
+}
+
+async fn clip(
+    state: &AppState,
+    name: &str,
+    motion: crate::sample::ClipMotion,
+) -> Result<Arc<crate::sample::SampleClip>, ApiError> {
+    let kind = sample_kind(name)?;
+    let st = state.clone();
+    state.run_job(move || st.sample_clip(kind, motion)).await?
+}
+
+/// `GET /v1/samples/{sample}/reference.png`
+pub async fn sample_reference(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let kind = sample_kind(&name)?;
+    let st = state.clone();
     let png = state
-        .run_job(move || {
-            crate::sample::png(&crate::render::render(
-                &face.mesh,
-                &face.mesh.positions,
-                &crate::sample::skin,
-                crate::sample::IMAGE_WIDTH,
-                crate::sample::IMAGE_HEIGHT,
-            ))
+        .run_job(move || -> Result<Vec<u8>, ApiError> {
+            let face = st.sample(kind)?;
+            Ok(crate::sample::png(&face.render(&face.mesh.positions)))
         })
-        .await?;
+        .await??;
     Ok(png_response(png))
 }
 
-/// `GET /v1/samples/face/frames/{n}.png`
+/// `GET /v1/samples/{sample}/frames/{n}.png`
 pub async fn sample_frame(
     State(state): State<AppState>,
-    Path(file): Path<String>,
+    Path((name, file)): Path<(String, String)>,
+    q: QueryResult<SampleQuery>,
 ) -> Result<Response, ApiError> {
+    let q = query(q)?;
     let n: usize = file
         .strip_suffix(".png")
         .and_then(|n| n.parse().ok())
@@ -278,7 +300,7 @@ pub async fn sample_frame(
                 crate::sample::CLIP_FRAMES - 1
             ))
         })?;
-    let c = clip(&state).await?;
+    let c = clip(&state, &name, q.motion).await?;
     let png = state
         .run_job(move || c.frame_image(n).map(|i| crate::sample::png(&i)))
         .await?
@@ -286,15 +308,27 @@ pub async fn sample_frame(
     Ok(png_response(png))
 }
 
-/// `GET /v1/samples/face/points`
-pub async fn sample_points(State(state): State<AppState>) -> Result<Response, ApiError> {
-    let c = clip(&state).await?;
+/// `GET /v1/samples/{sample}/points`
+pub async fn sample_points(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    q: QueryResult<SampleQuery>,
+) -> Result<Response, ApiError> {
+    let q = query(q)?;
+    let c = clip(&state, &name, q.motion).await?;
     Ok(axum::Json(json!({
+        "sample": c.face.kind.name(),
+        "motion": match c.motion {
+            crate::sample::ClipMotion::None => "none",
+            crate::sample::ClipMotion::Head => "head",
+        },
+        "vertices": c.face.mesh.positions.len(),
         "fps": 25,
         "frames": crate::sample::CLIP_FRAMES,
-        "width": crate::sample::IMAGE_WIDTH,
-        "height": crate::sample::IMAGE_HEIGHT,
+        "width": c.face.camera.width,
+        "height": c.face.camera.height,
         "feature_names": crate::sample::FEATURE_NAMES,
+        "features": c.face.features,
         "reference_points": c.face.reference_points,
         "points": c.points,
     }))
@@ -319,11 +353,10 @@ pub struct AnimationQuery {
 pub async fn post_track_animation(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
-    query: Result<axum::extract::Query<AnimationQuery>, axum::extract::rejection::QueryRejection>,
+    q: QueryResult<AnimationQuery>,
     req: Request,
 ) -> Result<Response, ApiError> {
-    let axum::extract::Query(q) =
-        query.map_err(|err| ApiError::bad_request(format!("query string: {err}")))?;
+    let q = query(q)?;
     let accept = req
         .headers()
         .get(header::ACCEPT)

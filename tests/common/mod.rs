@@ -69,7 +69,7 @@ impl Server {
             .unwrap()
     }
     pub async fn sample(&self) -> String {
-        let (s, v) = self.create(json!({"sample": "face"})).await;
+        let (s, v) = self.create(json!({"sample": "procedural"})).await;
         assert_eq!(s, 201, "{v}");
         v["id"].as_str().unwrap().to_string()
     }
