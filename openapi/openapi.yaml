@@ -651,7 +651,7 @@ components:
         handle_weight: {type: number, description: "w_h for soft handles (default 10)."}
         anchor_weight: {type: [number, 'null'], description: "Weight of anchor rows (default: handle_weight)."}
         regularizer: {type: number, description: "epsilon of the displacement regulariser (default 1e-6)."}
-        tolerance: {type: number, description: "Convergence tolerance on the largest vertex move, fraction of the bounding-box diagonal (default 1e-5)."}
+        tolerance: {type: number, description: "Convergence tolerance, fraction of the bounding-box diagonal (default 1e-5): the largest vertex move of the last step and the estimated distance to the fixed point must both fall under it."}
         max_iterations: {type: integer, description: "Solves per frame at most (default 20)."}
         weld_tolerance: {type: number, description: "Seam welding tolerance, fraction of the diagonal (default 1e-6; 0 = identical positions only)."}
         anderson_memory: {type: integer, description: "Anderson acceleration memory (default 5; 0 = plain iteration)."}
@@ -741,6 +741,8 @@ components:
         boundary_edges: {type: integer}
         nonmanifold_edges: {type: integer}
         tolerance: {type: number, description: "Absolute tolerance, mesh units."}
+        contraction_rate: {type: number, description: "Contraction rate ρ of the plain iteration, measured at build (12 solves); the stopping test's bound on the distance to the fixed point."}
+        sample: {type: [string, 'null'], enum: [face, procedural, null], description: "The built-in sample the session was made from, if any."}
         source_format: {type: string, enum: [mesh, gltf]}
         has_reference_points: {type: boolean}
         has_reference_image: {type: boolean}
@@ -781,6 +783,7 @@ components:
             assembly_ms: {type: number}
             symbolic_ms: {type: number}
             numeric_ms: {type: number}
+            contraction_ms: {type: number}
             total_ms: {type: number}
     FrameRequest:
       type: object
@@ -838,8 +841,9 @@ components:
       properties:
         iterations: {type: integer, description: "Linear solves used."}
         max_move: {type: number, description: "Largest vertex move of the last step, mesh units."}
+        fixed_point_distance: {type: [number, 'null'], description: "Estimated distance of the answer from the fixed point, mesh units: 2·max_move·ρ/(1−ρ) with ρ the session's contraction_rate. Converged frames have it under the tolerance, so the same input gives the same answer within the tolerance whatever came before."}
         max_feature_error: {type: number, description: "Largest feature-to-target distance, mesh units."}
-        converged: {type: boolean}
+        converged: {type: boolean, description: "Both max_move and fixed_point_distance went under the tolerance before the iteration cap."}
         solve_ms: {type: number}
         head_pose: {oneOf: [{type: 'null'}, {$ref: '#/components/schemas/HeadPose'}]}
         pose_rms_px: {type: [number, 'null'], description: "Pose-fit RMS over the rigid points, pixels."}

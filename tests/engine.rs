@@ -88,6 +88,52 @@ fn f5_features_land_soft_and_hard() {
     }
 }
 
+/// History-independent answers on the real face (slow to converge): the
+/// same frame, cold, warm after other frames, and again, agree within twice
+/// the tolerance, because the stopping test bounds the distance to the
+/// fixed point with the measured contraction rate.
+#[test]
+fn answers_do_not_depend_on_history_on_the_ict_face() {
+    let f = SampleFace::ict().unwrap();
+    let rest: Vec<[f64; 3]> = f.features.iter().map(|&v| f.mesh.positions[v]).collect();
+    let anchors = visage::deform::anchors::auto_anchors(&f.mesh, &f.features, &rest, 1.0, 1e-6);
+    let s =
+        DeformationSession::new(&f.mesh, &f.features, &anchors, DeformOptions::default()).unwrap();
+    let rho = s.summary().contraction_rate;
+    assert!((0.3..0.995).contains(&rho), "contraction rate {rho}");
+    let tight = DeformationSession::new(
+        &f.mesh,
+        &f.features,
+        &anchors,
+        DeformOptions {
+            tolerance: 1e-9,
+            max_iterations: 200,
+            ..DeformOptions::default()
+        },
+    )
+    .unwrap();
+    let mut ws = Workspace::default();
+    let mut warm = None;
+    for k in [10usize, 20, 21, 22, 40, 22] {
+        let d = f.clip_displacements(k as f64 / 25.0);
+        let w = s.solve(&d, warm.as_ref(), &mut ws).unwrap();
+        let c = s.solve(&d, None, &mut Workspace::default()).unwrap();
+        let exact = tight.solve(&d, None, &mut Workspace::default()).unwrap();
+        assert!(w.stats.converged && c.stats.converged, "frame {k}");
+        for (what, fr) in [("warm", &w), ("cold", &c)] {
+            let gap = max_dist(&fr.positions, &exact.positions);
+            assert!(
+                gap <= s.tolerance(),
+                "frame {k} {what}: {gap} from the fixed point, tolerance {} (rate {rho}, {} solves)",
+                s.tolerance(),
+                fr.stats.iterations
+            );
+            assert!(fr.stats.fixed_point_distance <= s.tolerance());
+        }
+        warm = Some(w.warm);
+    }
+}
+
 #[test]
 fn warm_start_agrees_with_cold_start() {
     let f = face();

@@ -101,8 +101,9 @@ pub struct DeformOptions {
     /// `ε`, weight of the displacement regulariser `εL_uᵀL_u` (default 1e-6;
     /// forced to at least 1e-6 on 3-colourable meshes).
     pub regularizer: f64,
-    /// Convergence tolerance on the largest vertex move, as a fraction of
-    /// the bounding-box diagonal (default 1e-5).
+    /// Convergence tolerance, as a fraction of the bounding-box diagonal
+    /// (default 1e-5): both the largest vertex move of the last step and
+    /// the estimated distance to the fixed point must fall below it.
     pub tolerance: f64,
     /// Iteration cap per frame (default 20).
     pub max_iterations: usize,
@@ -336,9 +337,14 @@ pub struct FrameStats {
     pub iterations: usize,
     /// Largest vertex move of the last step, mesh units.
     pub max_move: f64,
+    /// Estimated distance of the answer from the fixed point, mesh units:
+    /// `2 · max_move · ρ/(1 − ρ)` with `ρ` the session's measured
+    /// contraction rate (a safety factor of 2, as ρ varies with the frame).
+    pub fixed_point_distance: f64,
     /// Largest distance between a feature vertex and its target, mesh units.
     pub max_feature_error: f64,
-    /// Whether `max_move` went below the tolerance before the cap.
+    /// Whether `max_move` and `fixed_point_distance` both went below the
+    /// tolerance before the iteration cap.
     pub converged: bool,
     /// Wall time of the solve, milliseconds.
     pub solve_ms: f64,

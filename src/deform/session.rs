@@ -61,6 +61,10 @@ pub struct SessionSummary {
     pub tolerance: f64,
     /// Bounding-box diagonal of the solve mesh, mesh units.
     pub diagonal: f64,
+    /// Measured contraction rate ρ of the plain iteration (0 when not
+    /// measured): frames stop when both the last step and 2ρ/(1−ρ) times it
+    /// are under the tolerance.
+    pub contraction_rate: f64,
     /// Build time breakdown, milliseconds.
     pub timings: BuildTimings,
 }
@@ -78,6 +82,8 @@ pub struct BuildTimings {
     pub symbolic_ms: f64,
     /// Numeric factorisation.
     pub numeric_ms: f64,
+    /// Measuring the iteration's contraction rate (twelve plain solves).
+    pub contraction_ms: f64,
     /// Total.
     pub total_ms: f64,
 }
@@ -142,6 +148,10 @@ pub struct DeformationSession {
     /// residual `b − M x` is computed from, row block by row block.
     residual: Option<ResidualTerms>,
     tolerance: f64,
+    /// Contraction rate of the plain iteration map, measured at build
+    /// (0 when unknown): the stopping test's bound on the distance to the
+    /// fixed point.
+    contraction: f64,
     summary: SessionSummary,
 }
 
@@ -998,16 +1008,18 @@ impl DeformationSession {
             regularizer,
             tolerance,
             diagonal,
+            contraction_rate: 0.0,
             timings: BuildTimings {
                 weld_ms,
                 operators_ms,
                 assembly_ms,
                 symbolic_ms: factor.symbolic_ms,
                 numeric_ms: factor.numeric_ms,
+                contraction_ms: 0.0,
                 total_ms: t_start.elapsed().as_secs_f64() * 1e3,
             },
         };
-        Ok(DeformationSession {
+        let mut session = DeformationSession {
             options,
             rest_upload: mesh.positions.clone(),
             solve_of_upload,
@@ -1024,8 +1036,62 @@ impl DeformationSession {
             factor,
             residual,
             tolerance,
+            contraction: 0.0,
             summary,
-        })
+        };
+        let t_rate = Instant::now();
+        session.contraction = session.measure_contraction();
+        session.summary.contraction_rate = session.contraction;
+        let rate_ms = t_rate.elapsed().as_secs_f64() * 1e3;
+        session.summary.timings.contraction_ms = rate_ms;
+        session.summary.timings.total_ms += rate_ms;
+        Ok(session)
+    }
+
+    /// Measures the contraction rate of the plain iteration map Φ: a probe
+    /// frame (every handle moved by 2 % of the diagonal, a tilt of the
+    /// handle layout plus a deterministic scatter) is iterated without
+    /// acceleration, and the rate is the mean residual ratio of the last
+    /// four of twelve steps, when the fast modes have died out. Costs twelve
+    /// solves at build.
+    fn measure_contraction(&self) -> f64 {
+        const STEPS: usize = 12;
+        let d = 0.02 * self.summary.diagonal;
+        let rest: Vec<[f64; 3]> = self.handles.iter().map(|h| h.at(&self.v0)).collect();
+        let r = rest
+            .iter()
+            .map(|p| norm(*p))
+            .fold(0.0, f64::max)
+            .max(f64::MIN_POSITIVE);
+        let probe: Vec<[f64; 3]> = rest
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let s = k as f64;
+                [
+                    d * (0.5 * (1.7 * s).sin()),
+                    d * (p[0] / r + 0.5 * (2.3 * s).cos()),
+                    d * 0.3 * (0.9 * s).sin(),
+                ]
+            })
+            .collect();
+        let mut ws = Workspace::default();
+        let mut residuals = Vec::with_capacity(STEPS);
+        if self
+            .solve_inner(&probe, None, None, &mut ws, Some((&mut residuals, STEPS)))
+            .is_err()
+            || residuals.len() < STEPS
+        {
+            return 0.0;
+        }
+        let (a, b) = (residuals[STEPS - 5], residuals[STEPS - 1]);
+        if !(a > 0.0 && b.is_finite()) {
+            return 0.0;
+        }
+        if b == 0.0 {
+            return 0.0;
+        }
+        (b / a).powf(0.25).min(0.995)
     }
 
     /// What was built.
@@ -1215,6 +1281,20 @@ impl DeformationSession {
         warm: Option<&WarmStart>,
         ws: &mut Workspace,
     ) -> Result<Frame, DeformError> {
+        self.solve_inner(displacements, present, warm, ws, None)
+    }
+
+    /// The solve; with `probe = Some((residuals, steps))` it runs exactly
+    /// `steps` plain (unaccelerated) iterations and records each step's
+    /// largest vertex move.
+    fn solve_inner(
+        &self,
+        displacements: &[[f64; 3]],
+        present: Option<&[bool]>,
+        warm: Option<&WarmStart>,
+        ws: &mut Workspace,
+        mut probe: Option<(&mut Vec<f64>, usize)>,
+    ) -> Result<Frame, DeformError> {
         let t0 = Instant::now();
         let missing_list: Vec<u32> = match present {
             Some(p) if p.len() != self.handles.len() => {
@@ -1376,6 +1456,7 @@ impl DeformationSession {
         }
         let mut iterations = 0;
         let mut max_move;
+        let mut distance;
         let mut converged = false;
         let mut x = std::mem::take(&mut ws.x);
         let mut full = std::mem::take(&mut ws.full);
@@ -1396,7 +1477,30 @@ impl DeformationSession {
                 ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
                 max_move = max_move.max(norm(d));
             }
-            if max_move < self.tolerance {
+            if let Some((residuals, steps)) = probe.as_mut() {
+                residuals.push(max_move);
+                if iterations >= *steps {
+                    distance = f64::INFINITY;
+                    break;
+                }
+                x.copy_from_slice(&ws.g);
+                continue;
+            }
+            // The answer Φ(x) is within ρ/(1−ρ)·‖Φ(x) − x‖ of the fixed
+            // point when Φ contracts at rate ρ (measured at build), so the
+            // test bounds the distance to the fixed point, not only the
+            // last step: the same input gives the same answer within the
+            // tolerance whatever the start. The rate varies a little with
+            // the frame, so the estimate carries a safety factor of 2.
+            let rho = self.contraction;
+            distance = if max_move == 0.0 {
+                0.0
+            } else if rho < 1.0 {
+                2.0 * max_move * rho / (1.0 - rho)
+            } else {
+                f64::INFINITY
+            };
+            if max_move < self.tolerance && distance < self.tolerance {
                 converged = true;
                 break;
             }
@@ -1449,6 +1553,7 @@ impl DeformationSession {
             stats: FrameStats {
                 iterations,
                 max_move,
+                fixed_point_distance: distance,
                 max_feature_error,
                 converged,
                 solve_ms: t0.elapsed().as_secs_f64() * 1e3,

@@ -198,6 +198,7 @@ pub fn stats_json(f: &RigFrame) -> Value {
     json!({
         "iterations": s.iterations,
         "max_move": s.max_move,
+        "fixed_point_distance": s.fixed_point_distance.is_finite().then_some(s.fixed_point_distance),
         "max_feature_error": s.max_feature_error,
         "converged": s.converged,
         "solve_ms": s.solve_ms,

@@ -409,6 +409,7 @@ fn build(
         "boundary_edges": s.boundary_edges,
         "nonmanifold_edges": s.nonmanifold_edges,
         "tolerance": s.tolerance,
+        "contraction_rate": s.contraction_rate,
         "source_format": if gltf.is_some() { "gltf" } else { "mesh" },
         "has_reference_points": handles.reference.is_some(),
         "has_reference_image": reference_pyramid.is_some(),

@@ -6,11 +6,16 @@
 //! 21×21 window, 3 pyramid levels above the base, 30 iterations or 0.01 px,
 //! minimum-eigenvalue threshold 1e-4 in OpenCV's units (0.1024 in true
 //! (intensity/px)² units, spec §4.5).
+//!
+//! [`correct`] re-registers points against the reference image, so tracks
+//! do not drift (see its docs).
 
+pub mod correct;
 mod image;
 mod lk;
 mod pyramid;
 
+pub use correct::{Affine, CorrectionParams, Registration};
 pub use image::{DecodeError, GrayImage, decode};
 pub use lk::{PointStatus, TrackedPoint, Tracker, TrackerParams};
 pub use pyramid::Pyramid;

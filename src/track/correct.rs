@@ -1,0 +1,365 @@
+//! Drift correction against the reference image: each point's reference
+//! patch, warped by the frame's affine motion of the face, is registered
+//! onto the current frame by inverse-compositional Lucas–Kanade (Baker &
+//! Matthews), the template-update-with-correction strategy of Matthews,
+//! Ishikawa & Baker (2004): frame-to-frame tracking gives the start, the
+//! reference template gives the answer, so the error stays bounded instead
+//! of adding up.
+//!
+//! Conventions: image pixels, y down. The affine maps reference-image
+//! coordinates to current-frame coordinates, `c = M·r + t`.
+//!
+//! * The template is the reference patch around the point's reference
+//!   position, resampled through `M⁻¹` so it looks as the face does now
+//!   (turned, scaled, shifted). Only the translation is solved for; the
+//!   template's shape comes from the affine.
+//! * Both patches are normalised to zero mean and unit variance, so the
+//!   shading changes of a turning head do not pull the point.
+//! * Two levels (half resolution, then full), window 21 by default.
+//! * Acceptance: the corrected point lies within `max_shift` pixels of the
+//!   start (default 8), and the zero-mean normalised cross-correlation of
+//!   the patches there is at least `min_score` (default 0.75). A point
+//!   whose appearance changed too much (a mouth opening) keeps its
+//!   frame-to-frame position for that frame.
+
+use super::pyramid::Pyramid;
+use serde::{Deserialize, Serialize};
+
+/// Settings of the drift correction.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CorrectionParams {
+    /// Window side, pixels (odd; default 21).
+    pub window: usize,
+    /// Pyramid levels used, from the top (default 2: half and full
+    /// resolution).
+    pub levels: usize,
+    /// Gauss–Newton iterations per level at most (default 20).
+    pub max_iterations: usize,
+    /// Largest accepted correction, pixels (default 8).
+    pub max_shift: f64,
+    /// Smallest accepted normalised cross-correlation (default 0.75).
+    pub min_score: f64,
+}
+
+impl Default for CorrectionParams {
+    fn default() -> Self {
+        Self {
+            window: 21,
+            levels: 2,
+            max_iterations: 20,
+            max_shift: 8.0,
+            min_score: 0.75,
+        }
+    }
+}
+
+/// A 2D affine map `c = m·r + t`, pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Affine {
+    /// Linear part, row-major.
+    pub m: [[f64; 2]; 2],
+    /// Translation, pixels.
+    pub t: [f64; 2],
+}
+
+impl Affine {
+    /// Applies the map.
+    pub fn apply(&self, r: [f64; 2]) -> [f64; 2] {
+        [
+            self.m[0][0] * r[0] + self.m[0][1] * r[1] + self.t[0],
+            self.m[1][0] * r[0] + self.m[1][1] * r[1] + self.t[1],
+        ]
+    }
+
+    /// Inverse of the linear part (`None` when singular).
+    pub fn inverse_linear(&self) -> Option<[[f64; 2]; 2]> {
+        let [[a, b], [c, d]] = self.m;
+        let det = a * d - b * c;
+        (det.abs() > 1e-9).then(|| [[d / det, -b / det], [-c / det, a / det]])
+    }
+
+    /// Weighted least-squares affine from `src` to `dst` (at least three
+    /// points not on a line), then two Huber reweightings (threshold
+    /// `huber` pixels) so points that moved with expression count less.
+    pub fn fit(src: &[[f64; 2]], dst: &[[f64; 2]], huber: f64) -> Option<Affine> {
+        if src.len() < 3 || src.len() != dst.len() {
+            return None;
+        }
+        let mut w = vec![1.0; src.len()];
+        let mut a = None;
+        for _ in 0..3 {
+            let fit = weighted_affine(src, dst, &w)?;
+            for (k, wk) in w.iter_mut().enumerate() {
+                let p = fit.apply(src[k]);
+                let r = ((p[0] - dst[k][0]).powi(2) + (p[1] - dst[k][1]).powi(2)).sqrt();
+                *wk = if r <= huber { 1.0 } else { huber / r };
+            }
+            a = Some(fit);
+        }
+        a
+    }
+}
+
+fn weighted_affine(src: &[[f64; 2]], dst: &[[f64; 2]], w: &[f64]) -> Option<Affine> {
+    // normal equations of [x y 1]·[a b t] per output coordinate
+    let mut n = [[0.0f64; 3]; 3];
+    let mut bx = [0.0f64; 3];
+    let mut by = [0.0f64; 3];
+    for ((s, d), &wk) in src.iter().zip(dst).zip(w) {
+        let v = [s[0], s[1], 1.0];
+        for i in 0..3 {
+            for j in 0..3 {
+                n[i][j] += wk * v[i] * v[j];
+            }
+            bx[i] += wk * v[i] * d[0];
+            by[i] += wk * v[i] * d[1];
+        }
+    }
+    let m = nalgebra::Matrix3::from_fn(|i, j| n[i][j]);
+    let lu = m.lu();
+    let sx = lu.solve(&nalgebra::Vector3::from(bx))?;
+    let sy = lu.solve(&nalgebra::Vector3::from(by))?;
+    let out = Affine {
+        m: [[sx[0], sx[1]], [sy[0], sy[1]]],
+        t: [sx[2], sy[2]],
+    };
+    let finite = out.m.iter().flatten().chain(&out.t).all(|x| x.is_finite());
+    (finite && out.inverse_linear().is_some()).then_some(out)
+}
+
+/// What a registration found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Registration {
+    /// The registered position in the current frame, pixels.
+    pub position: [f64; 2],
+    /// Normalised cross-correlation of template and frame there, in [−1, 1].
+    pub score: f64,
+    /// Whether it passed the acceptance test.
+    pub accepted: bool,
+}
+
+/// Zero-mean, unit-variance copy of `v` (`None` when flat).
+fn normalise(v: &mut [f32]) -> bool {
+    let n = v.len() as f32;
+    let mean = v.iter().sum::<f32>() / n;
+    let var = v.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / n;
+    if var < 1e-6 {
+        return false;
+    }
+    let inv = 1.0 / var.sqrt();
+    for x in v.iter_mut() {
+        *x = (*x - mean) * inv;
+    }
+    true
+}
+
+/// Registers the reference patch at `reference_point` (reference image
+/// pixels), warped by `m_inv` (current offsets to reference offsets), onto
+/// `current` starting at `start` (current pixels).
+pub fn register(
+    reference: &Pyramid,
+    reference_point: [f64; 2],
+    m_inv: [[f64; 2]; 2],
+    current: &Pyramid,
+    start: [f64; 2],
+    params: &CorrectionParams,
+) -> Registration {
+    let win = params.window.max(5) | 1;
+    let hw = (win / 2) as isize;
+    let levels = params
+        .levels
+        .clamp(1, reference.levels.len().min(current.levels.len()).max(1));
+    let ext = win + 2; // one pixel more each side for the template gradient
+    let mut tmpl_ext = vec![0.0f32; ext * ext];
+    let mut tmpl = vec![0.0f32; win * win];
+    let mut gx = vec![0.0f32; win * win];
+    let mut gy = vec![0.0f32; win * win];
+    let mut patch = vec![0.0f32; win * win];
+    let mut pos = start;
+    let mut score = -1.0f64;
+    for l in (0..levels).rev() {
+        let s = f64::from(1u32 << l);
+        let (r_img, c_img) = (&reference.levels[l].image, &current.levels[l].image);
+        let r0 = [reference_point[0] / s, reference_point[1] / s];
+        // template: reference sampled through M⁻¹ around the point
+        for i in 0..ext {
+            for j in 0..ext {
+                let (u, v) = ((j as isize - hw - 1) as f64, (i as isize - hw - 1) as f64);
+                let x = r0[0] + m_inv[0][0] * u + m_inv[0][1] * v;
+                let y = r0[1] + m_inv[1][0] * u + m_inv[1][1] * v;
+                tmpl_ext[i * ext + j] = r_img.bilinear(x, y);
+            }
+        }
+        for i in 0..win {
+            for j in 0..win {
+                tmpl[i * win + j] = tmpl_ext[(i + 1) * ext + j + 1];
+            }
+        }
+        // normalise the template, and its gradient by the same factors
+        let n = tmpl.len() as f32;
+        let mean = tmpl.iter().sum::<f32>() / n;
+        let var = tmpl.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / n;
+        if var < 1e-6 {
+            return Registration {
+                position: start,
+                score: 0.0,
+                accepted: false,
+            };
+        }
+        let inv = 1.0 / var.sqrt();
+        for i in 0..win {
+            for j in 0..win {
+                let at = |di: usize, dj: usize| tmpl_ext[(i + di) * ext + j + dj];
+                gx[i * win + j] = 0.5 * (at(1, 2) - at(1, 0)) * inv;
+                gy[i * win + j] = 0.5 * (at(2, 1) - at(0, 1)) * inv;
+                tmpl[i * win + j] = (tmpl[i * win + j] - mean) * inv;
+            }
+        }
+        let (mut h11, mut h12, mut h22) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..win * win {
+            let (a, b) = (f64::from(gx[k]), f64::from(gy[k]));
+            h11 += a * a;
+            h12 += a * b;
+            h22 += b * b;
+        }
+        let det = h11 * h22 - h12 * h12;
+        if det.abs() < 1e-9 {
+            continue;
+        }
+        let mut p = [pos[0] / s, pos[1] / s];
+        for _ in 0..params.max_iterations {
+            for i in 0..win {
+                for j in 0..win {
+                    let (u, v) = ((j as isize - hw) as f64, (i as isize - hw) as f64);
+                    patch[i * win + j] = c_img.bilinear(p[0] + u, p[1] + v);
+                }
+            }
+            if !normalise(&mut patch) {
+                break;
+            }
+            let (mut b1, mut b2) = (0.0f64, 0.0f64);
+            for k in 0..win * win {
+                let e = f64::from(patch[k] - tmpl[k]);
+                b1 += f64::from(gx[k]) * e;
+                b2 += f64::from(gy[k]) * e;
+            }
+            // inverse compositional: the template moves by Δ, the point by −Δ
+            let dx = (h22 * b1 - h12 * b2) / det;
+            let dy = (h11 * b2 - h12 * b1) / det;
+            p = [p[0] - dx, p[1] - dy];
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return Registration {
+                    position: start,
+                    score: 0.0,
+                    accepted: false,
+                };
+            }
+            if dx * dx + dy * dy < 1e-4 {
+                break;
+            }
+        }
+        pos = [p[0] * s, p[1] * s];
+        if l == 0 {
+            for i in 0..win {
+                for j in 0..win {
+                    let (u, v) = ((j as isize - hw) as f64, (i as isize - hw) as f64);
+                    patch[i * win + j] = c_img.bilinear(p[0] + u, p[1] + v);
+                }
+            }
+            score = if normalise(&mut patch) {
+                let dot: f32 = patch.iter().zip(&tmpl).map(|(a, b)| a * b).sum();
+                f64::from(dot / n)
+            } else {
+                0.0
+            };
+        }
+    }
+    let shift = ((pos[0] - start[0]).powi(2) + (pos[1] - start[1]).powi(2)).sqrt();
+    let (w, h) = current.size();
+    let inside = pos[0] >= 0.0 && pos[1] >= 0.0 && pos[0] < w as f64 && pos[1] < h as f64;
+    Registration {
+        position: pos,
+        score,
+        accepted: inside && shift <= params.max_shift && score >= params.min_score,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::track::GrayImage;
+
+    fn textured(w: usize, h: usize, warp: impl Fn(f64, f64) -> (f64, f64)) -> GrayImage {
+        GrayImage::from_fn(w, h, |x, y| {
+            let (u, v) = warp(x, y);
+            120.0
+                + 50.0 * (0.21 * u).sin() * (0.17 * v).cos()
+                + 30.0 * (0.05 * u + 0.11 * v).sin()
+                + 20.0 * (0.37 * u - 0.23 * v).cos()
+        })
+    }
+
+    #[test]
+    fn affine_fit_recovers_a_similarity_and_ignores_one_outlier() {
+        let truth = Affine {
+            m: [[0.9, -0.2], [0.2, 0.9]],
+            t: [12.0, -5.0],
+        };
+        let src: Vec<[f64; 2]> = (0..10)
+            .map(|k| [30.0 * (k % 4) as f64, 25.0 * (k / 4) as f64])
+            .collect();
+        let mut dst: Vec<[f64; 2]> = src.iter().map(|&p| truth.apply(p)).collect();
+        dst[3][1] += 40.0;
+        let fit = Affine::fit(&src, &dst, 2.0).unwrap();
+        for k in [0, 5, 9] {
+            let p = fit.apply(src[k]);
+            let q = truth.apply(src[k]);
+            assert!(
+                (p[0] - q[0]).abs() < 1.0 && (p[1] - q[1]).abs() < 1.0,
+                "{p:?} {q:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn registration_finds_a_turned_brighter_patch_from_a_drifted_start() {
+        // the current frame is the reference rotated by 12°, scaled 1.1,
+        // shifted, and brighter with more contrast
+        let (c, s) = (
+            12f64.to_radians().cos() * 1.1,
+            12f64.to_radians().sin() * 1.1,
+        );
+        let a = Affine {
+            m: [[c, -s], [s, c]],
+            t: [15.0, 8.0],
+        };
+        let inv = a.inverse_linear().unwrap();
+        let reference = Pyramid::new(textured(200, 160, |x, y| (x, y)), 3, 21);
+        let current_img = {
+            let r = textured(200, 160, |x, y| (x, y));
+            GrayImage::from_fn(200, 160, |x, y| {
+                let (u, v) = (x - a.t[0], y - a.t[1]);
+                let rx = inv[0][0] * u + inv[0][1] * v;
+                let ry = inv[1][0] * u + inv[1][1] * v;
+                1.3 * f64::from(r.bilinear(rx, ry)) + 10.0
+            })
+        };
+        let current = Pyramid::new(current_img, 3, 21);
+        let rp = [90.0, 70.0];
+        let truth = a.apply(rp);
+        let start = [truth[0] + 4.0, truth[1] - 3.0];
+        let r = register(
+            &reference,
+            rp,
+            inv,
+            &current,
+            start,
+            &CorrectionParams::default(),
+        );
+        assert!(r.accepted, "{r:?}");
+        let err = ((r.position[0] - truth[0]).powi(2) + (r.position[1] - truth[1]).powi(2)).sqrt();
+        assert!(err < 0.1, "error {err} px, {r:?}");
+        assert!(r.score > 0.95);
+    }
+}

@@ -1,0 +1,259 @@
+//! A real client: every kind of GLB the service writes, loaded through
+//! three.js's GLTFLoader in headless Chromium (Debian's package), with the
+//! clips played to mid-clip. Checks that the morphed geometry there matches
+//! the frame GLB for the same input within the reported error, that the
+//! console holds no warning or error, and that the normals are unit length.
+//! The screenshot is kept at `target/browser/screenshot.png`.
+//!
+//! Set-up happens on first use: `three` and `playwright-core` are installed
+//! with npm into `target/browser`; Chromium is installed with apt-get when it
+//! is missing and the test runs as root. Otherwise the test fails and says
+//! what to install; it never skips.
+
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+mod common;
+use common::{Server, small, start};
+
+const THREE: &str = "three@0.187.0";
+const PLAYWRIGHT: &str = "playwright-core@1.65.2";
+
+fn browser_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("target")
+        .join("browser")
+}
+
+fn install() {
+    let dir = browser_dir();
+    let modules = dir.join("node_modules");
+    if !(modules.join("three").exists() && modules.join("playwright-core").exists()) {
+        std::fs::create_dir_all(&dir).unwrap();
+        let st = Command::new("npm")
+            .args(["install", "--no-audit", "--no-fund", "--silent", "--prefix"])
+            .arg(&dir)
+            .args([THREE, PLAYWRIGHT])
+            .status()
+            .expect("npm is needed to install three and playwright-core");
+        assert!(st.success(), "npm install {THREE} {PLAYWRIGHT} failed");
+    }
+    let chromium = std::env::var("VISAGE_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    if !Path::new(&chromium).exists() {
+        let root = Command::new("id")
+            .arg("-u")
+            .output()
+            .map(|o| o.stdout.starts_with(b"0"))
+            .unwrap_or(false);
+        assert!(
+            root,
+            "Chromium is missing at {chromium}: install Debian's package (apt-get install chromium) or set VISAGE_CHROMIUM"
+        );
+        let st = Command::new("sh")
+            .args([
+                "-c",
+                "apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null",
+            ])
+            .status()
+            .expect("apt-get is needed to install Chromium");
+        assert!(
+            st.success() && Path::new(&chromium).exists(),
+            "apt-get install chromium failed; install it by hand"
+        );
+    }
+}
+
+async fn post(s: &Server, path: &str, accept: &str, body: Value) -> reqwest::Response {
+    let r = s
+        .client
+        .post(s.url(path))
+        .header("accept", accept)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{path}");
+    r
+}
+
+fn positions(report: &Value, case: &str) -> Vec<f64> {
+    report["cases"][case]["positions"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no positions for {case}: {report}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_js_loads_and_plays_every_glb_the_service_writes() {
+    install();
+    let s = start(small()).await;
+    let (st, v) = s.create(json!({"sample": "face"})).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let truth = s.get_json("/v1/samples/face/points").await;
+    // five frames of the sample clip, mid-clip = the third (t = 2 / 25 s)
+    let frames: Vec<Value> = (20..25)
+        .map(|n| json!({"points": truth["points"][n]}))
+        .collect();
+    let mid = json!({"points": truth["points"][22]});
+    let dir = browser_dir().join(format!("cases-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let save = |name: &str, bytes: &[u8]| std::fs::write(dir.join(name), bytes).unwrap();
+
+    let neutral = s
+        .client
+        .get(s.url(&format!("/v1/sessions/{id}/mesh")))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    save("neutral.glb", &neutral);
+    let frame = post(
+        &s,
+        &format!("/v1/sessions/{id}/frames"),
+        "model/gltf-binary",
+        mid.clone(),
+    )
+    .await;
+    save("frame.glb", &frame.bytes().await.unwrap());
+    let mut errors = std::collections::HashMap::new();
+    for enc in ["basis", "frames"] {
+        let r = post(
+            &s,
+            &format!("/v1/sessions/{id}/animations"),
+            "model/gltf-binary",
+            json!({"fps": 25, "encoding": enc, "frames": frames}),
+        )
+        .await;
+        let e: f64 = r.headers()["x-max-error"]
+            .to_str()
+            .unwrap()
+            .parse()
+            .unwrap();
+        errors.insert(enc, e);
+        save(&format!("{enc}.glb"), &r.bytes().await.unwrap());
+    }
+    // an uploaded GLB's round trip: the neutral GLB as a game asset
+    let config = json!({
+        "features": v["feature_vertices"],
+        "mouth_corners": v["mouth_corners"],
+        "reference_points": v["reference_points"],
+    });
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(neutral.to_vec())
+                .file_name("face.glb")
+                .mime_str("model/gltf-binary")
+                .unwrap(),
+        )
+        .text("config", config.to_string());
+    let r = s
+        .client
+        .post(s.url("/v1/sessions"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let up: Value = r.json().await.unwrap();
+    let up_id = up["id"].as_str().unwrap();
+    let round = post(
+        &s,
+        &format!("/v1/sessions/{up_id}/frames"),
+        "model/gltf-binary",
+        mid,
+    )
+    .await;
+    save("roundtrip.glb", &round.bytes().await.unwrap());
+    let t_mid = 2.0 / 25.0;
+    let cases = json!({"cases": [
+        {"name": "neutral", "glb": "neutral.glb"},
+        {"name": "frame", "glb": "frame.glb"},
+        {"name": "roundtrip", "glb": "roundtrip.glb"},
+        {"name": "basis", "glb": "basis.glb", "time": t_mid},
+        {"name": "frames", "glb": "frames.glb", "time": t_mid},
+    ]});
+    save("cases.json", cases.to_string().as_bytes());
+
+    let out = tokio::task::spawn_blocking({
+        let dir = dir.clone();
+        move || {
+            Command::new("node")
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/browser.mjs"))
+                .arg(browser_dir())
+                .arg(&dir)
+                .arg(browser_dir())
+                .output()
+                .expect("node is needed for the browser test")
+        }
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "the browser check failed (exit {:?}): {}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(report["console"], json!([]), "console warnings or errors");
+    for case in ["neutral", "frame", "roundtrip", "basis", "frames"] {
+        let c = &report["cases"][case];
+        assert!(
+            c["restNormal"].as_f64().unwrap() < 1e-3,
+            "{case}: rest normals {c:.0}"
+        );
+        assert_eq!(positions(&report, case).len(), 3 * 11_248, "{case}");
+    }
+    let frame = positions(&report, "frame");
+    let neutral = positions(&report, "neutral");
+    assert!(max_diff(&frame, &neutral) > 0.3, "the frame moves the face");
+    // f32 storage of positions and of deltas, and two solves of the same
+    // input each within the tolerance of the fixed point
+    let f32_slack = 1e-4;
+    let solver = 2.0 * v["tolerance"].as_f64().unwrap();
+    for enc in ["basis", "frames"] {
+        let c = &report["cases"][enc];
+        assert_eq!(c["animations"], 1, "{enc}");
+        let names = c["names"].as_array().unwrap();
+        assert_eq!(
+            names.len() as u64,
+            c["targets"].as_u64().unwrap(),
+            "{enc}: named targets"
+        );
+        let d = max_diff(&positions(&report, enc), &frame);
+        assert!(
+            d <= errors[enc] + solver + f32_slack,
+            "{enc}: mid-clip differs from the frame GLB by {d}, reported error {} + solver {solver}",
+            errors[enc]
+        );
+    }
+    // at a key of the frames encoding the morphed normals are the frame's
+    let n = report["cases"]["frames"]["morphNormal"].as_f64().unwrap();
+    assert!(n < 1e-3, "frames clip: morphed normals off unit by {n}");
+    let n = report["cases"]["basis"]["morphNormal"].as_f64().unwrap();
+    assert!(n < 2e-2, "basis clip: morphed normals off unit by {n}");
+    let d = max_diff(&positions(&report, "roundtrip"), &frame);
+    assert!(
+        d <= solver + f32_slack,
+        "round trip differs from the sample's frame by {d}"
+    );
+    let shot = browser_dir().join("screenshot.png");
+    assert!(shot.exists(), "no screenshot");
+    eprintln!("browser screenshot: {}", shot.display());
+}
