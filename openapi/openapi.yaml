@@ -345,7 +345,7 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackSummary'}
-              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 0, points: [[230, 154], [294, 160]], status: [tracked, tracked]}
+              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 0, points: [[230, 154], [294, 160]], status: [corrected, corrected], confidence: [1.0, 1.0]}
         '404': {$ref: '#/components/responses/NotFound'}
         '409':
           description: Too many tracks on this session (64).
@@ -366,7 +366,7 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackSummary'}
-              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 30, points: [[231.2, 150.8]], status: [tracked]}
+              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 30, points: [[231.2, 150.8]], status: [corrected], confidence: [0.97]}
         '404': {$ref: '#/components/responses/NotFound'}
     delete:
       summary: Delete a track
@@ -406,7 +406,7 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackedFrame'}
-              example: {frame: 1, positions: [0.0, 0.0, 0.0], stats: {iterations: 1, max_move: 1.0e-6, max_feature_error: 2.0e-6, converged: true, solve_ms: 3.1}, points: [[231.2, 150.8]], status: [tracked]}
+              example: {frame: 1, positions: [0.0, 0.0, 0.0], stats: {iterations: 1, max_move: 1.0e-6, max_feature_error: 2.0e-6, converged: true, solve_ms: 3.1}, points: [[231.2, 150.8]], status: [corrected], confidence: [0.97]}
             application/octet-stream:
               schema: {type: string, contentMediaType: application/octet-stream}
             model/gltf-binary:
@@ -823,9 +823,15 @@ components:
         frames: {type: integer}
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
+        confidence: {$ref: '#/components/schemas/Confidences'}
     PointStatus:
       type: string
-      enum: [tracked, lost_out_of_image, lost_flat, lost_diverged]
+      enum: [tracked, corrected, predicted, lost]
+      description: "tracked: followed from the previous frame, not confirmed against the reference (its appearance changed); corrected: registered against its reference patch warped by the face's motion (drift corrected, or re-acquired); predicted: not found, placed by the face's motion and its neighbours', missing for the mesh; lost: not found and no prediction, missing for the mesh."
+    Confidences:
+      type: array
+      items: {type: number, minimum: 0, maximum: 1}
+      description: "Per point: normalised cross-correlation with its reference template (0 for predicted and lost points)."
     TrackedFrame:
       type: object
       required: [frame, positions, stats, points, status]
@@ -835,6 +841,7 @@ components:
         stats: {$ref: '#/components/schemas/FrameStats'}
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
+        confidence: {$ref: '#/components/schemas/Confidences'}
     FrameStats:
       type: object
       required: [iterations, max_move, max_feature_error, converged, solve_ms]

@@ -10,22 +10,20 @@
 
 use crate::animation::MorphSet;
 use crate::deform::Attachment;
-use crate::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
+use crate::pipeline::{Anchors, HandleSpec, Rig, RigConfig, TrackStatus};
 use crate::sample::{self, ClipMotion, SampleClip, SampleFace};
-use crate::track::{GrayImage, PointStatus, Tracker};
+use crate::track::{CorrectionParams, GrayImage, Tracker};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
 
-/// Runs the demo into `out` (created if missing) on `face`, with the head
-/// still or moving; returns the report text.
+/// The rig a sample session builds: the face's 16 features with their
+/// reference points, automatic anchors, default options.
 ///
 /// # Errors
-/// I/O or engine errors, as text.
-pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<String, String> {
-    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    let clip = SampleClip::new(face.clone(), motion).map_err(|e| e.to_string())?;
-    let rig = Rig::new(
+/// Engine errors, as text.
+pub fn sample_rig(face: &SampleFace) -> Result<Rig, String> {
+    Rig::new(
         &face.mesh,
         &HandleSpec {
             field: "features",
@@ -46,45 +44,122 @@ pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<Stri
         Default::default(),
         RigConfig::default(),
     )
-    .map_err(|e| e.to_string())?;
-    let session = &rig.session;
+    .map_err(|e| e.to_string())
+}
+
+/// An image track through a sample clip, measured against its ground truth.
+#[derive(Debug, Clone)]
+pub struct ClipTracking {
+    /// Per frame and point: distance from the ground truth, pixels.
+    pub errors: Vec<Vec<f64>>,
+    /// Per frame and point: the status.
+    pub status: Vec<Vec<TrackStatus>>,
+    /// Per frame: tracking time (pyramid, LK, correction; no solve), ms.
+    pub track_ms: Vec<f64>,
+    /// Per frame: the deformed positions.
+    pub positions: Vec<Vec<[f64; 3]>>,
+    /// Linear solves over the clip.
+    pub solves: usize,
+}
+
+impl ClipTracking {
+    /// Mean error over frames `range`, pixels.
+    pub fn mean_error(&self, range: std::ops::Range<usize>) -> f64 {
+        let v: Vec<f64> = self.errors
+            [range.start.min(self.errors.len())..range.end.min(self.errors.len())]
+            .iter()
+            .flatten()
+            .copied()
+            .collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    }
+
+    /// Point-frames that were not measured (predicted or lost).
+    pub fn unmeasured(&self) -> usize {
+        self.status
+            .iter()
+            .flatten()
+            .filter(|s| !s.measured())
+            .count()
+    }
+}
+
+/// Tracks every frame of `clip` from its reference image through `rig`
+/// (drift correction with `correction`, none with `None`).
+///
+/// # Errors
+/// Engine errors, as text.
+pub fn track_sample_clip(
+    rig: &Rig,
+    clip: &SampleClip,
+    correction: Option<&CorrectionParams>,
+) -> Result<ClipTracking, String> {
     let tracker = Tracker::default();
     let reference = Arc::new(tracker.pyramid(GrayImage::from_rgb(&clip.reference_image())));
     let mut track = rig.start_track(reference).map_err(|e| e.to_string())?;
-    let (mut err_sum, mut err_n, mut lost, mut solves) = (0.0, 0usize, 0usize, 0usize);
-    let mut frames: Vec<Vec<[f64; 3]>> = Vec::new();
+    let mut out = ClipTracking {
+        errors: Vec::new(),
+        status: Vec::new(),
+        track_ms: Vec::new(),
+        positions: Vec::new(),
+        solves: 0,
+    };
+    for n in 0..sample::CLIP_FRAMES {
+        let img = GrayImage::from_rgb(&clip.frame_image(n).ok_or("missing frame")?);
+        let t = std::time::Instant::now();
+        let f = rig
+            .track_frame(&tracker, correction, &mut track, img, "frame")
+            .map_err(|e| e.to_string())?;
+        out.track_ms
+            .push(t.elapsed().as_secs_f64() * 1e3 - f.frame.stats.solve_ms);
+        out.errors.push(
+            track
+                .points
+                .iter()
+                .zip(&clip.points[n])
+                .map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt())
+                .collect(),
+        );
+        out.status.push(track.status.clone());
+        out.solves += f.frame.stats.iterations;
+        out.positions.push(f.frame.positions);
+    }
+    Ok(out)
+}
+
+/// Runs the demo into `out` (created if missing) on `face`, with the head
+/// still or moving; returns the report text.
+///
+/// # Errors
+/// I/O or engine errors, as text.
+pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<String, String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let clip = SampleClip::new(face.clone(), motion).map_err(|e| e.to_string())?;
+    let rig = sample_rig(&face)?;
+    let session = &rig.session;
+    let tracked = track_sample_clip(&rig, &clip, Some(&CorrectionParams::default()))?;
     let mut sources = Vec::new();
     let mut bin = Vec::new();
-    for n in 0..sample::CLIP_FRAMES {
-        let img = clip.frame_image(n).ok_or("missing frame")?;
-        let f = rig
-            .track_frame(&tracker, &mut track, GrayImage::from_rgb(&img), "frame")
-            .map_err(|e| e.to_string())?;
-        for (k, p) in track.points.iter().enumerate() {
-            if track.status[k] != PointStatus::Tracked {
-                lost += 1;
-            }
-            err_sum += ((p[0] - clip.points[n][k][0]).powi(2)
-                + (p[1] - clip.points[n][k][1]).powi(2))
-            .sqrt();
-            err_n += 1;
-        }
-        let f = f.frame;
-        solves += f.stats.iterations;
-        for p in &f.positions {
+    for (n, positions) in tracked.positions.iter().enumerate() {
+        for p in positions {
             for x in p {
                 bin.extend_from_slice(&(*x as f32).to_le_bytes());
             }
         }
         if n % 10 == 0 {
-            sources.push((img, f.positions.clone()));
+            sources.push((
+                clip.frame_image(n).ok_or("missing frame")?,
+                positions.clone(),
+            ));
         }
-        frames.push(f.positions);
     }
+    let frames = &tracked.positions;
+    let solves = tracked.solves;
+    let lost = tracked.unmeasured();
     std::fs::write(out.join("frames.bin"), &bin).map_err(|e| e.to_string())?;
     let morph = MorphSet::basis(
         &face.mesh.positions,
-        &frames,
+        frames,
         1e-4 * session.summary().diagonal,
     );
     let glb =
@@ -120,8 +195,9 @@ pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<Stri
     );
     let _ = writeln!(
         report,
-        "tracking: mean error {:.3} px against ground truth, {lost} lost point-frames",
-        err_sum / err_n.max(1) as f64
+        "tracking: mean error {:.3} px against ground truth (last 20 frames {:.3} px), {lost} point-frames not measured",
+        tracked.mean_error(0..sample::CLIP_FRAMES),
+        tracked.mean_error(sample::CLIP_FRAMES - 20..sample::CLIP_FRAMES)
     );
     let _ = writeln!(
         report,

@@ -41,7 +41,9 @@ use crate::geom::norm;
 use crate::mesh::Mesh;
 use crate::pose::{self, Camera, FitSettings, Pose, PoseError, PoseKind, Projection};
 use crate::smoothing::{OneEuro, OneEuroState};
-use crate::track::{GrayImage, PointStatus, Pyramid, Tracker};
+use crate::track::{
+    Affine, CorrectionParams, GrayImage, PointStatus, Pyramid, TrackedPoint, Tracker,
+};
 use crate::transfer::{ProjectionFrame, Transfer, TransferError};
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex};
@@ -296,16 +298,53 @@ impl Stream {
 /// the pipeline stream.
 #[derive(Debug)]
 pub struct ImageTrack {
+    /// Pyramid of the reference image (the drift correction's templates).
+    pub reference: Arc<Pyramid>,
     /// Pyramid of the last frame (the reference before the first).
     pub prev: Arc<Pyramid>,
-    /// Last good position of each point, pixels (y down).
+    /// Position of each point in the last frame, pixels (y down): measured,
+    /// or predicted for a point that was not found.
     pub points: Vec<[f64; 2]>,
     /// Status of each point in the last frame.
-    pub status: Vec<PointStatus>,
+    pub status: Vec<TrackStatus>,
+    /// Confidence of each point in the last frame, in [0, 1]: the
+    /// normalised cross-correlation with its reference template (0 for
+    /// predicted and lost points).
+    pub confidence: Vec<f64>,
+    /// Frames since each point was last measured (0: measured now).
+    pub unseen: Vec<usize>,
+    /// The face's affine motion from the reference image in the last frame
+    /// it could be fitted (the prediction when too few points are found).
+    pub motion: Option<Affine>,
     /// Frames processed.
     pub frames: usize,
     /// Warm start, solver scratch and smoothing of this track.
     pub stream: Stream,
+}
+
+/// What became of a point in an image track's frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackStatus {
+    /// Followed from the previous frame; the reference check did not
+    /// confirm it (its appearance changed, e.g. an opening mouth).
+    Tracked,
+    /// Registered against its reference template (drift corrected), or
+    /// re-acquired after being lost.
+    Corrected,
+    /// Not found in this frame; its position is predicted from the face's
+    /// motion and its neighbours'. Missing for the mesh (no influence).
+    Predicted,
+    /// Not found and no prediction (too few points found, or no reference
+    /// position). Missing for the mesh.
+    Lost,
+}
+
+impl TrackStatus {
+    /// Whether the point was measured in this frame (it drives the mesh).
+    pub fn measured(self) -> bool {
+        matches!(self, TrackStatus::Tracked | TrackStatus::Corrected)
+    }
 }
 
 /// The neutral frame, fitted once.
@@ -673,27 +712,46 @@ impl Rig {
             )
         })?;
         Ok(ImageTrack {
-            prev: reference,
+            prev: reference.clone(),
+            reference,
             points: r.iter().map(|p| p.unwrap_or([0.0; 2])).collect(),
             status: r
                 .iter()
                 .map(|p| {
                     if p.is_some() {
-                        PointStatus::Tracked
+                        TrackStatus::Corrected
                     } else {
-                        PointStatus::LostFlat
+                        TrackStatus::Lost
                     }
                 })
                 .collect(),
+            confidence: r
+                .iter()
+                .map(|p| if p.is_some() { 1.0 } else { 0.0 })
+                .collect(),
+            unseen: vec![0; r.len()],
+            motion: None,
             frames: 0,
             stream: Stream::default(),
         })
     }
 
-    /// Tracks one video frame (pyramidal Lucas–Kanade from the previous
-    /// frame) and runs it through [`Rig::frame`]: a lost point is missing
-    /// for the mesh (no influence), and the tracker continues from its
-    /// last good position.
+    /// Tracks one video frame and runs it through [`Rig::frame`]:
+    ///
+    /// 1. pyramidal Lucas–Kanade from the previous frame, with the
+    ///    forward–backward check;
+    /// 2. the face's affine motion from the reference image, fitted to the
+    ///    points found (Huber-weighted, so expression counts less);
+    /// 3. drift correction: every point is registered against its reference
+    ///    patch warped by that motion ([`crate::track::correct`]), starting
+    ///    from its frame-to-frame position, or, for a point that was lost,
+    ///    from its prediction (the affine motion plus its three nearest
+    ///    found neighbours' residual motion), which re-acquires it;
+    /// 4. a point neither tracked nor registered is `predicted` (or `lost`
+    ///    without a prediction) and missing for the mesh (no influence); the
+    ///    tracker continues from the prediction.
+    ///
+    /// `correction: None` skips steps 2–3 (plain frame-to-frame tracking).
     ///
     /// # Errors
     /// [`RigError::Input`] for a frame of another size than the reference;
@@ -701,6 +759,7 @@ impl Rig {
     pub fn track_frame(
         &self,
         tracker: &Tracker,
+        correction: Option<&CorrectionParams>,
         track: &mut ImageTrack,
         image: GrayImage,
         field: &str,
@@ -715,25 +774,88 @@ impl Rig {
                 ),
             ));
         }
-        let has_ref: Vec<bool> = match self.reference_px() {
-            Some(r) => r.iter().map(Option::is_some).collect(),
-            None => vec![false; track.points.len()],
+        let reference: Vec<Option<[f64; 2]>> = match self.reference_px() {
+            Some(r) => r.to_vec(),
+            None => vec![None; track.points.len()],
         };
         let next = Arc::new(tracker.pyramid(image));
         let out = tracker.track(&track.prev, &next, &track.points, None);
-        for (k, o) in out.iter().enumerate() {
-            if !has_ref[k] {
+        let found: Vec<bool> = (0..out.len())
+            .map(|k| reference[k].is_some() && out[k].status == PointStatus::Tracked)
+            .collect();
+        let fitted = correction.and_then(|_| {
+            let (src, dst): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (0..out.len())
+                .filter(|&k| found[k])
+                .filter_map(|k| reference[k].map(|r| (r, out[k].position)))
+                .unzip();
+            Affine::fit(&src, &dst, 2.0)
+        });
+        // too few points found: the last frame's motion predicts them all
+        let motion = fitted.or(track.motion);
+        if fitted.is_some() {
+            track.motion = fitted;
+        }
+        // re-acquiring a lost point searches wider (every level, three times
+        // the shift) and asks for a closer match
+        let reacquire = correction.map(|c| CorrectionParams {
+            levels: usize::MAX,
+            max_shift: 3.0 * c.max_shift,
+            min_score: c.min_score.max(0.85),
+            ..*c
+        });
+        for k in 0..out.len() {
+            let Some(r) = reference[k] else {
+                track.status[k] = TrackStatus::Lost;
+                track.confidence[k] = 0.0;
                 continue;
-            }
-            if o.status == PointStatus::Tracked {
-                track.points[k] = o.position;
-            }
-            track.status[k] = o.status;
+            };
+            let prediction = motion.map(|a| predict(&a, k, r, &reference, &found, &out));
+            let start = if found[k] {
+                Some(out[k].position)
+            } else {
+                prediction
+            };
+            let params = if found[k] {
+                correction
+            } else {
+                reacquire.as_ref()
+            };
+            let registered = match (params, motion, start) {
+                (Some(params), Some(a), Some(start)) => a.inverse_linear().map(|m_inv| {
+                    crate::track::correct::register(
+                        &track.reference,
+                        r,
+                        m_inv,
+                        &next,
+                        start,
+                        params,
+                    )
+                }),
+                _ => None,
+            };
+            let (status, position, confidence) = match (registered, found[k]) {
+                (Some(reg), _) if reg.accepted => (TrackStatus::Corrected, reg.position, reg.score),
+                (reg, true) => (
+                    TrackStatus::Tracked,
+                    out[k].position,
+                    reg.map_or(1.0, |r| r.score.max(0.0)),
+                ),
+                (_, false) => match prediction {
+                    Some(p) => (TrackStatus::Predicted, p, 0.0),
+                    None => (TrackStatus::Lost, track.points[k], 0.0),
+                },
+            };
+            track.status[k] = status;
+            track.points[k] = position;
+            track.confidence[k] = confidence;
+            track.unseen[k] = if status.measured() {
+                0
+            } else {
+                track.unseen[k] + 1
+            };
         }
         let pts: Vec<Option<[f64; 2]>> = (0..track.points.len())
-            .map(|k| {
-                (has_ref[k] && track.status[k] == PointStatus::Tracked).then_some(track.points[k])
-            })
+            .map(|k| track.status[k].measured().then_some(track.points[k]))
             .collect();
         // the track advances whatever the deformation makes of the frame
         track.prev = next;
@@ -1226,4 +1348,36 @@ pub fn solve_clip(
         },
         |first| (first, RigError::Deform(DeformError::WorkerFailed)),
     )
+}
+
+/// Where point `k` (reference position `r`) should be in the current frame:
+/// the face's affine motion, plus the mean residual motion of its three
+/// nearest found neighbours (nearest in the reference image).
+fn predict(
+    motion: &Affine,
+    k: usize,
+    r: [f64; 2],
+    reference: &[Option<[f64; 2]>],
+    found: &[bool],
+    out: &[TrackedPoint],
+) -> [f64; 2] {
+    let base = motion.apply(r);
+    let mut near: Vec<(f64, [f64; 2])> = (0..out.len())
+        .filter(|&j| j != k && found[j])
+        .filter_map(|j| {
+            let rj = reference[j]?;
+            let pj = motion.apply(rj);
+            let d = (rj[0] - r[0]).powi(2) + (rj[1] - r[1]).powi(2);
+            Some((d, [out[j].position[0] - pj[0], out[j].position[1] - pj[1]]))
+        })
+        .collect();
+    near.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let n = near.len().min(3);
+    if n == 0 {
+        return base;
+    }
+    let mean = near[..n].iter().fold([0.0, 0.0], |acc, (_, d)| {
+        [acc[0] + d[0] / n as f64, acc[1] + d[1] / n as f64]
+    });
+    [base[0] + mean[0], base[1] + mean[1]]
 }

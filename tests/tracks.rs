@@ -59,7 +59,13 @@ async fn tracking_the_sample_clip_follows_the_ground_truth() {
         assert_eq!(v["frame"], n + 1);
         assert_eq!(v["positions"].as_array().unwrap().len() % 3, 0);
         for k in 0..16 {
-            assert_eq!(v["status"][k], "tracked", "frame {n} feature {k}");
+            assert!(
+                v["status"][k] == "tracked" || v["status"][k] == "corrected",
+                "frame {n} feature {k}: {}",
+                v["status"][k]
+            );
+            let c = v["confidence"][k].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&c), "confidence {c}");
             let p = [
                 v["points"][k][0].as_f64().unwrap(),
                 v["points"][k][1].as_f64().unwrap(),

@@ -342,6 +342,80 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
     s
 }
 
+/// Image tracks through the sample clips (still and head motion, both
+/// faces) with and without drift correction, against ground truth.
+pub fn drift_table() -> String {
+    use crate::demo::{sample_rig, track_sample_clip};
+    use crate::track::CorrectionParams;
+    let mut s = String::from(
+        "\nImage tracks on the rendered sample clips (16 features, 640×480, 100 frames), error against ground truth\n\n| face | head | correction | mean px frames 1–10 | mean px clip | ratio | mean px last 20 | worst px | not measured (point-frames) | longest unmeasured run | track ms median (no solve) |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    let faces = [SampleFace::ict().ok(), Some(SampleFace::procedural(13_000))];
+    for face in faces.into_iter().flatten() {
+        let face = std::sync::Arc::new(face);
+        let Ok(rig) = sample_rig(&face) else {
+            continue;
+        };
+        for motion in [sample::ClipMotion::None, sample::ClipMotion::Head] {
+            let Ok(clip) = sample::SampleClip::new(face.clone(), motion) else {
+                continue;
+            };
+            for correction in [None, Some(CorrectionParams::default())] {
+                let Ok(t) = track_sample_clip(&rig, &clip, correction.as_ref()) else {
+                    continue;
+                };
+                let early = t.mean_error(1..11);
+                let all = t.mean_error(0..sample::CLIP_FRAMES);
+                let last = t.mean_error(sample::CLIP_FRAMES - 20..sample::CLIP_FRAMES);
+                let worst = t.errors.iter().flatten().copied().fold(0.0, f64::max);
+                let mut longest = 0;
+                for k in 0..16 {
+                    let mut run = 0;
+                    for f in &t.status {
+                        run = if f[k].measured() { 0 } else { run + 1 };
+                        longest = longest.max(run);
+                    }
+                }
+                if std::env::var("VISAGE_BENCH_DEBUG").is_ok() {
+                    let per: Vec<String> = (0..16)
+                        .map(|k| {
+                            let e: f64 = t.errors[80..].iter().map(|f| f[k]).sum::<f64>() / 20.0;
+                            let c = t.status[80..]
+                                .iter()
+                                .filter(|f| f[k] == crate::pipeline::TrackStatus::Corrected)
+                                .count();
+                            format!("{k}:{e:.2}/{c}")
+                        })
+                        .collect();
+                    eprintln!(
+                        "{:?} {:?} {}: {}",
+                        face.kind,
+                        motion,
+                        correction.is_some(),
+                        per.join(" ")
+                    );
+                }
+                let mut ms = t.track_ms.clone();
+                let _ = writeln!(
+                    s,
+                    "| {} | {:?} | {} | {early:.3} | {all:.3} | {:.2} | {last:.3} | {worst:.2} | {} | {longest} | {:.2} |",
+                    face.kind.name(),
+                    motion,
+                    if correction.is_some() {
+                        "reference (default)"
+                    } else {
+                        "none (frame to frame)"
+                    },
+                    all / early.max(1e-9),
+                    t.unmeasured(),
+                    percentile(&mut ms, 0.5)
+                );
+            }
+        }
+    }
+    s
+}
+
 /// Tracker speed (16 points, 640×480, single thread, decode excluded),
 /// decode times, and accuracy on the rendered sample clip against ground truth.
 pub fn tracking_table() -> String {
@@ -712,6 +786,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     out.push_str(&ordering_table(sizes));
     out.push_str(&animation_table(13_000, 250));
     out.push_str(&tracking_table());
+    out.push_str(&drift_table());
     for f in files {
         let path = Path::new(f);
         let Some(dir) = path.parent().map(|p| p.join("expressions")) else {

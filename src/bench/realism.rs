@@ -222,7 +222,7 @@ fn ict_table(ict: &Ict) -> String {
 /// Runs every realism table that its data allows.
 ///
 /// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `pose`, `cost`, `megamind`,
-/// `smoothing`) runs only those tables.
+/// `smoothing`, `drift`) runs only those tables.
 pub fn run(data: &Path) -> String {
     let only = std::env::var("VISAGE_BENCH_ONLY").ok();
     let want = |t: &str| {
@@ -260,6 +260,9 @@ pub fn run(data: &Path) -> String {
     }
     if want("smoothing") {
         out.push_str(&smoothing_table());
+    }
+    if want("drift") {
+        out.push_str(&super::drift_table());
     }
     out
 }
@@ -728,6 +731,12 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     let dir = data.join("video").join("megamind");
     let lms = megamind_landmarks(&dir)?;
     let first = lms.iter().position(Option::is_some).ok_or("no landmarks")?;
+    // the clip has scene cuts (frames 98, 154, 200: another character, then
+    // the first again from another camera); MediaPipe finds no face at the
+    // first two, so the reference's shot ends at the next frame without one
+    let shot_end = (first + 1..lms.len())
+        .find(|&n| lms[n].is_none())
+        .unwrap_or(lms.len());
     let reference = lms[first].clone().ok_or("no landmarks")?;
     let corr =
         landmarks::correspond_mediapipe(&ict.neutral, &ICT_FEATURES).map_err(|e| e.to_string())?;
@@ -883,47 +892,121 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 crate::track::decode(&std::fs::read(p).map_err(|e| e.to_string())?, 1 << 26)
                     .map_err(|e| e.to_string())
             };
-            let tracker = crate::track::Tracker::default();
-            let pyr = std::sync::Arc::new(tracker.pyramid(decode(&images[first])?));
-            let mut track = rig.start_track(pyr).map_err(|e| e.to_string())?;
-            let mut stats = ClipStats::default();
-            let mut dist = Vec::new();
-            for (n, path) in images.iter().enumerate().skip(first + 1) {
-                let img = decode(path)?;
-                let t = Instant::now();
-                let Ok(out) = rig.track_frame(&tracker, &mut track, img, "frame") else {
-                    continue;
+            let corrections: &[Option<crate::track::CorrectionParams>] =
+                if mode == crate::pipeline::HeadPoseMode::Remove {
+                    &[
+                        None,
+                        Some(crate::track::CorrectionParams {
+                            ..Default::default()
+                        }),
+                    ]
+                } else {
+                    &[Some(crate::track::CorrectionParams {
+                        ..Default::default()
+                    })]
                 };
-                stats.add(&out, ms(t));
-                if let Some(lm) = &lms[n] {
-                    let d: f64 = MEDIAPIPE_FEATURES
-                        .iter()
-                        .zip(&track.points)
-                        .map(|(&i, p)| {
-                            ((lm[i][0] - p[0]).powi(2) + (lm[i][1] - p[1]).powi(2)).sqrt()
-                        })
-                        .sum::<f64>()
-                        / 16.0;
-                    dist.push((n, d));
+            for correction in corrections {
+                let tracker = crate::track::Tracker::default();
+                let pyr = std::sync::Arc::new(tracker.pyramid(decode(&images[first])?));
+                let mut track = rig.start_track(pyr).map_err(|e| e.to_string())?;
+                let mut stats = ClipStats::default();
+                // per frame: (frame, per-point distance from MediaPipe)
+                let mut dist: Vec<(usize, Vec<f64>)> = Vec::new();
+                let mut runs = [0usize; 16];
+                let mut longest = [0usize; 16];
+                let mut track_ms = Vec::new();
+                for (n, path) in images.iter().enumerate().skip(first + 1) {
+                    let img = decode(path)?;
+                    let t = Instant::now();
+                    let Ok(out) =
+                        rig.track_frame(&tracker, correction.as_ref(), &mut track, img, "frame")
+                    else {
+                        continue;
+                    };
+                    track_ms.push(ms(t) - out.frame.stats.solve_ms);
+                    stats.add(&out, ms(t));
+                    if n < shot_end {
+                        for k in 0..16 {
+                            runs[k] = if track.status[k].measured() {
+                                0
+                            } else {
+                                runs[k] + 1
+                            };
+                            longest[k] = longest[k].max(runs[k]);
+                        }
+                    }
+                    if let Some(lm) = &lms[n] {
+                        let d: Vec<f64> = MEDIAPIPE_FEATURES
+                            .iter()
+                            .zip(&track.points)
+                            .map(|(&i, p)| {
+                                ((lm[i][0] - p[0]).powi(2) + (lm[i][1] - p[1]).powi(2)).sqrt()
+                            })
+                            .collect();
+                        if std::env::var("VISAGE_BENCH_DEBUG").is_ok() && correction.is_some() {
+                            let m = track.status.iter().filter(|s| s.measured()).count();
+                            let c = track
+                                .status
+                                .iter()
+                                .filter(|s| **s == crate::pipeline::TrackStatus::Corrected)
+                                .count();
+                            eprintln!(
+                                "frame {n}: {:.1} px, {m} measured, {c} corrected",
+                                d.iter().sum::<f64>() / 16.0
+                            );
+                        }
+                        dist.push((n, d));
+                    }
                 }
-            }
-            s.push_str(&stats.row("16 features, image track (LK)", mode));
-            if mode == crate::pipeline::HeadPoseMode::Remove {
-                let early: Vec<f64> = dist
-                    .iter()
-                    .filter(|(n, _)| *n <= first + 10)
-                    .map(|x| x.1)
-                    .collect();
-                let all: Vec<f64> = dist.iter().map(|x| x.1).collect();
-                let m = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-                track_note = format!(
-                    "\nImage track vs MediaPipe (16 features, frame-to-frame LK, the tracker of issue 4): mean distance {:.1} px over frames {}–{}, {:.1} px over the clip (ratio {:.2}); the drift correction of the tracking issue is not in yet.",
-                    m(&early),
-                    first + 1,
-                    first + 10,
-                    m(&all),
-                    m(&all) / m(&early).max(1e-9)
-                );
+                let label = if correction.is_some() {
+                    "16 features, image track (drift-corrected, default)"
+                } else {
+                    "16 features, image track (frame to frame only)"
+                };
+                s.push_str(&stats.row(label, mode));
+                if mode == crate::pipeline::HeadPoseMode::Remove {
+                    // which frames: 0 = frames 1–10, 1 = the reference's shot, 2 = the clip
+                    let mean = |k: Option<usize>, span: u8| {
+                        let v: Vec<f64> = dist
+                            .iter()
+                            .filter(|(n, _)| match span {
+                                0 => *n <= first + 10,
+                                1 => *n < shot_end,
+                                _ => true,
+                            })
+                            .flat_map(|(_, d)| match k {
+                                Some(k) => vec![d[k]],
+                                None => d.clone(),
+                            })
+                            .collect();
+                        v.iter().sum::<f64>() / v.len().max(1) as f64
+                    };
+                    let _ = write!(
+                        track_note,
+                        "\n\nImage track vs MediaPipe, {label}: mean distance, px, over frames {}–{}, over the reference's shot (frames {}–{}, up to the first scene cut) and over the whole clip (three more shots, two of another character); the shot's ratio to frames 1–10 (1.0 = no drift); longest run of frames a point was not measured within the shot; track ms median (no solve) {:.2}\n\n| point | frames 1–10 | shot | ratio | clip | longest unmeasured run in shot |\n|---|---:|---:|---:|---:|---:|\n| all | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                        first + 1,
+                        first + 10,
+                        first + 1,
+                        shot_end - 1,
+                        percentile(&mut track_ms, 0.5),
+                        mean(None, 0),
+                        mean(None, 1),
+                        mean(None, 1) / mean(None, 0).max(1e-9),
+                        mean(None, 2),
+                        longest.iter().max().unwrap_or(&0)
+                    );
+                    for (k, name) in crate::sample::FEATURE_NAMES.iter().enumerate() {
+                        let _ = write!(
+                            track_note,
+                            "\n| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                            mean(Some(k), 0),
+                            mean(Some(k), 1),
+                            mean(Some(k), 1) / mean(Some(k), 0).max(1e-9),
+                            mean(Some(k), 2),
+                            longest[k]
+                        );
+                    }
+                }
             }
         }
     }

@@ -10,7 +10,8 @@ use super::handlers::{
 use super::negotiate::{self, Output};
 use super::store::{SessionEntry, Track, TrackState};
 use crate::pipeline::RigFrame;
-use crate::track::{PointStatus, Tracker};
+use crate::pipeline::TrackStatus;
+use crate::track::{CorrectionParams, Tracker};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -19,7 +20,7 @@ use serde_json::{Value, json};
 use std::sync::Arc;
 
 fn track_json(t: &Track, s: &TrackState) -> Value {
-    json!({"id": t.id, "frames": s.frames, "points": s.points, "status": s.status})
+    json!({"id": t.id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence})
 }
 
 fn find_track(e: &SessionEntry, id: &str, track: &str) -> Result<Arc<Track>, ApiError> {
@@ -93,7 +94,8 @@ struct TrackedFrame {
     index: usize,
     frame: RigFrame,
     points: Vec<[f64; 2]>,
-    status: Vec<PointStatus>,
+    status: Vec<TrackStatus>,
+    confidence: Vec<f64>,
 }
 
 fn process(
@@ -104,17 +106,24 @@ fn process(
 ) -> Result<TrackedFrame, ApiError> {
     let field = format!("frames[{index}]");
     let img = decode_image(bytes, &field)?;
-    let frame = e.rig.track_frame(&Tracker::default(), s, img, &field)?;
+    let frame = e.rig.track_frame(
+        &Tracker::default(),
+        Some(&CorrectionParams::default()),
+        s,
+        img,
+        &field,
+    )?;
     Ok(TrackedFrame {
         index: s.frames,
         frame,
         points: s.points.clone(),
         status: s.status.clone(),
+        confidence: s.confidence.clone(),
     })
 }
 
 fn frame_json(t: &TrackedFrame) -> Value {
-    json!({"frame": t.index, "positions": t.frame.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status})
+    json!({"frame": t.index, "positions": t.frame.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status, "confidence": t.confidence})
 }
 
 /// `POST /v1/sessions/{id}/tracks/{track}/frames`: one `image/png` or
