@@ -834,11 +834,15 @@ impl Rig {
                 _ => None,
             };
             let (status, position, confidence) = match (registered, found[k]) {
-                (Some(reg), _) if reg.accepted => (TrackStatus::Corrected, reg.position, reg.score),
+                (Some(reg), _) if reg.accepted => (
+                    TrackStatus::Corrected,
+                    reg.position,
+                    reg.score.clamp(0.0, 1.0),
+                ),
                 (reg, true) => (
                     TrackStatus::Tracked,
                     out[k].position,
-                    reg.map_or(1.0, |r| r.score.max(0.0)),
+                    reg.map_or(1.0, |r| r.score.clamp(0.0, 1.0)),
                 ),
                 (_, false) => match prediction {
                     Some(p) => (TrackStatus::Predicted, p, 0.0),

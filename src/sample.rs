@@ -354,6 +354,23 @@ impl SampleFace {
         }
     }
 
+    /// The vertices `anchors: "auto"` holds for this face's features
+    /// (`weld_tolerance` as in the session options).
+    pub fn auto_anchors(&self, weld_tolerance: f64) -> Vec<usize> {
+        let rest: Vec<[f64; 3]> = self
+            .features
+            .iter()
+            .map(|&f| self.mesh.positions[f])
+            .collect();
+        crate::deform::anchors::auto_anchors(
+            &self.mesh,
+            &self.features,
+            &rest,
+            crate::deform::anchors::AUTO_ANCHOR_FACTOR,
+            weld_tolerance,
+        )
+    }
+
     /// Width of the mouth (distance of the mouth corners), mesh units.
     pub fn mouth_width(&self) -> f64 {
         let [a, b] = MOUTH_CORNERS.map(|k| self.mesh.positions[self.features[k]]);
@@ -710,13 +727,7 @@ impl SampleClip {
             .iter()
             .map(|&f| face.mesh.positions[f])
             .collect();
-        let anchors = crate::deform::anchors::auto_anchors(
-            &face.mesh,
-            &face.features,
-            &rest,
-            crate::deform::anchors::AUTO_ANCHOR_FACTOR,
-            options.weld_tolerance,
-        );
+        let anchors = face.auto_anchors(options.weld_tolerance);
         let session =
             crate::deform::DeformationSession::new(&face.mesh, &face.features, &anchors, options)?;
         let disps: Vec<Vec<[f64; 3]>> = (0..CLIP_FRAMES)

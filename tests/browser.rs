@@ -111,15 +111,7 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
     std::fs::create_dir_all(&dir).unwrap();
     let save = |name: &str, bytes: &[u8]| std::fs::write(dir.join(name), bytes).unwrap();
 
-    let neutral = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{id}/mesh")))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+    let neutral = s.get_bytes(&format!("/v1/sessions/{id}/mesh")).await;
     save("neutral.glb", &neutral);
     let frame = post(
         &s,
@@ -155,7 +147,7 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
     let form = reqwest::multipart::Form::new()
         .part(
             "mesh",
-            reqwest::multipart::Part::bytes(neutral.to_vec())
+            reqwest::multipart::Part::bytes(neutral.clone())
                 .file_name("face.glb")
                 .mime_str("model/gltf-binary")
                 .unwrap(),

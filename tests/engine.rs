@@ -95,8 +95,7 @@ fn f5_features_land_soft_and_hard() {
 #[test]
 fn answers_do_not_depend_on_history_on_the_ict_face() {
     let f = SampleFace::ict().unwrap();
-    let rest: Vec<[f64; 3]> = f.features.iter().map(|&v| f.mesh.positions[v]).collect();
-    let anchors = visage::deform::anchors::auto_anchors(&f.mesh, &f.features, &rest, 1.0, 1e-6);
+    let anchors = f.auto_anchors(DeformOptions::default().weld_tolerance);
     let s =
         DeformationSession::new(&f.mesh, &f.features, &anchors, DeformOptions::default()).unwrap();
     let rho = s.summary().contraction_rate;

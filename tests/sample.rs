@@ -134,23 +134,9 @@ async fn the_head_motion_clip_turns_the_head_from_the_same_reference() {
     assert!(d(0, 8) < 1e-9, "frame 0 is the reference pose");
     // at t = 1 s the yaw is at its largest (20°): the nose tip moves a lot
     assert!(d(25, 8) > 40.0, "nose tip moved {} px", d(25, 8));
-    let a = s
-        .client
-        .get(s.url("/v1/samples/procedural/frames/25.png"))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+    let a = s.get_bytes("/v1/samples/procedural/frames/25.png").await;
     let b = s
-        .client
-        .get(s.url("/v1/samples/procedural/frames/25.png?motion=head"))
-        .send()
-        .await
-        .unwrap()
-        .bytes()
-        .await
-        .unwrap();
+        .get_bytes("/v1/samples/procedural/frames/25.png?motion=head")
+        .await;
     assert_ne!(a, b);
 }

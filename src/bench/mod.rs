@@ -730,18 +730,7 @@ pub fn run(files: &[String], sizes: &[usize]) -> String {
     match SampleFace::ict() {
         Ok(face) => {
             let parse_ms = ms(t);
-            let rest: Vec<[f64; 3]> = face
-                .features
-                .iter()
-                .map(|&f| face.mesh.positions[f])
-                .collect();
-            let anchors = crate::deform::anchors::auto_anchors(
-                &face.mesh,
-                &face.features,
-                &rest,
-                crate::deform::anchors::AUTO_ANCHOR_FACTOR,
-                options.weld_tolerance,
-            );
+            let anchors = face.auto_anchors(options.weld_tolerance);
             match measure(
                 "built-in face (ICT, auto anchors)".into(),
                 face.mesh,

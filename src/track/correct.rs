@@ -269,7 +269,7 @@ pub fn register(
             }
             score = if normalise(&mut patch) {
                 let dot: f32 = patch.iter().zip(&tmpl).map(|(a, b)| a * b).sum();
-                f64::from(dot / n)
+                f64::from(dot / n).clamp(-1.0, 1.0)
             } else {
                 0.0
             };

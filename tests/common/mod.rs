@@ -58,6 +58,19 @@ impl Server {
             .unwrap()
     }
 
+    /// GET `path` and return the body's bytes.
+    pub async fn get_bytes(&self, path: &str) -> Vec<u8> {
+        self.client
+            .get(self.url(path))
+            .send()
+            .await
+            .unwrap()
+            .bytes()
+            .await
+            .unwrap()
+            .to_vec()
+    }
+
     pub async fn get_json(&self, path: &str) -> Value {
         self.client
             .get(self.url(path))
