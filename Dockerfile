@@ -11,10 +11,14 @@ RUN cargo build --release --locked --bin visage
 FROM debian:bookworm-slim
 RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl \
     && rm -rf /var/lib/apt/lists/* \
-    && useradd --system --uid 10001 --no-create-home visage
+    && useradd --system --uid 10001 --no-create-home visage \
+    && mkdir -p /var/lib/visage && chown visage /var/lib/visage
 COPY --from=build /src/target/release/visage /usr/local/bin/visage
 USER visage
 ENV VISAGE_ADDR=0.0.0.0:8080
+# session definitions (mesh, config, reference image) survive restarts here
+ENV VISAGE_STORE=file:///var/lib/visage
+VOLUME /var/lib/visage
 EXPOSE 8080
 HEALTHCHECK --interval=15s --timeout=3s --start-period=5s --retries=3 CMD curl -fsS http://127.0.0.1:8080/healthz || exit 1
 ENTRYPOINT ["/usr/local/bin/visage"]

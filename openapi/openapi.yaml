@@ -63,7 +63,7 @@ paths:
               example: "openapi: 3.1.0\n"
   /v1/sessions:
     post:
-      summary: Create a deformation session (imports, welds, builds operators and factors now)
+      summary: Create a deformation session (imports, welds, builds operators and factors now; its definition is stored before 201, so it survives restarts)
       operationId: createSession
       requestBody:
         required: true
@@ -158,23 +158,28 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
+        '507': {$ref: '#/components/responses/StoreFull'}
     get:
       summary: List sessions (most recently used first)
       operationId: listSessions
       responses:
         '200':
-          description: Summaries of live sessions.
+          description: Summaries of sessions in memory, and the ids of stored sessions whose factor is not built now (after a restart or an eviction; any request to one rebuilds it with the same id).
           content:
             application/json:
               schema:
                 type: object
-                required: [sessions]
+                required: [sessions, stored]
                 properties:
                   sessions:
                     type: array
                     items: {$ref: '#/components/schemas/SessionSummary'}
+                  stored:
+                    type: array
+                    items: {type: string}
               example:
                 sessions: [*summary]
+                stored: [9f2c1b7a0d3e4c5b8a6f1e2d3c4b5a69]
   /v1/sessions/{id}:
     parameters:
       - $ref: '#/components/parameters/SessionId'
@@ -596,8 +601,14 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
           example: {type: about:blank, title: Unprocessable Entity, status: 422, detail: "features[3] = 90210 is not a vertex of a 5023-vertex mesh", pointer: features}
+    StoreFull:
+      description: The session store is at its byte limit (VISAGE_STORE_MAX_BYTES); nothing stored was dropped.
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Insufficient Storage, status: 507, detail: "the session store holds 10737000000 of its 10737418240 bytes; this definition needs 2100000 more; delete sessions or raise VISAGE_STORE_MAX_BYTES"}
     Unavailable:
-      description: The job queue is full (retry after `Retry-After` seconds) or the service is shutting down.
+      description: The job queue is full (retry after `Retry-After` seconds), the session store failed to read or write, or the service is shutting down.
       headers:
         Retry-After: {schema: {type: integer}}
       content:

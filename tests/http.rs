@@ -387,7 +387,7 @@ async fn queue_full_gives_503_with_retry_after() {
 }
 
 #[tokio::test]
-async fn eviction_says_so() {
+async fn eviction_drops_only_the_factor() {
     // a budget that holds one small sample session but not two
     let probe = start(Config {
         sample_vertices: 1500,
@@ -404,25 +404,32 @@ async fn eviction_says_so() {
     .await;
     let a = s.sample().await;
     let b = s.sample().await;
-    let v = problem(
+    let m = s.get_text("/metrics").await;
+    assert!(m.contains("visage_sessions_evicted_total 1"), "{m}");
+    // both answer: the evicted one is rebuilt from its definition
+    for id in [&a, &b, &a] {
+        let r = s
+            .client
+            .get(s.url(&format!("/v1/sessions/{id}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["id"], id.as_str());
+    }
+    let m = s.get_text("/metrics").await;
+    assert!(m.contains("visage_sessions_rebuilt_total 3"), "{m}");
+    // an unknown id is still a 404 problem
+    problem(
         s.client
-            .get(s.url(&format!("/v1/sessions/{a}")))
+            .get(s.url("/v1/sessions/0123456789abcdef0123456789abcdef"))
             .send()
             .await
             .unwrap(),
         404,
     )
     .await;
-    assert!(v["detail"].as_str().unwrap().contains("evicted"), "{v}");
-    assert_eq!(
-        s.client
-            .get(s.url(&format!("/v1/sessions/{b}")))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

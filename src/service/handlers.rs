@@ -5,6 +5,7 @@ use super::AppState;
 use super::error::{ApiError, json_error};
 use super::frames::{FrameRequest, stats_headers, stats_json, to_input};
 use super::negotiate::{self, Output};
+use super::persist::{Definition, PersistError};
 use super::store::{Missing, SessionEntry};
 use crate::deform::{Attachment, DeformOptions};
 use crate::mesh::json::FlatMesh;
@@ -138,6 +139,9 @@ struct Plan {
     mesh_bytes: Option<(Vec<u8>, Option<String>)>,
     image_bytes: Option<Vec<u8>>,
     req: CreateRequest,
+    /// The config JSON as sent (the body, or the multipart part), kept in
+    /// the session's stored definition.
+    config_raw: Vec<u8>,
 }
 
 /// Largest image accepted (pixels), for the reference image and frames.
@@ -194,6 +198,7 @@ fn build(
     plan: Plan,
     limits: MeshLimits,
     sample: Option<Arc<crate::sample::SampleFace>>,
+    id: String,
 ) -> Result<SessionEntry, ApiError> {
     let t0 = std::time::Instant::now();
     let req = plan.req;
@@ -374,7 +379,6 @@ fn build(
     let rig = Rig::new(&mesh, &handles, &anchors, options, config)?;
     let reference_pyramid =
         reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
-    let id = new_id();
     let s = rig.session.summary();
     let bytes = s.session_bytes
         + mesh.positions.len() * 32
@@ -559,6 +563,7 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
     let mut mesh_bytes = None;
     let mut image_bytes = None;
     let mut config: Option<CreateRequest> = None;
+    let mut config_raw = Vec::new();
     while let Some(field) = mp.next_field().await.map_err(|e| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
             ApiError::too_large(format!("multipart: {e}"))
@@ -585,7 +590,8 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
                 config = Some(
                     serde_json::from_slice(&data)
                         .map_err(|e| json_error("config", &e).at("config"))?,
-                )
+                );
+                config_raw = data.to_vec();
             }
             other => {
                 return Err(ApiError::invalid(format!(
@@ -605,6 +611,7 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
         mesh_bytes,
         image_bytes,
         req,
+        config_raw,
     })
 }
 
@@ -657,41 +664,40 @@ fn sample_request(
     }
 }
 
-/// `POST /v1/sessions`
-pub async fn create_session(
-    State(state): State<AppState>,
-    req: Request,
-) -> Result<Response, ApiError> {
+/// Reads a create request (JSON body or multipart) into a plan.
+async fn read_create(state: &AppState, req: Request) -> Result<Plan, ApiError> {
     let ct = content_type(req.headers());
-    let plan = match ct.as_str() {
+    match ct.as_str() {
         "application/json" => {
-            let body = Bytes::from_request(req, &state).await.map_err(body_error)?;
+            let body = Bytes::from_request(req, state).await.map_err(body_error)?;
             let r: CreateRequest =
                 serde_json::from_slice(&body).map_err(|e| json_error("request body", &e))?;
-            Plan {
+            Ok(Plan {
                 mesh_bytes: None,
                 image_bytes: None,
                 req: r,
-            }
+                config_raw: body.to_vec(),
+            })
         }
         "multipart/form-data" => {
-            let mp = Multipart::from_request(req, &state)
+            let mp = Multipart::from_request(req, state)
                 .await
                 .map_err(|e| ApiError::bad_request(format!("multipart: {e}")))?;
-            read_multipart(mp).await?
+            read_multipart(mp).await
         }
-        other => {
-            return Err(ApiError::unsupported_media(format!(
-                "Content-Type '{other}' is not accepted here; send application/json or multipart/form-data"
-            )));
-        }
-    };
+        other => Err(ApiError::unsupported_media(format!(
+            "Content-Type '{other}' is not accepted here; send application/json or multipart/form-data"
+        ))),
+    }
+}
+
+/// Builds a plan into a session with `id` on the job pool.
+async fn build_entry(state: &AppState, plan: Plan, id: String) -> Result<SessionEntry, ApiError> {
     let limits = MeshLimits {
         max_vertices: state.config.max_vertices,
         max_triangles: state.config.max_vertices.saturating_mul(4),
     };
     let sample = sample_request(&plan.req, &limits)?;
-    let st = state.clone();
     let t = std::time::Instant::now();
     let job_state = state.clone();
     let entry = state
@@ -701,17 +707,47 @@ pub async fn create_session(
                 Some((kind, None)) => Some(job_state.sample(kind)?),
                 Some((_, Some(n))) => Some(Arc::new(crate::sample::SampleFace::procedural(n))),
             };
-            build(plan, limits, face)
+            build(plan, limits, face, id)
         })
         .await??;
-    st.metrics.build.observe(t.elapsed().as_secs_f64());
-    let entry = Arc::new(entry);
+    state.metrics.build.observe(t.elapsed().as_secs_f64());
+    Ok(entry)
+}
+
+/// Puts a built session in memory, evicting others' factors to make room.
+fn admit(state: &AppState, entry: Arc<SessionEntry>) -> Result<(), ApiError> {
     let evicted = state.store.insert(entry.clone()).map_err(|budget| ApiError::too_large(format!("this session needs {} bytes, more than the whole session memory budget of {budget} bytes", entry.bytes)))?;
     state.metrics.evicted.inc_by(evicted.len() as u64);
     for id in &evicted {
-        tracing::info!(session = %id, "evicted (memory budget)");
+        tracing::info!(session = %id, "factor evicted (memory budget); its definition stays stored");
     }
     state.refresh_gauges();
+    Ok(())
+}
+
+/// `POST /v1/sessions`: builds the session, stores its definition
+/// (atomically, before answering), then answers 201.
+pub async fn create_session(
+    State(state): State<AppState>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let plan = read_create(&state, req).await?;
+    let mut def = Definition {
+        id: new_id(),
+        config: plan.config_raw.clone(),
+        mesh: plan.mesh_bytes.clone(),
+        image: plan.image_bytes.clone(),
+        summary: Value::Null,
+    };
+    let entry = Arc::new(build_entry(&state, plan, def.id.clone()).await?);
+    def.summary = entry.summary.clone();
+    let st = state.clone();
+    tokio::task::spawn_blocking(move || st.definitions.put(&def))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(persist_error)?;
+    state.refresh_gauges();
+    admit(&state, entry.clone())?;
     let mut resp = (StatusCode::CREATED, axum::Json(entry.summary.clone())).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("/v1/sessions/{}", entry.id)) {
         resp.headers_mut().insert(header::LOCATION, v);
@@ -719,15 +755,88 @@ pub async fn create_session(
     Ok(resp)
 }
 
-/// `GET /v1/sessions`
+/// The store's errors as HTTP: 507 when full, 503 when the backend fails.
+fn persist_error(e: PersistError) -> ApiError {
+    match e {
+        PersistError::Full { .. } => ApiError::new(
+            StatusCode::INSUFFICIENT_STORAGE,
+            format!("{e}; delete sessions or raise VISAGE_STORE_MAX_BYTES"),
+        ),
+        other => {
+            tracing::error!(error = %other, "session store failed");
+            ApiError::busy(format!("{other}"), 5)
+        }
+    }
+}
+
+/// A session by id: in memory, or rebuilt from its stored definition (the
+/// first request after a restart or an eviction builds it; concurrent ones
+/// wait for that one build).
+pub(super) async fn session(state: &AppState, id: &str) -> Result<Arc<SessionEntry>, ApiError> {
+    if let Ok(e) = state.store.get(id) {
+        return Ok(e);
+    }
+    let gate = state.building_gate(id);
+    let _g = gate.lock().await;
+    let result = async {
+        if let Ok(e) = state.store.get(id) {
+            return Ok(e);
+        }
+        let st = state.clone();
+        let key = id.to_string();
+        let def = tokio::task::spawn_blocking(move || st.definitions.get(&key))
+            .await
+            .map_err(ApiError::internal)?;
+        let def = match def {
+            Ok(Some(d)) => d,
+            Ok(None) => return Err(missing(id, Missing::Unknown)),
+            Err(e @ PersistError::Corrupt { .. }) => {
+                tracing::error!(session = %id, error = %e, "stored definition unreadable");
+                state.metrics.store_corrupt.inc();
+                return Err(ApiError::not_found(format!(
+                    "session '{id}' cannot be restored: {e}"
+                )));
+            }
+            Err(e) => return Err(persist_error(e)),
+        };
+        let req: CreateRequest = serde_json::from_slice(&def.config).map_err(|e| {
+            state.metrics.store_corrupt.inc();
+            ApiError::not_found(format!(
+                "session '{id}' cannot be restored: its stored config no longer parses ({e})"
+            ))
+        })?;
+        let plan = Plan {
+            mesh_bytes: def.mesh,
+            image_bytes: def.image,
+            req,
+            config_raw: def.config,
+        };
+        let entry = Arc::new(build_entry(state, plan, id.to_string()).await?);
+        state.metrics.rebuilds.inc();
+        tracing::info!(session = %id, "rebuilt from its stored definition");
+        admit(state, entry.clone())?;
+        Ok(entry)
+    }
+    .await;
+    state.release_gate(id);
+    result
+}
+
+/// `GET /v1/sessions`: the summaries of sessions in memory, and the ids
+/// of stored sessions whose factor is not built now (any request to one
+/// builds it).
 pub async fn list_sessions(State(state): State<AppState>) -> Response {
-    let list: Vec<Value> = state
-        .store
-        .list()
-        .iter()
-        .map(|e| e.summary.clone())
+    let live = state.store.list();
+    let live_ids: std::collections::HashSet<&str> = live.iter().map(|e| e.id.as_str()).collect();
+    let mut stored: Vec<String> = state
+        .definitions
+        .ids()
+        .into_iter()
+        .filter(|id| !live_ids.contains(id.as_str()))
         .collect();
-    axum::Json(json!({ "sessions": list })).into_response()
+    stored.sort();
+    let list: Vec<Value> = live.iter().map(|e| e.summary.clone()).collect();
+    axum::Json(json!({ "sessions": list, "stored": stored })).into_response()
 }
 
 /// `GET /v1/sessions/{id}`
@@ -735,7 +844,7 @@ pub async fn get_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = session(&state, &id).await?;
     Ok(axum::Json(e.summary.clone()).into_response())
 }
 
@@ -744,7 +853,14 @@ pub async fn delete_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    if !state.store.remove(&id) {
+    let st = state.clone();
+    let key = id.clone();
+    let stored = tokio::task::spawn_blocking(move || st.definitions.delete(&key))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(persist_error)?;
+    let live = state.store.remove(&id);
+    if !(stored || live) {
         return Err(missing(
             &id,
             state.store.get(&id).err().unwrap_or(Missing::Unknown),
@@ -777,7 +893,7 @@ pub async fn get_mesh(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = session(&state, &id).await?;
     let bytes = state
         .run_job(move || glb_for(&e, e.session().rest_positions(), None))
         .await??;
@@ -862,7 +978,7 @@ pub async fn post_frame(
     let output = negotiate::choose(headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()))
         .ok_or_else(not_acceptable)?;
     let req: FrameRequest = json_body(&headers, body)?;
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = session(&state, &id).await?;
     let input = to_input(&e.rig, &req, None)?;
     let st = state.clone();
     let resp = state
@@ -912,7 +1028,7 @@ pub async fn post_animation(
     )
     .ok_or_else(not_acceptable)?;
     let req: AnimationRequest = json_body(&headers, body)?;
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = session(&state, &id).await?;
     let fps = req.fps.unwrap_or(25.0);
     if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
         return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));

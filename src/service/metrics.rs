@@ -49,6 +49,14 @@ pub struct Metrics {
     pub build: Histogram,
     /// `visage_sessions_evicted_total`
     pub evicted: Counter,
+    /// `visage_store_definitions`
+    pub definitions: Gauge,
+    /// `visage_store_bytes`
+    pub definition_bytes: Gauge,
+    /// `visage_store_corrupt_total`
+    pub store_corrupt: Counter,
+    /// `visage_sessions_rebuilt_total`
+    pub rebuilds: Counter,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -71,6 +79,30 @@ impl Default for Metrics {
             Histogram::new([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0, 30.0, 50.0]);
         let build = Histogram::new(exponential_buckets(0.005, 2.0, 14));
         let evicted = Counter::default();
+        let definitions = Gauge::default();
+        let definition_bytes = Gauge::default();
+        let store_corrupt = Counter::default();
+        let rebuilds = Counter::default();
+        registry.register(
+            "visage_store_definitions",
+            "Session definitions in the store",
+            definitions.clone(),
+        );
+        registry.register(
+            "visage_store_bytes",
+            "Bytes of session definitions in the store",
+            definition_bytes.clone(),
+        );
+        registry.register(
+            "visage_store_corrupt",
+            "Stored definitions found unreadable",
+            store_corrupt.clone(),
+        );
+        registry.register(
+            "visage_sessions_rebuilt",
+            "Sessions rebuilt from their stored definition (after a restart or an eviction)",
+            rebuilds.clone(),
+        );
         registry.register(
             "visage_http_requests",
             "HTTP requests by route, method and status",
@@ -121,6 +153,10 @@ impl Default for Metrics {
             iterations,
             build,
             evicted,
+            definitions,
+            definition_bytes,
+            store_corrupt,
+            rebuilds,
         }
     }
 }

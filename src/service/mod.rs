@@ -14,6 +14,7 @@ mod frames;
 mod handlers;
 pub mod metrics;
 pub mod negotiate;
+pub mod persist;
 pub mod store;
 mod tracks;
 
@@ -60,6 +61,15 @@ pub struct Config {
     /// Largest response body an animation may produce, bytes.
     #[arg(long, env = "VISAGE_MAX_OUTPUT_BYTES", default_value_t = 512 << 20)]
     pub max_output_bytes: usize,
+    /// Where session definitions are kept: `file://<directory>` or
+    /// `memory:` (nothing survives a restart). The library default is
+    /// `memory:`; the binary's is `file://./visage-data`.
+    #[arg(long, env = "VISAGE_STORE", default_value = "file://./visage-data")]
+    pub store: String,
+    /// Largest total size of stored definitions, bytes; past it a create
+    /// answers 507.
+    #[arg(long, env = "VISAGE_STORE_MAX_BYTES", default_value_t = 10 << 30)]
+    pub store_max_bytes: u64,
     /// Default vertex count of `{"sample": "procedural"}`.
     #[arg(long, env = "VISAGE_SAMPLE_VERTICES", default_value_t = 13_000)]
     pub sample_vertices: usize,
@@ -94,6 +104,8 @@ impl Default for Config {
             max_animation_frames: 3000,
             max_output_bytes: 512 << 20,
             sample_vertices: 13_000,
+            store: "memory:".into(),
+            store_max_bytes: 10 << 30,
             header_timeout_secs: 10,
             max_connections: 512,
             drain_secs: 5,
@@ -124,14 +136,39 @@ pub struct Shared {
     clips: [OnceLock<Arc<SampleClip>>; 4],
     /// Cleared when shutdown starts, so `/readyz` drains traffic.
     pub ready: AtomicBool,
+    /// Session definitions (what rebuilds a session after a restart).
+    pub definitions: persist::Definitions,
+    /// One async lock per session being rebuilt, so concurrent requests
+    /// share one build.
+    building: std::sync::Mutex<std::collections::HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
 }
 
 /// Handle to the shared state.
 pub type AppState = Arc<Shared>;
 
 impl Shared {
-    /// State for `config`.
+    /// State for `config`, opening its definition store.
+    ///
+    /// # Errors
+    /// When `config.store` is not a known URL or its directory cannot be
+    /// opened.
+    pub fn try_new(config: Config) -> Result<AppState, persist::PersistError> {
+        let definitions = persist::Definitions::open(&config.store, config.store_max_bytes)?;
+        Ok(Self::with_definitions(config, definitions))
+    }
+
+    /// State for `config`; a store that cannot be opened is logged and
+    /// replaced by `memory:` (use [`Shared::try_new`] to refuse instead).
     pub fn new(config: Config) -> AppState {
+        let definitions = persist::Definitions::open(&config.store, config.store_max_bytes)
+            .unwrap_or_else(|e| {
+                tracing::error!(error = %e, "definition store unavailable; keeping definitions in memory");
+                persist::Definitions::memory(config.store_max_bytes)
+            });
+        Self::with_definitions(config, definitions)
+    }
+
+    fn with_definitions(config: Config, definitions: persist::Definitions) -> AppState {
         let permits = if config.max_concurrent_solves == 0 {
             std::thread::available_parallelism()
                 .map(|n| n.get())
@@ -139,7 +176,7 @@ impl Shared {
         } else {
             config.max_concurrent_solves
         };
-        Arc::new(Shared {
+        let state = Arc::new(Shared {
             store: store::SessionStore::new(config.max_session_bytes),
             metrics: metrics::Metrics::default(),
             jobs: Arc::new(Semaphore::new(permits)),
@@ -147,8 +184,26 @@ impl Shared {
             samples: Default::default(),
             clips: Default::default(),
             ready: AtomicBool::new(true),
+            definitions,
+            building: Default::default(),
             config,
-        })
+        });
+        state.refresh_gauges();
+        state
+    }
+
+    /// The rebuild lock of session `id`.
+    pub(crate) fn building_gate(&self, id: &str) -> Arc<tokio::sync::Mutex<()>> {
+        let mut g = self.building.lock().unwrap_or_else(|p| p.into_inner());
+        g.entry(id.to_string()).or_default().clone()
+    }
+
+    /// Drops the rebuild lock of `id` once nobody holds or waits for it.
+    pub(crate) fn release_gate(&self, id: &str) {
+        let mut g = self.building.lock().unwrap_or_else(|p| p.into_inner());
+        if g.get(id).is_some_and(|m| Arc::strong_count(m) <= 2) {
+            g.remove(id);
+        }
     }
 
     /// A built-in sample face (built once; the procedural one at
@@ -235,6 +290,9 @@ impl Shared {
         let (n, bytes) = self.store.usage();
         self.metrics.sessions.set(n as i64);
         self.metrics.session_bytes.set(bytes as i64);
+        let (d, dbytes) = self.definitions.usage();
+        self.metrics.definitions.set(d as i64);
+        self.metrics.definition_bytes.set(dbytes as i64);
     }
 }
 
@@ -426,7 +484,10 @@ pub fn app(state: AppState) -> Router {
 pub async fn serve(config: Config) -> std::io::Result<()> {
     let listener = tokio::net::TcpListener::bind(&config.addr).await?;
     tracing::info!(addr = %listener.local_addr()?, "visage listening");
-    serve_listener(listener, Shared::new(config), shutdown_signal()).await
+    let state = Shared::try_new(config).map_err(std::io::Error::other)?;
+    let (n, bytes) = state.definitions.usage();
+    tracing::info!(store = %state.definitions.describe(), definitions = n, bytes, "session store opened");
+    serve_listener(listener, state, shutdown_signal()).await
 }
 
 /// Serves `state` on `listener` until `shutdown` completes, then drains:

@@ -4,7 +4,7 @@ use super::AppState;
 use super::error::ApiError;
 use super::frames::stats_json;
 use super::handlers::{
-    body_error, content_type, decode_image, glb_for, glb_response, missing, new_id, not_acceptable,
+    body_error, content_type, decode_image, glb_for, glb_response, new_id, not_acceptable,
     positions_f32_le,
 };
 use super::negotiate::{self, Output};
@@ -38,7 +38,7 @@ pub async fn create_track(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = super::handlers::session(&state, &id).await?;
     let Some(reference) = e.reference.clone() else {
         return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
     };
@@ -68,7 +68,7 @@ pub async fn get_track(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = super::handlers::session(&state, &id).await?;
     let t = find_track(&e, &id, &track)?;
     let body = track_json(&t, &*t.state.lock().await);
     Ok(axum::Json(body).into_response())
@@ -79,7 +79,7 @@ pub async fn delete_track(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = super::handlers::session(&state, &id).await?;
     let removed = e.tracks.lock().ok().and_then(|mut g| g.remove(&track));
     match removed {
         Some(_) => Ok(StatusCode::NO_CONTENT.into_response()),
@@ -140,7 +140,7 @@ pub async fn post_track_frames(
         .map(str::to_string);
     let output = negotiate::choose(accept.as_deref()).ok_or_else(not_acceptable)?;
     let ct = content_type(req.headers());
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = super::handlers::session(&state, &id).await?;
     let t = find_track(&e, &id, &track)?;
     let (images, batch) = read_images(&ct, req, &state).await?;
     if batch && output == Output::Glb {
@@ -384,7 +384,7 @@ pub async fn post_track_animation(
         );
     }
     let ct = content_type(req.headers());
-    let e = state.store.get(&id).map_err(|m| missing(&id, m))?;
+    let e = super::handlers::session(&state, &id).await?;
     let t = find_track(&e, &id, &track)?;
     let (images, _) = read_images(&ct, req, &state).await?;
     let limit = state.config.max_animation_frames;
