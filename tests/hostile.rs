@@ -3,6 +3,7 @@
 //! a CPU slot.
 
 mod common;
+use common::{small, start};
 
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -285,4 +286,82 @@ async fn sigterm_drains_with_readyz_503_then_exits() {
         .expect("the server exits after drain and grace")
         .unwrap();
     assert!(t.elapsed() < Duration::from_secs(5));
+}
+
+fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|r| r.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no {name} in {text}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_factor_over_the_budget_is_refused_before_the_numeric_work() {
+    let s = start(Config {
+        max_session_bytes: 300_000,
+        ..small()
+    })
+    .await;
+    let t = Instant::now();
+    let (st, v) = s
+        .create(json!({"sample": "procedural", "vertices": 20_000}))
+        .await;
+    assert_eq!(st, 413, "{v}");
+    assert!(
+        v["detail"].as_str().unwrap().contains("symbolic analysis"),
+        "{v}"
+    );
+    assert!(t.elapsed() < Duration::from_secs(20));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tracks_and_their_pyramids_count_against_the_budget() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let base = metric(&s.get_text("/metrics").await, "visage_session_bytes");
+    let mut tracks = Vec::new();
+    for _ in 0..4 {
+        let r = s
+            .client
+            .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 201);
+        let v: serde_json::Value = r.json().await.unwrap();
+        tracks.push(v["id"].as_str().unwrap().to_string());
+    }
+    let with = metric(&s.get_text("/metrics").await, "visage_session_bytes");
+    // a 640×480 pyramid: image and two derivatives, f32, about 4/3 of the base
+    let pyramid = 640.0 * 480.0 * 12.0;
+    assert!(with - base >= 4.0 * pyramid, "{base} → {with}");
+    for t in &tracks {
+        let r = s
+            .client
+            .delete(s.url(&format!("/v1/sessions/{id}/tracks/{t}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 204);
+    }
+    let after = metric(&s.get_text("/metrics").await, "visage_session_bytes");
+    assert!((after - base).abs() < pyramid, "{base} → {after}");
+
+    // a budget with room for the session and two tracks: the third is refused
+    let s = start(Config {
+        max_session_bytes: base as usize + (2.5 * pyramid * 1.34) as usize,
+        ..small()
+    })
+    .await;
+    let id = s.sample().await;
+    let mut codes = Vec::new();
+    for _ in 0..3 {
+        let r = s
+            .client
+            .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+            .send()
+            .await
+            .unwrap();
+        codes.push(r.status().as_u16());
+    }
+    assert_eq!(codes, [201, 201, 413]);
 }

@@ -39,6 +39,17 @@ pub enum FactorError {
     /// faer could not allocate.
     #[error("out of memory while factoring the deformation system")]
     OutOfMemory,
+    /// The symbolic analysis says the numeric factorisation would need more
+    /// memory than allowed (checked before it starts).
+    #[error(
+        "factoring this mesh needs about {needed} bytes (factor and scratch, from the symbolic analysis), more than the limit of {limit} bytes"
+    )]
+    TooLarge {
+        /// Bytes the numeric factorisation would hold.
+        needed: usize,
+        /// The limit.
+        limit: usize,
+    },
 }
 
 /// How the factor's values are stored.
@@ -106,6 +117,21 @@ impl Factor {
         upper: &CsMat<f64>,
         perm: Option<&[usize]>,
     ) -> Result<Factor, FactorError> {
+        Self::within(upper, perm, None)
+    }
+
+    /// As [`Factor::with_ordering`], refusing with
+    /// [`FactorError::TooLarge`] after the symbolic analysis, before any
+    /// numeric work, when the factor and its scratch would exceed
+    /// `max_bytes`.
+    ///
+    /// # Errors
+    /// As [`Factor::new`], or [`FactorError::TooLarge`].
+    pub fn within(
+        upper: &CsMat<f64>,
+        perm: Option<&[usize]>,
+        max_bytes: Option<usize>,
+    ) -> Result<Factor, FactorError> {
         let n = upper.rows();
         let csc;
         let upper = if upper.is_csc() {
@@ -146,13 +172,22 @@ impl Factor {
         )
         .map_err(|_| FactorError::OutOfMemory)?;
         let symbolic_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let req = symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default());
+        if let Some(limit) = max_bytes {
+            let needed = symbolic
+                .len_val()
+                .saturating_mul(8)
+                .saturating_add(req.size_bytes());
+            if needed > limit {
+                return Err(FactorError::TooLarge { needed, limit });
+            }
+        }
         let t1 = Instant::now();
         let mut values = Vec::new();
         values
             .try_reserve_exact(symbolic.len_val())
             .map_err(|_| FactorError::OutOfMemory)?;
         values.resize(symbolic.len_val(), 0.0);
-        let req = symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default());
         let mut buf = MemBuffer::try_new(req).map_err(|_| FactorError::OutOfMemory)?;
         symbolic
             .factorize_numeric_llt::<f64>(

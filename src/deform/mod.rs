@@ -118,6 +118,11 @@ pub struct DeformOptions {
     pub ordering: Ordering,
     /// Storage of the factor (f32 with f64 residual correction, or f64).
     pub factor_precision: FactorPrecision,
+    /// Largest memory the numeric factorisation may take, bytes (`None`:
+    /// unlimited); checked after the symbolic analysis. Set by the server
+    /// from its session budget, not by clients.
+    #[serde(skip)]
+    pub max_factor_bytes: Option<usize>,
 }
 
 impl Default for DeformOptions {
@@ -136,6 +141,7 @@ impl Default for DeformOptions {
             cotan_clamp: None,
             ordering: Ordering::Amd,
             factor_precision: FactorPrecision::Single,
+            max_factor_bytes: None,
         }
     }
 }

@@ -940,7 +940,7 @@ impl DeformationSession {
         let assembly_ms = t_asm.elapsed().as_secs_f64() * 1e3;
 
         let mut factor = match options.ordering {
-            super::Ordering::Amd => Factor::new(&upper)?,
+            super::Ordering::Amd => Factor::within(&upper, None, options.max_factor_bytes)?,
             super::Ordering::NestedDissection => {
                 let coords: Vec<[f64; 3]> = free_of
                     .iter()
@@ -948,9 +948,10 @@ impl DeformationSession {
                     .filter(|(f, _)| **f != u32::MAX)
                     .map(|(_, p)| *p)
                     .collect();
-                Factor::with_ordering(
+                Factor::within(
                     &upper,
                     Some(&super::ordering::nested_dissection(&upper, &coords)),
+                    options.max_factor_bytes,
                 )?
             }
         };

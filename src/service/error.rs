@@ -120,7 +120,9 @@ impl From<DeformError> for ApiError {
             DeformError::Mesh(m) => m.into(),
             DeformError::WorkerFailed => ApiError::internal(e),
             DeformError::NoUsableTriangle(_) => ApiError::invalid(format!("mesh: {e}")).at("mesh"),
-            DeformError::Factor(FactorError::OutOfMemory) => ApiError::too_large(e.to_string()),
+            DeformError::Factor(FactorError::OutOfMemory | FactorError::TooLarge { .. }) => {
+                ApiError::too_large(e.to_string())
+            }
             DeformError::IndexOutOfRange { field, .. }
             | DeformError::Unreferenced { field, .. }
             | DeformError::Duplicate { field, .. } => ApiError::invalid(e.to_string()).at(field),

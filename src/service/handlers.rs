@@ -199,10 +199,14 @@ fn build(
     limits: MeshLimits,
     sample: Option<Arc<crate::sample::SampleFace>>,
     id: String,
+    max_factor_bytes: usize,
 ) -> Result<SessionEntry, ApiError> {
     let t0 = std::time::Instant::now();
     let req = plan.req;
-    let (options, projection, scale) = split_options(req.options)?;
+    let (mut options, projection, scale) = split_options(req.options)?;
+    // refused after the symbolic analysis, before the numeric work, when
+    // the factor cannot fit in the whole session budget
+    options.max_factor_bytes = Some(max_factor_bytes);
     let (mesh, gltf, features, reference, mouth): Resolved = match (
         plan.mesh_bytes,
         req.mesh,
@@ -386,7 +390,8 @@ fn build(
         + gltf
             .as_ref()
             .map(|g: &mesh::gltf_in::GltfSource| g.buffers.iter().map(Vec::len).sum::<usize>())
-            .unwrap_or(0);
+            .unwrap_or(0)
+        + reference_pyramid.as_ref().map_or(0, |p| p.bytes());
     let summary = json!({
         "id": id,
         "sample": sample.as_ref().map(|f| f.kind.name()),
@@ -429,6 +434,7 @@ fn build(
         bytes,
         reference: reference_pyramid,
         tracks: Mutex::new(std::collections::HashMap::new()),
+        extra_bytes: std::sync::atomic::AtomicUsize::new(0),
     })
 }
 
@@ -698,6 +704,7 @@ async fn build_entry(state: &AppState, plan: Plan, id: String) -> Result<Session
         max_triangles: state.config.max_vertices.saturating_mul(4),
     };
     let sample = sample_request(&plan.req, &limits)?;
+    let max_factor_bytes = state.config.max_session_bytes;
     let t = std::time::Instant::now();
     let job_state = state.clone();
     let entry = state
@@ -707,11 +714,30 @@ async fn build_entry(state: &AppState, plan: Plan, id: String) -> Result<Session
                 Some((kind, None)) => Some(job_state.sample(kind)?),
                 Some((_, Some(n))) => Some(Arc::new(crate::sample::SampleFace::procedural(n))),
             };
-            build(plan, limits, face, id)
+            build(plan, limits, face, id, max_factor_bytes)
         })
         .await??;
     state.metrics.build.observe(t.elapsed().as_secs_f64());
     Ok(entry)
+}
+
+/// Charges what `e`'s tracks and warm streams hold now against the
+/// session budget, evicting other sessions' factors if needed.
+///
+/// # Errors
+/// 413 when this session alone would exceed the whole budget.
+pub(super) fn recharge(state: &AppState, e: &SessionEntry) -> Result<(), ApiError> {
+    let evicted = state.store.recharge(e).map_err(|budget| {
+        ApiError::too_large(format!(
+            "this session's tracks and streams would take it past the whole session memory budget of {budget} bytes; delete tracks first"
+        ))
+    })?;
+    state.metrics.evicted.inc_by(evicted.len() as u64);
+    for id in &evicted {
+        tracing::info!(session = %id, "factor evicted (memory budget); its definition stays stored");
+    }
+    state.refresh_gauges();
+    Ok(())
 }
 
 /// Puts a built session in memory, evicting others' factors to make room.
@@ -988,7 +1014,9 @@ pub async fn post_frame(
             st.metrics
                 .iterations
                 .observe(f.frame.stats.iterations as f64);
-            frame_response(&e, &f, output)
+            let r = frame_response(&e, &f, output);
+            let _ = recharge(&st, &e);
+            r
         })
         .await??;
     Ok(resp)

@@ -286,7 +286,7 @@ impl Shared {
         .map_err(ApiError::internal)
     }
 
-    fn refresh_gauges(&self) {
+    pub(crate) fn refresh_gauges(&self) {
         let (n, bytes) = self.store.usage();
         self.metrics.sessions.set(n as i64);
         self.metrics.session_bytes.set(bytes as i64);

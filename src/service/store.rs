@@ -28,9 +28,30 @@ pub struct SessionEntry {
     pub reference: Option<Arc<crate::track::Pyramid>>,
     /// Image tracks on this session, by id.
     pub tracks: Mutex<HashMap<String, Arc<Track>>>,
+    /// Bytes beyond `bytes` held now: the tracks' frame pyramids and the
+    /// warm streams' caches. Charged against the budget by
+    /// [`SessionStore::recharge`].
+    pub extra_bytes: std::sync::atomic::AtomicUsize,
 }
 
 impl SessionEntry {
+    /// What the tracks and warm streams hold now, bytes: one frame pyramid
+    /// (the size of the reference's) per track, plus each stream's caches.
+    pub fn measure_extra(&self) -> usize {
+        let per_track = self.reference.as_ref().map_or(0, |r| r.bytes());
+        let tracks = self.tracks.lock().map_or(0, |g| {
+            g.values()
+                .map(|t| per_track + t.state.try_lock().map_or(0, |s| s.stream.extra_bytes()))
+                .sum()
+        });
+        tracks + self.rig.pool_bytes()
+    }
+
+    /// Bytes charged against the budget now.
+    pub fn charged(&self) -> usize {
+        self.bytes + self.extra_bytes.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     /// The factored deformation system.
     pub fn session(&self) -> &DeformationSession {
         &self.rig.session
@@ -94,22 +115,35 @@ impl SessionStore {
     /// Returns the ids evicted, or `Err(budget)` when the entry alone is
     /// larger than the whole budget (nothing is evicted then).
     pub fn insert(&self, entry: Arc<SessionEntry>) -> Result<Vec<String>, usize> {
-        if entry.bytes > self.budget {
+        let need = entry.charged();
+        if need > self.budget {
             return Err(self.budget);
         }
         let mut g = self.lock();
+        let out = Self::make_room(&mut g, self.budget, need, &entry.id);
+        g.tick += 1;
+        let t = g.tick;
+        g.bytes += need;
+        g.map.insert(entry.id.clone(), (entry, t));
+        Ok(out)
+    }
+
+    /// Evicts least-recently-used sessions other than `keep` until `need`
+    /// more bytes fit; returns their ids.
+    fn make_room(g: &mut Inner, budget: usize, need: usize, keep: &str) -> Vec<String> {
         let mut out = Vec::new();
-        while g.bytes + entry.bytes > self.budget {
+        while g.bytes + need > budget {
             let Some(victim) = g
                 .map
                 .iter()
+                .filter(|(k, _)| k.as_str() != keep)
                 .min_by_key(|(_, v)| v.1)
                 .map(|(k, _)| k.clone())
             else {
                 break;
             };
             if let Some((e, _)) = g.map.remove(&victim) {
-                g.bytes -= e.bytes;
+                g.bytes -= e.charged().min(g.bytes);
             }
             if g.evicted.len() >= EVICTED_MEMORY
                 && let Some(old) = g.evicted.pop_front()
@@ -120,10 +154,28 @@ impl SessionStore {
             g.evicted_set.insert(victim.clone());
             out.push(victim);
         }
-        g.tick += 1;
-        let t = g.tick;
-        g.bytes += entry.bytes;
-        g.map.insert(entry.id.clone(), (entry, t));
+        out
+    }
+
+    /// Measures what `entry`'s tracks and streams hold now and charges it,
+    /// evicting other sessions' factors when the budget is exceeded.
+    /// Returns the evicted ids, or `Err(budget)` when this session alone
+    /// would exceed the whole budget (nothing is charged then).
+    pub fn recharge(&self, entry: &SessionEntry) -> Result<Vec<String>, usize> {
+        use std::sync::atomic::Ordering::Relaxed;
+        let extra = entry.measure_extra();
+        if entry.bytes + extra > self.budget {
+            return Err(self.budget);
+        }
+        let mut g = self.lock();
+        if !g.map.contains_key(&entry.id) {
+            entry.extra_bytes.store(extra, Relaxed);
+            return Ok(Vec::new());
+        }
+        let old = entry.extra_bytes.swap(extra, Relaxed);
+        g.bytes = g.bytes.saturating_sub(old);
+        let out = Self::make_room(&mut g, self.budget, extra, &entry.id);
+        g.bytes += extra;
         Ok(out)
     }
 
@@ -151,7 +203,7 @@ impl SessionStore {
         let mut g = self.lock();
         match g.map.remove(id) {
             Some((e, _)) => {
-                g.bytes -= e.bytes;
+                g.bytes = g.bytes.saturating_sub(e.charged());
                 true
             }
             None => false,

@@ -56,6 +56,12 @@ pub async fn create_track(
         }
         g.insert(track.id.clone(), track.clone());
     }
+    if let Err(err) = super::handlers::recharge(&state, &e) {
+        if let Ok(mut g) = e.tracks.lock() {
+            g.remove(&track.id);
+        }
+        return Err(err);
+    }
     let mut r = (StatusCode::CREATED, axum::Json(body)).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("/v1/sessions/{id}/tracks/{}", track.id)) {
         r.headers_mut().insert(header::LOCATION, v);
@@ -82,7 +88,10 @@ pub async fn delete_track(
     let e = super::handlers::session(&state, &id).await?;
     let removed = e.tracks.lock().ok().and_then(|mut g| g.remove(&track));
     match removed {
-        Some(_) => Ok(StatusCode::NO_CONTENT.into_response()),
+        Some(_) => {
+            let _ = super::handlers::recharge(&state, &e);
+            Ok(StatusCode::NO_CONTENT.into_response())
+        }
         None => Err(ApiError::not_found(format!(
             "track '{track}' does not exist on session '{id}'"
         ))),

@@ -137,7 +137,15 @@ impl Pyramid {
         Pyramid { levels }
     }
 
-    /// Width and height of the base level.
+    /// Bytes held by the levels (images and derivatives).
+    pub fn bytes(&self) -> usize {
+        self.levels
+            .iter()
+            .map(|l| 4 * (l.image.data.len() + l.ix.len() + l.iy.len()))
+            .sum()
+    }
+
+    /// Width and height of the finest level, pixels.
     pub fn size(&self) -> (usize, usize) {
         self.levels
             .first()
