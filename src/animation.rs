@@ -33,12 +33,19 @@ pub fn in_chunks<I: Sync, T: Send, E: Send>(
     let chunks = threads.clamp(1, 8).min(items.len().div_ceil(16)).max(1);
     let per = items.len().div_ceil(chunks).max(1);
     let f = &f;
+    let token = crate::cancel::current();
     type Joined<T, E> = (usize, std::thread::Result<Result<Vec<T>, E>>);
     let results: Vec<Joined<T, E>> = std::thread::scope(|s| {
         let handles: Vec<_> = items
             .chunks(per)
             .enumerate()
-            .map(|(c, chunk)| (c * per, s.spawn(move || f(c * per, chunk))))
+            .map(|(c, chunk)| {
+                let token = token.clone();
+                (
+                    c * per,
+                    s.spawn(move || crate::cancel::scope(token, || f(c * per, chunk))),
+                )
+            })
             .collect();
         handles.into_iter().map(|(k, h)| (k, h.join())).collect()
     });
@@ -67,6 +74,7 @@ pub fn solve_clip(
             let mut ws = Workspace::default();
             let mut out: Vec<Frame> = Vec::with_capacity(chunk.len());
             for d in chunk {
+                crate::cancel::check()?;
                 let f = session.solve(d, out.last().map(|f| &f.warm), &mut ws)?;
                 out.push(f);
             }

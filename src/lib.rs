@@ -28,6 +28,7 @@
 
 pub mod animation;
 pub mod bench;
+pub mod cancel;
 pub mod deform;
 pub mod demo;
 pub mod geom;

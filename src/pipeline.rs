@@ -1346,6 +1346,8 @@ pub fn solve_clip(
             let mut stream = Stream::default();
             let mut out = Vec::with_capacity(chunk.len());
             for (k, f) in chunk.iter().enumerate() {
+                crate::cancel::check()
+                    .map_err(|c| (first + k, RigError::Deform(DeformError::from(c))))?;
                 out.push(rig.frame(f, &mut stream).map_err(|e| (first + k, e))?);
             }
             Ok(out)

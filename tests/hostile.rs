@@ -365,3 +365,44 @@ async fn tracks_and_their_pyramids_count_against_the_budget() {
     }
     assert_eq!(codes, [201, 201, 413]);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_timed_out_clip_stops_and_frees_its_cpu_slot() {
+    let s = start(Config {
+        request_timeout_secs: 1,
+        max_concurrent_solves: 1,
+        max_animation_frames: 5000,
+        ..small()
+    })
+    .await;
+    let id = s.sample().await;
+    let face = visage::sample::SampleFace::procedural(2000);
+    // 4000 different frames: tens of seconds of solving in this build
+    let frames: Vec<serde_json::Value> = (0..4000)
+        .map(|k| json!({"points": face.clip_points(k as f64 * 0.013 % 4.0)}))
+        .collect();
+    let t = Instant::now();
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/animations")))
+        .header("accept", "application/octet-stream")
+        .json(&json!({"frames": frames}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 408);
+    // the only CPU slot is free again soon: the clip stopped at the deadline
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"points": face.clip_points(0.5)}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    assert!(
+        t.elapsed() < Duration::from_secs(6),
+        "the frame waited {:?} behind the abandoned clip",
+        t.elapsed()
+    );
+}

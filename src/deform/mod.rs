@@ -211,6 +211,9 @@ impl DeformOptions {
 /// [`DeformError::Mesh`]'s own mapping and a [`factor::FactorError::OutOfMemory`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DeformError {
+    /// The work was cancelled (its request went away).
+    #[error(transparent)]
+    Cancelled(#[from] crate::cancel::Cancelled),
     /// The mesh itself is invalid.
     #[error(transparent)]
     Mesh(#[from] MeshError),

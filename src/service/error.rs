@@ -119,6 +119,7 @@ impl From<DeformError> for ApiError {
         match e {
             DeformError::Mesh(m) => m.into(),
             DeformError::WorkerFailed => ApiError::internal(e),
+            DeformError::Cancelled(_) => ApiError::busy(e.to_string(), 1),
             DeformError::NoUsableTriangle(_) => ApiError::invalid(format!("mesh: {e}")).at("mesh"),
             DeformError::Factor(FactorError::OutOfMemory | FactorError::TooLarge { .. }) => {
                 ApiError::too_large(e.to_string())

@@ -278,12 +278,26 @@ impl Shared {
             .await
             .map_err(ApiError::internal)?;
         drop(waiting);
-        tokio::task::spawn_blocking(move || {
+        /// Cancels the job's token if the request is dropped before the
+        /// job finishes (client gone, request timeout).
+        struct CancelOnDrop(Option<crate::cancel::Token>);
+        impl Drop for CancelOnDrop {
+            fn drop(&mut self) {
+                if let Some(t) = self.0.take() {
+                    t.cancel();
+                }
+            }
+        }
+        let token = crate::cancel::Token::default();
+        let mut guard = CancelOnDrop(Some(token.clone()));
+        let out = tokio::task::spawn_blocking(move || {
             let _permit = permit;
-            f()
+            crate::cancel::scope(Some(token), f)
         })
         .await
-        .map_err(ApiError::internal)
+        .map_err(ApiError::internal);
+        guard.0 = None;
+        out
     }
 
     pub(crate) fn refresh_gauges(&self) {

@@ -113,6 +113,7 @@ fn process(
     bytes: &[u8],
     index: usize,
 ) -> Result<TrackedFrame, ApiError> {
+    crate::cancel::check().map_err(|c| ApiError::from(crate::deform::DeformError::from(c)))?;
     let field = format!("frames[{index}]");
     let img = decode_image(bytes, &field)?;
     let frame = e.rig.track_frame(
