@@ -91,6 +91,66 @@ pub const IDENTITY: [[f64; 4]; 4] = [
     [0.0, 0.0, 0.0, 1.0],
 ];
 
+/// Every accessor index a mesh primitive names (attributes, indices,
+/// morph-target attributes) must exist.
+fn check_accessor_references(json: &serde_json::Value) -> Result<(), MeshError> {
+    let count = json["accessors"].as_array().map_or(0, Vec::len);
+    let check = |v: &serde_json::Value, what: &dyn Fn() -> String| -> Result<(), MeshError> {
+        match v.as_u64() {
+            Some(i) if (i as usize) < count => Ok(()),
+            _ => Err(gltf_err(format!(
+                "{} = {v} is not one of the {count} accessors",
+                what()
+            ))),
+        }
+    };
+    for (m, mesh) in json["meshes"].as_array().into_iter().flatten().enumerate() {
+        for (p, prim) in mesh["primitives"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .enumerate()
+        {
+            for (name, a) in prim["attributes"].as_object().into_iter().flatten() {
+                check(a, &|| {
+                    format!("meshes[{m}].primitives[{p}].attributes.{name}")
+                })?;
+            }
+            if !prim["indices"].is_null() {
+                check(&prim["indices"], &|| {
+                    format!("meshes[{m}].primitives[{p}].indices")
+                })?;
+                // gltf's index reader has no arm for other component types
+                let a = &json["accessors"][prim["indices"].as_u64().unwrap_or(0) as usize];
+                let ct = a["componentType"].as_u64().unwrap_or(0);
+                if !matches!(ct, 5121 | 5123 | 5125) || a["type"] != "SCALAR" {
+                    return Err(gltf_err(format!(
+                        "meshes[{m}].primitives[{p}].indices: accessor has componentType {ct} and type {}; indices are SCALAR unsigned byte, short or int (5121, 5123, 5125)",
+                        a["type"]
+                    )));
+                }
+            }
+            if let Some(pos) = prim["attributes"]["POSITION"].as_u64() {
+                let a = &json["accessors"][pos as usize];
+                if a["componentType"] != 5126 || a["type"] != "VEC3" {
+                    return Err(MeshError::Unsupported(format!(
+                        "meshes[{m}].primitives[{p}].attributes.POSITION: accessor has componentType {} and type {}; positions must be VEC3 float (5126)",
+                        a["componentType"], a["type"]
+                    )));
+                }
+            }
+            for (t, target) in prim["targets"].as_array().into_iter().flatten().enumerate() {
+                for (name, a) in target.as_object().into_iter().flatten() {
+                    check(a, &|| {
+                        format!("meshes[{m}].primitives[{p}].targets[{t}].{name}")
+                    })?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Parses a GLB or glTF upload into a [`Mesh`] and its [`GltfSource`].
 ///
 /// # Errors
@@ -101,7 +161,6 @@ pub fn parse(
     limits: &MeshLimits,
     only_mesh: Option<usize>,
 ) -> Result<(Mesh, GltfSource), MeshError> {
-    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| gltf_err(e.to_string()))?;
     let json_bytes: Vec<u8> = if bytes.starts_with(b"glTF") {
         gltf::binary::Glb::from_slice(bytes)
             .map_err(|e| gltf_err(e.to_string()))?
@@ -112,6 +171,13 @@ pub fn parse(
     };
     let json: serde_json::Value =
         serde_json::from_slice(&json_bytes).map_err(|e| gltf_err(e.to_string()))?;
+    // gltf-json's validation indexes a primitive's POSITION accessor without
+    // a bounds check (it panics on a dangling index), so references are
+    // checked here first
+    check_accessor_references(&json)?;
+    let gltf = std::panic::catch_unwind(|| gltf::Gltf::from_slice(bytes))
+        .map_err(|_| gltf_err("the glTF parser rejected the document's references"))?
+        .map_err(|e| gltf_err(e.to_string()))?;
 
     let mut buffers = Vec::new();
     for buffer in gltf.buffers() {
