@@ -120,19 +120,26 @@ async fn dropped_waiting_requests_do_not_wedge_the_queue() {
                 .await
                 .map(|r| r.status().as_u16())
         });
-        tokio::time::sleep(Duration::from_millis(100)).await;
-        // impatient clients: they queue, then give up
-        let impatient = reqwest::Client::builder()
-            .timeout(Duration::from_millis(30))
-            .build()
-            .unwrap();
+        s.wait_metric("visage_jobs_running", |v| v == 1.0).await;
+        // impatient clients: they queue, then give up (dropped once all
+        // four are counted as waiting)
+        let mut waiters = Vec::new();
         for _ in 0..4 {
-            let _ = impatient
-                .post(s.url("/v1/sessions"))
-                .json(&json!({"sample": "procedural"}))
-                .send()
-                .await;
+            let client = s.client.clone();
+            let url = s.url("/v1/sessions");
+            waiters.push(tokio::spawn(async move {
+                let _ = client
+                    .post(url)
+                    .json(&json!({"sample": "procedural"}))
+                    .send()
+                    .await;
+            }));
         }
+        s.wait_metric("visage_jobs_waiting", |v| v == 4.0).await;
+        for w in &waiters {
+            w.abort();
+        }
+        s.wait_metric("visage_jobs_waiting", |v| v == 0.0).await;
         assert_eq!(slow.await.unwrap().unwrap(), 201);
     }
     // 8 waiters were dropped over two rounds, twice the queue bound: a
@@ -277,21 +284,27 @@ async fn sigterm_drains_with_readyz_503_then_exits() {
         200
     );
     tx.send(()).unwrap();
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let r = client.get(format!("{base}/readyz")).send().await.unwrap();
-    assert_eq!(r.status(), 503, "readyz during the drain");
+    // the drain starts when the signal is handled: poll until it shows
+    let mut seen = None;
+    for _ in 0..500 {
+        let r = client.get(format!("{base}/readyz")).send().await.unwrap();
+        if r.status() == 503 {
+            seen = Some(r.status());
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    assert_eq!(
+        seen.map(|s| s.as_u16()),
+        Some(503),
+        "readyz during the drain"
+    );
     let t = Instant::now();
     tokio::time::timeout(Duration::from_secs(6), task)
         .await
         .expect("the server exits after drain and grace")
         .unwrap();
     assert!(t.elapsed() < Duration::from_secs(5));
-}
-
-fn metric(text: &str, name: &str) -> f64 {
-    text.lines()
-        .find_map(|l| l.strip_prefix(name).and_then(|r| r.trim().parse().ok()))
-        .unwrap_or_else(|| panic!("no {name} in {text}"))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -317,7 +330,7 @@ async fn a_factor_over_the_budget_is_refused_before_the_numeric_work() {
 async fn tracks_and_their_pyramids_count_against_the_budget() {
     let s = start(small()).await;
     let id = s.sample().await;
-    let base = metric(&s.get_text("/metrics").await, "visage_session_bytes");
+    let base = s.metric("visage_session_bytes").await;
     let mut tracks = Vec::new();
     for _ in 0..4 {
         let r = s
@@ -330,7 +343,7 @@ async fn tracks_and_their_pyramids_count_against_the_budget() {
         let v: serde_json::Value = r.json().await.unwrap();
         tracks.push(v["id"].as_str().unwrap().to_string());
     }
-    let with = metric(&s.get_text("/metrics").await, "visage_session_bytes");
+    let with = s.metric("visage_session_bytes").await;
     // a 640×480 pyramid: image and two derivatives, f32, about 4/3 of the base
     let pyramid = 640.0 * 480.0 * 12.0;
     assert!(with - base >= 4.0 * pyramid, "{base} → {with}");
@@ -343,7 +356,7 @@ async fn tracks_and_their_pyramids_count_against_the_budget() {
             .unwrap();
         assert_eq!(r.status(), 204);
     }
-    let after = metric(&s.get_text("/metrics").await, "visage_session_bytes");
+    let after = s.metric("visage_session_bytes").await;
     assert!((after - base).abs() < pyramid, "{base} → {after}");
 
     // a budget with room for the session and two tracks: the third is refused

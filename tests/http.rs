@@ -450,7 +450,7 @@ async fn big_build_does_not_block_health() {
             .unwrap()
             .status()
     });
-    tokio::time::sleep(Duration::from_millis(50)).await;
+    s.wait_metric("visage_jobs_running", |v| v == 1.0).await;
     let mut worst = Duration::ZERO;
     let mut polls = 0;
     while !build.is_finished() && polls < 200 {

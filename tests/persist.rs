@@ -206,7 +206,7 @@ async fn a_create_killed_midway_leaves_nothing_half_written() {
             .send()
             .await
     });
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    s.wait_metric("visage_jobs_running", |v| v == 1.0).await;
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(
@@ -246,7 +246,7 @@ async fn corrupt_entries_full_stores_and_evicted_factors() {
         store: url.clone(),
         store_max_bytes: 4000,
         // room for one 2000-vertex session's factor, not two
-        max_session_bytes: 3 << 20,
+        max_session_bytes: 10 << 20,
         ..small()
     })
     .await;

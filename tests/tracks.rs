@@ -2,7 +2,6 @@
 //! tracked points and deformed meshes out.
 
 use serde_json::{Value, json};
-use std::time::Duration;
 
 mod common;
 use common::{Server, assert_valid, small, start};
@@ -149,7 +148,13 @@ async fn batches_order_and_errors() {
             .await
             .unwrap()
     });
-    tokio::time::sleep(Duration::from_millis(2)).await;
+    // the first holds the track (its job is counted) before the second is sent
+    loop {
+        if first.is_finished() || s.metric("visage_jobs_running").await >= 1.0 {
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
     let second = tokio::spawn(async move {
         post_image(&s2, &id2, &tr2, b, "application/json")
             .await

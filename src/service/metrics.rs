@@ -57,6 +57,10 @@ pub struct Metrics {
     pub store_corrupt: Counter,
     /// `visage_sessions_rebuilt_total`
     pub rebuilds: Counter,
+    /// `visage_jobs_running`: CPU jobs holding a slot now.
+    pub jobs_running: Gauge,
+    /// `visage_jobs_waiting`: CPU jobs waiting for a slot now.
+    pub jobs_waiting: Gauge,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -83,6 +87,18 @@ impl Default for Metrics {
         let definition_bytes = Gauge::default();
         let store_corrupt = Counter::default();
         let rebuilds = Counter::default();
+        let jobs_running = Gauge::default();
+        let jobs_waiting = Gauge::default();
+        registry.register(
+            "visage_jobs_running",
+            "CPU jobs holding a slot now",
+            jobs_running.clone(),
+        );
+        registry.register(
+            "visage_jobs_waiting",
+            "CPU jobs waiting for a slot now",
+            jobs_waiting.clone(),
+        );
         registry.register(
             "visage_store_definitions",
             "Session definitions in the store",
@@ -157,6 +173,8 @@ impl Default for Metrics {
             definition_bytes,
             store_corrupt,
             rebuilds,
+            jobs_running,
+            jobs_waiting,
         }
     }
 }

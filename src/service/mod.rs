@@ -257,14 +257,19 @@ impl Shared {
         f: impl FnOnce() -> T + Send + 'static,
     ) -> Result<T, ApiError> {
         /// Uncounts a waiting job however its wait ends.
-        struct Waiting<'a>(&'a AtomicUsize);
+        struct Waiting<'a>(
+            &'a AtomicUsize,
+            &'a prometheus_client::metrics::gauge::Gauge,
+        );
         impl Drop for Waiting<'_> {
             fn drop(&mut self) {
                 self.0.fetch_sub(1, Ordering::SeqCst);
+                self.1.dec();
             }
         }
         let queued = self.waiting.fetch_add(1, Ordering::SeqCst);
-        let waiting = Waiting(&self.waiting);
+        self.metrics.jobs_waiting.inc();
+        let waiting = Waiting(&self.waiting, &self.metrics.jobs_waiting);
         if queued >= self.config.max_queue {
             return Err(ApiError::busy(
                 format!("{queued} jobs are already waiting for a CPU slot; retry shortly"),
@@ -290,8 +295,18 @@ impl Shared {
         }
         let token = crate::cancel::Token::default();
         let mut guard = CancelOnDrop(Some(token.clone()));
+        /// Counts a job as running for as long as the CPU work lasts.
+        struct Running(prometheus_client::metrics::gauge::Gauge);
+        impl Drop for Running {
+            fn drop(&mut self) {
+                self.0.dec();
+            }
+        }
+        self.metrics.jobs_running.inc();
+        let running = Running(self.metrics.jobs_running.clone());
         let out = tokio::task::spawn_blocking(move || {
             let _permit = permit;
+            let _running = running;
             crate::cancel::scope(Some(token), f)
         })
         .await

@@ -71,6 +71,35 @@ impl Server {
             .to_vec()
     }
 
+    /// The value of metric `name` (a line `name value` of `/metrics`).
+    pub async fn metric(&self, name: &str) -> f64 {
+        let text = self.get_text("/metrics").await;
+        text.lines()
+            .find_map(|l| {
+                l.strip_prefix(name)
+                    .filter(|r| r.starts_with(' '))
+                    .and_then(|r| r.trim().parse().ok())
+            })
+            .unwrap_or(0.0)
+    }
+
+    /// Waits until metric `name` satisfies `ok`: an ordering barrier for
+    /// tests (no fixed sleeps). Panics after 60 s.
+    pub async fn wait_metric(&self, name: &str, ok: impl Fn(f64) -> bool) {
+        let t = std::time::Instant::now();
+        loop {
+            if ok(self.metric(name).await) {
+                return;
+            }
+            assert!(
+                t.elapsed() < std::time::Duration::from_secs(60),
+                "{name} never reached the expected value"
+            );
+            tokio::task::yield_now().await;
+            tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+        }
+    }
+
     pub async fn get_json(&self, path: &str) -> Value {
         self.client
             .get(self.url(path))
