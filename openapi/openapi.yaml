@@ -663,7 +663,7 @@ components:
         anchor_weight: {type: [number, 'null'], description: "Weight of anchor rows (default: handle_weight)."}
         regularizer: {type: number, description: "epsilon of the displacement regulariser (default 1e-6)."}
         tolerance: {type: number, description: "Convergence tolerance, fraction of the bounding-box diagonal (default 1e-5): the largest vertex move of the last step and the estimated distance to the fixed point must both fall under it."}
-        max_iterations: {type: integer, description: "Solves per frame at most (default 20)."}
+        max_iterations: {type: integer, description: "Solves per frame at most (default 40; frames stop earlier once within the tolerance of the fixed point)."}
         weld_tolerance: {type: number, description: "Seam welding tolerance, fraction of the diagonal (default 1e-6; 0 = identical positions only)."}
         anderson_memory: {type: integer, description: "Anderson acceleration memory (default 5; 0 = plain iteration)."}
         cotan_clamp: {type: [number, 'null'], description: "Clamp cotangents in the primal domain."}

@@ -105,7 +105,7 @@ pub struct DeformOptions {
     /// (default 1e-5): both the largest vertex move of the last step and
     /// the estimated distance to the fixed point must fall below it.
     pub tolerance: f64,
-    /// Iteration cap per frame (default 20).
+    /// Iteration cap per frame (default 40: a slowly contracting mesh, the ICT head with its separate parts, needs up to ~30 cold solves to come within the tolerance of the fixed point).
     pub max_iterations: usize,
     /// Weld tolerance as a fraction of the bounding-box diagonal (default
     /// 1e-6; 0 welds only identical positions).
@@ -135,7 +135,7 @@ impl Default for DeformOptions {
             anchor_weight: None,
             regularizer: 1e-6,
             tolerance: 1e-5,
-            max_iterations: 20,
+            max_iterations: 40,
             weld_tolerance: 1e-6,
             anderson_memory: 5,
             cotan_clamp: None,
