@@ -456,3 +456,26 @@ fn a_gltf_with_float_indices_is_a_parse_error() {
         "{err}"
     );
 }
+
+/// Found by the gltf fuzz target: an image with a bufferView and no
+/// mimeType (or with neither a uri nor a bufferView) reached an `unwrap`
+/// in gltf's `Image::source`.
+#[test]
+fn a_gltf_image_without_mime_type_is_a_parse_error() {
+    for image in [r#"{"bufferView":0}"#, r#"{}"#] {
+        let json = format!(
+            r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":4,"uri":"data:application/octet-stream;base64,AAAAAA=="}}],"bufferViews":[{{"buffer":0,"byteLength":4}}],"images":[{image}]}}"#
+        );
+        let err = visage::mesh::import(
+            json.as_bytes(),
+            visage::mesh::MeshFormat::Gltf,
+            &Default::default(),
+            None,
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("images[0] needs"),
+            "{image}: {err}"
+        );
+    }
+}

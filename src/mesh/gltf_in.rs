@@ -104,6 +104,19 @@ fn check_accessor_references(json: &serde_json::Value) -> Result<(), MeshError> 
             ))),
         }
     };
+    // gltf's `Image::source` unwraps mimeType (with a bufferView) or uri
+    for (i, image) in json["images"].as_array().into_iter().flatten().enumerate() {
+        let ok = if image.get("bufferView").is_some() {
+            image["mimeType"].is_string()
+        } else {
+            image["uri"].is_string()
+        };
+        if !ok {
+            return Err(gltf_err(format!(
+                "images[{i}] needs a uri, or a bufferView with a mimeType"
+            )));
+        }
+    }
     for (m, mesh) in json["meshes"].as_array().into_iter().flatten().enumerate() {
         for (p, prim) in mesh["primitives"]
             .as_array()
