@@ -153,13 +153,7 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
                 .unwrap(),
         )
         .text("config", config.to_string());
-    let r = s
-        .client
-        .post(s.url("/v1/sessions"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let r = s.create_multipart(form).await;
     assert_eq!(r.status(), 201);
     let up: Value = r.json().await.unwrap();
     let up_id = up["id"].as_str().unwrap();

@@ -420,19 +420,24 @@ async fn a_timed_out_clip_stops_and_frees_its_cpu_slot() {
     );
 }
 
+/// The error importing a glTF document (the import must fail).
+fn gltf_error(json: &[u8]) -> visage::mesh::MeshError {
+    visage::mesh::import(
+        json,
+        visage::mesh::MeshFormat::Gltf,
+        &Default::default(),
+        None,
+    )
+    .unwrap_err()
+}
+
 /// Found by the gltf fuzz target: a primitive naming an accessor that does
 /// not exist made gltf-json's validation panic.
 #[test]
 fn a_gltf_naming_a_missing_accessor_is_a_parse_error() {
     let json =
         r#"{"asset":{"version":"2.0"},"meshes":[{"primitives":[{"attributes":{"POSITION":0}}]}]}"#;
-    let err = visage::mesh::import(
-        json.as_bytes(),
-        visage::mesh::MeshFormat::Gltf,
-        &Default::default(),
-        None,
-    )
-    .unwrap_err();
+    let err = gltf_error(json.as_bytes());
     assert!(
         err.to_string().contains("not one of the 0 accessors"),
         "{err}"
@@ -444,13 +449,7 @@ fn a_gltf_naming_a_missing_accessor_is_a_parse_error() {
 #[test]
 fn a_gltf_with_float_indices_is_a_parse_error() {
     let json = r#"{"asset":{"version":"2.0"},"buffers":[{"byteLength":48,"uri":"data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAAAAAAAAAAgD8AAABA"}],"bufferViews":[{"buffer":0,"byteLength":36},{"buffer":0,"byteOffset":36,"byteLength":12}],"accessors":[{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3","min":[0,0,0],"max":[1,1,0]},{"bufferView":1,"componentType":5126,"count":3,"type":"SCALAR"}],"meshes":[{"primitives":[{"attributes":{"POSITION":0},"indices":1}]}]}"#;
-    let err = visage::mesh::import(
-        json.as_bytes(),
-        visage::mesh::MeshFormat::Gltf,
-        &Default::default(),
-        None,
-    )
-    .unwrap_err();
+    let err = gltf_error(json.as_bytes());
     assert!(
         err.to_string().contains("indices are SCALAR unsigned"),
         "{err}"
@@ -466,13 +465,7 @@ fn a_gltf_image_without_mime_type_is_a_parse_error() {
         let json = format!(
             r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":4,"uri":"data:application/octet-stream;base64,AAAAAA=="}}],"bufferViews":[{{"buffer":0,"byteLength":4}}],"images":[{image}]}}"#
         );
-        let err = visage::mesh::import(
-            json.as_bytes(),
-            visage::mesh::MeshFormat::Gltf,
-            &Default::default(),
-            None,
-        )
-        .unwrap_err();
+        let err = gltf_error(json.as_bytes());
         assert!(
             err.to_string().contains("images[0] needs"),
             "{image}: {err}"

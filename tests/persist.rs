@@ -109,13 +109,7 @@ async fn sessions_survive_a_restart_of_the_process_with_the_same_answers() {
             "config",
             json!({"features": face.features, "mouth_corners": [12, 13], "reference_points": face.reference_points}).to_string(),
         );
-    let r = s
-        .client
-        .post(s.url("/v1/sessions"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let r = s.create_multipart(form).await;
     assert_eq!(r.status(), 201);
     let b: Value = r.json().await.unwrap();
     let ids = [
@@ -171,20 +165,8 @@ async fn sessions_survive_a_restart_of_the_process_with_the_same_answers() {
     child.wait().unwrap();
     let mut child = spawn(&dir, port);
     let s = wait_ready(port).await;
-    let r = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{}", ids[0])))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 404);
-    let r = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{}", ids[1])))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200);
+    assert_eq!(s.status(&format!("/v1/sessions/{}", ids[0])).await, 404);
+    assert_eq!(s.status(&format!("/v1/sessions/{}", ids[1])).await, 200);
     child.kill().unwrap();
     child.wait().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
@@ -226,13 +208,11 @@ async fn a_create_killed_midway_leaves_nothing_half_written() {
     assert_eq!(list["sessions"], json!([]));
     let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().collect();
     assert!(left.is_empty(), "left in the store: {left:?}");
-    let r = s
-        .client
-        .get(s.url("/v1/sessions/0123456789abcdef0123456789abcdef"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 404);
+    assert_eq!(
+        s.status("/v1/sessions/0123456789abcdef0123456789abcdef")
+            .await,
+        404
+    );
     child.kill().unwrap();
     child.wait().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
@@ -267,13 +247,7 @@ async fn corrupt_entries_full_stores_and_evicted_factors() {
             "config",
             json!({"features": face.features, "mouth_corners": [12, 13]}).to_string(),
         );
-    let r = s
-        .client
-        .post(s.url("/v1/sessions"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let r = s.create_multipart(form).await;
     assert_eq!(r.status(), 507);
     assert_eq!(r.headers()["content-type"], "application/problem+json");
     let p: Value = r.json().await.unwrap();
@@ -284,13 +258,7 @@ async fn corrupt_entries_full_stores_and_evicted_factors() {
             .contains("VISAGE_STORE_MAX_BYTES"),
         "{p}"
     );
-    let r = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200);
+    assert_eq!(s.status(&format!("/v1/sessions/{id}")).await, 200);
 
     // an evicted factor comes back from its definition
     let (st, b) = s

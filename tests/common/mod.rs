@@ -58,6 +58,17 @@ impl Server {
             .unwrap()
     }
 
+    /// GET `path` and return the status code.
+    pub async fn status(&self, path: &str) -> u16 {
+        self.client
+            .get(self.url(path))
+            .send()
+            .await
+            .unwrap()
+            .status()
+            .as_u16()
+    }
+
     /// GET `path` and return the body's bytes.
     pub async fn get_bytes(&self, path: &str) -> Vec<u8> {
         self.client
