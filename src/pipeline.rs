@@ -320,10 +320,50 @@ pub struct ImageTrack {
     pub frames: usize,
     /// Warm start, solver scratch and smoothing of this track.
     pub stream: Stream,
+    /// Resumed from a [`TrackSnapshot`] without the previous frame: the
+    /// next frame is registered against the reference image, not the
+    /// previous frame.
+    pub resumed: bool,
+}
+
+/// The small, explicit part of an [`ImageTrack`]: enough to resume it on
+/// another process from the reference image. Pixels, y down. What it
+/// leaves out is the previous frame's pyramid (the next frame is then
+/// registered against the reference image instead: one frame's worth of
+/// drift correction) and the stream's warm start and smoothing state (the
+/// next frame is solved cold and, with smoothing on, unsmoothed).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrackSnapshot {
+    /// Frames processed.
+    pub frames: usize,
+    /// Each point's position in the last frame.
+    pub points: Vec<[f64; 2]>,
+    /// Each point's status in the last frame.
+    pub status: Vec<TrackStatus>,
+    /// Each point's confidence in the last frame.
+    pub confidence: Vec<f64>,
+    /// Frames since each point was last measured.
+    pub unseen: Vec<usize>,
+    /// The last fitted motion from the reference image.
+    pub motion: Option<Affine>,
+}
+
+impl ImageTrack {
+    /// The small state (see [`TrackSnapshot`]).
+    pub fn snapshot(&self) -> TrackSnapshot {
+        TrackSnapshot {
+            frames: self.frames,
+            points: self.points.clone(),
+            status: self.status.clone(),
+            confidence: self.confidence.clone(),
+            unseen: self.unseen.clone(),
+            motion: self.motion,
+        }
+    }
 }
 
 /// What became of a point in an image track's frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TrackStatus {
     /// Followed from the previous frame; the reference check did not
@@ -733,7 +773,42 @@ impl Rig {
             motion: None,
             frames: 0,
             stream: Stream::default(),
+            resumed: false,
         })
+    }
+
+    /// A track resumed from `snapshot` (taken by any process on a session
+    /// of the same definition) and the session's reference image.
+    ///
+    /// # Errors
+    /// [`RigError`] when the snapshot does not fit this rig's points.
+    pub fn resume_track(
+        &self,
+        reference: Arc<Pyramid>,
+        snapshot: TrackSnapshot,
+    ) -> Result<ImageTrack, RigError> {
+        let mut track = self.start_track(reference)?;
+        let n = track.points.len();
+        if [
+            snapshot.points.len(),
+            snapshot.status.len(),
+            snapshot.confidence.len(),
+            snapshot.unseen.len(),
+        ] != [n; 4]
+        {
+            return Err(input(
+                "track",
+                format!("its stored state has not {n} points; it is from another session"),
+            ));
+        }
+        track.points = snapshot.points;
+        track.status = snapshot.status;
+        track.confidence = snapshot.confidence;
+        track.unseen = snapshot.unseen;
+        track.motion = snapshot.motion;
+        track.frames = snapshot.frames;
+        track.resumed = snapshot.frames > 0;
+        Ok(track)
     }
 
     /// Tracks one video frame and runs it through [`Rig::frame`]:
@@ -779,7 +854,18 @@ impl Rig {
             None => vec![None; track.points.len()],
         };
         let next = Arc::new(tracker.pyramid(image));
-        let out = tracker.track(&track.prev, &next, &track.points, None);
+        let out = if track.resumed {
+            // no previous frame here: from the reference image, starting
+            // at the last positions
+            let from: Vec<[f64; 2]> = reference
+                .iter()
+                .zip(&track.points)
+                .map(|(r, p)| r.unwrap_or(*p))
+                .collect();
+            tracker.track(&track.reference, &next, &from, Some(&track.points))
+        } else {
+            tracker.track(&track.prev, &next, &track.points, None)
+        };
         let found: Vec<bool> = (0..out.len())
             .map(|k| reference[k].is_some() && out[k].status == PointStatus::Tracked)
             .collect();
@@ -864,6 +950,7 @@ impl Rig {
         // the track advances whatever the deformation makes of the frame
         track.prev = next;
         track.frames += 1;
+        track.resumed = false;
         self.frame(
             &FrameInput::new(Measurement::Points2d(pts)),
             &mut track.stream,

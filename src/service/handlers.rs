@@ -435,6 +435,7 @@ fn build(
         reference: reference_pyramid,
         tracks: Mutex::new(std::collections::HashMap::new()),
         extra_bytes: std::sync::atomic::AtomicUsize::new(0),
+        checked: Mutex::new(std::time::Instant::now()),
     })
 }
 
@@ -782,7 +783,7 @@ pub async fn create_session(
 }
 
 /// The store's errors as HTTP: 507 when full, 503 when the backend fails.
-fn persist_error(e: PersistError) -> ApiError {
+pub(super) fn persist_error(e: PersistError) -> ApiError {
     match e {
         PersistError::Full { .. } => ApiError::new(
             StatusCode::INSUFFICIENT_STORAGE,
@@ -800,7 +801,7 @@ fn persist_error(e: PersistError) -> ApiError {
 /// wait for that one build).
 pub(super) async fn session(state: &AppState, id: &str) -> Result<Arc<SessionEntry>, ApiError> {
     if let Ok(e) = state.store.get(id) {
-        return Ok(e);
+        return still_stored(state, e).await;
     }
     let gate = state.building_gate(id);
     let _g = gate.lock().await;
@@ -848,10 +849,50 @@ pub(super) async fn session(state: &AppState, id: &str) -> Result<Arc<SessionEnt
     result
 }
 
+/// `e` if its definition is still stored. A shared store is checked when
+/// this replica last looked more than `store_recheck_ms` ago: another
+/// replica may have deleted the session.
+async fn still_stored(
+    state: &AppState,
+    e: Arc<SessionEntry>,
+) -> Result<Arc<SessionEntry>, ApiError> {
+    let recheck = std::time::Duration::from_millis(state.config.store_recheck_ms);
+    let due = e.checked.lock().map_or(true, |t| t.elapsed() >= recheck);
+    if !due || !state.definitions.shared() {
+        return Ok(e);
+    }
+    let st = state.clone();
+    let key = e.id.clone();
+    let found = tokio::task::spawn_blocking(move || st.definitions.exists(&key))
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(persist_error)?;
+    if found {
+        if let Ok(mut t) = e.checked.lock() {
+            *t = std::time::Instant::now();
+        }
+        return Ok(e);
+    }
+    state.store.remove(&e.id);
+    state.refresh_gauges();
+    tracing::info!(session = %e.id, "deleted from the store by another replica; dropped here");
+    Err(ApiError::not_found(format!(
+        "session '{}' was deleted",
+        e.id
+    )))
+}
+
 /// `GET /v1/sessions`: the summaries of sessions in memory, and the ids
 /// of stored sessions whose factor is not built now (any request to one
 /// builds it).
 pub async fn list_sessions(State(state): State<AppState>) -> Response {
+    if state.definitions.shared() {
+        // other replicas' sessions too
+        let st = state.clone();
+        if let Ok(Err(e)) = tokio::task::spawn_blocking(move || st.definitions.refresh()).await {
+            tracing::warn!(error = %e, "listing the session store failed");
+        }
+    }
     let live = state.store.list();
     let live_ids: std::collections::HashSet<&str> = live.iter().map(|e| e.id.as_str()).collect();
     let mut stored: Vec<String> = state

@@ -15,6 +15,7 @@ mod handlers;
 pub mod metrics;
 pub mod negotiate;
 pub mod persist;
+pub mod s3;
 pub mod store;
 mod tracks;
 
@@ -61,15 +62,22 @@ pub struct Config {
     /// Largest response body an animation may produce, bytes.
     #[arg(long, env = "VISAGE_MAX_OUTPUT_BYTES", default_value_t = 512 << 20)]
     pub max_output_bytes: usize,
-    /// Where session definitions are kept: `file://<directory>` or
-    /// `memory:` (nothing survives a restart). The library default is
-    /// `memory:`; the binary's is `file://./visage-data`.
+    /// Where session definitions are kept: `file://<directory>`,
+    /// `s3://<bucket>/<prefix>` (credentials and endpoint from the standard
+    /// AWS variables) or `memory:` (nothing survives a restart). The library
+    /// default is `memory:`; the binary's is `file://./visage-data`.
     #[arg(long, env = "VISAGE_STORE", default_value = "file://./visage-data")]
     pub store: String,
     /// Largest total size of stored definitions, bytes; past it a create
     /// answers 507.
     #[arg(long, env = "VISAGE_STORE_MAX_BYTES", default_value_t = 10 << 30)]
     pub store_max_bytes: u64,
+    /// Milliseconds a replica trusts that a session it holds is still
+    /// stored; past it the next request checks the store (a `stat` or a
+    /// `HEAD`), so a session deleted through another replica stops
+    /// answering here within this bound. 0 checks on every request.
+    #[arg(long, env = "VISAGE_STORE_RECHECK_MS", default_value_t = 1000)]
+    pub store_recheck_ms: u64,
     /// Default vertex count of `{"sample": "procedural"}`.
     #[arg(long, env = "VISAGE_SAMPLE_VERTICES", default_value_t = 13_000)]
     pub sample_vertices: usize,
@@ -106,6 +114,7 @@ impl Default for Config {
             sample_vertices: 13_000,
             store: "memory:".into(),
             store_max_bytes: 10 << 30,
+            store_recheck_ms: 1000,
             header_timeout_secs: 10,
             max_connections: 512,
             drain_secs: 5,
@@ -141,6 +150,9 @@ pub struct Shared {
     /// One async lock per session being rebuilt, so concurrent requests
     /// share one build.
     building: std::sync::Mutex<std::collections::HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
+    /// This process's random id: the writer of the track states it stores,
+    /// so that it can tell when another replica has moved a track on.
+    pub instance: String,
 }
 
 /// Handle to the shared state.
@@ -186,6 +198,7 @@ impl Shared {
             ready: AtomicBool::new(true),
             definitions,
             building: Default::default(),
+            instance: handlers::new_id(),
             config,
         });
         state.refresh_gauges();
@@ -516,7 +529,27 @@ pub async fn serve(config: Config) -> std::io::Result<()> {
     let state = Shared::try_new(config).map_err(std::io::Error::other)?;
     let (n, bytes) = state.definitions.usage();
     tracing::info!(store = %state.definitions.describe(), definitions = n, bytes, "session store opened");
+    if state.definitions.shared() {
+        tokio::spawn(refresh_store_index(Arc::downgrade(&state)));
+    }
     serve_listener(listener, state, shutdown_signal()).await
+}
+
+/// Lists the store every minute, so that what other replicas wrote or
+/// deleted counts in the byte limit and the gauges.
+async fn refresh_store_index(state: std::sync::Weak<Shared>) {
+    let mut every = tokio::time::interval(Duration::from_secs(60));
+    every.tick().await;
+    loop {
+        every.tick().await;
+        let Some(st) = state.upgrade() else { return };
+        let s = st.clone();
+        match tokio::task::spawn_blocking(move || s.definitions.refresh()).await {
+            Ok(Ok(())) => st.refresh_gauges(),
+            Ok(Err(e)) => tracing::warn!(error = %e, "listing the session store failed"),
+            Err(e) => tracing::warn!(error = %e, "listing the session store panicked"),
+        }
+    }
 }
 
 /// Serves `state` on `listener` until `shutdown` completes, then drains:

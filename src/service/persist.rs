@@ -8,9 +8,20 @@
 //! tolerance of the fixed point, so the frames equal those before.
 //!
 //! One small trait, [`DefinitionStore`], holds the bytes: [`FileStore`] (a
-//! directory, the default: `file://./visage-data`) and [`MemoryStore`]
-//! (`memory:`, nothing outlives the process). An object-store backend is one
-//! more implementation. [`Definitions`] adds the byte limit and the codec.
+//! directory, the default: `file://./visage-data`), [`super::s3::S3Store`]
+//! (`s3://bucket/prefix`, any S3-compatible server, through the
+//! `object_store` crate) and [`MemoryStore`] (`memory:`, nothing outlives
+//! the process). [`Definitions`] adds the byte limit and the codec.
+//!
+//! Several replicas may share one store (a shared volume or a bucket); a
+//! directory behaves exactly as a bucket does. Definitions never change once
+//! written (ids are random and never reused), so the only news a replica
+//! can miss is a deletion: a replica checks that a session it holds in
+//! memory is still stored when it last checked more than
+//! `VISAGE_STORE_RECHECK_MS` ago (default 1000 ms), which bounds how long a
+//! session deleted through another replica keeps answering there. The byte
+//! limit counts what this replica has seen: its own writes, every read,
+//! and a full listing at start and every minute.
 //!
 //! File format (`<id>.def`): the line `visage-definition 1\n`, a JSON
 //! header line (id, part lengths, mesh content type, CRC-32 of the parts,
@@ -54,39 +65,59 @@ pub enum PersistError {
         why: String,
     },
     /// The store URL is not one we know.
-    #[error("VISAGE_STORE = '{0}': use file://<directory> or memory:")]
+    #[error("VISAGE_STORE = '{0}': use file://<directory>, s3://<bucket>/<prefix> or memory:")]
     BadUrl(String),
+    /// The object store (S3) failed or could not be configured.
+    #[error("object store: {0}")]
+    Remote(String),
 }
 
-/// Byte storage of definitions by session id (32 hex digits).
+/// Byte storage of objects by name.
+///
+/// Names are relative paths of lowercase hex digits, dots and `/`:
+/// `<id>.def` for a session's definition and `tracks/<id>/<track>` for a
+/// track's state. Every replica pointed at the same store sees the same
+/// objects; a put is atomic (a reader sees the old value, the new one, or
+/// nothing, never a part).
 pub trait DefinitionStore: Send + Sync + std::fmt::Debug {
-    /// Stores `bytes` under `id`, atomically: a reader sees the old value,
-    /// the new one, or nothing, never a part.
+    /// Stores `bytes` under `name`, atomically.
     ///
     /// # Errors
     /// The backend's.
-    fn put(&self, id: &str, bytes: &[u8]) -> Result<(), PersistError>;
-    /// The bytes under `id`, if any.
+    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), PersistError>;
+    /// The bytes under `name`, if any.
     ///
     /// # Errors
     /// The backend's.
-    fn get(&self, id: &str) -> Result<Option<Vec<u8>>, PersistError>;
-    /// Removes `id`; `false` when absent.
+    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, PersistError>;
+    /// Whether `name` exists (cheaper than [`DefinitionStore::get`]: a
+    /// `stat` or an HTTP `HEAD`).
     ///
     /// # Errors
     /// The backend's.
-    fn delete(&self, id: &str) -> Result<bool, PersistError>;
-    /// Every stored id with its size in bytes.
+    fn exists(&self, name: &str) -> Result<bool, PersistError>;
+    /// Removes `name`; `false` when absent.
     ///
     /// # Errors
     /// The backend's.
-    fn list(&self) -> Result<Vec<(String, u64)>, PersistError>;
-    /// Where the definitions live, for logs.
+    fn delete(&self, name: &str) -> Result<bool, PersistError>;
+    /// The objects directly under the folder `dir` (`""`: the top), as
+    /// (name within `dir`, size in bytes).
+    ///
+    /// # Errors
+    /// The backend's.
+    fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError>;
+    /// Where the objects live, for logs.
     fn describe(&self) -> String;
+    /// Whether other processes may write the same objects (a directory or
+    /// a bucket), so that cached state must be checked against it.
+    fn shared(&self) -> bool {
+        true
+    }
 }
 
-/// Definitions in process memory (`memory:`): eviction still drops only
-/// the factor, but nothing survives a restart.
+/// Objects in process memory (`memory:`): eviction still drops only the
+/// factor, but nothing survives a restart.
 #[derive(Debug, Default)]
 pub struct MemoryStore(Mutex<HashMap<String, Vec<u8>>>);
 
@@ -97,29 +128,45 @@ impl MemoryStore {
 }
 
 impl DefinitionStore for MemoryStore {
-    fn put(&self, id: &str, bytes: &[u8]) -> Result<(), PersistError> {
-        self.lock().insert(id.to_string(), bytes.to_vec());
+    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), PersistError> {
+        self.lock().insert(name.to_string(), bytes.to_vec());
         Ok(())
     }
-    fn get(&self, id: &str) -> Result<Option<Vec<u8>>, PersistError> {
-        Ok(self.lock().get(id).cloned())
+    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, PersistError> {
+        Ok(self.lock().get(name).cloned())
     }
-    fn delete(&self, id: &str) -> Result<bool, PersistError> {
-        Ok(self.lock().remove(id).is_some())
+    fn exists(&self, name: &str) -> Result<bool, PersistError> {
+        Ok(self.lock().contains_key(name))
     }
-    fn list(&self) -> Result<Vec<(String, u64)>, PersistError> {
+    fn delete(&self, name: &str) -> Result<bool, PersistError> {
+        Ok(self.lock().remove(name).is_some())
+    }
+    fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError> {
+        let prefix = if dir.is_empty() {
+            String::new()
+        } else {
+            format!("{dir}/")
+        };
         Ok(self
             .lock()
             .iter()
-            .map(|(k, v)| (k.clone(), v.len() as u64))
+            .filter_map(|(k, v)| {
+                let rest = k.strip_prefix(&prefix)?;
+                (!rest.contains('/')).then(|| (rest.to_string(), v.len() as u64))
+            })
             .collect())
     }
     fn describe(&self) -> String {
         "memory: (definitions do not survive a restart)".into()
     }
+    fn shared(&self) -> bool {
+        false
+    }
 }
 
-/// Definitions as files `<id>.def` in one directory.
+/// Objects as files under one directory (`file://<dir>`): `<id>.def`,
+/// `tracks/<id>/<track>`. Several replicas may share the directory (a
+/// shared volume): writes are atomic renames, so they see whole objects.
 #[derive(Debug)]
 pub struct FileStore {
     dir: PathBuf,
@@ -144,52 +191,68 @@ impl FileStore {
         })
     }
 
-    fn path(&self, id: &str) -> PathBuf {
-        self.dir.join(format!("{id}.def"))
+    fn path(&self, name: &str) -> PathBuf {
+        self.dir.join(name)
     }
 }
 
 impl DefinitionStore for FileStore {
-    fn put(&self, id: &str, bytes: &[u8]) -> Result<(), PersistError> {
-        let tmp = self
-            .dir
-            .join(format!(".{id}.{}.tmp", super::handlers::new_id()));
+    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), PersistError> {
+        let target = self.path(name);
+        let parent = target.parent().unwrap_or(&self.dir).to_path_buf();
+        let base = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let tmp = parent.join(format!(".{base}.{}.tmp", super::handlers::new_id()));
         let result = (|| -> std::io::Result<()> {
+            std::fs::create_dir_all(&parent)?;
             let mut f = std::fs::File::create(&tmp)?;
             f.write_all(bytes)?;
             f.sync_all()?;
             drop(f);
-            std::fs::rename(&tmp, self.path(id))?;
+            std::fs::rename(&tmp, &target)?;
             // the rename itself must reach the disk
-            std::fs::File::open(&self.dir)?.sync_all()
+            std::fs::File::open(&parent)?.sync_all()
         })();
         if result.is_err() {
             let _ = std::fs::remove_file(&tmp);
         }
         Ok(result?)
     }
-    fn get(&self, id: &str) -> Result<Option<Vec<u8>>, PersistError> {
-        match std::fs::read(self.path(id)) {
+    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, PersistError> {
+        match std::fs::read(self.path(name)) {
             Ok(b) => Ok(Some(b)),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(e.into()),
         }
     }
-    fn delete(&self, id: &str) -> Result<bool, PersistError> {
-        match std::fs::remove_file(self.path(id)) {
+    fn exists(&self, name: &str) -> Result<bool, PersistError> {
+        match std::fs::metadata(self.path(name)) {
+            Ok(_) => Ok(true),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+            Err(e) => Err(e.into()),
+        }
+    }
+    fn delete(&self, name: &str) -> Result<bool, PersistError> {
+        match std::fs::remove_file(self.path(name)) {
             Ok(()) => Ok(true),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
             Err(e) => Err(e.into()),
         }
     }
-    fn list(&self) -> Result<Vec<(String, u64)>, PersistError> {
+    fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError> {
         let mut out = Vec::new();
-        for e in std::fs::read_dir(&self.dir)?.flatten() {
+        let entries = match std::fs::read_dir(self.path(dir)) {
+            Ok(d) => d,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+            Err(e) => return Err(e.into()),
+        };
+        for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if let Some(id) = name.strip_suffix(".def")
-                && is_session_id(id)
-            {
-                out.push((id.to_string(), e.metadata().map(|m| m.len()).unwrap_or(0)));
+            let Ok(meta) = e.metadata() else { continue };
+            if meta.is_file() && !name.starts_with('.') {
+                out.push((name, meta.len()));
             }
         }
         Ok(out)
@@ -327,16 +390,19 @@ pub struct Definitions {
 }
 
 impl Definitions {
-    /// Opens the store named by `url` (`file://<dir>` or `memory:`) with a
-    /// limit of `limit` bytes, and indexes what it holds.
+    /// Opens the store named by `url` (`file://<dir>`, `s3://<bucket>/<prefix>`
+    /// or `memory:`) with a limit of `limit` bytes, and indexes what it holds.
     ///
     /// # Errors
-    /// A bad URL, or a directory that cannot be opened.
+    /// A bad URL, a directory that cannot be opened, or a bucket that cannot
+    /// be listed.
     pub fn open(url: &str, limit: u64) -> Result<Definitions, PersistError> {
         let backend: Box<dyn DefinitionStore> = if url == "memory:" || url == "memory" {
             Box::new(MemoryStore::default())
         } else if let Some(dir) = url.strip_prefix("file://") {
             Box::new(FileStore::open(Path::new(dir))?)
+        } else if url.starts_with("s3://") {
+            Box::new(super::s3::S3Store::open(url)?)
         } else {
             return Err(PersistError::BadUrl(url.to_string()));
         };
@@ -360,22 +426,49 @@ impl Definitions {
         backend: Box<dyn DefinitionStore>,
         limit: u64,
     ) -> Result<Definitions, PersistError> {
-        let sizes = backend.list()?.into_iter().collect();
-        Ok(Definitions {
+        let d = Definitions {
             backend,
             limit,
-            sizes: Mutex::new(sizes),
-        })
+            sizes: Mutex::new(HashMap::new()),
+        };
+        d.refresh()?;
+        Ok(d)
+    }
+
+    /// Lists the store again, so that definitions written or deleted by
+    /// other replicas count in [`Definitions::usage`], [`Definitions::ids`]
+    /// and the byte limit.
+    ///
+    /// # Errors
+    /// The backend's.
+    pub fn refresh(&self) -> Result<(), PersistError> {
+        let listed: HashMap<String, u64> = self
+            .backend
+            .list("")?
+            .into_iter()
+            .filter_map(|(name, size)| {
+                let id = name.strip_suffix(".def")?;
+                is_session_id(id).then(|| (id.to_string(), size))
+            })
+            .collect();
+        *self.sizes() = listed;
+        Ok(())
     }
 
     fn sizes(&self) -> std::sync::MutexGuard<'_, HashMap<String, u64>> {
         self.sizes.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// (definitions, bytes) held.
+    /// (definitions, bytes) held, as of this replica's last write, read or
+    /// [`Definitions::refresh`].
     pub fn usage(&self) -> (usize, u64) {
         let s = self.sizes();
         (s.len(), s.values().sum())
+    }
+
+    /// Whether other processes may write the same store.
+    pub fn shared(&self) -> bool {
+        self.backend.shared()
     }
 
     /// Stores `def`, refusing past the limit (nothing stored is dropped).
@@ -396,7 +489,7 @@ impl Definitions {
                 });
             }
         }
-        self.backend.put(&def.id, &bytes)?;
+        self.backend.put(&def_name(&def.id), &bytes)?;
         self.sizes().insert(def.id.clone(), needed);
         Ok(())
     }
@@ -409,13 +502,35 @@ impl Definitions {
         if !is_session_id(id) {
             return Ok(None);
         }
-        match self.backend.get(id)? {
-            None => Ok(None),
-            Some(b) => Definition::decode(id, &b).map(Some),
+        match self.backend.get(&def_name(id))? {
+            None => {
+                self.sizes().remove(id);
+                Ok(None)
+            }
+            Some(b) => {
+                self.sizes().insert(id.to_string(), b.len() as u64);
+                Definition::decode(id, &b).map(Some)
+            }
         }
     }
 
-    /// Removes `id`'s definition; `false` when there was none.
+    /// Whether `id` is still stored (another replica may have deleted it).
+    ///
+    /// # Errors
+    /// The backend's.
+    pub fn exists(&self, id: &str) -> Result<bool, PersistError> {
+        if !is_session_id(id) {
+            return Ok(false);
+        }
+        let found = self.backend.exists(&def_name(id))?;
+        if !found {
+            self.sizes().remove(id);
+        }
+        Ok(found)
+    }
+
+    /// Removes `id`'s definition and its tracks' states; `false` when there
+    /// was no definition.
     ///
     /// # Errors
     /// The backend's.
@@ -423,9 +538,49 @@ impl Definitions {
         if !is_session_id(id) {
             return Ok(false);
         }
-        let found = self.backend.delete(id)?;
+        // the definition first: once it is gone, no replica resumes a track
+        let found = self.backend.delete(&def_name(id))?;
         self.sizes().remove(id);
+        for (track, _) in self.backend.list(&format!("tracks/{id}"))? {
+            if is_session_id(&track) {
+                self.backend.delete(&track_name(id, &track))?;
+            }
+        }
         Ok(found)
+    }
+
+    /// Stores the state of track `track` of session `id` (small: see
+    /// [`super::tracks`]).
+    ///
+    /// # Errors
+    /// The backend's.
+    pub fn put_track(&self, id: &str, track: &str, bytes: &[u8]) -> Result<(), PersistError> {
+        if !(is_session_id(id) && is_session_id(track)) {
+            return Ok(());
+        }
+        self.backend.put(&track_name(id, track), bytes)
+    }
+
+    /// The stored state of track `track` of session `id`.
+    ///
+    /// # Errors
+    /// The backend's.
+    pub fn get_track(&self, id: &str, track: &str) -> Result<Option<Vec<u8>>, PersistError> {
+        if !(is_session_id(id) && is_session_id(track)) {
+            return Ok(None);
+        }
+        self.backend.get(&track_name(id, track))
+    }
+
+    /// Removes the stored state of a track; `false` when there was none.
+    ///
+    /// # Errors
+    /// The backend's.
+    pub fn delete_track(&self, id: &str, track: &str) -> Result<bool, PersistError> {
+        if !(is_session_id(id) && is_session_id(track)) {
+            return Ok(false);
+        }
+        self.backend.delete(&track_name(id, track))
     }
 
     /// Ids of every stored definition.
@@ -437,6 +592,14 @@ impl Definitions {
     pub fn describe(&self) -> String {
         self.backend.describe()
     }
+}
+
+fn def_name(id: &str) -> String {
+    format!("{id}.def")
+}
+
+fn track_name(id: &str, track: &str) -> String {
+    format!("tracks/{id}/{track}")
 }
 
 #[cfg(test)]

@@ -32,6 +32,9 @@ pub struct SessionEntry {
     /// warm streams' caches. Charged against the budget by
     /// [`SessionStore::recharge`].
     pub extra_bytes: std::sync::atomic::AtomicUsize,
+    /// When this replica last saw the session's definition in the store
+    /// (built, created or checked).
+    pub checked: Mutex<std::time::Instant>,
 }
 
 impl SessionEntry {

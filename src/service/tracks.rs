@@ -3,14 +3,15 @@
 use super::AppState;
 use super::error::ApiError;
 use super::frames::stats_json;
+use super::handlers::persist_error;
 use super::handlers::{
     body_error, content_type, decode_image, glb_for, glb_response, new_id, not_acceptable,
     positions_f32_le,
 };
 use super::negotiate::{self, Output};
 use super::store::{SessionEntry, Track, TrackState};
-use crate::pipeline::RigFrame;
 use crate::pipeline::TrackStatus;
+use crate::pipeline::{RigFrame, TrackSnapshot};
 use crate::track::{CorrectionParams, Tracker};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
@@ -19,18 +20,120 @@ use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
 use std::sync::Arc;
 
-fn track_json(t: &Track, s: &TrackState) -> Value {
-    json!({"id": t.id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence})
+fn track_json(id: &str, s: &TrackSnapshot) -> Value {
+    json!({"id": id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence})
 }
 
-fn find_track(e: &SessionEntry, id: &str, track: &str) -> Result<Arc<Track>, ApiError> {
-    e.tracks
-        .lock()
-        .ok()
-        .and_then(|g| g.get(track).cloned())
-        .ok_or_else(|| {
-            ApiError::not_found(format!("track '{track}' does not exist on session '{id}'"))
-        })
+/// A track's state as stored beside its session's definition
+/// (`tracks/<session>/<track>`), written after every frame before the
+/// answer: any replica can resume the track from it and the reference
+/// image. JSON, about 1 KB for 16 points.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct TrackRecord {
+    /// Format version (1).
+    version: u32,
+    /// The process that wrote it ([`super::Shared::instance`]).
+    writer: String,
+    /// The small state.
+    snapshot: TrackSnapshot,
+}
+
+/// Stores `s` as the state of `track` (blocking: the store's I/O).
+fn save(state: &AppState, id: &str, track: &str, s: &TrackState) -> Result<(), ApiError> {
+    let record = TrackRecord {
+        version: 1,
+        writer: state.instance.clone(),
+        snapshot: s.snapshot(),
+    };
+    let bytes = serde_json::to_vec(&record).map_err(ApiError::internal)?;
+    state
+        .definitions
+        .put_track(id, track, &bytes)
+        .map_err(persist_error)
+}
+
+/// The stored state of `track` (blocking), `None` when it is not stored.
+fn load(state: &AppState, id: &str, track: &str) -> Result<Option<TrackRecord>, ApiError> {
+    let Some(bytes) = state
+        .definitions
+        .get_track(id, track)
+        .map_err(persist_error)?
+    else {
+        return Ok(None);
+    };
+    match serde_json::from_slice::<TrackRecord>(&bytes) {
+        Ok(r) if r.version == 1 => Ok(Some(r)),
+        Ok(r) => Err(ApiError::not_found(format!(
+            "track '{track}' cannot be resumed: its stored state has version {}",
+            r.version
+        ))),
+        Err(e) => {
+            state.metrics.store_corrupt.inc();
+            Err(ApiError::not_found(format!(
+                "track '{track}' cannot be resumed: its stored state is unreadable ({e})"
+            )))
+        }
+    }
+}
+
+fn no_track(id: &str, track: &str) -> ApiError {
+    ApiError::not_found(format!("track '{track}' does not exist on session '{id}'"))
+}
+
+/// Runs blocking store I/O off the async threads.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(ApiError::internal)?
+}
+
+/// Track `track` of session `e`: held here, or resumed from its stored
+/// state (it was created or last moved on by another replica, or before a
+/// restart).
+async fn find_track(
+    state: &AppState,
+    e: &Arc<SessionEntry>,
+    id: &str,
+    track: &str,
+) -> Result<Arc<Track>, ApiError> {
+    if let Some(t) = e.tracks.lock().ok().and_then(|g| g.get(track).cloned()) {
+        return Ok(t);
+    }
+    let Some(reference) = e.reference.clone() else {
+        return Err(no_track(id, track));
+    };
+    let (st, key, tk) = (state.clone(), id.to_string(), track.to_string());
+    let Some(record) = blocking(move || load(&st, &key, &tk)).await? else {
+        return Err(no_track(id, track));
+    };
+    let resumed = Arc::new(Track {
+        id: track.to_string(),
+        state: Arc::new(tokio::sync::Mutex::new(
+            e.rig.resume_track(reference, record.snapshot)?,
+        )),
+    });
+    let t = {
+        let mut g = e.tracks.lock().map_err(|_| no_track(id, track))?;
+        if g.len() >= MAX_TRACKS && !g.contains_key(track) {
+            return Err(too_many_tracks());
+        }
+        g.entry(track.to_string()).or_insert(resumed).clone()
+    };
+    super::handlers::recharge(state, e)?;
+    tracing::info!(session = %id, track = %track, "track resumed from its stored state");
+    Ok(t)
+}
+
+/// Tracks one session holds at most.
+const MAX_TRACKS: usize = 64;
+
+fn too_many_tracks() -> ApiError {
+    ApiError::new(
+        StatusCode::CONFLICT,
+        format!("this session already has {MAX_TRACKS} tracks; delete some first"),
+    )
 }
 
 /// `POST /v1/sessions/{id}/tracks`
@@ -42,26 +145,29 @@ pub async fn create_track(
     let Some(reference) = e.reference.clone() else {
         return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
     };
+    let first = e.rig.start_track(reference)?;
+    let body = track_json(&new_id(), &first.snapshot());
     let track = Arc::new(Track {
-        id: new_id(),
-        state: Arc::new(tokio::sync::Mutex::new(e.rig.start_track(reference)?)),
+        id: body["id"].as_str().unwrap_or_default().to_string(),
+        state: Arc::new(tokio::sync::Mutex::new(first)),
     });
-    let body = track_json(&track, &*track.state.lock().await);
     if let Ok(mut g) = e.tracks.lock() {
-        if g.len() >= 64 {
-            return Err(ApiError::new(
-                StatusCode::CONFLICT,
-                "this session already has 64 tracks; delete some first",
-            ));
+        if g.len() >= MAX_TRACKS {
+            return Err(too_many_tracks());
         }
         g.insert(track.id.clone(), track.clone());
     }
-    if let Err(err) = super::handlers::recharge(&state, &e) {
+    let forget = |err: ApiError| {
         if let Ok(mut g) = e.tracks.lock() {
             g.remove(&track.id);
         }
-        return Err(err);
-    }
+        err
+    };
+    super::handlers::recharge(&state, &e).map_err(forget)?;
+    let (st, key, t) = (state.clone(), id.clone(), track.clone());
+    blocking(move || save(&st, &key, &t.id, &t.state.blocking_lock()))
+        .await
+        .map_err(forget)?;
     let mut r = (StatusCode::CREATED, axum::Json(body)).into_response();
     if let Ok(v) = HeaderValue::from_str(&format!("/v1/sessions/{id}/tracks/{}", track.id)) {
         r.headers_mut().insert(header::LOCATION, v);
@@ -69,32 +175,47 @@ pub async fn create_track(
     Ok(r)
 }
 
-/// `GET /v1/sessions/{id}/tracks/{track}`
+/// `GET /v1/sessions/{id}/tracks/{track}`: the stored state when the store
+/// is shared (another replica may have moved the track on), else this
+/// process's.
 pub async fn get_track(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let e = super::handlers::session(&state, &id).await?;
-    let t = find_track(&e, &id, &track)?;
-    let body = track_json(&t, &*t.state.lock().await);
+    if state.definitions.shared() {
+        let (st, key, tk) = (state.clone(), id.clone(), track.clone());
+        return match blocking(move || load(&st, &key, &tk)).await? {
+            Some(r) => Ok(axum::Json(track_json(&track, &r.snapshot)).into_response()),
+            None => Err(no_track(&id, &track)),
+        };
+    }
+    let t = find_track(&state, &e, &id, &track).await?;
+    let body = track_json(&t.id, &t.state.lock().await.snapshot());
     Ok(axum::Json(body).into_response())
 }
 
-/// `DELETE /v1/sessions/{id}/tracks/{track}`
+/// `DELETE /v1/sessions/{id}/tracks/{track}`: here and in the store.
 pub async fn delete_track(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let e = super::handlers::session(&state, &id).await?;
     let removed = e.tracks.lock().ok().and_then(|mut g| g.remove(&track));
-    match removed {
-        Some(_) => {
-            let _ = super::handlers::recharge(&state, &e);
-            Ok(StatusCode::NO_CONTENT.into_response())
-        }
-        None => Err(ApiError::not_found(format!(
-            "track '{track}' does not exist on session '{id}'"
-        ))),
+    if removed.is_some() {
+        let _ = super::handlers::recharge(&state, &e);
+    }
+    let (st, key, tk) = (state.clone(), id.clone(), track.clone());
+    let stored = blocking(move || {
+        st.definitions
+            .delete_track(&key, &tk)
+            .map_err(persist_error)
+    })
+    .await?;
+    if removed.is_some() || stored {
+        Ok(StatusCode::NO_CONTENT.into_response())
+    } else {
+        Err(no_track(&id, &track))
     }
 }
 
@@ -132,6 +253,50 @@ fn process(
     })
 }
 
+/// Runs `images` through track `track` in order (blocking): first brings
+/// the state up to date with the store when it is shared (another replica
+/// may have moved the track on: a failover, then this one rejoined; or
+/// deleted it), then stores the state reached, before any answer, even
+/// when a later image failed.
+fn advance(
+    st: &AppState,
+    e: &SessionEntry,
+    id: &str,
+    track: &str,
+    s: &mut TrackState,
+    images: &[Bytes],
+) -> Result<Vec<TrackedFrame>, ApiError> {
+    if st.definitions.shared() {
+        match load(st, id, track)? {
+            None => return Err(no_track(id, track)),
+            Some(r) if r.writer != st.instance || r.snapshot.frames != s.frames => {
+                if let Some(reference) = e.reference.clone() {
+                    *s = e.rig.resume_track(reference, r.snapshot)?;
+                }
+            }
+            Some(_) => {}
+        }
+    }
+    let mut done = Vec::with_capacity(images.len());
+    let mut failed = None;
+    for (k, img) in images.iter().enumerate() {
+        match process(e, s, img, k) {
+            Ok(d) => done.push(d),
+            Err(err) => {
+                failed = Some(err);
+                break;
+            }
+        }
+    }
+    if !done.is_empty() {
+        save(st, id, track, s)?;
+    }
+    match failed {
+        Some(err) => Err(err),
+        None => Ok(done),
+    }
+}
+
 fn frame_json(t: &TrackedFrame) -> Value {
     json!({"frame": t.index, "positions": t.frame.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status, "confidence": t.confidence})
 }
@@ -151,7 +316,7 @@ pub async fn post_track_frames(
     let output = negotiate::choose(accept.as_deref()).ok_or_else(not_acceptable)?;
     let ct = content_type(req.headers());
     let e = super::handlers::session(&state, &id).await?;
-    let t = find_track(&e, &id, &track)?;
+    let t = find_track(&state, &e, &id, &track).await?;
     let (images, batch) = read_images(&ct, req, &state).await?;
     if batch && output == Output::Glb {
         return Err(ApiError::new(
@@ -161,13 +326,11 @@ pub async fn post_track_frames(
     }
     // frames of one track run one at a time, in arrival order
     let guard = t.state.clone().lock_owned().await;
+    let st = state.clone();
     state
         .run_job(move || -> Result<Response, ApiError> {
             let mut guard = guard;
-            let mut done = Vec::with_capacity(images.len());
-            for (k, img) in images.iter().enumerate() {
-                done.push(process(&e, &mut guard, img, k)?);
-            }
+            let done = advance(&st, &e, &id, &track, &mut guard, &images)?;
             Ok(match output {
                 Output::Json if batch => {
                     axum::Json(json!({"frames": done.iter().map(frame_json).collect::<Vec<_>>()}))
@@ -395,7 +558,7 @@ pub async fn post_track_animation(
     }
     let ct = content_type(req.headers());
     let e = super::handlers::session(&state, &id).await?;
-    let t = find_track(&e, &id, &track)?;
+    let t = find_track(&state, &e, &id, &track).await?;
     let (images, _) = read_images(&ct, req, &state).await?;
     let limit = state.config.max_animation_frames;
     if images.len() > limit {
@@ -413,13 +576,14 @@ pub async fn post_track_animation(
         max_out,
     )?;
     let guard = t.state.clone().lock_owned().await;
+    let st = state.clone();
     state
         .run_job(move || -> Result<Response, ApiError> {
             let mut guard = guard;
-            let mut frames = Vec::with_capacity(images.len());
-            for (k, img) in images.iter().enumerate() {
-                frames.push(process(&e, &mut guard, img, k)?.frame);
-            }
+            let frames = advance(&st, &e, &id, &track, &mut guard, &images)?
+                .into_iter()
+                .map(|d| d.frame)
+                .collect();
             super::handlers::clip_response(
                 &e,
                 frames,

@@ -55,7 +55,7 @@ impl Default for CorrectionParams {
 }
 
 /// A 2D affine map `c = m·r + t`, pixels.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Affine {
     /// Linear part, row-major.
     pub m: [[f64; 2]; 2],
