@@ -340,7 +340,7 @@ paths:
       - $ref: '#/components/parameters/SessionId'
     post:
       summary: Start an image track (an independent video stream) on a session
-      description: The session must have a reference_image. The track starts at the reference points on it.
+      description: The session must have a reference_image. The track starts at the reference points on it. Its state is stored beside the session's definition, so every replica sharing the store can continue it.
       operationId: createTrack
       responses:
         '201':
@@ -383,14 +383,22 @@ paths:
     parameters:
       - $ref: '#/components/parameters/SessionId'
       - $ref: '#/components/parameters/TrackId'
+      - $ref: '#/components/parameters/IdempotencyKey'
     post:
       summary: Track video frames and deform the mesh
       description: |
         One `image/png` or `image/jpeg` body (same size as the reference image), or a `multipart/form-data` body of
         several images in order. Each frame is tracked from the previous one (pyramidal Lucas-Kanade, 21x21 window,
-        4 levels, forward-backward check); a lost feature keeps its last good position. Frames of one track are
-        processed one at a time in arrival order. Output follows `Accept` as for `/frames`; a batch answers JSON
-        (`frames` array) or concatenated binary buffers.
+        3 levels, forward-backward check), then re-registered against the reference image warped by the face's
+        motion (drift correction); a point that is not found is predicted, counts as missing for the deformation,
+        and is re-acquired later (`status`, `confidence`). Frames of one track are processed one at a time in
+        arrival order. Output follows `Accept` as for `/frames`; a batch answers JSON (`frames` array) or
+        concatenated binary buffers.
+
+        The track's small state (points, status, motion, frame count) is stored beside the session's definition
+        before the answer, so any replica sharing the store continues the track (from the reference image, for
+        one frame) after a failover or a restart. A batch resent with the same `Idempotency-Key` as the last one
+        (its answer was lost) runs again from the state before it: frame numbers neither skip nor repeat.
       operationId: postTrackFrames
       requestBody:
         required: true
@@ -427,6 +435,7 @@ paths:
     parameters:
       - $ref: '#/components/parameters/SessionId'
       - $ref: '#/components/parameters/TrackId'
+      - $ref: '#/components/parameters/IdempotencyKey'
       - {name: fps, in: query, required: false, schema: {type: number}, description: "Frames per second (default 25).", example: 25}
       - {name: encoding, in: query, required: false, schema: {type: string, enum: [frames, basis]}, description: "Morph-target encoding (default basis).", example: basis}
       - {name: tolerance, in: query, required: false, schema: {type: number}, description: "Basis tolerance, fraction of the diagonal (default 1e-4).", example: 0.0001}
@@ -557,6 +566,13 @@ components:
       description: Random 128-bit session id (32 hex digits).
       schema: {type: string}
       example: 3f6c2a9d0b7e4e41a2c85d1f90b3e7aa
+    IdempotencyKey:
+      name: Idempotency-Key
+      in: header
+      required: false
+      description: "Names the batch (1 to 255 visible ASCII characters; e.g. the client's frame number). A batch with the same key as the track's last batch is a retry: it runs again from the state before that batch and gets the same frame numbers. A key that is empty or too long is a 400."
+      schema: {type: string, minLength: 1, maxLength: 255, pattern: '^[\x21-\x7e]+$'}
+      example: frame-000123
     TrackId:
       name: track
       in: path

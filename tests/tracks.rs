@@ -297,3 +297,73 @@ async fn a_batch_of_frames_becomes_one_animated_glb() {
         .unwrap();
     assert_eq!(r.status(), 400);
 }
+
+/// Posts `bytes` with an `Idempotency-Key`; (status, frame number).
+async fn post_keyed(s: &Server, id: &str, track: &str, bytes: Vec<u8>, key: &str) -> (u16, Value) {
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames")))
+        .header("content-type", "image/png")
+        .header("accept", "application/json")
+        .header("idempotency-key", key)
+        .body(bytes)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    let v: Value = r.json().await.unwrap();
+    (status, if status == 200 { v["frame"].clone() } else { v })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resent_batch_with_the_same_key_gets_the_same_frame_numbers() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let track = new_track(&s, &id).await;
+    let f: Vec<Vec<u8>> = futures_frames(&s, 3).await;
+    assert_eq!(
+        post_keyed(&s, &id, &track, f[0].clone(), "a").await,
+        (200, json!(1))
+    );
+    assert_eq!(
+        post_keyed(&s, &id, &track, f[1].clone(), "b").await,
+        (200, json!(2))
+    );
+    // the answer to "b" was lost: resent with its key, it is frame 2 again
+    assert_eq!(
+        post_keyed(&s, &id, &track, f[1].clone(), "b").await,
+        (200, json!(2))
+    );
+    let again = post_image(&s, &id, &track, f[1].clone(), "application/json").await;
+    assert_eq!(
+        again.json::<Value>().await.unwrap()["frame"],
+        3,
+        "no key: the next frame"
+    );
+    assert_eq!(
+        post_keyed(&s, &id, &track, f[2].clone(), "c").await,
+        (200, json!(4))
+    );
+    assert_eq!(
+        post_keyed(&s, &id, &track, f[2].clone(), "c").await,
+        (200, json!(4))
+    );
+    let t: Value = s
+        .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+        .await;
+    assert_eq!(t["frames"], 4);
+    // a key with a space or too long is refused before any work
+    for bad in ["with space", &"k".repeat(256)] {
+        let (st, v) = post_keyed(&s, &id, &track, f[0].clone(), bad).await;
+        assert_eq!(st, 400, "{v}");
+        assert!(
+            v["detail"].as_str().unwrap().contains("Idempotency-Key"),
+            "{v}"
+        );
+    }
+    assert_eq!(
+        s.get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+            .await["frames"],
+        4
+    );
+}

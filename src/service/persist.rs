@@ -667,4 +667,37 @@ mod tests {
         assert!(s.get(ID).unwrap().is_none());
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    #[test]
+    fn track_states_live_beside_the_definition_and_go_with_it() {
+        const TRACK: &str = "abcdef0123456789abcdef0123456789";
+        let dir = std::env::temp_dir().join(format!("visage-store-tracks-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let stores = [
+            Definitions::memory(1 << 20),
+            Definitions::open(&format!("file://{}", dir.display()), 1 << 20).unwrap(),
+        ];
+        for s in &stores {
+            s.put(&def(ID)).unwrap();
+            s.put_track(ID, TRACK, b"{}").unwrap();
+            assert_eq!(s.get_track(ID, TRACK).unwrap().as_deref(), Some(&b"{}"[..]));
+            // track states are not definitions
+            assert_eq!(s.ids(), vec![ID.to_string()]);
+            s.refresh().unwrap();
+            assert_eq!(s.usage().0, 1);
+            assert!(s.exists(ID).unwrap());
+            // names that are not ids never reach the backend
+            assert!(s.get_track(ID, "../../etc").unwrap().is_none());
+            assert!(s.delete(ID).unwrap());
+            assert!(!s.exists(ID).unwrap());
+            assert!(
+                s.get_track(ID, TRACK).unwrap().is_none(),
+                "{}",
+                s.describe()
+            );
+            assert!(!s.delete_track(ID, TRACK).unwrap());
+        }
+        assert!(!stores[0].shared() && stores[1].shared());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

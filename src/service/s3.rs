@@ -188,3 +188,19 @@ impl DefinitionStore for S3Store {
         format!("s3://{}/{}", self.bucket, self.prefix)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_name_a_bucket_and_a_prefix() {
+        assert!(matches!(S3Store::open("s3://"), Err(PersistError::BadUrl(_))));
+        assert!(matches!(S3Store::open("s3:///x"), Err(PersistError::BadUrl(_))));
+        let s = S3Store::open("s3://bucket/a/b/").unwrap();
+        assert_eq!(s.describe(), "s3://bucket/a/b");
+        assert_eq!(s.path("x.def").as_ref(), "a/b/x.def");
+        let s = S3Store::open("s3://bucket").unwrap();
+        assert_eq!(s.path("tracks/i/t").as_ref(), "tracks/i/t");
+    }
+}

@@ -36,14 +36,32 @@ struct TrackRecord {
     writer: String,
     /// The small state.
     snapshot: TrackSnapshot,
+    /// The `Idempotency-Key` of the last batch, if it had one.
+    #[serde(default)]
+    last_key: Option<String>,
+    /// The state before the last batch, kept when it had a key: a request
+    /// repeating the key is run again from here, so a retried batch gets
+    /// the same frame numbers.
+    #[serde(default)]
+    before: Option<TrackSnapshot>,
 }
 
-/// Stores `s` as the state of `track` (blocking: the store's I/O).
-fn save(state: &AppState, id: &str, track: &str, s: &TrackState) -> Result<(), ApiError> {
+/// Stores `s` as the state of `track` (blocking: the store's I/O), with
+/// the batch's idempotency key and the state before it.
+fn save(
+    state: &AppState,
+    id: &str,
+    track: &str,
+    s: &TrackState,
+    last: Option<(String, TrackSnapshot)>,
+) -> Result<(), ApiError> {
+    let (last_key, before) = last.unzip();
     let record = TrackRecord {
         version: 1,
         writer: state.instance.clone(),
         snapshot: s.snapshot(),
+        last_key,
+        before,
     };
     let bytes = serde_json::to_vec(&record).map_err(ApiError::internal)?;
     state
@@ -126,6 +144,22 @@ async fn find_track(
     Ok(t)
 }
 
+/// The request's `Idempotency-Key` (at most 255 visible ASCII characters).
+fn idempotency_key(h: &axum::http::HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(v) = h.get("idempotency-key") else {
+        return Ok(None);
+    };
+    match v.to_str() {
+        Ok(k) if (1..=255).contains(&k.len()) && k.bytes().all(|b| (0x21..=0x7e).contains(&b)) => {
+            Ok(Some(k.to_string()))
+        }
+        _ => Err(ApiError::bad_request(
+            "Idempotency-Key must be 1 to 255 visible ASCII characters",
+        )
+        .at("Idempotency-Key")),
+    }
+}
+
 /// Tracks one session holds at most.
 const MAX_TRACKS: usize = 64;
 
@@ -165,7 +199,7 @@ pub async fn create_track(
     };
     super::handlers::recharge(&state, &e).map_err(forget)?;
     let (st, key, t) = (state.clone(), id.clone(), track.clone());
-    blocking(move || save(&st, &key, &t.id, &t.state.blocking_lock()))
+    blocking(move || save(&st, &key, &t.id, &t.state.blocking_lock(), None))
         .await
         .map_err(forget)?;
     let mut r = (StatusCode::CREATED, axum::Json(body)).into_response();
@@ -258,25 +292,33 @@ fn process(
 /// may have moved the track on: a failover, then this one rejoined; or
 /// deleted it), then stores the state reached, before any answer, even
 /// when a later image failed.
+///
+/// A batch with an `Idempotency-Key` equal to the last batch's is a retry
+/// (its answer was lost, e.g. the replica died after storing the state):
+/// it runs again from the state before that batch, so frame numbers do not
+/// skip.
 fn advance(
     st: &AppState,
     e: &SessionEntry,
-    id: &str,
-    track: &str,
+    (id, track): (&str, &str),
+    key: Option<&str>,
     s: &mut TrackState,
     images: &[Bytes],
 ) -> Result<Vec<TrackedFrame>, ApiError> {
-    if st.definitions.shared() {
-        match load(st, id, track)? {
-            None => return Err(no_track(id, track)),
-            Some(r) if r.writer != st.instance || r.snapshot.frames != s.frames => {
-                if let Some(reference) = e.reference.clone() {
-                    *s = e.rig.resume_track(reference, r.snapshot)?;
-                }
+    if st.definitions.shared() || key.is_some() {
+        let record = load(st, id, track)?.ok_or_else(|| no_track(id, track))?;
+        let from = match (record.before, record.last_key) {
+            (Some(before), Some(last)) if key == Some(last.as_str()) => Some(before),
+            _ if record.writer != st.instance || record.snapshot.frames != s.frames => {
+                Some(record.snapshot)
             }
-            Some(_) => {}
+            _ => None,
+        };
+        if let (Some(snapshot), Some(reference)) = (from, e.reference.clone()) {
+            *s = e.rig.resume_track(reference, snapshot)?;
         }
     }
+    let before = s.snapshot();
     let mut done = Vec::with_capacity(images.len());
     let mut failed = None;
     for (k, img) in images.iter().enumerate() {
@@ -289,7 +331,7 @@ fn advance(
         }
     }
     if !done.is_empty() {
-        save(st, id, track, s)?;
+        save(st, id, track, s, key.map(|k| (k.to_string(), before)))?;
     }
     match failed {
         Some(err) => Err(err),
@@ -315,6 +357,7 @@ pub async fn post_track_frames(
         .map(str::to_string);
     let output = negotiate::choose(accept.as_deref()).ok_or_else(not_acceptable)?;
     let ct = content_type(req.headers());
+    let key = idempotency_key(req.headers())?;
     let e = super::handlers::session(&state, &id).await?;
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, batch) = read_images(&ct, req, &state).await?;
@@ -330,7 +373,7 @@ pub async fn post_track_frames(
     state
         .run_job(move || -> Result<Response, ApiError> {
             let mut guard = guard;
-            let done = advance(&st, &e, &id, &track, &mut guard, &images)?;
+            let done = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)?;
             Ok(match output {
                 Output::Json if batch => {
                     axum::Json(json!({"frames": done.iter().map(frame_json).collect::<Vec<_>>()}))
@@ -557,6 +600,7 @@ pub async fn post_track_animation(
         );
     }
     let ct = content_type(req.headers());
+    let key = idempotency_key(req.headers())?;
     let e = super::handlers::session(&state, &id).await?;
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, _) = read_images(&ct, req, &state).await?;
@@ -580,7 +624,7 @@ pub async fn post_track_animation(
     state
         .run_job(move || -> Result<Response, ApiError> {
             let mut guard = guard;
-            let frames = advance(&st, &e, &id, &track, &mut guard, &images)?
+            let frames = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)?
                 .into_iter()
                 .map(|d| d.frame)
                 .collect();

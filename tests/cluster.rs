@@ -1,0 +1,859 @@
+//! Scale-out and failover: three replicas of the real binary behind NGINX
+//! running `deploy/nginx.conf` as committed (only the upstream addresses and
+//! the listen port are rewritten), sharing one definition store: an
+//! S3-compatible server on loopback (moto's server mode, from PyPI) or one
+//! `file://` directory.
+//!
+//! The S3 run creates 100 sessions through NGINX, streams frames to all of
+//! them, `kill -9`s one replica mid-stream and checks that every session
+//! keeps answering, that the frames after the failover equal those before
+//! for the same inputs (within the tolerance), that an image track moves to
+//! another replica with its frame numbers and its accuracy, that a deletion
+//! reaches every replica within the recheck bound, and that the restarted
+//! replica rejoins. It writes its figures (failed requests, recovery time,
+//! build-on-miss latency, frames/s through NGINX with 1 and 3 replicas) to
+//! `target/cluster-report.md`.
+//!
+//! NGINX (Debian's nginx-light) and moto are installed when missing: moto
+//! into `target/moto`, NGINX with apt-get when running as root. Set
+//! `VISAGE_NGINX` to use another nginx binary.
+
+use serde_json::{Value, json};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+fn target_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("target")
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn is_root() -> bool {
+    Command::new("id")
+        .arg("-u")
+        .output()
+        .map(|o| o.stdout.starts_with(b"0\n"))
+        .unwrap_or(false)
+}
+
+/// The nginx binary, installed from Debian's packages when missing.
+fn nginx() -> PathBuf {
+    if let Ok(p) = std::env::var("VISAGE_NGINX") {
+        return PathBuf::from(p);
+    }
+    let p = PathBuf::from("/usr/sbin/nginx");
+    if !p.exists() {
+        assert!(
+            is_root(),
+            "nginx is missing: install Debian's nginx-light (apt-get install nginx-light) or set VISAGE_NGINX"
+        );
+        let st = Command::new("sh")
+            .args([
+                "-c",
+                "apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light >/dev/null",
+            ])
+            .status()
+            .expect("apt-get is needed to install nginx");
+        assert!(
+            st.success() && p.exists(),
+            "apt-get install nginx-light failed"
+        );
+    }
+    p
+}
+
+const MOTO: &str = "moto[server]==5.2.7";
+
+/// moto's server, installed into `target/moto` when missing.
+fn moto_server() -> PathBuf {
+    let venv = target_dir().join("moto");
+    let bin = venv.join("bin").join("moto_server");
+    if !bin.exists() {
+        let st = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&venv)
+            .status()
+            .expect("python3 is needed for moto");
+        assert!(st.success(), "python3 -m venv failed");
+        let st = Command::new(venv.join("bin").join("pip"))
+            .args(["install", "-q", MOTO])
+            .status()
+            .expect("pip");
+        assert!(st.success(), "pip install {MOTO} failed");
+    }
+    bin
+}
+
+/// A child process killed when dropped.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// NGINX as a foreground master, stopped (with its workers) when dropped.
+struct Nginx {
+    child: Child,
+    port: u16,
+}
+
+impl Drop for Nginx {
+    fn drop(&mut self) {
+        // SIGTERM: the master takes its workers down with it
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let _ = self.child.wait();
+    }
+}
+
+/// `deploy/nginx.conf` with its replicas replaced by `ports` and its
+/// listen port by `listen`.
+fn nginx_conf(ports: &[u16], listen: u16) -> String {
+    let conf =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/nginx.conf"))
+            .expect("deploy/nginx.conf");
+    let (head, rest) = conf
+        .split_once("# BEGIN replicas\n")
+        .expect("a BEGIN replicas line");
+    let (_, tail) = rest
+        .split_once("# END replicas\n")
+        .expect("an END replicas line");
+    let mut servers = String::new();
+    for p in ports {
+        writeln!(
+            servers,
+            "        server 127.0.0.1:{p} max_fails=1 fail_timeout=5s;"
+        )
+        .unwrap();
+    }
+    let out = format!("{head}{servers}{tail}");
+    assert!(out.contains("listen 8080;"));
+    out.replace("listen 8080;", &format!("listen 127.0.0.1:{listen};"))
+}
+
+/// NGINX in front of `ports`, once it proxies a health check.
+async fn start_nginx(dir: &Path, ports: &[u16], client: &reqwest::Client) -> Nginx {
+    let port = free_port();
+    let prefix = dir.join(format!("nginx-{port}"));
+    std::fs::create_dir_all(&prefix).unwrap();
+    let conf = prefix.join("nginx.conf");
+    std::fs::write(&conf, nginx_conf(ports, port)).unwrap();
+    let child = Command::new(nginx())
+        .arg("-p")
+        .arg(&prefix)
+        .arg("-c")
+        .arg(&conf)
+        .arg("-g")
+        .arg(format!(
+            "daemon off; pid {}/nginx.pid; error_log {}/error.log warn;",
+            prefix.display(),
+            prefix.display()
+        ))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("nginx starts");
+    let t = Instant::now();
+    let health = format!("http://127.0.0.1:{port}/healthz");
+    while client
+        .get(&health)
+        .send()
+        .await
+        .map(|r| r.status() != 200)
+        .unwrap_or(true)
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "nginx did not start; see {}",
+            prefix.display()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    Nginx { child, port }
+}
+
+/// Where the replicas keep definitions.
+#[derive(Clone)]
+enum Backend {
+    S3 { endpoint: String, url: String },
+    Dir(PathBuf),
+}
+
+struct Cluster {
+    dir: PathBuf,
+    backend: Backend,
+    ports: Vec<u16>,
+    replicas: Vec<Option<Proc>>,
+    client: reqwest::Client,
+    _moto: Option<Proc>,
+}
+
+impl Cluster {
+    async fn start(name: &str, s3: bool) -> Cluster {
+        let dir =
+            std::env::temp_dir().join(format!("visage-cluster-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let client = reqwest::Client::builder()
+            .timeout(Duration::from_secs(60))
+            .build()
+            .unwrap();
+        let (backend, moto) = if s3 {
+            let port = free_port();
+            let moto = Proc(
+                Command::new(moto_server())
+                    .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::null())
+                    .spawn()
+                    .expect("moto_server starts"),
+            );
+            let endpoint = format!("http://127.0.0.1:{port}");
+            let t = Instant::now();
+            // moto accepts an unsigned bucket creation
+            loop {
+                if let Ok(r) = client.put(format!("{endpoint}/visage")).send().await
+                    && r.status().is_success()
+                {
+                    break;
+                }
+                assert!(t.elapsed() < Duration::from_secs(60), "moto did not start");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            (
+                Backend::S3 {
+                    endpoint,
+                    url: format!("s3://visage/{name}"),
+                },
+                Some(moto),
+            )
+        } else {
+            (Backend::Dir(dir.join("store")), None)
+        };
+        let ports: Vec<u16> = (0..3).map(|_| free_port()).collect();
+        let mut c = Cluster {
+            dir,
+            backend,
+            replicas: Vec::new(),
+            ports,
+            client,
+            _moto: moto,
+        };
+        for k in 0..3 {
+            let p = c.spawn(k);
+            c.replicas.push(Some(p));
+        }
+        for k in 0..3 {
+            c.wait_healthy(k).await;
+        }
+        c
+    }
+
+    fn spawn(&self, k: usize) -> Proc {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_visage"));
+        cmd.env("VISAGE_ADDR", format!("127.0.0.1:{}", self.ports[k]))
+            .env("VISAGE_SAMPLE_VERTICES", "600")
+            .env("VISAGE_MAX_CONCURRENT_SOLVES", "1")
+            .env("VISAGE_STORE_RECHECK_MS", "500")
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(
+                std::fs::File::create(self.dir.join(format!("replica-{k}.log")))
+                    .map(Stdio::from)
+                    .unwrap_or_else(|_| Stdio::null()),
+            );
+        match &self.backend {
+            Backend::S3 { endpoint, url } => {
+                cmd.env("VISAGE_STORE", url)
+                    .env("AWS_ENDPOINT_URL", endpoint)
+                    .env("AWS_ALLOW_HTTP", "true")
+                    .env("AWS_ACCESS_KEY_ID", "visage")
+                    .env("AWS_SECRET_ACCESS_KEY", "visage-secret")
+                    .env("AWS_DEFAULT_REGION", "us-east-1");
+            }
+            Backend::Dir(d) => {
+                cmd.env("VISAGE_STORE", format!("file://{}", d.display()));
+            }
+        }
+        Proc(cmd.spawn().expect("the visage binary"))
+    }
+
+    fn replica_url(&self, k: usize, path: &str) -> String {
+        format!("http://127.0.0.1:{}{path}", self.ports[k])
+    }
+
+    async fn wait_healthy(&self, k: usize) {
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(60) {
+            if let Ok(r) = self.client.get(self.replica_url(k, "/readyz")).send().await
+                && r.status() == 200
+            {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("replica {k} did not start; see {}", self.dir.display());
+    }
+
+    fn kill(&mut self, k: usize) {
+        if let Some(mut p) = self.replicas[k].take() {
+            // kill -9
+            p.0.kill().unwrap();
+            p.0.wait().unwrap();
+            std::mem::forget(p);
+        }
+    }
+
+    /// Session ids whose factor replica `k` holds now.
+    async fn held(&self, k: usize) -> Vec<String> {
+        let v: Value = self
+            .client
+            .get(self.replica_url(k, "/v1/sessions"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        v["sessions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["id"].as_str().unwrap().to_string())
+            .collect()
+    }
+
+    async fn metric(&self, k: usize, name: &str) -> f64 {
+        let text = self
+            .client
+            .get(self.replica_url(k, "/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        text.lines()
+            .filter(|l| l.starts_with(name))
+            .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+            .sum()
+    }
+}
+
+/// The displacement input number `r` (pixels) for session number `s`.
+fn input(s: usize, r: usize, features: usize) -> Value {
+    let d: Vec<[f64; 2]> = (0..features)
+        .map(|j| {
+            let a = 0.7 * r as f64 + 0.37 * s as f64 + j as f64;
+            [2.5 * a.sin(), 1.5 * (1.3 * a).cos()]
+        })
+        .collect();
+    json!({ "displacements": d })
+}
+
+/// POSTs a frame; the positions, or the status / error.
+async fn frame(
+    client: &reqwest::Client,
+    base: &str,
+    id: &str,
+    body: &Value,
+) -> Result<Vec<f64>, String> {
+    let r = client
+        .post(format!("{base}/v1/sessions/{id}/frames"))
+        .header("accept", "application/json")
+        .json(body)
+        .send()
+        .await
+        .map_err(|e| e.to_string())?;
+    if r.status() != 200 {
+        return Err(format!(
+            "{} {}",
+            r.status(),
+            r.text().await.unwrap_or_default()
+        ));
+    }
+    let v: Value = r.json().await.map_err(|e| e.to_string())?;
+    Ok(v["positions"]
+        .as_array()
+        .ok_or("no positions")?
+        .iter()
+        .filter_map(Value::as_f64)
+        .collect())
+}
+
+fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// One round: input `r` to every session through `base`, 8 at a time.
+/// (session index, result, seconds since `t0` when it finished).
+async fn round(
+    client: &reqwest::Client,
+    base: &str,
+    ids: &[String],
+    r: usize,
+    features: usize,
+    t0: Instant,
+) -> Vec<(usize, Result<Vec<f64>, String>, f64)> {
+    let gate = Arc::new(tokio::sync::Semaphore::new(8));
+    let mut set = tokio::task::JoinSet::new();
+    for (s, id) in ids.iter().enumerate() {
+        let (client, base, id, gate) = (client.clone(), base.to_string(), id.clone(), gate.clone());
+        set.spawn(async move {
+            let _p = gate.acquire_owned().await.unwrap();
+            let out = frame(&client, &base, &id, &input(s, r, features)).await;
+            (s, out, t0.elapsed().as_secs_f64())
+        });
+    }
+    let mut out = Vec::new();
+    while let Some(x) = set.join_next().await {
+        out.push(x.unwrap());
+    }
+    out.sort_by_key(|x| x.0);
+    out
+}
+
+/// Frames/s through `base` on `ids` for `secs` with 4 clients.
+async fn throughput(
+    client: &reqwest::Client,
+    base: &str,
+    ids: &[String],
+    features: usize,
+    secs: f64,
+) -> f64 {
+    let t0 = Instant::now();
+    let done = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut set = tokio::task::JoinSet::new();
+    for c in 0..4 {
+        let (client, base, ids, done) =
+            (client.clone(), base.to_string(), ids.to_vec(), done.clone());
+        set.spawn(async move {
+            let mut k = c;
+            while t0.elapsed().as_secs_f64() < secs {
+                let s = k % ids.len();
+                if frame(&client, &base, &ids[s], &input(s, k, features))
+                    .await
+                    .is_ok()
+                {
+                    done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                k += 4;
+            }
+        });
+    }
+    while set.join_next().await.is_some() {}
+    done.load(std::sync::atomic::Ordering::Relaxed) as f64 / t0.elapsed().as_secs_f64()
+}
+
+async fn create(client: &reqwest::Client, base: &str) -> (String, Value) {
+    let r = client
+        .post(format!("{base}/v1/sessions"))
+        .json(&json!({"sample": "procedural"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().await.unwrap();
+    (v["id"].as_str().unwrap().to_string(), v)
+}
+
+async fn png(client: &reqwest::Client, base: &str, n: usize) -> Vec<u8> {
+    let r = client
+        .get(format!("{base}/v1/samples/procedural/frames/{n}.png"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    r.bytes().await.unwrap().to_vec()
+}
+
+/// Posts clip frame `n` to a track; (status, body).
+async fn track_frame(
+    client: &reqwest::Client,
+    base: &str,
+    (id, track): (&str, &str),
+    image: Vec<u8>,
+    key: &str,
+) -> (u16, Value) {
+    let r = client
+        .post(format!("{base}/v1/sessions/{id}/tracks/{track}/frames"))
+        .header("content-type", "image/png")
+        .header("accept", "application/json")
+        .header("idempotency-key", key)
+        .body(image)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+/// Mean distance (px) of a track frame's points from the clip's truth.
+fn point_error(v: &Value, truth: &Value, n: usize) -> f64 {
+    let mut sum = 0.0;
+    for k in 0..16 {
+        let p = &v["points"][k];
+        let t = &truth["points"][n][k];
+        let dx = p[0].as_f64().unwrap() - t[0].as_f64().unwrap();
+        let dy = p[1].as_f64().unwrap() - t[1].as_f64().unwrap();
+        sum += (dx * dx + dy * dy).sqrt();
+    }
+    sum / 16.0
+}
+
+/// The whole failover scenario on `sessions` sessions; the report's lines.
+async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: bool) -> String {
+    let mut c = Cluster::start(name, s3).await;
+    let client = c.client.clone();
+    let lb = start_nginx(&c.dir, &c.ports, &client).await;
+    let base = format!("http://127.0.0.1:{}", lb.port);
+    let mut report = String::new();
+    let backend = if s3 {
+        "S3 (moto on loopback)"
+    } else {
+        "one shared file:// directory"
+    };
+    writeln!(
+        report,
+        "### {sessions} sessions, 3 replicas, store: {backend}\n"
+    )
+    .unwrap();
+
+    // creates spread over the replicas; each session then lives where its id hashes
+    let t = Instant::now();
+    let mut ids = Vec::new();
+    let mut tolerance = 0.0;
+    let mut features = 0;
+    for _ in 0..sessions {
+        let (id, v) = create(&client, &base).await;
+        tolerance = v["tolerance"].as_f64().unwrap();
+        features = v["points"].as_u64().unwrap() as usize;
+        ids.push(id);
+    }
+    writeln!(
+        report,
+        "- {sessions} creates through NGINX: {:.2} s",
+        t.elapsed().as_secs_f64()
+    )
+    .unwrap();
+
+    // build-on-miss: a frame on a replica that does not hold the session
+    let mut held = Vec::new();
+    for k in 0..3 {
+        held.push(c.held(k).await);
+    }
+    let mut miss = Vec::new();
+    let mut warm = Vec::new();
+    for (s, id) in ids.iter().enumerate().take(10) {
+        let k = (0..3).find(|k| !held[*k].contains(id)).unwrap();
+        let base_k = c.replica_url(k, "");
+        let t = Instant::now();
+        frame(&client, &base_k, id, &input(s, 0, features))
+            .await
+            .unwrap();
+        miss.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        frame(&client, &base_k, id, &input(s, 0, features))
+            .await
+            .unwrap();
+        warm.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    writeln!(
+        report,
+        "- build on miss (a frame on a replica without the factor, {} vertices): median {:.1} ms, against {:.1} ms for the next frame there",
+        600,
+        median(miss),
+        median(warm)
+    )
+    .unwrap();
+
+    // rounds 0..4 before the failover: the answers to compare with
+    let t0 = Instant::now();
+    let mut before: Vec<Vec<Vec<f64>>> = Vec::new();
+    for r in 0..4 {
+        let out = round(&client, &base, &ids, r, features, t0).await;
+        let mut answers = Vec::new();
+        for (s, res, _) in out {
+            answers.push(res.unwrap_or_else(|e| panic!("session {s} round {r}: {e}")));
+        }
+        before.push(answers);
+    }
+    let mut home = Vec::new();
+    for k in 0..3 {
+        home.push(c.held(k).await);
+    }
+    let victim = (0..3).max_by_key(|k| home[*k].len()).unwrap();
+    let moved: Vec<usize> = (0..ids.len())
+        .filter(|s| home[victim].contains(&ids[*s]))
+        .collect();
+    assert!(
+        !moved.is_empty(),
+        "the hash gave replica {victim} no session"
+    );
+
+    // an image track on a session of the victim: frames 0..3 before the failover
+    let truth: Value = client
+        .get(format!("{base}/v1/samples/procedural/points"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let tid = ids[moved[0]].clone();
+    let r = client
+        .post(format!("{base}/v1/sessions/{tid}/tracks"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let track = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let mut track_err_before = Vec::new();
+    for n in 0..4 {
+        let (st, v) = track_frame(
+            &client,
+            &base,
+            (&tid, &track),
+            png(&client, &base, n).await,
+            &format!("f{n}"),
+        )
+        .await;
+        assert_eq!(st, 200, "{v}");
+        assert_eq!(v["frame"], n + 1);
+        track_err_before.push(point_error(&v, &truth, n));
+    }
+
+    // kill -9 mid-stream: rounds 4..12 go on; the inputs repeat those of rounds 0..4
+    let total_before = ids.len() * 4;
+    let mut failed = 0;
+    let mut last_failure = None::<f64>;
+    let mut total = 0;
+    let mut mismatch = 0.0f64;
+    let mut kill_at = 0.0;
+    for r in 4..12 {
+        if r == 6 {
+            kill_at = t0.elapsed().as_secs_f64();
+            c.kill(victim);
+        }
+        let out = round(&client, &base, &ids, r % 4, features, t0).await;
+        for (s, res, at) in out {
+            total += 1;
+            match res {
+                Ok(p) => mismatch = mismatch.max(max_diff(&p, &before[r % 4][s])),
+                Err(e) => {
+                    failed += 1;
+                    last_failure = Some(at);
+                    eprintln!("session {s} round {r}: {e}");
+                }
+            }
+        }
+    }
+    let recovery = last_failure.map_or(0.0, |t| t - kill_at);
+    writeln!(
+        report,
+        "- kill -9 of replica {victim} (it held {} of {} sessions) mid-stream: {failed} of {total} frames failed after the kill (none of {total_before} before), recovery {recovery:.2} s; the largest difference from the answers before the kill for the same input: {mismatch:.2e} (tolerance {tolerance:.0e})",
+        moved.len(),
+        ids.len(),
+    )
+    .unwrap();
+    assert_eq!(failed, 0, "frames must be retried on the next replica");
+    assert!(
+        mismatch <= 2.0 * tolerance,
+        "frames changed after the failover: {mismatch}"
+    );
+
+    // the track goes on on another replica: frame numbers continue, accuracy holds
+    let mut track_err_after = Vec::new();
+    for n in 4..8 {
+        let (st, v) = track_frame(
+            &client,
+            &base,
+            (&tid, &track),
+            png(&client, &base, n).await,
+            &format!("f{n}"),
+        )
+        .await;
+        assert_eq!(st, 200, "track frame {n} after the failover: {v}");
+        assert_eq!(v["frame"], n + 1, "frame numbers continue");
+        track_err_after.push(point_error(&v, &truth, n));
+    }
+    // a retried batch (same Idempotency-Key) gets the same frame number again
+    let (st, v) = track_frame(
+        &client,
+        &base,
+        (&tid, &track),
+        png(&client, &base, 7).await,
+        "f7",
+    )
+    .await;
+    assert_eq!(st, 200);
+    assert_eq!(
+        v["frame"], 8,
+        "a retry with the same key is not a new frame"
+    );
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    writeln!(
+        report,
+        "- image track on a session of the killed replica: mean point error {:.3} px over frames 1-4, {:.3} px over frames 5-8 on the replica it moved to (resumed from the stored state and the reference image); frame numbers continued 5..8, and a batch resent with the same Idempotency-Key got frame 8 again",
+        mean(&track_err_before),
+        mean(&track_err_after)
+    )
+    .unwrap();
+    assert!(
+        mean(&track_err_after) <= mean(&track_err_before) + 0.5,
+        "the resumed track lost accuracy: {track_err_before:?} then {track_err_after:?}"
+    );
+
+    // the restarted replica rejoins: after fail_timeout NGINX sends its sessions back
+    let p = c.spawn(victim);
+    c.replicas[victim] = Some(p);
+    c.wait_healthy(victim).await;
+    let t = Instant::now();
+    let rejoined_at = loop {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let out = round(&client, &base, &ids, 1, features, t0).await;
+        for (s, res, _) in &out {
+            let p = res
+                .as_ref()
+                .unwrap_or_else(|e| panic!("session {s} after the restart: {e}"));
+            assert!(max_diff(p, &before[1][*s]) <= 2.0 * tolerance);
+        }
+        if c.held(victim).await.len() * 2 >= moved.len() {
+            break t.elapsed().as_secs_f64();
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "replica {victim} never got its sessions back"
+        );
+    };
+    let frames_on_rejoined = c
+        .metric(victim, "visage_solve_duration_seconds_count")
+        .await;
+    assert!(frames_on_rejoined > 0.0);
+    writeln!(
+        report,
+        "- replica {victim} restarted: it held its sessions again {rejoined_at:.1} s after it was ready (NGINX's fail_timeout is 5 s) and had solved {frames_on_rejoined} frames, all equal to the answers before the kill"
+    )
+    .unwrap();
+    // the track came back too, and still continues
+    let (st, v) = track_frame(
+        &client,
+        &base,
+        (&tid, &track),
+        png(&client, &base, 8).await,
+        "f8",
+    )
+    .await;
+    assert_eq!(st, 200, "{v}");
+    assert_eq!(v["frame"], 9);
+
+    // DELETE through NGINX reaches a replica that still holds the factor
+    let other = (0..3).find(|k| *k != victim).unwrap();
+    let held_other = c.held(other).await;
+    if let Some(gone) = ids
+        .iter()
+        .find(|id| held_other.contains(id) && home[victim].contains(id))
+    {
+        let r = client
+            .delete(format!("{base}/v1/sessions/{gone}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 204);
+        let t = Instant::now();
+        loop {
+            let r = client
+                .get(c.replica_url(other, &format!("/v1/sessions/{gone}")))
+                .send()
+                .await
+                .unwrap();
+            if r.status() == 404 {
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(3),
+                "replica {other} still serves a deleted session"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        writeln!(
+            report,
+            "- a session deleted through NGINX answered 404 on another replica that held its factor {:.2} s later (VISAGE_STORE_RECHECK_MS=500)",
+            t.elapsed().as_secs_f64()
+        )
+        .unwrap();
+    }
+
+    if measure_throughput {
+        let lb1 = start_nginx(&c.dir, &c.ports[..1], &client).await;
+        let base1 = format!("http://127.0.0.1:{}", lb1.port);
+        let hot: Vec<String> = ids.iter().skip(10).take(12).cloned().collect();
+        for (s, id) in hot.iter().enumerate() {
+            frame(&client, &base1, id, &input(s, 0, features))
+                .await
+                .unwrap();
+        }
+        let one = throughput(&client, &base1, &hot, features, 4.0).await;
+        let three = throughput(&client, &base, &hot, features, 4.0).await;
+        writeln!(
+            report,
+            "- frames/s through NGINX, 4 clients, 12 sessions of 600 vertices, debug build, 2 cores: {one:.0} with 1 replica, {three:.0} with 3 (ratio {:.2}; on 2 cores it mostly shows the overhead)",
+            three / one
+        )
+        .unwrap();
+    }
+    report.push('\n');
+    report
+}
+
+fn write_report(name: &str, text: &str) {
+    let path = target_dir().join(format!("cluster-report-{name}.md"));
+    let _ = std::fs::write(&path, text);
+    eprintln!("{text}");
+}
+
+/// The two clusters take turns: each measures on a quiet machine.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_replicas_on_s3_survive_a_kill_9() {
+    let _turn = SERIAL.lock().await;
+    let text = scenario("s3", true, 100, true).await;
+    write_report("s3", &text);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_replicas_on_one_directory_behave_the_same() {
+    let _turn = SERIAL.lock().await;
+    let text = scenario("dir", false, 30, false).await;
+    write_report("dir", &text);
+}
