@@ -195,8 +195,14 @@ mod tests {
 
     #[test]
     fn urls_name_a_bucket_and_a_prefix() {
-        assert!(matches!(S3Store::open("s3://"), Err(PersistError::BadUrl(_))));
-        assert!(matches!(S3Store::open("s3:///x"), Err(PersistError::BadUrl(_))));
+        assert!(matches!(
+            S3Store::open("s3://"),
+            Err(PersistError::BadUrl(_))
+        ));
+        assert!(matches!(
+            S3Store::open("s3:///x"),
+            Err(PersistError::BadUrl(_))
+        ));
         let s = S3Store::open("s3://bucket/a/b/").unwrap();
         assert_eq!(s.describe(), "s3://bucket/a/b");
         assert_eq!(s.path("x.def").as_ref(), "a/b/x.def");
