@@ -8,6 +8,12 @@
 //! * CPU-heavy work (import, factorisation, solves, GLB encoding) runs on the
 //!   blocking pool behind a semaphore, so health checks answer while big
 //!   sessions build; past the queue bound requests get 503 + `Retry-After`.
+//! * Definitions and track states live in a [`persist::Definitions`] store
+//!   (a directory, an S3 bucket through [`s3`], or memory). Replicas that
+//!   share one store are interchangeable: any of them builds a session it
+//!   does not hold from its definition, resumes a track from its stored
+//!   state, and notices a deletion within `store_recheck_ms`. Routing is
+//!   left to a load balancer hashing the session id (`deploy/nginx.conf`).
 
 pub mod error;
 mod frames;
