@@ -831,8 +831,82 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
         )
         .unwrap();
     }
+    if let Backend::S3 { endpoint, .. } = &c.backend {
+        report.push_str(&store_times(endpoint, &c.dir));
+    }
     report.push('\n');
     report
+}
+
+/// Store write and read times of a 13k-vertex session's definition (its
+/// OBJ as uploaded and its reference image), in one directory and in S3.
+fn store_times(endpoint: &str, dir: &Path) -> String {
+    use visage::service::persist::{Definition, Definitions};
+    let face = visage::sample::SampleFace::procedural(13_000);
+    let mut obj = String::new();
+    for p in &face.mesh.positions {
+        writeln!(obj, "v {} {} {}", p[0], p[1], p[2]).unwrap();
+    }
+    for t in &face.mesh.triangles {
+        writeln!(obj, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1).unwrap();
+    }
+    let image = visage::sample::png(&face.render(&face.mesh.positions));
+    let def = |k: usize| Definition {
+        id: format!("{k:032x}"),
+        config: br#"{"features":[0],"mouth_corners":[0,1]}"#.to_vec(),
+        mesh: Some((obj.clone().into_bytes(), Some("model/obj".into()))),
+        image: Some(image.clone()),
+        summary: json!({}),
+    };
+    let bytes = def(0).encode().len();
+    let s3 = visage::service::s3::S3Store::open_with(
+        "s3://visage/timing",
+        &[
+            ("aws_endpoint", endpoint),
+            ("aws_allow_http", "true"),
+            ("aws_access_key_id", "visage"),
+            ("aws_secret_access_key", "visage-secret"),
+            ("aws_region", "us-east-1"),
+        ],
+    )
+    .unwrap();
+    let stores = [
+        (
+            "file://",
+            Definitions::open(&format!("file://{}", dir.join("timing").display()), 1 << 34)
+                .unwrap(),
+        ),
+        (
+            "s3:// (moto)",
+            Definitions::with_backend(Box::new(s3), 1 << 34).unwrap(),
+        ),
+    ];
+    let mut out = format!(
+        "- store times of a 13k-vertex definition ({:.2} MB: OBJ as uploaded + reference PNG), median of 9:",
+        bytes as f64 / 1e6
+    );
+    for (name, store) in &stores {
+        let (mut put, mut get) = (Vec::new(), Vec::new());
+        for k in 0..9 {
+            let d = def(k + 1);
+            let t = Instant::now();
+            store.put(&d).unwrap();
+            put.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            assert_eq!(store.get(&d.id).unwrap().unwrap(), d);
+            get.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        write!(
+            out,
+            " {name} write {:.1} ms, read {:.1} ms;",
+            median(put),
+            median(get)
+        )
+        .unwrap();
+    }
+    out.pop();
+    out.push('\n');
+    out
 }
 
 fn write_report(name: &str, text: &str) {

@@ -55,6 +55,16 @@ impl S3Store {
     /// [`PersistError::BadUrl`] for a URL without a bucket;
     /// [`PersistError::Remote`] when the client cannot be configured.
     pub fn open(url: &str) -> Result<S3Store, PersistError> {
+        Self::open_with(url, &[])
+    }
+
+    /// Opens `s3://bucket/prefix` with the AWS variables of the process,
+    /// overridden by `options`: `object_store`'s S3 configuration keys
+    /// (`aws_endpoint`, `aws_allow_http`, `aws_access_key_id`, ...).
+    ///
+    /// # Errors
+    /// As [`S3Store::open`], and for an unknown key.
+    pub fn open_with(url: &str, options: &[(&str, &str)]) -> Result<S3Store, PersistError> {
         let rest = url
             .strip_prefix("s3://")
             .ok_or_else(|| PersistError::BadUrl(url.to_string()))?;
@@ -77,6 +87,12 @@ impl S3Store {
             && let Ok(region) = std::env::var("AWS_REGION")
         {
             builder = builder.with_region(region);
+        }
+        for (key, value) in options {
+            let key = key
+                .parse::<object_store::aws::AmazonS3ConfigKey>()
+                .map_err(remote)?;
+            builder = builder.with_config(key, *value);
         }
         let store = builder.build().map_err(remote)?;
         let runtime = tokio::runtime::Builder::new_multi_thread()
