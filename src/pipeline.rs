@@ -869,13 +869,14 @@ impl Rig {
         let found: Vec<bool> = (0..out.len())
             .map(|k| reference[k].is_some() && out[k].status == PointStatus::Tracked)
             .collect();
-        let fitted = correction.and_then(|_| {
-            let (src, dst): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (0..out.len())
-                .filter(|&k| found[k])
-                .filter_map(|k| reference[k].map(|r| (r, out[k].position)))
-                .unzip();
-            Affine::fit(&src, &dst, 2.0)
-        });
+        let (src, dst): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (0..out.len())
+            .filter(|&k| found[k])
+            .filter_map(|k| reference[k].map(|r| (r, out[k].position)))
+            .unzip();
+        let fitted = correction.and_then(|_| Affine::fit(&src, &dst, 2.0));
+        // each template's warp: the affine fitted near its point, or the
+        // face's when too few are found
+        let sigma = correction.and_then(|c| local_sigma(&reference, c.local_sigma));
         // too few points found: the last frame's motion predicts them all
         let motion = fitted.or(track.motion);
         if fitted.is_some() {
@@ -906,7 +907,13 @@ impl Rig {
             } else {
                 reacquire.as_ref()
             };
-            let registered = match (params, motion, start) {
+            let warp = match (fitted, sigma) {
+                (Some(_), Some(sigma)) => {
+                    Affine::fit_local(&src, &dst, r, sigma, 2.0).or(motion)
+                }
+                _ => motion,
+            };
+            let registered = match (params, warp, start) {
                 (Some(params), Some(a), Some(start)) => a.inverse_linear().map(|m_inv| {
                     crate::track::correct::register(
                         &track.reference,
@@ -1446,6 +1453,26 @@ pub fn solve_clip(
 /// Where point `k` (reference position `r`) should be in the current frame:
 /// the face's affine motion, plus the mean residual motion of its three
 /// nearest found neighbours (nearest in the reference image).
+/// `scale` × the RMS distance of the reference points from their
+/// centroid, pixels: the reach of a template's local warp (`None`: one
+/// affine for the face).
+fn local_sigma(reference: &[Option<[f64; 2]>], scale: f64) -> Option<f64> {
+    let pts: Vec<[f64; 2]> = reference.iter().flatten().copied().collect();
+    if pts.len() < 4 || !(scale > 0.0) {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let c = pts
+        .iter()
+        .fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
+    let ms = pts
+        .iter()
+        .map(|p| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2))
+        .sum::<f64>()
+        / n;
+    Some(scale * ms.sqrt())
+}
+
 fn predict(
     motion: &Affine,
     k: usize,

@@ -17,7 +17,7 @@ fn drift_correction_bounds_the_error_under_head_motion() {
     let (p, c) = (plain.mean_error(last.clone()), corrected.mean_error(last));
     eprintln!("last 20 frames: frame to frame {p:.3} px, corrected {c:.3} px");
     assert!(c < 0.7 * p, "correction {c} px vs frame to frame {p} px");
-    assert!(c < 0.8, "corrected error {c} px over the last 20 frames");
+    assert!(c <= 0.5, "corrected error {c} px over the last 20 frames");
     // the error does not grow: the last 20 frames are no worse than 2× the first 20
     let early = corrected.mean_error(1..21);
     assert!(c < 2.0 * early.max(0.2), "early {early} px, late {c} px");

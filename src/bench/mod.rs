@@ -342,6 +342,29 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
     s
 }
 
+/// The drift correction before local warps (window 21, one affine for the
+/// face): the baseline the tables run beside the default.
+pub const PREVIOUS_CORRECTION: crate::track::CorrectionParams = crate::track::CorrectionParams {
+    window: 21,
+    levels: 2,
+    max_iterations: 20,
+    max_shift: 8.0,
+    min_score: 0.75,
+    local_sigma: 0.0,
+};
+
+/// How the tables name a correction setting.
+pub fn correction_name(c: Option<&crate::track::CorrectionParams>) -> &'static str {
+    match c {
+        None => "none (frame to frame)",
+        Some(c) if *c == PREVIOUS_CORRECTION => "reference, 21 px, one affine (previous)",
+        Some(c) if *c == crate::track::CorrectionParams::default() => {
+            "reference, 15 px, local warps (default)"
+        }
+        Some(_) => "reference (other settings)",
+    }
+}
+
 /// Image tracks through the sample clips (still and head motion, both
 /// faces) with and without drift correction, against ground truth.
 pub fn drift_table() -> String {
@@ -360,7 +383,7 @@ pub fn drift_table() -> String {
             let Ok(clip) = sample::SampleClip::new(face.clone(), motion) else {
                 continue;
             };
-            for correction in [None, Some(CorrectionParams::default())] {
+            for correction in [None, Some(PREVIOUS_CORRECTION), Some(CorrectionParams::default())] {
                 let Ok(t) = track_sample_clip(&rig, &clip, correction.as_ref()) else {
                     continue;
                 };
@@ -401,11 +424,7 @@ pub fn drift_table() -> String {
                     "| {} | {:?} | {} | {early:.3} | {all:.3} | {:.2} | {last:.3} | {worst:.2} | {} | {longest} | {:.2} |",
                     face.kind.name(),
                     motion,
-                    if correction.is_some() {
-                        "reference (default)"
-                    } else {
-                        "none (frame to frame)"
-                    },
+                    correction_name(correction.as_ref()),
                     all / early.max(1e-9),
                     t.unmeasured(),
                     percentile(&mut ms, 0.5)

@@ -896,9 +896,8 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 if mode == crate::pipeline::HeadPoseMode::Remove {
                     &[
                         None,
-                        Some(crate::track::CorrectionParams {
-                            ..Default::default()
-                        }),
+                        Some(super::PREVIOUS_CORRECTION),
+                        Some(crate::track::CorrectionParams::default()),
                     ]
                 } else {
                     &[Some(crate::track::CorrectionParams {
@@ -958,12 +957,11 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                         dist.push((n, d));
                     }
                 }
-                let label = if correction.is_some() {
-                    "16 features, image track (drift-corrected, default)"
-                } else {
-                    "16 features, image track (frame to frame only)"
-                };
-                s.push_str(&stats.row(label, mode));
+                let label = format!(
+                    "16 features, image track ({})",
+                    super::correction_name(correction.as_ref())
+                );
+                s.push_str(&stats.row(&label, mode));
                 if mode == crate::pipeline::HeadPoseMode::Remove {
                     // which frames: 0 = frames 1–10, 1 = the reference's shot, 2 = the clip
                     let mean = |k: Option<usize>, span: u8| {

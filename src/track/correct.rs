@@ -15,7 +15,15 @@
 //!   template's shape comes from the affine.
 //! * Both patches are normalised to zero mean and unit variance, so the
 //!   shading changes of a turning head do not pull the point.
-//! * Two levels (half resolution, then full), window 21 by default.
+//! * Each point's warp is the affine fitted to the tracked points near it
+//!   (Gaussian weights of reach 0.8 × the points' RMS spread), not the
+//!   whole face's: under a turning head the near and far sides of the face
+//!   foreshorten differently. With too few points found, the face's affine.
+//! * Two levels (half resolution, then full), window 15 by default. On the
+//!   sample clips with head motion (exact ground truth) 15 beat 21 and 31
+//!   (the larger windows straddle depth edges: the nose, the brow ridge),
+//!   and the local warps beat one affine: last-20-frame error 0.55 → 0.40 px
+//!   on the procedural face, 0.90 → 0.79 px on the ICT face.
 //! * Acceptance: the corrected point lies within `max_shift` pixels of the
 //!   start (default 8), and the zero-mean normalised cross-correlation of
 //!   the patches there is at least `min_score` (default 0.75). A point
@@ -40,16 +48,21 @@ pub struct CorrectionParams {
     pub max_shift: f64,
     /// Smallest accepted normalised cross-correlation (default 0.75).
     pub min_score: f64,
+    /// Reach σ of each template's local warp, as a multiple of the RMS
+    /// distance of the reference points from their centroid (default 0.8;
+    /// 0: one affine for the whole face). See [`Affine::fit_local`].
+    pub local_sigma: f64,
 }
 
 impl Default for CorrectionParams {
     fn default() -> Self {
         Self {
-            window: 21,
+            window: 15,
             levels: 2,
             max_iterations: 20,
             max_shift: 8.0,
             min_score: 0.75,
+            local_sigma: 0.8,
         }
     }
 }
@@ -94,6 +107,42 @@ impl Affine {
                 let p = fit.apply(src[k]);
                 let r = ((p[0] - dst[k][0]).powi(2) + (p[1] - dst[k][1]).powi(2)).sqrt();
                 *wk = if r <= huber { 1.0 } else { huber / r };
+            }
+            a = Some(fit);
+        }
+        a
+    }
+
+    /// The affine that fits best near `centre`: as [`Affine::fit`], each
+    /// correspondence also weighted by `exp(−|src − centre|² / 2σ²)`, so
+    /// that a point's template follows the face's local foreshortening (a
+    /// turning head shrinks the near cheek less than the far one) rather
+    /// than the whole face's average.
+    pub fn fit_local(
+        src: &[[f64; 2]],
+        dst: &[[f64; 2]],
+        centre: [f64; 2],
+        sigma: f64,
+        huber: f64,
+    ) -> Option<Affine> {
+        if src.len() < 4 || src.len() != dst.len() || !(sigma > 0.0) {
+            return None;
+        }
+        let near: Vec<f64> = src
+            .iter()
+            .map(|s| {
+                let d2 = (s[0] - centre[0]).powi(2) + (s[1] - centre[1]).powi(2);
+                (-d2 / (2.0 * sigma * sigma)).exp()
+            })
+            .collect();
+        let mut w = near.clone();
+        let mut a = None;
+        for _ in 0..3 {
+            let fit = weighted_affine(src, dst, &w)?;
+            for (k, wk) in w.iter_mut().enumerate() {
+                let p = fit.apply(src[k]);
+                let r = ((p[0] - dst[k][0]).powi(2) + (p[1] - dst[k][1]).powi(2)).sqrt();
+                *wk = near[k] * if r <= huber { 1.0 } else { huber / r };
             }
             a = Some(fit);
         }
