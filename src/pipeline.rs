@@ -908,9 +908,7 @@ impl Rig {
                 reacquire.as_ref()
             };
             let warp = match (fitted, sigma) {
-                (Some(_), Some(sigma)) => {
-                    Affine::fit_local(&src, &dst, r, sigma, 2.0).or(motion)
-                }
+                (Some(_), Some(sigma)) => Affine::fit_local(&src, &dst, r, sigma, 2.0).or(motion),
                 _ => motion,
             };
             let registered = match (params, warp, start) {

@@ -383,7 +383,11 @@ pub fn drift_table() -> String {
             let Ok(clip) = sample::SampleClip::new(face.clone(), motion) else {
                 continue;
             };
-            for correction in [None, Some(PREVIOUS_CORRECTION), Some(CorrectionParams::default())] {
+            for correction in [
+                None,
+                Some(PREVIOUS_CORRECTION),
+                Some(CorrectionParams::default()),
+            ] {
                 let Ok(t) = track_sample_clip(&rig, &clip, correction.as_ref()) else {
                     continue;
                 };
