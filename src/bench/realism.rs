@@ -865,35 +865,59 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
             crate::pipeline::HeadPoseMode::Remove,
             crate::pipeline::HeadPoseMode::Ignore,
         ] {
-            let reference_px: Vec<Option<Vec<f64>>> = MEDIAPIPE_FEATURES
-                .iter()
-                .map(|&i| Some(vec![reference[i][0], reference[i][1]]))
-                .collect();
-            let rig = Rig::new(
-                &ict.neutral,
-                &HandleSpec {
-                    field: "features",
-                    attachments: ICT_FEATURES
-                        .iter()
-                        .map(|&v| Some(Attachment::Vertex(v)))
-                        .collect(),
-                    reference: Some(reference_px),
-                    mouth_corners: [12, 13],
-                },
-                &Anchors::Auto,
-                DeformOptions::default(),
-                RigConfig {
-                    head_pose: mode,
-                    ..Default::default()
-                },
-            )
-            .map_err(|e| e.to_string())?;
-            let decode = |p: &Path| -> Result<crate::track::GrayImage, String> {
-                crate::track::decode(&std::fs::read(p).map_err(|e| e.to_string())?, 1 << 26)
-                    .map_err(|e| e.to_string())
-            };
-            let corrections: &[Option<crate::track::CorrectionParams>] =
-                if mode == crate::pipeline::HeadPoseMode::Remove {
+            for dense in [false, true] {
+                if dense && mode != crate::pipeline::HeadPoseMode::Remove {
+                    continue;
+                }
+                // the track's points: the 16 features, or every MediaPipe landmark
+                // (their reference positions are the reference frame's landmarks)
+                let ids: Vec<usize> = if dense {
+                    (0..MEDIAPIPE_POINTS).collect()
+                } else {
+                    MEDIAPIPE_FEATURES.to_vec()
+                };
+                // where each of the 16 features is among the track's points
+                let at: Vec<usize> = if dense {
+                    MEDIAPIPE_FEATURES.to_vec()
+                } else {
+                    (0..16).collect()
+                };
+                let reference_px: Vec<Option<Vec<f64>>> = ids
+                    .iter()
+                    .map(|&i| Some(vec![reference[i][0], reference[i][1]]))
+                    .collect();
+                let rig = Rig::new(
+                    &ict.neutral,
+                    &HandleSpec {
+                        field: "features",
+                        attachments: if dense {
+                            corr.attachments.clone()
+                        } else {
+                            ICT_FEATURES
+                                .iter()
+                                .map(|&v| Some(Attachment::Vertex(v)))
+                                .collect()
+                        },
+                        reference: Some(reference_px),
+                        mouth_corners: if dense { [61, 291] } else { [12, 13] },
+                    },
+                    &Anchors::Auto,
+                    DeformOptions::default(),
+                    RigConfig {
+                        head_pose: mode,
+                        ..Default::default()
+                    },
+                )
+                .map_err(|e| e.to_string())?;
+                let decode = |p: &Path| -> Result<crate::track::GrayImage, String> {
+                    crate::track::decode(&std::fs::read(p).map_err(|e| e.to_string())?, 1 << 26)
+                        .map_err(|e| e.to_string())
+                };
+                let corrections: &[Option<crate::track::CorrectionParams>] = if dense {
+                    &[Some(crate::track::CorrectionParams {
+                        ..Default::default()
+                    })]
+                } else if mode == crate::pipeline::HeadPoseMode::Remove {
                     &[
                         None,
                         Some(super::PREVIOUS_CORRECTION),
@@ -904,105 +928,116 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                         ..Default::default()
                     })]
                 };
-            for correction in corrections {
-                let tracker = crate::track::Tracker::default();
-                let pyr = std::sync::Arc::new(tracker.pyramid(decode(&images[first])?));
-                let mut track = rig.start_track(pyr).map_err(|e| e.to_string())?;
-                let mut stats = ClipStats::default();
-                // per frame: (frame, per-point distance from MediaPipe)
-                let mut dist: Vec<(usize, Vec<f64>)> = Vec::new();
-                let mut runs = [0usize; 16];
-                let mut longest = [0usize; 16];
-                let mut track_ms = Vec::new();
-                for (n, path) in images.iter().enumerate().skip(first + 1) {
-                    let img = decode(path)?;
-                    let t = Instant::now();
-                    let Ok(out) =
-                        rig.track_frame(&tracker, correction.as_ref(), &mut track, img, "frame")
-                    else {
-                        continue;
-                    };
-                    track_ms.push(ms(t) - out.frame.stats.solve_ms);
-                    stats.add(&out, ms(t));
-                    if n < shot_end {
-                        for k in 0..16 {
-                            runs[k] = if track.status[k].measured() {
-                                0
-                            } else {
-                                runs[k] + 1
-                            };
-                            longest[k] = longest[k].max(runs[k]);
+                for correction in corrections {
+                    let tracker = crate::track::Tracker::default();
+                    let pyr = std::sync::Arc::new(tracker.pyramid(decode(&images[first])?));
+                    let mut track = rig.start_track(pyr).map_err(|e| e.to_string())?;
+                    let mut stats = ClipStats::default();
+                    // per frame: (frame, per-point distance from MediaPipe)
+                    let mut dist: Vec<(usize, Vec<f64>)> = Vec::new();
+                    let mut runs = [0usize; 16];
+                    let mut longest = [0usize; 16];
+                    let mut track_ms = Vec::new();
+                    for (n, path) in images.iter().enumerate().skip(first + 1) {
+                        let img = decode(path)?;
+                        let t = Instant::now();
+                        let Ok(out) = rig.track_frame(
+                            &tracker,
+                            correction.as_ref(),
+                            &mut track,
+                            img,
+                            "frame",
+                        ) else {
+                            continue;
+                        };
+                        track_ms.push(ms(t) - out.frame.stats.solve_ms);
+                        stats.add(&out, ms(t));
+                        if n < shot_end {
+                            for k in 0..16 {
+                                runs[k] = if track.status[at[k]].measured() {
+                                    0
+                                } else {
+                                    runs[k] + 1
+                                };
+                                longest[k] = longest[k].max(runs[k]);
+                            }
                         }
-                    }
-                    if let Some(lm) = &lms[n] {
-                        let d: Vec<f64> = MEDIAPIPE_FEATURES
-                            .iter()
-                            .zip(&track.points)
-                            .map(|(&i, p)| {
-                                ((lm[i][0] - p[0]).powi(2) + (lm[i][1] - p[1]).powi(2)).sqrt()
-                            })
-                            .collect();
-                        if std::env::var("VISAGE_BENCH_DEBUG").is_ok() && correction.is_some() {
-                            let m = track.status.iter().filter(|s| s.measured()).count();
-                            let c = track
-                                .status
+                        if let Some(lm) = &lms[n] {
+                            let d: Vec<f64> = MEDIAPIPE_FEATURES
                                 .iter()
-                                .filter(|s| **s == crate::pipeline::TrackStatus::Corrected)
-                                .count();
-                            eprintln!(
-                                "frame {n}: {:.1} px, {m} measured, {c} corrected",
-                                d.iter().sum::<f64>() / 16.0
-                            );
+                                .zip(&at)
+                                .map(|(&i, &k)| {
+                                    let p = track.points[k];
+                                    ((lm[i][0] - p[0]).powi(2) + (lm[i][1] - p[1]).powi(2)).sqrt()
+                                })
+                                .collect();
+                            if std::env::var("VISAGE_BENCH_DEBUG").is_ok() && correction.is_some() {
+                                let m = track.status.iter().filter(|s| s.measured()).count();
+                                let c = track
+                                    .status
+                                    .iter()
+                                    .filter(|s| **s == crate::pipeline::TrackStatus::Corrected)
+                                    .count();
+                                eprintln!(
+                                    "frame {n}: {:.1} px, {m} measured, {c} corrected",
+                                    d.iter().sum::<f64>() / 16.0
+                                );
+                            }
+                            dist.push((n, d));
                         }
-                        dist.push((n, d));
                     }
-                }
-                let label = format!(
-                    "16 features, image track ({})",
-                    super::correction_name(correction.as_ref())
-                );
-                s.push_str(&stats.row(&label, mode));
-                if mode == crate::pipeline::HeadPoseMode::Remove {
-                    // which frames: 0 = frames 1–10, 1 = the reference's shot, 2 = the clip
-                    let mean = |k: Option<usize>, span: u8| {
-                        let v: Vec<f64> = dist
-                            .iter()
-                            .filter(|(n, _)| match span {
-                                0 => *n <= first + 10,
-                                1 => *n < shot_end,
-                                _ => true,
-                            })
-                            .flat_map(|(_, d)| match k {
-                                Some(k) => vec![d[k]],
-                                None => d.clone(),
-                            })
-                            .collect();
-                        v.iter().sum::<f64>() / v.len().max(1) as f64
-                    };
-                    let _ = write!(
-                        track_note,
-                        "\n\nImage track vs MediaPipe, {label}: mean distance, px, over frames {}–{}, over the reference's shot (frames {}–{}, up to the first scene cut) and over the whole clip (three more shots, two of another character); the shot's ratio to frames 1–10 (1.0 = no drift); longest run of frames a point was not measured within the shot; track ms median (no solve) {:.2}\n\n| point | frames 1–10 | shot | ratio | clip | longest unmeasured run in shot |\n|---|---:|---:|---:|---:|---:|\n| all | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
-                        first + 1,
-                        first + 10,
-                        first + 1,
-                        shot_end - 1,
-                        percentile(&mut track_ms, 0.5),
-                        mean(None, 0),
-                        mean(None, 1),
-                        mean(None, 1) / mean(None, 0).max(1e-9),
-                        mean(None, 2),
-                        longest.iter().max().unwrap_or(&0)
+                    let label = format!(
+                        "{}, image track ({})",
+                        if dense {
+                            "478 landmarks (errors of the 16 features)"
+                        } else {
+                            "16 features"
+                        },
+                        super::correction_name(correction.as_ref())
                     );
-                    for (k, name) in crate::sample::FEATURE_NAMES.iter().enumerate() {
+                    s.push_str(&stats.row(&label, mode));
+                    if mode == crate::pipeline::HeadPoseMode::Remove {
+                        // which frames: 0 = frames 1–10, 1 = the reference's shot, 2 = the clip
+                        let mean = |k: Option<usize>, span: u8| {
+                            let v: Vec<f64> = dist
+                                .iter()
+                                .filter(|(n, _)| match span {
+                                    0 => *n <= first + 10,
+                                    1 => *n < shot_end,
+                                    _ => true,
+                                })
+                                .flat_map(|(_, d)| match k {
+                                    Some(k) => vec![d[k]],
+                                    None => d.clone(),
+                                })
+                                .collect();
+                            v.iter().sum::<f64>() / v.len().max(1) as f64
+                        };
                         let _ = write!(
                             track_note,
-                            "\n| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
-                            mean(Some(k), 0),
-                            mean(Some(k), 1),
-                            mean(Some(k), 1) / mean(Some(k), 0).max(1e-9),
-                            mean(Some(k), 2),
-                            longest[k]
+                            "\n\nImage track vs MediaPipe, {label}: mean distance, px, over frames {}–{}, over the reference's shot (frames {}–{}, up to the first scene cut) and over the whole clip (three more shots, two of another character); the shot's ratio to frames 1–10 (1.0 = no drift); longest run of frames a point was not measured within the shot; track ms median (no solve) {:.2}\n\n| point | frames 1–10 | shot | ratio | clip | longest unmeasured run in shot |\n|---|---:|---:|---:|---:|---:|\n| all | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                            first + 1,
+                            first + 10,
+                            first + 1,
+                            shot_end - 1,
+                            percentile(&mut track_ms, 0.5),
+                            mean(None, 0),
+                            mean(None, 1),
+                            mean(None, 1) / mean(None, 0).max(1e-9),
+                            mean(None, 2),
+                            longest.iter().max().unwrap_or(&0)
                         );
+                        for (k, name) in crate::sample::FEATURE_NAMES.iter().enumerate() {
+                            let _ = write!(
+                                track_note,
+                                "\n| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                                mean(Some(k), 0),
+                                mean(Some(k), 1),
+                                mean(Some(k), 1) / mean(Some(k), 0).max(1e-9),
+                                mean(Some(k), 2),
+                                longest[k]
+                            );
+                        }
                     }
                 }
             }
