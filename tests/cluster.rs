@@ -563,11 +563,52 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
     )
     .unwrap();
 
-    // build-on-miss: a frame on a replica that does not hold the session
+    // where each session was created (creates spread by request id)
+    let mut after_create = Vec::new();
+    for k in 0..3 {
+        after_create.push(c.held(k).await);
+    }
+    let created: Vec<usize> = ids
+        .iter()
+        .map(|id| (0..3).find(|k| after_create[*k].contains(id)).unwrap())
+        .collect();
+
+    // rounds 0..4 before the failover: the answers to compare with
+    let t0 = Instant::now();
+    let mut before: Vec<Vec<Vec<f64>>> = Vec::new();
+    for r in 0..4 {
+        let out = round(&client, &base, &ids, r, features, t0).await;
+        let mut answers = Vec::new();
+        for (s, res, _) in out {
+            answers.push(res.unwrap_or_else(|e| panic!("session {s} round {r}: {e}")));
+        }
+        before.push(answers);
+    }
+    // each session's home (where its id hashes): the other replica that
+    // built it for its frames, or the one that created it
     let mut held = Vec::new();
     for k in 0..3 {
         held.push(c.held(k).await);
     }
+    let home: Vec<usize> = ids
+        .iter()
+        .zip(&created)
+        .map(|(id, &m)| {
+            (0..3)
+                .find(|k| *k != m && held[*k].contains(id))
+                .unwrap_or(m)
+        })
+        .collect();
+    let victim = (0..3)
+        .max_by_key(|k| home.iter().filter(|h| **h == *k).count())
+        .unwrap();
+    let moved: Vec<usize> = (0..ids.len()).filter(|s| home[*s] == victim).collect();
+    assert!(
+        !moved.is_empty(),
+        "the hash gave replica {victim} no session"
+    );
+
+    // build-on-miss: a frame on a replica that does not hold the session
     let mut miss = Vec::new();
     let mut warm = Vec::new();
     for (s, id) in ids.iter().enumerate().take(10) {
@@ -592,30 +633,6 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
         median(warm)
     )
     .unwrap();
-
-    // rounds 0..4 before the failover: the answers to compare with
-    let t0 = Instant::now();
-    let mut before: Vec<Vec<Vec<f64>>> = Vec::new();
-    for r in 0..4 {
-        let out = round(&client, &base, &ids, r, features, t0).await;
-        let mut answers = Vec::new();
-        for (s, res, _) in out {
-            answers.push(res.unwrap_or_else(|e| panic!("session {s} round {r}: {e}")));
-        }
-        before.push(answers);
-    }
-    let mut home = Vec::new();
-    for k in 0..3 {
-        home.push(c.held(k).await);
-    }
-    let victim = (0..3).max_by_key(|k| home[*k].len()).unwrap();
-    let moved: Vec<usize> = (0..ids.len())
-        .filter(|s| home[victim].contains(&ids[*s]))
-        .collect();
-    assert!(
-        !moved.is_empty(),
-        "the hash gave replica {victim} no session"
-    );
 
     // an image track on a session of the victim: frames 0..3 before the failover
     let truth: Value = client
@@ -680,7 +697,7 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
     let recovery = last_failure.map_or(0.0, |t| t - kill_at);
     writeln!(
         report,
-        "- kill -9 of replica {victim} (it held {} of {} sessions) mid-stream: {failed} of {total} frames failed after the kill (none of {total_before} before), recovery {recovery:.2} s; the largest difference from the answers before the kill for the same input: {mismatch:.2e} (tolerance {tolerance:.0e})",
+        "- kill -9 of replica {victim} ({} of {} sessions hash to it) mid-stream: {failed} of {total} frames failed after the kill (none of {total_before} before), recovery {recovery:.2} s; the largest difference from the answers before the kill for the same input: {mismatch:.2e} (tolerance {tolerance:.0e})",
         moved.len(),
         ids.len(),
     )
@@ -747,7 +764,8 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
                 .unwrap_or_else(|e| panic!("session {s} after the restart: {e}"));
             assert!(max_diff(p, &before[1][*s]) <= 2.0 * tolerance);
         }
-        if c.held(victim).await.len() * 2 >= moved.len() {
+        let back = c.held(victim).await;
+        if moved.iter().all(|s| back.contains(&ids[*s])) {
             break t.elapsed().as_secs_f64();
         }
         assert!(
@@ -776,12 +794,17 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
     assert_eq!(st, 200, "{v}");
     assert_eq!(v["frame"], 9);
 
-    // DELETE through NGINX reaches a replica that still holds the factor
-    let other = (0..3).find(|k| *k != victim).unwrap();
-    let held_other = c.held(other).await;
-    if let Some(gone) = ids
-        .iter()
-        .find(|id| held_other.contains(id) && home[victim].contains(id))
+    // DELETE through NGINX reaches a replica that still holds the factor:
+    // a session of the victim was built on another replica during the failover
+    let mut found = None;
+    for k in (0..3).filter(|k| *k != victim) {
+        let h = c.held(k).await;
+        if let Some(s) = moved.iter().find(|s| h.contains(&ids[**s])) {
+            found = Some((k, ids[*s].clone()));
+            break;
+        }
+    }
+    let (other, gone) = found.expect("the failover built the victim's sessions elsewhere");
     {
         let r = client
             .delete(format!("{base}/v1/sessions/{gone}"))
