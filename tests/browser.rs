@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 mod common;
-use common::{Server, small, start};
+use common::{Server, max_diff, small, start};
 
 const THREE: &str = "three@0.187.0";
 const PLAYWRIGHT: &str = "playwright-core@1.65.2";
@@ -84,14 +84,6 @@ fn positions(report: &Value, case: &str) -> Vec<f64> {
         .iter()
         .map(|x| x.as_f64().unwrap())
         .collect()
-}
-
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

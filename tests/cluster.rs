@@ -25,16 +25,11 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+mod common;
+use common::{free_port, max_diff};
+
 fn target_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("target")
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 fn is_root() -> bool {
@@ -394,14 +389,6 @@ async fn frame(
         .collect())
 }
 
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     if v.is_empty() {
@@ -512,6 +499,26 @@ async fn track_frame(
         .unwrap();
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
+}
+
+/// Posts clip frames `range` to a track in order (key `f<n>`), checking
+/// that each answers 200 as frame n + 1; each frame's point error, px.
+async fn clip_frames(
+    client: &reqwest::Client,
+    base: &str,
+    track: (&str, &str),
+    range: std::ops::Range<usize>,
+    truth: &Value,
+) -> Vec<f64> {
+    let mut errors = Vec::new();
+    for n in range {
+        let image = png(client, base, n).await;
+        let (st, v) = track_frame(client, base, track, image, &format!("f{n}")).await;
+        assert_eq!(st, 200, "track frame {n}: {v}");
+        assert_eq!(v["frame"], n + 1, "frame numbers continue");
+        errors.push(point_error(&v, truth, n));
+    }
+    errors
 }
 
 /// Mean distance (px) of a track frame's points from the clip's truth.
@@ -654,20 +661,7 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
         .as_str()
         .unwrap()
         .to_string();
-    let mut track_err_before = Vec::new();
-    for n in 0..4 {
-        let (st, v) = track_frame(
-            &client,
-            &base,
-            (&tid, &track),
-            png(&client, &base, n).await,
-            &format!("f{n}"),
-        )
-        .await;
-        assert_eq!(st, 200, "{v}");
-        assert_eq!(v["frame"], n + 1);
-        track_err_before.push(point_error(&v, &truth, n));
-    }
+    let track_err_before = clip_frames(&client, &base, (&tid, &track), 0..4, &truth).await;
 
     // kill -9 mid-stream: rounds 4..12 go on; the inputs repeat those of rounds 0..4
     let total_before = ids.len() * 4;
@@ -709,20 +703,7 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
     );
 
     // the track goes on on another replica: frame numbers continue, accuracy holds
-    let mut track_err_after = Vec::new();
-    for n in 4..8 {
-        let (st, v) = track_frame(
-            &client,
-            &base,
-            (&tid, &track),
-            png(&client, &base, n).await,
-            &format!("f{n}"),
-        )
-        .await;
-        assert_eq!(st, 200, "track frame {n} after the failover: {v}");
-        assert_eq!(v["frame"], n + 1, "frame numbers continue");
-        track_err_after.push(point_error(&v, &truth, n));
-    }
+    let track_err_after = clip_frames(&client, &base, (&tid, &track), 4..8, &truth).await;
     // a retried batch (same Idempotency-Key) gets the same frame number again
     let (st, v) = track_frame(
         &client,

@@ -10,20 +10,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{Server, small, start};
+use common::{Server, free_port, max_diff, small, start};
 
 fn store_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("visage-persist-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     d
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// The real binary on `port` with its store in `dir`.
@@ -67,14 +59,6 @@ async fn positions(s: &Server, id: &str, body: &Value) -> (Vec<f64>, f64) {
         .map(|x| x.as_f64().unwrap())
         .collect();
     (p, 0.0)
-}
-
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 fn obj_of(face: &visage::sample::SampleFace) -> String {

@@ -283,6 +283,34 @@ const ORTHO_SCALE: f64 = LENS_F / LENS_DEPTH;
 /// with `scale` times the base pixels per unit and a pixel shift `t`; or
 /// through the lens, the head moved rigidly by `t` pixels' worth at its
 /// depth and brought closer by the factor `scale`.
+/// A rig on the ICT face for the Megamind clip: `dense` is the MediaPipe
+/// scheme (mouth corners are landmarks 61 and 291), else the 16 features.
+fn megamind_rig(
+    ict: &Ict,
+    field: &'static str,
+    attachments: Vec<Option<Attachment>>,
+    reference: Vec<Option<Vec<f64>>>,
+    dense: bool,
+    mode: crate::pipeline::HeadPoseMode,
+) -> Result<Rig, String> {
+    Rig::new(
+        &ict.neutral,
+        &HandleSpec {
+            field,
+            attachments,
+            reference: Some(reference),
+            mouth_corners: if dense { [61, 291] } else { [12, 13] },
+        },
+        &Anchors::Auto,
+        DeformOptions::default(),
+        RigConfig {
+            head_pose: mode,
+            ..Default::default()
+        },
+    )
+    .map_err(|e| e.to_string())
+}
+
 fn shoot(
     points: &[[f64; 3]],
     centre: Vector3<f64>,
@@ -810,22 +838,14 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 })
                 .collect()
         };
-        let rig = Rig::new(
-            &ict.neutral,
-            &HandleSpec {
-                field: "landmarks",
-                attachments: atts.clone(),
-                reference: Some(pick(&reference)),
-                mouth_corners: if dense { [61, 291] } else { [12, 13] },
-            },
-            &Anchors::Auto,
-            DeformOptions::default(),
-            RigConfig {
-                head_pose: mode,
-                ..Default::default()
-            },
-        )
-        .map_err(|e| e.to_string())?;
+        let rig = megamind_rig(
+            ict,
+            "landmarks",
+            atts.clone(),
+            pick(&reference),
+            dense,
+            mode,
+        )?;
         let mut stream = Stream::default();
         let mut stats = ClipStats::default();
         for lm in lms.iter().flatten() {
@@ -886,29 +906,15 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                     .iter()
                     .map(|&i| Some(vec![reference[i][0], reference[i][1]]))
                     .collect();
-                let rig = Rig::new(
-                    &ict.neutral,
-                    &HandleSpec {
-                        field: "features",
-                        attachments: if dense {
-                            corr.attachments.clone()
-                        } else {
-                            ICT_FEATURES
-                                .iter()
-                                .map(|&v| Some(Attachment::Vertex(v)))
-                                .collect()
-                        },
-                        reference: Some(reference_px),
-                        mouth_corners: if dense { [61, 291] } else { [12, 13] },
-                    },
-                    &Anchors::Auto,
-                    DeformOptions::default(),
-                    RigConfig {
-                        head_pose: mode,
-                        ..Default::default()
-                    },
-                )
-                .map_err(|e| e.to_string())?;
+                let attachments = if dense {
+                    corr.attachments.clone()
+                } else {
+                    ICT_FEATURES
+                        .iter()
+                        .map(|&v| Some(Attachment::Vertex(v)))
+                        .collect()
+                };
+                let rig = megamind_rig(ict, "features", attachments, reference_px, dense, mode)?;
                 let decode = |p: &Path| -> Result<crate::track::GrayImage, String> {
                     crate::track::decode(&std::fs::read(p).map_err(|e| e.to_string())?, 1 << 26)
                         .map_err(|e| e.to_string())

@@ -180,11 +180,11 @@ pub async fn create_track(
         return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
     };
     let first = e.rig.start_track(reference)?;
-    let body = track_json(&new_id(), &first.snapshot());
     let track = Arc::new(Track {
-        id: body["id"].as_str().unwrap_or_default().to_string(),
+        id: new_id(),
         state: Arc::new(tokio::sync::Mutex::new(first)),
     });
+    let body = track_json(&track.id, &track.state.lock().await.snapshot());
     if let Ok(mut g) = e.tracks.lock() {
         if g.len() >= MAX_TRACKS {
             return Err(too_many_tracks());

@@ -99,18 +99,7 @@ impl Affine {
         if src.len() < 3 || src.len() != dst.len() {
             return None;
         }
-        let mut w = vec![1.0; src.len()];
-        let mut a = None;
-        for _ in 0..3 {
-            let fit = weighted_affine(src, dst, &w)?;
-            for (k, wk) in w.iter_mut().enumerate() {
-                let p = fit.apply(src[k]);
-                let r = ((p[0] - dst[k][0]).powi(2) + (p[1] - dst[k][1]).powi(2)).sqrt();
-                *wk = if r <= huber { 1.0 } else { huber / r };
-            }
-            a = Some(fit);
-        }
-        a
+        huber_fit(src, dst, &vec![1.0; src.len()], huber)
     }
 
     /// The affine that fits best near `centre`: as [`Affine::fit`], each
@@ -135,19 +124,26 @@ impl Affine {
                 (-d2 / (2.0 * sigma * sigma)).exp()
             })
             .collect();
-        let mut w = near.clone();
-        let mut a = None;
-        for _ in 0..3 {
-            let fit = weighted_affine(src, dst, &w)?;
-            for (k, wk) in w.iter_mut().enumerate() {
-                let p = fit.apply(src[k]);
-                let r = ((p[0] - dst[k][0]).powi(2) + (p[1] - dst[k][1]).powi(2)).sqrt();
-                *wk = near[k] * if r <= huber { 1.0 } else { huber / r };
-            }
-            a = Some(fit);
-        }
-        a
+        huber_fit(src, dst, &near, huber)
     }
+}
+
+/// Three rounds of iteratively reweighted least squares: each
+/// correspondence weighs `base` times its Huber weight (1 within `huber`
+/// pixels of the fit, `huber / residual` beyond).
+fn huber_fit(src: &[[f64; 2]], dst: &[[f64; 2]], base: &[f64], huber: f64) -> Option<Affine> {
+    let mut w = base.to_vec();
+    let mut a = None;
+    for _ in 0..3 {
+        let fit = weighted_affine(src, dst, &w)?;
+        for (k, wk) in w.iter_mut().enumerate() {
+            let p = fit.apply(src[k]);
+            let r = ((p[0] - dst[k][0]).powi(2) + (p[1] - dst[k][1]).powi(2)).sqrt();
+            *wk = base[k] * if r <= huber { 1.0 } else { huber / r };
+        }
+        a = Some(fit);
+    }
+    a
 }
 
 fn weighted_affine(src: &[[f64; 2]], dst: &[[f64; 2]], w: &[f64]) -> Option<Affine> {
