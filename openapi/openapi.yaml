@@ -391,7 +391,8 @@ paths:
         several images in order. Each frame is tracked from the previous one (pyramidal Lucas-Kanade, 21x21 window,
         3 levels, forward-backward check), then re-registered against the reference image warped by the face's
         motion (drift correction); a point that is not found is predicted, counts as missing for the deformation,
-        and is re-acquired later (`status`, `confidence`). Frames of one track are processed one at a time in
+        and is re-acquired later (`status`, `confidence`). A point whose reference window is flat (`texture` under
+        0.12 in the track's summary) is predicted in every frame. Frames of one track are processed one at a time in
         arrival order. Output follows `Accept` as for `/frames`; a batch answers JSON (`frames` array) or
         concatenated binary buffers.
 
@@ -851,10 +852,14 @@ components:
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
         confidence: {$ref: '#/components/schemas/Confidences'}
+        texture:
+          type: array
+          items: {type: [number, 'null'], minimum: 0}
+          description: "Per point: its trackability in the reference image, the smaller eigenvalue of the structure tensor of its 15x15 window (Shi and Tomasi) divided by the median over the track's points (1: a typical point of this face; 0: a flat window; null: no reference position). A point under 0.12 has too little texture to be followed by its appearance: it is predicted in every frame from the head's pose and its textured neighbours, and is missing for the mesh, instead of reporting drift as expression. Put such a point on texture (a brow, not the bare skin under it) to have it measured."
     PointStatus:
       type: string
       enum: [tracked, corrected, predicted, lost]
-      description: "tracked: followed from the previous frame, not confirmed against the reference (its appearance changed); corrected: registered against its reference patch warped by the face's motion (drift corrected, or re-acquired); predicted: not found, placed by the face's motion and its neighbours', missing for the mesh; lost: not found and no prediction, missing for the mesh."
+      description: "tracked: followed from the previous frame, not confirmed against the reference (its appearance changed); corrected: registered against its reference patch warped by the face's motion (drift corrected, or re-acquired); predicted: not found, or on a flat window (see texture), placed by the head's pose and its neighbours' motion, missing for the mesh; lost: not found and no prediction, missing for the mesh."
     Confidences:
       type: array
       items: {type: number, minimum: 0, maximum: 1}

@@ -2,6 +2,8 @@
 //!
 //! Zhao & Tai, *Subtle Facial Animation Transfer from 2D Videos to 3D Faces
 //! with Laplacian Deformation*, on Au et al. 2006's dual Laplacian editing.
+//! The paper, the algorithm spec and every work the code cites are in the
+//! repository's `docs/` (`paper.md`, `algorithms.md`, `references.md`).
 //!
 //! # Layout
 //! * [`geom`]: small `[f64; 3]` helpers.

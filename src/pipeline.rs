@@ -324,6 +324,11 @@ pub struct ImageTrack {
     /// next frame is registered against the reference image, not the
     /// previous frame.
     pub resumed: bool,
+    /// Each point's relative trackability in the reference image
+    /// ([`crate::track::correct::texture`]); `None` for a point without a
+    /// reference position. With drift correction on, a point under
+    /// [`CorrectionParams::min_texture`] is predicted every frame.
+    pub texture: Vec<Option<f64>>,
 }
 
 /// The small, explicit part of an [`ImageTrack`]: enough to resume it on
@@ -346,6 +351,10 @@ pub struct TrackSnapshot {
     pub unseen: Vec<usize>,
     /// The last fitted motion from the reference image.
     pub motion: Option<Affine>,
+    /// Each point's relative trackability in the reference image (derived
+    /// from it, so a resumed track computes it again).
+    #[serde(default)]
+    pub texture: Vec<Option<f64>>,
 }
 
 impl ImageTrack {
@@ -358,6 +367,7 @@ impl ImageTrack {
             confidence: self.confidence.clone(),
             unseen: self.unseen.clone(),
             motion: self.motion,
+            texture: self.texture.clone(),
         }
     }
 }
@@ -751,7 +761,12 @@ impl Rig {
                 "an image track needs the points' positions in the reference image",
             )
         })?;
+        let texture = match reference.levels.first() {
+            Some(level) => crate::track::correct::texture(&level.image, r),
+            None => vec![None; r.len()],
+        };
         Ok(ImageTrack {
+            texture,
             prev: reference.clone(),
             reference,
             points: r.iter().map(|p| p.unwrap_or([0.0; 2])).collect(),
@@ -816,17 +831,26 @@ impl Rig {
     /// 1. pyramidal Lucas–Kanade from the previous frame, with the
     ///    forward–backward check;
     /// 2. the face's affine motion from the reference image, fitted to the
-    ///    points found (Huber-weighted, so expression counts less);
+    ///    points found (Huber-weighted, so expression counts less), and,
+    ///    when the rig removes head pose, the head's pose fitted to them;
     /// 3. drift correction: every point is registered against its reference
     ///    patch warped by that motion ([`crate::track::correct`]), starting
     ///    from its frame-to-frame position, or, for a point that was lost,
-    ///    from its prediction (the affine motion plus its three nearest
-    ///    found neighbours' residual motion), which re-acquires it;
+    ///    from its prediction, which re-acquires it. The prediction is the
+    ///    point's projection under the head's pose (the affine motion without
+    ///    a pose model) plus its three nearest found neighbours' residual
+    ///    motion: the pose carries the parallax of points that stand out of
+    ///    the face (a nose tip under a turning head), the neighbours the
+    ///    local expression;
     /// 4. a point neither tracked nor registered is `predicted` (or `lost`
     ///    without a prediction) and missing for the mesh (no influence); the
-    ///    tracker continues from the prediction.
+    ///    tracker continues from the prediction. A point whose reference
+    ///    window is flat ([`ImageTrack::texture`] under
+    ///    [`CorrectionParams::min_texture`]) is not tracked at all: it is
+    ///    predicted in every frame and takes no part in the fits.
     ///
-    /// `correction: None` skips steps 2–3 (plain frame-to-frame tracking).
+    /// `correction: None` skips steps 2–4's pose, correction and flat-window
+    /// test (plain frame-to-frame tracking, the paper's).
     ///
     /// # Errors
     /// [`RigError::Input`] for a frame of another size than the reference;
@@ -866,8 +890,24 @@ impl Rig {
         } else {
             tracker.track(&track.prev, &next, &track.points, None)
         };
+        // too little texture to follow: predicted every frame (drift
+        // correction on), see `crate::track::correct`
+        let untrackable: Vec<bool> = (0..out.len())
+            .map(|k| {
+                correction.is_some_and(|c| {
+                    track
+                        .texture
+                        .get(k)
+                        .copied()
+                        .flatten()
+                        .is_some_and(|t| t < c.min_texture)
+                })
+            })
+            .collect();
         let found: Vec<bool> = (0..out.len())
-            .map(|k| reference[k].is_some() && out[k].status == PointStatus::Tracked)
+            .map(|k| {
+                reference[k].is_some() && !untrackable[k] && out[k].status == PointStatus::Tracked
+            })
             .collect();
         let (src, dst): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (0..out.len())
             .filter(|&k| found[k])
@@ -882,6 +922,37 @@ impl Rig {
         if fitted.is_some() {
             track.motion = fitted;
         }
+        // the head's pose from the points found, where the rig has a pose
+        // model: it predicts the others with their parallax (a nose tip
+        // under a turning head moves more than the cheeks around it)
+        let posed: Option<Vec<Option<[f64; 2]>>> =
+            correction.and(self.neutral.as_ref()).and_then(|neutral| {
+                let h = self.point_of_handle.len();
+                let mut pts = vec![[0.0; 2]; h];
+                let mut prior = vec![0.0; h];
+                for (i, &k) in self.point_of_handle.iter().enumerate() {
+                    if found.get(k).copied().unwrap_or(false) {
+                        pts[i] = out[k].position;
+                        prior[i] = self.prior[i];
+                    }
+                }
+                let fit = pose::fit_2d(
+                    &neutral.model2,
+                    &pts,
+                    &prior,
+                    self.projection,
+                    &FitSettings::default(),
+                )
+                .ok()?;
+                Some(
+                    self.handle_of_point
+                        .iter()
+                        .map(|h| {
+                            h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i]))
+                        })
+                        .collect(),
+                )
+            });
         // re-acquiring a lost point searches wider (every level, three times
         // the shift) and asks for a closer match
         let reacquire = correction.map(|c| CorrectionParams {
@@ -896,20 +967,30 @@ impl Rig {
                 track.confidence[k] = 0.0;
                 continue;
             };
-            let prediction = motion.map(|a| predict(&a, k, r, &reference, &found, &out));
+            let warp = match (fitted, sigma) {
+                (Some(_), Some(sigma)) => Affine::fit_local(&src, &dst, r, sigma, 2.0).or(motion),
+                _ => motion,
+            };
+            let prediction = match (&posed, motion) {
+                (Some(posed), _) if posed[k].is_some() => {
+                    predict(k, r, &reference, &found, &out, |j| posed[j])
+                }
+                (_, Some(a)) => predict(k, r, &reference, &found, &out, |j| {
+                    reference[j].map(|rj| a.apply(rj))
+                }),
+                _ => None,
+            };
             let start = if found[k] {
                 Some(out[k].position)
             } else {
                 prediction
             };
-            let params = if found[k] {
+            let params = if untrackable[k] {
+                None
+            } else if found[k] {
                 correction
             } else {
                 reacquire.as_ref()
-            };
-            let warp = match (fitted, sigma) {
-                (Some(_), Some(sigma)) => Affine::fit_local(&src, &dst, r, sigma, 2.0).or(motion),
-                _ => motion,
             };
             let registered = match (params, warp, start) {
                 (Some(params), Some(a), Some(start)) => a.inverse_linear().map(|m_inv| {
@@ -1471,20 +1552,25 @@ fn local_sigma(reference: &[Option<[f64; 2]>], scale: f64) -> Option<f64> {
     Some(scale * ms.sqrt())
 }
 
+/// Where point `k` (reference position `r`) should be: its rigid
+/// prediction `base(k)` (the head's pose, or the face's affine motion) plus
+/// the mean residual motion of its three nearest found neighbours (by
+/// reference distance), which carries the local expression. `None` without
+/// a rigid prediction.
 fn predict(
-    motion: &Affine,
     k: usize,
     r: [f64; 2],
     reference: &[Option<[f64; 2]>],
     found: &[bool],
     out: &[TrackedPoint],
-) -> [f64; 2] {
-    let base = motion.apply(r);
+    base: impl Fn(usize) -> Option<[f64; 2]>,
+) -> Option<[f64; 2]> {
+    let own = base(k)?;
     let mut near: Vec<(f64, [f64; 2])> = (0..out.len())
         .filter(|&j| j != k && found[j])
         .filter_map(|j| {
             let rj = reference[j]?;
-            let pj = motion.apply(rj);
+            let pj = base(j)?;
             let d = (rj[0] - r[0]).powi(2) + (rj[1] - r[1]).powi(2);
             Some((d, [out[j].position[0] - pj[0], out[j].position[1] - pj[1]]))
         })
@@ -1492,10 +1578,10 @@ fn predict(
     near.sort_by(|a, b| a.0.total_cmp(&b.0));
     let n = near.len().min(3);
     if n == 0 {
-        return base;
+        return Some(own);
     }
     let mean = near[..n].iter().fold([0.0, 0.0], |acc, (_, d)| {
         [acc[0] + d[0] / n as f64, acc[1] + d[1] / n as f64]
     });
-    [base[0] + mean[0], base[1] + mean[1]]
+    Some([own[0] + mean[0], own[1] + mean[1]])
 }

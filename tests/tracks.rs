@@ -39,6 +39,14 @@ async fn new_track(s: &Server, id: &str) -> String {
         .unwrap();
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
+    // every point has its relative texture in the reference image: the
+    // sample face is textured throughout, so none is flat
+    let texture = v["texture"].as_array().unwrap();
+    assert_eq!(texture.len(), v["points"].as_array().unwrap().len());
+    for t in texture {
+        let t = t.as_f64().unwrap();
+        assert!(t >= 0.12, "texture {t} in {v}");
+    }
     v["id"].as_str().unwrap().to_string()
 }
 

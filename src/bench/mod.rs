@@ -17,11 +17,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
+pub use crate::landmarks::MEDIAPIPE_FEATURES;
 pub use crate::sample::ICT_FEATURES;
-/// MediaPipe canonical-face vertex ids of the 16 features.
-pub const MEDIAPIPE_FEATURES: [usize; 16] = [
-    70, 107, 336, 300, 33, 133, 362, 263, 1, 129, 358, 2, 61, 291, 0, 17,
-];
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -343,23 +340,50 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
 }
 
 /// The drift correction before local warps (window 21, one affine for the
-/// face): the baseline the tables run beside the default.
-pub const PREVIOUS_CORRECTION: crate::track::CorrectionParams = crate::track::CorrectionParams {
+/// face, every point tracked).
+pub const WINDOW21_ONE_AFFINE: crate::track::CorrectionParams = crate::track::CorrectionParams {
     window: 21,
     levels: 2,
     max_iterations: 20,
     max_shift: 8.0,
     min_score: 0.75,
     local_sigma: 0.0,
+    min_texture: 0.0,
 };
+
+/// The drift correction before the texture test (window 15, local warps,
+/// every point tracked however flat its window).
+pub const EVERY_POINT_TRACKED: crate::track::CorrectionParams = crate::track::CorrectionParams {
+    window: 15,
+    levels: 2,
+    max_iterations: 20,
+    max_shift: 8.0,
+    min_score: 0.75,
+    local_sigma: 0.8,
+    min_texture: 0.0,
+};
+
+/// The settings the track tables run, oldest first: frame to frame, the
+/// two earlier corrections, the default.
+pub fn corrections() -> [Option<crate::track::CorrectionParams>; 4] {
+    [
+        None,
+        Some(WINDOW21_ONE_AFFINE),
+        Some(EVERY_POINT_TRACKED),
+        Some(crate::track::CorrectionParams::default()),
+    ]
+}
 
 /// How the tables name a correction setting.
 pub fn correction_name(c: Option<&crate::track::CorrectionParams>) -> &'static str {
     match c {
         None => "none (frame to frame)",
-        Some(c) if *c == PREVIOUS_CORRECTION => "reference, 21 px, one affine (previous)",
+        Some(c) if *c == WINDOW21_ONE_AFFINE => "reference, 21 px, one affine",
+        Some(c) if *c == EVERY_POINT_TRACKED => {
+            "reference, 15 px, local warps, every point tracked"
+        }
         Some(c) if *c == crate::track::CorrectionParams::default() => {
-            "reference, 15 px, local warps (default)"
+            "reference, 15 px, local warps, flat windows predicted (default)"
         }
         Some(_) => "reference (other settings)",
     }
@@ -369,7 +393,6 @@ pub fn correction_name(c: Option<&crate::track::CorrectionParams>) -> &'static s
 /// faces) with and without drift correction, against ground truth.
 pub fn drift_table() -> String {
     use crate::demo::{sample_rig, track_sample_clip};
-    use crate::track::CorrectionParams;
     let mut s = String::from(
         "\nImage tracks on the rendered sample clips (16 features, 640×480, 100 frames), error against ground truth\n\n| face | head | correction | mean px frames 1–10 | mean px clip | ratio | mean px last 20 | worst px | not measured (point-frames) | longest unmeasured run | track ms median (no solve) |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
@@ -383,11 +406,7 @@ pub fn drift_table() -> String {
             let Ok(clip) = sample::SampleClip::new(face.clone(), motion) else {
                 continue;
             };
-            for correction in [
-                None,
-                Some(PREVIOUS_CORRECTION),
-                Some(CorrectionParams::default()),
-            ] {
+            for correction in corrections() {
                 let Ok(t) = track_sample_clip(&rig, &clip, correction.as_ref()) else {
                     continue;
                 };

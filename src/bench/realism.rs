@@ -919,20 +919,13 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                     crate::track::decode(&std::fs::read(p).map_err(|e| e.to_string())?, 1 << 26)
                         .map_err(|e| e.to_string())
                 };
+                let all = super::corrections();
                 let corrections: &[Option<crate::track::CorrectionParams>] = if dense {
-                    &[Some(crate::track::CorrectionParams {
-                        ..Default::default()
-                    })]
+                    &all[2..]
                 } else if mode == crate::pipeline::HeadPoseMode::Remove {
-                    &[
-                        None,
-                        Some(super::PREVIOUS_CORRECTION),
-                        Some(crate::track::CorrectionParams::default()),
-                    ]
+                    &all
                 } else {
-                    &[Some(crate::track::CorrectionParams {
-                        ..Default::default()
-                    })]
+                    &all[3..]
                 };
                 for correction in corrections {
                     let tracker = crate::track::Tracker::default();
@@ -943,6 +936,16 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                     let mut dist: Vec<(usize, Vec<f64>)> = Vec::new();
                     let mut runs = [0usize; 16];
                     let mut longest = [0usize; 16];
+                    // each feature's relative texture, and whether this
+                    // setting predicts it throughout
+                    let texture: Vec<f64> = at
+                        .iter()
+                        .map(|&k| track.texture[k].unwrap_or(0.0))
+                        .collect();
+                    let flat: Vec<bool> = texture
+                        .iter()
+                        .map(|&t| correction.is_some_and(|c| t < c.min_texture))
+                        .collect();
                     let mut track_ms = Vec::new();
                     for (n, path) in images.iter().enumerate().skip(first + 1) {
                         let img = decode(path)?;
@@ -957,8 +960,9 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                             continue;
                         };
                         track_ms.push(ms(t) - out.frame.stats.solve_ms);
-                        stats.add(&out, ms(t));
                         if n < shot_end {
+                            // a track follows one shot: the mesh is judged there
+                            stats.add(&out, ms(t));
                             for k in 0..16 {
                                 runs[k] = if track.status[at[k]].measured() {
                                     0
@@ -1021,7 +1025,7 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                         };
                         let _ = write!(
                             track_note,
-                            "\n\nImage track vs MediaPipe, {label}: mean distance, px, over frames {}–{}, over the reference's shot (frames {}–{}, up to the first scene cut) and over the whole clip (three more shots, two of another character); the shot's ratio to frames 1–10 (1.0 = no drift); longest run of frames a point was not measured within the shot; track ms median (no solve) {:.2}\n\n| point | frames 1–10 | shot | ratio | clip | longest unmeasured run in shot |\n|---|---:|---:|---:|---:|---:|\n| all | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                            "\n\nImage track vs MediaPipe, {label}: mean distance, px, over frames {}–{}, over the reference's shot (frames {}–{}, up to the first scene cut) and over the whole clip (three more shots, two of another character); the shot's ratio to frames 1–10 (1.0 = no drift); longest run of frames a point was not measured within the shot (a point whose reference window is flat, relative texture under the setting's minimum, is predicted in every frame by design: \"flat\"; the all row counts the others); track ms median (no solve) {:.2}\n\n| point | texture | frames 1–10 | shot | ratio | clip | longest unmeasured run in shot |\n|---|---:|---:|---:|---:|---:|---:|\n| all | | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
                             first + 1,
                             first + 10,
                             first + 1,
@@ -1031,17 +1035,26 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                             mean(None, 1),
                             mean(None, 1) / mean(None, 0).max(1e-9),
                             mean(None, 2),
-                            longest.iter().max().unwrap_or(&0)
+                            (0..16)
+                                .filter(|&k| !flat[k])
+                                .map(|k| longest[k])
+                                .max()
+                                .unwrap_or(0)
                         );
                         for (k, name) in crate::sample::FEATURE_NAMES.iter().enumerate() {
                             let _ = write!(
                                 track_note,
-                                "\n| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                                "\n| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                                texture[k],
                                 mean(Some(k), 0),
                                 mean(Some(k), 1),
                                 mean(Some(k), 1) / mean(Some(k), 0).max(1e-9),
                                 mean(Some(k), 2),
-                                longest[k]
+                                if flat[k] {
+                                    "flat".to_string()
+                                } else {
+                                    longest[k].to_string()
+                                }
                             );
                         }
                     }
@@ -1052,7 +1065,9 @@ fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     s.push_str(&track_note);
     let _ = writeln!(
         s,
-        "\nFor scale: the largest real ICT expression displacement in the set is about 1.4 mesh units; the face is about 47 units across."
+        "\nThe landmark rows cover the whole clip (MediaPipe detects every frame); the image-track rows cover the reference's shot (frames {}–{}), since a track from one reference image cannot follow the clip's other shots. For scale: the largest real ICT expression displacement in the set is about 1.4 mesh units; the face is about 47 units across.",
+        first + 1,
+        shot_end - 1
     );
     Ok(s)
 }

@@ -21,7 +21,7 @@ use serde_json::{Value, json};
 use std::sync::Arc;
 
 fn track_json(id: &str, s: &TrackSnapshot) -> Value {
-    json!({"id": id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence})
+    json!({"id": id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
 }
 
 /// A track's state as stored beside its session's definition

@@ -24,12 +24,28 @@
 //!   (the larger windows straddle depth edges: the nose, the brow ridge),
 //!   and the local warps beat one affine: last-20-frame error 0.55 → 0.40 px
 //!   on the procedural face, 0.90 → 0.79 px on the ICT face.
+//! * Texture: a point whose reference window is nearly flat (the smaller
+//!   eigenvalue of its structure tensor, Shi & Tomasi's trackability,
+//!   under `min_texture` × the median over the track's points, default
+//!   0.12; [`texture`]) cannot be followed by its appearance: neither
+//!   frame-to-frame Lucas–Kanade nor the template can tell where it went
+//!   along the flat directions, so what it would report is drift, which
+//!   the mesh would show as fake expression. Such a point is not tracked:
+//!   every frame it is predicted from the head's pose and its textured
+//!   neighbours' motion ([`crate::pipeline::Rig::track_frame`]), and is
+//!   missing for the mesh. The case is real: on the Megamind clip
+//!   MediaPipe puts three brow points on the bare skin under the painted
+//!   brows (relative texture 0.055, 0.081, 0.099; no point of the rendered
+//!   sample clips is under 0.19, the next on Megamind is 0.22), and
+//!   tracked there they drifted 12–14 px over the shot. The threshold sits
+//!   in that gap; it changes nothing on the sample clips.
 //! * Acceptance: the corrected point lies within `max_shift` pixels of the
 //!   start (default 8), and the zero-mean normalised cross-correlation of
 //!   the patches there is at least `min_score` (default 0.75). A point
 //!   whose appearance changed too much (a mouth opening) keeps its
 //!   frame-to-frame position for that frame.
 
+use super::image::GrayImage;
 use super::pyramid::Pyramid;
 use serde::{Deserialize, Serialize};
 
@@ -52,6 +68,10 @@ pub struct CorrectionParams {
     /// distance of the reference points from their centroid (default 0.8;
     /// 0: one affine for the whole face). See [`Affine::fit_local`].
     pub local_sigma: f64,
+    /// Smallest relative trackability ([`texture`]) of a point that is
+    /// tracked (default 0.12; 0 tracks every point). A point under it is
+    /// predicted every frame and missing for the mesh.
+    pub min_texture: f64,
 }
 
 impl Default for CorrectionParams {
@@ -63,6 +83,7 @@ impl Default for CorrectionParams {
             max_shift: 8.0,
             min_score: 0.75,
             local_sigma: 0.8,
+            min_texture: 0.12,
         }
     }
 }
@@ -171,6 +192,61 @@ fn weighted_affine(src: &[[f64; 2]], dst: &[[f64; 2]], w: &[f64]) -> Option<Affi
     };
     let finite = out.m.iter().flatten().chain(&out.t).all(|x| x.is_finite());
     (finite && out.inverse_linear().is_some()).then_some(out)
+}
+
+/// Side of the window [`texture`] measures, pixels (the correction's
+/// default window).
+pub const TEXTURE_WINDOW: usize = 15;
+
+/// Structure tensor `[gxx, gxy, gyy]` of `image` in the `window`-sided
+/// square around `point` (pixels, y down): sums of products of
+/// central-difference gradients, grey levels² per pixel².
+pub fn structure_at(image: &GrayImage, point: [f64; 2], window: usize) -> [f64; 3] {
+    let hw = (window.max(3) / 2) as isize;
+    let mut h = [0.0f64; 3];
+    for i in -hw..=hw {
+        for j in -hw..=hw {
+            let (x, y) = (point[0] + j as f64, point[1] + i as f64);
+            let gx = 0.5 * f64::from(image.bilinear(x + 1.0, y) - image.bilinear(x - 1.0, y));
+            let gy = 0.5 * f64::from(image.bilinear(x, y + 1.0) - image.bilinear(x, y - 1.0));
+            h[0] += gx * gx;
+            h[1] += gx * gy;
+            h[2] += gy * gy;
+        }
+    }
+    h
+}
+
+/// The smaller eigenvalue of the symmetric `[a, b, d]`.
+fn smaller_eigenvalue(h: [f64; 3]) -> f64 {
+    let tr = h[0] + h[2];
+    let dd = ((h[0] - h[2]).powi(2) + 4.0 * h[1] * h[1]).sqrt();
+    0.5 * (tr - dd)
+}
+
+/// Relative trackability of each point of `image` (pixels, y down;
+/// `None`: no point): the smaller eigenvalue of the structure tensor of
+/// its [`TEXTURE_WINDOW`] window (Shi & Tomasi, *Good features to track*,
+/// 1994), divided by the median of those over the points given. Relative,
+/// so it does not depend on the video's contrast; 1 is a typical point of
+/// this face, 0 a flat window. `None` where no point is given, and
+/// everywhere when the median is 0.
+pub fn texture(image: &GrayImage, points: &[Option<[f64; 2]>]) -> Vec<Option<f64>> {
+    let l: Vec<Option<f64>> = points
+        .iter()
+        .map(|p| p.map(|p| smaller_eigenvalue(structure_at(image, p, TEXTURE_WINDOW)).max(0.0)))
+        .collect();
+    let mut sorted: Vec<f64> = l.iter().flatten().copied().collect();
+    sorted.sort_by(f64::total_cmp);
+    let median = match sorted.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]),
+    };
+    if !(median > 0.0) {
+        return vec![None; points.len()];
+    }
+    l.into_iter().map(|v| v.map(|v| v / median)).collect()
 }
 
 /// What a registration found.
@@ -343,6 +419,37 @@ mod tests {
                 + 30.0 * (0.05 * u + 0.11 * v).sin()
                 + 20.0 * (0.37 * u - 0.23 * v).cos()
         })
+    }
+
+    #[test]
+    fn texture_is_zero_on_a_ramp_and_near_one_on_texture() {
+        // left half textured, right half a linear ramp in x: its structure
+        // tensor is [c², 0, 0] exactly, so the smaller eigenvalue is 0
+        let img = GrayImage::from_fn(200, 100, |x, y| {
+            if x < 100.0 {
+                120.0
+                    + 50.0 * (0.21 * x).sin() * (0.17 * y).cos()
+                    + 30.0 * (0.37 * x - 0.23 * y).cos()
+            } else {
+                60.0 + 0.8 * x
+            }
+        });
+        let pts = [
+            Some([30.0, 40.0]),
+            Some([50.0, 60.0]),
+            Some([70.0, 35.0]),
+            Some([150.0, 50.0]),
+            None,
+        ];
+        let t = texture(&img, &pts);
+        assert!(t[3].is_some_and(|v| v.abs() < 1e-6), "{t:?}");
+        for v in &t[..3] {
+            assert!(v.is_some_and(|v| (0.3..3.0).contains(&v)), "{t:?}");
+        }
+        assert_eq!(t[4], None);
+        // the median of a flat image is 0: nothing is classified
+        let flat = GrayImage::from_fn(50, 50, |_, _| 100.0);
+        assert_eq!(texture(&flat, &pts[..2]), vec![None, None]);
     }
 
     #[test]
