@@ -838,7 +838,9 @@ impl Rig {
     ///    from its frame-to-frame position, or, for a point that was lost,
     ///    from its prediction, which re-acquires it. The prediction is the
     ///    point's projection under the head's pose (the affine motion without
-    ///    a pose model) plus its three nearest found neighbours' residual
+    ///    a pose model, or when the pose explains the points found less well:
+    ///    RMS residual over 2× the affine's + 0.5 px) plus its three nearest
+    ///    found neighbours' residual
     ///    motion: the pose carries the parallax of points that stand out of
     ///    the face (a nose tip under a turning head), the neighbours the
     ///    local expression;
@@ -944,14 +946,31 @@ impl Rig {
                     &FitSettings::default(),
                 )
                 .ok()?;
-                Some(
-                    self.handle_of_point
-                        .iter()
-                        .map(|h| {
-                            h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i]))
+                let posed: Vec<Option<[f64; 2]>> = self
+                    .handle_of_point
+                    .iter()
+                    .map(|h| {
+                        h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i]))
+                    })
+                    .collect();
+                // trusted when it explains the points found about as well as
+                // the affine motion does (a failed fit falls back to that)
+                let rms = |at: &dyn Fn(usize) -> Option<[f64; 2]>| {
+                    let d: Vec<f64> = (0..out.len())
+                        .filter(|&k| found[k])
+                        .filter_map(|k| {
+                            let p = at(k)?;
+                            let q = out[k].position;
+                            Some((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
                         })
-                        .collect(),
-                )
+                        .collect();
+                    (d.iter().sum::<f64>() / d.len().max(1) as f64).sqrt()
+                };
+                let by_pose = rms(&|k| posed[k]);
+                let by_affine = fitted.map(|a| rms(&|k| reference[k].map(|r| a.apply(r))));
+                let trusted =
+                    by_pose.is_finite() && by_affine.is_none_or(|b| by_pose <= 2.0 * b + 0.5);
+                trusted.then_some(posed)
             });
         // re-acquiring a lost point searches wider (every level, three times
         // the shift) and asks for a closer match
