@@ -343,24 +343,16 @@ pub fn animation_table(vertices: usize, frames: usize) -> String {
 /// face, every point tracked).
 pub const WINDOW21_ONE_AFFINE: crate::track::CorrectionParams = crate::track::CorrectionParams {
     window: 21,
-    levels: 2,
-    max_iterations: 20,
-    max_shift: 8.0,
-    min_score: 0.75,
     local_sigma: 0.0,
     min_texture: 0.0,
+    ..crate::track::CorrectionParams::DEFAULT
 };
 
 /// The drift correction before the texture test (window 15, local warps,
 /// every point tracked however flat its window).
 pub const EVERY_POINT_TRACKED: crate::track::CorrectionParams = crate::track::CorrectionParams {
-    window: 15,
-    levels: 2,
-    max_iterations: 20,
-    max_shift: 8.0,
-    min_score: 0.75,
-    local_sigma: 0.8,
     min_texture: 0.0,
+    ..crate::track::CorrectionParams::DEFAULT
 };
 
 /// The settings the track tables run, oldest first: frame to frame, the

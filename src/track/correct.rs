@@ -74,17 +74,23 @@ pub struct CorrectionParams {
     pub min_texture: f64,
 }
 
+impl CorrectionParams {
+    /// The defaults, as a constant (other settings are written as changes
+    /// of it).
+    pub const DEFAULT: CorrectionParams = CorrectionParams {
+        window: 15,
+        levels: 2,
+        max_iterations: 20,
+        max_shift: 8.0,
+        min_score: 0.75,
+        local_sigma: 0.8,
+        min_texture: 0.12,
+    };
+}
+
 impl Default for CorrectionParams {
     fn default() -> Self {
-        Self {
-            window: 15,
-            levels: 2,
-            max_iterations: 20,
-            max_shift: 8.0,
-            min_score: 0.75,
-            local_sigma: 0.8,
-            min_texture: 0.12,
-        }
+        Self::DEFAULT
     }
 }
 
@@ -196,7 +202,7 @@ fn weighted_affine(src: &[[f64; 2]], dst: &[[f64; 2]], w: &[f64]) -> Option<Affi
 
 /// Side of the window [`texture`] measures, pixels (the correction's
 /// default window).
-pub const TEXTURE_WINDOW: usize = 15;
+pub const TEXTURE_WINDOW: usize = CorrectionParams::DEFAULT.window;
 
 /// Structure tensor `[gxx, gxy, gyy]` of `image` in the `window`-sided
 /// square around `point` (pixels, y down): sums of products of
