@@ -1,5 +1,7 @@
 //! The `visage` binary: `visage [serve]`, `visage bench`.
 
+mod tools;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -63,12 +65,12 @@ fn demo_face(
     motion: &str,
 ) -> Result<
     (
-        std::sync::Arc<visage::sample::SampleFace>,
-        visage::sample::ClipMotion,
+        std::sync::Arc<visage::samples::SampleFace>,
+        visage::samples::ClipMotion,
     ),
     String,
 > {
-    use visage::sample::{ClipMotion, SampleFace, SampleKind};
+    use visage::samples::{ClipMotion, SampleFace, SampleKind};
     let face = match SampleKind::parse(sample) {
         Some(SampleKind::Face) => SampleFace::ict().map_err(|e| e.to_string())?,
         Some(SampleKind::Procedural) => SampleFace::procedural(vertices),
@@ -94,13 +96,13 @@ fn main() {
             data,
         }) => {
             if !http_only && !realism_only {
-                print!("{}", visage::bench::run(&files, &sizes));
+                print!("{}", tools::bench::run(&files, &sizes));
             }
             if !http_only {
-                print!("{}", visage::bench::realism::run(&data));
+                print!("{}", tools::bench::realism::run(&data));
             }
             if http || http_only {
-                match visage::bench::http_load(2, 1500) {
+                match tools::bench::http_load(2, 1500) {
                     Ok(s) => print!("{s}"),
                     Err(e) => eprintln!("http bench failed: {e}"),
                 }
@@ -112,7 +114,7 @@ fn main() {
             vertices,
             motion,
         }) => match demo_face(&sample, vertices, &motion)
-            .and_then(|(face, motion)| visage::demo::run(&out, face, motion))
+            .and_then(|(face, motion)| tools::demo::run(&out, face, motion))
         {
             Ok(report) => print!("{report}"),
             Err(e) => {

@@ -3,7 +3,7 @@
 //! validator with no errors and no warnings.
 
 use serde_json::{Value, json};
-use visage::sample::SampleFace;
+use visage::samples::SampleFace;
 use visage::service::Config;
 
 mod common;
@@ -198,7 +198,7 @@ async fn both_encodings_replay_the_solved_frames_and_validate() {
 /// A GLB like a game pipeline's: the face under a scaled parent node with a
 /// material, and a separate "eyeball" mesh on its own translated node.
 fn game_asset(face: &SampleFace) -> Vec<u8> {
-    let glb = visage::gltf_out::mesh_glb(&face.mesh, &face.mesh.positions);
+    let glb = visage::output::gltf::mesh_glb(&face.mesh, &face.mesh.positions);
     let parsed = gltf::binary::Glb::from_slice(&glb).unwrap();
     let mut doc: Value = serde_json::from_slice(&parsed.json).unwrap();
     let mut bin = parsed.bin.unwrap().into_owned();
@@ -228,7 +228,7 @@ fn game_asset(face: &SampleFace) -> Vec<u8> {
         {"name": "head", "children": [0], "scale": [2.0, 2.0, 2.0]}
     ]);
     doc["scenes"] = json!([{"nodes": [2, 1]}]);
-    visage::gltf_out::write_glb(doc, &bin)
+    visage::output::gltf::write_glb(doc, &bin)
 }
 
 #[tokio::test]
@@ -384,14 +384,14 @@ async fn clip_limits_are_413() {
 #[test]
 fn the_validator_check_can_fail() {
     let face = SampleFace::procedural(600);
-    let mut glb = visage::gltf_out::mesh_glb(&face.mesh, &face.mesh.positions);
+    let mut glb = visage::output::gltf::mesh_glb(&face.mesh, &face.mesh.positions);
     // point the index accessor past the end of its buffer view
     let parsed = gltf::binary::Glb::from_slice(&glb).unwrap();
     let mut doc: Value = serde_json::from_slice(&parsed.json).unwrap();
     let bin = parsed.bin.unwrap().into_owned();
     let last = doc["accessors"].as_array().unwrap().len() - 1;
     doc["accessors"][last]["count"] = json!(face.mesh.triangles.len() * 3 + 30);
-    glb = visage::gltf_out::write_glb(doc, &bin);
+    glb = visage::output::gltf::write_glb(doc, &bin);
     let r = common::gltf_validate(&glb);
     assert!(r["errors"].as_u64().unwrap() > 0, "{r}");
 }
@@ -405,7 +405,7 @@ async fn clips_are_engine_ready() {
     let id = s.sample().await;
     let frames: Vec<serde_json::Value> = (0..30)
         .map(|k| {
-            let d = visage::sample::clip_displacements(k as f64 * 0.1);
+            let d = visage::samples::clip_displacements(k as f64 * 0.1);
             json!({"displacements_3d": if k == 0 { vec![[0.0; 3]; 16] } else { d }})
         })
         .collect();

@@ -846,7 +846,7 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
 /// OBJ as uploaded and its reference image), in one directory and in S3.
 fn store_times(endpoint: &str, dir: &Path) -> String {
     use visage::service::persist::{Definition, Definitions};
-    let face = visage::sample::SampleFace::procedural(13_000);
+    let face = visage::samples::SampleFace::procedural(13_000);
     let mut obj = String::new();
     for p in &face.mesh.positions {
         writeln!(obj, "v {} {} {}", p[0], p[1], p[2]).unwrap();
@@ -854,7 +854,7 @@ fn store_times(endpoint: &str, dir: &Path) -> String {
     for t in &face.mesh.triangles {
         writeln!(obj, "f {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1).unwrap();
     }
-    let image = visage::sample::png(&face.render(&face.mesh.positions));
+    let image = visage::samples::png(&face.render(&face.mesh.positions));
     let def = |k: usize| Definition {
         id: format!("{k:032x}"),
         config: br#"{"features":[0],"mouth_corners":[0,1]}"#.to_vec(),

@@ -2,8 +2,8 @@
 //! ground truth from the renderer): the reference-template correction keeps
 //! the error bounded where frame-to-frame tracking drifts.
 
-use visage::demo::{sample_rig, track_sample_clip};
-use visage::sample::{CLIP_FRAMES, ClipMotion, SampleClip, SampleFace};
+use visage::samples::tracking::{sample_rig, track_sample_clip};
+use visage::samples::{CLIP_FRAMES, ClipMotion, SampleClip, SampleFace};
 use visage::track::CorrectionParams;
 
 #[test]
@@ -26,7 +26,7 @@ fn drift_correction_bounds_the_error_under_head_motion() {
         .status
         .iter()
         .flatten()
-        .filter(|s| **s == visage::pipeline::TrackStatus::Corrected)
+        .filter(|s| **s == visage::track::TrackStatus::Corrected)
         .count();
     assert!(
         confirmed > 16 * CLIP_FRAMES * 3 / 4,
@@ -53,8 +53,8 @@ fn drift_correction_bounds_the_error_under_head_motion() {
 #[test]
 fn a_point_on_flat_skin_is_predicted_from_the_pose_and_its_neighbours() {
     use std::sync::Arc;
-    use visage::pipeline::TrackStatus;
-    use visage::track::{GrayImage, Tracker};
+    use visage::track::TrackStatus;
+    use visage::track::{GrayImage, Tracker, VideoTracking};
     const K: usize = 8; // nose tip
     let face = Arc::new(SampleFace::procedural(4000));
     let rig = sample_rig(&face).unwrap();

@@ -1,10 +1,12 @@
 //! Deformation-engine acceptance tests (spec §5.3) on procedural meshes.
 
-use visage::deform::{ConstraintKind, DeformError, DeformOptions, DeformationSession, Workspace};
-use visage::geom::{norm, sub};
-use visage::laplacian::dual::BoundaryMode;
-use visage::mesh::{self, Mesh, MeshError, MeshFormat, MeshLimits};
-use visage::sample::{self, SampleFace};
+use visage::engine::deform::{
+    ConstraintKind, DeformError, DeformOptions, DeformationSession, Workspace,
+};
+use visage::engine::geom::{norm, sub};
+use visage::engine::laplacian::dual::BoundaryMode;
+use visage::engine::mesh::{self, Mesh, MeshError, MeshFormat, MeshLimits};
+use visage::samples::{self, SampleFace};
 
 fn face() -> SampleFace {
     SampleFace::procedural(2500)
@@ -18,7 +20,7 @@ fn max_dist(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
 }
 
 fn smile(scale: f64) -> Vec<[f64; 3]> {
-    sample::clip_displacements(0.6)
+    samples::clip_displacements(0.6)
         .iter()
         .map(|d| [d[0] * scale, d[1] * scale, d[2] * scale])
         .collect()
@@ -48,7 +50,7 @@ fn f2_common_translation_translates_the_mesh() {
         .mesh
         .positions
         .iter()
-        .map(|p| visage::geom::add(*p, t))
+        .map(|p| visage::engine::geom::add(*p, t))
         .collect();
     assert!(
         max_dist(&frame.positions, &moved) <= 1e-8 * f.mesh.diagonal(),
@@ -80,7 +82,7 @@ fn f5_features_land_soft_and_hard() {
         let frame = s.solve(&d, None, &mut Workspace::default()).unwrap();
         assert!(frame.stats.converged);
         for (k, &i) in f.features.iter().enumerate() {
-            let target = visage::geom::add(f.mesh.positions[i], d[k]);
+            let target = visage::engine::geom::add(f.mesh.positions[i], d[k]);
             let e = norm(sub(frame.positions[i], target));
             assert!(e <= tol, "{kind:?} feature {k}: error {e} > {tol}");
         }
@@ -140,7 +142,7 @@ fn warm_start_agrees_with_cold_start() {
     let mut ws = Workspace::default();
     let mut warm = None;
     for k in 0..30 {
-        let d = sample::clip_displacements(k as f64 / 25.0);
+        let d = samples::clip_displacements(k as f64 / 25.0);
         let w = s.solve(&d, warm.as_ref(), &mut ws).unwrap();
         let c = s.solve(&d, None, &mut Workspace::default()).unwrap();
         assert!(w.stats.converged && c.stats.converged);
@@ -162,7 +164,7 @@ fn dual_iteration_keeps_coordinate_lengths_primal_converges() {
         &f.features,
         &[],
         DeformOptions {
-            domain: visage::deform::Domain::Primal,
+            domain: visage::engine::deform::Domain::Primal,
             max_iterations: 200,
             ..Default::default()
         },
@@ -375,12 +377,12 @@ fn zero_area_and_non_manifold_are_counted_not_rejected() {
     m.uvs = None;
     let t0 = m.triangles[100];
     // a fin (third face on an edge) and a zero-area triangle
-    let p = visage::geom::add(m.positions[t0[0] as usize], [0.0, 0.0, 0.3]);
+    let p = visage::engine::geom::add(m.positions[t0[0] as usize], [0.0, 0.0, 0.3]);
     m.positions.push(p);
     let fin = (m.positions.len() - 1) as u32;
     m.triangles.push([t0[0], t0[1], fin]);
-    let mid = visage::geom::scale(
-        visage::geom::add(m.positions[t0[0] as usize], m.positions[t0[1] as usize]),
+    let mid = visage::engine::geom::scale(
+        visage::engine::geom::add(m.positions[t0[0] as usize], m.positions[t0[1] as usize]),
         0.5,
     );
     m.positions.push(mid);
@@ -415,12 +417,12 @@ fn f3_drop_mode_recovers_a_rigid_rotation() {
     let s = DeformationSession::new(&f.mesh, &f.features, &[], opts).unwrap();
     let n = f.mesh.positions.len() as f64;
     let c = f.mesh.positions.iter().fold([0.0; 3], |a, p| {
-        visage::geom::add(a, visage::geom::scale(*p, 1.0 / n))
+        visage::engine::geom::add(a, visage::engine::geom::scale(*p, 1.0 / n))
     });
     let (ca, sa) = (10f64.to_radians().cos(), 10f64.to_radians().sin());
     let rot = |p: [f64; 3]| {
         let q = sub(p, c);
-        visage::geom::add(c, [ca * q[0] - sa * q[1], sa * q[0] + ca * q[1], q[2]])
+        visage::engine::geom::add(c, [ca * q[0] - sa * q[1], sa * q[0] + ca * q[1], q[2]])
     };
     let d: Vec<[f64; 3]> = f
         .features
@@ -449,14 +451,17 @@ fn scale_invariance() {
         let mut m = f.mesh.clone();
         m.positions
             .iter_mut()
-            .for_each(|p| *p = visage::geom::scale(*p, k));
-        let dk: Vec<_> = d.iter().map(|x| visage::geom::scale(*x, k)).collect();
+            .for_each(|p| *p = visage::engine::geom::scale(*p, k));
+        let dk: Vec<_> = d
+            .iter()
+            .map(|x| visage::engine::geom::scale(*x, k))
+            .collect();
         let s = DeformationSession::new(&m, &f.features, &[], DeformOptions::default()).unwrap();
         let fr = s.solve(&dk, None, &mut Workspace::default()).unwrap();
         let back: Vec<_> = fr
             .positions
             .iter()
-            .map(|p| visage::geom::scale(*p, 1.0 / k))
+            .map(|p| visage::engine::geom::scale(*p, 1.0 / k))
             .collect();
         assert!(max_dist(&back, &base.positions) < 1e-4 * f.mesh.diagonal());
     }
@@ -464,7 +469,7 @@ fn scale_invariance() {
 
 #[test]
 fn single_precision_factor_gives_the_double_precision_answer() {
-    use visage::deform::FactorPrecision;
+    use visage::engine::deform::FactorPrecision;
     let f = face();
     let build = |factor_precision, constraints| {
         DeformationSession::new(
@@ -493,7 +498,7 @@ fn single_precision_factor_gives_the_double_precision_answer() {
         let (mut w1, mut w2) = (None, None);
         let (mut it1, mut it2) = (0, 0);
         for k in 0..40 {
-            let d = sample::clip_displacements(k as f64 / 25.0);
+            let d = samples::clip_displacements(k as f64 / 25.0);
             let a = single.solve(&d, w1.as_ref(), &mut ws1).unwrap();
             let b = double.solve(&d, w2.as_ref(), &mut ws2).unwrap();
             assert!(a.stats.converged && b.stats.converged);
@@ -504,7 +509,7 @@ fn single_precision_factor_gives_the_double_precision_answer() {
             );
             if kind == ConstraintKind::Hard {
                 for (j, &i) in f.features.iter().enumerate() {
-                    let t = visage::geom::add(f.mesh.positions[i], d[j]);
+                    let t = visage::engine::geom::add(f.mesh.positions[i], d[j]);
                     assert!(norm(sub(a.positions[i], t)) <= 1e-9 * f.mesh.diagonal());
                 }
             }
@@ -525,7 +530,7 @@ fn single_precision_factor_gives_the_double_precision_answer() {
 /// session built without it, for both factor precisions, cold and warm.
 #[test]
 fn missing_points_have_no_influence() {
-    use visage::deform::FactorPrecision;
+    use visage::engine::deform::FactorPrecision;
     let f = face();
     let d = smile(1.0);
     let missing = [3usize, 12, 15];
@@ -601,7 +606,7 @@ fn missing_points_errors() {
 /// handle; a handle at a triangle's centroid lands there (hard-ish weight).
 #[test]
 fn barycentric_attachments() {
-    use visage::deform::Attachment;
+    use visage::engine::deform::Attachment;
     let f = face();
     let d = smile(1.0);
     let opts = DeformOptions::default();

@@ -389,7 +389,7 @@ async fn a_timed_out_clip_stops_and_frees_its_cpu_slot() {
     })
     .await;
     let id = s.sample().await;
-    let face = visage::sample::SampleFace::procedural(2000);
+    let face = visage::samples::SampleFace::procedural(2000);
     // 4000 different frames: tens of seconds of solving in this build
     let frames: Vec<serde_json::Value> = (0..4000)
         .map(|k| json!({"points": face.clip_points(k as f64 * 0.013 % 4.0)}))
@@ -421,10 +421,10 @@ async fn a_timed_out_clip_stops_and_frees_its_cpu_slot() {
 }
 
 /// The error importing a glTF document (the import must fail).
-fn gltf_error(json: &[u8]) -> visage::mesh::MeshError {
-    visage::mesh::import(
+fn gltf_error(json: &[u8]) -> visage::engine::mesh::MeshError {
+    visage::engine::mesh::import(
         json,
-        visage::mesh::MeshFormat::Gltf,
+        visage::engine::mesh::MeshFormat::Gltf,
         &Default::default(),
         None,
     )

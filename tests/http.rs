@@ -3,7 +3,7 @@
 use reqwest::header::CONTENT_TYPE;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
-use visage::sample::SampleFace;
+use visage::samples::SampleFace;
 use visage::service::Config;
 
 mod common;
@@ -158,7 +158,7 @@ async fn session_lifecycle_and_every_output_format() {
 }
 
 fn obj_text(face: &SampleFace) -> String {
-    visage::mesh::obj::write(&face.mesh, &face.mesh.positions)
+    visage::engine::mesh::obj::write(&face.mesh, &face.mesh.positions)
 }
 
 #[tokio::test]
@@ -185,7 +185,7 @@ async fn multipart_obj_and_glb_round_trip() {
     );
 
     // GLB with a node transform, uploaded without a content type (magic sniffed)
-    let glb = visage::gltf_out::mesh_glb(&face.mesh, &face.mesh.positions);
+    let glb = visage::output::gltf::mesh_glb(&face.mesh, &face.mesh.positions);
     let form = reqwest::multipart::Form::new()
         .part(
             "mesh",

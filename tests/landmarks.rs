@@ -7,13 +7,13 @@ mod common;
 
 use nalgebra::{Rotation3, Vector3};
 use serde_json::{Value, json};
-use visage::landmarks::{CANONICAL_OBJ, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
+use visage::engine::landmarks::{CANONICAL_OBJ, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
 
 /// 478 MediaPipe-convention points (pixels, y down, z negative toward the
 /// camera) of the canonical model turned by `r`, 20 px per unit, centred
 /// at (320, 240); the 10 iris points copy the eye corners.
 fn shoot(r: &Rotation3<f64>, depth: bool) -> Vec<Value> {
-    let model = visage::landmarks::canonical().unwrap();
+    let model = visage::engine::landmarks::canonical().unwrap();
     let mut out: Vec<Value> = model
         .positions
         .iter()
@@ -95,7 +95,7 @@ async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() 
         q[1].as_f64().unwrap(),
         q[2].as_f64().unwrap(),
     ));
-    let err = visage::pose::rotation_angle(&(q.to_rotation_matrix().inverse() * turn));
+    let err = visage::engine::pose::rotation_angle(&(q.to_rotation_matrix().inverse() * turn));
     assert!(err.to_degrees() < 0.1, "{}", err.to_degrees());
     assert!(st["max_displacement"].as_f64().unwrap() < 1e-3, "{st}");
     assert_eq!(st["implausible"], false);

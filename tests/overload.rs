@@ -35,7 +35,7 @@ async fn excess_requests_get_503_and_memory_stays_bounded() {
     .await;
     let id = s.sample().await;
     let base_kb = status_kb("VmRSS:");
-    let face = visage::sample::SampleFace::procedural(2000);
+    let face = visage::samples::SampleFace::procedural(2000);
     let frames: Vec<Value> = (0..150)
         .map(|k| json!({"points": face.clip_points(k as f64 * 0.02)}))
         .collect();

@@ -61,7 +61,7 @@ async fn positions(s: &Server, id: &str, body: &Value) -> (Vec<f64>, f64) {
     (p, 0.0)
 }
 
-fn obj_of(face: &visage::sample::SampleFace) -> String {
+fn obj_of(face: &visage::samples::SampleFace) -> String {
     let mut s = String::new();
     for p in &face.mesh.positions {
         s.push_str(&format!("v {} {} {}\n", p[0], p[1], p[2]));
@@ -78,7 +78,7 @@ async fn sessions_survive_a_restart_of_the_process_with_the_same_answers() {
     let port = free_port();
     let mut child = spawn(&dir, port);
     let s = wait_ready(port).await;
-    let face = visage::sample::SampleFace::procedural(2000);
+    let face = visage::samples::SampleFace::procedural(2000);
     let (st, a) = s.create(json!({"sample": "procedural"})).await;
     assert_eq!(st, 201, "{a}");
     let form = reqwest::multipart::Form::new()
@@ -218,7 +218,7 @@ async fn corrupt_entries_full_stores_and_evicted_factors() {
     assert_eq!(st, 201, "{a}");
     let id = a["id"].as_str().unwrap().to_string();
     // a mesh upload does not fit in 4000 bytes of store: 507, nothing lost
-    let face = visage::sample::SampleFace::procedural(600);
+    let face = visage::samples::SampleFace::procedural(600);
     let form = reqwest::multipart::Form::new()
         .part(
             "mesh",
@@ -251,7 +251,7 @@ async fn corrupt_entries_full_stores_and_evicted_factors() {
     assert_eq!(st, 201, "{b}");
     let m = s.get_text("/metrics").await;
     assert!(m.contains("visage_sessions_evicted_total 1"), "{m}");
-    let pts = json!({"points": visage::sample::SampleFace::procedural(2000).clip_points(0.5)});
+    let pts = json!({"points": visage::samples::SampleFace::procedural(2000).clip_points(0.5)});
     let r = s.frame(&id, "application/json", pts).await;
     assert_eq!(r.status(), 200, "the evicted session answers");
     let m = s.get_text("/metrics").await;

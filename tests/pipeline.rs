@@ -4,12 +4,12 @@
 //! reach the mesh.
 
 use nalgebra::{Rotation3, Vector3};
-use visage::deform::DeformOptions;
-use visage::pipeline::{
+use visage::engine::deform::DeformOptions;
+use visage::engine::pipeline::{
     Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, Rig, RigConfig, Stream,
 };
-use visage::pose::{Camera, rotation_angle};
-use visage::sample::{self, SampleFace};
+use visage::engine::pose::{Camera, rotation_angle};
+use visage::samples::{self, SampleFace};
 
 fn face() -> SampleFace {
     SampleFace::procedural(2500)
@@ -56,7 +56,7 @@ fn shoot(
 }
 
 fn rig(f: &SampleFace, cam: Cam) -> Rig {
-    let probe = visage::deform::DeformationSession::new(
+    let probe = visage::engine::deform::DeformationSession::new(
         &f.mesh,
         &f.features,
         &[],
@@ -84,10 +84,10 @@ fn rig(f: &SampleFace, cam: Cam) -> Rig {
             attachments: f
                 .features
                 .iter()
-                .map(|&v| Some(visage::deform::Attachment::Vertex(v)))
+                .map(|&v| Some(visage::engine::deform::Attachment::Vertex(v)))
                 .collect(),
             reference: Some(reference),
-            mouth_corners: sample::MOUTH_CORNERS,
+            mouth_corners: samples::MOUTH_CORNERS,
         },
         &Anchors::Auto,
         DeformOptions::default(),
@@ -141,7 +141,7 @@ fn check(cam: Cam) {
     // order in real expressions. (When they move too, a pose fit from 16
     // points cannot tell a small nod from the motion; the bench measures
     // that case on the real ICT expressions.)
-    let mut expression = sample::clip_displacements(1.0);
+    let mut expression = samples::clip_displacements(1.0);
     for d in expression.iter_mut().take(12).skip(4) {
         *d = [0.0; 3];
     }
@@ -239,7 +239,7 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
         .positions
         .iter()
         .zip(&f.mesh.positions)
-        .map(|(a, b)| visage::geom::norm(visage::geom::sub(*a, *b)))
+        .map(|(a, b)| visage::engine::geom::norm(visage::engine::geom::sub(*a, *b)))
         .fold(0.0, f64::max);
     assert!(moved <= 1e-6 * diag, "{moved}");
     let hp = out.head_pose.unwrap();
@@ -265,10 +265,10 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
             attachments: f
                 .features
                 .iter()
-                .map(|&v| Some(visage::deform::Attachment::Vertex(v)))
+                .map(|&v| Some(visage::engine::deform::Attachment::Vertex(v)))
                 .collect(),
             reference: Some(pts.iter().map(|p| p.map(|p| p.to_vec())).collect()),
-            mouth_corners: sample::MOUTH_CORNERS,
+            mouth_corners: samples::MOUTH_CORNERS,
         },
         &Anchors::List(vec![]),
         DeformOptions::default(),
@@ -293,7 +293,7 @@ fn missing_points_are_reported_and_ignored() {
     let f = face();
     let r = rig(&f, Cam::Ortho);
     let rest = r.session.feature_rest();
-    let expression = sample::clip_displacements(1.0);
+    let expression = samples::clip_displacements(1.0);
     let mut pts = shoot(
         &rest,
         &expression,
@@ -337,7 +337,7 @@ fn smoothing_reduces_jitter_on_a_still_face() {
         Cam::Ortho,
     );
     let mut jitter = [0.0f64; 2];
-    for (k, smoothing) in [None, Some(visage::smoothing::OneEuro::default())]
+    for (k, smoothing) in [None, Some(visage::engine::smoothing::OneEuro::default())]
         .into_iter()
         .enumerate()
     {
@@ -366,7 +366,7 @@ fn smoothing_reduces_jitter_on_a_still_face() {
                     .displacements
                     .iter()
                     .zip(p)
-                    .map(|(a, b)| visage::geom::norm(visage::geom::sub(*a, *b)))
+                    .map(|(a, b)| visage::engine::geom::norm(visage::engine::geom::sub(*a, *b)))
                     .sum::<f64>();
             }
             prev = Some(out.displacements);

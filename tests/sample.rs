@@ -24,7 +24,7 @@ async fn the_default_sample_is_the_real_ict_face() {
         .iter()
         .map(|x| x.as_u64().unwrap())
         .collect();
-    let expected: Vec<u64> = visage::sample::ICT_FEATURES
+    let expected: Vec<u64> = visage::samples::ICT_FEATURES
         .iter()
         .map(|&x| x as u64)
         .collect();
@@ -65,8 +65,8 @@ async fn the_default_sample_is_the_real_ict_face() {
     assert_eq!(f["positions"].as_array().unwrap().len(), 3 * 11_248);
     // the mouth opens at frame 30: the lower lip goes down, the upper lip stays
     let y = |k: usize| f["positions"][3 * k + 1].as_f64().unwrap();
-    let rest = visage::sample::SampleFace::ict().unwrap();
-    let lower = visage::sample::ICT_FEATURES[15];
+    let rest = visage::samples::SampleFace::ict().unwrap();
+    let lower = visage::samples::ICT_FEATURES[15];
     assert!(
         y(lower) < rest.mesh.positions[lower][1] - 0.3,
         "lower lip {}",

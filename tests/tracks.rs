@@ -185,7 +185,7 @@ async fn batches_order_and_errors() {
     )
     .await;
     assert_eq!(r.status(), 400);
-    let small_png = visage::sample::png(&image::RgbImage::new(32, 32));
+    let small_png = visage::samples::png(&image::RgbImage::new(32, 32));
     let r = post_image(&s, &id, &track, small_png, "application/json").await;
     assert_eq!(r.status(), 422);
     let v: Value = r.json().await.unwrap();

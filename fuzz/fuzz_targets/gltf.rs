@@ -1,7 +1,7 @@
 //! glTF and GLB import (accessors, sparse accessors, data URIs).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
-use visage::mesh::{MeshFormat, MeshLimits, import};
+use visage::engine::mesh::{MeshFormat, MeshLimits, import};
 
 fuzz_target!(|data: &[u8]| {
     let limits = MeshLimits {

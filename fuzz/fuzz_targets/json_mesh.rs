@@ -1,7 +1,7 @@
 //! The JSON flat-buffer mesh format.
 #![no_main]
 use libfuzzer_sys::fuzz_target;
-use visage::mesh::{MeshFormat, MeshLimits, import};
+use visage::engine::mesh::{MeshFormat, MeshLimits, import};
 
 fuzz_target!(|data: &[u8]| {
     let limits = MeshLimits {

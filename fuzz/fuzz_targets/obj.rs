@@ -2,7 +2,7 @@
 //! allocation.
 #![no_main]
 use libfuzzer_sys::fuzz_target;
-use visage::mesh::{MeshFormat, MeshLimits, import};
+use visage::engine::mesh::{MeshFormat, MeshLimits, import};
 
 fuzz_target!(|data: &[u8]| {
     let limits = MeshLimits {

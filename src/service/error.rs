@@ -1,9 +1,9 @@
 //! The service's one error type, mapped to RFC 9457 problem+json once.
 
-use crate::deform::DeformError;
-use crate::deform::factor::FactorError;
-use crate::mesh::MeshError;
-use crate::transfer::TransferError;
+use crate::engine::deform::DeformError;
+use crate::engine::deform::factor::FactorError;
+use crate::engine::mesh::MeshError;
+use crate::engine::transfer::TransferError;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde_json::json;
@@ -153,9 +153,9 @@ impl From<TransferError> for ApiError {
     }
 }
 
-impl From<crate::pipeline::RigError> for ApiError {
-    fn from(e: crate::pipeline::RigError) -> Self {
-        use crate::pipeline::RigError;
+impl From<crate::engine::pipeline::RigError> for ApiError {
+    fn from(e: crate::engine::pipeline::RigError) -> Self {
+        use crate::engine::pipeline::RigError;
         match e {
             RigError::Transfer(t) => t.into(),
             RigError::Deform(d) => d.into(),
@@ -168,9 +168,9 @@ impl From<crate::pipeline::RigError> for ApiError {
     }
 }
 
-impl From<crate::landmarks::LandmarkError> for ApiError {
-    fn from(e: crate::landmarks::LandmarkError) -> Self {
-        use crate::landmarks::LandmarkError;
+impl From<crate::engine::landmarks::LandmarkError> for ApiError {
+    fn from(e: crate::engine::landmarks::LandmarkError) -> Self {
+        use crate::engine::landmarks::LandmarkError;
         match e {
             LandmarkError::Canonical(_) => ApiError::internal(e),
             _ => ApiError::invalid(format!("landmarks: {e}")).at("landmarks.vertices"),

@@ -2,8 +2,8 @@
 //! frame's stats in JSON and headers.
 
 use super::error::ApiError;
-use crate::pipeline::{FrameInput, Measurement, Rig, RigFrame};
-use crate::smoothing::OneEuro;
+use crate::engine::pipeline::{FrameInput, Measurement, Rig, RigFrame};
+use crate::engine::smoothing::OneEuro;
 use axum::http::{HeaderMap, HeaderValue};
 use serde::Deserialize;
 use serde_json::{Value, json};

@@ -7,12 +7,12 @@ use super::frames::{FrameRequest, stats_headers, stats_json, to_input};
 use super::negotiate::{self, Output};
 use super::persist::{Definition, PersistError};
 use super::store::{Missing, SessionEntry};
-use crate::deform::{Attachment, DeformOptions};
-use crate::mesh::json::FlatMesh;
-use crate::mesh::{self, Mesh, MeshFormat, MeshLimits};
-use crate::pipeline::RigFrame;
-use crate::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
-use crate::transfer::ProjectionFrame;
+use crate::engine::deform::{Attachment, DeformOptions};
+use crate::engine::mesh::json::FlatMesh;
+use crate::engine::mesh::{self, Mesh, MeshFormat, MeshLimits};
+use crate::engine::pipeline::RigFrame;
+use crate::engine::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
+use crate::engine::transfer::ProjectionFrame;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
@@ -46,10 +46,10 @@ struct CreateRequest {
     landmarks: Option<LandmarkConfig>,
     /// `remove` (default) or `ignore` (the paper).
     #[serde(default)]
-    head_pose: Option<crate::pipeline::HeadPoseMode>,
+    head_pose: Option<crate::engine::pipeline::HeadPoseMode>,
     /// A pinhole camera for perspective pose fits.
     #[serde(default)]
-    camera: Option<crate::pose::Camera>,
+    camera: Option<crate::engine::pose::Camera>,
     /// Default One-Euro smoothing of point input (off when absent).
     #[serde(default)]
     smoothing: Option<Value>,
@@ -69,7 +69,7 @@ struct CreateRequest {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct LandmarkConfig {
-    scheme: crate::landmarks::Scheme,
+    scheme: crate::engine::landmarks::Scheme,
     /// Per point, its vertex (`null`: not attached). Required except for
     /// `mediapipe`, which finds them itself.
     #[serde(default)]
@@ -197,7 +197,7 @@ type Resolved = (
 fn build(
     plan: Plan,
     limits: MeshLimits,
-    sample: Option<Arc<crate::sample::SampleFace>>,
+    sample: Option<Arc<crate::samples::SampleFace>>,
     id: String,
     max_factor_bytes: usize,
 ) -> Result<SessionEntry, ApiError> {
@@ -228,7 +228,7 @@ fn build(
             let mouth = req
                 .mouth_corners
                 .map(|m| m.map(|x| x as usize))
-                .unwrap_or(crate::sample::MOUTH_CORNERS);
+                .unwrap_or(crate::samples::MOUTH_CORNERS);
             (face.mesh.clone(), None, features, reference, mouth)
         }
         (mesh_bytes, flat, None) => {
@@ -445,7 +445,7 @@ fn landmark_handles(
     mesh: &Mesh,
     features: &[usize],
 ) -> Result<(HandleSpec, Value), ApiError> {
-    use crate::landmarks::{MEDIAPIPE_FACE_POINTS, Scheme};
+    use crate::engine::landmarks::{MEDIAPIPE_FACE_POINTS, Scheme};
     let reference = lm.reference.clone().ok_or_else(|| {
         ApiError::invalid(
             "landmarks.reference is required: the neutral frame's points, [x, y] or [x, y, z] pixels",
@@ -501,7 +501,7 @@ fn landmark_handles(
             (a, Value::Null)
         }
         None if lm.scheme == Scheme::Mediapipe => {
-            let c = crate::landmarks::correspond_mediapipe(mesh, features)?;
+            let c = crate::engine::landmarks::correspond_mediapipe(mesh, features)?;
             let fit = json!({
                 "residual_rms": c.residual_rms,
                 "alignment_rms": c.alignment_rms,
@@ -627,8 +627,8 @@ async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
 fn sample_request(
     req: &CreateRequest,
     limits: &MeshLimits,
-) -> Result<Option<(crate::sample::SampleKind, Option<usize>)>, ApiError> {
-    use crate::sample::SampleKind;
+) -> Result<Option<(crate::samples::SampleKind, Option<usize>)>, ApiError> {
+    use crate::samples::SampleKind;
     let Some(name) = req.sample.as_deref() else {
         return match req.vertices {
             None => Ok(None),
@@ -713,7 +713,7 @@ async fn build_entry(state: &AppState, plan: Plan, id: String) -> Result<Session
             let face = match sample {
                 None => None,
                 Some((kind, None)) => Some(job_state.sample(kind)?),
-                Some((_, Some(n))) => Some(Arc::new(crate::sample::SampleFace::procedural(n))),
+                Some((_, Some(n))) => Some(Arc::new(crate::samples::SampleFace::procedural(n))),
             };
             build(plan, limits, face, id, max_factor_bytes)
         })
@@ -940,9 +940,9 @@ pub async fn delete_session(
 pub(super) fn glb_for(
     e: &SessionEntry,
     positions: &[[f64; 3]],
-    pose: Option<&crate::pipeline::HeadPose>,
+    pose: Option<&crate::engine::pipeline::HeadPose>,
 ) -> Result<Vec<u8>, ApiError> {
-    crate::gltf_out::posed_glb(e.gltf.as_ref(), &e.mesh, positions, pose)
+    crate::output::gltf::posed_glb(e.gltf.as_ref(), &e.mesh, positions, pose)
         .map_err(ApiError::internal)
 }
 
@@ -1074,7 +1074,7 @@ pub struct AnimationRequest {
     pub frames: Vec<FrameRequest>,
     /// `basis` (default) or `frames`.
     #[serde(default)]
-    pub encoding: crate::animation::Encoding,
+    pub encoding: crate::output::animation::Encoding,
     /// Largest vertex error of the basis encoding, as a fraction of the
     /// bounding-box diagonal (default 1e-4).
     #[serde(default)]
@@ -1138,14 +1138,15 @@ pub async fn post_animation(
     let st = state.clone();
     state
         .run_job(move || -> Result<Response, ApiError> {
-            let frames =
-                crate::pipeline::solve_clip(&e.rig, &inputs, threads).map_err(|(k, err)| {
+            let frames = crate::engine::pipeline::solve_clip(&e.rig, &inputs, threads).map_err(
+                |(k, err)| {
                     let err = ApiError::from(err);
                     ApiError {
                         detail: format!("frames[{k}]: {}", err.detail),
                         ..err
                     }
-                })?;
+                },
+            )?;
             for f in &frames {
                 st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
                 st.metrics
@@ -1198,7 +1199,7 @@ pub(super) fn clip_response(
     e: &SessionEntry,
     frames: Vec<RigFrame>,
     output: Output,
-    encoding: crate::animation::Encoding,
+    encoding: crate::output::animation::Encoding,
     tol: f64,
     fps: f64,
     max_out: usize,
@@ -1226,7 +1227,7 @@ pub(super) fn clip_response(
             r
         }
         Output::Glb => {
-            let poses: Option<Vec<crate::pipeline::HeadPose>> = frames
+            let poses: Option<Vec<crate::engine::pipeline::HeadPose>> = frames
                 .iter()
                 .map(|f| f.head_pose)
                 .collect::<Option<Vec<_>>>();
@@ -1234,18 +1235,22 @@ pub(super) fn clip_response(
                 frames.into_iter().map(|f| f.frame.positions).collect();
             let rest = e.session().rest_positions();
             let morph = match encoding {
-                crate::animation::Encoding::Frames => crate::animation::MorphSet::frames(
-                    rest,
-                    &positions,
-                    0.01 * tol * e.session().summary().diagonal,
-                ),
-                crate::animation::Encoding::Basis => crate::animation::MorphSet::basis(
-                    rest,
-                    &positions,
-                    tol * e.session().summary().diagonal,
-                ),
+                crate::output::animation::Encoding::Frames => {
+                    crate::output::animation::MorphSet::frames(
+                        rest,
+                        &positions,
+                        0.01 * tol * e.session().summary().diagonal,
+                    )
+                }
+                crate::output::animation::Encoding::Basis => {
+                    crate::output::animation::MorphSet::basis(
+                        rest,
+                        &positions,
+                        tol * e.session().summary().diagonal,
+                    )
+                }
             };
-            let glb = crate::gltf_out::animated_glb(
+            let glb = crate::output::gltf::animated_glb(
                 e.gltf.as_ref(),
                 &e.mesh,
                 rest,
@@ -1267,8 +1272,8 @@ pub(super) fn clip_response(
             h.insert(
                 "x-encoding",
                 HeaderValue::from_static(match encoding {
-                    crate::animation::Encoding::Frames => "frames",
-                    crate::animation::Encoding::Basis => "basis",
+                    crate::output::animation::Encoding::Frames => "frames",
+                    crate::output::animation::Encoding::Basis => "basis",
                 }),
             );
             if let Ok(v) = HeaderValue::from_str(&format!("{:e}", morph.max_error)) {

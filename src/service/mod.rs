@@ -25,7 +25,7 @@ pub mod s3;
 pub mod store;
 mod tracks;
 
-use crate::sample::{ClipMotion, SampleClip, SampleFace, SampleKind};
+use crate::samples::{ClipMotion, SampleClip, SampleFace, SampleKind};
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -304,7 +304,7 @@ impl Shared {
         drop(waiting);
         /// Cancels the job's token if the request is dropped before the
         /// job finishes (client gone, request timeout).
-        struct CancelOnDrop(Option<crate::cancel::Token>);
+        struct CancelOnDrop(Option<crate::engine::cancel::Token>);
         impl Drop for CancelOnDrop {
             fn drop(&mut self) {
                 if let Some(t) = self.0.take() {
@@ -312,7 +312,7 @@ impl Shared {
                 }
             }
         }
-        let token = crate::cancel::Token::default();
+        let token = crate::engine::cancel::Token::default();
         let mut guard = CancelOnDrop(Some(token.clone()));
         /// Counts a job as running for as long as the CPU work lasts.
         struct Running(prometheus_client::metrics::gauge::Gauge);
@@ -326,7 +326,7 @@ impl Shared {
         let out = tokio::task::spawn_blocking(move || {
             let _permit = permit;
             let _running = running;
-            crate::cancel::scope(Some(token), f)
+            crate::engine::cancel::scope(Some(token), f)
         })
         .await
         .map_err(ApiError::internal);

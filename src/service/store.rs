@@ -1,10 +1,10 @@
 //! The session store: factored sessions by id, bounded by total bytes with
 //! least-recently-used eviction.
 
-use crate::deform::DeformationSession;
-use crate::mesh::Mesh;
-use crate::mesh::gltf_in::GltfSource;
-use crate::pipeline::Rig;
+use crate::engine::deform::DeformationSession;
+use crate::engine::mesh::Mesh;
+use crate::engine::mesh::gltf_in::GltfSource;
+use crate::engine::pipeline::Rig;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 
@@ -72,7 +72,7 @@ pub struct Track {
     pub state: Arc<tokio::sync::Mutex<TrackState>>,
 }
 
-pub use crate::pipeline::ImageTrack as TrackState;
+pub use crate::track::ImageTrack as TrackState;
 
 /// Why a lookup failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -10,9 +10,10 @@ use super::handlers::{
 };
 use super::negotiate::{self, Output};
 use super::store::{SessionEntry, Track, TrackState};
-use crate::pipeline::TrackStatus;
-use crate::pipeline::{RigFrame, TrackSnapshot};
+use crate::engine::pipeline::RigFrame;
+use crate::track::TrackStatus;
 use crate::track::{CorrectionParams, Tracker};
+use crate::track::{TrackSnapshot, VideoTracking};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -268,7 +269,8 @@ fn process(
     bytes: &[u8],
     index: usize,
 ) -> Result<TrackedFrame, ApiError> {
-    crate::cancel::check().map_err(|c| ApiError::from(crate::deform::DeformError::from(c)))?;
+    crate::engine::cancel::check()
+        .map_err(|c| ApiError::from(crate::engine::deform::DeformError::from(c)))?;
     let field = format!("frames[{index}]");
     let img = decode_image(bytes, &field)?;
     let frame = e.rig.track_frame(
@@ -471,11 +473,11 @@ fn query<T>(q: QueryResult<T>) -> Result<T, ApiError> {
 pub struct SampleQuery {
     /// `none` (default) or `head`.
     #[serde(default)]
-    pub motion: crate::sample::ClipMotion,
+    pub motion: crate::samples::ClipMotion,
 }
 
-fn sample_kind(name: &str) -> Result<crate::sample::SampleKind, ApiError> {
-    crate::sample::SampleKind::parse(name).ok_or_else(|| {
+fn sample_kind(name: &str) -> Result<crate::samples::SampleKind, ApiError> {
+    crate::samples::SampleKind::parse(name).ok_or_else(|| {
         ApiError::not_found(format!(
             "there is no built-in sample '{name}'; the samples are 'face' (the ICT-FaceKit face) and 'procedural'"
         ))
@@ -485,8 +487,8 @@ fn sample_kind(name: &str) -> Result<crate::sample::SampleKind, ApiError> {
 async fn clip(
     state: &AppState,
     name: &str,
-    motion: crate::sample::ClipMotion,
-) -> Result<Arc<crate::sample::SampleClip>, ApiError> {
+    motion: crate::samples::ClipMotion,
+) -> Result<Arc<crate::samples::SampleClip>, ApiError> {
     let kind = sample_kind(name)?;
     let st = state.clone();
     state.run_job(move || st.sample_clip(kind, motion)).await?
@@ -502,7 +504,7 @@ pub async fn sample_reference(
     let png = state
         .run_job(move || -> Result<Vec<u8>, ApiError> {
             let face = st.sample(kind)?;
-            Ok(crate::sample::png(&face.render(&face.mesh.positions)))
+            Ok(crate::samples::png(&face.render(&face.mesh.positions)))
         })
         .await??;
     Ok(png_response(png))
@@ -518,16 +520,16 @@ pub async fn sample_frame(
     let n: usize = file
         .strip_suffix(".png")
         .and_then(|n| n.parse().ok())
-        .filter(|&n| n < crate::sample::CLIP_FRAMES)
+        .filter(|&n| n < crate::samples::CLIP_FRAMES)
         .ok_or_else(|| {
             ApiError::not_found(format!(
                 "frame '{file}' does not exist; the clip has frames 0.png to {}.png",
-                crate::sample::CLIP_FRAMES - 1
+                crate::samples::CLIP_FRAMES - 1
             ))
         })?;
     let c = clip(&state, &name, q.motion).await?;
     let png = state
-        .run_job(move || c.frame_image(n).map(|i| crate::sample::png(&i)))
+        .run_job(move || c.frame_image(n).map(|i| crate::samples::png(&i)))
         .await?
         .ok_or_else(|| ApiError::not_found("no such frame"))?;
     Ok(png_response(png))
@@ -544,15 +546,15 @@ pub async fn sample_points(
     Ok(axum::Json(json!({
         "sample": c.face.kind.name(),
         "motion": match c.motion {
-            crate::sample::ClipMotion::None => "none",
-            crate::sample::ClipMotion::Head => "head",
+            crate::samples::ClipMotion::None => "none",
+            crate::samples::ClipMotion::Head => "head",
         },
         "vertices": c.face.mesh.positions.len(),
         "fps": 25,
-        "frames": crate::sample::CLIP_FRAMES,
+        "frames": crate::samples::CLIP_FRAMES,
         "width": c.face.camera.width,
         "height": c.face.camera.height,
-        "feature_names": crate::sample::FEATURE_NAMES,
+        "feature_names": crate::samples::FEATURE_NAMES,
         "features": c.face.features,
         "reference_points": c.face.reference_points,
         "points": c.points,
@@ -567,7 +569,7 @@ pub struct AnimationQuery {
     /// Frames per second (default 25).
     pub fps: Option<f64>,
     /// `basis` (default) or `frames`.
-    pub encoding: Option<crate::animation::Encoding>,
+    pub encoding: Option<crate::output::animation::Encoding>,
     /// Basis tolerance, fraction of the diagonal (default 1e-4).
     pub tolerance: Option<f64>,
 }

@@ -32,7 +32,7 @@
 //!   along the flat directions, so what it would report is drift, which
 //!   the mesh would show as fake expression. Such a point is not tracked:
 //!   every frame it is predicted from the head's pose and its textured
-//!   neighbours' motion ([`crate::pipeline::Rig::track_frame`]), and is
+//!   neighbours' motion ([`crate::engine::pipeline::Rig::track_frame`]), and is
 //!   missing for the mesh. The case is real: on the Megamind clip
 //!   MediaPipe puts three brow points on the bare skin under the painted
 //!   brows (relative texture 0.055, 0.081, 0.099; no point of the rendered

@@ -14,8 +14,10 @@ pub mod correct;
 mod image;
 mod lk;
 mod pyramid;
+pub mod video;
 
 pub use correct::{Affine, CorrectionParams, Registration};
 pub use image::{DecodeError, GrayImage, decode};
 pub use lk::{PointStatus, TrackedPoint, Tracker, TrackerParams};
 pub use pyramid::Pyramid;
+pub use video::{ImageTrack, TrackSnapshot, TrackStatus, VideoTracking};

@@ -1,0 +1,664 @@
+//! Solving a frame: the fixed-point iteration of the dual Laplacian's
+//! rotated targets (spec §3), Anderson-accelerated, warm-started along the
+//! stream's recent motion, stopped by a bound on the distance to the fixed
+//! point.
+
+use super::missing::MissingCorrection;
+use super::rows::add_gt_b;
+use super::{DeformationSession, Shape};
+use crate::engine::deform::anderson::Anderson;
+use crate::engine::deform::factor::Solve3Scratch;
+use crate::engine::deform::{ConstraintKind, DeformError, Frame, FrameStats, WarmStart};
+use crate::engine::geom::{add, norm, normalize_or, scale, sub};
+use crate::engine::index::{FreeUnknown, HandleId};
+use crate::engine::laplacian::cotan::apply;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Per-thread scratch for solving frames; reuse it across frames.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    scratch: Solve3Scratch,
+    frame_rhs: Vec<[f64; 3]>,
+    b: Vec<[f64; 3]>,
+    targets: Vec<[f64; 3]>,
+    centroids: Vec<[f64; 3]>,
+    full: Vec<[f64; 3]>,
+    x: Vec<f64>,
+    g: Vec<f64>,
+    f: Vec<f64>,
+    next: Vec<f64>,
+    anderson: Option<Anderson>,
+    motion: Motion,
+    /// The low-rank correction for the current frame's missing handles,
+    /// kept while the next frames miss the same ones.
+    missing: Option<MissingCorrection>,
+}
+
+impl Workspace {
+    /// Bytes held beyond the per-frame vectors (the missing-point
+    /// correction), for memory accounting.
+    pub fn extra_bytes(&self) -> usize {
+        self.missing.as_ref().map_or(0, MissingCorrection::bytes)
+    }
+
+    /// Whether handle `k` is missing in the current frame.
+    fn is_missing(&self, k: usize) -> bool {
+        self.missing.as_ref().is_some_and(|m| m.is_missing(k))
+    }
+}
+
+/// Recent frame-to-frame motion of one stream: pairs of target changes and
+/// converged-state changes. A new frame's start point extrapolates along
+/// them (`x₀ = V_prev + Σ γ_k ΔV_k` with `ΔC ≈ Σ γ_k ΔC_k`), a secant
+/// estimate of the response to the new targets; the iteration then only
+/// removes what the extrapolation missed.
+#[derive(Debug, Default)]
+struct Motion {
+    last_state: Option<Arc<Vec<[f64; 3]>>>,
+    last_c: Vec<[f64; 3]>,
+    dc: std::collections::VecDeque<Vec<f64>>,
+    dv: std::collections::VecDeque<Vec<f64>>,
+}
+
+impl Motion {
+    const MEMORY: usize = 4;
+
+    /// Least-squares coefficients of `dc` on the stored target changes, when
+    /// they explain most of it.
+    fn fit(&self, dc: &[f64]) -> Option<Vec<f64>> {
+        let m = self.dc.len();
+        if m == 0 {
+            return None;
+        }
+        let mut a = nalgebra::DMatrix::<f64>::zeros(m, m);
+        let mut b = nalgebra::DVector::<f64>::zeros(m);
+        for i in 0..m {
+            for j in i..m {
+                let v: f64 = self.dc[i].iter().zip(&self.dc[j]).map(|(x, y)| x * y).sum();
+                a[(i, j)] = v;
+                a[(j, i)] = v;
+            }
+            b[i] = self.dc[i].iter().zip(dc).map(|(x, y)| x * y).sum();
+        }
+        let tr: f64 = (0..m).map(|i| a[(i, i)]).sum();
+        if !(tr > 0.0) {
+            return None;
+        }
+        for i in 0..m {
+            a[(i, i)] += 1e-9 * tr / m as f64;
+        }
+        let g = a.cholesky()?.solve(&b);
+        let total: f64 = dc.iter().map(|x| x * x).sum();
+        let mut res = dc.to_vec();
+        for i in 0..m {
+            for (r, d) in res.iter_mut().zip(&self.dc[i]) {
+                *r -= g[i] * d;
+            }
+        }
+        let left: f64 = res.iter().map(|x| x * x).sum();
+        (g.iter().all(|x| x.is_finite()) && left < 0.25 * total)
+            .then(|| g.iter().copied().collect())
+    }
+}
+
+/// How a frame starts and what the stream's motion model can add.
+struct Start {
+    /// The warm state was the stream's last answer with the same missing
+    /// set: the motion model applies.
+    chained: bool,
+    /// Every present handle is at rest (the frame starts cold).
+    zero: bool,
+    /// Target changes since the last frame, flattened (when chained).
+    dc: Vec<f64>,
+}
+
+/// Where the iteration ended.
+struct Iterated {
+    iterations: usize,
+    max_move: f64,
+    distance: f64,
+    converged: bool,
+}
+
+impl DeformationSession {
+    /// Evaluates the iteration map at the full solve state `ws.full` (free
+    /// unknowns `x`, flattened row-major): writes the new free unknowns into
+    /// `ws.g`. With an f32 factor `M̃` this is `x + M̃⁻¹(b − M x)`, whose
+    /// fixed points are exactly those of `M⁻¹ b`.
+    fn phi(&self, x: &[f64], handle_targets: &[[f64; 3]], ws: &mut Workspace) {
+        let Workspace {
+            scratch,
+            frame_rhs,
+            targets,
+            centroids,
+            full,
+            g,
+            b,
+            missing,
+            ..
+        } = ws;
+        let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
+        targets.resize(self.shape.rest().len(), [0.0; 3]);
+        self.shape_targets(full, centroids, targets);
+        let free_of = if self.n_free == self.v0.len() {
+            None
+        } else {
+            Some(&self.free_of[..])
+        };
+        b.clear();
+        match &self.residual {
+            Some(terms) => {
+                // b − M x, then x + M̃⁻¹(b − M x).
+                b.resize(self.n_free, [0.0; 3]);
+                terms.shape.add_gt_residual(targets, 1.0, full, free_of, b);
+                if let Some((l, eps, lv0)) = &terms.regularizer {
+                    l.add_gt_residual(lv0, *eps, full, free_of, b);
+                }
+                self.add_pulls(
+                    handle_targets,
+                    missing,
+                    &terms.anchors,
+                    terms.anchor_w2,
+                    full,
+                    b,
+                );
+                self.factor.solve3(b, scratch);
+                if let Some(m) = missing {
+                    m.apply(b);
+                }
+                g.clear();
+                g.extend(b.iter().flatten().zip(x).map(|(d, x)| x + d));
+            }
+            None => {
+                b.extend_from_slice(frame_rhs);
+                add_gt_b(self.shape.rows(), targets, 1.0, free_of, b);
+                self.factor.solve3(b, scratch);
+                if let Some(m) = missing {
+                    m.apply(b);
+                }
+                g.clear();
+                g.extend(b.iter().flatten());
+            }
+        }
+    }
+
+    /// The shape rows' targets at the state `full`: each rest Laplacian
+    /// coordinate turned with the surface, its length kept.
+    fn shape_targets(
+        &self,
+        full: &[[f64; 3]],
+        centroids: &mut Vec<[f64; 3]>,
+        targets: &mut [[f64; 3]],
+    ) {
+        match &self.shape {
+            Shape::Dual(d) => d.update_targets(full, &self.triangles, centroids, targets),
+            Shape::Primal { rows, rest } => {
+                let u = apply(rows, full);
+                for (r, t) in targets.iter_mut().enumerate() {
+                    let l = norm(rest[r]);
+                    *t = if norm(u[r]) > 1e-300 {
+                        scale(normalize_or(u[r], rest[r]), l)
+                    } else {
+                        rest[r]
+                    };
+                }
+            }
+        }
+    }
+
+    /// The handle and anchor terms of `b − M x` (the f64 residual path):
+    /// `w²(target − v)` at each constrained free unknown.
+    fn add_pulls(
+        &self,
+        handle_targets: &[[f64; 3]],
+        missing: Option<&MissingCorrection>,
+        anchors: &[crate::engine::index::SolveVertex],
+        anchor_w2: f64,
+        full: &[[f64; 3]],
+        b: &mut [[f64; 3]],
+    ) {
+        let mut pull = |s: usize, w2: f64, to: [f64; 3]| {
+            if let Some(f) = self.free_of[s] {
+                let (o, v) = (&mut b[f.get()], full[s]);
+                for a in 0..3 {
+                    o[a] += w2 * (to[a] - v[a]);
+                }
+            }
+        };
+        if self.options.constraints == ConstraintKind::Soft {
+            let wh2 = self.options.handle_weight * self.options.handle_weight;
+            for (k, (h, &c)) in self.handles.iter().zip(handle_targets).enumerate() {
+                if missing.is_some_and(|m| m.is_missing(k)) {
+                    continue;
+                }
+                let r = sub(c, h.at(full));
+                for j in 0..3 {
+                    if h.w[j] != 0.0 {
+                        let s = h.v[j].get();
+                        pull(s, wh2 * h.w[j], add(full[s], r));
+                    }
+                }
+            }
+        }
+        for &a in anchors {
+            pull(a.get(), anchor_w2, self.v0[a.get()]);
+        }
+    }
+
+    /// Writes free unknowns `x` (and handle targets in hard mode) into `full`.
+    fn scatter(&self, x: &[f64], targets: &[[f64; 3]], full: &mut Vec<[f64; 3]>) {
+        full.resize(self.v0.len(), [0.0; 3]);
+        for (s, f) in self.free_of.iter().enumerate() {
+            if let Some(f) = f {
+                let f = f.get();
+                full[s] = [x[3 * f], x[3 * f + 1], x[3 * f + 2]];
+            }
+        }
+        if self.options.constraints == ConstraintKind::Hard {
+            for (k, h) in self.handles.iter().enumerate() {
+                full[h.v[0].get()] = targets[k];
+            }
+        }
+    }
+
+    /// Solves one frame.
+    ///
+    /// `displacements` are per-feature 3D displacements from rest, mesh
+    /// units, in feature order. `warm` starts from a previous frame's state
+    /// (same stream); a zero-displacement frame always starts cold, so rest
+    /// comes back exactly.
+    ///
+    /// # Errors
+    /// [`DeformError::TargetCount`] or [`DeformError::NonFinite`].
+    pub fn solve(
+        &self,
+        displacements: &[[f64; 3]],
+        warm: Option<&WarmStart>,
+        ws: &mut Workspace,
+    ) -> Result<Frame, DeformError> {
+        self.solve_masked(displacements, None, warm, ws)
+    }
+
+    /// Solves one frame in which only the handles with `present[k]` take
+    /// part (`None`: all do). A missing handle has no influence at all: the
+    /// answer is that of the system without its row, obtained from the one
+    /// factor by a low-rank (Woodbury) correction `(M − w²UUᵀ)⁻¹ = M⁻¹ +
+    /// Z(w⁻²I − UᵀZ)⁻¹Zᵀ`, `Z = M⁻¹U`, with `Z` and the small Cholesky
+    /// factor cached in the workspace while the missing set stays the same.
+    /// Its displacement is ignored.
+    ///
+    /// # Errors
+    /// As [`DeformationSession::solve`]; [`DeformError::MissingHard`] with
+    /// hard constraints, [`DeformError::TooFewPresent`] when the remaining
+    /// handles leave the system singular.
+    pub fn solve_masked(
+        &self,
+        displacements: &[[f64; 3]],
+        present: Option<&[bool]>,
+        warm: Option<&WarmStart>,
+        ws: &mut Workspace,
+    ) -> Result<Frame, DeformError> {
+        self.solve_inner(displacements, present, warm, ws, None)
+    }
+
+    /// The solve; with `probe = Some((residuals, steps))` it runs exactly
+    /// `steps` plain (unaccelerated) iterations and records each step's
+    /// largest vertex move.
+    pub(super) fn solve_inner(
+        &self,
+        displacements: &[[f64; 3]],
+        present: Option<&[bool]>,
+        warm: Option<&WarmStart>,
+        ws: &mut Workspace,
+        probe: Option<(&mut Vec<f64>, usize)>,
+    ) -> Result<Frame, DeformError> {
+        let t0 = Instant::now();
+        let same_missing = self.update_missing(present, ws)?;
+        self.check_displacements(displacements)?;
+        let targets = self.handle_targets(displacements, ws);
+        if self.residual.is_none() {
+            self.frame_rhs(&targets, ws);
+        }
+        let start = self.start_point(displacements, &targets, warm, same_missing, ws);
+        let mut aa = ws.anderson.take().unwrap_or_default();
+        if aa.memory() != self.options.anderson_memory {
+            aa = Anderson::new(self.options.anderson_memory);
+        }
+        if warm.is_some() && !start.zero && same_missing {
+            aa.new_frame();
+        } else {
+            aa.reset();
+        }
+        let mut full = std::mem::take(&mut ws.full);
+        let it = self.iterate(&targets, &mut aa, &mut full, ws, probe);
+        ws.anderson = Some(aa);
+        // Result: Φ(x), the state the plain iteration would return.
+        let g = std::mem::take(&mut ws.g);
+        self.scatter(&g, &targets, &mut full);
+        ws.g = g;
+        let max_feature_error = self
+            .handles
+            .iter()
+            .zip(&targets)
+            .enumerate()
+            .filter(|(k, _)| !ws.is_missing(*k))
+            .map(|(_, (h, t))| norm(sub(h.at(&full), *t)))
+            .fold(0.0, f64::max);
+        let positions = self.to_upload(&full);
+        let state = Arc::new(full.clone());
+        self.remember_motion(&start, &full, &state, targets, ws);
+        ws.full = full;
+        Ok(Frame {
+            positions,
+            stats: FrameStats {
+                iterations: it.iterations,
+                max_move: it.max_move,
+                fixed_point_distance: it.distance,
+                max_feature_error,
+                converged: it.converged,
+                solve_ms: t0.elapsed().as_secs_f64() * 1e3,
+            },
+            warm: WarmStart { state },
+        })
+    }
+
+    /// Makes `ws.missing` the correction for the frame's missing handles;
+    /// whether the missing set is the workspace's previous one.
+    fn update_missing(
+        &self,
+        present: Option<&[bool]>,
+        ws: &mut Workspace,
+    ) -> Result<bool, DeformError> {
+        let missing_list: Vec<HandleId> = match present {
+            Some(p) if p.len() != self.handles.len() => {
+                return Err(DeformError::TargetCount {
+                    field: "presence",
+                    expected: self.handles.len(),
+                    got: p.len(),
+                });
+            }
+            Some(p) => (0..p.len()).filter(|&k| !p[k]).map(HandleId::new).collect(),
+            None => Vec::new(),
+        };
+        if !missing_list.is_empty() && self.options.constraints == ConstraintKind::Hard {
+            return Err(DeformError::MissingHard);
+        }
+        let same_missing = ws
+            .missing
+            .as_ref()
+            .map_or(missing_list.is_empty(), |m| m.handles == missing_list);
+        if !same_missing {
+            ws.missing = if missing_list.is_empty() {
+                None
+            } else {
+                Some(self.missing_correction(missing_list, &mut ws.scratch)?)
+            };
+        }
+        Ok(same_missing)
+    }
+
+    /// One finite displacement per handle.
+    fn check_displacements(&self, displacements: &[[f64; 3]]) -> Result<(), DeformError> {
+        if displacements.len() != self.handles.len() {
+            return Err(DeformError::TargetCount {
+                field: "displacements",
+                expected: self.handles.len(),
+                got: displacements.len(),
+            });
+        }
+        if let Some(index) = displacements
+            .iter()
+            .position(|d| d.iter().any(|x| !x.is_finite()))
+        {
+            return Err(DeformError::NonFinite {
+                field: "displacements",
+                index,
+            });
+        }
+        Ok(())
+    }
+
+    /// Each handle's target, centred mesh units (missing handles at rest).
+    fn handle_targets(&self, displacements: &[[f64; 3]], ws: &Workspace) -> Vec<[f64; 3]> {
+        self.handles
+            .iter()
+            .zip(displacements)
+            .enumerate()
+            .map(|(k, (h, d))| {
+                let rest = h.at(&self.v0);
+                if ws.is_missing(k) {
+                    rest
+                } else {
+                    add(rest, *d)
+                }
+            })
+            .collect()
+    }
+
+    /// The frame's constant right-hand side (the f64-factor path; the
+    /// residual path computes `b − M x` from the operator rows instead).
+    fn frame_rhs(&self, targets: &[[f64; 3]], ws: &mut Workspace) {
+        ws.frame_rhs.clear();
+        ws.frame_rhs.extend_from_slice(&self.const_rhs);
+        match self.options.constraints {
+            ConstraintKind::Soft => {
+                let wh2 = self.options.handle_weight * self.options.handle_weight;
+                for (k, h) in self.handles.iter().enumerate() {
+                    if ws.missing.as_ref().is_some_and(|m| m.is_missing(k)) {
+                        continue;
+                    }
+                    for j in 0..3 {
+                        if h.w[j] == 0.0 {
+                            continue;
+                        }
+                        let Some(f) = self.free_of[h.v[j].get()] else {
+                            continue;
+                        };
+                        let r = &mut ws.frame_rhs[f.get()];
+                        for a in 0..3 {
+                            r[a] += wh2 * h.w[j] * targets[k][a];
+                        }
+                    }
+                }
+            }
+            ConstraintKind::Hard => {
+                for (k, col) in self.coupling.iter().enumerate() {
+                    for &(r, v) in col {
+                        let o = &mut ws.frame_rhs[r.get()];
+                        for a in 0..3 {
+                            o[a] -= v * targets[k][a];
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Fills `ws.x` with the start point: rest, the warm state, plus the
+    /// stream's secant extrapolation when the frame continues its chain.
+    fn start_point(
+        &self,
+        displacements: &[[f64; 3]],
+        targets: &[[f64; 3]],
+        warm: Option<&WarmStart>,
+        same_missing: bool,
+        ws: &mut Workspace,
+    ) -> Start {
+        let n = self.n_free;
+        let zero = displacements
+            .iter()
+            .enumerate()
+            .all(|(k, d)| ws.is_missing(k) || d.iter().all(|&x| x == 0.0));
+        let start: &[[f64; 3]] = match warm {
+            Some(w) if !zero && w.state.len() == self.v0.len() => &w.state,
+            _ => &self.v0,
+        };
+        ws.x.clear();
+        ws.x.resize(3 * n, 0.0);
+        for (s, f) in self.free_of.iter().enumerate() {
+            if let Some(f) = f {
+                let f = f.get();
+                ws.x[3 * f..3 * f + 3].copy_from_slice(&start[s]);
+            }
+        }
+        let chained = match (warm, &ws.motion.last_state) {
+            (Some(w), Some(last)) => {
+                same_missing
+                    && Arc::ptr_eq(&w.state, last)
+                    && ws.motion.last_c.len() == targets.len()
+            }
+            _ => false,
+        };
+        if !chained {
+            ws.motion.dc.clear();
+            ws.motion.dv.clear();
+        }
+        let dc: Vec<f64> = if chained {
+            targets
+                .iter()
+                .zip(&ws.motion.last_c)
+                .flat_map(|(a, b)| sub(*a, *b))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        if chained
+            && !zero
+            && let Some(gamma) = ws.motion.fit(&dc)
+        {
+            self.extrapolate(&gamma, ws);
+        }
+        Start { chained, zero, dc }
+    }
+
+    /// `x += Σ γ_k ΔV_k` over the free unknowns.
+    fn extrapolate(&self, gamma: &[f64], ws: &mut Workspace) {
+        let all_free = self.n_free == self.v0.len();
+        for (g, dv) in gamma.iter().zip(&ws.motion.dv) {
+            if all_free {
+                // all vertices free: the unknowns are the solve vertices in order
+                ws.x.iter_mut().zip(dv).for_each(|(x, d)| *x += g * d);
+            } else {
+                for (s, f) in self.free_of.iter().enumerate() {
+                    if let Some(f) = f.map(FreeUnknown::get) {
+                        for a in 0..3 {
+                            ws.x[3 * f + a] += g * dv[3 * s + a];
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The accelerated fixed-point loop from `ws.x`; leaves `Φ(x)` in
+    /// `ws.g`. With `probe`, exactly `steps` plain steps, each step's
+    /// largest move recorded.
+    fn iterate(
+        &self,
+        targets: &[[f64; 3]],
+        aa: &mut Anderson,
+        full: &mut Vec<[f64; 3]>,
+        ws: &mut Workspace,
+        mut probe: Option<(&mut Vec<f64>, usize)>,
+    ) -> Iterated {
+        let n = self.n_free;
+        let mut it = Iterated {
+            iterations: 0,
+            max_move: 0.0,
+            distance: 0.0,
+            converged: false,
+        };
+        let mut x = std::mem::take(&mut ws.x);
+        loop {
+            self.scatter(&x, targets, full);
+            ws.full = std::mem::take(full);
+            self.phi(&x, targets, ws);
+            *full = std::mem::take(&mut ws.full);
+            it.iterations += 1;
+            ws.f.resize(3 * n, 0.0);
+            let mut max_move = 0.0f64;
+            for i in 0..n {
+                let d = [
+                    ws.g[3 * i] - x[3 * i],
+                    ws.g[3 * i + 1] - x[3 * i + 1],
+                    ws.g[3 * i + 2] - x[3 * i + 2],
+                ];
+                ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
+                max_move = max_move.max(norm(d));
+            }
+            it.max_move = max_move;
+            if let Some((residuals, steps)) = probe.as_mut() {
+                residuals.push(max_move);
+                if it.iterations >= *steps {
+                    it.distance = f64::INFINITY;
+                    break;
+                }
+                x.copy_from_slice(&ws.g);
+                continue;
+            }
+            it.distance = self.distance_bound(max_move);
+            if max_move < self.tolerance && it.distance < self.tolerance {
+                it.converged = true;
+                break;
+            }
+            if it.iterations >= self.options.max_iterations {
+                break;
+            }
+            aa.step(&ws.g, &ws.f, &mut ws.next);
+            std::mem::swap(&mut x, &mut ws.next);
+        }
+        ws.x = x;
+        it
+    }
+
+    /// The answer Φ(x) is within ρ/(1−ρ)·‖Φ(x) − x‖ of the fixed point
+    /// when Φ contracts at rate ρ (measured at build), so the stopping test
+    /// bounds the distance to the fixed point, not only the last step: the
+    /// same input gives the same answer within the tolerance whatever the
+    /// start. The rate varies a little with the frame, so the estimate
+    /// carries a safety factor of 2.
+    fn distance_bound(&self, max_move: f64) -> f64 {
+        let rho = self.contraction;
+        if max_move == 0.0 {
+            0.0
+        } else if rho < 1.0 {
+            2.0 * max_move * rho / (1.0 - rho)
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// Records the frame's target and state changes in the stream's motion
+    /// model, and the frame as the chain's last.
+    fn remember_motion(
+        &self,
+        start: &Start,
+        full: &[[f64; 3]],
+        state: &Arc<Vec<[f64; 3]>>,
+        targets: Vec<[f64; 3]>,
+        ws: &mut Workspace,
+    ) {
+        if start.chained && !start.zero {
+            if ws.motion.dc.len() >= Motion::MEMORY {
+                ws.motion.dc.pop_front();
+                ws.motion.dv.pop_front();
+            }
+            let prev = ws
+                .motion
+                .last_state
+                .as_deref()
+                .map(|v| v.as_slice())
+                .unwrap_or(&self.v0);
+            ws.motion.dv.push_back(
+                full.iter()
+                    .zip(prev)
+                    .flat_map(|(a, b)| sub(*a, *b))
+                    .collect(),
+            );
+            ws.motion.dc.push_back(start.dc.clone());
+        }
+        ws.motion.last_state = Some(state.clone());
+        ws.motion.last_c = targets;
+    }
+}

@@ -1,0 +1,357 @@
+//! One frame through the pipeline: validation, smoothing, head pose,
+//! transfer, the masked solve.
+
+use super::rig::{Neutral, mat_apply};
+use super::{FrameInput, HeadPose, Measurement, Quality, Rig, RigError, RigFrame, Stream, input};
+use crate::engine::geom::norm;
+use crate::engine::pose::{self, FitSettings, Pose, PoseError, PoseKind};
+use crate::engine::smoothing::{OneEuro, OneEuroState};
+use crate::engine::transfer::TransferError;
+
+impl Rig {
+    /// Runs one frame on `stream`.
+    ///
+    /// # Errors
+    /// [`RigError`] naming the field at fault.
+    pub fn frame(
+        &self,
+        input_frame: &FrameInput,
+        stream: &mut Stream,
+    ) -> Result<RigFrame, RigError> {
+        let n = self.point_count();
+        let m = &input_frame.measurement;
+        let field = match m {
+            Measurement::Points2d(_) => "points",
+            Measurement::Points3d(_) => "landmarks",
+            Measurement::Displacements2d(_) => "displacements",
+            Measurement::Displacements3d(_) => "displacements_3d",
+        };
+        if m.len() != n {
+            return Err(TransferError::Count {
+                field,
+                expected: n,
+                got: m.len(),
+            }
+            .into());
+        }
+        let r = input_frame.exaggeration;
+        if !(r.is_finite() && (-10.0..=10.0).contains(&r)) {
+            return Err(TransferError::Exaggeration(r).into());
+        }
+        let bad = m.flat().iter().position(|x| !x.is_finite());
+        if let Some(k) = bad {
+            let dim = match m {
+                Measurement::Points2d(_) | Measurement::Displacements2d(_) => 2,
+                _ => 3,
+            };
+            return Err(TransferError::NonFinite {
+                field,
+                index: k / dim,
+            }
+            .into());
+        }
+        // smoothing of absolute points
+        let mut m = m.clone();
+        let smoothing = match input_frame.smoothing {
+            Some(s) => s,
+            None => self.config.smoothing,
+        };
+        if let Some(s) = smoothing {
+            s.validate().map_err(|e| input("smoothing", e))?;
+            match &mut m {
+                Measurement::Points2d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
+                Measurement::Points3d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
+                _ => {}
+            }
+        }
+        let h = self.point_of_handle.len();
+        let mut present = vec![true; h];
+        let mut quality = Quality {
+            pose_rms_px: None,
+            outliers: Vec::new(),
+            missing: Vec::new(),
+            max_displacement: 0.0,
+            implausible: false,
+            pose_held: false,
+        };
+        let mut head_pose = None;
+        let per_handle = |i: usize| self.point_of_handle[i];
+        let mut d: Vec<[f64; 3]> = match (&m, &self.neutral) {
+            (Measurement::Displacements3d(v), _) => (0..h).map(|i| v[per_handle(i)]).collect(),
+            (Measurement::Displacements2d(v), _) => {
+                let dv: Vec<[f64; 2]> = (0..h).map(|i| v[per_handle(i)]).collect();
+                self.transfer.from_displacements(&dv, 1.0)?
+            }
+            (Measurement::Points2d(_) | Measurement::Points3d(_), None) => {
+                let pts: Vec<Option<[f64; 2]>> = (0..h)
+                    .map(|i| match &m {
+                        Measurement::Points2d(p) => p[per_handle(i)],
+                        Measurement::Points3d(p) => p[per_handle(i)].map(|q| [q[0], q[1]]),
+                        _ => None,
+                    })
+                    .collect();
+                for (k, p) in pts.iter().enumerate() {
+                    present[k] = p.is_some();
+                }
+                let reference = self
+                    .transfer
+                    .reference()
+                    .ok_or(TransferError::Missing(field))?;
+                let filled: Vec<[f64; 2]> = pts
+                    .iter()
+                    .zip(reference)
+                    .map(|(p, r)| p.unwrap_or(*r))
+                    .collect();
+                self.transfer.from_points(&filled, 1.0)?
+            }
+            (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
+                let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
+                    &mut stream.last_pose3
+                } else {
+                    &mut stream.last_pose2
+                };
+                self.posed_displacements(
+                    &m,
+                    neutral,
+                    &mut present,
+                    &mut quality,
+                    &mut head_pose,
+                    last,
+                )?
+            }
+        };
+        for (k, p) in present.iter().enumerate() {
+            if !p {
+                quality.missing.push(self.point_of_handle[k]);
+                d[k] = [0.0; 3];
+            }
+        }
+        let tiny = 1e-12 * self.face_size;
+        for v in &mut d {
+            for x in v.iter_mut() {
+                *x *= r;
+                if x.abs() < tiny {
+                    *x = 0.0;
+                }
+            }
+        }
+        quality.max_displacement = d.iter().map(|v| norm(*v)).fold(0.0, f64::max);
+        quality.implausible =
+            quality.max_displacement > self.config.implausible_fraction * self.face_size;
+        let mask = present.iter().any(|p| !p).then_some(&present[..]);
+        let warm = if input_frame.warm_start {
+            stream.warm.as_ref()
+        } else {
+            None
+        };
+        let frame = self.session.solve_masked(&d, mask, warm, &mut stream.ws)?;
+        stream.warm = Some(frame.warm.clone());
+        stream.frames += 1;
+        Ok(RigFrame {
+            frame,
+            head_pose,
+            quality,
+            displacements: d,
+        })
+    }
+
+    /// The pose to use for a frame: the fit when enough rigid points support
+    /// it and it is plausible (within 75° and a factor 4 of scale of the
+    /// reference), else the stream's last trusted pose (`pose_held`).
+    /// Records the fit's RMS.
+    #[allow(clippy::too_many_arguments)]
+    fn trusted(
+        &self,
+        fit: Result<pose::PoseFit, PoseError>,
+        present: &[bool],
+        reference: &Pose,
+        kind: PoseKind,
+        min_rigid: usize,
+        last: &mut Option<Pose>,
+        quality: &mut Quality,
+    ) -> Result<pose::PoseFit, RigError> {
+        let top = self.prior.iter().copied().fold(0.0, f64::max);
+        let rigid = present
+            .iter()
+            .zip(&self.prior)
+            .filter(|(p, w)| **p && **w >= 0.999 * top)
+            .count();
+        let fit = fit.and_then(|f| {
+            let (r, _, scale) = pose::relative(reference, &f.pose, kind);
+            let ok = rigid >= min_rigid
+                && pose::rotation_angle(&r).to_degrees() <= 75.0
+                && (0.25..=4.0).contains(&scale)
+                && f.pose.scale.is_finite();
+            if ok {
+                Ok(f)
+            } else {
+                Err(PoseError::Degenerate)
+            }
+        });
+        match (fit, *last) {
+            (Ok(f), _) => {
+                quality.pose_rms_px = Some(f.rms_px);
+                *last = Some(f.pose);
+                Ok(f)
+            }
+            (Err(_), Some(pose)) => {
+                quality.pose_held = true;
+                Ok(pose::PoseFit {
+                    pose,
+                    robust: vec![1.0; present.len()],
+                    rms_px: f64::NAN,
+                })
+            }
+            (Err(e), None) => Err(match e {
+                PoseError::TooFewPoints(n) => PoseError::TooFewPoints(n),
+                _ if rigid < min_rigid => PoseError::TooFewRigid(rigid, min_rigid),
+                e => e,
+            }
+            .into()),
+        }
+    }
+
+    /// Pose fit and head-frame displacements of absolute points.
+    fn posed_displacements(
+        &self,
+        m: &Measurement,
+        neutral: &Neutral,
+        present: &mut [bool],
+        quality: &mut Quality,
+        head_pose: &mut Option<HeadPose>,
+        last: &mut Option<Pose>,
+    ) -> Result<Vec<[f64; 3]>, RigError> {
+        let h = present.len();
+        let settings = FitSettings::default();
+        let prior_of = |present: &[bool]| -> Vec<f64> {
+            self.prior
+                .iter()
+                .zip(present)
+                .map(|(&w, &p)| if p { w } else { 0.0 })
+                .collect()
+        };
+        let bt = self.basis.transpose();
+        let to_pose = |rel: (nalgebra::Rotation3<f64>, [f64; 3], f64)| {
+            let r = nalgebra::Rotation3::from_matrix_unchecked(bt * rel.0.matrix() * self.basis);
+            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+            HeadPose {
+                rotation: [q.i, q.j, q.k, q.w],
+                translation: mat_apply(&bt, rel.1),
+                scale: rel.2,
+            }
+        };
+        let outliers = |robust: &[f64], present: &[bool]| -> Vec<usize> {
+            (0..h)
+                .filter(|&k| present[k] && robust[k] < 0.3)
+                .map(|k| self.point_of_handle[k])
+                .collect()
+        };
+        match (m, &neutral.model3) {
+            (Measurement::Points3d(p), Some((model3, pose3))) => {
+                let pts: Vec<[f64; 3]> = (0..h)
+                    .map(|k| {
+                        let q = p[self.point_of_handle[k]];
+                        present[k] = q.is_some();
+                        q.unwrap_or([0.0; 3])
+                    })
+                    .collect();
+                let fit = pose::fit_3d(model3, &pts, &prior_of(present), &settings);
+                let fit = self.trusted(
+                    fit,
+                    present,
+                    pose3,
+                    PoseKind::Similarity3d,
+                    3,
+                    last,
+                    quality,
+                )?;
+                quality.outliers = outliers(&fit.robust, present);
+                *head_pose = Some(to_pose(pose::relative(
+                    pose3,
+                    &fit.pose,
+                    PoseKind::Similarity3d,
+                )));
+                Ok((0..h)
+                    .map(|k| {
+                        mat_apply(
+                            &bt,
+                            pose::head_displacement_3d(&fit.pose, model3[k], pts[k]),
+                        )
+                    })
+                    .collect())
+            }
+            _ => {
+                let pts: Vec<[f64; 2]> = (0..h)
+                    .map(|k| {
+                        let q = match m {
+                            Measurement::Points2d(p) => p[self.point_of_handle[k]],
+                            Measurement::Points3d(p) => {
+                                p[self.point_of_handle[k]].map(|q| [q[0], q[1]])
+                            }
+                            _ => None,
+                        };
+                        present[k] = q.is_some();
+                        q.unwrap_or([0.0; 2])
+                    })
+                    .collect();
+                let fit = pose::fit_2d(
+                    &neutral.model2,
+                    &pts,
+                    &prior_of(present),
+                    self.projection,
+                    &settings,
+                );
+                let fit = self.trusted(
+                    fit,
+                    present,
+                    &neutral.pose2,
+                    neutral.kind2,
+                    4,
+                    last,
+                    quality,
+                )?;
+                quality.outliers = outliers(&fit.robust, present);
+                *head_pose = Some(to_pose(pose::relative(
+                    &neutral.pose2,
+                    &fit.pose,
+                    neutral.kind2,
+                )));
+                Ok((0..h)
+                    .map(|k| {
+                        mat_apply(
+                            &bt,
+                            pose::head_displacement(
+                                &fit.pose,
+                                self.projection,
+                                neutral.model2[k],
+                                pts[k],
+                            ),
+                        )
+                    })
+                    .collect())
+            }
+        }
+    }
+}
+
+fn smooth<const K: usize>(
+    state: &mut OneEuroState,
+    settings: &OneEuro,
+    points: &mut [Option<[f64; K]>],
+    t: Option<f64>,
+) {
+    let mut flat: Vec<Option<f64>> = points
+        .iter()
+        .flat_map(|p| (0..K).map(move |k| p.map(|q| q[k])))
+        .collect();
+    state.filter(settings, &mut flat, t);
+    for (i, p) in points.iter_mut().enumerate() {
+        if let Some(q) = p {
+            for k in 0..K {
+                if let Some(v) = flat[i * K + k] {
+                    q[k] = v;
+                }
+            }
+        }
+    }
+}

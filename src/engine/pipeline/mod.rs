@@ -1,0 +1,216 @@
+//! One pipeline from a frame's input to deformed vertices: smoothing →
+//! head pose → transfer → solve. Every client path (the frame route, image
+//! tracks, clips, `visage demo`) calls [`Rig::frame`]; the service only
+//! parses and encodes. Two callers solve the session directly on purpose:
+//! the bench's engine table (to time the solver alone) and the sample
+//! clip's ground truth ([`crate::engine::deform::solve_sequence`]).
+//!
+//! Files: `rig.rs` builds a [`Rig`]; `input.rs` is a frame's validated
+//! input; `frame.rs` runs one frame; `stream.rs` holds per-stream state,
+//! the stream pool and clips.
+//!
+//! A [`Rig`] is a factored [`DeformationSession`] plus everything that maps
+//! a detector's points to its handles: which handle each input point drives
+//! (`None` for points that are not attached, e.g. MediaPipe's irises), the
+//! handles' rest positions (the pose model), their rigidity priors, the
+//! neutral frame's points, and the paper's `f3/f2` transfer.
+//!
+//! # Head pose
+//! With `head_pose: remove` (the default) each frame of absolute points
+//! (2D pixels, or 3D in MediaPipe's convention) gets a robust pose fit
+//! ([`crate::engine::pose`]). The model it is fitted to is the *person's* neutral
+//! face in mesh units: the mesh's handle positions plus the offsets that
+//! carry them onto the reference frame's points under the reference pose.
+//! So identity differences between the mesh and the person never become
+//! expression, and the reference frame itself gives zero displacements.
+//! A handle's displacement is the head-frame offset from that model that
+//! the frame's point needs (`d_z = 0` for 2D points, as in the paper; full
+//! 3D when both the frame and the reference have depth), times the
+//! exaggeration. The pixel-to-mesh scale comes from the pose, not from the
+//! mouth corners. `head_pose: ignore` is the paper's behaviour: the
+//! displacement from the reference point, scaled by `f3/f2`.
+//!
+//! # Streams
+//! [`Stream`] carries what a sequence of frames shares: the warm start and
+//! solver workspace, the One-Euro filter state and the frame count. A frame
+//! is a pure function of its input (within the solver tolerance) unless
+//! smoothing is on. [`Rig::frame_pooled`] serves stateless callers from a
+//! small pool of streams, matched by a client's `stream` key or else by
+//! the nearest previous input, so interleaved clients keep their own warm
+//! starts.
+
+mod frame;
+mod input;
+mod rig;
+mod stream;
+
+pub use input::{FrameInput, Measurement};
+pub use rig::Rig;
+pub use stream::{Stream, solve_clip};
+
+use crate::engine::deform::{Attachment, DeformError, Frame};
+use crate::engine::pose::{Camera, PoseError};
+use crate::engine::smoothing::OneEuro;
+use crate::engine::transfer::{ProjectionFrame, TransferError};
+use serde::{Deserialize, Serialize};
+
+/// Whether head motion is taken out of the input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadPoseMode {
+    /// Fit and remove the head's rigid motion (default).
+    #[default]
+    Remove,
+    /// The paper's behaviour: every motion of a point is expression.
+    Ignore,
+}
+
+/// The handles of a rig, one entry per input point.
+#[derive(Debug, Clone)]
+pub struct HandleSpec {
+    /// Field name for errors (`features` or `landmarks`).
+    pub field: &'static str,
+    /// Per input point: its place on the mesh, or `None` (not attached).
+    pub attachments: Vec<Option<Attachment>>,
+    /// Per input point: its position in the neutral reference frame, pixels
+    /// (2D, or 3D in MediaPipe's convention); `None` entries are unknown.
+    pub reference: Option<Vec<Option<Vec<f64>>>>,
+    /// The mouth corners as input-point ids (for `f3/f2` and the rigidity
+    /// priors).
+    pub mouth_corners: [usize; 2],
+}
+
+/// Which vertices are held at rest.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Anchors {
+    /// Found from the mesh and the handles ([`auto_anchors`]).
+    Auto,
+    /// These upload vertices (empty: none).
+    List(Vec<usize>),
+}
+
+/// Per-rig settings beyond the solver's.
+#[derive(Debug, Clone)]
+pub struct RigConfig {
+    /// Remove or ignore head motion.
+    pub head_pose: HeadPoseMode,
+    /// Whether the client asked for `head_pose` (the default `remove` steps
+    /// back to `ignore` on sessions with fewer than 4 points; an explicit
+    /// `remove` is refused there).
+    pub head_pose_explicit: bool,
+    /// A pinhole camera for perspective pose fits (`None`: weak
+    /// perspective).
+    pub camera: Option<Camera>,
+    /// Size of the reference image, pixels (the camera centre's default).
+    pub image_size: Option<(u32, u32)>,
+    /// Default smoothing of point input (`None`: off).
+    pub smoothing: Option<OneEuro>,
+    /// A frame is flagged implausible when a handle moves by more than this
+    /// fraction of the handles' bounding-box diagonal (default 0.25).
+    pub implausible_fraction: f64,
+    /// The mesh's right and up as the camera sees them.
+    pub projection: ProjectionFrame,
+    /// Explicit mesh units per pixel (overrides `f3/f2` on the paper path).
+    pub scale: Option<f64>,
+}
+
+impl Default for RigConfig {
+    fn default() -> Self {
+        Self {
+            head_pose: HeadPoseMode::Remove,
+            head_pose_explicit: false,
+            camera: None,
+            image_size: None,
+            smoothing: None,
+            implausible_fraction: 0.25,
+            projection: ProjectionFrame::default(),
+            scale: None,
+        }
+    }
+}
+
+/// Errors of the pipeline; all are the client's doing (422) except those
+/// [`DeformError`] maps otherwise.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RigError {
+    /// From the transfer.
+    #[error(transparent)]
+    Transfer(#[from] TransferError),
+    /// From the solver.
+    #[error(transparent)]
+    Deform(#[from] DeformError),
+    /// The head pose could not be fitted.
+    #[error("head pose: {0}")]
+    Pose(#[from] PoseError),
+    /// A field of the input is wrong.
+    #[error("{field}: {message}")]
+    Input {
+        /// where
+        field: String,
+        /// what
+        message: String,
+    },
+}
+
+pub(crate) fn input(field: impl Into<String>, message: impl Into<String>) -> RigError {
+    RigError::Input {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// The head's pose relative to the reference frame: the posed head is
+/// `R·p + t` in mesh coordinates (identity at the reference).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct HeadPose {
+    /// Unit quaternion `[x, y, z, w]`, head frame (mesh axes).
+    pub rotation: [f64; 4],
+    /// Mesh units (weak perspective: no depth component).
+    pub translation: [f64; 3],
+    /// Image scale relative to the reference frame (1 at the reference).
+    pub scale: f64,
+}
+
+impl HeadPose {
+    /// The identity pose.
+    pub const IDENTITY: HeadPose = HeadPose {
+        rotation: [0.0, 0.0, 0.0, 1.0],
+        translation: [0.0; 3],
+        scale: 1.0,
+    };
+}
+
+/// How much a frame can be trusted.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Quality {
+    /// RMS residual of the pose fit over the rigid points, pixels
+    /// (`None` when no pose was fitted).
+    pub pose_rms_px: Option<f64>,
+    /// Input points the pose fit treated as outliers (robust weight below
+    /// 0.3): usually points that moved with expression.
+    pub outliers: Vec<usize>,
+    /// Input points missing in this frame (and attached).
+    pub missing: Vec<usize>,
+    /// Largest handle displacement, mesh units.
+    pub max_displacement: f64,
+    /// The frame's own pose fit was not trusted (too few rigid points, or
+    /// an implausible pose), so the stream's previous pose was used.
+    pub pose_held: bool,
+    /// The largest displacement is over the plausible fraction of the face:
+    /// tracking has probably failed.
+    pub implausible: bool,
+}
+
+/// A frame through the whole pipeline.
+#[derive(Debug, Clone)]
+pub struct RigFrame {
+    /// The solved frame (positions in upload order, solver stats, warm
+    /// state).
+    pub frame: Frame,
+    /// The head pose, when one was fitted.
+    pub head_pose: Option<HeadPose>,
+    /// Quality measures.
+    pub quality: Quality,
+    /// Per handle, the displacement that was solved for (mesh units).
+    pub displacements: Vec<[f64; 3]>,
+}

@@ -1,0 +1,421 @@
+//! Building a [`Rig`]: the point map, anchors, the factored session, the
+//! pose model and the neutral frame.
+
+use super::stream::PoolSlot;
+use super::{Anchors, HandleSpec, HeadPoseMode, RigConfig, RigError, input};
+use crate::engine::deform::anchors::{AUTO_ANCHOR_FACTOR, auto_anchors};
+use crate::engine::deform::{Attachment, DeformError, DeformOptions, DeformationSession};
+use crate::engine::geom::norm;
+use crate::engine::mesh::Mesh;
+use crate::engine::pose::{self, FitSettings, Pose, PoseKind, Projection};
+use crate::engine::transfer::Transfer;
+use std::sync::Mutex;
+
+/// The neutral frame, fitted once.
+#[derive(Debug, Clone)]
+pub(super) struct Neutral {
+    /// Per handle: the person's neutral point in the head frame, mesh units
+    /// (2D offsets only), and the pose of the reference frame against it.
+    pub(super) model2: Vec<[f64; 3]>,
+    pub(super) pose2: Pose,
+    pub(super) kind2: PoseKind,
+    /// The same with depth, when the reference has it.
+    pub(super) model3: Option<(Vec<[f64; 3]>, Pose)>,
+}
+
+/// A factored session with its point map, pose model and transfer.
+#[derive(Debug)]
+pub struct Rig {
+    /// The factored deformation system.
+    pub session: DeformationSession,
+    /// Per input point: the handle it drives.
+    pub(super) handle_of_point: Vec<Option<usize>>,
+    /// Per handle: its input point.
+    pub(super) point_of_handle: Vec<usize>,
+    /// Per handle: rest position, mesh units (kept for the paper's path).
+    #[allow(dead_code)]
+    pub(super) model: Vec<[f64; 3]>,
+    /// Rows: the mesh's right, up and toward-camera directions; mesh to
+    /// camera axes.
+    pub(super) basis: nalgebra::Matrix3<f64>,
+    /// Per handle: rest position in camera axes, mesh units (the pose model).
+    pub(super) model_cam: Vec<[f64; 3]>,
+    /// Per handle: rigidity prior for the pose fit.
+    pub(super) prior: Vec<f64>,
+    /// The paper's path (`f3/f2`), on the handles.
+    pub(super) transfer: Transfer,
+    pub(super) neutral: Option<Neutral>,
+    pub(super) projection: Projection,
+    pub(super) config: RigConfig,
+    /// Bounding-box diagonal of the handles' rest positions, mesh units.
+    pub(super) face_size: f64,
+    pub(super) anchors: usize,
+    /// Per input point: its neutral image position, pixels (tracks start
+    /// here).
+    pub(super) reference_px: Option<Vec<Option<[f64; 2]>>>,
+    pub(super) pool: Mutex<Vec<PoolSlot>>,
+}
+
+impl Rig {
+    /// Builds the rig: resolves anchors, factors the session, fits the
+    /// neutral frame.
+    ///
+    /// # Errors
+    /// [`RigError`] naming the field at fault.
+    pub fn new(
+        mesh: &Mesh,
+        handles: &HandleSpec,
+        anchors: &Anchors,
+        options: DeformOptions,
+        config: RigConfig,
+    ) -> Result<Rig, RigError> {
+        let n_points = handles.attachments.len();
+        let mut handle_of_point = vec![None; n_points];
+        let mut point_of_handle = Vec::new();
+        let mut atts = Vec::new();
+        for (i, a) in handles.attachments.iter().enumerate() {
+            if let Some(a) = a {
+                handle_of_point[i] = Some(atts.len());
+                point_of_handle.push(i);
+                atts.push(*a);
+            }
+        }
+        if atts.is_empty() {
+            return Err(DeformError::NoFeatures.into());
+        }
+        let at = |a: &Attachment| -> Option<[f64; 3]> {
+            match *a {
+                Attachment::Vertex(v) => mesh.positions.get(v).copied(),
+                Attachment::Triangle { vertices, weights } => {
+                    let mut p = [0.0; 3];
+                    for k in 0..3 {
+                        let q = mesh.positions.get(vertices[k])?;
+                        for c in 0..3 {
+                            p[c] += weights[k] * q[c];
+                        }
+                    }
+                    Some(p)
+                }
+            }
+        };
+        let anchor_list = match anchors {
+            Anchors::List(l) => l.clone(),
+            Anchors::Auto => {
+                let mut verts = Vec::new();
+                let mut pts = Vec::new();
+                for a in &atts {
+                    match *a {
+                        Attachment::Vertex(v) => verts.push(v),
+                        Attachment::Triangle { vertices, .. } => verts.extend(vertices),
+                    }
+                    if let Some(p) = at(a) {
+                        pts.push(p);
+                    }
+                }
+                if verts.iter().any(|&v| v >= mesh.positions.len()) {
+                    Vec::new() // the session reports the bad index
+                } else {
+                    auto_anchors(
+                        mesh,
+                        &verts,
+                        &pts,
+                        AUTO_ANCHOR_FACTOR,
+                        options.weld_tolerance,
+                    )
+                }
+            }
+        };
+        let session = if handles.field == "features"
+            && atts.iter().all(|a| matches!(a, Attachment::Vertex(_)))
+        {
+            let f: Vec<usize> = atts
+                .iter()
+                .map(|a| match a {
+                    Attachment::Vertex(v) => *v,
+                    Attachment::Triangle { .. } => usize::MAX,
+                })
+                .collect();
+            DeformationSession::new(mesh, &f, &anchor_list, options)?
+        } else {
+            DeformationSession::with_attachments(mesh, handles.field, &atts, &anchor_list, options)?
+        };
+        let model = session.feature_rest();
+        let [ma, mb] = handles.mouth_corners;
+        let mouth = |m: usize| -> Result<usize, RigError> {
+            handle_of_point.get(m).copied().flatten().ok_or_else(|| {
+                input(
+                    "mouth_corners",
+                    format!(
+                        "point {m} is not attached to the mesh, so it cannot be a mouth corner"
+                    ),
+                )
+            })
+        };
+        let (ha, hb) = (mouth(ma)?, mouth(mb)?);
+        // reference, per handle
+        let reference: Option<Vec<Option<Vec<f64>>>> = match &handles.reference {
+            None => None,
+            Some(r) if r.len() != n_points => {
+                return Err(input(
+                    "reference",
+                    format!(
+                        "has {} entries but the session takes {n_points} points",
+                        r.len()
+                    ),
+                ));
+            }
+            Some(r) => {
+                for (i, p) in r.iter().enumerate() {
+                    if let Some(p) = p
+                        && (!(p.len() == 2 || p.len() == 3) || p.iter().any(|x| !x.is_finite()))
+                    {
+                        return Err(input(
+                            format!("reference[{i}]"),
+                            "must be [x, y] or [x, y, z] with finite numbers (pixels)",
+                        ));
+                    }
+                }
+                Some(point_of_handle.iter().map(|&i| r[i].clone()).collect())
+            }
+        };
+        let ref2: Option<Vec<[f64; 2]>> = reference.as_ref().and_then(|r| {
+            r.iter()
+                .map(|p| p.as_ref().map(|p| [p[0], p[1]]))
+                .collect::<Option<Vec<_>>>()
+        });
+        if reference.is_some() && ref2.is_none() {
+            return Err(input(
+                handles.field,
+                "every attached point needs a reference position (the neutral frame's point)",
+            ));
+        }
+        let transfer = Transfer::new(
+            ref2.as_deref(),
+            &model,
+            [ha, hb],
+            config.projection,
+            config.scale,
+        )?;
+        // rigidity priors in the projection frame
+        let right = crate::engine::geom::normalize_or(config.projection.right, [1.0, 0.0, 0.0]);
+        let up = crate::engine::geom::normalize_or(config.projection.up, [0.0, 1.0, 0.0]);
+        let mid = crate::engine::geom::scale(crate::engine::geom::add(model[ha], model[hb]), 0.5);
+        let width = norm(crate::engine::geom::sub(model[ha], model[hb])).max(f64::MIN_POSITIVE);
+        let prior: Vec<f64> = model
+            .iter()
+            .map(|&p| crate::engine::landmarks::rigidity(p, mid, width, up, right))
+            .collect();
+        let (lo, hi) = crate::engine::mesh::bounds(&model);
+        let face_size = norm(crate::engine::geom::sub(hi, lo)).max(f64::MIN_POSITIVE);
+        let projection = match config.camera {
+            None => Projection::Weak,
+            Some(c) => {
+                if !(c.focal_px.is_finite() && c.focal_px > 0.0) {
+                    return Err(input(
+                        "camera.focal_px",
+                        format!("{} must be positive (pixels)", c.focal_px),
+                    ));
+                }
+                let center = match (c.center, config.image_size) {
+                    (Some(cc), _) if cc.iter().all(|x| x.is_finite()) => cc,
+                    (Some(_), _) => return Err(input("camera.center", "must be finite pixels")),
+                    (None, Some((w, h))) => [f64::from(w) / 2.0, f64::from(h) / 2.0],
+                    (None, None) => {
+                        return Err(input(
+                            "camera.center",
+                            "is required when the session has no reference image (its centre is the default)",
+                        ));
+                    }
+                };
+                Projection::Perspective {
+                    focal_px: c.focal_px,
+                    center,
+                }
+            }
+        };
+        // the pose model lives in the camera's axes: rows right, up, right × up
+        let up_o = crate::engine::geom::normalize_or(
+            crate::engine::geom::sub(
+                up,
+                crate::engine::geom::scale(right, crate::engine::geom::dot(up, right)),
+            ),
+            up,
+        );
+        let toward = crate::engine::geom::cross(right, up_o);
+        let basis = nalgebra::Matrix3::new(
+            right[0], right[1], right[2], up_o[0], up_o[1], up_o[2], toward[0], toward[1],
+            toward[2],
+        );
+        let model_cam: Vec<[f64; 3]> = model.iter().map(|&p| mat_apply(&basis, p)).collect();
+        let reference_px = handles.reference.as_ref().map(|r| {
+            r.iter()
+                .map(|p| p.as_ref().filter(|p| p.len() >= 2).map(|p| [p[0], p[1]]))
+                .collect()
+        });
+        let mut rig = Rig {
+            reference_px,
+            anchors: session.summary().anchors,
+            basis,
+            model_cam,
+            session,
+            handle_of_point,
+            point_of_handle,
+            model,
+            prior,
+            transfer,
+            neutral: None,
+            projection,
+            config,
+            face_size,
+            pool: Mutex::new(Vec::new()),
+        };
+        if rig.config.head_pose == HeadPoseMode::Remove
+            && let Some(r) = &reference
+        {
+            match rig.fit_neutral(r) {
+                Ok(n) => rig.neutral = Some(n),
+                // the default mode steps back to the paper's where a pose
+                // cannot be had (fewer than 4 points); an explicit request
+                // for it is refused
+                Err(_) if !rig.config.head_pose_explicit && rig.point_of_handle.len() < 4 => {
+                    rig.config.head_pose = HeadPoseMode::Ignore;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(rig)
+    }
+
+    fn fit_neutral(&self, reference: &[Option<Vec<f64>>]) -> Result<Neutral, RigError> {
+        let settings = FitSettings::default();
+        let pts2: Vec<[f64; 2]> = reference
+            .iter()
+            .map(|p| p.as_ref().map_or([0.0; 2], |p| [p[0], p[1]]))
+            .collect();
+        let kind2 = match self.projection {
+            Projection::Weak => PoseKind::Weak,
+            Projection::Perspective { .. } => PoseKind::Perspective,
+        };
+        let fit = pose::fit_2d(
+            &self.model_cam,
+            &pts2,
+            &self.prior,
+            self.projection,
+            &settings,
+        )
+        .map_err(|e| input("reference", format!("the neutral frame's head pose: {e}")))?;
+        let model2: Vec<[f64; 3]> = self
+            .model_cam
+            .iter()
+            .zip(&pts2)
+            .map(|(&x, &u)| {
+                crate::engine::geom::add(
+                    x,
+                    pose::head_displacement(&fit.pose, self.projection, x, u),
+                )
+            })
+            .collect();
+        let pose2 = pose::fit_2d(&model2, &pts2, &self.prior, self.projection, &settings)?.pose;
+        let model3 = if reference
+            .iter()
+            .all(|p| p.as_ref().is_some_and(|p| p.len() == 3))
+        {
+            let pts3: Vec<[f64; 3]> = reference
+                .iter()
+                .map(|p| p.as_ref().map_or([0.0; 3], |p| [p[0], p[1], p[2]]))
+                .collect();
+            let fit = pose::fit_3d(&self.model_cam, &pts3, &self.prior, &settings)?;
+            let m3: Vec<[f64; 3]> = self
+                .model_cam
+                .iter()
+                .zip(&pts3)
+                .map(|(&x, &y)| {
+                    crate::engine::geom::add(x, pose::head_displacement_3d(&fit.pose, x, y))
+                })
+                .collect();
+            let p3 = pose::fit_3d(&m3, &pts3, &self.prior, &settings)?.pose;
+            Some((m3, p3))
+        } else {
+            None
+        };
+        Ok(Neutral {
+            model2,
+            pose2,
+            kind2,
+            model3,
+        })
+    }
+
+    /// Number of input points a frame gives.
+    pub fn point_count(&self) -> usize {
+        self.handle_of_point.len()
+    }
+
+    /// Per input point, its handle (`None`: not attached).
+    pub fn handle_of_point(&self) -> &[Option<usize>] {
+        &self.handle_of_point
+    }
+
+    /// Per input point, its position in the neutral frame, pixels (y down),
+    /// when the session has one.
+    pub fn reference_px(&self) -> Option<&[Option<[f64; 2]>]> {
+        self.reference_px.as_deref()
+    }
+
+    /// The head's pose fitted to the points found (`found[k]`: point `k`'s
+    /// position in this frame, pixels, y down; `None`: not found), and
+    /// every attached point's projection under it, pixels. `None` when the
+    /// rig has no pose model (no reference, or `head_pose: ignore`) or the
+    /// fit fails. Image tracks predict the points they lose from it.
+    pub fn pose_prediction(&self, found: &[Option<[f64; 2]>]) -> Option<Vec<Option<[f64; 2]>>> {
+        let neutral = self.neutral.as_ref()?;
+        let h = self.point_of_handle.len();
+        let mut pts = vec![[0.0; 2]; h];
+        let mut prior = vec![0.0; h];
+        for (i, &k) in self.point_of_handle.iter().enumerate() {
+            if let Some(p) = found.get(k).copied().flatten() {
+                pts[i] = p;
+                prior[i] = self.prior[i];
+            }
+        }
+        let fit = pose::fit_2d(
+            &neutral.model2,
+            &pts,
+            &prior,
+            self.projection,
+            &FitSettings::default(),
+        )
+        .ok()?;
+        Some(
+            self.handle_of_point
+                .iter()
+                .map(|h| h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i])))
+                .collect(),
+        )
+    }
+
+    /// Anchors held at rest.
+    pub fn anchor_count(&self) -> usize {
+        self.anchors
+    }
+
+    /// The paper's transfer (scale, reference points).
+    pub fn transfer(&self) -> &Transfer {
+        &self.transfer
+    }
+
+    /// Whether frames of absolute points get a pose fit.
+    pub fn removes_head_pose(&self) -> bool {
+        self.neutral.is_some()
+    }
+
+    /// The rig's settings.
+    pub fn config(&self) -> &RigConfig {
+        &self.config
+    }
+}
+
+pub(super) fn mat_apply(m: &nalgebra::Matrix3<f64>, p: [f64; 3]) -> [f64; 3] {
+    let q = m * nalgebra::Vector3::from(p);
+    [q.x, q.y, q.z]
+}

@@ -1,0 +1,153 @@
+//! What a sequence of frames carries, the pool of streams for stateless
+//! callers, and clips.
+
+use super::{FrameInput, Rig, RigError, RigFrame};
+use crate::engine::deform::{DeformError, WarmStart, Workspace};
+use crate::engine::pose::Pose;
+use crate::engine::smoothing::OneEuroState;
+
+/// What a sequence of frames carries.
+#[derive(Debug, Default)]
+pub struct Stream {
+    pub(super) warm: Option<WarmStart>,
+    pub(super) ws: Workspace,
+    pub(super) filter: OneEuroState,
+    /// The last trusted poses of 2D and 3D frames.
+    pub(super) last_pose2: Option<Pose>,
+    pub(super) last_pose3: Option<Pose>,
+    /// Frames this stream has solved.
+    pub frames: u64,
+}
+
+impl Stream {
+    /// Bytes held beyond the frame vectors (for memory accounting).
+    pub fn extra_bytes(&self) -> usize {
+        self.ws.extra_bytes()
+    }
+}
+
+#[derive(Debug, Default)]
+pub(super) struct PoolSlot {
+    pub(super) key: Option<String>,
+    pub(super) last: Vec<f64>,
+    pub(super) stream: Option<Stream>,
+    pub(super) used: u64,
+}
+
+pub(super) const POOL: usize = 8;
+
+impl Rig {
+    /// Runs one frame on a pooled stream: the one with `key`, or else the
+    /// free one whose last input is nearest (a new one while fewer than 8
+    /// exist).
+    ///
+    /// # Errors
+    /// As [`Rig::frame`].
+    pub fn frame_pooled(
+        &self,
+        input_frame: &FrameInput,
+        key: Option<&str>,
+    ) -> Result<RigFrame, RigError> {
+        let flat = input_frame.measurement.flat();
+        let (slot, mut stream) = self.take(&flat, key);
+        let out = self.frame(input_frame, &mut stream);
+        self.put(slot, flat, key, stream);
+        out
+    }
+
+    fn lock_pool(&self) -> std::sync::MutexGuard<'_, Vec<PoolSlot>> {
+        self.pool.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn take(&self, flat: &[f64], key: Option<&str>) -> (usize, Stream) {
+        let mut g = self.lock_pool();
+        let dist = |s: &PoolSlot| -> f64 {
+            if s.last.len() != flat.len() {
+                return f64::INFINITY;
+            }
+            s.last.iter().zip(flat).map(|(a, b)| (a - b).abs()).sum()
+        };
+        let best = match key {
+            Some(k) => g
+                .iter()
+                .position(|s| s.stream.is_some() && s.key.as_deref() == Some(k)),
+            None => g
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| s.stream.is_some() && s.key.is_none())
+                .min_by(|a, b| dist(a.1).total_cmp(&dist(b.1)))
+                .map(|(i, _)| i),
+        };
+        if let Some(i) = best {
+            return (i, g[i].stream.take().unwrap_or_default());
+        }
+        if g.len() < POOL {
+            g.push(PoolSlot::default());
+            return (g.len() - 1, Stream::default());
+        }
+        // replace the least recently used free slot
+        match g
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.stream.is_some())
+            .min_by_key(|(_, s)| s.used)
+            .map(|(i, _)| i)
+        {
+            Some(i) => {
+                g[i].stream = None;
+                (i, Stream::default())
+            }
+            None => (usize::MAX, Stream::default()),
+        }
+    }
+
+    fn put(&self, slot: usize, flat: Vec<f64>, key: Option<&str>, stream: Stream) {
+        let mut g = self.lock_pool();
+        let tick = g.iter().map(|s| s.used).max().unwrap_or(0) + 1;
+        if let Some(s) = g.get_mut(slot) {
+            *s = PoolSlot {
+                key: key.map(str::to_string),
+                last: flat,
+                stream: Some(stream),
+                used: tick,
+            };
+        }
+    }
+
+    /// Bytes held by the pooled streams beyond their frame vectors.
+    pub fn pool_bytes(&self) -> usize {
+        self.lock_pool()
+            .iter()
+            .filter_map(|s| s.stream.as_ref())
+            .map(Stream::extra_bytes)
+            .sum()
+    }
+}
+
+/// Solves a clip of inputs in order, warm-chained, cut into one contiguous
+/// chunk per thread (the first frame of a chunk starts cold; each frame
+/// converges to the same tolerance, so the chunks agree).
+///
+/// # Errors
+/// The first failing frame's [`RigError`], with its index.
+pub fn solve_clip(
+    rig: &Rig,
+    inputs: &[FrameInput],
+    threads: usize,
+) -> Result<Vec<RigFrame>, (usize, RigError)> {
+    crate::engine::cancel::in_chunks(
+        inputs,
+        threads,
+        |first, chunk| {
+            let mut stream = Stream::default();
+            let mut out = Vec::with_capacity(chunk.len());
+            for (k, f) in chunk.iter().enumerate() {
+                crate::engine::cancel::check()
+                    .map_err(|c| (first + k, RigError::Deform(DeformError::from(c))))?;
+                out.push(rig.frame(f, &mut stream).map_err(|e| (first + k, e))?);
+            }
+            Ok(out)
+        },
+        |first| (first, RigError::Deform(DeformError::WorkerFailed)),
+    )
+}
