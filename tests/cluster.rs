@@ -863,7 +863,7 @@ fn store_times(endpoint: &str, dir: &Path) -> String {
         summary: json!({}),
     };
     let bytes = def(0).encode().len();
-    let s3 = visage::service::s3::S3Store::open_with(
+    let s3 = visage::service::persist::s3::S3Store::open_with(
         "s3://visage/timing",
         &[
             ("aws_endpoint", endpoint),

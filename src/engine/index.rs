@@ -104,7 +104,7 @@ mod tests {
         }
         assert_eq!(std::mem::size_of::<Option<FreeUnknown>>(), 4);
         assert!(SolveVertex::new(3) < SolveVertex::new(4));
-        let mut v = vec![HandleId::new(9), HandleId::new(2), HandleId::new(5)];
+        let mut v = [HandleId::new(9), HandleId::new(2), HandleId::new(5)];
         v.sort();
         assert_eq!(v.binary_search(&HandleId::new(5)), Ok(1));
         assert_eq!(format!("{:?}", PointId::new(7)), "PointId(7)");

@@ -64,7 +64,7 @@ pub enum TransferError {
     )]
     Missing(&'static str),
     /// Exaggeration out of range.
-    #[error("exaggeration = {0} must be finite and in [-10, 10]")]
+    #[error("exaggeration = {0:.4e} must be finite and in [-10, 10]")]
     Exaggeration(f64),
 }
 

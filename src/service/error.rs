@@ -187,3 +187,23 @@ pub fn json_error(what: &str, e: &serde_json::Error) -> ApiError {
         _ => ApiError::bad_request(msg),
     }
 }
+
+/// Parses `bytes` as JSON into `T`; a data error names the field it is at
+/// (`points[3]`, `landmarks.reference[2]`) in the detail and the pointer.
+///
+/// # Errors
+/// 400 for malformed JSON, 422 for JSON of the wrong shape.
+pub fn parse_json<T: serde::de::DeserializeOwned>(what: &str, bytes: &[u8]) -> Result<T, ApiError> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if path.is_empty() || path == "." {
+            json_error(what, &inner)
+        } else {
+            json_error(&format!("{what}: {path}"), &inner).at(path)
+        }
+    })?;
+    de.end().map_err(|e| json_error(what, &e))?;
+    Ok(value)
+}

@@ -16,22 +16,24 @@
 //!   left to a load balancer hashing the session id (`deploy/nginx.conf`).
 
 pub mod error;
-mod frames;
-mod handlers;
+mod frame_json;
+mod http;
+mod ids;
 pub mod metrics;
 pub mod negotiate;
 pub mod persist;
-pub mod s3;
+mod recipe;
+mod routes;
+mod spec;
 pub mod store;
-mod tracks;
+
+pub use routes::{OPENAPI_YAML, ROUTES, app};
 
 use crate::samples::{ClipMotion, SampleClip, SampleFace, SampleKind};
-use axum::Router;
-use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
-use axum::http::{HeaderValue, StatusCode, header};
-use axum::middleware::{self, Next};
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{StatusCode, header};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
 use error::ApiError;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -204,7 +206,7 @@ impl Shared {
             ready: AtomicBool::new(true),
             definitions,
             building: Default::default(),
-            instance: handlers::new_id(),
+            instance: ids::new_id(),
             config,
         });
         state.refresh_gauges();
@@ -406,122 +408,6 @@ async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Res
         .get_or_create(&metrics::RouteLabels { route })
         .observe(t.elapsed().as_secs_f64());
     resp
-}
-
-async fn healthz() -> impl IntoResponse {
-    axum::Json(serde_json::json!({"status": "ok"}))
-}
-
-async fn readyz(State(state): State<AppState>) -> Response {
-    if state.ready.load(Ordering::SeqCst) {
-        let (sessions, bytes) = state.store.usage();
-        axum::Json(
-            serde_json::json!({"status": "ready", "sessions": sessions, "session_bytes": bytes}),
-        )
-        .into_response()
-    } else {
-        ApiError::busy("shutting down", 5).into_response()
-    }
-}
-
-async fn metrics_text(State(state): State<AppState>) -> Response {
-    state.refresh_gauges();
-    let mut r = state.metrics.encode().into_response();
-    r.headers_mut().insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
-    );
-    r
-}
-
-/// The OpenAPI document, embedded at build time.
-pub const OPENAPI_YAML: &str = include_str!("../../openapi/openapi.yaml");
-
-async fn openapi() -> Response {
-    let mut r = OPENAPI_YAML.into_response();
-    r.headers_mut().insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("application/yaml"),
-    );
-    r
-}
-
-/// Every route of the service as (method, path template), for the spec test.
-pub const ROUTES: &[(&str, &str)] = &[
-    ("get", "/healthz"),
-    ("get", "/readyz"),
-    ("get", "/metrics"),
-    ("get", "/openapi.yaml"),
-    ("post", "/v1/sessions"),
-    ("get", "/v1/sessions"),
-    ("get", "/v1/sessions/{id}"),
-    ("delete", "/v1/sessions/{id}"),
-    ("get", "/v1/sessions/{id}/mesh"),
-    ("post", "/v1/sessions/{id}/frames"),
-    ("post", "/v1/sessions/{id}/animations"),
-    ("post", "/v1/sessions/{id}/tracks"),
-    ("get", "/v1/sessions/{id}/tracks/{track}"),
-    ("delete", "/v1/sessions/{id}/tracks/{track}"),
-    ("post", "/v1/sessions/{id}/tracks/{track}/frames"),
-    ("post", "/v1/sessions/{id}/tracks/{track}/animation"),
-    ("get", "/v1/samples/{sample}/reference.png"),
-    ("get", "/v1/samples/{sample}/frames/{file}"),
-    ("get", "/v1/samples/{sample}/points"),
-];
-
-/// Builds the router.
-pub fn app(state: AppState) -> Router {
-    use axum::routing::post;
-    let timeout = Duration::from_secs(state.config.request_timeout_secs.max(1));
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics_text))
-        .route("/openapi.yaml", get(openapi))
-        .route(
-            "/v1/sessions",
-            post(handlers::create_session).get(handlers::list_sessions),
-        )
-        .route(
-            "/v1/sessions/{id}",
-            get(handlers::get_session).delete(handlers::delete_session),
-        )
-        .route("/v1/sessions/{id}/mesh", get(handlers::get_mesh))
-        .route("/v1/sessions/{id}/frames", post(handlers::post_frame))
-        .route(
-            "/v1/sessions/{id}/animations",
-            post(handlers::post_animation),
-        )
-        .route("/v1/sessions/{id}/tracks", post(tracks::create_track))
-        .route(
-            "/v1/sessions/{id}/tracks/{track}",
-            get(tracks::get_track).delete(tracks::delete_track),
-        )
-        .route(
-            "/v1/sessions/{id}/tracks/{track}/frames",
-            post(tracks::post_track_frames),
-        )
-        .route(
-            "/v1/sessions/{id}/tracks/{track}/animation",
-            post(tracks::post_track_animation),
-        )
-        .route(
-            "/v1/samples/{sample}/reference.png",
-            get(tracks::sample_reference),
-        )
-        .route(
-            "/v1/samples/{sample}/frames/{file}",
-            get(tracks::sample_frame),
-        )
-        .route("/v1/samples/{sample}/points", get(tracks::sample_points))
-        .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
-        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
-            StatusCode::REQUEST_TIMEOUT,
-            timeout,
-        ))
-        .layer(middleware::from_fn_with_state(state.clone(), observe))
-        .layer(tower_http::trace::TraceLayer::new_for_http())
-        .with_state(state)
 }
 
 /// Binds `config.addr` and serves until SIGTERM or Ctrl-C, finishing

@@ -409,6 +409,35 @@ impl Rig {
         self.neutral.is_some()
     }
 
+    /// Bounding-box diagonal of the handles' rest positions, mesh units.
+    pub fn face_size(&self) -> f64 {
+        self.face_size
+    }
+
+    /// The size of the video frames this rig expects, pixels: the reference
+    /// image's larger side, else the diagonal of the reference points'
+    /// bounding box (`None` without either).
+    pub fn image_extent(&self) -> Option<f64> {
+        if let Some((w, h)) = self.config.image_size {
+            return Some(f64::from(w.max(h)));
+        }
+        let pts: Vec<[f64; 2]> = self
+            .reference_px
+            .as_ref()?
+            .iter()
+            .flatten()
+            .copied()
+            .collect();
+        let lo = pts
+            .iter()
+            .fold([f64::INFINITY; 2], |a, p| [a[0].min(p[0]), a[1].min(p[1])]);
+        let hi = pts.iter().fold([f64::NEG_INFINITY; 2], |a, p| {
+            [a[0].max(p[0]), a[1].max(p[1])]
+        });
+        let d = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2)).sqrt();
+        (d.is_finite() && d > 0.0).then_some(d)
+    }
+
     /// The rig's settings.
     pub fn config(&self) -> &RigConfig {
         &self.config

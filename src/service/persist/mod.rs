@@ -8,7 +8,7 @@
 //! tolerance of the fixed point, so the frames equal those before.
 //!
 //! One small trait, [`DefinitionStore`], holds the bytes: [`FileStore`] (a
-//! directory, the default: `file://./visage-data`), [`super::s3::S3Store`]
+//! directory, the default: `file://./visage-data`), [`s3::S3Store`]
 //! (`s3://bucket/prefix`, any S3-compatible server, through the
 //! `object_store` crate) and [`MemoryStore`] (`memory:`, nothing outlives
 //! the process). [`Definitions`] adds the byte limit and the codec.
@@ -30,243 +30,18 @@
 //! rename, fsync of the directory. A process killed mid-write leaves only
 //! a temporary file, removed at the next start; it is never served.
 
+mod backend;
+mod local;
+pub mod s3;
+
+pub use backend::{DefinitionStore, PersistError};
+pub use local::{FileStore, MemoryStore};
+
+use crate::service::ids::is_session_id;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Mutex;
-use thiserror::Error;
-
-/// Why the store could not do what was asked.
-#[derive(Debug, Error)]
-pub enum PersistError {
-    /// The store's byte limit would be exceeded.
-    #[error(
-        "the session store holds {used} of its {limit} bytes; this definition needs {needed} more"
-    )]
-    Full {
-        /// Bytes held now.
-        used: u64,
-        /// The configured limit.
-        limit: u64,
-        /// Bytes of the new definition.
-        needed: u64,
-    },
-    /// The backend failed (disk full, permissions, ...).
-    #[error("session store: {0}")]
-    Io(#[from] std::io::Error),
-    /// A stored definition does not decode (truncated, altered, or from
-    /// another version).
-    #[error("stored definition of session '{id}' is unreadable: {why}")]
-    Corrupt {
-        /// The session id.
-        id: String,
-        /// What was wrong.
-        why: String,
-    },
-    /// The store URL is not one we know.
-    #[error("VISAGE_STORE = '{0}': use file://<directory>, s3://<bucket>/<prefix> or memory:")]
-    BadUrl(String),
-    /// The object store (S3) failed or could not be configured.
-    #[error("object store: {0}")]
-    Remote(String),
-}
-
-/// Byte storage of objects by name.
-///
-/// Names are relative paths of lowercase hex digits, dots and `/`:
-/// `<id>.def` for a session's definition and `tracks/<id>/<track>` for a
-/// track's state. Every replica pointed at the same store sees the same
-/// objects; a put is atomic (a reader sees the old value, the new one, or
-/// nothing, never a part).
-pub trait DefinitionStore: Send + Sync + std::fmt::Debug {
-    /// Stores `bytes` under `name`, atomically.
-    ///
-    /// # Errors
-    /// The backend's.
-    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), PersistError>;
-    /// The bytes under `name`, if any.
-    ///
-    /// # Errors
-    /// The backend's.
-    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, PersistError>;
-    /// Whether `name` exists (cheaper than [`DefinitionStore::get`]: a
-    /// `stat` or an HTTP `HEAD`).
-    ///
-    /// # Errors
-    /// The backend's.
-    fn exists(&self, name: &str) -> Result<bool, PersistError>;
-    /// Removes `name`; `false` when absent.
-    ///
-    /// # Errors
-    /// The backend's.
-    fn delete(&self, name: &str) -> Result<bool, PersistError>;
-    /// The objects directly under the folder `dir` (`""`: the top), as
-    /// (name within `dir`, size in bytes).
-    ///
-    /// # Errors
-    /// The backend's.
-    fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError>;
-    /// Where the objects live, for logs.
-    fn describe(&self) -> String;
-    /// Whether other processes may write the same objects (a directory or
-    /// a bucket), so that cached state must be checked against it.
-    fn shared(&self) -> bool {
-        true
-    }
-}
-
-/// Objects in process memory (`memory:`): eviction still drops only the
-/// factor, but nothing survives a restart.
-#[derive(Debug, Default)]
-pub struct MemoryStore(Mutex<HashMap<String, Vec<u8>>>);
-
-impl MemoryStore {
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Vec<u8>>> {
-        self.0.lock().unwrap_or_else(|p| p.into_inner())
-    }
-}
-
-impl DefinitionStore for MemoryStore {
-    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), PersistError> {
-        self.lock().insert(name.to_string(), bytes.to_vec());
-        Ok(())
-    }
-    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, PersistError> {
-        Ok(self.lock().get(name).cloned())
-    }
-    fn exists(&self, name: &str) -> Result<bool, PersistError> {
-        Ok(self.lock().contains_key(name))
-    }
-    fn delete(&self, name: &str) -> Result<bool, PersistError> {
-        Ok(self.lock().remove(name).is_some())
-    }
-    fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError> {
-        let prefix = if dir.is_empty() {
-            String::new()
-        } else {
-            format!("{dir}/")
-        };
-        Ok(self
-            .lock()
-            .iter()
-            .filter_map(|(k, v)| {
-                let rest = k.strip_prefix(&prefix)?;
-                (!rest.contains('/')).then(|| (rest.to_string(), v.len() as u64))
-            })
-            .collect())
-    }
-    fn describe(&self) -> String {
-        "memory: (definitions do not survive a restart)".into()
-    }
-    fn shared(&self) -> bool {
-        false
-    }
-}
-
-/// Objects as files under one directory (`file://<dir>`): `<id>.def`,
-/// `tracks/<id>/<track>`. Several replicas may share the directory (a
-/// shared volume): writes are atomic renames, so they see whole objects.
-#[derive(Debug)]
-pub struct FileStore {
-    dir: PathBuf,
-}
-
-impl FileStore {
-    /// Opens (creating) `dir` and removes temporary files left by a
-    /// process killed mid-write.
-    ///
-    /// # Errors
-    /// When the directory cannot be created or read.
-    pub fn open(dir: &Path) -> Result<FileStore, PersistError> {
-        std::fs::create_dir_all(dir)?;
-        for e in std::fs::read_dir(dir)?.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with('.') && name.ends_with(".tmp") {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-        Ok(FileStore {
-            dir: dir.to_path_buf(),
-        })
-    }
-
-    fn path(&self, name: &str) -> PathBuf {
-        self.dir.join(name)
-    }
-}
-
-impl DefinitionStore for FileStore {
-    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), PersistError> {
-        let target = self.path(name);
-        let parent = target.parent().unwrap_or(&self.dir).to_path_buf();
-        let base = target
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let tmp = parent.join(format!(".{base}.{}.tmp", super::handlers::new_id()));
-        let result = (|| -> std::io::Result<()> {
-            std::fs::create_dir_all(&parent)?;
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()?;
-            drop(f);
-            std::fs::rename(&tmp, &target)?;
-            // the rename itself must reach the disk
-            std::fs::File::open(&parent)?.sync_all()
-        })();
-        if result.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        Ok(result?)
-    }
-    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, PersistError> {
-        match std::fs::read(self.path(name)) {
-            Ok(b) => Ok(Some(b)),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e.into()),
-        }
-    }
-    fn exists(&self, name: &str) -> Result<bool, PersistError> {
-        match std::fs::metadata(self.path(name)) {
-            Ok(_) => Ok(true),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
-            Err(e) => Err(e.into()),
-        }
-    }
-    fn delete(&self, name: &str) -> Result<bool, PersistError> {
-        match std::fs::remove_file(self.path(name)) {
-            Ok(()) => Ok(true),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
-            Err(e) => Err(e.into()),
-        }
-    }
-    fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError> {
-        let mut out = Vec::new();
-        let entries = match std::fs::read_dir(self.path(dir)) {
-            Ok(d) => d,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-            Err(e) => return Err(e.into()),
-        };
-        for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let Ok(meta) = e.metadata() else { continue };
-            if meta.is_file() && !name.starts_with('.') {
-                out.push((name, meta.len()));
-            }
-        }
-        Ok(out)
-    }
-    fn describe(&self) -> String {
-        format!("file://{}", self.dir.display())
-    }
-}
-
-/// Whether `id` has the form of a session id (32 lowercase hex digits), so
-/// it is safe as a file or object name.
-pub fn is_session_id(id: &str) -> bool {
-    id.len() == 32 && id.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
-}
 
 /// What a create request carried: enough to build the session again.
 #[derive(Debug, Clone, PartialEq)]
@@ -402,7 +177,7 @@ impl Definitions {
         } else if let Some(dir) = url.strip_prefix("file://") {
             Box::new(FileStore::open(Path::new(dir))?)
         } else if url.starts_with("s3://") {
-            Box::new(super::s3::S3Store::open(url)?)
+            Box::new(s3::S3Store::open(url)?)
         } else {
             return Err(PersistError::BadUrl(url.to_string()));
         };

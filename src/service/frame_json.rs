@@ -169,6 +169,23 @@ pub fn to_input(
             )
         }
     };
+    let field = if f.points.is_some() {
+        "points"
+    } else if f.displacements.is_some() {
+        "displacements"
+    } else if f.displacements_3d.is_some() {
+        "displacements_3d"
+    } else {
+        "landmarks"
+    };
+    check_bounds(rig, &measurement, field)?;
+    let exaggeration = f.exaggeration.or(exaggeration).unwrap_or(1.0);
+    if !(exaggeration.is_finite() && (-10.0..=10.0).contains(&exaggeration)) {
+        return Err(ApiError::invalid(format!(
+            "exaggeration = {exaggeration:.4e} must be finite and in [-10, 10]"
+        ))
+        .at("exaggeration"));
+    }
     let smoothing = match &f.smoothing {
         None => None,
         Some(v) => Some(parse_smoothing(v, "smoothing")?),
@@ -185,11 +202,54 @@ pub fn to_input(
     }
     Ok(FrameInput {
         measurement,
-        exaggeration: f.exaggeration.or(exaggeration).unwrap_or(1.0),
+        exaggeration,
         smoothing,
         time: f.time,
         warm_start: f.warm_start.unwrap_or(true),
     })
+}
+
+/// How far beyond the frame or the face an input may reach: 100 × the
+/// reference image's size (or the reference points' extent) for pixels,
+/// 100 × the face's size for mesh units. Without a reference, pixels are
+/// held to 10⁶.
+const REACH: f64 = 100.0;
+
+/// Refuses values far beyond the image or the face (a 422 naming the
+/// field and index): they can only be a client's mistake, and would solve
+/// to meaningless positions.
+///
+/// # Errors
+/// 422 naming the first value out of reach.
+fn check_bounds(rig: &Rig, m: &Measurement, field: &str) -> Result<(), ApiError> {
+    let px = rig.image_extent().map_or(1e6, |e| REACH * e);
+    let mesh = REACH * rig.face_size();
+    let (limit, unit, values): (f64, &str, Vec<(usize, f64)>) = match m {
+        Measurement::Points2d(p) => (px, "pixels", flat(p.iter().map(Option::as_ref))),
+        Measurement::Points3d(p) => (px, "pixels", flat(p.iter().map(Option::as_ref))),
+        Measurement::Displacements2d(d) => (px, "pixels", flat(d.iter().map(Some))),
+        Measurement::Displacements3d(d) => (mesh, "mesh units", flat(d.iter().map(Some))),
+    };
+    let reach = if unit == "pixels" {
+        "the reference image or points"
+    } else {
+        "the face"
+    };
+    match values.iter().find(|(_, x)| !(x.abs() <= limit)) {
+        None => Ok(()),
+        Some(&(i, x)) => Err(ApiError::invalid(format!(
+            "{field}[{i}] has {x:.4e} {unit}, beyond {limit:.4e} (100 × the size of {reach})"
+        ))
+        .at(format!("{field}[{i}]"))),
+    }
+}
+
+/// Every coordinate with its point's index (missing points skipped).
+fn flat<'a, const K: usize>(p: impl Iterator<Item = Option<&'a [f64; K]>>) -> Vec<(usize, f64)> {
+    p.enumerate()
+        .filter_map(|(i, q)| q.map(|q| (i, q)))
+        .flat_map(|(i, q)| q.iter().map(move |&x| (i, x)))
+        .collect()
 }
 
 /// A frame's stats as JSON: the solver's, the head pose and the quality.

@@ -1,19 +1,18 @@
-//! Image tracks (video streams on a session) and the built-in sample clip.
+//! `/v1/sessions/{id}/tracks`: image tracks, video streams on a session.
 
-use super::AppState;
-use super::error::ApiError;
-use super::frames::stats_json;
-use super::handlers::persist_error;
-use super::handlers::{
-    body_error, content_type, decode_image, glb_for, glb_response, new_id, not_acceptable,
+use crate::engine::pipeline::RigFrame;
+use crate::service::AppState;
+use crate::service::error::ApiError;
+use crate::service::frame_json::stats_json;
+use crate::service::http::{
+    body_error, content_type, decode_image, glb_for, glb_response, not_acceptable, persist_error,
     positions_f32_le,
 };
-use super::negotiate::{self, Output};
-use super::store::{SessionEntry, Track, TrackState};
-use crate::engine::pipeline::RigFrame;
-use crate::track::TrackStatus;
-use crate::track::{CorrectionParams, Tracker};
-use crate::track::{TrackSnapshot, VideoTracking};
+use crate::service::ids::new_id;
+use crate::service::negotiate::{self, Output};
+use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
+use crate::service::store::{SessionEntry, Track, TrackState};
+use crate::track::{CorrectionParams, TrackSnapshot, TrackStatus, Tracker, VideoTracking};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -21,7 +20,7 @@ use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
 use std::sync::Arc;
 
-fn track_json(id: &str, s: &TrackSnapshot) -> Value {
+pub(crate) fn track_json(id: &str, s: &TrackSnapshot) -> Value {
     json!({"id": id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
 }
 
@@ -30,7 +29,7 @@ fn track_json(id: &str, s: &TrackSnapshot) -> Value {
 /// answer: any replica can resume the track from it and the reference
 /// image. JSON, about 1 KB for 16 points.
 #[derive(serde::Serialize, serde::Deserialize)]
-struct TrackRecord {
+pub(crate) struct TrackRecord {
     /// Format version (1).
     version: u32,
     /// The process that wrote it ([`super::Shared::instance`]).
@@ -49,7 +48,7 @@ struct TrackRecord {
 
 /// Stores `s` as the state of `track` (blocking: the store's I/O), with
 /// the batch's idempotency key and the state before it.
-fn save(
+pub(crate) fn save(
     state: &AppState,
     id: &str,
     track: &str,
@@ -72,7 +71,11 @@ fn save(
 }
 
 /// The stored state of `track` (blocking), `None` when it is not stored.
-fn load(state: &AppState, id: &str, track: &str) -> Result<Option<TrackRecord>, ApiError> {
+pub(crate) fn load(
+    state: &AppState,
+    id: &str,
+    track: &str,
+) -> Result<Option<TrackRecord>, ApiError> {
     let Some(bytes) = state
         .definitions
         .get_track(id, track)
@@ -95,12 +98,12 @@ fn load(state: &AppState, id: &str, track: &str) -> Result<Option<TrackRecord>, 
     }
 }
 
-fn no_track(id: &str, track: &str) -> ApiError {
+pub(crate) fn no_track(id: &str, track: &str) -> ApiError {
     ApiError::not_found(format!("track '{track}' does not exist on session '{id}'"))
 }
 
 /// Runs blocking store I/O off the async threads.
-async fn blocking<T: Send + 'static>(
+pub(crate) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
 ) -> Result<T, ApiError> {
     tokio::task::spawn_blocking(f)
@@ -111,7 +114,7 @@ async fn blocking<T: Send + 'static>(
 /// Track `track` of session `e`: held here, or resumed from its stored
 /// state (it was created or last moved on by another replica, or before a
 /// restart).
-async fn find_track(
+pub(crate) async fn find_track(
     state: &AppState,
     e: &Arc<SessionEntry>,
     id: &str,
@@ -140,13 +143,13 @@ async fn find_track(
         }
         g.entry(track.to_string()).or_insert(resumed).clone()
     };
-    super::handlers::recharge(state, e)?;
+    crate::service::routes::sessions::recharge(state, e)?;
     tracing::info!(session = %id, track = %track, "track resumed from its stored state");
     Ok(t)
 }
 
 /// The request's `Idempotency-Key` (at most 255 visible ASCII characters).
-fn idempotency_key(h: &axum::http::HeaderMap) -> Result<Option<String>, ApiError> {
+pub(crate) fn idempotency_key(h: &axum::http::HeaderMap) -> Result<Option<String>, ApiError> {
     let Some(v) = h.get("idempotency-key") else {
         return Ok(None);
     };
@@ -162,9 +165,9 @@ fn idempotency_key(h: &axum::http::HeaderMap) -> Result<Option<String>, ApiError
 }
 
 /// Tracks one session holds at most.
-const MAX_TRACKS: usize = 64;
+pub(crate) const MAX_TRACKS: usize = 64;
 
-fn too_many_tracks() -> ApiError {
+pub(crate) fn too_many_tracks() -> ApiError {
     ApiError::new(
         StatusCode::CONFLICT,
         format!("this session already has {MAX_TRACKS} tracks; delete some first"),
@@ -176,7 +179,7 @@ pub async fn create_track(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let e = super::handlers::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &id).await?;
     let Some(reference) = e.reference.clone() else {
         return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
     };
@@ -198,7 +201,7 @@ pub async fn create_track(
         }
         err
     };
-    super::handlers::recharge(&state, &e).map_err(forget)?;
+    crate::service::routes::sessions::recharge(&state, &e).map_err(forget)?;
     let (st, key, t) = (state.clone(), id.clone(), track.clone());
     blocking(move || save(&st, &key, &t.id, &t.state.blocking_lock(), None))
         .await
@@ -217,7 +220,7 @@ pub async fn get_track(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let e = super::handlers::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &id).await?;
     if state.definitions.shared() {
         let (st, key, tk) = (state.clone(), id.clone(), track.clone());
         return match blocking(move || load(&st, &key, &tk)).await? {
@@ -235,10 +238,10 @@ pub async fn delete_track(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let e = super::handlers::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &id).await?;
     let removed = e.tracks.lock().ok().and_then(|mut g| g.remove(&track));
     if removed.is_some() {
-        let _ = super::handlers::recharge(&state, &e);
+        let _ = crate::service::routes::sessions::recharge(&state, &e);
     }
     let (st, key, tk) = (state.clone(), id.clone(), track.clone());
     let stored = blocking(move || {
@@ -255,7 +258,7 @@ pub async fn delete_track(
 }
 
 /// One tracked and deformed frame.
-struct TrackedFrame {
+pub(crate) struct TrackedFrame {
     index: usize,
     frame: RigFrame,
     points: Vec<[f64; 2]>,
@@ -263,7 +266,7 @@ struct TrackedFrame {
     confidence: Vec<f64>,
 }
 
-fn process(
+pub(crate) fn process(
     e: &SessionEntry,
     s: &mut TrackState,
     bytes: &[u8],
@@ -299,7 +302,7 @@ fn process(
 /// (its answer was lost, e.g. the replica died after storing the state):
 /// it runs again from the state before that batch, so frame numbers do not
 /// skip.
-fn advance(
+pub(crate) fn advance(
     st: &AppState,
     e: &SessionEntry,
     (id, track): (&str, &str),
@@ -341,7 +344,7 @@ fn advance(
     }
 }
 
-fn frame_json(t: &TrackedFrame) -> Value {
+pub(crate) fn frame_json(t: &TrackedFrame) -> Value {
     json!({"frame": t.index, "positions": t.frame.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status, "confidence": t.confidence})
 }
 
@@ -360,7 +363,7 @@ pub async fn post_track_frames(
     let output = negotiate::choose(accept.as_deref()).ok_or_else(not_acceptable)?;
     let ct = content_type(req.headers());
     let key = idempotency_key(req.headers())?;
-    let e = super::handlers::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &id).await?;
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, batch) = read_images(&ct, req, &state).await?;
     if batch && output == Output::Glb {
@@ -410,7 +413,7 @@ pub async fn post_track_frames(
 }
 
 /// Reads one image body, or a multipart batch of images in order.
-async fn read_images(
+pub(crate) async fn read_images(
     ct: &str,
     req: Request,
     state: &AppState,
@@ -451,129 +454,6 @@ async fn read_images(
     })
 }
 
-fn png_response(bytes: Vec<u8>) -> Response {
-    let mut r = bytes.into_response();
-    r.headers_mut()
-        .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/png"));
-    r
-}
-
-/// A query string as parsed by axum, or why not.
-type QueryResult<T> = Result<axum::extract::Query<T>, axum::extract::rejection::QueryRejection>;
-
-/// The parsed query, or a 400 problem naming what was wrong.
-fn query<T>(q: QueryResult<T>) -> Result<T, ApiError> {
-    q.map(|axum::extract::Query(v)| v)
-        .map_err(|err| ApiError::bad_request(format!("query string: {err}")))
-}
-
-/// Query of the sample clip routes: `?motion=head` turns the head.
-#[derive(Debug, Default, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SampleQuery {
-    /// `none` (default) or `head`.
-    #[serde(default)]
-    pub motion: crate::samples::ClipMotion,
-}
-
-fn sample_kind(name: &str) -> Result<crate::samples::SampleKind, ApiError> {
-    crate::samples::SampleKind::parse(name).ok_or_else(|| {
-        ApiError::not_found(format!(
-            "there is no built-in sample '{name}'; the samples are 'face' (the ICT-FaceKit face) and 'procedural'"
-        ))
-    })
-}
-
-async fn clip(
-    state: &AppState,
-    name: &str,
-    motion: crate::samples::ClipMotion,
-) -> Result<Arc<crate::samples::SampleClip>, ApiError> {
-    let kind = sample_kind(name)?;
-    let st = state.clone();
-    state.run_job(move || st.sample_clip(kind, motion)).await?
-}
-
-/// `GET /v1/samples/{sample}/reference.png`
-pub async fn sample_reference(
-    State(state): State<AppState>,
-    Path(name): Path<String>,
-) -> Result<Response, ApiError> {
-    let kind = sample_kind(&name)?;
-    let st = state.clone();
-    let png = state
-        .run_job(move || -> Result<Vec<u8>, ApiError> {
-            let face = st.sample(kind)?;
-            Ok(crate::samples::png(&face.render(&face.mesh.positions)))
-        })
-        .await??;
-    Ok(png_response(png))
-}
-
-/// `GET /v1/samples/{sample}/frames/{n}.png`
-pub async fn sample_frame(
-    State(state): State<AppState>,
-    Path((name, file)): Path<(String, String)>,
-    q: QueryResult<SampleQuery>,
-) -> Result<Response, ApiError> {
-    let q = query(q)?;
-    let n: usize = file
-        .strip_suffix(".png")
-        .and_then(|n| n.parse().ok())
-        .filter(|&n| n < crate::samples::CLIP_FRAMES)
-        .ok_or_else(|| {
-            ApiError::not_found(format!(
-                "frame '{file}' does not exist; the clip has frames 0.png to {}.png",
-                crate::samples::CLIP_FRAMES - 1
-            ))
-        })?;
-    let c = clip(&state, &name, q.motion).await?;
-    let png = state
-        .run_job(move || c.frame_image(n).map(|i| crate::samples::png(&i)))
-        .await?
-        .ok_or_else(|| ApiError::not_found("no such frame"))?;
-    Ok(png_response(png))
-}
-
-/// `GET /v1/samples/{sample}/points`
-pub async fn sample_points(
-    State(state): State<AppState>,
-    Path(name): Path<String>,
-    q: QueryResult<SampleQuery>,
-) -> Result<Response, ApiError> {
-    let q = query(q)?;
-    let c = clip(&state, &name, q.motion).await?;
-    Ok(axum::Json(json!({
-        "sample": c.face.kind.name(),
-        "motion": match c.motion {
-            crate::samples::ClipMotion::None => "none",
-            crate::samples::ClipMotion::Head => "head",
-        },
-        "vertices": c.face.mesh.positions.len(),
-        "fps": 25,
-        "frames": crate::samples::CLIP_FRAMES,
-        "width": c.face.camera.width,
-        "height": c.face.camera.height,
-        "feature_names": crate::samples::FEATURE_NAMES,
-        "features": c.face.features,
-        "reference_points": c.face.reference_points,
-        "points": c.points,
-    }))
-    .into_response())
-}
-
-/// Clip options of a track animation (query string).
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AnimationQuery {
-    /// Frames per second (default 25).
-    pub fps: Option<f64>,
-    /// `basis` (default) or `frames`.
-    pub encoding: Option<crate::output::animation::Encoding>,
-    /// Basis tolerance, fraction of the diagonal (default 1e-4).
-    pub tolerance: Option<f64>,
-}
-
 /// `POST /v1/sessions/{id}/tracks/{track}/animation`: a multipart body of
 /// frame images (or one image), tracked in order, returned as one clip
 /// (animated GLB by default).
@@ -603,7 +483,7 @@ pub async fn post_track_animation(
     }
     let ct = content_type(req.headers());
     let key = idempotency_key(req.headers())?;
-    let e = super::handlers::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &id).await?;
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, _) = read_images(&ct, req, &state).await?;
     let limit = state.config.max_animation_frames;
@@ -615,7 +495,7 @@ pub async fn post_track_animation(
         .at("frames"));
     }
     let max_out = state.config.max_output_bytes;
-    super::handlers::check_clip_size(
+    crate::service::routes::animations::check_clip_size(
         images.len(),
         e.session().rest_positions().len(),
         output,
@@ -630,7 +510,7 @@ pub async fn post_track_animation(
                 .into_iter()
                 .map(|d| d.frame)
                 .collect();
-            super::handlers::clip_response(
+            crate::service::routes::animations::clip_response(
                 &e,
                 frames,
                 output,

@@ -15,7 +15,7 @@
 //! They run on a small runtime of the store's own, so they work from any
 //! thread, async or not.
 
-use super::persist::{DefinitionStore, PersistError};
+use super::{DefinitionStore, PersistError};
 use object_store::aws::AmazonS3Builder;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt as _, PutPayload};

@@ -1,0 +1,237 @@
+//! `POST /v1/sessions/{id}/animations`: a whole clip as one answer.
+
+use crate::engine::pipeline::RigFrame;
+use crate::service::AppState;
+use crate::service::error::ApiError;
+use crate::service::frame_json::{FrameRequest, stats_json, to_input};
+use crate::service::http::{glb_response, json_body, not_acceptable, positions_f32_le};
+use crate::service::negotiate::{self, Output};
+use crate::service::routes::sessions::session;
+use crate::service::store::SessionEntry;
+use axum::body::Bytes;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, header};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+/// A whole clip.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnimationRequest {
+    /// Frames per second of the clip (default 25).
+    #[serde(default)]
+    pub fps: Option<f64>,
+    /// The frames, each as `/frames` takes it.
+    pub frames: Vec<FrameRequest>,
+    /// `basis` (default) or `frames`.
+    #[serde(default)]
+    pub encoding: crate::output::animation::Encoding,
+    /// Largest vertex error of the basis encoding, as a fraction of the
+    /// bounding-box diagonal (default 1e-4).
+    #[serde(default)]
+    pub tolerance: Option<f64>,
+    /// Exaggeration for frames that give none (default 1).
+    #[serde(default)]
+    pub exaggeration: Option<f64>,
+}
+
+/// `POST /v1/sessions/{id}/animations`
+pub async fn post_animation(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<Response, ApiError> {
+    let output = negotiate::choose_from(
+        headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()),
+        &negotiate::OFFERED_GLB_FIRST,
+    )
+    .ok_or_else(not_acceptable)?;
+    let req: AnimationRequest = json_body(&headers, body)?;
+    let e = session(&state, &id).await?;
+    let fps = req.fps.unwrap_or(25.0);
+    if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
+        return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
+    }
+    let limit = state.config.max_animation_frames;
+    if req.frames.len() > limit {
+        return Err(ApiError::too_large(format!(
+            "frames has {} entries, more than the limit of {limit} per request",
+            req.frames.len()
+        ))
+        .at("frames"));
+    }
+    if req.frames.is_empty() {
+        return Err(ApiError::invalid("frames is empty").at("frames"));
+    }
+    let tol = req.tolerance.unwrap_or(1e-4);
+    if !(tol.is_finite() && tol > 0.0 && tol <= 0.1) {
+        return Err(ApiError::invalid(format!(
+            "tolerance = {tol} must be in (0, 0.1] (a fraction of the bounding-box diagonal)"
+        ))
+        .at("tolerance"));
+    }
+    let n = e.session().rest_positions().len();
+    let max_out = state.config.max_output_bytes;
+    check_clip_size(req.frames.len(), n, output, max_out)?;
+    let mut inputs = Vec::with_capacity(req.frames.len());
+    for (k, f) in req.frames.iter().enumerate() {
+        inputs.push(
+            to_input(&e.rig, f, req.exaggeration).map_err(|err| ApiError {
+                detail: format!("frames[{k}]: {}", err.detail),
+                ..err
+            })?,
+        );
+    }
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let st = state.clone();
+    state
+        .run_job(move || -> Result<Response, ApiError> {
+            let frames = crate::engine::pipeline::solve_clip(&e.rig, &inputs, threads).map_err(
+                |(k, err)| {
+                    let err = ApiError::from(err);
+                    ApiError {
+                        detail: format!("frames[{k}]: {}", err.detail),
+                        ..err
+                    }
+                },
+            )?;
+            for f in &frames {
+                st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
+                st.metrics
+                    .iterations
+                    .observe(f.frame.stats.iterations as f64);
+            }
+            clip_response(&e, frames, output, req.encoding, tol, fps, max_out)
+        })
+        .await?
+}
+
+/// Refuses, before any solve, a clip whose solved positions (f64, 24 bytes
+/// a vertex a frame, the encoders' working set) or whose encoded answer
+/// (JSON about 72 bytes a vertex a frame, binary 12) would pass the output
+/// limit. A GLB's encoded size is checked again after encoding.
+///
+/// # Errors
+/// 413 naming `frames`.
+pub(crate) fn check_clip_size(
+    frames: usize,
+    n: usize,
+    output: Output,
+    max_out: usize,
+) -> Result<(), ApiError> {
+    let per = match output {
+        Output::Json => 72,
+        Output::Binary => 12,
+        Output::Glb => 0,
+    };
+    let working = frames.saturating_mul(n).saturating_mul(24);
+    let encoded = frames.saturating_mul(n).saturating_mul(per);
+    let need = working.max(encoded);
+    if need > max_out {
+        return Err(ApiError::too_large(format!(
+            "{frames} frames of {n} vertices need about {need} bytes (solved positions and the encoded answer), more than the output limit of {max_out} bytes; send fewer frames per request"
+        ))
+        .at("frames"));
+    }
+    Ok(())
+}
+
+/// Encodes a solved clip by `output`: JSON frames, concatenated binary
+/// buffers, or one animated GLB (`encoding`, basis `tolerance` as a fraction
+/// of the diagonal; the head pose as the root node's rotation and
+/// translation channels), bounded by `max_out` bytes.
+///
+/// # Errors
+/// 413 when the GLB is over `max_out`.
+pub(crate) fn clip_response(
+    e: &SessionEntry,
+    frames: Vec<RigFrame>,
+    output: Output,
+    encoding: crate::output::animation::Encoding,
+    tol: f64,
+    fps: f64,
+    max_out: usize,
+) -> Result<Response, ApiError> {
+    let count = frames.len();
+    let n = e.session().rest_positions().len();
+    Ok(match output {
+        Output::Json => {
+            let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
+            axum::Json(json!({"fps": fps, "frames": list})).into_response()
+        }
+        Output::Binary => {
+            let mut bytes = Vec::with_capacity(count * n * 12);
+            for f in &frames {
+                bytes.extend(positions_f32_le(&f.frame.positions));
+            }
+            let mut r = bytes.into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert("x-frame-count", HeaderValue::from(count));
+            h.insert("x-vertex-count", HeaderValue::from(n));
+            r
+        }
+        Output::Glb => {
+            let poses: Option<Vec<crate::engine::pipeline::HeadPose>> = frames
+                .iter()
+                .map(|f| f.head_pose)
+                .collect::<Option<Vec<_>>>();
+            let positions: Vec<Vec<[f64; 3]>> =
+                frames.into_iter().map(|f| f.frame.positions).collect();
+            let rest = e.session().rest_positions();
+            let morph = match encoding {
+                crate::output::animation::Encoding::Frames => {
+                    crate::output::animation::MorphSet::frames(
+                        rest,
+                        &positions,
+                        0.01 * tol * e.session().summary().diagonal,
+                    )
+                }
+                crate::output::animation::Encoding::Basis => {
+                    crate::output::animation::MorphSet::basis(
+                        rest,
+                        &positions,
+                        tol * e.session().summary().diagonal,
+                    )
+                }
+            };
+            let glb = crate::output::gltf::animated_glb(
+                e.gltf.as_ref(),
+                &e.mesh,
+                rest,
+                &morph,
+                fps,
+                poses.as_deref(),
+            )
+            .map_err(ApiError::internal)?;
+            if glb.len() > max_out {
+                return Err(ApiError::too_large(format!(
+                    "the animation GLB would be {} bytes, more than the output limit of {max_out} bytes; use encoding basis or fewer frames",
+                    glb.len()
+                )));
+            }
+            let mut r = glb_response(glb);
+            let h = r.headers_mut();
+            h.insert("x-frame-count", HeaderValue::from(count));
+            h.insert("x-morph-targets", HeaderValue::from(morph.targets.len()));
+            h.insert(
+                "x-encoding",
+                HeaderValue::from_static(match encoding {
+                    crate::output::animation::Encoding::Frames => "frames",
+                    crate::output::animation::Encoding::Basis => "basis",
+                }),
+            );
+            if let Ok(v) = HeaderValue::from_str(&format!("{:e}", morph.max_error)) {
+                h.insert("x-max-error", v);
+            }
+            r
+        }
+    })
+}

@@ -1,0 +1,73 @@
+//! `POST /v1/sessions/{id}/frames`: one frame in, one frame out.
+
+use crate::engine::pipeline::RigFrame;
+use crate::service::AppState;
+use crate::service::error::ApiError;
+use crate::service::frame_json::{FrameRequest, stats_headers, stats_json, to_input};
+use crate::service::http::{glb_for, glb_response, json_body, not_acceptable, positions_f32_le};
+use crate::service::negotiate::{self, Output};
+use crate::service::routes::sessions::{recharge, session};
+use crate::service::store::SessionEntry;
+use axum::body::Bytes;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, header};
+use axum::response::{IntoResponse, Response};
+use serde_json::json;
+
+/// One solved frame in the negotiated format.
+pub(crate) fn frame_response(
+    e: &SessionEntry,
+    f: &RigFrame,
+    output: Output,
+) -> Result<Response, ApiError> {
+    Ok(match output {
+        Output::Json => {
+            let flat: Vec<f64> = f.frame.positions.iter().flatten().copied().collect();
+            axum::Json(json!({"positions": flat, "stats": stats_json(f)})).into_response()
+        }
+        Output::Binary => {
+            let mut r = positions_f32_le(&f.frame.positions).into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert("x-vertex-count", HeaderValue::from(f.frame.positions.len()));
+            stats_headers(h, f);
+            r
+        }
+        Output::Glb => {
+            let mut r = glb_response(glb_for(e, &f.frame.positions, f.head_pose.as_ref())?);
+            stats_headers(r.headers_mut(), f);
+            r
+        }
+    })
+}
+
+/// `POST /v1/sessions/{id}/frames`
+pub async fn post_frame(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<Response, ApiError> {
+    let output = negotiate::choose(headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()))
+        .ok_or_else(not_acceptable)?;
+    let req: FrameRequest = json_body(&headers, body)?;
+    let e = session(&state, &id).await?;
+    let input = to_input(&e.rig, &req, None)?;
+    let st = state.clone();
+    let resp = state
+        .run_job(move || -> Result<Response, ApiError> {
+            let f = e.rig.frame_pooled(&input, req.stream.as_deref())?;
+            st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
+            st.metrics
+                .iterations
+                .observe(f.frame.stats.iterations as f64);
+            let r = frame_response(&e, &f, output);
+            let _ = recharge(&st, &e);
+            r
+        })
+        .await??;
+    Ok(resp)
+}

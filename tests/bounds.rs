@@ -1,0 +1,113 @@
+//! Input far beyond the image or the face is a 422 naming the field; a
+//! detail stays short whatever the number; a wrongly shaped value names
+//! where it is.
+
+mod common;
+
+use common::{small, start};
+use serde_json::{Value, json};
+
+fn zeros(n: usize) -> Vec<[f64; 2]> {
+    vec![[0.0, 0.0]; n]
+}
+
+async fn problem(r: reqwest::Response) -> (u16, Value) {
+    let status = r.status().as_u16();
+    let ct = r
+        .headers()
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    assert_eq!(ct, "application/problem+json", "status {status}");
+    (status, r.json().await.unwrap())
+}
+
+#[tokio::test]
+async fn values_beyond_the_image_or_the_face_are_refused_by_name() {
+    let server = start(small()).await;
+    let id = server.sample().await;
+    let mut d = zeros(16);
+    d[3] = [0.0, 1e6];
+    let (status, body) = problem(
+        server
+            .frame(&id, "application/json", json!({ "displacements": d }))
+            .await,
+    )
+    .await;
+    assert_eq!(status, 422, "{body}");
+    assert!(
+        body["detail"]
+            .as_str()
+            .unwrap()
+            .starts_with("displacements[3]"),
+        "{body}"
+    );
+    assert_eq!(body["pointer"], "displacements[3]", "{body}");
+
+    let mut d3 = vec![[0.0f64; 3]; 16];
+    d3[15] = [0.0, 0.0, 1e300];
+    let (status, body) = problem(
+        server
+            .frame(&id, "application/json", json!({ "displacements_3d": d3 }))
+            .await,
+    )
+    .await;
+    assert_eq!(status, 422, "{body}");
+    assert!(
+        body["detail"]
+            .as_str()
+            .unwrap()
+            .contains("displacements_3d[15]"),
+        "{body}"
+    );
+
+    // a reasonable frame still answers
+    let ok = server
+        .frame(
+            &id,
+            "application/json",
+            json!({ "displacements": zeros(16) }),
+        )
+        .await;
+    assert_eq!(ok.status().as_u16(), 200);
+}
+
+#[tokio::test]
+async fn a_huge_exaggeration_gets_a_short_detail() {
+    let server = start(small()).await;
+    let id = server.sample().await;
+    let (status, body) = problem(
+        server
+            .frame(
+                &id,
+                "application/json",
+                json!({ "displacements": zeros(16), "exaggeration": 1e308 }),
+            )
+            .await,
+    )
+    .await;
+    assert_eq!(status, 422);
+    let detail = body["detail"].as_str().unwrap();
+    assert!(detail.len() < 120, "{detail}");
+    assert!(detail.contains("exaggeration"), "{detail}");
+}
+
+#[tokio::test]
+async fn a_three_number_pair_names_its_field() {
+    let server = start(small()).await;
+    let id = server.sample().await;
+    let mut points: Vec<Vec<f64>> = vec![vec![0.0, 0.0]; 16];
+    points[5] = vec![1.0, 2.0, 3.0];
+    let (status, body) = problem(
+        server
+            .frame(&id, "application/json", json!({ "points": points }))
+            .await,
+    )
+    .await;
+    assert!(status == 400 || status == 422, "{status} {body}");
+    assert!(
+        body["detail"].as_str().unwrap().contains("points[5]"),
+        "{body}"
+    );
+}
