@@ -34,17 +34,30 @@ fn the_module_map_matches_the_tree() {
         .collect();
     let missing: Vec<_> = tree.difference(&named).collect();
     let stale: Vec<_> = named.difference(&tree).collect();
-    assert!(missing.is_empty(), "docs/architecture.md does not name {missing:?}");
-    assert!(stale.is_empty(), "docs/architecture.md names files that are gone: {stale:?}");
+    assert!(
+        missing.is_empty(),
+        "docs/architecture.md does not name {missing:?}"
+    );
+    assert!(
+        stale.is_empty(),
+        "docs/architecture.md names files that are gone: {stale:?}"
+    );
     // every folder is a layer the map's list names
     for dir in ["engine", "track", "output", "samples", "service", "tools"] {
-        assert!(map.contains(&format!("**`{dir}/`**")), "the layer list does not name {dir}/");
+        assert!(
+            map.contains(&format!("**`{dir}/`**")),
+            "the layer list does not name {dir}/"
+        );
     }
 }
 
 #[test]
 fn the_library_root_points_at_the_map_instead_of_repeating_it() {
-    let lib = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("src/lib.rs")).unwrap();
+    let lib =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("src/lib.rs")).unwrap();
     assert!(lib.contains("docs/architecture.md"));
-    assert!(lib.lines().count() < 40, "src/lib.rs should hold the layers only");
+    assert!(
+        lib.lines().count() < 40,
+        "src/lib.rs should hold the layers only"
+    );
 }

@@ -55,21 +55,8 @@ pub struct FrameRequest {
 /// # Errors
 /// 422 naming `field`.
 pub fn parse_smoothing(v: &Value, field: &str) -> Result<Option<OneEuro>, ApiError> {
-    match v {
-        Value::Bool(false) | Value::Null => Ok(None),
-        Value::Bool(true) => Ok(Some(OneEuro::default())),
-        Value::Object(_) => {
-            let s: OneEuro = serde_json::from_value(v.clone())
-                .map_err(|e| ApiError::invalid(format!("{field}: {e}")).at(field.to_string()))?;
-            s.validate()
-                .map_err(|e| ApiError::invalid(format!("{field}: {e}")).at(field.to_string()))?;
-            Ok(Some(s))
-        }
-        _ => Err(ApiError::invalid(format!(
-            "{field} must be an object {{\"min_cutoff\", \"beta\", \"d_cutoff\", \"rate\"}}, true or false"
-        ))
-        .at(field.to_string())),
-    }
+    crate::service::spec::smoothing_from(v, field)
+        .map_err(|e| ApiError::invalid(e).at(field.to_string()))
 }
 
 /// The pipeline input of a frame request; `exaggeration` is the default

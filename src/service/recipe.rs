@@ -2,12 +2,17 @@
 //! plan on the async side, then built into a session on the job pool.
 
 use crate::engine::deform::Attachment;
+use crate::engine::mesh::gltf_in::GltfSource;
+use crate::engine::mesh::json::FlatMesh;
 use crate::engine::mesh::{self, Mesh, MeshFormat, MeshLimits};
 use crate::engine::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
 use crate::service::AppState;
-use crate::service::error::{ApiError, json_error, parse_json};
+use crate::service::error::{ApiError, parse_json};
 use crate::service::http::{body_error, content_type, decode_image};
-use crate::service::spec::{CreateRequest, LandmarkConfig, split_options, to_index_list};
+use crate::service::spec::{
+    AnchorsSpec, DEFAULT_IMPLAUSIBLE_FRACTION, LandmarkSpec, OptionsSpec, SessionSpec, point_ids,
+    vertex_ids,
+};
 use crate::service::store::SessionEntry;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Request};
@@ -20,21 +25,29 @@ use std::sync::{Arc, Mutex};
 pub(crate) struct Plan {
     pub(crate) mesh_bytes: Option<(Vec<u8>, Option<String>)>,
     pub(crate) image_bytes: Option<Vec<u8>>,
-    pub(crate) req: CreateRequest,
+    pub(crate) req: SessionSpec,
     /// The config JSON as sent (the body, or the multipart part), kept in
     /// the session's stored definition.
     pub(crate) config_raw: Vec<u8>,
 }
 
-/// The mesh, its glTF source, features, reference points and mouth corners.
-pub(crate) type Resolved = (
-    Mesh,
-    Option<mesh::gltf_in::GltfSource>,
-    Vec<usize>,
-    Option<Vec<[f64; 2]>>,
-    [usize; 2],
-);
+/// Where the session's mesh and handles come from: the mesh, its glTF
+/// source, the feature vertices, their reference points and the mouth
+/// corners (positions in `features`).
+pub(crate) struct Source {
+    mesh: Mesh,
+    gltf: Option<GltfSource>,
+    features: Vec<usize>,
+    reference: Option<Vec<[f64; 2]>>,
+    mouth: [usize; 2],
+}
 
+/// Builds the session `id` from `plan` (blocking: import, factorisation),
+/// stage by stage: the source, anchors, the reference image, the handles,
+/// the rig, the summary.
+///
+/// # Errors
+/// 4xx naming the field at fault.
 pub(crate) fn build(
     plan: Plan,
     limits: MeshLimits,
@@ -43,109 +56,180 @@ pub(crate) fn build(
     max_factor_bytes: usize,
 ) -> Result<SessionEntry, ApiError> {
     let t0 = std::time::Instant::now();
-    let req = plan.req;
-    let (mut options, projection, scale) = split_options(req.options)?;
+    let spec = plan.req;
+    let options = spec.options.clone().unwrap_or_default();
+    let mut deform = options.deform.clone();
     // refused after the symbolic analysis, before the numeric work, when
     // the factor cannot fit in the whole session budget
-    options.max_factor_bytes = Some(max_factor_bytes);
-    let (mesh, gltf, features, reference, mouth): Resolved = match (
-        plan.mesh_bytes,
-        req.mesh,
-        req.sample.as_deref(),
-    ) {
-        (None, None, Some(_)) => {
-            let face = sample
-                .clone()
-                .ok_or_else(|| ApiError::internal("sample missing"))?;
-            let features = match &req.features {
-                Some(f) => to_index_list(f),
-                None => face.features.clone(),
-            };
-            let reference = req.reference_points.clone().or_else(|| {
-                req.features
-                    .is_none()
-                    .then(|| face.reference_points.clone())
-            });
-            let mouth = req
-                .mouth_corners
-                .map(|m| m.map(|x| x as usize))
-                .unwrap_or(crate::samples::MOUTH_CORNERS);
-            (face.mesh.clone(), None, features, reference, mouth)
-        }
-        (mesh_bytes, flat, None) => {
-            let (mesh, gltf) = match (mesh_bytes, flat) {
-                (Some((bytes, ct)), None) => {
-                    let format = MeshFormat::detect(ct.as_deref(), &bytes);
-                    let imported = mesh::import(&bytes, format, &limits, req.gltf_mesh)?;
-                    (imported.mesh, imported.gltf)
-                }
-                (None, Some(flat)) => (flat.into_mesh(&limits)?, None),
-                (Some(_), Some(_)) => return Err(ApiError::invalid("give the mesh either as the multipart part 'mesh' or as the JSON field 'mesh', not both").at("mesh")),
-                (None, None) => return Err(ApiError::invalid("a mesh is required: the JSON field 'mesh', a multipart part 'mesh', or \"sample\": \"face\"").at("mesh")),
-            };
-            let features = to_index_list(req.features.as_deref().ok_or_else(|| {
-                ApiError::invalid(
-                    "features is required: the feature vertex indices, in upload order",
-                )
-                .at("features")
-            })?);
-            let mouth = req.mouth_corners.ok_or_else(|| {
-                ApiError::invalid(
-                    "mouth_corners is required: two positions in features (e.g. [12, 13])",
-                )
-                .at("mouth_corners")
-            })?;
-            (
-                mesh,
-                gltf,
-                features,
-                req.reference_points.clone(),
-                mouth.map(|x| usize::try_from(x).unwrap_or(usize::MAX)),
-            )
-        }
-        (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => {
-            return Err(
-                ApiError::invalid("give either a mesh or \"sample\", not both").at("sample"),
-            );
-        }
-    };
-    if features.is_empty() || features.len() > 1024 {
-        return Err(ApiError::invalid(format!(
-            "features has {} entries; between 1 and 1024 are accepted (the paper uses 16)",
-            features.len()
-        ))
-        .at("features"));
+    deform.max_factor_bytes = Some(max_factor_bytes);
+    let source = resolve_source(&spec, plan.mesh_bytes, sample.as_deref(), &limits)?;
+    let anchors = anchors(&spec, &source.mesh)?;
+    let reference_image = reference_image(&spec, plan.image_bytes, sample.as_deref())?;
+    let (handles, landmark_summary) = handles(&spec, &source)?;
+    if reference_image.is_some() && handles.reference.is_none() {
+        return Err(ApiError::invalid(
+            "reference_image needs reference_points (or landmarks.reference): the points' positions on it",
+        )
+        .at("reference_points"));
     }
-    let anchors = match &req.anchors {
-        None => Anchors::Auto,
-        Some(Value::String(a)) if a == "auto" => Anchors::Auto,
-        Some(Value::Array(list)) => {
+    let image_size = reference_image
+        .as_ref()
+        .map(|i| (i.width as u32, i.height as u32));
+    let config = rig_config(&spec, &options, image_size)?;
+    let rig = Rig::new(&source.mesh, &handles, &anchors, deform, config)?;
+    let reference_pyramid =
+        reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
+    let bytes = rig.session.summary().session_bytes
+        + source.mesh.positions.len() * 32
+        + source.mesh.triangles.len() * 12
+        + source
+            .gltf
+            .as_ref()
+            .map_or(0, |g| g.buffers.iter().map(Vec::len).sum::<usize>())
+        + reference_pyramid.as_ref().map_or(0, |p| p.bytes());
+    let summary = summary_json(SummaryParts {
+        id: &id,
+        sample: sample.as_ref().map(|f| f.kind.name()),
+        rig: &rig,
+        source: &source,
+        anchors: &anchors,
+        landmarks: landmark_summary,
+        session_bytes: bytes,
+        has_reference_points: handles.reference.is_some(),
+        has_reference_image: reference_pyramid.is_some(),
+        build_ms: t0.elapsed().as_secs_f64() * 1e3,
+    });
+    Ok(SessionEntry {
+        id,
+        rig,
+        mesh: source.mesh,
+        gltf: source.gltf,
+        summary,
+        bytes,
+        reference: reference_pyramid,
+        tracks: Mutex::new(std::collections::HashMap::new()),
+        extra_bytes: std::sync::atomic::AtomicUsize::new(0),
+        checked: Mutex::new(std::time::Instant::now()),
+    })
+}
+
+/// The mesh and features: a built-in sample's (any of its fields can be
+/// overridden), or an upload's (multipart part or JSON buffers, with
+/// `features` and `mouth_corners` required).
+fn resolve_source(
+    spec: &SessionSpec,
+    mesh_bytes: Option<(Vec<u8>, Option<String>)>,
+    sample: Option<&crate::samples::SampleFace>,
+    limits: &MeshLimits,
+) -> Result<Source, ApiError> {
+    match (mesh_bytes, &spec.mesh, spec.sample.as_deref()) {
+        (None, None, Some(_)) => {
+            let face = sample.ok_or_else(|| ApiError::internal("sample missing"))?;
+            sample_source(spec, face)
+        }
+        (mesh_bytes, flat, None) => upload_source(spec, mesh_bytes, flat.clone(), limits),
+        (Some(_), _, Some(_)) | (_, Some(_), Some(_)) => {
+            Err(ApiError::invalid("give either a mesh or \"sample\", not both").at("sample"))
+        }
+    }
+    .and_then(|s| {
+        if s.features.is_empty() || s.features.len() > 1024 {
+            return Err(ApiError::invalid(format!(
+                "features has {} entries; between 1 and 1024 are accepted (the paper uses 16)",
+                s.features.len()
+            ))
+            .at("features"));
+        }
+        Ok(s)
+    })
+}
+
+/// A built-in sample face, its features and reference points unless the
+/// spec gives its own.
+fn sample_source(
+    spec: &SessionSpec,
+    face: &crate::samples::SampleFace,
+) -> Result<Source, ApiError> {
+    let features = match &spec.features {
+        Some(f) => vertex_ids("features", f)?,
+        None => face.features.clone(),
+    };
+    let reference = spec.reference_points.clone().or_else(|| {
+        spec.features
+            .is_none()
+            .then(|| face.reference_points.clone())
+    });
+    let mouth = match spec.mouth_corners {
+        Some(m) => point_ids("mouth_corners", m)?,
+        None => crate::samples::MOUTH_CORNERS,
+    };
+    Ok(Source {
+        mesh: face.mesh.clone(),
+        gltf: None,
+        features,
+        reference,
+        mouth,
+    })
+}
+
+/// An uploaded mesh (OBJ, glTF, GLB or JSON buffers) and its features.
+fn upload_source(
+    spec: &SessionSpec,
+    mesh_bytes: Option<(Vec<u8>, Option<String>)>,
+    flat: Option<FlatMesh>,
+    limits: &MeshLimits,
+) -> Result<Source, ApiError> {
+    let (mesh, gltf) = match (mesh_bytes, flat) {
+        (Some((bytes, ct)), None) => {
+            let format = MeshFormat::detect(ct.as_deref(), &bytes);
+            let imported = mesh::import(&bytes, format, limits, spec.gltf_mesh)?;
+            (imported.mesh, imported.gltf)
+        }
+        (None, Some(flat)) => (flat.into_mesh(limits)?, None),
+        (Some(_), Some(_)) => return Err(ApiError::invalid("give the mesh either as the multipart part 'mesh' or as the JSON field 'mesh', not both").at("mesh")),
+        (None, None) => return Err(ApiError::invalid("a mesh is required: the JSON field 'mesh', a multipart part 'mesh', or \"sample\": \"face\"").at("mesh")),
+    };
+    let features = spec.features.as_deref().ok_or_else(|| {
+        ApiError::invalid("features is required: the feature vertex indices, in upload order")
+            .at("features")
+    })?;
+    let mouth = spec.mouth_corners.ok_or_else(|| {
+        ApiError::invalid("mouth_corners is required: two positions in features (e.g. [12, 13])")
+            .at("mouth_corners")
+    })?;
+    Ok(Source {
+        mesh,
+        gltf,
+        features: vertex_ids("features", features)?,
+        reference: spec.reference_points.clone(),
+        mouth: point_ids("mouth_corners", mouth)?,
+    })
+}
+
+/// The anchors: automatic, or a list no longer than the mesh.
+fn anchors(spec: &SessionSpec, mesh: &Mesh) -> Result<Anchors, ApiError> {
+    match &spec.anchors {
+        None | Some(AnchorsSpec::Auto) => Ok(Anchors::Auto),
+        Some(AnchorsSpec::List(list)) => {
             if list.len() > mesh.positions.len() {
                 return Err(ApiError::invalid(
                     "anchors has more entries than the mesh has vertices",
                 )
                 .at("anchors"));
             }
-            let mut out = Vec::with_capacity(list.len());
-            for (k, v) in list.iter().enumerate() {
-                let i = v.as_u64().ok_or_else(|| {
-                    ApiError::invalid(format!(
-                        "anchors[{k}] must be a vertex id (a non-negative integer)"
-                    ))
-                    .at(format!("anchors[{k}]"))
-                })?;
-                out.push(usize::try_from(i).unwrap_or(usize::MAX));
-            }
-            Anchors::List(out)
+            Ok(Anchors::List(vertex_ids("anchors", list)?))
         }
-        Some(_) => {
-            return Err(ApiError::invalid(
-                "anchors must be \"auto\" or a list of vertex ids ([] holds nothing)",
-            )
-            .at("anchors"));
-        }
-    };
-    let image_bytes = match (plan.image_bytes, &req.reference_image) {
+    }
+}
+
+/// The neutral video frame: a multipart part, base64 in the spec, or the
+/// sample's rendered reference when the sample keeps its own features.
+fn reference_image(
+    spec: &SessionSpec,
+    image_bytes: Option<Vec<u8>>,
+    sample: Option<&crate::samples::SampleFace>,
+) -> Result<Option<crate::track::GrayImage>, ApiError> {
+    let image_bytes = match (image_bytes, &spec.reference_image) {
         (Some(b), _) => Some(b),
         (None, Some(b64)) => {
             use base64::Engine as _;
@@ -160,48 +244,51 @@ pub(crate) fn build(
         }
         (None, None) => None,
     };
-    let reference_image = match (image_bytes, &sample) {
+    Ok(match (image_bytes, sample) {
         (Some(b), _) => Some(decode_image(&b, "reference_image")?),
         (None, Some(face))
-            if req.sample.is_some() && req.features.is_none() && req.landmarks.is_none() =>
+            if spec.sample.is_some() && spec.features.is_none() && spec.landmarks.is_none() =>
         {
             let img = face.render(&face.mesh.positions);
             Some(crate::track::GrayImage::from_rgb(&img))
         }
         _ => None,
-    };
-    let image_size = reference_image
-        .as_ref()
-        .map(|i| (i.width as u32, i.height as u32));
-    // the handles: the features, or a landmark scheme's points
-    let (handles, landmark_summary) = match &req.landmarks {
-        None => (
+    })
+}
+
+/// The handles: the features, or a landmark scheme's points; with the
+/// summary's `landmarks` object.
+fn handles(spec: &SessionSpec, source: &Source) -> Result<(HandleSpec, Value), ApiError> {
+    match &spec.landmarks {
+        None => Ok((
             HandleSpec {
                 field: "features",
-                attachments: features
+                attachments: source
+                    .features
                     .iter()
                     .map(|&v| Some(Attachment::Vertex(v)))
                     .collect(),
-                reference: reference
+                reference: source
+                    .reference
                     .as_ref()
                     .map(|r| r.iter().map(|p| Some(p.to_vec())).collect()),
-                mouth_corners: mouth,
+                mouth_corners: source.mouth,
             },
             Value::Null,
-        ),
-        Some(lm) => landmark_handles(lm, &mesh, &features)?,
-    };
-    if reference_image.is_some() && handles.reference.is_none() {
-        return Err(ApiError::invalid(
-            "reference_image needs reference_points (or landmarks.reference): the points' positions on it",
-        )
-        .at("reference_points"));
+        )),
+        Some(lm) => landmark_handles(lm, &source.mesh, &source.features),
     }
-    let smoothing = match &req.smoothing {
-        None => None,
-        Some(v) => crate::service::frame_json::parse_smoothing(v, "smoothing")?,
-    };
-    let implausible_fraction = req.implausible_fraction.unwrap_or(0.25);
+}
+
+/// The rig's settings from the spec.
+fn rig_config(
+    spec: &SessionSpec,
+    options: &OptionsSpec,
+    image_size: Option<(u32, u32)>,
+) -> Result<RigConfig, ApiError> {
+    let implausible_fraction = spec
+        .implausible_fraction
+        .unwrap_or(DEFAULT_IMPLAUSIBLE_FRACTION);
     if !(implausible_fraction.is_finite()
         && implausible_fraction > 0.0
         && implausible_fraction <= 10.0)
@@ -211,31 +298,38 @@ pub(crate) fn build(
         ))
         .at("implausible_fraction"));
     }
-    let config = RigConfig {
-        head_pose: req.head_pose.unwrap_or_default(),
-        head_pose_explicit: req.head_pose.is_some(),
-        camera: req.camera,
+    Ok(RigConfig {
+        head_pose: spec.head_pose.unwrap_or_default(),
+        head_pose_explicit: spec.head_pose.is_some(),
+        camera: spec.camera,
         image_size,
-        smoothing,
+        smoothing: spec.smoothing.and_then(|s| s.0),
         implausible_fraction,
-        projection,
-        scale,
-    };
-    let rig = Rig::new(&mesh, &handles, &anchors, options, config)?;
-    let reference_pyramid =
-        reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
-    let s = rig.session.summary();
-    let bytes = s.session_bytes
-        + mesh.positions.len() * 32
-        + mesh.triangles.len() * 12
-        + gltf
-            .as_ref()
-            .map(|g: &mesh::gltf_in::GltfSource| g.buffers.iter().map(Vec::len).sum::<usize>())
-            .unwrap_or(0)
-        + reference_pyramid.as_ref().map_or(0, |p| p.bytes());
-    let summary = json!({
-        "id": id,
-        "sample": sample.as_ref().map(|f| f.kind.name()),
+        projection: options.projection,
+        scale: options.scale,
+    })
+}
+
+/// What the summary is made of.
+struct SummaryParts<'a> {
+    id: &'a str,
+    sample: Option<&'static str>,
+    rig: &'a Rig,
+    source: &'a Source,
+    anchors: &'a Anchors,
+    landmarks: Value,
+    session_bytes: usize,
+    has_reference_points: bool,
+    has_reference_image: bool,
+    build_ms: f64,
+}
+
+/// The session's summary, as `GET /v1/sessions/{id}` answers it.
+fn summary_json(p: SummaryParts<'_>) -> Value {
+    let s = p.rig.session.summary();
+    json!({
+        "id": p.id,
+        "sample": p.sample,
         "uploaded_vertices": s.uploaded_vertices,
         "welded_vertices": s.welded_vertices,
         "solve_vertices": s.solve_vertices,
@@ -243,46 +337,34 @@ pub(crate) fn build(
         "components": s.components,
         "held_components": s.held_components,
         "features": s.features,
-        "points": rig.point_count(),
-        "feature_vertices": features,
-        "mouth_corners": mouth,
-        "reference_points": reference,
+        "points": p.rig.point_count(),
+        "feature_vertices": p.source.features,
+        "mouth_corners": p.source.mouth,
+        "reference_points": p.source.reference,
         "anchors": s.anchors,
-        "anchors_mode": if matches!(anchors, Anchors::Auto) { "auto" } else { "list" },
-        "head_pose": if rig.removes_head_pose() { "remove" } else { "ignore" },
-        "landmarks": landmark_summary,
+        "anchors_mode": if matches!(p.anchors, Anchors::Auto) { "auto" } else { "list" },
+        "head_pose": if p.rig.removes_head_pose() { "remove" } else { "ignore" },
+        "landmarks": p.landmarks,
         "factor_nnz": s.factor_nnz,
         "factor_bytes": s.factor_bytes,
-        "session_bytes": bytes,
+        "session_bytes": p.session_bytes,
         "degenerate_triangles": s.degenerate_triangles,
         "collapsed_triangles": s.collapsed_triangles,
         "boundary_edges": s.boundary_edges,
         "nonmanifold_edges": s.nonmanifold_edges,
         "tolerance": s.tolerance,
         "contraction_rate": s.contraction_rate,
-        "source_format": if gltf.is_some() { "gltf" } else { "mesh" },
-        "has_reference_points": handles.reference.is_some(),
-        "has_reference_image": reference_pyramid.is_some(),
-        "build_ms": t0.elapsed().as_secs_f64() * 1e3,
+        "source_format": if p.source.gltf.is_some() { "gltf" } else { "mesh" },
+        "has_reference_points": p.has_reference_points,
+        "has_reference_image": p.has_reference_image,
+        "build_ms": p.build_ms,
         "timings": s.timings,
-    });
-    Ok(SessionEntry {
-        id,
-        rig,
-        mesh,
-        gltf,
-        summary,
-        bytes,
-        reference: reference_pyramid,
-        tracks: Mutex::new(std::collections::HashMap::new()),
-        extra_bytes: std::sync::atomic::AtomicUsize::new(0),
-        checked: Mutex::new(std::time::Instant::now()),
     })
 }
 
 /// The handles of a landmark scheme and the summary's `landmarks` object.
 pub(crate) fn landmark_handles(
-    lm: &LandmarkConfig,
+    lm: &LandmarkSpec,
     mesh: &Mesh,
     features: &[usize],
 ) -> Result<(HandleSpec, Value), ApiError> {
@@ -329,10 +411,15 @@ pub(crate) fn landmark_handles(
                 ))
                 .at("landmarks.vertices"));
             }
-            let mut a: Vec<Option<Attachment>> = v
-                .iter()
-                .map(|x| x.map(|i| Attachment::Vertex(usize::try_from(i).unwrap_or(usize::MAX))))
-                .collect();
+            let mut a: Vec<Option<Attachment>> = Vec::with_capacity(count);
+            for (k, x) in v.iter().enumerate() {
+                a.push(match x {
+                    None => None,
+                    Some(i) => Some(Attachment::Vertex(
+                        vertex_ids(&format!("landmarks.vertices[{k}]"), &[*i])?[0],
+                    )),
+                });
+            }
             a.resize(count, None);
             for (i, x) in a.iter_mut().enumerate() {
                 if lm.scheme.ignored(i) {
@@ -366,7 +453,7 @@ pub(crate) fn landmark_handles(
         }
     }
     let mouth = match (lm.mouth_corners, lm.scheme.mouth_corners()) {
-        (Some(m), _) => m.map(|x| usize::try_from(x).unwrap_or(usize::MAX)),
+        (Some(m), _) => point_ids("landmarks.mouth_corners", m)?,
         (None, Some(m)) => m,
         (None, None) => {
             return Err(ApiError::invalid(
@@ -410,7 +497,7 @@ pub(crate) fn landmark_handles(
 pub(crate) async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {
     let mut mesh_bytes = None;
     let mut image_bytes = None;
-    let mut config: Option<CreateRequest> = None;
+    let mut config: Option<SessionSpec> = None;
     let mut config_raw = Vec::new();
     while let Some(field) = mp.next_field().await.map_err(|e| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
@@ -435,10 +522,7 @@ pub(crate) async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> 
             }
             "reference_image" => image_bytes = Some(data.to_vec()),
             "config" => {
-                config = Some(
-                    serde_json::from_slice(&data)
-                        .map_err(|e| json_error("config", &e).at("config"))?,
-                );
+                config = Some(parse_json("config", &data)?);
                 config_raw = data.to_vec();
             }
             other => {
@@ -466,7 +550,7 @@ pub(crate) async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> 
 /// Which built-in sample a create asks for, with the procedural face's
 /// vertex count when it differs from the configured one.
 pub(crate) fn sample_request(
-    req: &CreateRequest,
+    req: &SessionSpec,
     limits: &MeshLimits,
 ) -> Result<Option<(crate::samples::SampleKind, Option<usize>)>, ApiError> {
     use crate::samples::SampleKind;
@@ -492,7 +576,13 @@ pub(crate) fn sample_request(
         )
         .at("vertices")),
         (SampleKind::Procedural, Some(n)) => {
-            let n = usize::try_from(n).unwrap_or(usize::MAX);
+            let Ok(n) = usize::try_from(n) else {
+                return Err(ApiError::too_large(format!(
+                    "vertices = {n} is over this server's limit of {} vertices",
+                    limits.max_vertices
+                ))
+                .at("vertices"));
+            };
             if n < 500 {
                 return Err(ApiError::invalid(format!(
                     "vertices = {n}: the procedural face needs at least 500"
@@ -518,7 +608,7 @@ pub(crate) async fn read_create(state: &AppState, req: Request) -> Result<Plan, 
     match ct.as_str() {
         "application/json" => {
             let body = Bytes::from_request(req, state).await.map_err(body_error)?;
-            let r: CreateRequest = parse_json("request body", &body)?;
+            let r: SessionSpec = parse_json("request body", &body)?;
             Ok(Plan {
                 mesh_bytes: None,
                 image_bytes: None,

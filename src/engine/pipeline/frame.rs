@@ -75,7 +75,7 @@ impl Rig {
             pose_held: false,
         };
         let mut head_pose = None;
-        let per_handle = |i: usize| self.point_of_handle[i];
+        let per_handle = |i: usize| self.point_of_handle[i].get();
         let mut d: Vec<[f64; 3]> = match (&m, &self.neutral) {
             (Measurement::Displacements3d(v), _) => (0..h).map(|i| v[per_handle(i)]).collect(),
             (Measurement::Displacements2d(v), _) => {
@@ -122,7 +122,7 @@ impl Rig {
         };
         for (k, p) in present.iter().enumerate() {
             if !p {
-                quality.missing.push(self.point_of_handle[k]);
+                quality.missing.push(self.point_of_handle[k].get());
                 d[k] = [0.0; 3];
             }
         }
@@ -243,14 +243,14 @@ impl Rig {
         let outliers = |robust: &[f64], present: &[bool]| -> Vec<usize> {
             (0..h)
                 .filter(|&k| present[k] && robust[k] < 0.3)
-                .map(|k| self.point_of_handle[k])
+                .map(|k| self.point_of_handle[k].get())
                 .collect()
         };
         match (m, &neutral.model3) {
             (Measurement::Points3d(p), Some((model3, pose3))) => {
                 let pts: Vec<[f64; 3]> = (0..h)
                     .map(|k| {
-                        let q = p[self.point_of_handle[k]];
+                        let q = p[self.point_of_handle[k].get()];
                         present[k] = q.is_some();
                         q.unwrap_or([0.0; 3])
                     })
@@ -284,9 +284,9 @@ impl Rig {
                 let pts: Vec<[f64; 2]> = (0..h)
                     .map(|k| {
                         let q = match m {
-                            Measurement::Points2d(p) => p[self.point_of_handle[k]],
+                            Measurement::Points2d(p) => p[self.point_of_handle[k].get()],
                             Measurement::Points3d(p) => {
-                                p[self.point_of_handle[k]].map(|q| [q[0], q[1]])
+                                p[self.point_of_handle[k].get()].map(|q| [q[0], q[1]])
                             }
                             _ => None,
                         };

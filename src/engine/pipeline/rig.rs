@@ -6,6 +6,7 @@ use super::{Anchors, HandleSpec, HeadPoseMode, RigConfig, RigError, input};
 use crate::engine::deform::anchors::{AUTO_ANCHOR_FACTOR, auto_anchors};
 use crate::engine::deform::{Attachment, DeformError, DeformOptions, DeformationSession};
 use crate::engine::geom::norm;
+use crate::engine::index::{HandleId, PointId};
 use crate::engine::mesh::Mesh;
 use crate::engine::pose::{self, FitSettings, Pose, PoseKind, Projection};
 use crate::engine::transfer::Transfer;
@@ -29,9 +30,9 @@ pub struct Rig {
     /// The factored deformation system.
     pub session: DeformationSession,
     /// Per input point: the handle it drives.
-    pub(super) handle_of_point: Vec<Option<usize>>,
+    pub(super) handle_of_point: Vec<Option<HandleId>>,
     /// Per handle: its input point.
-    pub(super) point_of_handle: Vec<usize>,
+    pub(super) point_of_handle: Vec<PointId>,
     /// Per handle: rest position, mesh units (kept for the paper's path).
     #[allow(dead_code)]
     pub(super) model: Vec<[f64; 3]>,
@@ -57,8 +58,8 @@ pub struct Rig {
 }
 
 impl Rig {
-    /// Builds the rig: resolves anchors, factors the session, fits the
-    /// neutral frame.
+    /// Builds the rig: maps points to handles, resolves anchors, factors
+    /// the session, sets up the pose model and fits the neutral frame.
     ///
     /// # Errors
     /// [`RigError`] naming the field at fault.
@@ -69,115 +70,20 @@ impl Rig {
         options: DeformOptions,
         config: RigConfig,
     ) -> Result<Rig, RigError> {
-        let n_points = handles.attachments.len();
-        let mut handle_of_point = vec![None; n_points];
-        let mut point_of_handle = Vec::new();
-        let mut atts = Vec::new();
-        for (i, a) in handles.attachments.iter().enumerate() {
-            if let Some(a) = a {
-                handle_of_point[i] = Some(atts.len());
-                point_of_handle.push(i);
-                atts.push(*a);
-            }
-        }
-        if atts.is_empty() {
-            return Err(DeformError::NoFeatures.into());
-        }
-        let at = |a: &Attachment| -> Option<[f64; 3]> {
-            match *a {
-                Attachment::Vertex(v) => mesh.positions.get(v).copied(),
-                Attachment::Triangle { vertices, weights } => {
-                    let mut p = [0.0; 3];
-                    for k in 0..3 {
-                        let q = mesh.positions.get(vertices[k])?;
-                        for c in 0..3 {
-                            p[c] += weights[k] * q[c];
-                        }
-                    }
-                    Some(p)
-                }
-            }
-        };
-        let anchor_list = match anchors {
-            Anchors::List(l) => l.clone(),
-            Anchors::Auto => {
-                let mut verts = Vec::new();
-                let mut pts = Vec::new();
-                for a in &atts {
-                    match *a {
-                        Attachment::Vertex(v) => verts.push(v),
-                        Attachment::Triangle { vertices, .. } => verts.extend(vertices),
-                    }
-                    if let Some(p) = at(a) {
-                        pts.push(p);
-                    }
-                }
-                if verts.iter().any(|&v| v >= mesh.positions.len()) {
-                    Vec::new() // the session reports the bad index
-                } else {
-                    auto_anchors(
-                        mesh,
-                        &verts,
-                        &pts,
-                        AUTO_ANCHOR_FACTOR,
-                        options.weld_tolerance,
-                    )
-                }
-            }
-        };
-        let session = if handles.field == "features"
-            && atts.iter().all(|a| matches!(a, Attachment::Vertex(_)))
-        {
-            let f: Vec<usize> = atts
-                .iter()
-                .map(|a| match a {
-                    Attachment::Vertex(v) => *v,
-                    Attachment::Triangle { .. } => usize::MAX,
-                })
-                .collect();
-            DeformationSession::new(mesh, &f, &anchor_list, options)?
-        } else {
-            DeformationSession::with_attachments(mesh, handles.field, &atts, &anchor_list, options)?
-        };
+        let points = PointMap::new(&handles.attachments)?;
+        let anchor_list = resolve_anchors(mesh, &points.attachments, anchors, &options);
+        // `features` name vertices, which must then be distinct; the session
+        // checks that under that field name
+        let session = DeformationSession::with_attachments(
+            mesh,
+            handles.field,
+            &points.attachments,
+            &anchor_list,
+            options,
+        )?;
         let model = session.feature_rest();
-        let [ma, mb] = handles.mouth_corners;
-        let mouth = |m: usize| -> Result<usize, RigError> {
-            handle_of_point.get(m).copied().flatten().ok_or_else(|| {
-                input(
-                    "mouth_corners",
-                    format!(
-                        "point {m} is not attached to the mesh, so it cannot be a mouth corner"
-                    ),
-                )
-            })
-        };
-        let (ha, hb) = (mouth(ma)?, mouth(mb)?);
-        // reference, per handle
-        let reference: Option<Vec<Option<Vec<f64>>>> = match &handles.reference {
-            None => None,
-            Some(r) if r.len() != n_points => {
-                return Err(input(
-                    "reference",
-                    format!(
-                        "has {} entries but the session takes {n_points} points",
-                        r.len()
-                    ),
-                ));
-            }
-            Some(r) => {
-                for (i, p) in r.iter().enumerate() {
-                    if let Some(p) = p
-                        && (!(p.len() == 2 || p.len() == 3) || p.iter().any(|x| !x.is_finite()))
-                    {
-                        return Err(input(
-                            format!("reference[{i}]"),
-                            "must be [x, y] or [x, y, z] with finite numbers (pixels)",
-                        ));
-                    }
-                }
-                Some(point_of_handle.iter().map(|&i| r[i].clone()).collect())
-            }
-        };
+        let mouth = points.mouth_handles(handles.mouth_corners)?;
+        let reference = points.reference_per_handle(handles)?;
         let ref2: Option<Vec<[f64; 2]>> = reference.as_ref().and_then(|r| {
             r.iter()
                 .map(|p| p.as_ref().map(|p| [p[0], p[1]]))
@@ -192,60 +98,15 @@ impl Rig {
         let transfer = Transfer::new(
             ref2.as_deref(),
             &model,
-            [ha, hb],
+            [mouth[0].get(), mouth[1].get()],
             config.projection,
             config.scale,
         )?;
-        // rigidity priors in the projection frame
-        let right = crate::engine::geom::normalize_or(config.projection.right, [1.0, 0.0, 0.0]);
-        let up = crate::engine::geom::normalize_or(config.projection.up, [0.0, 1.0, 0.0]);
-        let mid = crate::engine::geom::scale(crate::engine::geom::add(model[ha], model[hb]), 0.5);
-        let width = norm(crate::engine::geom::sub(model[ha], model[hb])).max(f64::MIN_POSITIVE);
-        let prior: Vec<f64> = model
-            .iter()
-            .map(|&p| crate::engine::landmarks::rigidity(p, mid, width, up, right))
-            .collect();
+        let prior = rigidity_priors(&model, mouth, &config);
         let (lo, hi) = crate::engine::mesh::bounds(&model);
         let face_size = norm(crate::engine::geom::sub(hi, lo)).max(f64::MIN_POSITIVE);
-        let projection = match config.camera {
-            None => Projection::Weak,
-            Some(c) => {
-                if !(c.focal_px.is_finite() && c.focal_px > 0.0) {
-                    return Err(input(
-                        "camera.focal_px",
-                        format!("{} must be positive (pixels)", c.focal_px),
-                    ));
-                }
-                let center = match (c.center, config.image_size) {
-                    (Some(cc), _) if cc.iter().all(|x| x.is_finite()) => cc,
-                    (Some(_), _) => return Err(input("camera.center", "must be finite pixels")),
-                    (None, Some((w, h))) => [f64::from(w) / 2.0, f64::from(h) / 2.0],
-                    (None, None) => {
-                        return Err(input(
-                            "camera.center",
-                            "is required when the session has no reference image (its centre is the default)",
-                        ));
-                    }
-                };
-                Projection::Perspective {
-                    focal_px: c.focal_px,
-                    center,
-                }
-            }
-        };
-        // the pose model lives in the camera's axes: rows right, up, right × up
-        let up_o = crate::engine::geom::normalize_or(
-            crate::engine::geom::sub(
-                up,
-                crate::engine::geom::scale(right, crate::engine::geom::dot(up, right)),
-            ),
-            up,
-        );
-        let toward = crate::engine::geom::cross(right, up_o);
-        let basis = nalgebra::Matrix3::new(
-            right[0], right[1], right[2], up_o[0], up_o[1], up_o[2], toward[0], toward[1],
-            toward[2],
-        );
+        let projection = projection(&config)?;
+        let basis = camera_basis(&config);
         let model_cam: Vec<[f64; 3]> = model.iter().map(|&p| mat_apply(&basis, p)).collect();
         let reference_px = handles.reference.as_ref().map(|r| {
             r.iter()
@@ -258,8 +119,8 @@ impl Rig {
             basis,
             model_cam,
             session,
-            handle_of_point,
-            point_of_handle,
+            handle_of_point: points.handle_of_point,
+            point_of_handle: points.point_of_handle,
             model,
             prior,
             transfer,
@@ -352,7 +213,7 @@ impl Rig {
     }
 
     /// Per input point, its handle (`None`: not attached).
-    pub fn handle_of_point(&self) -> &[Option<usize>] {
+    pub fn handle_of_point(&self) -> &[Option<HandleId>] {
         &self.handle_of_point
     }
 
@@ -373,7 +234,7 @@ impl Rig {
         let mut pts = vec![[0.0; 2]; h];
         let mut prior = vec![0.0; h];
         for (i, &k) in self.point_of_handle.iter().enumerate() {
-            if let Some(p) = found.get(k).copied().flatten() {
+            if let Some(p) = found.get(k.get()).copied().flatten() {
                 pts[i] = p;
                 prior[i] = self.prior[i];
             }
@@ -389,7 +250,9 @@ impl Rig {
         Some(
             self.handle_of_point
                 .iter()
-                .map(|h| h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i])))
+                .map(|h| {
+                    h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i.get()]))
+                })
                 .collect(),
         )
     }
@@ -447,4 +310,200 @@ impl Rig {
 pub(super) fn mat_apply(m: &nalgebra::Matrix3<f64>, p: [f64; 3]) -> [f64; 3] {
     let q = m * nalgebra::Vector3::from(p);
     [q.x, q.y, q.z]
+}
+
+/// Which input point drives which handle.
+struct PointMap {
+    /// Per input point: its handle (`None`: not attached).
+    handle_of_point: Vec<Option<HandleId>>,
+    /// Per handle: its input point.
+    point_of_handle: Vec<PointId>,
+    /// Per handle: its place on the mesh.
+    attachments: Vec<Attachment>,
+}
+
+impl PointMap {
+    /// Numbers the attached points as handles, in input order.
+    fn new(points: &[Option<Attachment>]) -> Result<PointMap, RigError> {
+        let mut map = PointMap {
+            handle_of_point: vec![None; points.len()],
+            point_of_handle: Vec::new(),
+            attachments: Vec::new(),
+        };
+        for (i, a) in points.iter().enumerate() {
+            if let Some(a) = a {
+                map.handle_of_point[i] = Some(HandleId::new(map.attachments.len()));
+                map.point_of_handle.push(PointId::new(i));
+                map.attachments.push(*a);
+            }
+        }
+        if map.attachments.is_empty() {
+            return Err(DeformError::NoFeatures.into());
+        }
+        Ok(map)
+    }
+
+    /// The mouth corners' handles.
+    fn mouth_handles(&self, corners: [usize; 2]) -> Result<[HandleId; 2], RigError> {
+        let mouth =
+            |m: usize| -> Result<HandleId, RigError> {
+                self.handle_of_point.get(m).copied().flatten().ok_or_else(|| {
+                input(
+                    "mouth_corners",
+                    format!(
+                        "point {m} is not attached to the mesh, so it cannot be a mouth corner"
+                    ),
+                )
+            })
+            };
+        Ok([mouth(corners[0])?, mouth(corners[1])?])
+    }
+
+    /// The reference frame's position of each handle's point, checked.
+    fn reference_per_handle(
+        &self,
+        handles: &HandleSpec,
+    ) -> Result<Option<Vec<Option<Vec<f64>>>>, RigError> {
+        let n_points = self.handle_of_point.len();
+        let Some(r) = &handles.reference else {
+            return Ok(None);
+        };
+        if r.len() != n_points {
+            return Err(input(
+                "reference",
+                format!(
+                    "has {} entries but the session takes {n_points} points",
+                    r.len()
+                ),
+            ));
+        }
+        for (i, p) in r.iter().enumerate() {
+            if let Some(p) = p
+                && (!(p.len() == 2 || p.len() == 3) || p.iter().any(|x| !x.is_finite()))
+            {
+                return Err(input(
+                    format!("reference[{i}]"),
+                    "must be [x, y] or [x, y, z] with finite numbers (pixels)",
+                ));
+            }
+        }
+        Ok(Some(
+            self.point_of_handle
+                .iter()
+                .map(|&i| r[i.get()].clone())
+                .collect(),
+        ))
+    }
+}
+
+/// The point of `a` on `mesh` at rest (`None` for an index past the mesh).
+fn attachment_point(mesh: &Mesh, a: &Attachment) -> Option<[f64; 3]> {
+    match *a {
+        Attachment::Vertex(v) => mesh.positions.get(v).copied(),
+        Attachment::Triangle { vertices, weights } => {
+            let mut p = [0.0; 3];
+            for k in 0..3 {
+                let q = mesh.positions.get(vertices[k])?;
+                for c in 0..3 {
+                    p[c] += weights[k] * q[c];
+                }
+            }
+            Some(p)
+        }
+    }
+}
+
+/// The anchor vertices: a list as given, or found from the handles.
+fn resolve_anchors(
+    mesh: &Mesh,
+    atts: &[Attachment],
+    anchors: &Anchors,
+    options: &DeformOptions,
+) -> Vec<usize> {
+    match anchors {
+        Anchors::List(l) => l.clone(),
+        Anchors::Auto => {
+            let mut verts = Vec::new();
+            let mut pts = Vec::new();
+            for a in atts {
+                match *a {
+                    Attachment::Vertex(v) => verts.push(v),
+                    Attachment::Triangle { vertices, .. } => verts.extend(vertices),
+                }
+                if let Some(p) = attachment_point(mesh, a) {
+                    pts.push(p);
+                }
+            }
+            if verts.iter().any(|&v| v >= mesh.positions.len()) {
+                Vec::new() // the session reports the bad index
+            } else {
+                auto_anchors(
+                    mesh,
+                    &verts,
+                    &pts,
+                    AUTO_ANCHOR_FACTOR,
+                    options.weld_tolerance,
+                )
+            }
+        }
+    }
+}
+
+/// Per handle, its rigidity prior for the pose fit, in the projection
+/// frame (mouth, jaw and brows weigh little).
+fn rigidity_priors(model: &[[f64; 3]], mouth: [HandleId; 2], config: &RigConfig) -> Vec<f64> {
+    let (ha, hb) = (mouth[0].get(), mouth[1].get());
+    let right = crate::engine::geom::normalize_or(config.projection.right, [1.0, 0.0, 0.0]);
+    let up = crate::engine::geom::normalize_or(config.projection.up, [0.0, 1.0, 0.0]);
+    let mid = crate::engine::geom::scale(crate::engine::geom::add(model[ha], model[hb]), 0.5);
+    let width = norm(crate::engine::geom::sub(model[ha], model[hb])).max(f64::MIN_POSITIVE);
+    model
+        .iter()
+        .map(|&p| crate::engine::landmarks::rigidity(p, mid, width, up, right))
+        .collect()
+}
+
+/// The pose fit's projection: weak perspective, or the session's camera.
+fn projection(config: &RigConfig) -> Result<Projection, RigError> {
+    let Some(c) = config.camera else {
+        return Ok(Projection::Weak);
+    };
+    if !(c.focal_px.is_finite() && c.focal_px > 0.0) {
+        return Err(input(
+            "camera.focal_px",
+            format!("{} must be positive (pixels)", c.focal_px),
+        ));
+    }
+    let center = match (c.center, config.image_size) {
+        (Some(cc), _) if cc.iter().all(|x| x.is_finite()) => cc,
+        (Some(_), _) => return Err(input("camera.center", "must be finite pixels")),
+        (None, Some((w, h))) => [f64::from(w) / 2.0, f64::from(h) / 2.0],
+        (None, None) => {
+            return Err(input(
+                "camera.center",
+                "is required when the session has no reference image (its centre is the default)",
+            ));
+        }
+    };
+    Ok(Projection::Perspective {
+        focal_px: c.focal_px,
+        center,
+    })
+}
+
+/// Mesh to camera axes: rows right, up (made orthogonal to right), right × up.
+fn camera_basis(config: &RigConfig) -> nalgebra::Matrix3<f64> {
+    let right = crate::engine::geom::normalize_or(config.projection.right, [1.0, 0.0, 0.0]);
+    let up = crate::engine::geom::normalize_or(config.projection.up, [0.0, 1.0, 0.0]);
+    let up_o = crate::engine::geom::normalize_or(
+        crate::engine::geom::sub(
+            up,
+            crate::engine::geom::scale(right, crate::engine::geom::dot(up, right)),
+        ),
+        up,
+    );
+    let toward = crate::engine::geom::cross(right, up_o);
+    nalgebra::Matrix3::new(
+        right[0], right[1], right[2], up_o[0], up_o[1], up_o[2], toward[0], toward[1], toward[2],
+    )
 }

@@ -6,7 +6,7 @@ use crate::service::http::{glb_for, glb_response, missing, persist_error};
 use crate::service::ids::new_id;
 use crate::service::persist::{Definition, PersistError};
 use crate::service::recipe::{Plan, build_entry, read_create};
-use crate::service::spec::CreateRequest;
+use crate::service::spec::SessionSpec;
 use crate::service::store::{Missing, SessionEntry};
 use axum::extract::{Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -104,7 +104,7 @@ pub(crate) async fn session(state: &AppState, id: &str) -> Result<Arc<SessionEnt
             }
             Err(e) => return Err(persist_error(e)),
         };
-        let req: CreateRequest = serde_json::from_slice(&def.config).map_err(|e| {
+        let req: SessionSpec = serde_json::from_slice(&def.config).map_err(|e| {
             state.metrics.store_corrupt.inc();
             ApiError::not_found(format!(
                 "session '{id}' cannot be restored: its stored config no longer parses ({e})"
