@@ -2,7 +2,7 @@
 //! frame's stats in JSON and headers.
 
 use super::error::ApiError;
-use crate::engine::pipeline::{FrameInput, Measurement, Rig, RigFrame};
+use crate::engine::pipeline::{CheckedInput, FrameInput, Measurement, Rig, RigFrame};
 use crate::engine::smoothing::OneEuro;
 use axum::http::{HeaderMap, HeaderValue};
 use serde::Deserialize;
@@ -59,8 +59,9 @@ pub fn parse_smoothing(v: &Value, field: &str) -> Result<Option<OneEuro>, ApiErr
         .map_err(|e| ApiError::invalid(e).at(field.to_string()))
 }
 
-/// The pipeline input of a frame request; `exaggeration` is the default
-/// when the frame gives none.
+/// The pipeline input of a frame request, checked against `rig` (counts,
+/// finite values within reach, exaggeration, smoothing): parsed once, here.
+/// `exaggeration` is the default when the frame gives none.
 ///
 /// # Errors
 /// 422 naming the field and index at fault.
@@ -68,7 +69,7 @@ pub fn to_input(
     rig: &Rig,
     f: &FrameRequest,
     exaggeration: Option<f64>,
-) -> Result<FrameInput, ApiError> {
+) -> Result<CheckedInput, ApiError> {
     let given = usize::from(f.points.is_some())
         + usize::from(f.displacements.is_some())
         + usize::from(f.displacements_3d.is_some())
@@ -156,23 +157,6 @@ pub fn to_input(
             )
         }
     };
-    let field = if f.points.is_some() {
-        "points"
-    } else if f.displacements.is_some() {
-        "displacements"
-    } else if f.displacements_3d.is_some() {
-        "displacements_3d"
-    } else {
-        "landmarks"
-    };
-    check_bounds(rig, &measurement, field)?;
-    let exaggeration = f.exaggeration.or(exaggeration).unwrap_or(1.0);
-    if !(exaggeration.is_finite() && (-10.0..=10.0).contains(&exaggeration)) {
-        return Err(ApiError::invalid(format!(
-            "exaggeration = {exaggeration:.4e} must be finite and in [-10, 10]"
-        ))
-        .at("exaggeration"));
-    }
     let smoothing = match &f.smoothing {
         None => None,
         Some(v) => Some(parse_smoothing(v, "smoothing")?),
@@ -187,56 +171,14 @@ pub fn to_input(
     {
         return Err(ApiError::invalid("stream must be at most 128 characters").at("stream"));
     }
-    Ok(FrameInput {
+    let input = FrameInput {
         measurement,
-        exaggeration,
+        exaggeration: f.exaggeration.or(exaggeration).unwrap_or(1.0),
         smoothing,
         time: f.time,
         warm_start: f.warm_start.unwrap_or(true),
-    })
-}
-
-/// How far beyond the frame or the face an input may reach: 100 × the
-/// reference image's size (or the reference points' extent) for pixels,
-/// 100 × the face's size for mesh units. Without a reference, pixels are
-/// held to 10⁶.
-const REACH: f64 = 100.0;
-
-/// Refuses values far beyond the image or the face (a 422 naming the
-/// field and index): they can only be a client's mistake, and would solve
-/// to meaningless positions.
-///
-/// # Errors
-/// 422 naming the first value out of reach.
-fn check_bounds(rig: &Rig, m: &Measurement, field: &str) -> Result<(), ApiError> {
-    let px = rig.image_extent().map_or(1e6, |e| REACH * e);
-    let mesh = REACH * rig.face_size();
-    let (limit, unit, values): (f64, &str, Vec<(usize, f64)>) = match m {
-        Measurement::Points2d(p) => (px, "pixels", flat(p.iter().map(Option::as_ref))),
-        Measurement::Points3d(p) => (px, "pixels", flat(p.iter().map(Option::as_ref))),
-        Measurement::Displacements2d(d) => (px, "pixels", flat(d.iter().map(Some))),
-        Measurement::Displacements3d(d) => (mesh, "mesh units", flat(d.iter().map(Some))),
     };
-    let reach = if unit == "pixels" {
-        "the reference image or points"
-    } else {
-        "the face"
-    };
-    match values.iter().find(|(_, x)| !(x.abs() <= limit)) {
-        None => Ok(()),
-        Some(&(i, x)) => Err(ApiError::invalid(format!(
-            "{field}[{i}] has {x:.4e} {unit}, beyond {limit:.4e} (100 × the size of {reach})"
-        ))
-        .at(format!("{field}[{i}]"))),
-    }
-}
-
-/// Every coordinate with its point's index (missing points skipped).
-fn flat<'a, const K: usize>(p: impl Iterator<Item = Option<&'a [f64; K]>>) -> Vec<(usize, f64)> {
-    p.enumerate()
-        .filter_map(|(i, q)| q.map(|q| (i, q)))
-        .flat_map(|(i, q)| q.iter().map(move |&x| (i, x)))
-        .collect()
+    Ok(rig.check(input)?)
 }
 
 /// A frame's stats as JSON: the solver's, the head pose and the quality.

@@ -1,8 +1,9 @@
 //! One frame through the pipeline: validation, smoothing, head pose,
 //! transfer, the masked solve.
 
+use super::input::CheckedInput;
 use super::rig::{Neutral, mat_apply};
-use super::{FrameInput, HeadPose, Measurement, Quality, Rig, RigError, RigFrame, Stream, input};
+use super::{FrameInput, HeadPose, Measurement, Quality, Rig, RigError, RigFrame, Stream};
 use crate::engine::geom::norm;
 use crate::engine::pose::{self, FitSettings, Pose, PoseError, PoseKind};
 use crate::engine::smoothing::{OneEuro, OneEuroState};
@@ -18,38 +19,25 @@ impl Rig {
         input_frame: &FrameInput,
         stream: &mut Stream,
     ) -> Result<RigFrame, RigError> {
-        let n = self.point_count();
+        let checked = self.check(input_frame.clone())?;
+        self.frame_checked(&checked, stream)
+    }
+
+    /// Runs one checked frame on `stream`: it can fail only where the
+    /// session cannot serve it (no reference for absolute points, a pose
+    /// that cannot be had, too few points present), never on its shape.
+    ///
+    /// # Errors
+    /// [`RigError`] naming the field at fault.
+    pub fn frame_checked(
+        &self,
+        checked: &CheckedInput,
+        stream: &mut Stream,
+    ) -> Result<RigFrame, RigError> {
+        let input_frame = checked.input();
         let m = &input_frame.measurement;
-        let field = match m {
-            Measurement::Points2d(_) => "points",
-            Measurement::Points3d(_) => "landmarks",
-            Measurement::Displacements2d(_) => "displacements",
-            Measurement::Displacements3d(_) => "displacements_3d",
-        };
-        if m.len() != n {
-            return Err(TransferError::Count {
-                field,
-                expected: n,
-                got: m.len(),
-            }
-            .into());
-        }
+        let field = m.field();
         let r = input_frame.exaggeration;
-        if !(r.is_finite() && (-10.0..=10.0).contains(&r)) {
-            return Err(TransferError::Exaggeration(r).into());
-        }
-        let bad = m.flat().iter().position(|x| !x.is_finite());
-        if let Some(k) = bad {
-            let dim = match m {
-                Measurement::Points2d(_) | Measurement::Displacements2d(_) => 2,
-                _ => 3,
-            };
-            return Err(TransferError::NonFinite {
-                field,
-                index: k / dim,
-            }
-            .into());
-        }
         // smoothing of absolute points
         let mut m = m.clone();
         let smoothing = match input_frame.smoothing {
@@ -57,7 +45,6 @@ impl Rig {
             None => self.config.smoothing,
         };
         if let Some(s) = smoothing {
-            s.validate().map_err(|e| input("smoothing", e))?;
             match &mut m {
                 Measurement::Points2d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
                 Measurement::Points3d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),

@@ -1,6 +1,10 @@
-//! A frame's input: what was measured, and how to treat it.
+//! A frame's input: what was measured, and how to treat it; and the same
+//! input checked against its rig ([`CheckedInput`]), which is what the
+//! pipeline runs, so a frame cannot fail on its input's shape once checked.
 
+use super::{Rig, RigError, input};
 use crate::engine::smoothing::OneEuro;
+use crate::engine::transfer::TransferError;
 
 /// What a frame measured, per input point.
 #[derive(Debug, Clone, PartialEq)]
@@ -24,6 +28,24 @@ impl Measurement {
             Measurement::Points3d(p) => p.iter().flat_map(|q| q.unwrap_or([0.0; 3])).collect(),
             Measurement::Displacements2d(p) => p.iter().flatten().copied().collect(),
             Measurement::Displacements3d(p) => p.iter().flatten().copied().collect(),
+        }
+    }
+
+    /// The field that carries this kind of measurement in a frame request.
+    pub fn field(&self) -> &'static str {
+        match self {
+            Measurement::Points2d(_) => "points",
+            Measurement::Points3d(_) => "landmarks",
+            Measurement::Displacements2d(_) => "displacements",
+            Measurement::Displacements3d(_) => "displacements_3d",
+        }
+    }
+
+    /// Numbers a point.
+    fn dim(&self) -> usize {
+        match self {
+            Measurement::Points2d(_) | Measurement::Displacements2d(_) => 2,
+            _ => 3,
         }
     }
 
@@ -63,6 +85,94 @@ impl FrameInput {
             smoothing: None,
             time: None,
             warm_start: true,
+        }
+    }
+}
+
+/// How far beyond the frame or the face an input may reach: 100 × the
+/// reference image's size (or the reference points' extent) for pixels,
+/// 100 × the face's size for mesh units. Without a reference, pixels are
+/// held to 10⁶.
+pub const REACH: f64 = 100.0;
+
+/// Pixel values allowed when the rig knows no image size.
+const MAX_PIXELS_WITHOUT_REFERENCE: f64 = 1e6;
+
+/// Largest exaggeration ratio, either sign.
+pub const MAX_EXAGGERATION: f64 = 10.0;
+
+/// A [`FrameInput`] checked against one rig: one value per point, every
+/// value finite and within [`REACH`], the exaggeration within
+/// ±[`MAX_EXAGGERATION`], the smoothing settings valid. Only
+/// [`Rig::check`] makes one.
+#[derive(Debug, Clone)]
+pub struct CheckedInput(FrameInput);
+
+impl CheckedInput {
+    /// The input.
+    pub fn input(&self) -> &FrameInput {
+        &self.0
+    }
+}
+
+impl Rig {
+    /// Checks `frame` against this rig (see [`CheckedInput`]).
+    ///
+    /// # Errors
+    /// [`RigError`] naming the field, and the index at fault.
+    pub fn check(&self, frame: FrameInput) -> Result<CheckedInput, RigError> {
+        let m = &frame.measurement;
+        let field = m.field();
+        let n = self.point_count();
+        if m.len() != n {
+            return Err(TransferError::Count {
+                field,
+                expected: n,
+                got: m.len(),
+            }
+            .into());
+        }
+        let r = frame.exaggeration;
+        if !(r.is_finite() && (-MAX_EXAGGERATION..=MAX_EXAGGERATION).contains(&r)) {
+            return Err(TransferError::Exaggeration(r).into());
+        }
+        if let Some(k) = m.flat().iter().position(|x| !x.is_finite()) {
+            return Err(TransferError::NonFinite {
+                field,
+                index: k / m.dim(),
+            }
+            .into());
+        }
+        self.check_reach(m)?;
+        if let Some(Some(s)) = frame.smoothing {
+            s.validate().map_err(|e| input("smoothing", e))?;
+        }
+        Ok(CheckedInput(frame))
+    }
+
+    /// Refuses values far beyond the image or the face: they can only be a
+    /// client's mistake, and would solve to meaningless positions.
+    fn check_reach(&self, m: &Measurement) -> Result<(), RigError> {
+        let (limit, unit, what) = match m {
+            Measurement::Displacements3d(_) => (REACH * self.face_size(), "mesh units", "the face"),
+            _ => (
+                self.image_extent()
+                    .map_or(MAX_PIXELS_WITHOUT_REFERENCE, |e| REACH * e),
+                "pixels",
+                "the reference image or points",
+            ),
+        };
+        let dim = m.dim();
+        let flat = m.flat();
+        match flat.iter().position(|x| !(x.abs() <= limit)) {
+            None => Ok(()),
+            Some(k) => Err(input(
+                format!("{}[{}]", m.field(), k / dim),
+                format!(
+                    "has {:.4e} {unit}, beyond {limit:.4e} ({REACH} × the size of {what})",
+                    flat[k]
+                ),
+            )),
         }
     }
 }

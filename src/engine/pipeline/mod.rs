@@ -44,7 +44,7 @@ mod input;
 mod rig;
 mod stream;
 
-pub use input::{FrameInput, Measurement};
+pub use input::{CheckedInput, FrameInput, MAX_EXAGGERATION, Measurement, REACH};
 pub use rig::Rig;
 pub use stream::{Stream, solve_clip};
 

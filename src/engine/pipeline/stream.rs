@@ -1,7 +1,7 @@
 //! What a sequence of frames carries, the pool of streams for stateless
 //! callers, and clips.
 
-use super::{FrameInput, Rig, RigError, RigFrame};
+use super::{CheckedInput, Rig, RigError, RigFrame};
 use crate::engine::deform::{DeformError, WarmStart, Workspace};
 use crate::engine::pose::Pose;
 use crate::engine::smoothing::OneEuroState;
@@ -42,15 +42,15 @@ impl Rig {
     /// exist).
     ///
     /// # Errors
-    /// As [`Rig::frame`].
+    /// As [`Rig::frame_checked`].
     pub fn frame_pooled(
         &self,
-        input_frame: &FrameInput,
+        input_frame: &CheckedInput,
         key: Option<&str>,
     ) -> Result<RigFrame, RigError> {
-        let flat = input_frame.measurement.flat();
+        let flat = input_frame.input().measurement.flat();
         let (slot, mut stream) = self.take(&flat, key);
-        let out = self.frame(input_frame, &mut stream);
+        let out = self.frame_checked(input_frame, &mut stream);
         self.put(slot, flat, key, stream);
         out
     }
@@ -132,7 +132,7 @@ impl Rig {
 /// The first failing frame's [`RigError`], with its index.
 pub fn solve_clip(
     rig: &Rig,
-    inputs: &[FrameInput],
+    inputs: &[CheckedInput],
     threads: usize,
 ) -> Result<Vec<RigFrame>, (usize, RigError)> {
     crate::engine::cancel::in_chunks(
@@ -144,7 +144,10 @@ pub fn solve_clip(
             for (k, f) in chunk.iter().enumerate() {
                 crate::engine::cancel::check()
                     .map_err(|c| (first + k, RigError::Deform(DeformError::from(c))))?;
-                out.push(rig.frame(f, &mut stream).map_err(|e| (first + k, e))?);
+                out.push(
+                    rig.frame_checked(f, &mut stream)
+                        .map_err(|e| (first + k, e))?,
+                );
             }
             Ok(out)
         },
