@@ -283,76 +283,33 @@ impl VideoTracking for Rig {
             None => vec![None; track.points.len()],
         };
         let next = Arc::new(tracker.pyramid(image));
-        let out = if track.resumed {
-            // no previous frame here: from the reference image, starting
-            // at the last positions
-            let from: Vec<[f64; 2]> = reference
-                .iter()
-                .zip(&track.points)
-                .map(|(r, p)| r.unwrap_or(*p))
-                .collect();
-            tracker.track(&track.reference, &next, &from, Some(&track.points))
-        } else {
-            tracker.track(&track.prev, &next, &track.points, None)
-        };
-        // too little texture to follow: predicted every frame (drift
-        // correction on), see `crate::track::correct`
-        let untrackable: Vec<bool> = (0..out.len())
-            .map(|k| {
-                correction.is_some_and(|c| {
-                    track
-                        .texture
-                        .get(k)
-                        .copied()
-                        .flatten()
-                        .is_some_and(|t| t < c.min_texture)
-                })
-            })
-            .collect();
-        let found: Vec<bool> = (0..out.len())
-            .map(|k| {
-                reference[k].is_some() && !untrackable[k] && out[k].status == PointStatus::Tracked
-            })
-            .collect();
+        let out = lk_step(tracker, track, &reference, &next);
+        let (untrackable, found) = found_points(track, correction, &reference, &out);
         let (src, dst): (Vec<[f64; 2]>, Vec<[f64; 2]>) = (0..out.len())
             .filter(|&k| found[k])
             .filter_map(|k| reference[k].map(|r| (r, out[k].position)))
             .unzip();
         let fitted = correction.and_then(|_| Affine::fit(&src, &dst, 2.0));
-        // each template's warp: the affine fitted near its point, or the
-        // face's when too few are found
-        let sigma = correction.and_then(|c| local_sigma(&reference, c.local_sigma));
         // too few points found: the last frame's motion predicts them all
         let motion = fitted.or(track.motion);
         if fitted.is_some() {
             track.motion = fitted;
         }
-        // the head's pose from the points found, where the rig has a pose
-        // model: it predicts the others with their parallax (a nose tip
-        // under a turning head moves more than the cheeks around it)
-        let posed: Option<Vec<Option<[f64; 2]>>> = correction.and_then(|_| {
-            let at: Vec<Option<[f64; 2]>> = (0..out.len())
-                .map(|k| found[k].then_some(out[k].position))
-                .collect();
-            let posed = self.pose_prediction(&at)?;
-            // trusted when it explains the points found about as well as
-            // the affine motion does (a failed fit falls back to that)
-            let rms = |at: &dyn Fn(usize) -> Option<[f64; 2]>| {
-                let d: Vec<f64> = (0..out.len())
-                    .filter(|&k| found[k])
-                    .filter_map(|k| {
-                        let p = at(k)?;
-                        let q = out[k].position;
-                        Some((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
-                    })
-                    .collect();
-                (d.iter().sum::<f64>() / d.len().max(1) as f64).sqrt()
-            };
-            let by_pose = rms(&|k| posed[k]);
-            let by_affine = fitted.map(|a| rms(&|k| reference[k].map(|r| a.apply(r))));
-            let trusted = by_pose.is_finite() && by_affine.is_none_or(|b| by_pose <= 2.0 * b + 0.5);
-            trusted.then_some(posed)
-        });
+        let frame = FrameMotion {
+            reference: &reference,
+            out: &out,
+            found: &found,
+            untrackable: &untrackable,
+            src: &src,
+            dst: &dst,
+            fitted,
+            motion,
+            // each template's warp: the affine fitted near its point, or
+            // the face's when too few are found
+            sigma: correction.and_then(|c| local_sigma(&reference, c.local_sigma)),
+            posed: correction
+                .and_then(|_| trusted_pose_prediction(self, &reference, &out, &found, fitted)),
+        };
         // re-acquiring a lost point searches wider (every level, three times
         // the shift) and asks for a closer match
         let reacquire = correction.map(|c| CorrectionParams {
@@ -362,66 +319,7 @@ impl VideoTracking for Rig {
             ..*c
         });
         for k in 0..out.len() {
-            let Some(r) = reference[k] else {
-                track.status[k] = TrackStatus::Lost;
-                track.confidence[k] = 0.0;
-                continue;
-            };
-            let warp = match (fitted, sigma) {
-                (Some(_), Some(sigma)) => Affine::fit_local(&src, &dst, r, sigma, 2.0).or(motion),
-                _ => motion,
-            };
-            let prediction = match (&posed, motion) {
-                (Some(posed), _) if posed[k].is_some() => {
-                    predict(k, r, &reference, &found, &out, |j| posed[j])
-                }
-                (_, Some(a)) => predict(k, r, &reference, &found, &out, |j| {
-                    reference[j].map(|rj| a.apply(rj))
-                }),
-                _ => None,
-            };
-            let start = if found[k] {
-                Some(out[k].position)
-            } else {
-                prediction
-            };
-            let params = if untrackable[k] {
-                None
-            } else if found[k] {
-                correction
-            } else {
-                reacquire.as_ref()
-            };
-            let registered = match (params, warp, start) {
-                (Some(params), Some(a), Some(start)) => a.inverse_linear().map(|m_inv| {
-                    correct::register(&track.reference, r, m_inv, &next, start, params)
-                }),
-                _ => None,
-            };
-            let (status, position, confidence) = match (registered, found[k]) {
-                (Some(reg), _) if reg.accepted => (
-                    TrackStatus::Corrected,
-                    reg.position,
-                    reg.score.clamp(0.0, 1.0),
-                ),
-                (reg, true) => (
-                    TrackStatus::Tracked,
-                    out[k].position,
-                    reg.map_or(1.0, |r| r.score.clamp(0.0, 1.0)),
-                ),
-                (_, false) => match prediction {
-                    Some(p) => (TrackStatus::Predicted, p, 0.0),
-                    None => (TrackStatus::Lost, track.points[k], 0.0),
-                },
-            };
-            track.status[k] = status;
-            track.points[k] = position;
-            track.confidence[k] = confidence;
-            track.unseen[k] = if status.measured() {
-                0
-            } else {
-                track.unseen[k] + 1
-            };
+            settle_point(k, &frame, correction, reacquire.as_ref(), track, &next);
         }
         let pts: Vec<Option<[f64; 2]>> = (0..track.points.len())
             .map(|k| track.status[k].measured().then_some(track.points[k]))
@@ -435,6 +333,178 @@ impl VideoTracking for Rig {
             &mut track.stream,
         )
     }
+}
+
+/// What one frame's tracking found, shared by every point's settlement.
+struct FrameMotion<'a> {
+    reference: &'a [Option<[f64; 2]>],
+    out: &'a [TrackedPoint],
+    found: &'a [bool],
+    untrackable: &'a [bool],
+    /// Reference and found positions of the points found.
+    src: &'a [[f64; 2]],
+    dst: &'a [[f64; 2]],
+    /// The face's affine motion fitted in this frame, and the one in force
+    /// (this frame's, or the last frame's).
+    fitted: Option<Affine>,
+    motion: Option<Affine>,
+    /// The reach of a template's local warp, pixels.
+    sigma: Option<f64>,
+    /// Each point's projection under the head's pose, when trusted.
+    posed: Option<Vec<Option<[f64; 2]>>>,
+}
+
+/// Frame-to-frame Lucas–Kanade; a resumed track (no previous frame here)
+/// goes from the reference image, starting at the last positions.
+fn lk_step(
+    tracker: &Tracker,
+    track: &ImageTrack,
+    reference: &[Option<[f64; 2]>],
+    next: &Pyramid,
+) -> Vec<TrackedPoint> {
+    if track.resumed {
+        let from: Vec<[f64; 2]> = reference
+            .iter()
+            .zip(&track.points)
+            .map(|(r, p)| r.unwrap_or(*p))
+            .collect();
+        tracker.track(&track.reference, next, &from, Some(&track.points))
+    } else {
+        tracker.track(&track.prev, next, &track.points, None)
+    }
+}
+
+/// Per point: whether its window is too flat to follow (predicted every
+/// frame with drift correction on, see [`correct`]), and whether it was
+/// found (tracked, with a reference position, and not flat).
+fn found_points(
+    track: &ImageTrack,
+    correction: Option<&CorrectionParams>,
+    reference: &[Option<[f64; 2]>],
+    out: &[TrackedPoint],
+) -> (Vec<bool>, Vec<bool>) {
+    let untrackable: Vec<bool> = (0..out.len())
+        .map(|k| {
+            correction.is_some_and(|c| {
+                track
+                    .texture
+                    .get(k)
+                    .copied()
+                    .flatten()
+                    .is_some_and(|t| t < c.min_texture)
+            })
+        })
+        .collect();
+    let found = (0..out.len())
+        .map(|k| reference[k].is_some() && !untrackable[k] && out[k].status == PointStatus::Tracked)
+        .collect();
+    (untrackable, found)
+}
+
+/// The head's pose from the points found, where the rig has a pose model:
+/// it predicts the others with their parallax (a nose tip under a turning
+/// head moves more than the cheeks around it). Trusted when it explains
+/// the points found about as well as the affine motion does (RMS at most
+/// 2× the affine's + 0.5 px); otherwise `None`, and the affine predicts.
+fn trusted_pose_prediction(
+    rig: &Rig,
+    reference: &[Option<[f64; 2]>],
+    out: &[TrackedPoint],
+    found: &[bool],
+    fitted: Option<Affine>,
+) -> Option<Vec<Option<[f64; 2]>>> {
+    let at: Vec<Option<[f64; 2]>> = (0..out.len())
+        .map(|k| found[k].then_some(out[k].position))
+        .collect();
+    let posed = rig.pose_prediction(&at)?;
+    let rms = |at: &dyn Fn(usize) -> Option<[f64; 2]>| {
+        let d: Vec<f64> = (0..out.len())
+            .filter(|&k| found[k])
+            .filter_map(|k| {
+                let p = at(k)?;
+                let q = out[k].position;
+                Some((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
+            })
+            .collect();
+        (d.iter().sum::<f64>() / d.len().max(1) as f64).sqrt()
+    };
+    let by_pose = rms(&|k| posed[k]);
+    let by_affine = fitted.map(|a| rms(&|k| reference[k].map(|r| a.apply(r))));
+    let trusted = by_pose.is_finite() && by_affine.is_none_or(|b| by_pose <= 2.0 * b + 0.5);
+    trusted.then_some(posed)
+}
+
+/// Settles point `k` of this frame: registered against its reference
+/// template (`corrected`), else as tracked, else predicted or lost.
+fn settle_point(
+    k: usize,
+    f: &FrameMotion<'_>,
+    correction: Option<&CorrectionParams>,
+    reacquire: Option<&CorrectionParams>,
+    track: &mut ImageTrack,
+    next: &Pyramid,
+) {
+    let Some(r) = f.reference[k] else {
+        track.status[k] = TrackStatus::Lost;
+        track.confidence[k] = 0.0;
+        return;
+    };
+    let warp = match (f.fitted, f.sigma) {
+        (Some(_), Some(sigma)) => Affine::fit_local(f.src, f.dst, r, sigma, 2.0).or(f.motion),
+        _ => f.motion,
+    };
+    let prediction = match (&f.posed, f.motion) {
+        (Some(posed), _) if posed[k].is_some() => {
+            predict(k, r, f.reference, f.found, f.out, |j| posed[j])
+        }
+        (_, Some(a)) => predict(k, r, f.reference, f.found, f.out, |j| {
+            f.reference[j].map(|rj| a.apply(rj))
+        }),
+        _ => None,
+    };
+    let found = f.found[k];
+    let start = if found {
+        Some(f.out[k].position)
+    } else {
+        prediction
+    };
+    let params = if f.untrackable[k] {
+        None
+    } else if found {
+        correction
+    } else {
+        reacquire
+    };
+    let registered = match (params, warp, start) {
+        (Some(params), Some(a), Some(start)) => a
+            .inverse_linear()
+            .map(|m_inv| correct::register(&track.reference, r, m_inv, next, start, params)),
+        _ => None,
+    };
+    let (status, position, confidence) = match (registered, found) {
+        (Some(reg), _) if reg.accepted => (
+            TrackStatus::Corrected,
+            reg.position,
+            reg.score.clamp(0.0, 1.0),
+        ),
+        (reg, true) => (
+            TrackStatus::Tracked,
+            f.out[k].position,
+            reg.map_or(1.0, |r| r.score.clamp(0.0, 1.0)),
+        ),
+        (_, false) => match prediction {
+            Some(p) => (TrackStatus::Predicted, p, 0.0),
+            None => (TrackStatus::Lost, track.points[k], 0.0),
+        },
+    };
+    track.status[k] = status;
+    track.points[k] = position;
+    track.confidence[k] = confidence;
+    track.unseen[k] = if status.measured() {
+        0
+    } else {
+        track.unseen[k] + 1
+    };
 }
 
 /// Where point `k` (reference position `r`) should be in the current frame:

@@ -35,22 +35,7 @@ impl Rig {
         stream: &mut Stream,
     ) -> Result<RigFrame, RigError> {
         let input_frame = checked.input();
-        let m = &input_frame.measurement;
-        let field = m.field();
-        let r = input_frame.exaggeration;
-        // smoothing of absolute points
-        let mut m = m.clone();
-        let smoothing = match input_frame.smoothing {
-            Some(s) => s,
-            None => self.config.smoothing,
-        };
-        if let Some(s) = smoothing {
-            match &mut m {
-                Measurement::Points2d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
-                Measurement::Points3d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
-                _ => {}
-            }
-        }
+        let m = self.smoothed(input_frame, stream);
         let h = self.point_of_handle.len();
         let mut present = vec![true; h];
         let mut quality = Quality {
@@ -62,69 +47,9 @@ impl Rig {
             pose_held: false,
         };
         let mut head_pose = None;
-        let per_handle = |i: usize| self.point_of_handle[i].get();
-        let mut d: Vec<[f64; 3]> = match (&m, &self.neutral) {
-            (Measurement::Displacements3d(v), _) => (0..h).map(|i| v[per_handle(i)]).collect(),
-            (Measurement::Displacements2d(v), _) => {
-                let dv: Vec<[f64; 2]> = (0..h).map(|i| v[per_handle(i)]).collect();
-                self.transfer.from_displacements(&dv, 1.0)?
-            }
-            (Measurement::Points2d(_) | Measurement::Points3d(_), None) => {
-                let pts: Vec<Option<[f64; 2]>> = (0..h)
-                    .map(|i| match &m {
-                        Measurement::Points2d(p) => p[per_handle(i)],
-                        Measurement::Points3d(p) => p[per_handle(i)].map(|q| [q[0], q[1]]),
-                        _ => None,
-                    })
-                    .collect();
-                for (k, p) in pts.iter().enumerate() {
-                    present[k] = p.is_some();
-                }
-                let reference = self
-                    .transfer
-                    .reference()
-                    .ok_or(TransferError::Missing(field))?;
-                let filled: Vec<[f64; 2]> = pts
-                    .iter()
-                    .zip(reference)
-                    .map(|(p, r)| p.unwrap_or(*r))
-                    .collect();
-                self.transfer.from_points(&filled, 1.0)?
-            }
-            (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
-                let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
-                    &mut stream.last_pose3
-                } else {
-                    &mut stream.last_pose2
-                };
-                self.posed_displacements(
-                    &m,
-                    neutral,
-                    &mut present,
-                    &mut quality,
-                    &mut head_pose,
-                    last,
-                )?
-            }
-        };
-        for (k, p) in present.iter().enumerate() {
-            if !p {
-                quality.missing.push(self.point_of_handle[k].get());
-                d[k] = [0.0; 3];
-            }
-        }
-        let tiny = 1e-12 * self.face_size;
-        for v in &mut d {
-            for x in v.iter_mut() {
-                *x *= r;
-                if x.abs() < tiny {
-                    *x = 0.0;
-                }
-            }
-        }
-        quality.max_displacement = d.iter().map(|v| norm(*v)).fold(0.0, f64::max);
-        quality.implausible =
-            quality.max_displacement > self.config.implausible_fraction * self.face_size;
+        let mut d =
+            self.handle_displacements(&m, stream, &mut present, &mut quality, &mut head_pose)?;
+        self.finish_displacements(&mut d, &present, input_frame.exaggeration, &mut quality);
         let mask = present.iter().any(|p| !p).then_some(&present[..]);
         let warm = if input_frame.warm_start {
             stream.warm.as_ref()
@@ -140,6 +65,107 @@ impl Rig {
             quality,
             displacements: d,
         })
+    }
+
+    /// The measurement, smoothed when it is absolute points and the frame
+    /// (or the rig's default) asks for it.
+    fn smoothed(&self, input_frame: &FrameInput, stream: &mut Stream) -> Measurement {
+        let mut m = input_frame.measurement.clone();
+        let smoothing = match input_frame.smoothing {
+            Some(s) => s,
+            None => self.config.smoothing,
+        };
+        if let Some(s) = smoothing {
+            match &mut m {
+                Measurement::Points2d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
+                Measurement::Points3d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
+                _ => {}
+            }
+        }
+        m
+    }
+
+    /// Each handle's displacement from the measurement, mesh units: as
+    /// given (3D), by the paper's transfer (2D displacements, or points
+    /// without a pose model), or in the head frame after the pose fit.
+    /// Marks missing points in `present`.
+    fn handle_displacements(
+        &self,
+        m: &Measurement,
+        stream: &mut Stream,
+        present: &mut [bool],
+        quality: &mut Quality,
+        head_pose: &mut Option<HeadPose>,
+    ) -> Result<Vec<[f64; 3]>, RigError> {
+        let h = self.point_of_handle.len();
+        let per_handle = |i: usize| self.point_of_handle[i].get();
+        Ok(match (m, &self.neutral) {
+            (Measurement::Displacements3d(v), _) => (0..h).map(|i| v[per_handle(i)]).collect(),
+            (Measurement::Displacements2d(v), _) => {
+                let dv: Vec<[f64; 2]> = (0..h).map(|i| v[per_handle(i)]).collect();
+                self.transfer.from_displacements(&dv, 1.0)?
+            }
+            (Measurement::Points2d(_) | Measurement::Points3d(_), None) => {
+                let pts: Vec<Option<[f64; 2]>> = (0..h)
+                    .map(|i| match m {
+                        Measurement::Points2d(p) => p[per_handle(i)],
+                        Measurement::Points3d(p) => p[per_handle(i)].map(|q| [q[0], q[1]]),
+                        _ => None,
+                    })
+                    .collect();
+                for (k, p) in pts.iter().enumerate() {
+                    present[k] = p.is_some();
+                }
+                let reference = self
+                    .transfer
+                    .reference()
+                    .ok_or(TransferError::Missing(m.field()))?;
+                let filled: Vec<[f64; 2]> = pts
+                    .iter()
+                    .zip(reference)
+                    .map(|(p, r)| p.unwrap_or(*r))
+                    .collect();
+                self.transfer.from_points(&filled, 1.0)?
+            }
+            (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
+                let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
+                    &mut stream.last_pose3
+                } else {
+                    &mut stream.last_pose2
+                };
+                self.posed_displacements(m, neutral, present, quality, head_pose, last)?
+            }
+        })
+    }
+
+    /// Zeroes missing handles, applies the exaggeration `r`, flushes
+    /// rounding noise to zero, and records the largest displacement and
+    /// whether it is implausible.
+    fn finish_displacements(
+        &self,
+        d: &mut [[f64; 3]],
+        present: &[bool],
+        r: f64,
+        quality: &mut Quality,
+    ) {
+        for (k, p) in present.iter().enumerate() {
+            if !p {
+                quality.missing.push(self.point_of_handle[k].get());
+                d[k] = [0.0; 3];
+            }
+        }
+        let tiny = 1e-12 * self.face_size;
+        for v in d.iter_mut() {
+            for x in v.iter_mut() {
+                *x *= r;
+                if x.abs() < tiny {
+                    *x = 0.0;
+                }
+            }
+        }
+        quality.max_displacement = d.iter().map(|v| norm(*v)).fold(0.0, f64::max);
+        quality.implausible =
+            quality.max_displacement > self.config.implausible_fraction * self.face_size;
     }
 
     /// The pose to use for a frame: the fit when enough rigid points support
