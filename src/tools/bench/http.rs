@@ -1,0 +1,113 @@
+//! The HTTP load table: frames per second through the real router on
+//! loopback.
+
+use super::{ms, percentile};
+use std::fmt::Write as _;
+use std::time::Instant;
+use visage::samples::{self, SampleFace};
+
+/// HTTP load benchmark: starts the service on loopback, creates the 13k
+/// sample session and posts `frames` frames of the clip from `clients`
+/// concurrent keep-alive connections, binary output. Returns a table.
+///
+/// # Errors
+/// When the server cannot start or a request fails.
+pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
+    use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
+    let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|e| e.to_string())?;
+        let addr = listener.local_addr().map_err(|e| e.to_string())?;
+        let state = visage::service::Shared::new(visage::service::Config::default());
+        tokio::spawn(async move {
+            let _ = axum::serve(listener, visage::service::app(state)).await;
+        });
+        async fn request(stream: &mut BufReader<tokio::net::TcpStream>, method: &str, path: &str, accept: &str, body: &str) -> Result<(u16, Vec<u8>, f64, f64), String> {
+            let req = format!("{method} {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nAccept: {accept}\r\nContent-Length: {}\r\n\r\n{body}", body.len());
+            stream.get_mut().write_all(req.as_bytes()).await.map_err(|e| e.to_string())?;
+            let mut line = String::new();
+            stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
+            let status: u16 = line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).ok_or("bad status line")?;
+            let mut len = 0usize;
+            let (mut iters, mut solve_ms) = (0.0, 0.0);
+            loop {
+                line.clear();
+                stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
+                if line == "\r\n" || line.is_empty() {
+                    break;
+                }
+                let lower = line.to_ascii_lowercase();
+                if let Some(v) = lower.strip_prefix("content-length:") {
+                    len = v.trim().parse().unwrap_or(0);
+                } else if let Some(v) = lower.strip_prefix("x-iterations:") {
+                    iters = v.trim().parse().unwrap_or(0.0);
+                } else if let Some(v) = lower.strip_prefix("x-solve-ms:") {
+                    solve_ms = v.trim().parse().unwrap_or(0.0);
+                }
+            }
+            let mut body = vec![0u8; len];
+            stream.read_exact(&mut body).await.map_err(|e| e.to_string())?;
+            Ok((status, body, iters, solve_ms))
+        }
+        let mut out = format!("\nHTTP load: the built-in samples, {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| sample | vertices | frames | seconds | frames/s | latency median ms | latency p95 ms | solves per frame | server solve median ms |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        for (name, face) in [
+            ("procedural", SampleFace::procedural(13_000)),
+            ("face (ICT)", SampleFace::ict().map_err(|e| e.to_string())?),
+        ] {
+        let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
+        let body = serde_json::json!({"sample": face.kind.name()}).to_string();
+        let (status, body, _, _) = request(&mut s, "POST", "/v1/sessions", "application/json", &body).await?;
+        if status != 201 {
+            return Err(format!("create: {status} {}", String::from_utf8_lossy(&body)));
+        }
+        let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| e.to_string())?;
+        let id = v["id"].as_str().unwrap_or("").to_string();
+        let vertices = v["uploaded_vertices"].as_u64().unwrap_or(0);
+        let per = frames / clients;
+        let t = Instant::now();
+        let mut tasks = Vec::new();
+        for c in 0..clients {
+            let id = id.clone();
+            let face = face.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
+                let mut lat = Vec::new();
+                let mut solves = Vec::new();
+                for k in 0..per {
+                    let tt = (c * per + k) as f64 / 25.0 % samples::CLIP_SECONDS;
+                    let pts = face.clip_points(tt);
+                    let body = serde_json::json!({ "points": pts }).to_string();
+                    let t1 = Instant::now();
+                    let (status, b, iters, solve_ms) = request(&mut s, "POST", &format!("/v1/sessions/{id}/frames"), "application/octet-stream", &body).await?;
+                    if status != 200 {
+                        return Err(format!("frame: {status} {}", String::from_utf8_lossy(&b)));
+                    }
+                    lat.push(ms(t1));
+                    solves.push((iters, solve_ms));
+                }
+                Ok::<(Vec<f64>, Vec<(f64, f64)>), String>((lat, solves))
+            }));
+        }
+        let mut all = Vec::new();
+        let mut solves = Vec::new();
+        for t in tasks {
+            let (l, s) = t.await.map_err(|e| e.to_string())??;
+            all.extend(l);
+            solves.extend(s);
+        }
+        let mean_iters = solves.iter().map(|s| s.0).sum::<f64>() / solves.len().max(1) as f64;
+        let mut solve_ms: Vec<f64> = solves.iter().map(|s| s.1).collect();
+        let solve_med = percentile(&mut solve_ms, 0.5);
+        let secs = t.elapsed().as_secs_f64();
+        let n = all.len();
+        let med = percentile(&mut all.clone(), 0.5);
+        let p95 = percentile(&mut all, 0.95);
+        let _ = writeln!(
+            out,
+            "| {name} | {vertices} | {n} | {secs:.2} | {:.0} | {med:.2} | {p95:.2} | {mean_iters:.2} | {solve_med:.2} |",
+            n as f64 / secs
+        );
+        }
+        Ok(out)
+    })
+}
