@@ -11,6 +11,19 @@ fn zeros(n: usize) -> Vec<[f64; 2]> {
     vec![[0.0, 0.0]; n]
 }
 
+/// A frame of `body` on session `id`: its status and problem body.
+async fn frame_problem(server: &common::Server, id: &str, body: Value) -> (u16, Value) {
+    problem(server.frame(id, "application/json", body).await).await
+}
+
+/// A 422 whose detail starts with `field` and whose pointer is it.
+fn assert_names(status: u16, body: &Value, field: &str) {
+    assert_eq!(status, 422, "{body}");
+    let detail = body["detail"].as_str().unwrap_or("");
+    assert!(detail.starts_with(field), "{body}");
+    assert_eq!(body["pointer"], field, "{body}");
+}
+
 async fn problem(r: reqwest::Response) -> (u16, Value) {
     let status = r.status().as_u16();
     let ct = r
@@ -29,38 +42,13 @@ async fn values_beyond_the_image_or_the_face_are_refused_by_name() {
     let id = server.sample().await;
     let mut d = zeros(16);
     d[3] = [0.0, 1e6];
-    let (status, body) = problem(
-        server
-            .frame(&id, "application/json", json!({ "displacements": d }))
-            .await,
-    )
-    .await;
-    assert_eq!(status, 422, "{body}");
-    assert!(
-        body["detail"]
-            .as_str()
-            .unwrap()
-            .starts_with("displacements[3]"),
-        "{body}"
-    );
-    assert_eq!(body["pointer"], "displacements[3]", "{body}");
+    let (status, body) = frame_problem(&server, &id, json!({ "displacements": d })).await;
+    assert_names(status, &body, "displacements[3]");
 
     let mut d3 = vec![[0.0f64; 3]; 16];
     d3[15] = [0.0, 0.0, 1e300];
-    let (status, body) = problem(
-        server
-            .frame(&id, "application/json", json!({ "displacements_3d": d3 }))
-            .await,
-    )
-    .await;
-    assert_eq!(status, 422, "{body}");
-    assert!(
-        body["detail"]
-            .as_str()
-            .unwrap()
-            .contains("displacements_3d[15]"),
-        "{body}"
-    );
+    let (status, body) = frame_problem(&server, &id, json!({ "displacements_3d": d3 })).await;
+    assert_names(status, &body, "displacements_3d[15]");
 
     // a reasonable frame still answers
     let ok = server
@@ -77,14 +65,10 @@ async fn values_beyond_the_image_or_the_face_are_refused_by_name() {
 async fn a_huge_exaggeration_gets_a_short_detail() {
     let server = start(small()).await;
     let id = server.sample().await;
-    let (status, body) = problem(
-        server
-            .frame(
-                &id,
-                "application/json",
-                json!({ "displacements": zeros(16), "exaggeration": 1e308 }),
-            )
-            .await,
+    let (status, body) = frame_problem(
+        &server,
+        &id,
+        json!({ "displacements": zeros(16), "exaggeration": 1e308 }),
     )
     .await;
     assert_eq!(status, 422);
@@ -99,12 +83,7 @@ async fn a_three_number_pair_names_its_field() {
     let id = server.sample().await;
     let mut points: Vec<Vec<f64>> = vec![vec![0.0, 0.0]; 16];
     points[5] = vec![1.0, 2.0, 3.0];
-    let (status, body) = problem(
-        server
-            .frame(&id, "application/json", json!({ "points": points }))
-            .await,
-    )
-    .await;
+    let (status, body) = frame_problem(&server, &id, json!({ "points": points })).await;
     assert!(status == 400 || status == 422, "{status} {body}");
     assert!(
         body["detail"].as_str().unwrap().contains("points[5]"),

@@ -54,7 +54,7 @@ fn drift_correction_bounds_the_error_under_head_motion() {
 fn a_point_on_flat_skin_is_predicted_from_the_pose_and_its_neighbours() {
     use std::sync::Arc;
     use visage::track::TrackStatus;
-    use visage::track::{GrayImage, Tracker, VideoTracking};
+    use visage::track::{GrayImage, Tracker};
     const K: usize = 8; // nose tip
     let face = Arc::new(SampleFace::procedural(4000));
     let rig = sample_rig(&face).unwrap();

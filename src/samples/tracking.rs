@@ -4,7 +4,7 @@
 use super::{SampleClip, SampleFace};
 use crate::engine::deform::Attachment;
 use crate::engine::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
-use crate::track::{CorrectionParams, GrayImage, TrackStatus, Tracker, VideoTracking};
+use crate::track::{CorrectionParams, GrayImage, TrackStatus, Tracker};
 use std::sync::Arc;
 
 /// The rig a sample session builds: the face's 16 features with their

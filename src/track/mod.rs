@@ -20,4 +20,4 @@ pub use correct::{Affine, CorrectionParams, Registration};
 pub use image::{DecodeError, GrayImage, decode};
 pub use lk::{PointStatus, TrackedPoint, Tracker, TrackerParams};
 pub use pyramid::Pyramid;
-pub use video::{ImageTrack, TrackSnapshot, TrackStatus, VideoTracking};
+pub use video::{ImageTrack, TrackSnapshot, TrackStatus};

@@ -4,15 +4,8 @@
 
 use super::correct::{self, Affine, CorrectionParams};
 use super::{GrayImage, PointStatus, Pyramid, TrackedPoint, Tracker};
-use crate::engine::pipeline::{FrameInput, Measurement, Rig, RigError, RigFrame, Stream};
+use crate::engine::pipeline::{FrameInput, Measurement, Rig, RigError, RigFrame, Stream, input};
 use std::sync::Arc;
-
-fn input(field: impl Into<String>, message: impl Into<String>) -> RigError {
-    RigError::Input {
-        field: field.into(),
-        message: message.into(),
-    }
-}
 
 /// An image track: the previous frame's pyramid, the tracked points and
 /// the pipeline stream.
@@ -117,47 +110,15 @@ impl TrackStatus {
     }
 }
 
-/// Image tracks on a [`Rig`]: start, resume and advance one.
-pub trait VideoTracking {
+/// Image tracks on a [`Rig`]: start, resume and advance one. (An
+/// inherent impl in the tracking layer: the engine knows nothing of
+/// images.)
+impl Rig {
     /// Starts an image track at the reference frame's pyramid.
     ///
     /// # Errors
     /// [`RigError::Input`] when the rig has no reference points.
-    fn start_track(&self, reference: Arc<Pyramid>) -> Result<ImageTrack, RigError>;
-
-    /// A track resumed from `snapshot` (taken by any process on a session
-    /// of the same definition) and the session's reference image.
-    ///
-    /// # Errors
-    /// [`RigError`] when the snapshot does not fit this rig's points.
-    fn resume_track(
-        &self,
-        reference: Arc<Pyramid>,
-        snapshot: TrackSnapshot,
-    ) -> Result<ImageTrack, RigError>;
-
-    /// Tracks one video frame and runs it through [`Rig::frame`] (see the
-    /// implementation on [`Rig`] for the steps).
-    ///
-    /// # Errors
-    /// [`RigError::Input`] for a frame of another size than the reference;
-    /// otherwise as [`Rig::frame`].
-    fn track_frame(
-        &self,
-        tracker: &Tracker,
-        correction: Option<&CorrectionParams>,
-        track: &mut ImageTrack,
-        image: GrayImage,
-        field: &str,
-    ) -> Result<RigFrame, RigError>;
-}
-
-impl VideoTracking for Rig {
-    /// Starts an image track at the reference frame's pyramid.
-    ///
-    /// # Errors
-    /// [`RigError::Input`] when the rig has no reference points.
-    fn start_track(&self, reference: Arc<Pyramid>) -> Result<ImageTrack, RigError> {
+    pub fn start_track(&self, reference: Arc<Pyramid>) -> Result<ImageTrack, RigError> {
         let r = self.reference_px().ok_or_else(|| {
             input(
                 "reference_points",
@@ -200,7 +161,7 @@ impl VideoTracking for Rig {
     ///
     /// # Errors
     /// [`RigError`] when the snapshot does not fit this rig's points.
-    fn resume_track(
+    pub fn resume_track(
         &self,
         reference: Arc<Pyramid>,
         snapshot: TrackSnapshot,
@@ -260,7 +221,7 @@ impl VideoTracking for Rig {
     /// # Errors
     /// [`RigError::Input`] for a frame of another size than the reference;
     /// otherwise as [`Rig::frame`].
-    fn track_frame(
+    pub fn track_frame(
         &self,
         tracker: &Tracker,
         correction: Option<&CorrectionParams>,

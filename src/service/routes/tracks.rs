@@ -12,7 +12,7 @@ use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
 use crate::service::store::{SessionEntry, Track, TrackState};
-use crate::track::{CorrectionParams, TrackSnapshot, TrackStatus, Tracker, VideoTracking};
+use crate::track::{CorrectionParams, TrackSnapshot, TrackStatus, Tracker};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};

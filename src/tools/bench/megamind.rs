@@ -15,7 +15,7 @@ use visage::engine::landmarks::{self, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
 use visage::engine::pipeline::{
     Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, Rig, RigConfig, Stream,
 };
-use visage::track::{CorrectionParams, GrayImage, Tracker, VideoTracking};
+use visage::track::{CorrectionParams, GrayImage, Tracker};
 
 /// One row of the table.
 #[derive(Debug, Clone)]
