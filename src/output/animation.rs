@@ -12,6 +12,13 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par, Side};
 
+/// Frames per second of a clip when the request does not say.
+pub const DEFAULT_FPS: f64 = 25.0;
+
+/// Largest vertex error of a basis encoding when the request does not say,
+/// as a fraction of the mesh's bounding-box diagonal.
+pub const DEFAULT_BASIS_TOLERANCE: f64 = 1e-4;
+
 /// How a clip becomes morph targets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
 #[serde(rename_all = "snake_case")]

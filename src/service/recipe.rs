@@ -5,13 +5,12 @@ use crate::engine::deform::Attachment;
 use crate::engine::mesh::gltf_in::GltfSource;
 use crate::engine::mesh::json::FlatMesh;
 use crate::engine::mesh::{self, Mesh, MeshFormat, MeshLimits};
-use crate::engine::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
+use crate::engine::pipeline::{Anchors, DEFAULT_IMPLAUSIBLE_FRACTION, HandleSpec, Rig, RigConfig};
 use crate::service::AppState;
 use crate::service::error::{ApiError, parse_json};
 use crate::service::http::{body_error, content_type, decode_image};
 use crate::service::spec::{
-    AnchorsSpec, DEFAULT_IMPLAUSIBLE_FRACTION, LandmarkSpec, OptionsSpec, SessionSpec, point_ids,
-    vertex_ids,
+    AnchorsSpec, LandmarkSpec, OptionsSpec, SessionSpec, point_ids, vertex_ids,
 };
 use crate::service::store::SessionEntry;
 use axum::body::Bytes;

@@ -16,10 +16,6 @@ use crate::service::error::ApiError;
 use serde::Deserialize;
 use serde_json::Value;
 
-/// The fraction of the face size past which a frame is flagged
-/// implausible, when the session does not say.
-pub const DEFAULT_IMPLAUSIBLE_FRACTION: f64 = 0.25;
-
 /// The session description, as JSON body or multipart `config` part.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]

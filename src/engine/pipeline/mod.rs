@@ -89,6 +89,10 @@ pub enum Anchors {
     List(Vec<usize>),
 }
 
+/// The fraction of the handles' bounding-box diagonal past which a frame
+/// is flagged implausible, when the session does not say.
+pub const DEFAULT_IMPLAUSIBLE_FRACTION: f64 = 0.25;
+
 /// Per-rig settings beyond the solver's.
 #[derive(Debug, Clone)]
 pub struct RigConfig {
@@ -122,7 +126,7 @@ impl Default for RigConfig {
             camera: None,
             image_size: None,
             smoothing: None,
-            implausible_fraction: 0.25,
+            implausible_fraction: DEFAULT_IMPLAUSIBLE_FRACTION,
             projection: ProjectionFrame::default(),
             scale: None,
         }

@@ -50,7 +50,7 @@ pub async fn post_animation(
     .ok_or_else(not_acceptable)?;
     let req: AnimationRequest = json_body(&headers, body)?;
     let e = session(&state, &id).await?;
-    let fps = req.fps.unwrap_or(25.0);
+    let fps = req.fps.unwrap_or(crate::output::animation::DEFAULT_FPS);
     if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
         return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
     }
@@ -65,7 +65,9 @@ pub async fn post_animation(
     if req.frames.is_empty() {
         return Err(ApiError::invalid("frames is empty").at("frames"));
     }
-    let tol = req.tolerance.unwrap_or(1e-4);
+    let tol = req
+        .tolerance
+        .unwrap_or(crate::output::animation::DEFAULT_BASIS_TOLERANCE);
     if !(tol.is_finite() && tol > 0.0 && tol <= 0.1) {
         return Err(ApiError::invalid(format!(
             "tolerance = {tol} must be in (0, 0.1] (a fraction of the bounding-box diagonal)"

@@ -471,11 +471,13 @@ pub async fn post_track_animation(
         .map(str::to_string);
     let output = negotiate::choose_from(accept.as_deref(), &negotiate::OFFERED_GLB_FIRST)
         .ok_or_else(not_acceptable)?;
-    let fps = q.fps.unwrap_or(25.0);
+    let fps = q.fps.unwrap_or(crate::output::animation::DEFAULT_FPS);
     if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
         return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
     }
-    let tol = q.tolerance.unwrap_or(1e-4);
+    let tol = q
+        .tolerance
+        .unwrap_or(crate::output::animation::DEFAULT_BASIS_TOLERANCE);
     if !(tol.is_finite() && tol > 0.0 && tol <= 0.1) {
         return Err(
             ApiError::invalid(format!("tolerance = {tol} must be in (0, 0.1]")).at("tolerance"),
