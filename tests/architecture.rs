@@ -61,3 +61,127 @@ fn the_library_root_points_at_the_map_instead_of_repeating_it() {
         "src/lib.rs should hold the layers only"
     );
 }
+
+/// A module's path under `src/` (`engine/deform/session/mod.rs` is
+/// `engine::deform::session`).
+fn module_of(file: &str) -> Vec<String> {
+    let mut p: Vec<String> = file
+        .trim_start_matches("src/")
+        .trim_end_matches(".rs")
+        .split('/')
+        .map(str::to_string)
+        .collect();
+    if p.last().is_some_and(|l| l == "mod") {
+        p.pop();
+    }
+    p
+}
+
+/// The modules `code` (of module `me`) names: `crate::a::b…` and
+/// `super::x`, outside comments and test modules.
+fn references(me: &[String], code: &str) -> Vec<Vec<String>> {
+    let code = code.split("#[cfg(test)]").next().unwrap_or("");
+    let mut out = Vec::new();
+    for line in code.lines().filter(|l| !l.trim_start().starts_with("//")) {
+        for (prefix, base) in [
+            ("crate::", Vec::new()),
+            ("super::", me[..me.len() - 1].to_vec()),
+        ] {
+            for (i, _) in line.match_indices(prefix) {
+                let before = line[..i].chars().last();
+                if before.is_some_and(|c| c.is_alphanumeric() || c == '_') {
+                    continue;
+                }
+                let rest = &line[i + prefix.len()..];
+                let mut path = base.clone();
+                for seg in rest.split("::") {
+                    let seg: String = seg
+                        .chars()
+                        .take_while(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || *c == '_')
+                        .collect();
+                    if seg.is_empty() {
+                        break;
+                    }
+                    path.push(seg);
+                }
+                out.push(path);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn no_module_imports_one_that_imports_it_back() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut found = BTreeSet::new();
+    files(&root.join("src"), &mut found);
+    let prefix = root.to_string_lossy().replace('\\', "/") + "/";
+    // edges between sibling modules: a → b where a and b share a parent
+    let mut edges: std::collections::BTreeMap<Vec<String>, BTreeSet<Vec<String>>> =
+        Default::default();
+    for f in &found {
+        let rel = f.strip_prefix(&prefix).unwrap_or(f).to_string();
+        if rel.starts_with("src/tools/") || rel == "src/main.rs" || rel == "src/lib.rs" {
+            continue;
+        }
+        let me = module_of(&rel);
+        let code = std::fs::read_to_string(f).unwrap();
+        for r in references(&me, &code) {
+            let k = me.iter().zip(&r).take_while(|(a, b)| a == b).count();
+            if k < me.len() && k < r.len() {
+                edges
+                    .entry(me[..=k].to_vec())
+                    .or_default()
+                    .insert(r[..=k].to_vec());
+            }
+        }
+    }
+    // depth-first search for a back edge
+    fn visit(
+        u: &Vec<String>,
+        edges: &std::collections::BTreeMap<Vec<String>, BTreeSet<Vec<String>>>,
+        state: &mut std::collections::BTreeMap<Vec<String>, u8>,
+        stack: &mut Vec<Vec<String>>,
+    ) -> Option<Vec<Vec<String>>> {
+        state.insert(u.clone(), 1);
+        stack.push(u.clone());
+        for v in edges.get(u).into_iter().flatten() {
+            match state.get(v) {
+                Some(1) => {
+                    let at = stack.iter().position(|s| s == v).unwrap_or(0);
+                    return Some(stack[at..].to_vec());
+                }
+                Some(_) => {}
+                None => {
+                    if let Some(c) = visit(v, edges, state, stack) {
+                        return Some(c);
+                    }
+                }
+            }
+        }
+        stack.pop();
+        state.insert(u.clone(), 2);
+        None
+    }
+    let mut state: std::collections::BTreeMap<Vec<String>, u8> = Default::default();
+    for u in edges.keys() {
+        if !state.contains_key(u) {
+            let cycle = visit(u, &edges, &mut state, &mut Vec::new());
+            assert!(cycle.is_none(), "an import cycle: {cycle:?}");
+        }
+    }
+    // and the layers only look down: engine < track < output < samples < service
+    let layers = ["engine", "track", "output", "samples", "service"];
+    for (from, tos) in &edges {
+        for to in tos {
+            let (a, b) = (
+                layers.iter().position(|l| *l == from[0]),
+                layers.iter().position(|l| *l == to[0]),
+            );
+            if let (Some(a), Some(b)) = (a, b) {
+                assert!(b <= a, "{from:?} imports {to:?}, a layer above it");
+            }
+        }
+    }
+}

@@ -15,7 +15,7 @@
 //!
 //! Each type holds `!i` in a `NonZeroU32`, so `Option<T>` is 4 bytes, as a
 //! bare `u32` was. Indices are below `u32::MAX`: meshes index triangles with
-//! `u32`, and [`crate::engine::mesh::MeshLimits`] keeps counts far lower.
+//! `u32`, and the mesh limits (`engine::mesh::MeshLimits`) keep counts far lower.
 
 use std::num::NonZeroU32;
 
@@ -69,7 +69,7 @@ macro_rules! index_type {
 }
 
 index_type!(
-    /// A vertex of the welded mesh ([`crate::engine::mesh::weld::Weld`]).
+    /// A vertex of the welded mesh (`engine::mesh::weld::Weld`).
     WeldedVertex
 );
 index_type!(

@@ -1,7 +1,7 @@
 //! A sequence of displacement frames solved on the bare session, in order
 //! and warm-chained: the engine without the pipeline (the bench's solver
 //! timings and the sample clip's ground truth). Clients' clips go through
-//! [`crate::engine::pipeline::solve_clip`].
+//! the pipeline (`engine::pipeline::solve_clip`), which is above this module.
 
 use super::{DeformError, DeformationSession, Frame, Workspace};
 
