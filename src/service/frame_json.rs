@@ -80,18 +80,7 @@ pub fn to_input(
         )));
     }
     let n = rig.point_count();
-    if let Some(p) = &f.presence {
-        if p.len() != n {
-            return Err(ApiError::invalid(format!(
-                "presence has {} entries but the session takes {n} points",
-                p.len()
-            ))
-            .at("presence"));
-        }
-        if f.points.is_none() && f.landmarks.is_none() {
-            return Err(ApiError::invalid("presence goes with points or landmarks").at("presence"));
-        }
-    }
+    check_presence(f, n)?;
     let here = |i: usize| f.presence.as_ref().is_none_or(|p| p[i]);
     let measurement = if let Some(p) = &f.points {
         Measurement::Points2d(
@@ -105,57 +94,7 @@ pub fn to_input(
     } else if let Some(d) = &f.displacements_3d {
         Measurement::Displacements3d(d.clone())
     } else {
-        let lm = f.landmarks.as_deref().unwrap_or_default();
-        if lm.len() != n {
-            return Err(ApiError::invalid(format!(
-                "landmarks has {} entries but the session takes {n} points",
-                lm.len()
-            ))
-            .at("landmarks"));
-        }
-        let mut dim = None;
-        for (i, p) in lm.iter().enumerate() {
-            let Some(p) = p else { continue };
-            if !(p.len() == 2 || p.len() == 3) {
-                return Err(ApiError::invalid(format!(
-                    "landmarks[{i}] has {} numbers; give [x, y] or [x, y, z] (pixels), or null",
-                    p.len()
-                ))
-                .at(format!("landmarks[{i}]")));
-            }
-            if let Some(k) = p.iter().position(|x| !x.is_finite()) {
-                return Err(
-                    ApiError::invalid(format!("landmarks[{i}][{k}] is not finite"))
-                        .at(format!("landmarks[{i}]")),
-                );
-            }
-            match dim {
-                None => dim = Some(p.len()),
-                Some(d) if d != p.len() => {
-                    return Err(ApiError::invalid(format!(
-                        "landmarks[{i}] has {} numbers but earlier points have {d}; give all points with depth or none",
-                        p.len()
-                    ))
-                    .at(format!("landmarks[{i}]")));
-                }
-                _ => {}
-            }
-        }
-        if dim == Some(3) {
-            Measurement::Points3d(
-                lm.iter()
-                    .enumerate()
-                    .map(|(i, p)| p.as_ref().filter(|_| here(i)).map(|p| [p[0], p[1], p[2]]))
-                    .collect(),
-            )
-        } else {
-            Measurement::Points2d(
-                lm.iter()
-                    .enumerate()
-                    .map(|(i, p)| p.as_ref().filter(|_| here(i)).map(|p| [p[0], p[1]]))
-                    .collect(),
-            )
-        }
+        landmarks(f.landmarks.as_deref().unwrap_or_default(), n, &here)?
     };
     let smoothing = match &f.smoothing {
         None => None,
@@ -179,6 +118,84 @@ pub fn to_input(
         warm_start: f.warm_start.unwrap_or(true),
     };
     Ok(rig.check(input)?)
+}
+
+/// `presence` has one entry a point and goes with points or landmarks.
+fn check_presence(f: &FrameRequest, n: usize) -> Result<(), ApiError> {
+    let Some(p) = &f.presence else {
+        return Ok(());
+    };
+    if p.len() != n {
+        return Err(ApiError::invalid(format!(
+            "presence has {} entries but the session takes {n} points",
+            p.len()
+        ))
+        .at("presence"));
+    }
+    if f.points.is_none() && f.landmarks.is_none() {
+        return Err(ApiError::invalid("presence goes with points or landmarks").at("presence"));
+    }
+    Ok(())
+}
+
+/// Detector points: `n` entries of `[x, y]` or `[x, y, z]` (all with depth
+/// or none) or `null`, finite; 3D when they have depth. `here(i)`: point
+/// `i` is present.
+fn landmarks(
+    lm: &[Option<Vec<f64>>],
+    n: usize,
+    here: &dyn Fn(usize) -> bool,
+) -> Result<Measurement, ApiError> {
+    if lm.len() != n {
+        return Err(ApiError::invalid(format!(
+            "landmarks has {} entries but the session takes {n} points",
+            lm.len()
+        ))
+        .at("landmarks"));
+    }
+    let mut dim = None;
+    for (i, p) in lm.iter().enumerate() {
+        let Some(p) = p else { continue };
+        if !(p.len() == 2 || p.len() == 3) {
+            return Err(ApiError::invalid(format!(
+                "landmarks[{i}] has {} numbers; give [x, y] or [x, y, z] (pixels), or null",
+                p.len()
+            ))
+            .at(format!("landmarks[{i}]")));
+        }
+        if let Some(k) = p.iter().position(|x| !x.is_finite()) {
+            return Err(
+                ApiError::invalid(format!("landmarks[{i}][{k}] is not finite"))
+                    .at(format!("landmarks[{i}]")),
+            );
+        }
+        match dim {
+            None => dim = Some(p.len()),
+            Some(d) if d != p.len() => {
+                return Err(ApiError::invalid(format!(
+                    "landmarks[{i}] has {} numbers but earlier points have {d}; give all points with depth or none",
+                    p.len()
+                ))
+                .at(format!("landmarks[{i}]")));
+            }
+            _ => {}
+        }
+    }
+    Ok(if dim == Some(3) {
+        Measurement::Points3d(
+            lm.iter()
+                .enumerate()
+                .map(|(i, p)| p.as_ref().filter(|_| here(i)).map(|p| [p[0], p[1], p[2]]))
+                .collect(),
+        )
+    } else {
+        Measurement::Points2d(
+            lm.iter()
+                .enumerate()
+                .map(|(i, p)| p.as_ref().filter(|_| here(i)).map(|p| [p[0], p[1]]))
+                .collect(),
+        )
+    })
 }
 
 /// A frame's stats as JSON: the solver's, the head pose and the quality.

@@ -367,13 +367,45 @@ pub(crate) fn landmark_handles(
     mesh: &Mesh,
     features: &[usize],
 ) -> Result<(HandleSpec, Value), ApiError> {
-    use crate::engine::landmarks::{MEDIAPIPE_FACE_POINTS, Scheme};
     let reference = lm.reference.clone().ok_or_else(|| {
         ApiError::invalid(
             "landmarks.reference is required: the neutral frame's points, [x, y] or [x, y, z] pixels",
         )
         .at("landmarks.reference")
     })?;
+    let count = landmark_count(lm, reference.len())?;
+    let (mut attachments, fit) = landmark_attachments(lm, count, mesh, features)?;
+    // a point without a reference position cannot be used
+    for (i, r) in reference.iter().enumerate() {
+        if r.is_none() {
+            attachments[i] = None;
+        }
+    }
+    let mouth = match (lm.mouth_corners, lm.scheme.mouth_corners()) {
+        (Some(m), _) => point_ids("landmarks.mouth_corners", m)?,
+        (None, Some(m)) => m,
+        (None, None) => {
+            return Err(ApiError::invalid(
+                "landmarks.mouth_corners is required for scheme custom: the two mouth-corner point ids",
+            )
+            .at("landmarks.mouth_corners"));
+        }
+    };
+    let summary = landmark_summary(lm, count, &attachments, fit);
+    Ok((
+        HandleSpec {
+            field: "landmarks",
+            attachments,
+            reference: Some(reference),
+            mouth_corners: mouth,
+        },
+        summary,
+    ))
+}
+
+/// The scheme's point count (a custom scheme's from its vertices), checked
+/// against the reference's.
+fn landmark_count(lm: &LandmarkSpec, references: usize) -> Result<usize, ApiError> {
     let count = match (lm.scheme.points(), &lm.vertices) {
         (Some(n), _) => n,
         (None, Some(v)) => v.len(),
@@ -390,15 +422,26 @@ pub(crate) fn landmark_handles(
         ))
         .at("landmarks.vertices"));
     }
-    if reference.len() != count {
+    if references != count {
         return Err(ApiError::invalid(format!(
-            "landmarks.reference has {} entries but scheme {:?} has {count} points",
-            reference.len(),
+            "landmarks.reference has {references} entries but scheme {:?} has {count} points",
             lm.scheme
         ))
         .at("landmarks.reference"));
     }
-    let (attachments, fit) = match &lm.vertices {
+    Ok(count)
+}
+
+/// Each point's place on the mesh: the given vertices, or for MediaPipe the
+/// automatic correspondence (with its fit for the summary).
+fn landmark_attachments(
+    lm: &LandmarkSpec,
+    count: usize,
+    mesh: &Mesh,
+    features: &[usize],
+) -> Result<(Vec<Option<Attachment>>, Value), ApiError> {
+    use crate::engine::landmarks::{MEDIAPIPE_FACE_POINTS, Scheme};
+    match &lm.vertices {
         Some(v) => {
             let ok = v.len() == count
                 || (lm.scheme == Scheme::Mediapipe && v.len() == MEDIAPIPE_FACE_POINTS);
@@ -425,7 +468,7 @@ pub(crate) fn landmark_handles(
                     *x = None;
                 }
             }
-            (a, Value::Null)
+            Ok((a, Value::Null))
         }
         None if lm.scheme == Scheme::Mediapipe => {
             let c = crate::engine::landmarks::correspond_mediapipe(mesh, features)?;
@@ -434,33 +477,23 @@ pub(crate) fn landmark_handles(
                 "alignment_rms": c.alignment_rms,
                 "ms": c.ms,
             });
-            (c.attachments, fit)
+            Ok((c.attachments, fit))
         }
-        None => {
-            return Err(ApiError::invalid(format!(
-                "landmarks.vertices is required for scheme {:?}: one vertex id (or null) per point; only mediapipe finds them automatically",
-                lm.scheme
-            ))
-            .at("landmarks.vertices"));
-        }
-    };
-    // a point without a reference position cannot be used
-    let mut attachments = attachments;
-    for (i, r) in reference.iter().enumerate() {
-        if r.is_none() {
-            attachments[i] = None;
-        }
+        None => Err(ApiError::invalid(format!(
+            "landmarks.vertices is required for scheme {:?}: one vertex id (or null) per point; only mediapipe finds them automatically",
+            lm.scheme
+        ))
+        .at("landmarks.vertices")),
     }
-    let mouth = match (lm.mouth_corners, lm.scheme.mouth_corners()) {
-        (Some(m), _) => point_ids("landmarks.mouth_corners", m)?,
-        (None, Some(m)) => m,
-        (None, None) => {
-            return Err(ApiError::invalid(
-                "landmarks.mouth_corners is required for scheme custom: the two mouth-corner point ids",
-            )
-            .at("landmarks.mouth_corners"));
-        }
-    };
+}
+
+/// The summary's `landmarks` object: counts and every attachment.
+fn landmark_summary(
+    lm: &LandmarkSpec,
+    count: usize,
+    attachments: &[Option<Attachment>],
+    fit: Value,
+) -> Value {
     let listed: Vec<Value> = attachments
         .iter()
         .map(|a| match a {
@@ -473,7 +506,7 @@ pub(crate) fn landmark_handles(
         .collect();
     let attached = attachments.iter().filter(|a| a.is_some()).count();
     let ignored = (0..count).filter(|&i| lm.scheme.ignored(i)).count();
-    let summary = json!({
+    json!({
         "scheme": lm.scheme,
         "points": count,
         "attached": attached,
@@ -481,16 +514,7 @@ pub(crate) fn landmark_handles(
         "ignored": ignored,
         "fit": fit,
         "attachments": listed,
-    });
-    Ok((
-        HandleSpec {
-            field: "landmarks",
-            attachments,
-            reference: Some(reference),
-            mouth_corners: mouth,
-        },
-        summary,
-    ))
+    })
 }
 
 pub(crate) async fn read_multipart(mut mp: Multipart) -> Result<Plan, ApiError> {

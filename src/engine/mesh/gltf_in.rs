@@ -174,6 +174,48 @@ pub fn parse(
     limits: &MeshLimits,
     only_mesh: Option<usize>,
 ) -> Result<(Mesh, GltfSource), MeshError> {
+    let (json, gltf) = document(bytes)?;
+    let buffers = embedded_buffers(&gltf)?;
+    check_images_embedded(&gltf)?;
+    let order = mesh_order(&gltf, only_mesh)?;
+    let mut out = Assembled::default();
+    for (mesh_index, world) in order {
+        let Some(gmesh) = gltf.meshes().nth(mesh_index) else {
+            continue;
+        };
+        for prim in gmesh.primitives() {
+            if matches!(
+                prim.mode(),
+                Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+            ) {
+                out.add_primitive(&prim, mesh_index, world, &buffers, limits)?;
+            }
+        }
+    }
+    let Assembled {
+        mut mesh,
+        uvs,
+        any_uv,
+        primitives,
+    } = out;
+    if any_uv {
+        mesh.uvs = Some(uvs);
+    }
+    Ok((
+        mesh,
+        GltfSource {
+            json,
+            buffers,
+            primitives,
+        },
+    ))
+}
+
+/// The document as JSON (kept for round trips) and as parsed by the `gltf`
+/// crate, its references checked first: gltf-json's validation indexes a
+/// primitive's POSITION accessor without a bounds check (it panics on a
+/// dangling index).
+fn document(bytes: &[u8]) -> Result<(serde_json::Value, gltf::Gltf), MeshError> {
     let json_bytes: Vec<u8> = if bytes.starts_with(b"glTF") {
         gltf::binary::Glb::from_slice(bytes)
             .map_err(|e| gltf_err(e.to_string()))?
@@ -184,14 +226,16 @@ pub fn parse(
     };
     let json: serde_json::Value =
         serde_json::from_slice(&json_bytes).map_err(|e| gltf_err(e.to_string()))?;
-    // gltf-json's validation indexes a primitive's POSITION accessor without
-    // a bounds check (it panics on a dangling index), so references are
-    // checked here first
     check_accessor_references(&json)?;
     let gltf = std::panic::catch_unwind(|| gltf::Gltf::from_slice(bytes))
         .map_err(|_| gltf_err("the glTF parser rejected the document's references"))?
         .map_err(|e| gltf_err(e.to_string()))?;
+    Ok((json, gltf))
+}
 
+/// Every buffer's bytes: the GLB BIN chunk or a `data:` URI; a file or URL
+/// is refused (the service never reads them).
+fn embedded_buffers(gltf: &gltf::Gltf) -> Result<Vec<Vec<u8>>, MeshError> {
     let mut buffers = Vec::new();
     for buffer in gltf.buffers() {
         let data = match buffer.source() {
@@ -217,6 +261,11 @@ pub fn parse(
         }
         buffers.push(data);
     }
+    Ok(buffers)
+}
+
+/// Images must be embedded too (a bufferView or a `data:` URI).
+fn check_images_embedded(gltf: &gltf::Gltf) -> Result<(), MeshError> {
     for image in gltf.images() {
         if let gltf::image::Source::Uri { uri, .. } = image.source()
             && !uri.starts_with("data:")
@@ -228,9 +277,20 @@ pub fn parse(
             )));
         }
     }
+    Ok(())
+}
 
-    // Which meshes, in which order, with which world matrix.
-    let mut order: Vec<(usize, [[f64; 4]; 4])> = Vec::new();
+/// A column-major 4×4 transform.
+type Matrix = [[f64; 4]; 4];
+
+/// Which meshes, in which order, with which world matrix: the default
+/// scene depth-first (a mesh used twice counts once), or every mesh without
+/// a scene; `only_mesh` takes that one mesh.
+fn mesh_order(
+    gltf: &gltf::Gltf,
+    only_mesh: Option<usize>,
+) -> Result<Vec<(usize, Matrix)>, MeshError> {
+    let mut order: Vec<(usize, Matrix)> = Vec::new();
     let mut seen = vec![false; gltf.meshes().len()];
     let scene = gltf.default_scene().or_else(|| gltf.scenes().next());
     if let Some(scene) = scene {
@@ -274,131 +334,135 @@ pub fn parse(
             .unwrap_or(IDENTITY);
         order = vec![(m, world)];
     }
+    Ok(order)
+}
 
-    let mut mesh = Mesh::default();
-    let mut uvs: Vec<[f32; 2]> = Vec::new();
-    let mut any_uv = false;
-    let mut primitives = Vec::new();
-    for (mesh_index, world) in order {
-        let Some(gmesh) = gltf.meshes().nth(mesh_index) else {
-            continue;
+/// The mesh being assembled from the asset's triangle primitives.
+#[derive(Default)]
+struct Assembled {
+    mesh: Mesh,
+    uvs: Vec<[f32; 2]>,
+    any_uv: bool,
+    primitives: Vec<PrimitiveSlot>,
+}
+
+/// A primitive's index list as triangles (strips and fans unrolled,
+/// counter-clockwise kept).
+fn triangles_of(mode: Mode, idx: &[u32]) -> Vec<[u32; 3]> {
+    let mut tris: Vec<[u32; 3]> = Vec::new();
+    match mode {
+        Mode::Triangles => {
+            for c in idx.chunks_exact(3) {
+                tris.push([c[0], c[1], c[2]]);
+            }
+        }
+        Mode::TriangleStrip => {
+            for k in 2..idx.len() {
+                if k % 2 == 0 {
+                    tris.push([idx[k - 2], idx[k - 1], idx[k]]);
+                } else {
+                    tris.push([idx[k - 1], idx[k - 2], idx[k]]);
+                }
+            }
+        }
+        _ => {
+            for k in 2..idx.len() {
+                tris.push([idx[0], idx[k - 1], idx[k]]);
+            }
+        }
+    }
+    tris
+}
+
+impl Assembled {
+    /// Appends one triangle primitive in world units, its limits checked
+    /// before its data is read.
+    fn add_primitive(
+        &mut self,
+        prim: &gltf::Primitive<'_>,
+        mesh_index: usize,
+        world: [[f64; 4]; 4],
+        buffers: &[Vec<u8>],
+        limits: &MeshLimits,
+    ) -> Result<(), MeshError> {
+        let mode = prim.mode();
+        let mesh = &mut self.mesh;
+        let reader = prim.reader(|b| buffers.get(b.index()).map(|v| v.as_slice()));
+        let Some(pos) = reader.read_positions() else {
+            return Err(MeshError::Unsupported(format!(
+                "meshes[{mesh_index}].primitives[{}] has no readable float POSITION attribute",
+                prim.index()
+            )));
         };
-        for prim in gmesh.primitives() {
-            let mode = prim.mode();
-            if !matches!(
-                mode,
-                Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
-            ) {
-                continue;
-            }
-            let reader = prim.reader(|b| buffers.get(b.index()).map(|v| v.as_slice()));
-            let Some(pos) = reader.read_positions() else {
-                return Err(MeshError::Unsupported(format!(
-                    "meshes[{mesh_index}].primitives[{}] has no readable float POSITION attribute",
-                    prim.index()
-                )));
+        let offset = mesh.positions.len();
+        let count = pos.len();
+        if offset.saturating_add(count) > limits.max_vertices {
+            return Err(MeshError::TooLarge {
+                what: "vertices",
+                count: offset.saturating_add(count),
+                limit: limits.max_vertices,
+            });
+        }
+        // the index count decides the triangles: check it before a single
+        // index is read (a sparse accessor can declare any count without
+        // bytes behind it)
+        if let Some(acc) = prim.indices() {
+            let n = acc.count();
+            let tris = match mode {
+                Mode::Triangles => n / 3,
+                _ => n.saturating_sub(2),
             };
-            let offset = mesh.positions.len();
-            let count = pos.len();
-            if offset.saturating_add(count) > limits.max_vertices {
-                return Err(MeshError::TooLarge {
-                    what: "vertices",
-                    count: offset.saturating_add(count),
-                    limit: limits.max_vertices,
-                });
-            }
-            // the index count decides the triangles: check it before a
-            // single index is read (a sparse accessor can declare any count
-            // without bytes behind it)
-            if let Some(acc) = prim.indices() {
-                let n = acc.count();
-                let tris = match mode {
-                    Mode::Triangles => n / 3,
-                    _ => n.saturating_sub(2),
-                };
-                if mesh.triangles.len().saturating_add(tris) > limits.max_triangles {
-                    return Err(MeshError::TooLarge {
-                        what: "triangles",
-                        count: mesh.triangles.len().saturating_add(tris),
-                        limit: limits.max_triangles,
-                    });
-                }
-            }
-            mesh.positions
-                .extend(pos.map(|p| transform_point(&world, p.map(f64::from))));
-            match reader.read_tex_coords(0) {
-                Some(tc) => {
-                    any_uv = true;
-                    uvs.extend(tc.into_f32().take(count));
-                    uvs.resize(offset + count, [0.0, 0.0]);
-                }
-                None => uvs.resize(offset + count, [0.0, 0.0]),
-            }
-            let idx: Vec<u32> = match reader.read_indices() {
-                Some(i) => i.into_u32().collect(),
-                None => (0..count as u32).collect(),
-            };
-            let first_tri = mesh.triangles.len();
-            let mut tris: Vec<[u32; 3]> = Vec::new();
-            match mode {
-                Mode::Triangles => {
-                    for c in idx.chunks_exact(3) {
-                        tris.push([c[0], c[1], c[2]]);
-                    }
-                }
-                Mode::TriangleStrip => {
-                    for k in 2..idx.len() {
-                        if k % 2 == 0 {
-                            tris.push([idx[k - 2], idx[k - 1], idx[k]]);
-                        } else {
-                            tris.push([idx[k - 1], idx[k - 2], idx[k]]);
-                        }
-                    }
-                }
-                _ => {
-                    for k in 2..idx.len() {
-                        tris.push([idx[0], idx[k - 1], idx[k]]);
-                    }
-                }
-            }
-            if first_tri + tris.len() > limits.max_triangles {
+            if mesh.triangles.len().saturating_add(tris) > limits.max_triangles {
                 return Err(MeshError::TooLarge {
                     what: "triangles",
-                    count: first_tri + tris.len(),
+                    count: mesh.triangles.len().saturating_add(tris),
                     limit: limits.max_triangles,
                 });
             }
-            for (t, tri) in tris.iter().enumerate() {
-                for (corner, &i) in tri.iter().enumerate() {
-                    if i as usize >= count {
-                        return Err(MeshError::IndexOutOfRange {
-                            triangle: first_tri + t,
-                            corner,
-                            index: u64::from(i),
-                            vertex_count: count,
-                        });
-                    }
-                }
-                mesh.triangles.push(tri.map(|i| i + offset as u32));
+        }
+        mesh.positions
+            .extend(pos.map(|p| transform_point(&world, p.map(f64::from))));
+        match reader.read_tex_coords(0) {
+            Some(tc) => {
+                self.any_uv = true;
+                self.uvs.extend(tc.into_f32().take(count));
+                self.uvs.resize(offset + count, [0.0, 0.0]);
             }
-            primitives.push(PrimitiveSlot {
-                mesh: mesh_index,
-                primitive: prim.index(),
-                offset,
-                count,
-                world,
+            None => self.uvs.resize(offset + count, [0.0, 0.0]),
+        }
+        let idx: Vec<u32> = match reader.read_indices() {
+            Some(i) => i.into_u32().collect(),
+            None => (0..count as u32).collect(),
+        };
+        let first_tri = mesh.triangles.len();
+        let tris = triangles_of(mode, &idx);
+        if first_tri + tris.len() > limits.max_triangles {
+            return Err(MeshError::TooLarge {
+                what: "triangles",
+                count: first_tri + tris.len(),
+                limit: limits.max_triangles,
             });
         }
+        for (t, tri) in tris.iter().enumerate() {
+            for (corner, &i) in tri.iter().enumerate() {
+                if i as usize >= count {
+                    return Err(MeshError::IndexOutOfRange {
+                        triangle: first_tri + t,
+                        corner,
+                        index: u64::from(i),
+                        vertex_count: count,
+                    });
+                }
+            }
+            mesh.triangles.push(tri.map(|i| i + offset as u32));
+        }
+        self.primitives.push(PrimitiveSlot {
+            mesh: mesh_index,
+            primitive: prim.index(),
+            offset,
+            count,
+            world,
+        });
+        Ok(())
     }
-    if any_uv {
-        mesh.uvs = Some(uvs);
-    }
-    Ok((
-        mesh,
-        GltfSource {
-            json,
-            buffers,
-            primitives,
-        },
-    ))
 }

@@ -53,16 +53,9 @@ pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
         format: "OBJ",
         message: format!("not UTF-8 text (byte {})", e.valid_up_to()),
     })?;
-    let mut positions: Vec<[f64; 3]> = Vec::new();
-    let mut texcoords: Vec<[f32; 2]> = Vec::new();
-    let mut normals_seen = 0usize;
-    let mut triangles: Vec<[u32; 3]> = Vec::new();
-    let mut corner_uv: Vec<(u32, u32)> = Vec::new();
+    let mut obj = ObjReader::default();
     let mut pending = String::new();
-    let mut corners: Vec<(usize, Option<usize>)> = Vec::new();
-
     for (lineno0, raw_line) in text.lines().enumerate() {
-        let line_no = lineno0 + 1;
         let raw_line = raw_line.split('#').next().unwrap_or("");
         if let Some(stripped) = raw_line.trim_end().strip_suffix('\\') {
             pending.push_str(stripped);
@@ -71,125 +64,183 @@ pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
         }
         pending.push_str(raw_line);
         let line = std::mem::take(&mut pending);
+        obj.line(&line, lineno0 + 1, limits)?;
+    }
+    Ok(obj.finish())
+}
+
+/// An OBJ file read so far.
+#[derive(Default)]
+struct ObjReader {
+    positions: Vec<[f64; 3]>,
+    texcoords: Vec<[f32; 2]>,
+    normals_seen: usize,
+    triangles: Vec<[u32; 3]>,
+    /// (vertex, texture coordinate) of every triangle corner that names one.
+    corner_uv: Vec<(u32, u32)>,
+    corners: Vec<(usize, Option<usize>)>,
+}
+
+impl ObjReader {
+    /// One logical line (continuations joined, comment stripped).
+    fn line(&mut self, line: &str, line_no: usize, limits: &MeshLimits) -> Result<(), MeshError> {
         let mut it = line.split_whitespace();
-        let Some(tag) = it.next() else { continue };
+        let Some(tag) = it.next() else {
+            return Ok(());
+        };
         match tag {
-            "v" => {
-                if positions.len() >= limits.max_vertices {
-                    return Err(MeshError::TooLarge {
-                        what: "vertices",
-                        count: positions.len() + 1,
-                        limit: limits.max_vertices,
-                    });
-                }
-                let mut p = [0.0f64; 3];
-                for (k, slot) in p.iter_mut().enumerate() {
-                    let tok = it
-                        .next()
-                        .ok_or_else(|| parse_err(line_no, "a 'v' line needs x, y and z"))?;
-                    *slot = tok.parse().map_err(|_| {
-                        parse_err(line_no, format!("coordinate {k} '{tok}' is not a number"))
-                    })?;
-                }
-                // An optional w (or vertex colour) may follow; it is ignored.
-                positions.push(p);
+            "v" => self.vertex(it, line_no, limits),
+            "vt" => self.texcoord(it, line_no, limits),
+            "vn" => {
+                self.normals_seen += 1;
+                Ok(())
             }
-            "vt" => {
-                let u: f32 = it
-                    .next()
-                    .unwrap_or("0")
-                    .parse()
-                    .map_err(|_| parse_err(line_no, "bad 'vt' u"))?;
-                let v: f32 = it
-                    .next()
-                    .unwrap_or("0")
-                    .parse()
-                    .map_err(|_| parse_err(line_no, "bad 'vt' v"))?;
-                if texcoords.len() >= limits.max_vertices.saturating_mul(4) {
-                    return Err(MeshError::TooLarge {
-                        what: "texture coordinates",
-                        count: texcoords.len() + 1,
-                        limit: limits.max_vertices.saturating_mul(4),
-                    });
-                }
-                // OBJ's v grows upward; glTF's grows downward.
-                texcoords.push([u, 1.0 - v]);
-            }
-            "vn" => normals_seen += 1,
-            "f" => {
-                corners.clear();
-                for tok in it {
-                    let mut parts = tok.split('/');
-                    let vi = resolve(
-                        parts.next().unwrap_or(""),
-                        positions.len(),
-                        line_no,
-                        "vertex",
-                    )?;
-                    let ti = match parts.next() {
-                        Some(t) if !t.is_empty() => {
-                            Some(resolve(t, texcoords.len(), line_no, "texture coordinate")?)
-                        }
-                        _ => None,
-                    };
-                    if let Some(n) = parts.next()
-                        && !n.is_empty()
-                    {
-                        resolve(n, normals_seen, line_no, "normal")?;
-                    }
-                    corners.push((vi, ti));
-                }
-                if corners.len() < 3 {
-                    return Err(parse_err(
-                        line_no,
-                        format!(
-                            "a face needs at least 3 corners, this one has {}",
-                            corners.len()
-                        ),
-                    ));
-                }
-                for k in 1..corners.len() - 1 {
-                    if triangles.len() >= limits.max_triangles {
-                        return Err(MeshError::TooLarge {
-                            what: "triangles",
-                            count: triangles.len() + 1,
-                            limit: limits.max_triangles,
-                        });
-                    }
-                    let tri = [corners[0], corners[k], corners[k + 1]];
-                    triangles.push(tri.map(|c| c.0 as u32));
-                    for c in tri {
-                        if let Some(t) = c.1 {
-                            corner_uv.push((c.0 as u32, t as u32));
-                        }
-                    }
-                }
-            }
-            _ => {}
+            "f" => self.face(it, line_no, limits),
+            _ => Ok(()),
         }
     }
-    let uvs = if texcoords.is_empty() || corner_uv.is_empty() {
-        None
-    } else {
-        let mut uvs = vec![[f32::NAN; 2]; positions.len()];
-        for (v, t) in corner_uv {
-            let slot = &mut uvs[v as usize];
-            if slot[0].is_nan() {
-                *slot = texcoords[t as usize];
+
+    fn vertex<'a>(
+        &mut self,
+        mut it: impl Iterator<Item = &'a str>,
+        line_no: usize,
+        limits: &MeshLimits,
+    ) -> Result<(), MeshError> {
+        if self.positions.len() >= limits.max_vertices {
+            return Err(MeshError::TooLarge {
+                what: "vertices",
+                count: self.positions.len() + 1,
+                limit: limits.max_vertices,
+            });
+        }
+        let mut p = [0.0f64; 3];
+        for (k, slot) in p.iter_mut().enumerate() {
+            let tok = it
+                .next()
+                .ok_or_else(|| parse_err(line_no, "a 'v' line needs x, y and z"))?;
+            *slot = tok.parse().map_err(|_| {
+                parse_err(line_no, format!("coordinate {k} '{tok}' is not a number"))
+            })?;
+        }
+        // An optional w (or vertex colour) may follow; it is ignored.
+        self.positions.push(p);
+        Ok(())
+    }
+
+    fn texcoord<'a>(
+        &mut self,
+        mut it: impl Iterator<Item = &'a str>,
+        line_no: usize,
+        limits: &MeshLimits,
+    ) -> Result<(), MeshError> {
+        let u: f32 = it
+            .next()
+            .unwrap_or("0")
+            .parse()
+            .map_err(|_| parse_err(line_no, "bad 'vt' u"))?;
+        let v: f32 = it
+            .next()
+            .unwrap_or("0")
+            .parse()
+            .map_err(|_| parse_err(line_no, "bad 'vt' v"))?;
+        if self.texcoords.len() >= limits.max_vertices.saturating_mul(4) {
+            return Err(MeshError::TooLarge {
+                what: "texture coordinates",
+                count: self.texcoords.len() + 1,
+                limit: limits.max_vertices.saturating_mul(4),
+            });
+        }
+        // OBJ's v grows upward; glTF's grows downward.
+        self.texcoords.push([u, 1.0 - v]);
+        Ok(())
+    }
+
+    /// A face, fanned into triangles from its first corner.
+    fn face<'a>(
+        &mut self,
+        it: impl Iterator<Item = &'a str>,
+        line_no: usize,
+        limits: &MeshLimits,
+    ) -> Result<(), MeshError> {
+        self.corners.clear();
+        for tok in it {
+            let mut parts = tok.split('/');
+            let vi = resolve(
+                parts.next().unwrap_or(""),
+                self.positions.len(),
+                line_no,
+                "vertex",
+            )?;
+            let ti = match parts.next() {
+                Some(t) if !t.is_empty() => Some(resolve(
+                    t,
+                    self.texcoords.len(),
+                    line_no,
+                    "texture coordinate",
+                )?),
+                _ => None,
+            };
+            if let Some(n) = parts.next()
+                && !n.is_empty()
+            {
+                resolve(n, self.normals_seen, line_no, "normal")?;
+            }
+            self.corners.push((vi, ti));
+        }
+        let corners = &self.corners;
+        if corners.len() < 3 {
+            return Err(parse_err(
+                line_no,
+                format!(
+                    "a face needs at least 3 corners, this one has {}",
+                    corners.len()
+                ),
+            ));
+        }
+        for k in 1..corners.len() - 1 {
+            if self.triangles.len() >= limits.max_triangles {
+                return Err(MeshError::TooLarge {
+                    what: "triangles",
+                    count: self.triangles.len() + 1,
+                    limit: limits.max_triangles,
+                });
+            }
+            let tri = [corners[0], corners[k], corners[k + 1]];
+            self.triangles.push(tri.map(|c| c.0 as u32));
+            for c in tri {
+                if let Some(t) = c.1 {
+                    self.corner_uv.push((c.0 as u32, t as u32));
+                }
             }
         }
-        for uv in &mut uvs {
-            if uv[0].is_nan() {
-                *uv = [0.0, 0.0];
+        Ok(())
+    }
+
+    /// The mesh: per vertex, the UV of the first corner that names it.
+    fn finish(self) -> Mesh {
+        let uvs = if self.texcoords.is_empty() || self.corner_uv.is_empty() {
+            None
+        } else {
+            let mut uvs = vec![[f32::NAN; 2]; self.positions.len()];
+            for (v, t) in self.corner_uv {
+                let slot = &mut uvs[v as usize];
+                if slot[0].is_nan() {
+                    *slot = self.texcoords[t as usize];
+                }
             }
+            for uv in &mut uvs {
+                if uv[0].is_nan() {
+                    *uv = [0.0, 0.0];
+                }
+            }
+            Some(uvs)
+        };
+        Mesh {
+            positions: self.positions,
+            triangles: self.triangles,
+            uvs,
         }
-        Some(uvs)
-    };
-    Ok(Mesh {
-        positions,
-        triangles,
-        uvs,
-    })
+    }
 }
 
 /// Writes `mesh` with `positions` as OBJ text (1-based, one `v` line per

@@ -224,7 +224,8 @@ impl Rig {
         }
     }
 
-    /// Pose fit and head-frame displacements of absolute points.
+    /// Pose fit and head-frame displacements of absolute points: a 3D fit
+    /// when both the frame and the reference have depth, else a 2D one.
     fn posed_displacements(
         &self,
         m: &Measurement,
@@ -236,30 +237,8 @@ impl Rig {
     ) -> Result<Vec<[f64; 3]>, RigError> {
         let h = present.len();
         let settings = FitSettings::default();
-        let prior_of = |present: &[bool]| -> Vec<f64> {
-            self.prior
-                .iter()
-                .zip(present)
-                .map(|(&w, &p)| if p { w } else { 0.0 })
-                .collect()
-        };
         let bt = self.basis.transpose();
-        let to_pose = |rel: (nalgebra::Rotation3<f64>, [f64; 3], f64)| {
-            let r = nalgebra::Rotation3::from_matrix_unchecked(bt * rel.0.matrix() * self.basis);
-            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
-            HeadPose {
-                rotation: [q.i, q.j, q.k, q.w],
-                translation: mat_apply(&bt, rel.1),
-                scale: rel.2,
-            }
-        };
-        let outliers = |robust: &[f64], present: &[bool]| -> Vec<usize> {
-            (0..h)
-                .filter(|&k| present[k] && robust[k] < 0.3)
-                .map(|k| self.point_of_handle[k].get())
-                .collect()
-        };
-        match (m, &neutral.model3) {
+        let (fit, d) = match (m, &neutral.model3) {
             (Measurement::Points3d(p), Some((model3, pose3))) => {
                 let pts: Vec<[f64; 3]> = (0..h)
                     .map(|k| {
@@ -268,7 +247,7 @@ impl Rig {
                         q.unwrap_or([0.0; 3])
                     })
                     .collect();
-                let fit = pose::fit_3d(model3, &pts, &prior_of(present), &settings);
+                let fit = pose::fit_3d(model3, &pts, &self.prior_of(present), &settings);
                 let fit = self.trusted(
                     fit,
                     present,
@@ -278,39 +257,27 @@ impl Rig {
                     last,
                     quality,
                 )?;
-                quality.outliers = outliers(&fit.robust, present);
-                *head_pose = Some(to_pose(pose::relative(
+                *head_pose = Some(self.to_head_pose(pose::relative(
                     pose3,
                     &fit.pose,
                     PoseKind::Similarity3d,
                 )));
-                Ok((0..h)
+                let d = (0..h)
                     .map(|k| {
                         mat_apply(
                             &bt,
                             pose::head_displacement_3d(&fit.pose, model3[k], pts[k]),
                         )
                     })
-                    .collect())
+                    .collect();
+                (fit, d)
             }
             _ => {
-                let pts: Vec<[f64; 2]> = (0..h)
-                    .map(|k| {
-                        let q = match m {
-                            Measurement::Points2d(p) => p[self.point_of_handle[k].get()],
-                            Measurement::Points3d(p) => {
-                                p[self.point_of_handle[k].get()].map(|q| [q[0], q[1]])
-                            }
-                            _ => None,
-                        };
-                        present[k] = q.is_some();
-                        q.unwrap_or([0.0; 2])
-                    })
-                    .collect();
+                let pts = self.points_2d(m, present);
                 let fit = pose::fit_2d(
                     &neutral.model2,
                     &pts,
-                    &prior_of(present),
+                    &self.prior_of(present),
                     self.projection,
                     &settings,
                 );
@@ -323,26 +290,69 @@ impl Rig {
                     last,
                     quality,
                 )?;
-                quality.outliers = outliers(&fit.robust, present);
-                *head_pose = Some(to_pose(pose::relative(
+                *head_pose = Some(self.to_head_pose(pose::relative(
                     &neutral.pose2,
                     &fit.pose,
                     neutral.kind2,
                 )));
-                Ok((0..h)
+                let d = (0..h)
                     .map(|k| {
-                        mat_apply(
-                            &bt,
-                            pose::head_displacement(
-                                &fit.pose,
-                                self.projection,
-                                neutral.model2[k],
-                                pts[k],
-                            ),
-                        )
+                        let x = pose::head_displacement(
+                            &fit.pose,
+                            self.projection,
+                            neutral.model2[k],
+                            pts[k],
+                        );
+                        mat_apply(&bt, x)
                     })
-                    .collect())
+                    .collect();
+                (fit, d)
             }
+        };
+        quality.outliers = (0..h)
+            .filter(|&k| present[k] && fit.robust[k] < 0.3)
+            .map(|k| self.point_of_handle[k].get())
+            .collect();
+        Ok(d)
+    }
+
+    /// Each handle's image point (2D; a 3D point's x and y), marking the
+    /// missing ones in `present`.
+    fn points_2d(&self, m: &Measurement, present: &mut [bool]) -> Vec<[f64; 2]> {
+        (0..present.len())
+            .map(|k| {
+                let q = match m {
+                    Measurement::Points2d(p) => p[self.point_of_handle[k].get()],
+                    Measurement::Points3d(p) => {
+                        p[self.point_of_handle[k].get()].map(|q| [q[0], q[1]])
+                    }
+                    _ => None,
+                };
+                present[k] = q.is_some();
+                q.unwrap_or([0.0; 2])
+            })
+            .collect()
+    }
+
+    /// The rigidity priors of the handles present (0 for the missing).
+    fn prior_of(&self, present: &[bool]) -> Vec<f64> {
+        self.prior
+            .iter()
+            .zip(present)
+            .map(|(&w, &p)| if p { w } else { 0.0 })
+            .collect()
+    }
+
+    /// A pose relative to the reference, in camera axes, as the head pose in
+    /// mesh axes.
+    fn to_head_pose(&self, rel: (nalgebra::Rotation3<f64>, [f64; 3], f64)) -> HeadPose {
+        let bt = self.basis.transpose();
+        let r = nalgebra::Rotation3::from_matrix_unchecked(bt * rel.0.matrix() * self.basis);
+        let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+        HeadPose {
+            rotation: [q.i, q.j, q.k, q.w],
+            translation: mat_apply(&bt, rel.1),
+            scale: rel.2,
         }
     }
 }
