@@ -5,7 +5,9 @@ use crate::engine::deform::Attachment;
 use crate::engine::mesh::gltf_in::GltfSource;
 use crate::engine::mesh::json::FlatMesh;
 use crate::engine::mesh::{self, Mesh, MeshFormat, MeshLimits};
-use crate::engine::pipeline::{Anchors, DEFAULT_IMPLAUSIBLE_FRACTION, HandleSpec, Rig, RigConfig};
+use crate::engine::pipeline::{
+    Anchors, DEFAULT_IMPLAUSIBLE_FRACTION, HandleSpec, Rig, RigConfig, RigSpec,
+};
 use crate::service::AppState;
 use crate::service::error::{ApiError, parse_json};
 use crate::service::http::{body_error, content_type, decode_image};
@@ -75,7 +77,15 @@ pub(crate) fn build(
         .as_ref()
         .map(|i| (i.width as u32, i.height as u32));
     let config = rig_config(&spec, &options, image_size)?;
-    let rig = Rig::new(&source.mesh, &handles, &anchors, deform, config)?;
+    let has_reference_points = handles.reference.is_some();
+    let spec_rig = RigSpec {
+        handles,
+        anchors,
+        options: deform,
+        config,
+    };
+    let anchors_auto = matches!(spec_rig.anchors, Anchors::Auto);
+    let rig = Rig::from_spec(&source.mesh, spec_rig)?;
     let reference_pyramid =
         reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
     let bytes = rig.session.summary().session_bytes
@@ -91,10 +101,10 @@ pub(crate) fn build(
         sample: sample.as_ref().map(|f| f.kind.name()),
         rig: &rig,
         source: &source,
-        anchors: &anchors,
+        anchors_auto,
         landmarks: landmark_summary,
         session_bytes: bytes,
-        has_reference_points: handles.reference.is_some(),
+        has_reference_points,
         has_reference_image: reference_pyramid.is_some(),
         build_ms: t0.elapsed().as_secs_f64() * 1e3,
     });
@@ -315,7 +325,7 @@ struct SummaryParts<'a> {
     sample: Option<&'static str>,
     rig: &'a Rig,
     source: &'a Source,
-    anchors: &'a Anchors,
+    anchors_auto: bool,
     landmarks: Value,
     session_bytes: usize,
     has_reference_points: bool,
@@ -341,7 +351,7 @@ fn summary_json(p: SummaryParts<'_>) -> Value {
         "mouth_corners": p.source.mouth,
         "reference_points": p.source.reference,
         "anchors": s.anchors,
-        "anchors_mode": if matches!(p.anchors, Anchors::Auto) { "auto" } else { "list" },
+        "anchors_mode": if p.anchors_auto { "auto" } else { "list" },
         "head_pose": if p.rig.removes_head_pose() { "remove" } else { "ignore" },
         "landmarks": p.landmarks,
         "factor_nnz": s.factor_nnz,

@@ -48,7 +48,7 @@ pub use input::{CheckedInput, FrameInput, MAX_EXAGGERATION, Measurement, REACH};
 pub use rig::Rig;
 pub use stream::{Stream, solve_clip};
 
-use crate::engine::deform::{Attachment, DeformError, Frame};
+use crate::engine::deform::{Attachment, DeformError, DeformOptions, Frame};
 use crate::engine::pose::{Camera, PoseError};
 use crate::engine::smoothing::OneEuro;
 use crate::engine::transfer::{ProjectionFrame, TransferError};
@@ -87,6 +87,21 @@ pub enum Anchors {
     Auto,
     /// These upload vertices (empty: none).
     List(Vec<usize>),
+}
+
+/// Everything a [`Rig`] is built from besides the mesh: its handles,
+/// anchors, the solver's options and the rig's settings. The service parses
+/// a session description into one of these once.
+#[derive(Debug, Clone)]
+pub struct RigSpec {
+    /// The handles, one per input point.
+    pub handles: HandleSpec,
+    /// Which vertices are held at rest.
+    pub anchors: Anchors,
+    /// The solver's options.
+    pub options: DeformOptions,
+    /// The rig's settings.
+    pub config: RigConfig,
 }
 
 /// The fraction of the handles' bounding-box diagonal past which a frame

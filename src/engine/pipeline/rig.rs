@@ -2,7 +2,7 @@
 //! pose model and the neutral frame.
 
 use super::stream::PoolSlot;
-use super::{Anchors, HandleSpec, HeadPoseMode, RigConfig, RigError, input};
+use super::{Anchors, HandleSpec, HeadPoseMode, RigConfig, RigError, RigSpec, input};
 use crate::engine::deform::anchors::{AUTO_ANCHOR_FACTOR, auto_anchors};
 use crate::engine::deform::{Attachment, DeformError, DeformOptions, DeformationSession};
 use crate::engine::geom::norm;
@@ -70,6 +70,30 @@ impl Rig {
         options: DeformOptions,
         config: RigConfig,
     ) -> Result<Rig, RigError> {
+        Rig::from_spec(
+            mesh,
+            RigSpec {
+                handles: handles.clone(),
+                anchors: anchors.clone(),
+                options,
+                config,
+            },
+        )
+    }
+
+    /// Builds the rig from its spec (see [`Rig::new`]).
+    ///
+    /// # Errors
+    /// [`RigError`] naming the field at fault.
+    pub fn from_spec(mesh: &Mesh, spec: RigSpec) -> Result<Rig, RigError> {
+        let RigSpec {
+            handles,
+            anchors,
+            options,
+            config,
+        } = spec;
+        let handles = &handles;
+        let anchors = &anchors;
         let points = PointMap::new(&handles.attachments)?;
         let anchor_list = resolve_anchors(mesh, &points.attachments, anchors, &options);
         // `features` name vertices, which must then be distinct; the session
