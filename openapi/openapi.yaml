@@ -816,7 +816,7 @@ components:
     FrameRequest:
       type: object
       additionalProperties: false
-      description: "Exactly one of points, displacements, displacements_3d, landmarks."
+      description: "Exactly one of points, displacements, displacements_3d, landmarks. Values far beyond the frame or the face are a 422 naming the field and index: pixel values (points, landmarks, displacements) beyond 100 × the reference image's larger side (or, without one, 100 × the diagonal of the reference points; 10^6 px without either), displacements_3d beyond 100 × the face's size (the handles' bounding-box diagonal, mesh units). A value of the wrong shape is a 422 whose detail and pointer name it (points[5])."
       oneOf:
         - {required: [points]}
         - {required: [displacements]}
