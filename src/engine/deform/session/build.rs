@@ -381,12 +381,11 @@ fn weld(
     })
 }
 
-/// Stage 2: components with a handle are solved, the rest stay at rest;
-/// the solve mesh is numbered densely and centred.
-fn solve_mesh(mesh: &Mesh, welded: &Welded) -> SolveMesh {
+/// Per welded component: whether a handle touches it, and the sizes of the
+/// components held at rest.
+fn active_components(welded: &Welded) -> (Vec<u32>, Vec<bool>, Vec<usize>) {
     let weld = &welded.weld;
-    let nw = weld.positions.len();
-    let (comp, ncomp) = vertex_components(nw, &weld.triangles);
+    let (comp, ncomp) = vertex_components(weld.positions.len(), &weld.triangles);
     let mut active = vec![false; ncomp];
     for (hw, ww) in &welded.handles {
         for k in 0..3 {
@@ -403,6 +402,26 @@ fn solve_mesh(mesh: &Mesh, welded: &Welded) -> SolveMesh {
         .filter(|&c| !active[c])
         .map(|c| comp_size[c])
         .collect();
+    (comp, active, held)
+}
+
+/// The centroid of `points` (the origin for none).
+fn centroid(points: &[[f64; 3]]) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for p in points {
+        for k in 0..3 {
+            c[k] += p[k];
+        }
+    }
+    scale(c, 1.0 / points.len().max(1) as f64)
+}
+
+/// Stage 2: components with a handle are solved, the rest stay at rest;
+/// the solve mesh is numbered densely and centred.
+fn solve_mesh(mesh: &Mesh, welded: &Welded) -> SolveMesh {
+    let weld = &welded.weld;
+    let nw = weld.positions.len();
+    let (comp, active, held) = active_components(welded);
     let mut solve_of_weld: Vec<Option<SolveVertex>> = vec![None; nw];
     let mut solve_pos = Vec::new();
     for w in 0..nw {
@@ -420,18 +439,9 @@ fn solve_mesh(mesh: &Mesh, welded: &Welded) -> SolveMesh {
             Some([s[0]?.raw(), s[1]?.raw(), s[2]?.raw()])
         })
         .collect();
-    let ns = solve_pos.len();
     let (lo, hi) = crate::engine::mesh::bounds(&solve_pos);
     let diagonal = norm(sub(hi, lo)).max(f64::MIN_POSITIVE);
-    let centre = {
-        let mut c = [0.0; 3];
-        for p in &solve_pos {
-            for k in 0..3 {
-                c[k] += p[k];
-            }
-        }
-        scale(c, 1.0 / ns.max(1) as f64)
-    };
+    let centre = centroid(&solve_pos);
     let v0: Vec<[f64; 3]> = solve_pos.iter().map(|p| sub(*p, centre)).collect();
     let n_up = mesh.positions.len();
     let mut solve_of_upload = vec![None; n_up];
@@ -467,7 +477,7 @@ fn solve_mesh(mesh: &Mesh, welded: &Welded) -> SolveMesh {
         seam_offset,
         handles,
         anchors,
-        components: ncomp,
+        components: active.len(),
         held,
     }
 }
