@@ -9,7 +9,7 @@
 //!   blocking pool behind a semaphore, so health checks answer while big
 //!   sessions build; past the queue bound requests get 503 + `Retry-After`.
 //! * Definitions and track states live in a [`persist::Definitions`] store
-//!   (a directory, an S3 bucket through [`s3`], or memory). Replicas that
+//!   (a directory, an S3 bucket through [`persist::s3`], or memory). Replicas that
 //!   share one store are interchangeable: any of them builds a session it
 //!   does not hold from its definition, resumes a track from its stored
 //!   state, and notices a deletion within `store_recheck_ms`. Routing is

@@ -325,7 +325,7 @@ impl Definitions {
     }
 
     /// Stores the state of track `track` of session `id` (small: see
-    /// [`super::tracks`]).
+    /// `service::routes::tracks`).
     ///
     /// # Errors
     /// The backend's.
