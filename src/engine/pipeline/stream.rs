@@ -59,7 +59,7 @@ impl Rig {
         self.pool.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn take(&self, flat: &[f64], key: Option<&str>) -> (usize, Stream) {
+    fn take(&self, flat: &[f64], key: Option<&str>) -> (Option<usize>, Stream) {
         let mut g = self.lock_pool();
         let dist = |s: &PoolSlot| -> f64 {
             if s.last.len() != flat.len() {
@@ -79,11 +79,11 @@ impl Rig {
                 .map(|(i, _)| i),
         };
         if let Some(i) = best {
-            return (i, g[i].stream.take().unwrap_or_default());
+            return (Some(i), g[i].stream.take().unwrap_or_default());
         }
         if g.len() < POOL {
             g.push(PoolSlot::default());
-            return (g.len() - 1, Stream::default());
+            return (Some(g.len() - 1), Stream::default());
         }
         // replace the least recently used free slot
         match g
@@ -95,13 +95,16 @@ impl Rig {
         {
             Some(i) => {
                 g[i].stream = None;
-                (i, Stream::default())
+                (Some(i), Stream::default())
             }
-            None => (usize::MAX, Stream::default()),
+            // every slot is in use by another request: a stream of its own,
+            // not kept
+            None => (None, Stream::default()),
         }
     }
 
-    fn put(&self, slot: usize, flat: Vec<f64>, key: Option<&str>, stream: Stream) {
+    fn put(&self, slot: Option<usize>, flat: Vec<f64>, key: Option<&str>, stream: Stream) {
+        let Some(slot) = slot else { return };
         let mut g = self.lock_pool();
         let tick = g.iter().map(|s| s.used).max().unwrap_or(0) + 1;
         if let Some(s) = g.get_mut(slot) {
