@@ -15,16 +15,22 @@ fn files(dir: &Path, out: &mut BTreeSet<String>) {
     }
 }
 
-#[test]
-fn the_module_map_matches_the_tree() {
+/// Every file under `src/`, as (path from the crate root, full path).
+fn source_files() -> Vec<(String, String)> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut found = BTreeSet::new();
     files(&root.join("src"), &mut found);
     let prefix = root.to_string_lossy().replace('\\', "/") + "/";
-    let tree: BTreeSet<String> = found
-        .iter()
-        .map(|p| p.strip_prefix(&prefix).unwrap_or(p).to_string())
-        .collect();
+    found
+        .into_iter()
+        .map(|p| (p.strip_prefix(&prefix).unwrap_or(&p).to_string(), p))
+        .collect()
+}
+
+#[test]
+fn the_module_map_matches_the_tree() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let tree: BTreeSet<String> = source_files().into_iter().map(|(rel, _)| rel).collect();
     let map = std::fs::read_to_string(root.join("docs/architecture.md")).unwrap();
     let named: BTreeSet<String> = map
         .lines()
@@ -113,20 +119,15 @@ fn references(me: &[String], code: &str) -> Vec<Vec<String>> {
 
 #[test]
 fn no_module_imports_one_that_imports_it_back() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut found = BTreeSet::new();
-    files(&root.join("src"), &mut found);
-    let prefix = root.to_string_lossy().replace('\\', "/") + "/";
     // edges between sibling modules: a → b where a and b share a parent
     let mut edges: std::collections::BTreeMap<Vec<String>, BTreeSet<Vec<String>>> =
         Default::default();
-    for f in &found {
-        let rel = f.strip_prefix(&prefix).unwrap_or(f).to_string();
+    for (rel, f) in source_files() {
         if rel.starts_with("src/tools/") || rel == "src/main.rs" || rel == "src/lib.rs" {
             continue;
         }
         let me = module_of(&rel);
-        let code = std::fs::read_to_string(f).unwrap();
+        let code = std::fs::read_to_string(&f).unwrap();
         for r in references(&me, &code) {
             let k = me.iter().zip(&r).take_while(|(a, b)| a == b).count();
             if k < me.len() && k < r.len() {
