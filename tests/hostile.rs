@@ -472,3 +472,37 @@ fn a_gltf_image_without_mime_type_is_a_parse_error() {
         );
     }
 }
+
+/// A POST refused before its body is read (an unknown track, before a
+/// 1 MB image) says `connection: close`, so a keep-alive client never sends
+/// its next request into the closing connection: every next request on the
+/// same client answers.
+#[tokio::test]
+async fn an_early_refusal_closes_the_connection_and_the_client_carries_on() {
+    let server = start(small()).await;
+    let id = server.sample().await;
+    let body = vec![0u8; 1 << 20];
+    for round in 0..30 {
+        let r = server
+            .client
+            .post(server.url(&format!("/v1/sessions/{id}/tracks/nope/frames")))
+            .header("content-type", "image/png")
+            .body(body.clone())
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("round {round}: the refused request failed: {e}"));
+        assert_eq!(r.status(), 404);
+        assert_eq!(
+            r.headers().get("connection").and_then(|v| v.to_str().ok()),
+            Some("close")
+        );
+        let _ = r.bytes().await;
+        let next = server
+            .client
+            .get(server.url(&format!("/v1/sessions/{id}")))
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("round {round}: the next request failed: {e}"));
+        assert_eq!(next.status(), 200);
+    }
+}

@@ -366,6 +366,17 @@ async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Res
         _ => "other",
     }
     .to_string();
+    // a request that came with a body may leave part of it unread when it
+    // is refused early (an unknown session or track before a 500 KB image);
+    // the connection then cannot be reused, so the answer says so, and a
+    // keep-alive client does not send its next request into a closing
+    // connection
+    let has_body = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.trim() != "0")
+        || req.headers().contains_key(header::TRANSFER_ENCODING);
     let t = Instant::now();
     let mut resp = next.run(req).await;
     let status = resp.status();
@@ -392,6 +403,12 @@ async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Res
         if let Some(allow) = headers.get(header::ALLOW) {
             resp.headers_mut().insert(header::ALLOW, allow.clone());
         }
+    }
+    if has_body && (status.is_client_error() || status.is_server_error()) {
+        resp.headers_mut().insert(
+            header::CONNECTION,
+            axum::http::HeaderValue::from_static("close"),
+        );
     }
     state
         .metrics
