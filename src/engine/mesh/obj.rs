@@ -69,6 +69,18 @@ pub fn parse(bytes: &[u8], limits: &MeshLimits) -> Result<Mesh, MeshError> {
     Ok(obj.finish())
 }
 
+/// Room for one more of `what` when `len` are held and `limit` are allowed.
+fn room(what: &'static str, len: usize, limit: usize) -> Result<(), MeshError> {
+    if len >= limit {
+        return Err(MeshError::TooLarge {
+            what,
+            count: len + 1,
+            limit,
+        });
+    }
+    Ok(())
+}
+
 /// An OBJ file read so far.
 #[derive(Default)]
 struct ObjReader {
@@ -90,7 +102,7 @@ impl ObjReader {
         };
         match tag {
             "v" => self.vertex(it, line_no, limits),
-            "vt" => self.texcoord(it, line_no, limits),
+            "vt" => self.texcoord(line, line_no, limits),
             "vn" => {
                 self.normals_seen += 1;
                 Ok(())
@@ -106,13 +118,7 @@ impl ObjReader {
         line_no: usize,
         limits: &MeshLimits,
     ) -> Result<(), MeshError> {
-        if self.positions.len() >= limits.max_vertices {
-            return Err(MeshError::TooLarge {
-                what: "vertices",
-                count: self.positions.len() + 1,
-                limit: limits.max_vertices,
-            });
-        }
+        room("vertices", self.positions.len(), limits.max_vertices)?;
         let mut p = [0.0f64; 3];
         for (k, slot) in p.iter_mut().enumerate() {
             let tok = it
@@ -127,31 +133,31 @@ impl ObjReader {
         Ok(())
     }
 
-    fn texcoord<'a>(
+    /// A texture coordinate `u v` (a missing one is 0), flipped to glTF's
+    /// convention: OBJ's v grows upward, glTF's downward.
+    fn texcoord(
         &mut self,
-        mut it: impl Iterator<Item = &'a str>,
+        line: &str,
         line_no: usize,
         limits: &MeshLimits,
     ) -> Result<(), MeshError> {
-        let u: f32 = it
-            .next()
-            .unwrap_or("0")
-            .parse()
-            .map_err(|_| parse_err(line_no, "bad 'vt' u"))?;
-        let v: f32 = it
-            .next()
-            .unwrap_or("0")
-            .parse()
-            .map_err(|_| parse_err(line_no, "bad 'vt' v"))?;
-        if self.texcoords.len() >= limits.max_vertices.saturating_mul(4) {
-            return Err(MeshError::TooLarge {
-                what: "texture coordinates",
-                count: self.texcoords.len() + 1,
-                limit: limits.max_vertices.saturating_mul(4),
-            });
+        let mut uv = [0.0f32; 2];
+        let names = ["u", "v"];
+        for ((slot, tok), name) in uv
+            .iter_mut()
+            .zip(line.split_whitespace().skip(1))
+            .zip(names)
+        {
+            *slot = tok
+                .parse()
+                .map_err(|_| parse_err(line_no, format!("bad 'vt' {name}")))?;
         }
-        // OBJ's v grows upward; glTF's grows downward.
-        self.texcoords.push([u, 1.0 - v]);
+        room(
+            "texture coordinates",
+            self.texcoords.len(),
+            limits.max_vertices.saturating_mul(4),
+        )?;
+        self.texcoords.push([uv[0], 1.0 - uv[1]]);
         Ok(())
     }
 
@@ -198,13 +204,7 @@ impl ObjReader {
             ));
         }
         for k in 1..corners.len() - 1 {
-            if self.triangles.len() >= limits.max_triangles {
-                return Err(MeshError::TooLarge {
-                    what: "triangles",
-                    count: self.triangles.len() + 1,
-                    limit: limits.max_triangles,
-                });
-            }
+            room("triangles", self.triangles.len(), limits.max_triangles)?;
             let tri = [corners[0], corners[k], corners[k + 1]];
             self.triangles.push(tri.map(|c| c.0 as u32));
             for c in tri {
