@@ -136,14 +136,15 @@ impl Rig {
         if !(r.is_finite() && (-MAX_EXAGGERATION..=MAX_EXAGGERATION).contains(&r)) {
             return Err(TransferError::Exaggeration(r).into());
         }
-        if let Some(k) = m.flat().iter().position(|x| !x.is_finite()) {
+        let flat = m.flat();
+        if let Some(k) = flat.iter().position(|x| !x.is_finite()) {
             return Err(TransferError::NonFinite {
                 field,
                 index: k / m.dim(),
             }
             .into());
         }
-        self.check_reach(m)?;
+        self.check_reach(m, &flat)?;
         if let Some(Some(s)) = frame.smoothing {
             s.validate().map_err(|e| input("smoothing", e))?;
         }
@@ -152,7 +153,7 @@ impl Rig {
 
     /// Refuses values far beyond the image or the face: they can only be a
     /// client's mistake, and would solve to meaningless positions.
-    fn check_reach(&self, m: &Measurement) -> Result<(), RigError> {
+    fn check_reach(&self, m: &Measurement, flat: &[f64]) -> Result<(), RigError> {
         let (limit, unit, what) = match m {
             Measurement::Displacements3d(_) => (REACH * self.face_size(), "mesh units", "the face"),
             _ => (
@@ -163,7 +164,6 @@ impl Rig {
             ),
         };
         let dim = m.dim();
-        let flat = m.flat();
         match flat.iter().position(|x| !(x.abs() <= limit)) {
             None => Ok(()),
             Some(k) => Err(input(

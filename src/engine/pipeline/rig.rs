@@ -55,6 +55,8 @@ pub struct Rig {
     /// here).
     pub(super) reference_px: Option<Vec<Option<[f64; 2]>>>,
     pub(super) pool: Mutex<Vec<PoolSlot>>,
+    /// See [`Rig::image_extent`].
+    pub(super) image_extent: Option<f64>,
 }
 
 impl Rig {
@@ -137,7 +139,9 @@ impl Rig {
                 .map(|p| p.as_ref().filter(|p| p.len() >= 2).map(|p| [p[0], p[1]]))
                 .collect()
         });
+        let image_extent = image_extent(&config, reference_px.as_deref());
         let mut rig = Rig {
+            image_extent,
             reference_px,
             anchors: session.summary().anchors,
             basis,
@@ -303,26 +307,9 @@ impl Rig {
 
     /// The size of the video frames this rig expects, pixels: the reference
     /// image's larger side, else the diagonal of the reference points'
-    /// bounding box (`None` without either).
+    /// bounding box (`None` without either). Fixed at build.
     pub fn image_extent(&self) -> Option<f64> {
-        if let Some((w, h)) = self.config.image_size {
-            return Some(f64::from(w.max(h)));
-        }
-        let pts: Vec<[f64; 2]> = self
-            .reference_px
-            .as_ref()?
-            .iter()
-            .flatten()
-            .copied()
-            .collect();
-        let lo = pts
-            .iter()
-            .fold([f64::INFINITY; 2], |a, p| [a[0].min(p[0]), a[1].min(p[1])]);
-        let hi = pts.iter().fold([f64::NEG_INFINITY; 2], |a, p| {
-            [a[0].max(p[0]), a[1].max(p[1])]
-        });
-        let d = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2)).sqrt();
-        (d.is_finite() && d > 0.0).then_some(d)
+        self.image_extent
     }
 
     /// The rig's settings.
@@ -530,4 +517,20 @@ fn camera_basis(config: &RigConfig) -> nalgebra::Matrix3<f64> {
     nalgebra::Matrix3::new(
         right[0], right[1], right[2], up_o[0], up_o[1], up_o[2], toward[0], toward[1], toward[2],
     )
+}
+
+/// See [`Rig::image_extent`].
+fn image_extent(config: &RigConfig, reference_px: Option<&[Option<[f64; 2]>]>) -> Option<f64> {
+    if let Some((w, h)) = config.image_size {
+        return Some(f64::from(w.max(h)));
+    }
+    let pts: Vec<[f64; 2]> = reference_px?.iter().flatten().copied().collect();
+    let lo = pts
+        .iter()
+        .fold([f64::INFINITY; 2], |a, p| [a[0].min(p[0]), a[1].min(p[1])]);
+    let hi = pts.iter().fold([f64::NEG_INFINITY; 2], |a, p| {
+        [a[0].max(p[0]), a[1].max(p[1])]
+    });
+    let d = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2)).sqrt();
+    (d.is_finite() && d > 0.0).then_some(d)
 }
