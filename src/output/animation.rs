@@ -28,6 +28,9 @@ pub enum Encoding {
     /// A truncated SVD basis (default).
     #[default]
     Basis,
+    /// The avatar's own morph targets, driven by fitted weights: the
+    /// uploaded asset with one weight animation and no new targets.
+    Rig,
 }
 
 /// Morph targets over one vertex set and per-frame weights.

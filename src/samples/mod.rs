@@ -278,6 +278,7 @@ impl SampleFace {
                 positions,
                 triangles,
                 uvs: Some(uvs),
+                morph_targets: Vec::new(),
             },
             features,
             [0.0, 0.0],

@@ -47,6 +47,54 @@ pub struct FrameRequest {
     /// and smoothing state.
     #[serde(default)]
     pub stream: Option<String>,
+    /// What the answer holds: `positions` (default) or `weights` (the
+    /// avatar's own morph-target weights only). `/frames` only.
+    #[serde(default)]
+    pub output: Option<FrameOutput>,
+}
+
+/// What a frame's answer holds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameOutput {
+    /// The solved vertex positions (and the weights, when the session's
+    /// mesh has morph targets).
+    #[default]
+    Positions,
+    /// Only the weights of the mesh's own morph targets.
+    Weights,
+}
+
+/// A solved frame's weight fit: the weights and the milliseconds it took.
+pub type FittedWeights = (crate::output::blendshapes::Weights, f64);
+
+/// A solved frame's JSON fields: `positions` (not for
+/// [`FrameOutput::Weights`]), `weights` when the session has morph targets,
+/// and `stats` (with the fit's `weights_residual_rms`, mesh units, and
+/// `weights_ms`).
+pub fn frame_fields(
+    f: &RigFrame,
+    w: Option<&FittedWeights>,
+    mode: FrameOutput,
+) -> serde_json::Map<String, Value> {
+    let mut out = serde_json::Map::new();
+    if mode == FrameOutput::Positions {
+        let flat: Vec<f64> = f.frame.positions.iter().flatten().copied().collect();
+        out.insert("positions".into(), json!(flat));
+    }
+    let mut stats = stats_json(f);
+    if let Some((w, ms)) = w {
+        out.insert("weights".into(), json!(w.weights));
+        stats["weights_residual_rms"] = json!(w.residual_rms);
+        stats["weights_ms"] = json!(ms);
+    }
+    out.insert("stats".into(), stats);
+    out
+}
+
+/// Little-endian f32 weights, one a target.
+pub fn weights_f32_le(w: &[f32]) -> Vec<u8> {
+    w.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
 /// Parses a `smoothing` value: an object of One-Euro settings, or `false`

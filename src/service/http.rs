@@ -77,6 +77,23 @@ pub(crate) fn glb_for(
         .map_err(ApiError::internal)
 }
 
+/// The session's weight fit, or the 422 a request for weights gets when
+/// its mesh has no morph targets (`field`: `output` or `encoding`).
+///
+/// # Errors
+/// 422 naming `field`.
+pub(crate) fn require_targets<'a>(
+    e: &'a SessionEntry,
+    field: &str,
+) -> Result<&'a crate::output::blendshapes::BlendshapeFit, ApiError> {
+    e.blendshapes.as_ref().ok_or_else(|| {
+        ApiError::invalid(
+            "this session's mesh has no morph targets, so there are no weights to answer with; upload a GLB or glTF whose mesh has morph targets, or give mesh.morph_targets",
+        )
+        .at(field.to_string())
+    })
+}
+
 pub(crate) fn glb_response(bytes: Vec<u8>) -> Response {
     let mut r = bytes.into_response();
     r.headers_mut().insert(

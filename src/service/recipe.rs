@@ -88,7 +88,10 @@ pub(crate) fn build(
     let rig = Rig::from_spec(&source.mesh, spec_rig)?;
     let reference_pyramid =
         reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
+    let blendshapes = crate::output::blendshapes::BlendshapeFit::new(&source.mesh);
     let bytes = rig.session.summary().session_bytes
+        + blendshapes.as_ref().map_or(0, |b| b.bytes())
+        + source.mesh.morph_targets.len() * source.mesh.positions.len() * 12
         + source.mesh.positions.len() * 32
         + source.mesh.triangles.len() * 12
         + source
@@ -106,6 +109,7 @@ pub(crate) fn build(
         session_bytes: bytes,
         has_reference_points,
         has_reference_image: reference_pyramid.is_some(),
+        blendshapes: blendshapes.as_ref(),
         build_ms: t0.elapsed().as_secs_f64() * 1e3,
     });
     Ok(SessionEntry {
@@ -113,6 +117,7 @@ pub(crate) fn build(
         rig,
         mesh: source.mesh,
         gltf: source.gltf,
+        blendshapes,
         summary,
         bytes,
         reference: reference_pyramid,
@@ -330,6 +335,7 @@ struct SummaryParts<'a> {
     session_bytes: usize,
     has_reference_points: bool,
     has_reference_image: bool,
+    blendshapes: Option<&'a crate::output::blendshapes::BlendshapeFit>,
     build_ms: f64,
 }
 
@@ -366,6 +372,8 @@ fn summary_json(p: SummaryParts<'_>) -> Value {
         "source_format": if p.source.gltf.is_some() { "gltf" } else { "mesh" },
         "has_reference_points": p.has_reference_points,
         "has_reference_image": p.has_reference_image,
+        "morph_targets": p.blendshapes.map_or(&[][..], |b| b.names()),
+        "rig": p.blendshapes.map(|b| b.kind()),
         "build_ms": p.build_ms,
         "timings": s.timings,
     })

@@ -20,6 +20,8 @@ pub struct SessionEntry {
     pub mesh: Mesh,
     /// The uploaded glTF asset, when the upload was glTF.
     pub gltf: Option<GltfSource>,
+    /// The weight fit of the mesh's own morph targets, when it has any.
+    pub blendshapes: Option<crate::output::blendshapes::BlendshapeFit>,
     /// Summary returned by the API.
     pub summary: serde_json::Value,
     /// Bytes charged against the store budget.
@@ -38,6 +40,18 @@ pub struct SessionEntry {
 }
 
 impl SessionEntry {
+    /// The blendshape weights of a solved frame, when the mesh has morph
+    /// targets, and the milliseconds the fit took.
+    pub fn weights(
+        &self,
+        f: &crate::engine::pipeline::RigFrame,
+    ) -> Option<(crate::output::blendshapes::Weights, f64)> {
+        let fit = self.blendshapes.as_ref()?;
+        let t = std::time::Instant::now();
+        let w = fit.fit(&self.mesh.positions, &f.frame.positions);
+        Some((w, t.elapsed().as_secs_f64() * 1e3))
+    }
+
     /// What the tracks and warm streams hold now, bytes: one frame pyramid
     /// (the size of the reference's) per track, plus each stream's caches.
     pub fn measure_extra(&self) -> usize {

@@ -104,6 +104,7 @@ pub(crate) mod fixtures {
             positions,
             triangles,
             uvs: None,
+            morph_targets: Vec::new(),
         }
     }
 
@@ -174,6 +175,7 @@ pub(crate) mod fixtures {
             positions,
             triangles,
             uvs: None,
+            morph_targets: Vec::new(),
         }
     }
 }

@@ -12,8 +12,15 @@
 //! Primitives in `TRIANGLES`, `TRIANGLE_STRIP` and `TRIANGLE_FAN` mode are
 //! read (indexed or not); points and lines are skipped. Nothing outside the
 //! upload is ever read: a buffer or image with a non-`data:` URI is refused.
+//!
+//! **Morph targets.** Each primitive's `POSITION` targets are kept, their
+//! deltas mapped through the node's linear part into world units, named by
+//! the mesh's `extras.targetNames` (`target_{k}` when unnamed). Targets of
+//! the same name on different meshes (a head and its separate eyelashes)
+//! are one target of the concatenated mesh; vertices of primitives without
+//! it do not move in it.
 
-use super::{Mesh, MeshError, MeshLimits};
+use super::{Mesh, MeshError, MeshLimits, MorphTarget, check_target_room};
 use base64::Engine as _;
 use gltf::mesh::Mode;
 
@@ -42,6 +49,19 @@ pub struct GltfSource {
     pub buffers: Vec<Vec<u8>>,
     /// The primitives that make up the mesh, in vertex order.
     pub primitives: Vec<PrimitiveSlot>,
+    /// Per glTF mesh with morph targets, which of [`Mesh::morph_targets`]
+    /// each of its own targets is.
+    pub targets: Vec<MeshTargets>,
+}
+
+/// One glTF mesh's morph targets as indices into the imported mesh's
+/// [`Mesh::morph_targets`], in the glTF mesh's own target order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MeshTargets {
+    /// glTF mesh index.
+    pub mesh: usize,
+    /// Per target of that mesh, its index in [`Mesh::morph_targets`].
+    pub targets: Vec<usize>,
 }
 
 fn gltf_err(message: impl Into<String>) -> MeshError {
@@ -188,7 +208,8 @@ pub fn parse(
                 prim.mode(),
                 Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
             ) {
-                out.add_primitive(&prim, mesh_index, world, &buffers, limits)?;
+                let names = target_names(&json, mesh_index);
+                out.add_primitive(&prim, (mesh_index, &names), world, &buffers, limits)?;
             }
         }
     }
@@ -197,9 +218,15 @@ pub fn parse(
         uvs,
         any_uv,
         primitives,
+        targets,
+        ..
     } = out;
     if any_uv {
         mesh.uvs = Some(uvs);
+    }
+    let n = mesh.positions.len();
+    for t in &mut mesh.morph_targets {
+        t.deltas.resize(n, [0.0; 3]);
     }
     Ok((
         mesh,
@@ -207,6 +234,7 @@ pub fn parse(
             json,
             buffers,
             primitives,
+            targets,
         },
     ))
 }
@@ -344,6 +372,21 @@ struct Assembled {
     uvs: Vec<[f32; 2]>,
     any_uv: bool,
     primitives: Vec<PrimitiveSlot>,
+    targets: Vec<MeshTargets>,
+}
+
+/// A glTF mesh's `extras.targetNames`, as far as they are strings.
+fn target_names(json: &serde_json::Value, mesh: usize) -> Vec<Option<String>> {
+    json["meshes"][mesh]["extras"]["targetNames"]
+        .as_array()
+        .map(|a| a.iter().map(|v| v.as_str().map(str::to_string)).collect())
+        .unwrap_or_default()
+}
+
+/// Applies the linear part of a column-major affine matrix to a delta.
+fn transform_delta(m: &[[f64; 4]; 4], d: [f32; 3]) -> [f32; 3] {
+    let d = d.map(f64::from);
+    [0, 1, 2].map(|r| (m[0][r] * d[0] + m[1][r] * d[1] + m[2][r] * d[2]) as f32)
 }
 
 /// A primitive's index list as triangles (strips and fans unrolled,
@@ -375,12 +418,88 @@ fn triangles_of(mode: Mode, idx: &[u32]) -> Vec<[u32; 3]> {
 }
 
 impl Assembled {
+    /// Which of the mesh's targets each of glTF mesh `mesh`'s `k` targets
+    /// is (made on its first primitive: by name, a name repeated within the
+    /// mesh made unique with `.{j}`).
+    fn mesh_targets(
+        &mut self,
+        mesh: usize,
+        k: usize,
+        names: &[Option<String>],
+    ) -> Result<Vec<usize>, MeshError> {
+        if let Some(m) = self.targets.iter().find(|m| m.mesh == mesh) {
+            if m.targets.len() != k {
+                return Err(gltf_err(format!(
+                    "the primitives of meshes[{mesh}] have {} and {k} morph targets; glTF requires the same count",
+                    m.targets.len()
+                )));
+            }
+            return Ok(m.targets.clone());
+        }
+        let mut own: Vec<usize> = Vec::with_capacity(k);
+        for j in 0..k {
+            let mut name = names
+                .get(j)
+                .cloned()
+                .flatten()
+                .unwrap_or_else(|| format!("target_{j}"));
+            let taken = |name: &str, own: &[usize], all: &[MorphTarget]| {
+                own.iter().any(|&g| all[g].name == name)
+            };
+            if taken(&name, &own, &self.mesh.morph_targets) {
+                name = format!("{name}.{j}");
+            }
+            let g = match self.mesh.morph_targets.iter().position(|t| t.name == name) {
+                Some(g) => g,
+                None => {
+                    self.mesh.morph_targets.push(MorphTarget {
+                        name,
+                        deltas: Vec::new(),
+                    });
+                    self.mesh.morph_targets.len() - 1
+                }
+            };
+            own.push(g);
+        }
+        self.targets.push(MeshTargets {
+            mesh,
+            targets: own.clone(),
+        });
+        Ok(own)
+    }
+
+    /// Appends a primitive's morph targets (world units) for its vertices
+    /// `offset..offset + count`, their room checked before any is read.
+    fn add_targets(
+        &mut self,
+        morphs: Vec<Option<gltf::mesh::util::ReadPositions<'_>>>,
+        (mesh, names): (usize, &[Option<String>]),
+        world: &[[f64; 4]; 4],
+        (offset, count): (usize, usize),
+    ) -> Result<(), MeshError> {
+        if morphs.is_empty() {
+            return Ok(());
+        }
+        check_target_room(morphs.len(), offset + count)?;
+        let own = self.mesh_targets(mesh, morphs.len(), names)?;
+        check_target_room(self.mesh.morph_targets.len(), offset + count)?;
+        for (positions, g) in morphs.into_iter().zip(own) {
+            let t = &mut self.mesh.morph_targets[g].deltas;
+            t.resize(offset, [0.0; 3]);
+            if let Some(p) = positions {
+                t.extend(p.take(count).map(|d| transform_delta(world, d)));
+            }
+            t.resize(offset + count, [0.0; 3]);
+        }
+        Ok(())
+    }
+
     /// Appends one triangle primitive in world units, its limits checked
     /// before its data is read.
     fn add_primitive(
         &mut self,
         prim: &gltf::Primitive<'_>,
-        mesh_index: usize,
+        (mesh_index, names): (usize, &[Option<String>]),
         world: [[f64; 4]; 4],
         buffers: &[Vec<u8>],
         limits: &MeshLimits,
@@ -456,6 +575,8 @@ impl Assembled {
             }
             mesh.triangles.push(tri.map(|i| i + offset as u32));
         }
+        let morphs = reader.read_morph_targets().map(|t| t.0).collect();
+        self.add_targets(morphs, (mesh_index, names), &world, (offset, count))?;
         self.primitives.push(PrimitiveSlot {
             mesh: mesh_index,
             primitive: prim.index(),

@@ -1,9 +1,12 @@
 //! JSON flat buffers: `{"positions": [x0,y0,z0, ...], "indices": [i0,i1,i2, ...], "uvs": [u0,v0, ...]}`.
 //!
 //! Positions are in mesh units (y up); indices are 0-based, three per
-//! triangle; `uvs` is optional (two per vertex, glTF convention).
+//! triangle; `uvs` is optional (two per vertex, glTF convention);
+//! `morph_targets` is optional: `[{"name", "positions": [dx0,dy0,dz0, ...]}]`,
+//! each target's displacements from the neutral at weight 1, as glTF's
+//! `POSITION` targets.
 
-use super::{Mesh, MeshError, MeshLimits};
+use super::{Mesh, MeshError, MeshLimits, MorphTarget, check_target_room};
 use serde::{Deserialize, Serialize};
 
 /// The flat-buffer form of a mesh, as it appears in request bodies.
@@ -17,6 +20,45 @@ pub struct FlatMesh {
     /// Optional `2·#V` texture coordinates.
     #[serde(default)]
     pub uvs: Option<Vec<f32>>,
+    /// Optional morph targets (blendshapes).
+    #[serde(default)]
+    pub morph_targets: Option<Vec<FlatTarget>>,
+}
+
+/// One morph target in flat-buffer form.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlatTarget {
+    /// The target's name (e.g. ARKit's `jawOpen`).
+    pub name: String,
+    /// `3·#V` displacements from the neutral at weight 1, mesh units.
+    pub positions: Vec<f64>,
+}
+
+/// The flat targets as [`MorphTarget`]s over `n` vertices, lengths and
+/// counts checked.
+fn targets(flat: Option<Vec<FlatTarget>>, n: usize) -> Result<Vec<MorphTarget>, MeshError> {
+    let flat = flat.unwrap_or_default();
+    check_target_room(flat.len(), n)?;
+    flat.into_iter()
+        .map(|t| {
+            if t.positions.len() != 3 * n {
+                return Err(MeshError::BadLength {
+                    field: "morph_targets[].positions",
+                    len: t.positions.len(),
+                    multiple: 3 * n,
+                });
+            }
+            Ok(MorphTarget {
+                name: t.name,
+                deltas: t
+                    .positions
+                    .chunks_exact(3)
+                    .map(|c| [c[0] as f32, c[1] as f32, c[2] as f32])
+                    .collect(),
+            })
+        })
+        .collect()
 }
 
 impl FlatMesh {
@@ -85,6 +127,7 @@ impl FlatMesh {
             positions,
             triangles,
             uvs,
+            morph_targets: targets(self.morph_targets, n)?,
         };
         mesh.validate(limits)?;
         Ok(mesh)

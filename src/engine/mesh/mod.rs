@@ -27,7 +27,30 @@ pub struct Mesh {
     /// top of the texture). Where the source stores UVs per corner (OBJ), the
     /// first corner that names a vertex gives its UV.
     pub uvs: Option<Vec<[f32; 2]>>,
+    /// The avatar's own morph targets (blendshapes), in upload order; empty
+    /// for OBJ uploads and meshes without targets.
+    pub morph_targets: Vec<MorphTarget>,
 }
+
+/// One morph target (blendshape) of an uploaded mesh: a name and, per
+/// vertex in upload order, its displacement from the neutral at weight 1
+/// (mesh units, y up; glTF's `POSITION` target, in world units).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MorphTarget {
+    /// The target's name (glTF `mesh.extras.targetNames`, or the JSON
+    /// `name`); `target_{k}` when the upload names none.
+    pub name: String,
+    /// `#V` displacements, mesh units.
+    pub deltas: Vec<[f32; 3]>,
+}
+
+/// Most morph targets a mesh may carry.
+pub const MAX_MORPH_TARGETS: usize = 256;
+/// Most target displacements (targets × vertices) a mesh may carry: 16.8 M,
+/// about 200 MB as f32.
+pub const MAX_TARGET_VALUES: usize = 1 << 24;
+/// Longest morph-target name, bytes.
+pub const MAX_TARGET_NAME: usize = 256;
 
 /// Size limits applied while importing, chosen by the caller (the service
 /// passes its configured limits).
@@ -179,6 +202,40 @@ impl Mesh {
                 multiple: 2 * n,
             });
         }
+        self.validate_targets()
+    }
+
+    /// Checks the morph targets: counts within [`MAX_MORPH_TARGETS`] and
+    /// [`MAX_TARGET_VALUES`], one displacement per vertex, finite values,
+    /// names of at most [`MAX_TARGET_NAME`] bytes.
+    ///
+    /// # Errors
+    /// [`MeshError::TooLarge`], [`MeshError::BadLength`] or
+    /// [`MeshError::Unsupported`] naming the target.
+    pub fn validate_targets(&self) -> Result<(), MeshError> {
+        check_target_room(self.morph_targets.len(), self.positions.len())?;
+        let n = self.positions.len();
+        for (k, t) in self.morph_targets.iter().enumerate() {
+            if t.deltas.len() != n {
+                return Err(MeshError::BadLength {
+                    field: "morph_targets",
+                    len: 3 * t.deltas.len(),
+                    multiple: 3 * n,
+                });
+            }
+            if t.name.len() > MAX_TARGET_NAME {
+                return Err(MeshError::Unsupported(format!(
+                    "morph target {k}'s name is {} bytes, longer than {MAX_TARGET_NAME}",
+                    t.name.len()
+                )));
+            }
+            if let Some(v) = t.deltas.iter().position(|d| d.iter().any(|x| !x.is_finite())) {
+                return Err(MeshError::Unsupported(format!(
+                    "morph target {k} ('{}') has a non-finite displacement at vertex {v}",
+                    t.name
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -226,6 +283,30 @@ impl Mesh {
             .map(|p| normalize_or(by_pos[&p.map(f64::to_bits)], [0.0, 0.0, 1.0]).map(|x| x as f32))
             .collect()
     }
+}
+
+/// Refuses `targets` morph targets over `vertices` vertices past
+/// [`MAX_MORPH_TARGETS`] or [`MAX_TARGET_VALUES`], before any is read.
+///
+/// # Errors
+/// [`MeshError::TooLarge`].
+pub fn check_target_room(targets: usize, vertices: usize) -> Result<(), MeshError> {
+    if targets > MAX_MORPH_TARGETS {
+        return Err(MeshError::TooLarge {
+            what: "morph targets",
+            count: targets,
+            limit: MAX_MORPH_TARGETS,
+        });
+    }
+    let values = targets.saturating_mul(vertices);
+    if values > MAX_TARGET_VALUES {
+        return Err(MeshError::TooLarge {
+            what: "morph-target displacements (targets × vertices)",
+            count: values,
+            limit: MAX_TARGET_VALUES,
+        });
+    }
+    Ok(())
 }
 
 /// Bounding box of a point set; `([0;3],[0;3])` when empty.

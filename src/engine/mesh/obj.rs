@@ -239,6 +239,7 @@ impl ObjReader {
             positions: self.positions,
             triangles: self.triangles,
             uvs,
+            morph_targets: Vec::new(),
         }
     }
 }

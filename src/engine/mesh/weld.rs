@@ -142,6 +142,7 @@ mod tests {
             ],
             triangles: vec![[0, 1, 2], [3, 5, 4]],
             uvs: None,
+            morph_targets: Vec::new(),
         };
         let w = Weld::new(&mesh, 1e-9);
         assert_eq!(w.positions.len(), 4);

@@ -90,7 +90,7 @@ pub(super) fn inverse(m: &[[f64; 4]; 4]) -> Option<nalgebra::Matrix4<f64>> {
 
 /// The uploaded asset as a typed document, every buffer packed into buffer
 /// 0 (the BIN chunk).
-fn source_root(src: &GltfSource) -> Result<Doc, GltfWriteError> {
+pub(super) fn source_root(src: &GltfSource) -> Result<Doc, GltfWriteError> {
     let mut root: Root = serde_json::from_value(src.json.clone())
         .map_err(|e| GltfWriteError(format!("the source document does not read back: {e}")))?;
     let mut bin = Vec::new();

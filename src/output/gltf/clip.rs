@@ -39,7 +39,7 @@ fn moving_slots(slots: Vec<PrimitiveSlot>, morph: &MorphSet) -> (Vec<PrimitiveSl
 
 /// Per target, the normals of `rest + target` (the target at weight 1),
 /// world axes: NORMAL deltas come from the deformed geometry.
-fn target_normals(mesh: &Mesh, rest: &[[f64; 3]], morph: &MorphSet) -> Vec<Vec<[f32; 3]>> {
+pub(super) fn target_normals(mesh: &Mesh, rest: &[[f64; 3]], morph: &MorphSet) -> Vec<Vec<[f32; 3]>> {
     morph
         .targets
         .iter()
@@ -55,7 +55,7 @@ fn target_normals(mesh: &Mesh, rest: &[[f64; 3]], morph: &MorphSet) -> Vec<Vec<[
 }
 
 /// Appends every target to `slot`'s primitive, in its local frame.
-fn add_slot_targets(
+pub(super) fn add_slot_targets(
     doc: &mut Doc,
     slot: &PrimitiveSlot,
     morph: &MorphSet,
@@ -148,7 +148,7 @@ fn add_zero_targets(doc: &mut Doc, touched: &[usize], slots: &[PrimitiveSlot], k
 
 /// Mesh `m`'s weights and `extras.targetNames` (what three.js, Blender and
 /// Babylon read) grown by the clip's targets after the `existing` ones.
-fn name_targets(doc: &mut Doc, m: usize, existing: usize, morph: &MorphSet) {
+pub(super) fn name_targets(doc: &mut Doc, m: usize, existing: usize, morph: &MorphSet) {
     let mesh = &mut doc.root.meshes[m];
     let mut w = mesh.weights.clone().unwrap_or_else(|| vec![0.0; existing]);
     w.extend(std::iter::repeat_n(0.0, morph.targets.len()));
@@ -178,7 +178,7 @@ fn name_targets(doc: &mut Doc, m: usize, existing: usize, morph: &MorphSet) {
 }
 
 /// An animation channel's sampler and target.
-fn channel(
+pub(super) fn channel(
     samplers: &mut Vec<Sampler>,
     channels: &mut Vec<Channel>,
     input: Index<Accessor>,
@@ -210,7 +210,7 @@ fn channel(
 /// The head pose as the new root node's rotation and translation channels;
 /// quaternions kept in one hemisphere so LINEAR interpolation takes the
 /// short way.
-fn add_pose_channels(
+pub(super) fn add_pose_channels(
     doc: &mut Doc,
     poses: &[HeadPose],
     input: Index<Accessor>,

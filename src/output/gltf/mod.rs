@@ -10,14 +10,21 @@
 //!   node transform.
 //! * [`posed_glb`]: either, with the head pose on a new root node.
 //! * [`animated_glb`]: a clip as morph targets and a weight animation.
+//! * [`rig_pose`] and [`rig_clip`]: the avatar's own morph targets driven by
+//!   fitted weights (one frame as the meshes' `weights`, a clip as one weight
+//!   animation), no target added.
 //!
 //! Units and axes are the upload's (glTF: metres by convention, y up).
 //! `doc.rs` is the document and its accessors, `asset.rs` the documents
-//! frames go into, `clip.rs` the animation.
+//! frames go into, `clip.rs` the animation, `rig.rs` the weights on the
+//! avatar's own targets.
 
 mod asset;
 mod clip;
 mod doc;
+mod rig;
+
+pub use rig::{rig_clip, rig_pose};
 
 use crate::engine::mesh::Mesh;
 use crate::engine::mesh::gltf_in::GltfSource;

@@ -3,8 +3,13 @@
 use crate::engine::pipeline::RigFrame;
 use crate::service::AppState;
 use crate::service::error::ApiError;
-use crate::service::frame_json::{FrameRequest, stats_json, to_input};
-use crate::service::http::{glb_response, json_body, not_acceptable, positions_f32_le};
+use crate::output::animation::Encoding;
+use crate::service::frame_json::{
+    FrameOutput, FrameRequest, frame_fields, to_input, weights_f32_le,
+};
+use crate::service::http::{
+    glb_response, json_body, not_acceptable, positions_f32_le, require_targets,
+};
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::sessions::session;
 use crate::service::store::SessionEntry;
@@ -24,9 +29,10 @@ pub struct AnimationRequest {
     pub fps: Option<f64>,
     /// The frames, each as `/frames` takes it.
     pub frames: Vec<FrameRequest>,
-    /// `basis` (default) or `frames`.
+    /// `basis` (default), `frames`, or `rig` (the mesh's own morph
+    /// targets, driven by fitted weights).
     #[serde(default)]
-    pub encoding: crate::output::animation::Encoding,
+    pub encoding: Encoding,
     /// Largest vertex error of the basis encoding, as a fraction of the
     /// bounding-box diagonal (default 1e-4).
     #[serde(default)]
@@ -77,8 +83,17 @@ pub async fn post_animation(
     let n = e.session().rest_positions().len();
     let max_out = state.config.max_output_bytes;
     check_clip_size(req.frames.len(), n, output, max_out)?;
+    if req.encoding == Encoding::Rig {
+        require_targets(&e, "encoding")?;
+    }
     let mut inputs = Vec::with_capacity(req.frames.len());
     for (k, f) in req.frames.iter().enumerate() {
+        if f.output.is_some() {
+            return Err(ApiError::invalid(
+                "output is a /frames option; a clip's frames give their weights with \"encoding\": \"rig\"",
+            )
+            .at(format!("frames[{k}].output")));
+        }
         inputs.push(
             to_input(&e.rig, f, req.exaggeration).map_err(|err| ApiError {
                 detail: format!("frames[{k}]: {}", err.detail),
@@ -160,9 +175,15 @@ pub(crate) fn clip_response(
 ) -> Result<Response, ApiError> {
     let count = frames.len();
     let n = e.session().rest_positions().len();
+    if encoding == Encoding::Rig {
+        return rig_clip_response(e, &frames, output, fps, max_out);
+    }
     Ok(match output {
         Output::Json => {
-            let list: Vec<Value> = frames.iter().map(|f| json!({"positions": f.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(f)})).collect();
+            let list: Vec<Value> = frames
+                .iter()
+                .map(|f| Value::Object(frame_fields(f, e.weights(f).as_ref(), FrameOutput::Positions)))
+                .collect();
             axum::Json(json!({"fps": fps, "frames": list})).into_response()
         }
         Output::Binary => {
@@ -189,14 +210,14 @@ pub(crate) fn clip_response(
                 frames.into_iter().map(|f| f.frame.positions).collect();
             let rest = e.session().rest_positions();
             let morph = match encoding {
-                crate::output::animation::Encoding::Frames => {
+                Encoding::Frames => {
                     crate::output::animation::MorphSet::frames(
                         rest,
                         &positions,
                         0.01 * tol * e.session().summary().diagonal,
                     )
                 }
-                crate::output::animation::Encoding::Basis => {
+                Encoding::Basis | Encoding::Rig => {
                     crate::output::animation::MorphSet::basis(
                         rest,
                         &positions,
@@ -226,13 +247,78 @@ pub(crate) fn clip_response(
             h.insert(
                 "x-encoding",
                 HeaderValue::from_static(match encoding {
-                    crate::output::animation::Encoding::Frames => "frames",
-                    crate::output::animation::Encoding::Basis => "basis",
+                    Encoding::Frames => "frames",
+                    Encoding::Basis | Encoding::Rig => "basis",
                 }),
             );
             if let Ok(v) = HeaderValue::from_str(&format!("{:e}", morph.max_error)) {
                 h.insert("x-max-error", v);
             }
+            r
+        }
+    })
+}
+
+/// A clip on the avatar's own rig: per frame the fitted weights of the
+/// mesh's targets, as JSON `{fps, targets, frames: [{weights, stats}]}`,
+/// little-endian f32 (`x-frame-count` × `x-target-count`), or the uploaded
+/// asset with one weight animation (GLB).
+///
+/// # Errors
+/// 422 without morph targets; 413 when the GLB is over `max_out`.
+fn rig_clip_response(
+    e: &SessionEntry,
+    frames: &[RigFrame],
+    output: Output,
+    fps: f64,
+    max_out: usize,
+) -> Result<Response, ApiError> {
+    let fit = require_targets(e, "encoding")?;
+    let fitted: Vec<_> = frames.iter().filter_map(|f| e.weights(f)).collect();
+    Ok(match output {
+        Output::Json => {
+            let list: Vec<Value> = frames
+                .iter()
+                .zip(&fitted)
+                .map(|(f, w)| Value::Object(frame_fields(f, Some(w), FrameOutput::Weights)))
+                .collect();
+            axum::Json(json!({"fps": fps, "targets": fit.names(), "frames": list})).into_response()
+        }
+        Output::Binary => {
+            let bytes: Vec<u8> = fitted.iter().flat_map(|(w, _)| weights_f32_le(&w.weights)).collect();
+            let mut r = bytes.into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert("x-frame-count", HeaderValue::from(frames.len()));
+            h.insert("x-target-count", HeaderValue::from(fit.names().len()));
+            r
+        }
+        Output::Glb => {
+            let poses: Option<Vec<crate::engine::pipeline::HeadPose>> =
+                frames.iter().map(|f| f.head_pose).collect();
+            let weights: Vec<Vec<f32>> = fitted.into_iter().map(|(w, _)| w.weights).collect();
+            let glb = crate::output::gltf::rig_clip(
+                e.gltf.as_ref(),
+                &e.mesh,
+                &weights,
+                fps,
+                poses.as_deref(),
+            )
+            .map_err(ApiError::internal)?;
+            if glb.len() > max_out {
+                return Err(ApiError::too_large(format!(
+                    "the animation GLB would be {} bytes, more than the output limit of {max_out} bytes; send fewer frames",
+                    glb.len()
+                )));
+            }
+            let mut r = glb_response(glb);
+            let h = r.headers_mut();
+            h.insert("x-frame-count", HeaderValue::from(frames.len()));
+            h.insert("x-morph-targets", HeaderValue::from(fit.names().len()));
+            h.insert("x-encoding", HeaderValue::from_static("rig"));
             r
         }
     })

@@ -3,8 +3,12 @@
 use crate::engine::pipeline::RigFrame;
 use crate::service::AppState;
 use crate::service::error::ApiError;
-use crate::service::frame_json::{FrameRequest, stats_headers, stats_json, to_input};
-use crate::service::http::{glb_for, glb_response, json_body, not_acceptable, positions_f32_le};
+use crate::service::frame_json::{
+    FittedWeights, FrameOutput, FrameRequest, frame_fields, stats_headers, to_input, weights_f32_le,
+};
+use crate::service::http::{
+    glb_for, glb_response, json_body, not_acceptable, positions_f32_le, require_targets,
+};
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::sessions::{recharge, session};
 use crate::service::store::SessionEntry;
@@ -12,19 +16,26 @@ use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::{IntoResponse, Response};
-use serde_json::json;
 
-/// One solved frame in the negotiated format.
+/// One solved frame in the negotiated format: its positions (and weights
+/// in JSON, when the mesh has morph targets), or with
+/// [`FrameOutput::Weights`] only the weights (JSON, little-endian f32, or
+/// the asset posed by them as GLB).
 pub(crate) fn frame_response(
     e: &SessionEntry,
     f: &RigFrame,
     output: Output,
+    mode: FrameOutput,
 ) -> Result<Response, ApiError> {
-    Ok(match output {
-        Output::Json => {
-            let flat: Vec<f64> = f.frame.positions.iter().flatten().copied().collect();
-            axum::Json(json!({"positions": flat, "stats": stats_json(f)})).into_response()
+    let weights = e.weights(f);
+    if mode == FrameOutput::Weights {
+        require_targets(e, "output")?;
+        if let Some(fitted) = &weights {
+            return weights_response(e, f, fitted, output);
         }
+    }
+    Ok(match output {
+        Output::Json => axum::Json(frame_fields(f, weights.as_ref(), mode)).into_response(),
         Output::Binary => {
             let mut r = positions_f32_le(&f.frame.positions).into_response();
             let h = r.headers_mut();
@@ -44,6 +55,45 @@ pub(crate) fn frame_response(
     })
 }
 
+/// A frame's weights alone: JSON `{weights, stats}`, little-endian f32
+/// with the stats as headers, or the asset posed by its own targets.
+fn weights_response(
+    e: &SessionEntry,
+    f: &RigFrame,
+    fitted: &FittedWeights,
+    output: Output,
+) -> Result<Response, ApiError> {
+    let w = &fitted.0;
+    Ok(match output {
+        Output::Json => {
+            axum::Json(frame_fields(f, Some(fitted), FrameOutput::Weights)).into_response()
+        }
+        Output::Binary => {
+            let mut r = weights_f32_le(&w.weights).into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            h.insert("x-target-count", HeaderValue::from(w.weights.len()));
+            stats_headers(h, f);
+            r
+        }
+        Output::Glb => {
+            let glb = crate::output::gltf::rig_pose(
+                e.gltf.as_ref(),
+                &e.mesh,
+                &w.weights,
+                f.head_pose.as_ref(),
+            )
+            .map_err(ApiError::internal)?;
+            let mut r = glb_response(glb);
+            stats_headers(r.headers_mut(), f);
+            r
+        }
+    })
+}
+
 /// `POST /v1/sessions/{id}/frames`
 pub async fn post_frame(
     State(state): State<AppState>,
@@ -55,6 +105,10 @@ pub async fn post_frame(
         .ok_or_else(not_acceptable)?;
     let req: FrameRequest = json_body(&headers, body)?;
     let e = session(&state, &id).await?;
+    let mode = req.output.unwrap_or_default();
+    if mode == FrameOutput::Weights {
+        require_targets(&e, "output")?;
+    }
     let input = to_input(&e.rig, &req, None)?;
     let st = state.clone();
     let resp = state
@@ -64,7 +118,7 @@ pub async fn post_frame(
             st.metrics
                 .iterations
                 .observe(f.frame.stats.iterations as f64);
-            let r = frame_response(&e, &f, output);
+            let r = frame_response(&e, &f, output, mode);
             let _ = recharge(&st, &e);
             r
         })

@@ -3,10 +3,10 @@
 use crate::engine::pipeline::RigFrame;
 use crate::service::AppState;
 use crate::service::error::ApiError;
-use crate::service::frame_json::stats_json;
+use crate::service::frame_json::{FrameOutput, frame_fields, weights_f32_le};
 use crate::service::http::{
     body_error, content_type, decode_image, glb_for, glb_response, not_acceptable, persist_error,
-    positions_f32_le,
+    positions_f32_le, require_targets,
 };
 use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
@@ -344,8 +344,24 @@ pub(crate) fn advance(
     }
 }
 
-pub(crate) fn frame_json(t: &TrackedFrame) -> Value {
-    json!({"frame": t.index, "positions": t.frame.frame.positions.iter().flatten().copied().collect::<Vec<f64>>(), "stats": stats_json(&t.frame), "points": t.points, "status": t.status, "confidence": t.confidence})
+/// A tracked frame's JSON: its number, positions (unless `mode` is
+/// weights), weights when the mesh has morph targets, stats, and the
+/// tracked points with their status and confidence.
+pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) -> Value {
+    let mut out = frame_fields(&t.frame, e.weights(&t.frame).as_ref(), mode);
+    out.insert("frame".into(), json!(t.index));
+    out.insert("points".into(), json!(t.points));
+    out.insert("status".into(), json!(t.status));
+    out.insert("confidence".into(), json!(t.confidence));
+    Value::Object(out)
+}
+
+/// Options of a track's frames (query string).
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackFrameQuery {
+    /// `positions` (default) or `weights`.
+    pub output: Option<FrameOutput>,
 }
 
 /// `POST /v1/sessions/{id}/tracks/{track}/frames`: one `image/png` or
@@ -353,8 +369,10 @@ pub(crate) fn frame_json(t: &TrackedFrame) -> Value {
 pub async fn post_track_frames(
     State(state): State<AppState>,
     Path((id, track)): Path<(String, String)>,
+    q: QueryResult<TrackFrameQuery>,
     req: Request,
 ) -> Result<Response, ApiError> {
+    let mode = query(q)?.output.unwrap_or_default();
     let accept = req
         .headers()
         .get(header::ACCEPT)
@@ -364,6 +382,9 @@ pub async fn post_track_frames(
     let ct = content_type(req.headers());
     let key = idempotency_key(req.headers())?;
     let e = crate::service::routes::sessions::session(&state, &id).await?;
+    if mode == FrameOutput::Weights {
+        require_targets(&e, "output")?;
+    }
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, batch) = read_images(&ct, req, &state).await?;
     if batch && output == Output::Glb {
@@ -380,11 +401,41 @@ pub async fn post_track_frames(
             let mut guard = guard;
             let done = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)?;
             Ok(match output {
-                Output::Json if batch => {
-                    axum::Json(json!({"frames": done.iter().map(frame_json).collect::<Vec<_>>()}))
-                        .into_response()
+                Output::Json if batch => axum::Json(json!({"frames": done.iter().map(|d| frame_json(&e, d, mode)).collect::<Vec<_>>()}))
+                    .into_response(),
+                Output::Json => axum::Json(frame_json(&e, &done[0], mode)).into_response(),
+                Output::Binary if mode == FrameOutput::Weights => {
+                    let bytes: Vec<u8> = done
+                        .iter()
+                        .filter_map(|d| e.weights(&d.frame))
+                        .flat_map(|(w, _)| weights_f32_le(&w.weights))
+                        .collect();
+                    let mut r = bytes.into_response();
+                    let h = r.headers_mut();
+                    h.insert(
+                        header::CONTENT_TYPE,
+                        HeaderValue::from_static("application/octet-stream"),
+                    );
+                    h.insert("x-frame-count", HeaderValue::from(done.len()));
+                    h.insert(
+                        "x-target-count",
+                        HeaderValue::from(e.blendshapes.as_ref().map_or(0, |b| b.names().len())),
+                    );
+                    r
                 }
-                Output::Json => axum::Json(frame_json(&done[0])).into_response(),
+                Output::Glb if mode == FrameOutput::Weights => {
+                    let f = &done[0].frame;
+                    let w = e.weights(f).map(|(w, _)| w.weights).unwrap_or_default();
+                    glb_response(
+                        crate::output::gltf::rig_pose(
+                            e.gltf.as_ref(),
+                            &e.mesh,
+                            &w,
+                            f.head_pose.as_ref(),
+                        )
+                        .map_err(ApiError::internal)?,
+                    )
+                }
                 Output::Binary => {
                     let bytes: Vec<u8> = done
                         .iter()
@@ -486,6 +537,9 @@ pub async fn post_track_animation(
     let ct = content_type(req.headers());
     let key = idempotency_key(req.headers())?;
     let e = crate::service::routes::sessions::session(&state, &id).await?;
+    if q.encoding == Some(crate::output::animation::Encoding::Rig) {
+        require_targets(&e, "encoding")?;
+    }
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, _) = read_images(&ct, req, &state).await?;
     let limit = state.config.max_animation_frames;

@@ -1,0 +1,587 @@
+//! Blendshape weights: the avatar's own morph targets fitted to a solved
+//! frame, so a rigged avatar is driven by its ~52 numbers a frame instead of
+//! every vertex.
+//!
+//! For a frame with solved positions `p` (upload order, head frame, mesh
+//! units) on a neutral `r`, the weights solve the bounded, ridged, area-
+//! weighted least-squares problem
+//!
+//! ```text
+//! min_w  Σ_i A_i |d_i − Σ_k w_k δ_{k,i}|²  +  RIDGE · Σ_k G_kk w_k²,   0 ≤ w_k ≤ 1
+//! ```
+//!
+//! with `d_i = p_i − r_i`, `δ_k` the `k`-th target's displacements, `A_i`
+//! vertex `i`'s area (a third of its triangles', over the mean) and
+//! `G = ΔᵀAΔ` the targets' Gram matrix. The sum runs over the vertices some
+//! target moves (the face region): elsewhere the residual does not depend on
+//! the weights. The ridge is relative to each target's own size, so it pulls
+//! every weight toward 0 by the same 0.1 %, and keeps duplicate or
+//! collinear targets solvable.
+//!
+//! Everything that depends only on the mesh (areas, sparse weighted targets,
+//! the Gram matrix) is built once per session by [`BlendshapeFit::new`]; a
+//! frame costs one pass over the targets' nonzero displacements and a small
+//! active-set solve ([`solve_box`]).
+
+use crate::engine::mesh::Mesh;
+use nalgebra::{DMatrix, DVector};
+
+/// The ridge weight, relative to each target's squared area-weighted norm.
+pub const RIDGE: f64 = 1e-3;
+
+/// A displacement shorter than this fraction of the mesh's bounding-box
+/// diagonal counts as zero (exporters leave float noise in targets).
+pub const ZERO_FRACTION: f64 = 1e-6;
+
+/// Apple ARKit's 52 blendshape names, in ARKit's documented order.
+pub const ARKIT_52: [&str; 52] = [
+    "eyeBlinkLeft",
+    "eyeLookDownLeft",
+    "eyeLookInLeft",
+    "eyeLookOutLeft",
+    "eyeLookUpLeft",
+    "eyeSquintLeft",
+    "eyeWideLeft",
+    "eyeBlinkRight",
+    "eyeLookDownRight",
+    "eyeLookInRight",
+    "eyeLookOutRight",
+    "eyeLookUpRight",
+    "eyeSquintRight",
+    "eyeWideRight",
+    "jawForward",
+    "jawLeft",
+    "jawRight",
+    "jawOpen",
+    "mouthClose",
+    "mouthFunnel",
+    "mouthPucker",
+    "mouthLeft",
+    "mouthRight",
+    "mouthSmileLeft",
+    "mouthSmileRight",
+    "mouthFrownLeft",
+    "mouthFrownRight",
+    "mouthDimpleLeft",
+    "mouthDimpleRight",
+    "mouthStretchLeft",
+    "mouthStretchRight",
+    "mouthRollLower",
+    "mouthRollUpper",
+    "mouthShrugLower",
+    "mouthShrugUpper",
+    "mouthPressLeft",
+    "mouthPressRight",
+    "mouthLowerDownLeft",
+    "mouthLowerDownRight",
+    "mouthUpperUpLeft",
+    "mouthUpperUpRight",
+    "browDownLeft",
+    "browDownRight",
+    "browInnerUp",
+    "browOuterUpLeft",
+    "browOuterUpRight",
+    "cheekPuff",
+    "cheekSquintLeft",
+    "cheekSquintRight",
+    "noseSneerLeft",
+    "noseSneerRight",
+    "tongueOut",
+];
+
+/// What kind of rig a session's morph targets make.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RigKind {
+    /// Every one of ARKit's 52 names is among the targets.
+    Arkit,
+    /// Targets with other names.
+    Custom,
+}
+
+/// The ARKit blendshape a target name stands for, as an index into
+/// [`ARKIT_52`]: any case; a prefix up to the last `.`, `:` or `|` dropped
+/// (`blendShape1.jawOpen`, `Face:JawOpen`); `_L`/`_R` read as
+/// `Left`/`Right` (`eyeBlink_L`); a prefix ending in `_` dropped when the
+/// rest is an ARKit name (`ARKit_jawOpen`).
+pub fn arkit_index(name: &str) -> Option<usize> {
+    let tail = name.rsplit(['.', ':', '|']).next().unwrap_or(name);
+    let mut key = tail.to_ascii_lowercase();
+    for (short, long) in [("_l", "left"), ("_r", "right")] {
+        if let Some(stem) = key.strip_suffix(short) {
+            key = format!("{stem}{long}");
+        }
+    }
+    let find = |k: &str| {
+        ARKIT_52
+            .iter()
+            .position(|a| a.eq_ignore_ascii_case(k))
+    };
+    find(&key).or_else(|| {
+        key.match_indices('_')
+            .find_map(|(i, _)| find(&key[i + 1..]))
+    })
+}
+
+/// [`RigKind::Arkit`] when all 52 ARKit names are among `names`, else
+/// [`RigKind::Custom`].
+pub fn rig_kind(names: &[String]) -> RigKind {
+    let mut seen = [false; 52];
+    for n in names {
+        if let Some(i) = arkit_index(n) {
+            seen[i] = true;
+        }
+    }
+    if seen.iter().all(|&s| s) {
+        RigKind::Arkit
+    } else {
+        RigKind::Custom
+    }
+}
+
+/// One target's nonzero displacements, each times its vertex's area.
+#[derive(Debug, Clone)]
+struct Column {
+    vertices: Vec<u32>,
+    weighted: Vec<[f32; 3]>,
+}
+
+/// The per-session part of the weight fit (see the module docs).
+#[derive(Debug, Clone)]
+pub struct BlendshapeFit {
+    names: Vec<String>,
+    kind: RigKind,
+    columns: Vec<Column>,
+    /// The vertices some target moves, and their areas.
+    support: Vec<(u32, f64)>,
+    /// `G = ΔᵀAΔ`, without the ridge (for the residual).
+    gram: DMatrix<f64>,
+    /// `G + RIDGE · diag(G)`.
+    ridged: DMatrix<f64>,
+}
+
+/// One frame's weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Weights {
+    /// One weight per target, in [0, 1], in the session's target order.
+    pub weights: Vec<f32>,
+    /// Area-weighted RMS of what the weighted targets leave unexplained,
+    /// over the vertices they move, mesh units.
+    pub residual_rms: f64,
+}
+
+/// Each vertex's area: a third of its triangles', divided by the mean (so
+/// weights are dimensionless); 0 for a vertex no triangle uses.
+fn vertex_areas(mesh: &Mesh) -> Vec<f64> {
+    use crate::engine::geom::{cross, norm, sub};
+    let p = &mesh.positions;
+    let mut area = vec![0.0; p.len()];
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| i as usize);
+        let third = norm(cross(sub(p[b], p[a]), sub(p[c], p[a]))) / 6.0;
+        for v in [a, b, c] {
+            area[v] += third;
+        }
+    }
+    let mean = area.iter().sum::<f64>() / area.len().max(1) as f64;
+    if mean > 0.0 {
+        area.iter_mut().for_each(|a| *a /= mean);
+    }
+    area
+}
+
+impl BlendshapeFit {
+    /// Prepares the fit for `mesh`'s morph targets; `None` when it has none.
+    pub fn new(mesh: &Mesh) -> Option<BlendshapeFit> {
+        if mesh.morph_targets.is_empty() {
+            return None;
+        }
+        let area = vertex_areas(mesh);
+        let zero = (ZERO_FRACTION * mesh.diagonal()) as f32;
+        let moves = |d: &[f32; 3]| d.iter().map(|x| x * x).sum::<f32>() > zero * zero;
+        let mut moved = vec![false; mesh.positions.len()];
+        let columns: Vec<Column> = mesh
+            .morph_targets
+            .iter()
+            .map(|t| {
+                let mut c = Column {
+                    vertices: Vec::new(),
+                    weighted: Vec::new(),
+                };
+                for (i, d) in t.deltas.iter().enumerate() {
+                    if moves(d) && area[i] > 0.0 {
+                        moved[i] = true;
+                        c.vertices.push(i as u32);
+                        c.weighted.push(d.map(|x| (f64::from(x) * area[i]) as f32));
+                    }
+                }
+                c
+            })
+            .collect();
+        let support = (0..moved.len())
+            .filter(|&i| moved[i])
+            .map(|i| (i as u32, area[i]))
+            .collect();
+        let k = columns.len();
+        let gram = DMatrix::from_fn(k, k, |a, b| {
+            let delta = &mesh.morph_targets[b].deltas;
+            let c = &columns[a];
+            c.vertices
+                .iter()
+                .zip(&c.weighted)
+                .map(|(&v, w)| {
+                    let d = delta[v as usize];
+                    (0..3)
+                        .map(|x| f64::from(w[x]) * f64::from(d[x]))
+                        .sum::<f64>()
+                })
+                .sum()
+        });
+        // symmetric up to rounding; make it exactly so
+        let gram = (&gram + gram.transpose()) * 0.5;
+        let mut ridged = gram.clone();
+        for a in 0..k {
+            ridged[(a, a)] += RIDGE * gram[(a, a)];
+        }
+        let names: Vec<String> = mesh.morph_targets.iter().map(|t| t.name.clone()).collect();
+        Some(BlendshapeFit {
+            kind: rig_kind(&names),
+            names,
+            columns,
+            support,
+            gram,
+            ridged,
+        })
+    }
+
+    /// The targets' names, in the order of [`Weights::weights`].
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    /// Whether the targets are ARKit's 52.
+    pub fn kind(&self) -> RigKind {
+        self.kind
+    }
+
+    /// Bytes held (the sparse targets and the Gram matrices).
+    pub fn bytes(&self) -> usize {
+        let k = self.columns.len();
+        self.columns
+            .iter()
+            .map(|c| c.vertices.len() * 16)
+            .sum::<usize>()
+            + self.support.len() * 16
+            + 2 * k * k * 8
+    }
+
+    /// The weights that best reproduce `positions` (solved, upload order,
+    /// mesh units) from `rest` (the neutral the targets are relative to).
+    ///
+    /// `positions` and `rest` must have the mesh's vertex count (the
+    /// session's outputs always do); missing vertices count as unmoved.
+    pub fn fit(&self, rest: &[[f64; 3]], positions: &[[f64; 3]]) -> Weights {
+        let d = |v: u32| -> [f64; 3] {
+            let v = v as usize;
+            match (positions.get(v), rest.get(v)) {
+                (Some(p), Some(r)) => [p[0] - r[0], p[1] - r[1], p[2] - r[2]],
+                _ => [0.0; 3],
+            }
+        };
+        let rhs: Vec<f64> = self
+            .columns
+            .iter()
+            .map(|c| {
+                c.vertices
+                    .iter()
+                    .zip(&c.weighted)
+                    .map(|(&v, w)| {
+                        let dv = d(v);
+                        f64::from(w[0]) * dv[0] + f64::from(w[1]) * dv[1] + f64::from(w[2]) * dv[2]
+                    })
+                    .sum()
+            })
+            .collect();
+        let w = solve_box(&self.ridged, &rhs);
+        let (mut dd, mut total) = (0.0, 0.0);
+        for &(v, a) in &self.support {
+            let dv = d(v);
+            dd += a * (dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]);
+            total += a;
+        }
+        let wv = DVector::from_column_slice(&w);
+        let fitted = (&self.gram * &wv).dot(&wv);
+        let explained: f64 = w.iter().zip(&rhs).map(|(a, b)| a * b).sum();
+        let residual = (dd - 2.0 * explained + fitted).max(0.0);
+        Weights {
+            weights: w.iter().map(|&x| x as f32).collect(),
+            residual_rms: if total > 0.0 {
+                (residual / total).sqrt()
+            } else {
+                0.0
+            },
+        }
+    }
+}
+
+/// `min ½ wᵀGw − bᵀw` subject to `0 ≤ w ≤ 1`, for a symmetric positive
+/// definite `G`: a primal active-set method (Stark and Parker's bounded
+/// least squares on the normal equations). From every weight at 0, the
+/// bound with the most negative slope is freed, the free weights are solved
+/// for (Cholesky of their block), and a step that would leave the box stops
+/// at its edge and binds the weight it reached. Exact in finitely many
+/// steps; capped at `3k + 10` outer steps, always feasible.
+pub fn solve_box(g: &DMatrix<f64>, b: &[f64]) -> Vec<f64> {
+    let k = b.len();
+    let mut w = vec![0.0f64; k];
+    let mut free = vec![false; k];
+    let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let tol = 1e-12 * (1.0 + scale);
+    // a weight freed and bound again at once (a degenerate step) is not
+    // picked again until something else changes
+    let mut barred: Option<usize> = None;
+    for _ in 0..(3 * k + 10) {
+        let grad: Vec<f64> = (0..k)
+            .map(|i| (0..k).map(|j| g[(i, j)] * w[j]).sum::<f64>() - b[i])
+            .collect();
+        let pick = (0..k)
+            .filter(|&i| !free[i] && Some(i) != barred)
+            .map(|i| (i, if w[i] <= 0.0 { -grad[i] } else { grad[i] }))
+            .filter(|&(_, slope)| slope > tol)
+            .max_by(|a, c| a.1.total_cmp(&c.1));
+        let Some((j, _)) = pick else {
+            break;
+        };
+        free[j] = true;
+        barred = None;
+        for _ in 0..=k {
+            let Some(z) = solve_free(g, b, &w, &free) else {
+                free[j] = false;
+                barred = Some(j);
+                break;
+            };
+            let (alpha, hit) = step_to_box(&w, &z, &free);
+            if hit.is_none() {
+                for (i, &zi) in z.iter().enumerate() {
+                    if free[i] {
+                        w[i] = zi;
+                    }
+                }
+                break;
+            }
+            for i in 0..k {
+                if free[i] {
+                    w[i] += alpha * (z[i] - w[i]);
+                }
+            }
+            if let Some(h) = hit {
+                w[h] = if z[h] < 0.0 { 0.0 } else { 1.0 };
+                free[h] = false;
+                if h == j && alpha <= 0.0 {
+                    barred = Some(j);
+                }
+            }
+            for i in 0..k {
+                if free[i] && !(w[i] > 0.0 && w[i] < 1.0) {
+                    w[i] = w[i].clamp(0.0, 1.0);
+                    free[i] = false;
+                }
+            }
+        }
+    }
+    w.iter_mut().for_each(|x| *x = x.clamp(0.0, 1.0));
+    w
+}
+
+/// The free weights' unconstrained minimiser with the bound ones held:
+/// `G_FF z_F = b_F − G_FB w_B` (bound entries of the result are `w`'s).
+fn solve_free(g: &DMatrix<f64>, b: &[f64], w: &[f64], free: &[bool]) -> Option<Vec<f64>> {
+    let idx: Vec<usize> = (0..b.len()).filter(|&i| free[i]).collect();
+    let m = idx.len();
+    let gff = DMatrix::from_fn(m, m, |r, c| g[(idx[r], idx[c])]);
+    let rhs = DVector::from_fn(m, |r, _| {
+        let i = idx[r];
+        b[i] - (0..b.len())
+            .filter(|&j| !free[j])
+            .map(|j| g[(i, j)] * w[j])
+            .sum::<f64>()
+    });
+    let zf = gff.cholesky()?.solve(&rhs);
+    let mut z = w.to_vec();
+    for (r, &i) in idx.iter().enumerate() {
+        z[i] = zf[r];
+    }
+    Some(z)
+}
+
+/// The largest step `alpha ∈ [0, 1]` from `w` toward `z` that stays in the
+/// box, and the free weight that reaches its bound first (`None`: the
+/// whole step fits).
+fn step_to_box(w: &[f64], z: &[f64], free: &[bool]) -> (f64, Option<usize>) {
+    let mut alpha = 1.0f64;
+    let mut hit = None;
+    for i in 0..w.len() {
+        if !free[i] {
+            continue;
+        }
+        let a = if z[i] < 0.0 {
+            w[i] / (w[i] - z[i])
+        } else if z[i] > 1.0 {
+            (1.0 - w[i]) / (z[i] - w[i])
+        } else {
+            continue;
+        };
+        if a < alpha || hit.is_none() {
+            alpha = a.clamp(0.0, 1.0);
+            hit = Some(i);
+        }
+    }
+    (alpha, hit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::mesh::MorphTarget;
+    use proptest::prelude::*;
+
+    /// The procedural face with `k` smooth, overlapping analytic targets.
+    fn rigged(k: usize) -> (Mesh, Vec<MorphTarget>) {
+        let mut mesh = crate::samples::SampleFace::procedural(900).mesh;
+        let targets: Vec<MorphTarget> = (0..k)
+            .map(|t| {
+                let cx = -4.0 + 8.0 * t as f64 / k.max(2) as f64;
+                let deltas = mesh
+                    .positions
+                    .iter()
+                    .map(|p| {
+                        let g = (-((p[0] - cx).powi(2) + (p[1] - 1.0 * t as f64).powi(2)) / 8.0)
+                            .exp();
+                        [
+                            (0.3 * g * (t as f64 + 1.0).sin()) as f32,
+                            (0.4 * g) as f32,
+                            (0.2 * g * (t as f64).cos()) as f32,
+                        ]
+                    })
+                    .collect();
+                MorphTarget {
+                    name: format!("t{t}"),
+                    deltas,
+                }
+            })
+            .collect();
+        mesh.morph_targets = targets.clone();
+        (mesh, targets)
+    }
+
+    fn pose(mesh: &Mesh, w: &[f64]) -> Vec<[f64; 3]> {
+        mesh.positions
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut q = *p;
+                for (t, &wt) in mesh.morph_targets.iter().zip(w) {
+                    for a in 0..3 {
+                        q[a] += wt * f64::from(t.deltas[i][a]);
+                    }
+                }
+                q
+            })
+            .collect()
+    }
+
+    #[test]
+    fn known_weights_come_back() {
+        let (mesh, _) = rigged(6);
+        let fit = BlendshapeFit::new(&mesh).unwrap();
+        let truth = [0.0, 0.25, 1.0, 0.6, 0.0, 0.9];
+        let got = fit.fit(&mesh.positions, &pose(&mesh, &truth));
+        for (g, t) in got.weights.iter().zip(truth) {
+            assert!((f64::from(*g) - t).abs() < 5e-3, "{:?} vs {truth:?}", got.weights);
+        }
+        assert!(got.residual_rms < 1e-2, "{}", got.residual_rms);
+    }
+
+    #[test]
+    fn weights_stay_in_the_box_and_the_residual_shows_what_is_left() {
+        let (mesh, _) = rigged(4);
+        let fit = BlendshapeFit::new(&mesh).unwrap();
+        // twice a target and minus another: clamped to 1 and 0
+        let got = fit.fit(&mesh.positions, &pose(&mesh, &[2.0, -1.0, 0.0, 0.0]));
+        assert!(got.weights.iter().all(|w| (0.0..=1.0).contains(w)));
+        assert!((got.weights[0] - 1.0).abs() < 1e-3, "{:?}", got.weights);
+        assert!(got.residual_rms > 1e-3);
+        // the neutral is all zeros
+        let rest = fit.fit(&mesh.positions, &mesh.positions);
+        assert!(rest.weights.iter().all(|&w| w == 0.0));
+        assert_eq!(rest.residual_rms, 0.0);
+    }
+
+    #[test]
+    fn no_targets_no_fit_and_duplicates_are_solvable() {
+        let mesh = crate::samples::SampleFace::procedural(400).mesh;
+        assert!(BlendshapeFit::new(&mesh).is_none());
+        let (mut mesh, t) = rigged(2);
+        mesh.morph_targets.push(t[0].clone());
+        let fit = BlendshapeFit::new(&mesh).unwrap();
+        let got = fit.fit(&mesh.positions, &pose(&mesh, &[0.8, 0.3, 0.0]));
+        // the duplicate shares the weight
+        assert!((got.weights[0] + got.weights[2] - 0.8).abs() < 5e-3, "{:?}", got.weights);
+    }
+
+    #[test]
+    fn arkit_names_in_their_common_spellings() {
+        assert_eq!(arkit_index("jawOpen"), Some(17));
+        assert_eq!(arkit_index("blendShape1.jawOpen"), Some(17));
+        assert_eq!(arkit_index("Face:JAWOPEN"), Some(17));
+        assert_eq!(arkit_index("eyeBlink_L"), Some(0));
+        assert_eq!(arkit_index("ARKit_mouthSmile_R"), Some(24));
+        assert_eq!(arkit_index("smile"), None);
+        let mut names: Vec<String> = ARKIT_52.iter().map(|n| format!("bs.{n}")).collect();
+        assert_eq!(rig_kind(&names), RigKind::Arkit);
+        names.pop();
+        assert_eq!(rig_kind(&names), RigKind::Custom);
+    }
+
+    /// Brute force over every split of 3 weights into lower, upper and free.
+    fn brute(g: &DMatrix<f64>, b: &[f64]) -> f64 {
+        let obj = |w: &[f64]| {
+            let v = DVector::from_column_slice(w);
+            0.5 * (g * &v).dot(&v) - DVector::from_column_slice(b).dot(&v)
+        };
+        let mut best = f64::INFINITY;
+        for code in 0..27 {
+            let state: Vec<usize> = (0..3).map(|i| (code / 3usize.pow(i)) % 3).collect();
+            let w: Vec<f64> = state.iter().map(|&s| if s == 1 { 1.0 } else { 0.0 }).collect();
+            let free: Vec<bool> = state.iter().map(|&s| s == 2).collect();
+            let z = if free.iter().any(|&f| f) {
+                match solve_free(g, b, &w, &free) {
+                    Some(z) => z,
+                    None => continue,
+                }
+            } else {
+                w
+            };
+            if z.iter().all(|x| (-1e-12..=1.0 + 1e-12).contains(x)) {
+                best = best.min(obj(&z));
+            }
+        }
+        best
+    }
+
+    proptest! {
+        #[test]
+        fn the_active_set_finds_the_box_minimum(
+            m in proptest::collection::vec(-1.0f64..1.0, 9),
+            b in proptest::collection::vec(-2.0f64..2.0, 3),
+        ) {
+            let a = DMatrix::from_column_slice(3, 3, &m);
+            let g = a.transpose() * &a + DMatrix::identity(3, 3) * 0.05;
+            let w = solve_box(&g, &b);
+            prop_assert!(w.iter().all(|x| (0.0..=1.0).contains(x)));
+            let v = DVector::from_column_slice(&w);
+            let got = 0.5 * (&g * &v).dot(&v) - DVector::from_column_slice(&b).dot(&v);
+            prop_assert!(got <= brute(&g, &b) + 1e-9, "{got} vs {}", brute(&g, &b));
+        }
+    }
+}
