@@ -233,6 +233,13 @@ paths:
         Frames warm-start from the recent frame of the same `stream` key, else the nearest recent frame,
         unless `warm_start` is false; without smoothing the answer agrees with a cold start within the
         tolerance.
+        When the session's mesh has morph targets (a GLB/glTF upload with targets, or `mesh.morph_targets`),
+        every JSON answer also carries `weights`: one per target, in the summary's `morph_targets` order, in
+        [0, 1], the bounded least-squares fit of the targets to the solved mesh (area-weighted over the vertices
+        the targets move, ridge 1e-3 relative to each target's own size). With `"output": "weights"` the answer
+        holds only the weights: JSON `{weights, stats}`, application/octet-stream little-endian f32 weights
+        (`x-target-count`), or model/gltf-binary the uploaded asset unchanged with its meshes' `weights` set
+        (the rig pose). A session without morph targets answers `output: weights` with 422.
       operationId: postFrame
       requestBody:
         required: true
@@ -249,11 +256,15 @@ paths:
               landmarks:
                 summary: Detector points with one missed, smoothed in a named stream
                 value: {landmarks: [[230, 154], [294, 160], [346, 160], [410, 154], [236, 200], [284, 200], [356, 200], [404, 200], [320, 260], [294, 272], [346, 272], [320, 286], [258, 334], [382, 334], null, [320, 352]], smoothing: {min_cutoff: 1.0, beta: 0.01}, stream: webcam-1, time: 0.033}
+              weights:
+                summary: Only the avatar's own morph-target weights (a session with morph targets)
+                value: {displacements_3d: [[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0.2], [0, -0.5, 0.1]], output: weights}
       responses:
         '200':
-          description: The deformed mesh.
+          description: The deformed mesh, or its morph-target weights.
           headers:
             x-vertex-count: {schema: {type: integer}, description: "Vertices in the body (binary output)."}
+            x-target-count: {schema: {type: integer}, description: "Weights in the body (binary output with output weights)."}
             x-iterations: {schema: {type: integer}, description: "Linear solves used."}
             x-max-move: {schema: {type: string}, description: "Last step's largest vertex move, mesh units (binary output)."}
             x-max-feature-error: {schema: {type: string}, description: "Largest feature-to-target distance, mesh units (binary output)."}
@@ -292,7 +303,12 @@ paths:
         or application/json. Encoding `frames` stores one morph target per frame (exact); `basis` (default)
         a truncated SVD whose largest vertex error stays within `tolerance` × bounding-box diagonal, reported in
         `x-max-error`. Targets whose vertices mostly do not move use sparse accessors; meshes that do not move at
-        all get no targets.
+        all get no targets. Encoding `rig` (sessions whose mesh has morph targets; else 422) drives the avatar's
+        own targets: each frame's weights are fitted as for `/frames`, and the GLB is the uploaded asset with one
+        weight animation of its own targets and no new targets (a few bytes a frame beyond the asset); JSON is
+        `{fps, targets, frames: [{weights, stats}]}` and application/octet-stream every frame's little-endian f32
+        weights back to back (`x-frame-count` × `x-target-count`). JSON frames of the other encodings carry
+        `weights` too when the mesh has targets.
       operationId: postAnimation
       requestBody:
         required: true
@@ -313,7 +329,8 @@ paths:
             x-frame-count: {schema: {type: integer}, description: "Frames in the clip."}
             x-vertex-count: {schema: {type: integer}, description: "Vertices per frame (binary output)."}
             x-morph-targets: {schema: {type: integer}, description: "Morph targets in the GLB."}
-            x-encoding: {schema: {type: string}, description: "frames or basis."}
+            x-encoding: {schema: {type: string}, description: "frames, basis or rig."}
+            x-target-count: {schema: {type: integer}, description: "Weights per frame (binary output, encoding rig)."}
             x-max-error: {schema: {type: string}, description: "Largest vertex error of the GLB against the solved frames, mesh units."}
           content:
             model/gltf-binary:
@@ -326,6 +343,7 @@ paths:
                 required: [fps, frames]
                 properties:
                   fps: {type: number}
+                  targets: {type: array, items: {type: string}, description: "The morph targets the weights drive (encoding rig)."}
                   frames: {type: array, items: {$ref: '#/components/schemas/FrameResult'}}
               example: {fps: 25, frames: [{positions: [0.0, 0.0, 0.0], stats: {iterations: 1, max_move: 1.0e-6, max_feature_error: 2.0e-6, converged: true, solve_ms: 3.4}}]}
         '400': {$ref: '#/components/responses/BadRequest'}
@@ -384,6 +402,7 @@ paths:
       - $ref: '#/components/parameters/SessionId'
       - $ref: '#/components/parameters/TrackId'
       - $ref: '#/components/parameters/IdempotencyKey'
+      - {name: output, in: query, required: false, schema: {type: string, enum: [positions, weights]}, description: "positions (default), or weights: only the mesh's own morph-target weights per frame (JSON without positions, little-endian f32 with x-target-count, or the rig pose as GLB; 422 without morph targets).", example: positions}
     post:
       summary: Track video frames and deform the mesh
       description: |
@@ -417,6 +436,7 @@ paths:
           description: The deformed mesh with the tracked points.
           headers:
             x-frame-count: {schema: {type: integer}, description: "Frames in the body (binary output)."}
+            x-target-count: {schema: {type: integer}, description: "Weights per frame (binary output with output weights)."}
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackedFrame'}
@@ -438,7 +458,7 @@ paths:
       - $ref: '#/components/parameters/TrackId'
       - $ref: '#/components/parameters/IdempotencyKey'
       - {name: fps, in: query, required: false, schema: {type: number}, description: "Frames per second (default 25).", example: 25}
-      - {name: encoding, in: query, required: false, schema: {type: string, enum: [frames, basis]}, description: "Morph-target encoding (default basis).", example: basis}
+      - {name: encoding, in: query, required: false, schema: {type: string, enum: [frames, basis, rig]}, description: "Morph-target encoding (default basis; rig: the mesh's own morph targets driven by fitted weights, 422 without targets).", example: basis}
       - {name: tolerance, in: query, required: false, schema: {type: number}, description: "Basis tolerance, fraction of the diagonal (default 1e-4).", example: 0.0001}
     post:
       summary: Track a batch of video frames and return the whole clip as one animated GLB
@@ -663,6 +683,17 @@ components:
         positions: {type: array, items: {type: number}, description: "x0, y0, z0, x1, ... in mesh units (y up)."}
         indices: {type: array, items: {type: integer, minimum: 0}, description: "Three zero-based vertex indices per triangle, counter-clockwise seen from outside."}
         uvs: {type: array, items: {type: number}, description: "Optional u0, v0, u1, ... (glTF convention)."}
+        morph_targets:
+          type: array
+          maxItems: 256
+          description: "Optional morph targets (blendshapes) of the avatar: frames can then answer with their weights (output weights, encoding rig). At most 256, and at most 2^24 targets × vertices."
+          items:
+            type: object
+            required: [name, positions]
+            additionalProperties: false
+            properties:
+              name: {type: string, maxLength: 256, description: "The target's name (ARKit's 52 names make rig arkit)."}
+              positions: {type: array, items: {type: number}, description: "dx0, dy0, dz0, ... : each vertex's displacement from the neutral at weight 1, mesh units (as glTF's POSITION targets)."}
     ProjectionFrame:
       type: object
       additionalProperties: false
@@ -774,6 +805,8 @@ components:
         source_format: {type: string, enum: [mesh, gltf]}
         has_reference_points: {type: boolean}
         has_reference_image: {type: boolean}
+        morph_targets: {type: array, items: {type: string}, description: "The mesh's own morph targets (glTF targets named by mesh.extras.targetNames, target_k when unnamed; targets of one name on several glTF meshes are one), in the order of every weights array."}
+        rig: {type: [string, 'null'], enum: [arkit, custom, null], description: "arkit when all 52 ARKit blendshape names are among morph_targets (any case; prefixes such as blendShape1. dropped; _L/_R read as Left/Right), custom for other targets, null without."}
         points: {type: integer, description: "Points a frame gives (features, or the landmark scheme's points)."}
         feature_vertices: {type: array, items: {type: integer}, description: "The feature vertex ids (upload order), so a client can recreate the session."}
         mouth_corners: {type: array, items: {type: integer}, minItems: 2, maxItems: 2, description: "Positions in feature_vertices of the mouth corners."}
@@ -833,6 +866,7 @@ components:
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         time: {type: number, description: "Capture time, seconds (for smoothing; default one frame period after the last)."}
         stream: {type: string, maxLength: 128, description: "A client's stream key: frames with the same key share warm starts and smoothing state."}
+        output: {type: string, enum: [positions, weights], description: "positions (default): the solved mesh (plus weights in JSON when the mesh has morph targets); weights: only the mesh's own morph-target weights (422 without morph targets). /frames only: a clip's frames use encoding rig (422 here)."}
     AnimationRequest:
       type: object
       required: [frames]
@@ -840,7 +874,7 @@ components:
       properties:
         fps: {type: [number, 'null'], exclusiveMinimum: 0, maximum: 1000, description: "Frames per second (default 25)."}
         frames: {type: array, minItems: 1, items: {$ref: '#/components/schemas/FrameRequest'}, description: "At most VISAGE_MAX_ANIMATION_FRAMES (default 3000) entries."}
-        encoding: {type: string, enum: [frames, basis], description: "Morph-target encoding (default basis)."}
+        encoding: {type: string, enum: [frames, basis, rig], description: "Morph-target encoding (default basis); rig: the mesh's own morph targets driven by fitted weights, no new targets (422 without morph targets)."}
         tolerance: {type: [number, 'null'], exclusiveMinimum: 0, maximum: 0.1, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
         exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration for frames that give none (default 1)."}
     TrackSummary:
@@ -866,10 +900,11 @@ components:
       description: "Per point: normalised cross-correlation with its reference template (0 for predicted and lost points)."
     TrackedFrame:
       type: object
-      required: [frame, positions, stats, points, status]
+      required: [frame, stats, points, status]
       properties:
         frame: {type: integer, description: "Frames of the track processed so far, this one included."}
-        positions: {type: array, items: {type: number}}
+        positions: {type: array, items: {type: number}, description: "Absent with output weights."}
+        weights: {$ref: '#/components/schemas/Weights'}
         stats: {$ref: '#/components/schemas/FrameStats'}
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
@@ -890,10 +925,17 @@ components:
         missing: {type: array, items: {type: integer}, description: "Points missing in this frame."}
         max_displacement: {type: number, description: "Largest handle displacement, mesh units."}
         implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}
+        weights_residual_rms: {type: number, description: "What the fitted weights leave unexplained: area-weighted RMS over the vertices the targets move, mesh units (with weights)."}
+        weights_ms: {type: number, description: "Time of the weight fit, ms (with weights)."}
         pose_held: {type: boolean, description: "This frame's pose fit was not trusted (fewer than 4 rigid points present, or more than 75° or a factor 4 of scale from the reference), so the stream's previous pose was used."}
+    Weights:
+      type: array
+      items: {type: number, minimum: 0, maximum: 1}
+      description: "One weight per morph target of the mesh, in the summary's morph_targets order: the bounded least-squares fit of the targets to the solved mesh (present when the mesh has morph targets)."
     FrameResult:
       type: object
-      required: [positions, stats]
+      required: [stats]
       properties:
-        positions: {type: array, items: {type: number}, description: "x0, y0, z0, ... in uploaded vertex order, mesh units."}
+        positions: {type: array, items: {type: number}, description: "x0, y0, z0, ... in uploaded vertex order, mesh units (absent with output weights)."}
+        weights: {$ref: '#/components/schemas/Weights'}
         stats: {$ref: '#/components/schemas/FrameStats'}

@@ -158,12 +158,16 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
     .await;
     save("roundtrip.glb", &round.bytes().await.unwrap());
     let t_mid = 2.0 / 25.0;
+    // the avatar's own rig: a GLB with two named targets, a clip of weights
+    let (rig_glb, rig_weights) = rig_clip(&s, &v).await;
+    save("rig.glb", &rig_glb);
     let cases = json!({"cases": [
         {"name": "neutral", "glb": "neutral.glb"},
         {"name": "frame", "glb": "frame.glb"},
         {"name": "roundtrip", "glb": "roundtrip.glb"},
         {"name": "basis", "glb": "basis.glb", "time": t_mid},
         {"name": "frames", "glb": "frames.glb", "time": t_mid},
+        {"name": "rig", "glb": "rig.glb", "time": t_mid},
     ]});
     save("cases.json", cases.to_string().as_bytes());
 
@@ -231,7 +235,104 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
         d <= solver + f32_slack,
         "round trip differs from the sample's frame by {d}"
     );
+    // the rig clip animates the asset's own targets, by name
+    let rig = &report["cases"]["rig"];
+    assert_eq!(rig["animations"], 1);
+    assert_eq!(rig["names"], json!(["jawOpen", "browInnerUp"]));
+    for (k, name) in ["jawOpen", "browInnerUp"].iter().enumerate() {
+        let got = rig["influences"][name].as_f64().unwrap();
+        assert!(
+            (got - rig_weights[k]).abs() < 1e-4 && got > 0.1,
+            "{name}: influence {got} at mid-clip, the service fitted {}",
+            rig_weights[k]
+        );
+    }
     let shot = browser_dir().join("screenshot.png");
     assert!(shot.exists(), "no screenshot");
     eprintln!("browser screenshot: {}", shot.display());
+}
+
+/// The sample face as a rigged asset (two targets, the session's own
+/// solves of a jaw and a brow motion), uploaded, and a five-frame rig clip
+/// of blends of them; with the weights the service fitted to the middle
+/// frame.
+async fn rig_clip(s: &Server, sample: &Value) -> (Vec<u8>, Vec<f64>) {
+    let id = sample["id"].as_str().unwrap();
+    let face = visage::samples::SampleFace::ict().unwrap();
+    let n = face.features.len();
+    let mut jaw = vec![[0.0; 3]; n];
+    jaw[15] = [0.0, -0.6, 0.1];
+    let mut brow = vec![[0.0; 3]; n];
+    brow[1] = [0.0, 0.4, 0.0];
+    brow[2] = [0.0, 0.4, 0.0];
+    let rest = &face.mesh.positions;
+    let mut targets = Vec::new();
+    for d in [&jaw, &brow] {
+        let r = post(
+            s,
+            &format!("/v1/sessions/{id}/frames"),
+            "application/json",
+            json!({"displacements_3d": d}),
+        )
+        .await;
+        let v: Value = r.json().await.unwrap();
+        let p = v["positions"].as_array().unwrap();
+        targets.push(
+            (0..rest.len())
+                .map(|i| [0, 1, 2].map(|a| (p[3 * i + a].as_f64().unwrap() - rest[i][a]) as f32))
+                .collect(),
+        );
+    }
+    let morph = visage::output::animation::MorphSet {
+        targets,
+        weights: vec![vec![0.0; 2]],
+        max_error: 0.0,
+        names: vec!["jawOpen".into(), "browInnerUp".into()],
+    };
+    let asset =
+        visage::output::gltf::animated_glb(None, &face.mesh, rest, &morph, 25.0, None).unwrap();
+    let config =
+        json!({"features": sample["feature_vertices"], "mouth_corners": sample["mouth_corners"]});
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(asset)
+                .file_name("rigged.glb")
+                .mime_str("model/gltf-binary")
+                .unwrap(),
+        )
+        .text("config", config.to_string());
+    let r = s.create_multipart(form).await;
+    assert_eq!(r.status(), 201);
+    let up: Value = r.json().await.unwrap();
+    let rid = up["id"].as_str().unwrap();
+    let frames: Vec<Value> = (0..5)
+        .map(|k| {
+            let (a, b) = (0.2 * k as f64, 0.8 - 0.15 * k as f64);
+            let d: Vec<[f64; 3]> = (0..n)
+                .map(|i| [0, 1, 2].map(|c| a * jaw[i][c] + b * brow[i][c]))
+                .collect();
+            json!({"displacements_3d": d})
+        })
+        .collect();
+    let path = format!("/v1/sessions/{rid}/animations");
+    let body = json!({"fps": 25, "encoding": "rig", "frames": frames});
+    let glb = post(s, &path, "model/gltf-binary", body.clone())
+        .await
+        .bytes()
+        .await
+        .unwrap()
+        .to_vec();
+    let v: Value = post(s, &path, "application/json", body)
+        .await
+        .json()
+        .await
+        .unwrap();
+    let mid = v["frames"][2]["weights"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    (glb, mid)
 }

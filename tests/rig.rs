@@ -197,7 +197,11 @@ async fn rig_clips_animate_the_assets_own_targets() {
     let frames: Vec<Value> = (0..250)
         .map(|k| {
             let t = k as f64 / 25.0;
-            let w = [0.5 + 0.5 * (t * 2.0).sin(), 0.5 + 0.5 * (t * 3.0).cos(), 0.3];
+            let w = [
+                0.5 + 0.5 * (t * 2.0).sin(),
+                0.5 + 0.5 * (t * 3.0).cos(),
+                0.3,
+            ];
             json!({"displacements_3d": blend(&p, &w)})
         })
         .collect();
@@ -262,7 +266,10 @@ async fn no_targets_no_weights() {
     assert_eq!(r.status(), 422);
     assert_eq!(r.headers()["content-type"], "application/problem+json");
     let v: Value = r.json().await.unwrap();
-    assert!(v["detail"].as_str().unwrap().contains("morph targets"), "{v}");
+    assert!(
+        v["detail"].as_str().unwrap().contains("morph targets"),
+        "{v}"
+    );
     let r = s
         .client
         .post(s.url(&format!("/v1/sessions/{id}/animations")))
@@ -294,7 +301,9 @@ async fn json_meshes_carry_targets_and_bad_ones_are_refused() {
     let id = v["id"].as_str().unwrap();
     // the clip on our own mesh document validates
     let frames: Vec<Value> = (0..5)
-        .map(|k| json!({"displacements_3d": vec![[0.0, 0.05 * k as f64, 0.0]; face.features.len()]}))
+        .map(
+            |k| json!({"displacements_3d": vec![[0.0, 0.05 * k as f64, 0.0]; face.features.len()]}),
+        )
         .collect();
     let r = s
         .client
@@ -311,7 +320,10 @@ async fn json_meshes_carry_targets_and_bad_ones_are_refused() {
         .create(json!({"mesh": mesh, "features": face.features, "mouth_corners": [12, 13]}))
         .await;
     assert_eq!(st, 422, "{v}");
-    assert!(v["detail"].as_str().unwrap().contains("morph_targets"), "{v}");
+    assert!(
+        v["detail"].as_str().unwrap().contains("morph_targets"),
+        "{v}"
+    );
     let mut bad = vec![0.0f64; 3 * n];
     bad[7] = 1e308 * 10.0;
     mesh["morph_targets"] = json!([{"name": "inf", "positions": bad}]);

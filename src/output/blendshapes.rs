@@ -112,11 +112,7 @@ pub fn arkit_index(name: &str) -> Option<usize> {
             key = format!("{stem}{long}");
         }
     }
-    let find = |k: &str| {
-        ARKIT_52
-            .iter()
-            .position(|a| a.eq_ignore_ascii_case(k))
-    };
+    let find = |k: &str| ARKIT_52.iter().position(|a| a.eq_ignore_ascii_case(k));
     find(&key).or_else(|| {
         key.match_indices('_')
             .find_map(|(i, _)| find(&key[i + 1..]))
@@ -455,8 +451,8 @@ mod tests {
                     .positions
                     .iter()
                     .map(|p| {
-                        let g = (-((p[0] - cx).powi(2) + (p[1] - 1.0 * t as f64).powi(2)) / 8.0)
-                            .exp();
+                        let g =
+                            (-((p[0] - cx).powi(2) + (p[1] - 1.0 * t as f64).powi(2)) / 8.0).exp();
                         [
                             (0.3 * g * (t as f64 + 1.0).sin()) as f32,
                             (0.4 * g) as f32,
@@ -481,8 +477,8 @@ mod tests {
             .map(|(i, p)| {
                 let mut q = *p;
                 for (t, &wt) in mesh.morph_targets.iter().zip(w) {
-                    for a in 0..3 {
-                        q[a] += wt * f64::from(t.deltas[i][a]);
+                    for (qa, d) in q.iter_mut().zip(t.deltas[i]) {
+                        *qa += wt * f64::from(d);
                     }
                 }
                 q
@@ -497,7 +493,11 @@ mod tests {
         let truth = [0.0, 0.25, 1.0, 0.6, 0.0, 0.9];
         let got = fit.fit(&mesh.positions, &pose(&mesh, &truth));
         for (g, t) in got.weights.iter().zip(truth) {
-            assert!((f64::from(*g) - t).abs() < 5e-3, "{:?} vs {truth:?}", got.weights);
+            assert!(
+                (f64::from(*g) - t).abs() < 5e-3,
+                "{:?} vs {truth:?}",
+                got.weights
+            );
         }
         assert!(got.residual_rms < 1e-2, "{}", got.residual_rms);
     }
@@ -526,7 +526,11 @@ mod tests {
         let fit = BlendshapeFit::new(&mesh).unwrap();
         let got = fit.fit(&mesh.positions, &pose(&mesh, &[0.8, 0.3, 0.0]));
         // the duplicate shares the weight
-        assert!((got.weights[0] + got.weights[2] - 0.8).abs() < 5e-3, "{:?}", got.weights);
+        assert!(
+            (got.weights[0] + got.weights[2] - 0.8).abs() < 5e-3,
+            "{:?}",
+            got.weights
+        );
     }
 
     #[test]
@@ -552,7 +556,10 @@ mod tests {
         let mut best = f64::INFINITY;
         for code in 0..27 {
             let state: Vec<usize> = (0..3).map(|i| (code / 3usize.pow(i)) % 3).collect();
-            let w: Vec<f64> = state.iter().map(|&s| if s == 1 { 1.0 } else { 0.0 }).collect();
+            let w: Vec<f64> = state
+                .iter()
+                .map(|&s| if s == 1 { 1.0 } else { 0.0 })
+                .collect();
             let free: Vec<bool> = state.iter().map(|&s| s == 2).collect();
             let z = if free.iter().any(|&f| f) {
                 match solve_free(g, b, &w, &free) {

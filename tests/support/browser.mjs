@@ -10,7 +10,8 @@
 // Per case the report holds the world-space positions of every mesh vertex
 // (rest + Σ weight · target at `time`, node transforms applied; meshes in
 // scene order), the largest |‖n‖ − 1| of the rest normals and of the
-// morphed normals, the morph target count and names. `console` holds every
+// morphed normals, the morph target count and names, and each named
+// target's influence at `time`. `console` holds every
 // console warning or error and page error (`driverNotes` the GL driver's
 // read-back performance notes, which are not about the asset). Chromium is Debian's
 // (/usr/bin/chromium, or $VISAGE_CHROMIUM).
@@ -54,6 +55,7 @@ window.runCases = async (cases) => {
     scene.updateMatrixWorld(true);
     const positions = [];
     let restNormal = 0, morphNormal = 0, targets = 0, names = [];
+    const influences = {};
     scene.traverse((o) => {
       if (!o.isMesh) return;
       const g = o.geometry;
@@ -61,7 +63,10 @@ window.runCases = async (cases) => {
       const mp = g.morphAttributes.position || [], mn = g.morphAttributes.normal || [];
       const w = o.morphTargetInfluences || [];
       targets = Math.max(targets, mp.length);
-      if (o.morphTargetDictionary) names = Object.keys(o.morphTargetDictionary);
+      if (o.morphTargetDictionary) {
+        names = Object.keys(o.morphTargetDictionary);
+        for (const [name, t] of Object.entries(o.morphTargetDictionary)) influences[name] = w[t] ?? 0;
+      }
       const v = new THREE.Vector3(), nn = new THREE.Vector3();
       for (let i = 0; i < p.count; i++) {
         v.fromBufferAttribute(p, i);
@@ -80,7 +85,7 @@ window.runCases = async (cases) => {
         }
       }
     });
-    report[c.name] = { positions, restNormal, morphNormal, targets, names, animations: gltf.animations.length };
+    report[c.name] = { positions, restNormal, morphNormal, targets, names, influences, animations: gltf.animations.length };
     shown.push(scene);
   }
   // draw every case side by side, as a client would show them

@@ -229,7 +229,11 @@ impl Mesh {
                     t.name.len()
                 )));
             }
-            if let Some(v) = t.deltas.iter().position(|d| d.iter().any(|x| !x.is_finite())) {
+            if let Some(v) = t
+                .deltas
+                .iter()
+                .position(|d| d.iter().any(|x| !x.is_finite()))
+            {
                 return Err(MeshError::Unsupported(format!(
                     "morph target {k} ('{}') has a non-finite displacement at vertex {v}",
                     t.name

@@ -39,7 +39,11 @@ fn moving_slots(slots: Vec<PrimitiveSlot>, morph: &MorphSet) -> (Vec<PrimitiveSl
 
 /// Per target, the normals of `rest + target` (the target at weight 1),
 /// world axes: NORMAL deltas come from the deformed geometry.
-pub(super) fn target_normals(mesh: &Mesh, rest: &[[f64; 3]], morph: &MorphSet) -> Vec<Vec<[f32; 3]>> {
+pub(super) fn target_normals(
+    mesh: &Mesh,
+    rest: &[[f64; 3]],
+    morph: &MorphSet,
+) -> Vec<Vec<[f32; 3]>> {
     morph
         .targets
         .iter()

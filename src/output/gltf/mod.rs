@@ -170,4 +170,54 @@ mod tests {
             crate::engine::mesh::gltf_in::parse(&again, &Default::default(), None).unwrap();
         assert!((m2.positions[5][0] - moved[5][0]).abs() < 1e-5);
     }
+
+    #[test]
+    fn rig_clips_keep_the_assets_other_animations_and_drop_its_weight_channels() {
+        let face = crate::samples::SampleFace::procedural(600);
+        let rest = &face.mesh.positions;
+        let lift: Vec<[f32; 3]> = rest
+            .iter()
+            .map(|p| [0.0, (0.1 * p[0]) as f32, 0.0])
+            .collect();
+        let morph = MorphSet {
+            targets: vec![lift],
+            weights: vec![vec![0.0], vec![1.0]],
+            max_error: 0.0,
+            names: vec!["lift".into()],
+        };
+        let pose = HeadPose {
+            rotation: [0.0, 0.0, 0.0, 1.0],
+            translation: [0.0; 3],
+            scale: 1.0,
+        };
+        let asset =
+            animated_glb(None, &face.mesh, rest, &morph, 25.0, Some(&[pose, pose])).unwrap();
+        let (mesh, src) =
+            crate::engine::mesh::gltf_in::parse(&asset, &Default::default(), None).unwrap();
+        assert_eq!(mesh.morph_targets.len(), 1);
+        assert_eq!(mesh.morph_targets[0].name, "lift");
+        assert_eq!(src.targets[0].targets, vec![0]);
+        let clip = rig_clip(
+            Some(&src),
+            &mesh,
+            &[vec![0.2], vec![0.7], vec![0.4]],
+            25.0,
+            None,
+        )
+        .unwrap();
+        let g = gltf::Gltf::from_slice(&clip).unwrap();
+        let anims: Vec<_> = g.animations().collect();
+        assert_eq!(anims.len(), 2);
+        let weights = |a: &gltf::Animation| {
+            a.channels()
+                .filter(|c| c.target().property() == gltf::animation::Property::MorphTargetWeights)
+                .count()
+        };
+        // the asset's pose channels stay, its weight channel is gone
+        assert_eq!(weights(&anims[0]), 0);
+        assert_eq!(anims[0].channels().count(), 2);
+        assert_eq!(anims[0].samplers().count(), 2);
+        assert_eq!(weights(&anims[1]), 1);
+        assert_eq!(g.meshes().next().unwrap().weights(), Some(&[0.2f32][..]));
+    }
 }

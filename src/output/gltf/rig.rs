@@ -13,6 +13,7 @@ use crate::engine::pipeline::HeadPose;
 use crate::output::animation::MorphSet;
 use gltf::json::accessor::Type;
 use gltf::json::animation::Property;
+use gltf::json::validation::Checked;
 use gltf::json::{Animation, Index, Node};
 
 /// The document the weights go into, and which of the mesh's targets each
@@ -32,14 +33,24 @@ pub(super) fn rig_doc(
     let mut doc = mesh_doc(mesh, rest);
     let k = mesh.morph_targets.len();
     let morph = MorphSet {
-        targets: mesh.morph_targets.iter().map(|t| t.deltas.clone()).collect(),
+        targets: mesh
+            .morph_targets
+            .iter()
+            .map(|t| t.deltas.clone())
+            .collect(),
         weights: Vec::new(),
         max_error: 0.0,
         names: mesh.morph_targets.iter().map(|t| t.name.clone()).collect(),
     };
     let rest_normals = mesh.vertex_normals(rest);
     let normals = target_normals(mesh, rest, &morph);
-    add_slot_targets(&mut doc, &own_slot(rest.len()), &morph, &rest_normals, &normals)?;
+    add_slot_targets(
+        &mut doc,
+        &own_slot(rest.len()),
+        &morph,
+        &rest_normals,
+        &normals,
+    )?;
     name_targets(&mut doc, 0, 0, &morph);
     Ok((
         doc,
@@ -76,8 +87,52 @@ fn set_weights(doc: &mut Doc, maps: &[MeshTargets], weights: &[f32]) {
     }
 }
 
+/// Removes the asset's own animation channels of the driven meshes'
+/// weights (they would fight the fitted ones), and animations left empty;
+/// every other animation (a body's idle loop) is kept.
+fn drop_weight_channels(doc: &mut Doc, maps: &[MeshTargets]) {
+    let driven: Vec<bool> = (0..doc.root.nodes.len())
+        .map(|i| {
+            doc.root.nodes[i]
+                .mesh
+                .is_some_and(|m| maps.iter().any(|t| t.mesh == m.value()))
+        })
+        .collect();
+    for a in &mut doc.root.animations {
+        a.channels.retain(|c| {
+            !(c.target.path == Checked::Valid(Property::MorphTargetWeights)
+                && driven.get(c.target.node.value()).copied().unwrap_or(false))
+        });
+    }
+    doc.root.animations.retain(|a| !a.channels.is_empty());
+    for a in &mut doc.root.animations {
+        let mut map: Vec<Option<u32>> = vec![None; a.samplers.len()];
+        let mut kept = Vec::new();
+        for c in &mut a.channels {
+            let old = c.sampler.value();
+            let new = match map.get(old).copied().flatten() {
+                Some(n) => n,
+                None => {
+                    let Some(sampler) = a.samplers.get(old) else {
+                        continue;
+                    };
+                    kept.push(sampler.clone());
+                    let n = kept.len() as u32 - 1;
+                    if let Some(slot) = map.get_mut(old) {
+                        *slot = Some(n);
+                    }
+                    n
+                }
+            };
+            c.sampler = Index::new(new);
+        }
+        a.samplers = kept;
+    }
+}
+
 /// One frame on the rig: the asset with its meshes' `weights` set and the
-/// head pose on a new root node.
+/// head pose on a new root node (the asset's own animations of those
+/// weights dropped).
 ///
 /// # Errors
 /// As [`rig_doc`].
@@ -88,6 +143,7 @@ pub fn rig_pose(
     pose: Option<&HeadPose>,
 ) -> Result<Vec<u8>, GltfWriteError> {
     let (mut doc, maps) = rig_doc(src, mesh)?;
+    drop_weight_channels(&mut doc, &maps);
     set_weights(&mut doc, &maps, weights);
     if let Some(p) = pose
         && let Some(node) = wrap_scene(&mut doc.root)
@@ -105,7 +161,8 @@ pub fn rig_pose(
 /// A clip on the rig: the asset with one animation of its own targets'
 /// weights at `fps` (linear between keys) and, with a pose a frame, the
 /// head pose as a root node's channels. The first frame's weights are the
-/// meshes' defaults.
+/// meshes' defaults; the asset's own animations of those weights are
+/// dropped, its other animations kept.
 ///
 /// # Errors
 /// As [`rig_doc`].
@@ -117,12 +174,11 @@ pub fn rig_clip(
     poses: Option<&[HeadPose]>,
 ) -> Result<Vec<u8>, GltfWriteError> {
     let (mut doc, maps) = rig_doc(src, mesh)?;
+    drop_weight_channels(&mut doc, &maps);
     if let Some(first) = frames.first() {
         set_weights(&mut doc, &maps, first);
     }
-    let times: Vec<f32> = (0..frames.len())
-        .map(|f| (f as f64 / fps) as f32)
-        .collect();
+    let times: Vec<f32> = (0..frames.len()).map(|f| (f as f64 / fps) as f32).collect();
     let input = doc.add_floats(&times, Type::Scalar, true);
     let (mut samplers, mut channels) = (Vec::new(), Vec::new());
     for map in &maps {

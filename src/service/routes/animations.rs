@@ -1,9 +1,9 @@
 //! `POST /v1/sessions/{id}/animations`: a whole clip as one answer.
 
 use crate::engine::pipeline::RigFrame;
+use crate::output::animation::Encoding;
 use crate::service::AppState;
 use crate::service::error::ApiError;
-use crate::output::animation::Encoding;
 use crate::service::frame_json::{
     FrameOutput, FrameRequest, frame_fields, to_input, weights_f32_le,
 };
@@ -182,7 +182,13 @@ pub(crate) fn clip_response(
         Output::Json => {
             let list: Vec<Value> = frames
                 .iter()
-                .map(|f| Value::Object(frame_fields(f, e.weights(f).as_ref(), FrameOutput::Positions)))
+                .map(|f| {
+                    Value::Object(frame_fields(
+                        f,
+                        e.weights(f).as_ref(),
+                        FrameOutput::Positions,
+                    ))
+                })
                 .collect();
             axum::Json(json!({"fps": fps, "frames": list})).into_response()
         }
@@ -210,20 +216,16 @@ pub(crate) fn clip_response(
                 frames.into_iter().map(|f| f.frame.positions).collect();
             let rest = e.session().rest_positions();
             let morph = match encoding {
-                Encoding::Frames => {
-                    crate::output::animation::MorphSet::frames(
-                        rest,
-                        &positions,
-                        0.01 * tol * e.session().summary().diagonal,
-                    )
-                }
-                Encoding::Basis | Encoding::Rig => {
-                    crate::output::animation::MorphSet::basis(
-                        rest,
-                        &positions,
-                        tol * e.session().summary().diagonal,
-                    )
-                }
+                Encoding::Frames => crate::output::animation::MorphSet::frames(
+                    rest,
+                    &positions,
+                    0.01 * tol * e.session().summary().diagonal,
+                ),
+                Encoding::Basis | Encoding::Rig => crate::output::animation::MorphSet::basis(
+                    rest,
+                    &positions,
+                    tol * e.session().summary().diagonal,
+                ),
             };
             let glb = crate::output::gltf::animated_glb(
                 e.gltf.as_ref(),
@@ -285,7 +287,10 @@ fn rig_clip_response(
             axum::Json(json!({"fps": fps, "targets": fit.names(), "frames": list})).into_response()
         }
         Output::Binary => {
-            let bytes: Vec<u8> = fitted.iter().flat_map(|(w, _)| weights_f32_le(&w.weights)).collect();
+            let bytes: Vec<u8> = fitted
+                .iter()
+                .flat_map(|(w, _)| weights_f32_le(&w.weights))
+                .collect();
             let mut r = bytes.into_response();
             let h = r.headers_mut();
             h.insert(
