@@ -78,6 +78,8 @@ pub(crate) fn build(
         .map(|i| (i.width as u32, i.height as u32));
     let config = rig_config(&spec, &options, image_size)?;
     let has_reference_points = handles.reference.is_some();
+    let handle_points: Vec<crate::engine::deform::Attachment> =
+        handles.attachments.iter().flatten().copied().collect();
     let spec_rig = RigSpec {
         handles,
         anchors,
@@ -88,7 +90,7 @@ pub(crate) fn build(
     let rig = Rig::from_spec(&source.mesh, spec_rig)?;
     let reference_pyramid =
         reference_image.map(|img| Arc::new(crate::track::Tracker::default().pyramid(img)));
-    let blendshapes = crate::output::blendshapes::BlendshapeFit::new(&source.mesh);
+    let blendshapes = crate::output::blendshapes::BlendshapeFit::new(&source.mesh, &handle_points);
     let bytes = rig.session.summary().session_bytes
         + blendshapes.as_ref().map_or(0, |b| b.bytes())
         + source.mesh.morph_targets.len() * source.mesh.positions.len() * 12

@@ -48,7 +48,12 @@ impl SessionEntry {
     ) -> Option<(crate::output::blendshapes::Weights, f64)> {
         let fit = self.blendshapes.as_ref()?;
         let t = std::time::Instant::now();
-        let w = fit.fit(&self.mesh.positions, &f.frame.positions);
+        let w = fit.fit(
+            &self.mesh.positions,
+            &f.frame.positions,
+            &f.measured,
+            f.depth,
+        );
         Some((w, t.elapsed().as_secs_f64() * 1e3))
     }
 

@@ -64,6 +64,11 @@ impl Rig {
             head_pose,
             quality,
             displacements: d,
+            measured: present,
+            depth: matches!(
+                m,
+                Measurement::Points3d(_) | Measurement::Displacements3d(_)
+            ),
         })
     }
 

@@ -232,4 +232,10 @@ pub struct RigFrame {
     pub quality: Quality,
     /// Per handle, the displacement that was solved for (mesh units).
     pub displacements: Vec<[f64; 3]>,
+    /// Per handle, whether this frame measured it (`false`: missing, left
+    /// free in the solve).
+    pub measured: Vec<bool>,
+    /// Whether the input measured depth (3D landmarks or displacements);
+    /// 2D input leaves the handles' depth motion to the deformation.
+    pub depth: bool,
 }

@@ -10,6 +10,7 @@
 mod http;
 mod megamind;
 pub mod realism;
+mod rig;
 mod tracking;
 
 pub use http::http_load;

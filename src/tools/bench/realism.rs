@@ -229,8 +229,8 @@ fn ict_table(ict: &Ict) -> String {
 
 /// Runs every realism table that its data allows.
 ///
-/// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `pose`, `cost`, `megamind`,
-/// `smoothing`, `drift`) runs only those tables.
+/// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `pose`, `cost`, `rig`,
+/// `megamind`, `smoothing`, `drift`) runs only those tables.
 pub fn run(data: &Path) -> String {
     let only = std::env::var("VISAGE_BENCH_ONLY").ok();
     let want = |t: &str| {
@@ -248,6 +248,14 @@ pub fn run(data: &Path) -> String {
             }
             if want("cost") {
                 out.push_str(&cost_table(&ict));
+            }
+            if want("rig") {
+                match super::rig::rig_table(&ict) {
+                    Ok(t) => out.push_str(&t),
+                    Err(e) => {
+                        let _ = writeln!(out, "\n(rig table failed: {e})");
+                    }
+                }
             }
         }
         Err(e) => {
