@@ -535,6 +535,26 @@ paths:
               schema: {type: string, contentMediaType: image/png}
         '400': {$ref: '#/components/responses/BadRequest'}
         '404': {$ref: '#/components/responses/NotFound'}
+  /v1/samples/{sample}/rigged.glb:
+    parameters:
+      - {$ref: '#/components/parameters/SampleName'}
+    get:
+      summary: The sample face as a rigged avatar (GLB with ARKit-named morph targets)
+      description: |
+        The sample face with nine demo morph targets named as ARKit's (jawOpen, mouthSmileLeft, mouthSmileRight,
+        mouthPucker, mouthStretchLeft, browInnerUp, browDownLeft, browDownRight, noseSneerLeft), each the face's own
+        deformation of a scripted motion of its 16 features. Upload it as a session's mesh (with the sample's
+        features from `/v1/samples/{sample}/points`) to try `output: weights` and `encoding: rig` without an asset
+        of your own. Built once per face (about a second).
+      operationId: getSampleRigged
+      responses:
+        '200':
+          description: The rigged GLB.
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '503': {$ref: '#/components/responses/Unavailable'}
   /v1/samples/{sample}/points:
     parameters:
       - {$ref: '#/components/parameters/SampleName'}

@@ -342,3 +342,42 @@ async fn json_meshes_carry_targets_and_bad_ones_are_refused() {
         .unwrap();
     assert!(r.status().is_client_error(), "{}", r.status());
 }
+
+#[tokio::test]
+async fn the_sample_face_comes_as_a_rigged_glb() {
+    let s = start(small()).await;
+    let glb = s.get_bytes("/v1/samples/procedural/rigged.glb").await;
+    assert_valid(&glb, "rigged sample");
+    let pts = s.get_json("/v1/samples/procedural/points").await;
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(glb)
+                .file_name("rigged.glb")
+                .mime_str("model/gltf-binary")
+                .unwrap(),
+        )
+        .text(
+            "config",
+            json!({"features": pts["features"], "mouth_corners": [12, 13], "reference_points": pts["reference_points"]}).to_string(),
+        );
+    let r = s.create_multipart(form).await;
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().await.unwrap();
+    let names = visage::samples::rigged::demo_names();
+    assert_eq!(v["morph_targets"], json!(names));
+    let id = v["id"].as_str().unwrap();
+    let face = SampleFace::procedural(2000);
+    for k in [0, 1, 5] {
+        let d = visage::samples::rigged::demo_motion(&face, k);
+        let w = weights(&s, id, &d).await;
+        let w: Vec<f64> = w["weights"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert!((w[k] - 1.0).abs() < 0.05, "{}: {w:?}", names[k]);
+    }
+    assert_eq!(s.status("/v1/samples/nope/rigged.glb").await, 404);
+}

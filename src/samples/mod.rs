@@ -25,6 +25,7 @@
 //! eyes, brows, nostrils, lips and mouth corners where their features are,
 //! over a freckle-scale texture that gives every tracking window structure.
 
+pub mod rigged;
 pub mod tracking;
 
 use crate::engine::mesh::Mesh;

@@ -151,6 +151,9 @@ pub struct Shared {
     /// The sample clips (solved frames and ground truth) per face and head
     /// motion, built on first use.
     clips: [OnceLock<Arc<SampleClip>>; 4],
+    /// The sample faces as rigged GLBs (demo morph targets), built on first
+    /// use.
+    rigged: [OnceLock<Arc<Vec<u8>>>; 2],
     /// Cleared when shutdown starts, so `/readyz` drains traffic.
     pub ready: AtomicBool,
     /// Session definitions (what rebuilds a session after a restart).
@@ -203,6 +206,7 @@ impl Shared {
             waiting: AtomicUsize::new(0),
             samples: Default::default(),
             clips: Default::default(),
+            rigged: Default::default(),
             ready: AtomicBool::new(true),
             definitions,
             building: Default::default(),
@@ -262,6 +266,26 @@ impl Shared {
         }
         let clip = SampleClip::new(self.sample(kind)?, motion)?;
         Ok(slot.get_or_init(|| Arc::new(clip)).clone())
+    }
+
+    /// A sample face as a rigged GLB (built once per face: a factorisation
+    /// and nine solves, so call it from a job).
+    ///
+    /// # Errors
+    /// As [`Shared::sample`], or a deformation error.
+    pub fn sample_rigged(&self, kind: SampleKind) -> Result<Arc<Vec<u8>>, ApiError> {
+        let slot = &self.rigged[kind as usize];
+        if let Some(g) = slot.get() {
+            return Ok(g.clone());
+        }
+        let glb =
+            crate::samples::rigged::rigged_glb(self.sample(kind)?.as_ref()).map_err(
+                |e| match e {
+                    crate::samples::rigged::RiggedError::Deform(d) => ApiError::from(d),
+                    crate::samples::rigged::RiggedError::Write(w) => ApiError::internal(w),
+                },
+            )?;
+        Ok(slot.get_or_init(|| Arc::new(glb)).clone())
     }
 
     /// Runs CPU-heavy `f` on the blocking pool once a job slot is free.

@@ -39,6 +39,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/samples/{sample}/reference.png"),
     ("get", "/v1/samples/{sample}/frames/{file}"),
     ("get", "/v1/samples/{sample}/points"),
+    ("get", "/v1/samples/{sample}/rigged.glb"),
 ];
 
 /// Builds the router.
@@ -86,6 +87,10 @@ pub fn app(state: AppState) -> Router {
             get(samples::sample_frame),
         )
         .route("/v1/samples/{sample}/points", get(samples::sample_points))
+        .route(
+            "/v1/samples/{sample}/rigged.glb",
+            get(samples::sample_rigged),
+        )
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,

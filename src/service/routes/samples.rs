@@ -69,6 +69,18 @@ pub async fn sample_reference(
     Ok(png_response(png))
 }
 
+/// `GET /v1/samples/{sample}/rigged.glb`: the sample face with ARKit-named
+/// demo morph targets, to upload as a rigged avatar.
+pub async fn sample_rigged(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    let kind = sample_kind(&name)?;
+    let st = state.clone();
+    let glb = state.run_job(move || st.sample_rigged(kind)).await??;
+    Ok(crate::service::http::glb_response(glb.as_ref().clone()))
+}
+
 /// `GET /v1/samples/{sample}/frames/{n}.png`
 pub async fn sample_frame(
     State(state): State<AppState>,

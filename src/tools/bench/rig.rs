@@ -414,11 +414,7 @@ type SolvedFrame = (Vec<[f64; 3]>, Vec<f64>, f64);
 
 /// A frame through the router (JSON, positions): the solved positions, the
 /// weights the service fitted, and the fit's ms.
-async fn solve(
-    app: &axum::Router,
-    id: &str,
-    frame: &Value,
-) -> Result<SolvedFrame, String> {
+async fn solve(app: &axum::Router, id: &str, frame: &Value) -> Result<SolvedFrame, String> {
     let (status, out) = call(
         app,
         &format!("/v1/sessions/{id}/frames"),
