@@ -11,10 +11,13 @@ use super::SampleFace;
 use crate::engine::deform::{DeformError, DeformOptions, DeformationSession, Workspace};
 use crate::engine::mesh::MorphTarget;
 
+/// One feature's motion: its position in the features, and where it moves.
+type FeatureMove = (usize, [f64; 3]);
+
 /// Feature motions of the demo targets, in units of the mouth width
 /// (x to the subject's left, y up, z toward the camera), by feature
 /// position in [`super::FEATURE_NAMES`] order.
-const DEMO: [(&str, &[(usize, [f64; 3])]); 9] = [
+const DEMO: [(&str, &[FeatureMove]); 9] = [
     (
         "jawOpen",
         &[
