@@ -560,7 +560,7 @@ impl ClipStats {
 }
 
 /// Parses the Megamind clip's landmarks: per frame, 478 points or `None`.
-fn megamind_landmarks(dir: &Path) -> Result<Vec<Option<Vec<[f64; 3]>>>, String> {
+pub(super) fn megamind_landmarks(dir: &Path) -> Result<Vec<Option<Vec<[f64; 3]>>>, String> {
     let text = std::fs::read_to_string(dir.join("mediapipe_landmarks.jsonl"))
         .map_err(|e| e.to_string())?;
     let mut out = Vec::new();

@@ -250,7 +250,7 @@ pub fn run(data: &Path) -> String {
                 out.push_str(&cost_table(&ict));
             }
             if want("rig") {
-                match super::rig::rig_table(&ict) {
+                match super::rig::rig_table(&ict, data) {
                     Ok(t) => out.push_str(&t),
                     Err(e) => {
                         let _ = writeln!(out, "\n(rig table failed: {e})");

@@ -240,12 +240,12 @@ async fn sessions(app: &axum::Router, glb: &[u8], ict: &Ict) -> Result<[Driven; 
 ///
 /// # Errors
 /// When a request fails.
-pub(super) fn rig_table(ict: &Ict) -> Result<String, String> {
+pub(super) fn rig_table(ict: &Ict, data: &std::path::Path) -> Result<String, String> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
-    rt.block_on(rig_async(ict))
+    rt.block_on(rig_async(ict, data))
 }
 
 /// What goes over the wire: one frame as positions and as weights, and a
@@ -593,7 +593,7 @@ fn sweep(
     rows
 }
 
-async fn rig_async(ict: &Ict) -> Result<String, String> {
+async fn rig_async(ict: &Ict, data: &std::path::Path) -> Result<String, String> {
     use visage::engine::deform::Attachment;
     let app = visage::service::app(visage::service::Shared::new(
         visage::service::Config::default(),
@@ -699,6 +699,138 @@ async fn rig_async(ict: &Ict) -> Result<String, String> {
         percentile(&mut fit_ms, 0.5)
     );
     s.push_str(&wire_rows(ict, &app, &plain, &glb).await?);
+    match clip_rows(ict, &app, &glb, data).await {
+        Ok(t) => s.push_str(&t),
+        Err(e) => {
+            let _ = writeln!(s, "\n(real clip rows skipped: {e})");
+        }
+    }
     s.push_str(&cost_rows(ict));
+    Ok(s)
+}
+
+/// The clip's frames through the rig session, in one stream: per frame the
+/// weights, the fit's residual and its ms.
+async fn clip_run(
+    app: &axum::Router,
+    id: &str,
+    lms: &[Option<Vec<[f64; 3]>>],
+    smoothing: bool,
+) -> Result<(Vec<Vec<f64>>, Vec<f64>, Vec<f64>), String> {
+    let (mut all, mut residual, mut ms) = (Vec::new(), Vec::new(), Vec::new());
+    let stream = format!("megamind-{smoothing}");
+    for (n, lm) in lms.iter().enumerate() {
+        let Some(lm) = lm else { continue };
+        let frame = json!({"landmarks": lm, "output": "weights", "stream": stream,
+                           "smoothing": smoothing, "time": n as f64 / 25.0});
+        let (status, out) = call(
+            app,
+            &format!("/v1/sessions/{id}/frames"),
+            "application/json",
+            "application/json",
+            frame.to_string().into_bytes(),
+        )
+        .await?;
+        let v: Value = serde_json::from_slice(&out).map_err(|e| e.to_string())?;
+        if status != 200 {
+            return Err(format!("frame: {status} {v}"));
+        }
+        let w: Vec<f64> = v["weights"]
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default();
+        residual.push(v["stats"]["weights_residual_rms"].as_f64().unwrap_or(0.0));
+        ms.push(v["stats"]["weights_ms"].as_f64().unwrap_or(0.0));
+        all.push(w);
+    }
+    Ok((all, residual, ms))
+}
+
+/// The real Megamind clip's MediaPipe landmarks (its first shot, the first
+/// frame as the reference) driving the rig through the router: which
+/// targets it uses, how steady the weights are, what they leave out.
+async fn clip_rows(
+    ict: &Ict,
+    app: &axum::Router,
+    glb: &[u8],
+    data: &std::path::Path,
+) -> Result<String, String> {
+    let lms = super::megamind::megamind_landmarks(&data.join("video").join("megamind"))?;
+    let first = lms.iter().position(Option::is_some).ok_or("no landmarks")?;
+    let end = (first + 1..lms.len())
+        .find(|&n| lms[n].is_none())
+        .unwrap_or(lms.len());
+    let reference = lms[first].clone().ok_or("no landmarks")?;
+    let v = create(
+        app,
+        glb,
+        &json!({"features": ICT_FEATURES, "mouth_corners": [12, 13],
+                "landmarks": {"scheme": "mediapipe", "reference": reference}}),
+    )
+    .await?;
+    let id = v["id"].as_str().unwrap_or_default().to_string();
+    let k = ict.expressions.len();
+    let mut runs = Vec::new();
+    for smoothing in [false, true] {
+        runs.push(clip_run(app, &id, &lms[first..end], smoothing).await?);
+    }
+    let (all, _, _) = &runs[0];
+    let n = all.len().max(1) as f64;
+    let mean: Vec<f64> = (0..k)
+        .map(|j| {
+            all.iter()
+                .map(|w| w.get(j).copied().unwrap_or(0.0))
+                .sum::<f64>()
+                / n
+        })
+        .collect();
+    let peak: Vec<f64> = (0..k)
+        .map(|j| {
+            all.iter()
+                .map(|w| w.get(j).copied().unwrap_or(0.0))
+                .fold(0.0, f64::max)
+        })
+        .collect();
+    let mut s = format!(
+        "\nThe real Megamind clip ({} frames of its first shot, MediaPipe's landmarks, reference = frame {first}) driving the rig through the router (no truth: what the weights do)\n\n| target | mean weight | largest |\n|---|---:|---:|\n",
+        all.len()
+    );
+    let mut order: Vec<usize> = (0..k).collect();
+    order.sort_by(|&a, &b| mean[b].total_cmp(&mean[a]));
+    for &j in &order {
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.3} |",
+            ict.expressions[j].0, mean[j], peak[j]
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n| landmarks | largest frame-to-frame weight change, median | p95 | residual median (mesh units) | p95 | fit ms median |\n|---|---:|---:|---:|---:|---:|"
+    );
+    for (label, (all, residual, ms)) in ["as detected", "One-Euro smoothed (`\"smoothing\": true`)"]
+        .iter()
+        .zip(runs)
+    {
+        let mut jitter: Vec<f64> = all
+            .windows(2)
+            .map(|p| {
+                p[0].iter()
+                    .zip(&p[1])
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max)
+            })
+            .collect();
+        let (mut residual, mut ms) = (residual, ms);
+        let _ = writeln!(
+            s,
+            "| {label} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            percentile(&mut jitter, 0.5),
+            percentile(&mut jitter, 0.95),
+            percentile(&mut residual.clone(), 0.5),
+            percentile(&mut residual, 0.95),
+            percentile(&mut ms, 0.5),
+        );
+    }
     Ok(s)
 }
