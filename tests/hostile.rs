@@ -506,3 +506,85 @@ async fn an_early_refusal_closes_the_connection_and_the_client_carries_on() {
         assert_eq!(next.status(), 200);
     }
 }
+
+/// A glTF triangle with `targets` morph targets, each `count` entries
+/// long (3 is right; the bytes hold 3 deltas).
+fn gltf_with_targets(targets: usize, count: u64) -> Vec<u8> {
+    use base64::Engine as _;
+    let mut bin: Vec<u8> = Vec::new();
+    for x in [0.0f32, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0] {
+        bin.extend_from_slice(&x.to_le_bytes());
+    }
+    for x in [0.0f32, 0.0, 0.1, 0.0, 0.0, 0.1, 0.0, 0.0, 0.1] {
+        bin.extend_from_slice(&x.to_le_bytes());
+    }
+    let uri = format!(
+        "data:application/octet-stream;base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(&bin)
+    );
+    let t: Vec<serde_json::Value> = (0..targets).map(|_| json!({"POSITION": 1})).collect();
+    json!({
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": bin.len(), "uri": uri}],
+        "bufferViews": [{"buffer": 0, "byteLength": 36}, {"buffer": 0, "byteOffset": 36, "byteLength": 36}],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"bufferView": 1, "componentType": 5126, "count": count, "type": "VEC3", "min": [0, 0, 0.1], "max": [0, 0, 0.1]}
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "targets": t}],
+                    "extras": {"targetNames": ["lift"]}}]
+    })
+    .to_string()
+    .into_bytes()
+}
+
+#[test]
+fn morph_targets_are_read_and_their_bad_forms_refused() {
+    let ok = visage::engine::mesh::import(
+        &gltf_with_targets(1, 3),
+        visage::engine::mesh::MeshFormat::Gltf,
+        &Default::default(),
+        None,
+    )
+    .unwrap();
+    let t = &ok.mesh.morph_targets;
+    assert_eq!(t.len(), 1);
+    assert_eq!(t[0].name, "lift");
+    assert_eq!(t[0].deltas[2], [0.0, 0.0, 0.1]);
+    // a target with the wrong count
+    let err = gltf_error(&gltf_with_targets(1, 2));
+    assert!(
+        err.to_string()
+            .contains("has 2 entries but the primitive has 3"),
+        "{err}"
+    );
+    // more targets than the limit: refused before any is read
+    let err = gltf_error(&gltf_with_targets(257, 3));
+    assert!(
+        matches!(
+            err,
+            visage::engine::mesh::MeshError::TooLarge {
+                what: "morph targets",
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+#[tokio::test]
+async fn too_many_json_targets_are_413_and_the_server_carries_on() {
+    let s = start(small()).await;
+    let one = json!({"name": "t", "positions": [0.0, 0.0, 0.1, 0.0, 0.0, 0.1, 0.0, 0.0, 0.1]});
+    let mesh = json!({"positions": [0, 0, 0, 1, 0, 0, 0, 1, 0], "indices": [0, 1, 2],
+                      "morph_targets": vec![one; 257]});
+    let (status, v) = s
+        .create(json!({"mesh": mesh, "features": [0], "mouth_corners": [0, 0]}))
+        .await;
+    assert_eq!(status, 413, "{v}");
+    assert!(
+        v["detail"].as_str().unwrap().contains("morph targets"),
+        "{v}"
+    );
+    assert_eq!(s.status("/healthz").await, 200);
+}

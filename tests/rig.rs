@@ -381,3 +381,29 @@ async fn the_sample_face_comes_as_a_rigged_glb() {
     }
     assert_eq!(s.status("/v1/samples/nope/rigged.glb").await, 404);
 }
+
+#[tokio::test]
+async fn arkits_52_names_make_an_arkit_rig() {
+    let s = start(small()).await;
+    let face = SampleFace::procedural(800);
+    let n = face.mesh.positions.len();
+    let targets: Vec<Value> = visage::output::blendshapes::ARKIT_52
+        .iter()
+        .enumerate()
+        .map(|(k, name)| {
+            let mut p = vec![0.0f64; 3 * n];
+            p[3 * (k % n) + 1] = 0.1;
+            json!({"name": format!("blendShape1.{name}"), "positions": p})
+        })
+        .collect();
+    let mut mesh = flat(&face);
+    mesh["morph_targets"] = json!(targets);
+    let (st, v) = s
+        .create(json!({"mesh": mesh, "features": face.features, "mouth_corners": [12, 13]}))
+        .await;
+    assert_eq!(st, 201, "{v}");
+    assert_eq!(v["rig"], "arkit");
+    assert_eq!(v["morph_targets"].as_array().unwrap().len(), 52);
+    let w = weights(&s, v["id"].as_str().unwrap(), &vec![[0.0; 3]; 16]).await;
+    assert_eq!(w["weights"].as_array().unwrap().len(), 52);
+}

@@ -178,8 +178,40 @@ fn check_accessor_references(json: &serde_json::Value) -> Result<(), MeshError> 
                         format!("meshes[{m}].primitives[{p}].targets[{t}].{name}")
                     })?;
                 }
+                check_target_positions(json, prim, (m, p, t))?;
             }
         }
+    }
+    Ok(())
+}
+
+/// A morph target's `POSITION` must be VEC3 float with one delta per vertex
+/// of its primitive (glTF requires it; the reader would pad or misread).
+fn check_target_positions(
+    json: &serde_json::Value,
+    prim: &serde_json::Value,
+    (m, p, t): (usize, usize, usize),
+) -> Result<(), MeshError> {
+    let Some(tp) = prim["targets"][t]["POSITION"].as_u64() else {
+        return Ok(());
+    };
+    let a = &json["accessors"][tp as usize];
+    if a["componentType"] != 5126 || a["type"] != "VEC3" {
+        return Err(MeshError::Unsupported(format!(
+            "meshes[{m}].primitives[{p}].targets[{t}].POSITION: accessor has componentType {} and type {}; morph target positions must be VEC3 float (5126)",
+            a["componentType"], a["type"]
+        )));
+    }
+    let vertices = prim["attributes"]["POSITION"]
+        .as_u64()
+        .map(|i| &json["accessors"][i as usize]["count"]);
+    if let Some(v) = vertices
+        && *v != a["count"]
+    {
+        return Err(gltf_err(format!(
+            "meshes[{m}].primitives[{p}].targets[{t}].POSITION has {} entries but the primitive has {v} vertices",
+            a["count"]
+        )));
     }
     Ok(())
 }
