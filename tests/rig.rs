@@ -407,3 +407,114 @@ async fn arkits_52_names_make_an_arkit_rig() {
     let w = weights(&s, v["id"].as_str().unwrap(), &vec![[0.0; 3]; 16]).await;
     assert_eq!(w["weights"].as_array().unwrap().len(), 52);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn image_tracks_answer_with_weights_too() {
+    let s = start(small()).await;
+    let glb = s.get_bytes("/v1/samples/procedural/rigged.glb").await;
+    let reference = s.get_bytes("/v1/samples/procedural/reference.png").await;
+    let pts = s.get_json("/v1/samples/procedural/points").await;
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(glb)
+                .file_name("rigged.glb")
+                .mime_str("model/gltf-binary")
+                .unwrap(),
+        )
+        .part(
+            "reference_image",
+            reqwest::multipart::Part::bytes(reference)
+                .file_name("reference.png")
+                .mime_str("image/png")
+                .unwrap(),
+        )
+        .text(
+            "config",
+            json!({"features": pts["features"], "mouth_corners": [12, 13], "reference_points": pts["reference_points"]}).to_string(),
+        );
+    let r = s.create_multipart(form).await;
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().await.unwrap();
+    let id = v["id"].as_str().unwrap();
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+        .send()
+        .await
+        .unwrap();
+    let track: Value = r.json().await.unwrap();
+    let track = track["id"].as_str().unwrap();
+    let frame = s.get_bytes("/v1/samples/procedural/frames/40.png").await;
+    let post = |accept: &'static str, q: &'static str| {
+        s.client
+            .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames{q}")))
+            .header("content-type", "image/png")
+            .header("accept", accept)
+            .body(frame.clone())
+            .send()
+    };
+    let r = post("application/json", "?output=weights").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert!(v.get("positions").is_none(), "{v}");
+    assert_eq!(v["weights"].as_array().unwrap().len(), 9);
+    assert_eq!(v["frame"], 1);
+    // the same frame with positions also carries the weights
+    let r = post("application/json", "").await.unwrap();
+    let v: Value = r.json().await.unwrap();
+    assert!(v["positions"].is_array() && v["weights"].is_array());
+    // binary weights: 9 little-endian f32
+    let r = post("application/octet-stream", "?output=weights")
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["x-target-count"], "9");
+    assert_eq!(r.bytes().await.unwrap().len(), 36);
+    // the rig clip of a track
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "f0",
+            reqwest::multipart::Part::bytes(frame.clone())
+                .mime_str("image/png")
+                .unwrap(),
+        )
+        .part(
+            "f1",
+            reqwest::multipart::Part::bytes(frame.clone())
+                .mime_str("image/png")
+                .unwrap(),
+        );
+    let r = s
+        .client
+        .post(s.url(&format!(
+            "/v1/sessions/{id}/tracks/{track}/animation?encoding=rig"
+        )))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["x-encoding"], "rig");
+    assert_valid(&r.bytes().await.unwrap(), "track rig clip");
+    // weights from a session without targets: 422
+    let plain = s.sample().await;
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{plain}/tracks")))
+        .send()
+        .await
+        .unwrap();
+    let t: Value = r.json().await.unwrap();
+    let r = s
+        .client
+        .post(s.url(&format!(
+            "/v1/sessions/{plain}/tracks/{}/frames?output=weights",
+            t["id"].as_str().unwrap()
+        )))
+        .header("content-type", "image/png")
+        .body(frame.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+}
