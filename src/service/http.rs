@@ -94,6 +94,21 @@ pub(crate) fn require_targets<'a>(
     })
 }
 
+/// An `application/octet-stream` answer with count headers (`x-frame-count`,
+/// `x-vertex-count`, `x-target-count`).
+pub(crate) fn octet_response(bytes: Vec<u8>, counts: &[(&'static str, usize)]) -> Response {
+    let mut r = bytes.into_response();
+    let h = r.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
+    for &(name, n) in counts {
+        h.insert(name, HeaderValue::from(n));
+    }
+    r
+}
+
 pub(crate) fn glb_response(bytes: Vec<u8>) -> Response {
     let mut r = bytes.into_response();
     r.headers_mut().insert(

@@ -188,6 +188,21 @@ pub(super) fn wrap_scene(root: &mut Root) -> Option<Index<Node>> {
     Some(node)
 }
 
+/// The head pose as the transform of a new root node that holds the
+/// default scene (`None`: no such node).
+pub(super) fn add_pose_node(root: &mut Root, pose: Option<&crate::engine::pipeline::HeadPose>) {
+    if let Some(p) = pose
+        && let Some(node) = wrap_scene(root)
+    {
+        set_pose(
+            root,
+            node,
+            p.rotation.map(|x| x as f32),
+            p.translation.map(|x| x as f32),
+        );
+    }
+}
+
 /// Sets a node's rotation (unit quaternion `[x, y, z, w]`) and translation.
 pub(super) fn set_pose(
     root: &mut Root,

@@ -30,7 +30,7 @@ use crate::engine::mesh::Mesh;
 use crate::engine::mesh::gltf_in::GltfSource;
 use crate::engine::pipeline::HeadPose;
 use crate::output::animation::MorphSet;
-use asset::{drop_unused, mesh_doc, own_slot, set_pose, source_doc, wrap_scene};
+use asset::{add_pose_node, drop_unused, mesh_doc, own_slot, source_doc};
 use serde_json::{Value, json};
 
 /// Errors writing a source asset back (the upload was accepted, so these
@@ -92,16 +92,7 @@ pub fn posed_glb(
         None => mesh_doc(mesh, positions),
     };
     drop_unused(&mut doc);
-    if let Some(p) = pose
-        && let Some(node) = wrap_scene(&mut doc.root)
-    {
-        set_pose(
-            &mut doc.root,
-            node,
-            p.rotation.map(|x| x as f32),
-            p.translation.map(|x| x as f32),
-        );
-    }
+    add_pose_node(&mut doc.root, pose);
     doc.into_glb()
 }
 

@@ -4,7 +4,7 @@
 //! No target is added, so a clip costs a few bytes a frame beyond the asset.
 
 use super::GltfWriteError;
-use super::asset::{mesh_doc, own_slot, set_pose, source_root, wrap_scene};
+use super::asset::{add_pose_node, mesh_doc, own_slot, source_root};
 use super::clip::{add_pose_channels, add_slot_targets, channel, name_targets, target_normals};
 use super::doc::Doc;
 use crate::engine::mesh::Mesh;
@@ -145,16 +145,7 @@ pub fn rig_pose(
     let (mut doc, maps) = rig_doc(src, mesh)?;
     drop_weight_channels(&mut doc, &maps);
     set_weights(&mut doc, &maps, weights);
-    if let Some(p) = pose
-        && let Some(node) = wrap_scene(&mut doc.root)
-    {
-        set_pose(
-            &mut doc.root,
-            node,
-            p.rotation.map(|x| x as f32),
-            p.translation.map(|x| x as f32),
-        );
-    }
+    add_pose_node(&mut doc.root, pose);
     doc.into_glb()
 }
 

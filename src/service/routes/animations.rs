@@ -8,7 +8,7 @@ use crate::service::frame_json::{
     FrameOutput, FrameRequest, frame_fields, to_input, weights_f32_le,
 };
 use crate::service::http::{
-    glb_response, json_body, not_acceptable, positions_f32_le, require_targets,
+    glb_response, json_body, not_acceptable, octet_response, positions_f32_le, require_targets,
 };
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::sessions::session;
@@ -291,15 +291,13 @@ fn rig_clip_response(
                 .iter()
                 .flat_map(|(w, _)| weights_f32_le(&w.weights))
                 .collect();
-            let mut r = bytes.into_response();
-            let h = r.headers_mut();
-            h.insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("application/octet-stream"),
-            );
-            h.insert("x-frame-count", HeaderValue::from(frames.len()));
-            h.insert("x-target-count", HeaderValue::from(fit.names().len()));
-            r
+            octet_response(
+                bytes,
+                &[
+                    ("x-frame-count", frames.len()),
+                    ("x-target-count", fit.names().len()),
+                ],
+            )
         }
         Output::Glb => {
             let poses: Option<Vec<crate::engine::pipeline::HeadPose>> =

@@ -7,14 +7,15 @@ use crate::service::frame_json::{
     FittedWeights, FrameOutput, FrameRequest, frame_fields, stats_headers, to_input, weights_f32_le,
 };
 use crate::service::http::{
-    glb_for, glb_response, json_body, not_acceptable, positions_f32_le, require_targets,
+    glb_for, glb_response, json_body, not_acceptable, octet_response, positions_f32_le,
+    require_targets,
 };
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::sessions::{recharge, session};
 use crate::service::store::SessionEntry;
 use axum::body::Bytes;
 use axum::extract::{Path, State};
-use axum::http::{HeaderMap, HeaderValue, header};
+use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Response};
 
 /// One solved frame in the negotiated format: its positions (and weights
@@ -27,7 +28,10 @@ pub(crate) fn frame_response(
     output: Output,
     mode: FrameOutput,
 ) -> Result<Response, ApiError> {
-    let weights = e.weights(f);
+    // only answers that carry weights pay for the fit
+    let weights = (mode == FrameOutput::Weights || output == Output::Json)
+        .then(|| e.weights(f))
+        .flatten();
     if mode == FrameOutput::Weights {
         require_targets(e, "output")?;
         if let Some(fitted) = &weights {
@@ -37,14 +41,11 @@ pub(crate) fn frame_response(
     Ok(match output {
         Output::Json => axum::Json(frame_fields(f, weights.as_ref(), mode)).into_response(),
         Output::Binary => {
-            let mut r = positions_f32_le(&f.frame.positions).into_response();
-            let h = r.headers_mut();
-            h.insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("application/octet-stream"),
+            let mut r = octet_response(
+                positions_f32_le(&f.frame.positions),
+                &[("x-vertex-count", f.frame.positions.len())],
             );
-            h.insert("x-vertex-count", HeaderValue::from(f.frame.positions.len()));
-            stats_headers(h, f);
+            stats_headers(r.headers_mut(), f);
             r
         }
         Output::Glb => {
@@ -57,7 +58,7 @@ pub(crate) fn frame_response(
 
 /// A frame's weights alone: JSON `{weights, stats}`, little-endian f32
 /// with the stats as headers, or the asset posed by its own targets.
-fn weights_response(
+pub(crate) fn weights_response(
     e: &SessionEntry,
     f: &RigFrame,
     fitted: &FittedWeights,
@@ -69,14 +70,11 @@ fn weights_response(
             axum::Json(frame_fields(f, Some(fitted), FrameOutput::Weights)).into_response()
         }
         Output::Binary => {
-            let mut r = weights_f32_le(&w.weights).into_response();
-            let h = r.headers_mut();
-            h.insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("application/octet-stream"),
+            let mut r = octet_response(
+                weights_f32_le(&w.weights),
+                &[("x-target-count", w.weights.len())],
             );
-            h.insert("x-target-count", HeaderValue::from(w.weights.len()));
-            stats_headers(h, f);
+            stats_headers(r.headers_mut(), f);
             r
         }
         Output::Glb => {

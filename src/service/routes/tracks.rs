@@ -5,11 +5,12 @@ use crate::service::AppState;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{FrameOutput, frame_fields, weights_f32_le};
 use crate::service::http::{
-    body_error, content_type, decode_image, glb_for, glb_response, not_acceptable, persist_error,
-    positions_f32_le, require_targets,
+    body_error, content_type, decode_image, glb_for, glb_response, not_acceptable, octet_response,
+    persist_error, positions_f32_le, require_targets,
 };
 use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
+use crate::service::routes::frames::weights_response;
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
 use crate::service::store::{SessionEntry, Track, TrackState};
 use crate::track::{CorrectionParams, TrackSnapshot, TrackStatus, Tracker};
@@ -410,49 +411,32 @@ pub async fn post_track_frames(
                         .filter_map(|d| e.weights(&d.frame))
                         .flat_map(|(w, _)| weights_f32_le(&w.weights))
                         .collect();
-                    let mut r = bytes.into_response();
-                    let h = r.headers_mut();
-                    h.insert(
-                        header::CONTENT_TYPE,
-                        HeaderValue::from_static("application/octet-stream"),
-                    );
-                    h.insert("x-frame-count", HeaderValue::from(done.len()));
-                    h.insert(
-                        "x-target-count",
-                        HeaderValue::from(e.blendshapes.as_ref().map_or(0, |b| b.names().len())),
-                    );
-                    r
+                    let targets = e.blendshapes.as_ref().map_or(0, |b| b.names().len());
+                    octet_response(
+                        bytes,
+                        &[("x-frame-count", done.len()), ("x-target-count", targets)],
+                    )
                 }
                 Output::Glb if mode == FrameOutput::Weights => {
                     let f = &done[0].frame;
-                    let w = e.weights(f).map(|(w, _)| w.weights).unwrap_or_default();
-                    glb_response(
-                        crate::output::gltf::rig_pose(
-                            e.gltf.as_ref(),
-                            &e.mesh,
-                            &w,
-                            f.head_pose.as_ref(),
-                        )
-                        .map_err(ApiError::internal)?,
-                    )
+                    // the mode was checked against the session's targets on entry
+                    let fitted = e
+                        .weights(f)
+                        .ok_or_else(|| ApiError::internal("the session's weight fit is missing"))?;
+                    weights_response(&e, f, &fitted, Output::Glb)?
                 }
                 Output::Binary => {
                     let bytes: Vec<u8> = done
                         .iter()
                         .flat_map(|d| positions_f32_le(&d.frame.frame.positions))
                         .collect();
-                    let mut r = bytes.into_response();
-                    let h = r.headers_mut();
-                    h.insert(
-                        header::CONTENT_TYPE,
-                        HeaderValue::from_static("application/octet-stream"),
-                    );
-                    h.insert("x-frame-count", HeaderValue::from(done.len()));
-                    h.insert(
-                        "x-vertex-count",
-                        HeaderValue::from(e.session().rest_positions().len()),
-                    );
-                    r
+                    octet_response(
+                        bytes,
+                        &[
+                            ("x-frame-count", done.len()),
+                            ("x-vertex-count", e.session().rest_positions().len()),
+                        ],
+                    )
                 }
                 Output::Glb => {
                     let f = &done[0].frame;
