@@ -61,6 +61,36 @@ paths:
             application/yaml:
               schema: {type: string}
               example: "openapi: 3.1.0\n"
+  /v1/landmarks:
+    post:
+      summary: Faces and their 468 landmarks on one image
+      description: |
+        Static mode, no session needed: MediaPipe's short-range face detector on the whole image (letterboxed),
+        then its 468-point landmark model on each face's region. Grey, 16-bit and CMYK images are converted to
+        8-bit RGB. An image without a face answers 200 with `faces: []`. Coordinates follow MediaPipe's pixel
+        convention: x and y in pixels, y down; z = z_norm x width, negative toward the camera.
+      operationId: postLandmarks
+      parameters:
+        - {name: max_faces, in: query, required: false, schema: {type: integer, minimum: 1, maximum: 16}, description: "Faces to return at most, best first (default 1).", example: 1}
+      requestBody:
+        required: true
+        content:
+          image/png:
+            schema: {type: string, contentMediaType: image/png}
+          image/jpeg:
+            schema: {type: string, contentMediaType: image/jpeg}
+      responses:
+        '200':
+          description: The faces found, best first.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/LandmarksResult'}
+              example: {width: 320, height: 240, faces: [{score: 0.966, box: [111.2, 75.0, 213.8, 177.6], presence: 1.0, landmarks: [[159.3, 140.2, -8.9], [159.6, 131.4, -23.0]]}]}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '415': {$ref: '#/components/responses/UnsupportedMedia'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
   /v1/sessions:
     post:
       summary: Create a deformation session (imports, welds, builds operators and factors now; its definition is stored before 201, so it survives restarts)
@@ -358,8 +388,22 @@ paths:
       - $ref: '#/components/parameters/SessionId'
     post:
       summary: Start an image track (an independent video stream) on a session
-      description: The session must have a reference_image. The track starts at the reference points on it. Its state is stored beside the session's definition, so every replica sharing the store can continue it.
+      description: |
+        Two methods. `landmarks`: every frame's face is detected (MediaPipe's short-range detector and 468-point
+        landmark model, run in video mode) and its 3D landmarks go through the pipeline as `{"landmarks": ...}`
+        frames do; the session needs 16 features or the `mediapipe` landmark scheme, and no reference image. Its
+        neutral face is the session's reference (`reference_points`, `landmarks.reference`, or the face detected on
+        `reference_image`), else the track's first frame with a face. `lk`: the paper's pyramidal Lucas-Kanade from
+        the reference points on the session's reference_image. Without a body (or without `method`) the method is
+        `lk` when the client gave the reference points at creation, else `landmarks`. The track's state is stored
+        beside the session's definition, so every replica sharing the store can continue it.
       operationId: createTrack
+      requestBody:
+        required: false
+        content:
+          application/json:
+            schema: {$ref: '#/components/schemas/CreateTrack'}
+            example: {method: landmarks}
       responses:
         '201':
           description: Created; `Location` names the track.
@@ -368,7 +412,8 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackSummary'}
-              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 0, points: [[230, 154], [294, 160]], status: [corrected, corrected], confidence: [1.0, 1.0]}
+              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, method: lk, frames: 0, points: [[230, 154], [294, 160]], status: [corrected, corrected], confidence: [1.0, 1.0]}
+        '400': {$ref: '#/components/responses/BadRequest'}
         '404': {$ref: '#/components/responses/NotFound'}
         '409':
           description: Too many tracks on this session (64).
@@ -389,7 +434,7 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackSummary'}
-              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, frames: 30, points: [[231.2, 150.8]], status: [corrected], confidence: [0.97]}
+              example: {id: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c, method: lk, frames: 30, points: [[231.2, 150.8]], status: [corrected], confidence: [0.97]}
         '404': {$ref: '#/components/responses/NotFound'}
     delete:
       summary: Delete a track
@@ -406,8 +451,17 @@ paths:
     post:
       summary: Track video frames and deform the mesh
       description: |
-        One `image/png` or `image/jpeg` body (same size as the reference image), or a `multipart/form-data` body of
-        several images in order. Each frame is tracked from the previous one (pyramidal Lucas-Kanade, 21x21 window,
+        One `image/png` or `image/jpeg` body, or a `multipart/form-data` body of several images in order.
+
+        A `landmarks` track finds the face on every frame (the detector on the first frame and after the face is
+        lost, else the region from the previous frame's landmarks) and answers `face` (`score`, `box`, `detected`)
+        and, in JSON, its 468 `landmarks` ([x, y, z]: pixels, y down, z = z_norm x width, negative toward the
+        camera); `points` are the session's points among them and `status` is `detected` or `missing`. A frame
+        with no face answers 200 with `stats.face: false`, `face: null`, the previous frame's mesh (the neutral
+        mesh before any face), and counts as a frame. With several faces the track follows the one nearest the
+        previous.
+
+        An `lk` track's frames are the reference image's size. Each frame is tracked from the previous one (pyramidal Lucas-Kanade, 21x21 window,
         3 levels, forward-backward check), then re-registered against the reference image warped by the face's
         motion (drift correction); a point that is not found is predicted, counts as missing for the deformation,
         and is re-acquired later (`status`, `confidence`). A point whose reference window is flat (`texture` under
@@ -897,11 +951,34 @@ components:
         encoding: {type: string, enum: [frames, basis, rig], description: "Morph-target encoding (default basis); rig: the mesh's own morph targets driven by fitted weights, no new targets (422 without morph targets)."}
         tolerance: {type: [number, 'null'], exclusiveMinimum: 0, maximum: 0.1, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
         exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration for frames that give none (default 1)."}
+    CreateTrack:
+      type: object
+      additionalProperties: false
+      properties:
+        method: {type: string, enum: [landmarks, lk], description: "landmarks: face detection and 468 landmarks on every frame; lk: the paper's Lucas-Kanade from the reference points. Default: lk when the client gave the reference points, else landmarks."}
+    LandmarksResult:
+      type: object
+      required: [width, height, faces]
+      properties:
+        width: {type: integer}
+        height: {type: integer}
+        faces:
+          type: array
+          items:
+            type: object
+            required: [score, box, presence, landmarks]
+            properties:
+              score: {type: number, minimum: 0, maximum: 1, description: "The detector's score."}
+              box: {type: array, items: {type: number}, minItems: 4, maxItems: 4, description: "[x0, y0, x1, y1], pixels, the detector's box."}
+              presence: {type: number, minimum: 0, maximum: 1, description: "The landmark model's face presence (faces under 0.5 are dropped)."}
+              landmarks: {type: array, minItems: 468, maxItems: 468, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "MediaPipe's 468 face landmarks, [x, y, z]: pixels, y down; z = z_norm x width, negative toward the camera."}
     TrackSummary:
       type: object
       required: [id, frames, points, status]
       properties:
         id: {type: string}
+        method: {type: string, enum: [landmarks, lk]}
+        neutral: {type: string, enum: [session, first_frame], description: "landmarks tracks: where the neutral face comes from, the session's reference or the track's first frame with a face."}
         frames: {type: integer}
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
@@ -912,8 +989,8 @@ components:
           description: "Per point: its trackability in the reference image, the smaller eigenvalue of the structure tensor of its 15x15 window (Shi and Tomasi) divided by the median over the track's points (1: a typical point of this face; 0: a flat window; null: no reference position). A point under 0.12 has too little texture to be followed by its appearance: it is predicted in every frame from the head's pose and its textured neighbours, and is missing for the mesh, instead of reporting drift as expression. Put such a point on texture (a brow, not the bare skin under it) to have it measured."
     PointStatus:
       type: string
-      enum: [tracked, corrected, predicted, lost]
-      description: "tracked: followed from the previous frame, not confirmed against the reference (its appearance changed); corrected: registered against its reference patch warped by the face's motion (drift corrected, or re-acquired); predicted: not found, or on a flat window (see texture), placed by the head's pose and its neighbours' motion, missing for the mesh; lost: not found and no prediction, missing for the mesh."
+      enum: [tracked, corrected, predicted, lost, detected, missing]
+      description: "landmarks tracks: detected (given by the landmark model on this frame) or missing (no face, or a point the model has not: the mediapipe scheme's 10 iris points). lk tracks: tracked: followed from the previous frame, not confirmed against the reference (its appearance changed); corrected: registered against its reference patch warped by the face's motion (drift corrected, or re-acquired); predicted: not found, or on a flat window (see texture), placed by the head's pose and its neighbours' motion, missing for the mesh; lost: not found and no prediction, missing for the mesh."
     Confidences:
       type: array
       items: {type: number, minimum: 0, maximum: 1}
@@ -929,6 +1006,21 @@ components:
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
         confidence: {$ref: '#/components/schemas/Confidences'}
+        face:
+          description: "landmarks tracks: the face found, null when none."
+          oneOf:
+            - {type: 'null'}
+            - type: object
+              required: [score, box, detected]
+              properties:
+                score: {type: number, minimum: 0, maximum: 1, description: "The landmark model's face presence."}
+                box: {type: array, items: {type: number}, minItems: 4, maxItems: 4, description: "The landmarks' box [x0, y0, x1, y1], pixels."}
+                detected: {type: boolean, description: "The detector ran on this frame (the first, or after the face was lost)."}
+        landmarks:
+          description: "landmarks tracks: the 468 landmarks [x, y, z] (pixels, y down, z at the scale of x, negative toward the camera), null without a face."
+          oneOf:
+            - {type: 'null'}
+            - {type: array, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}}
     FrameStats:
       type: object
       required: [iterations, max_move, max_feature_error, converged, solve_ms]
@@ -947,6 +1039,7 @@ components:
         implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}
         weights_residual_rms: {type: number, description: "What the fitted weights leave unexplained: area-weighted RMS over the vertices the targets move, mesh units (with weights)."}
         weights_ms: {type: number, description: "Time of the weight fit, ms (with weights)."}
+        face: {type: boolean, description: "landmarks tracks: whether a face was found on this frame."}
         pose_held: {type: boolean, description: "This frame's pose fit was not trusted (fewer than 4 rigid points present, or more than 75° or a factor 4 of scale from the reference), so the stream's previous pose was used."}
     Weights:
       type: array

@@ -7,7 +7,8 @@
 //! module map, written once, is `docs/architecture.md`.
 //!
 //! The layers, each using only those before it: [`engine`] (no HTTP, no
-//! images), [`track`] (video frames to points), [`output`] (glTF, clips,
+//! images), [`track`] (video frames to points), [`face`] (face detection
+//! and 468 landmarks on frame images), [`output`] (glTF, clips,
 //! rendering), [`samples`] (the built-in faces and clips), [`service`]
 //! (HTTP, thin). The `visage bench` and `visage demo` tools live in the
 //! binary, outside this API.
@@ -17,6 +18,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod engine;
+pub mod face;
 pub mod output;
 pub mod samples;
 pub mod service;

@@ -49,7 +49,7 @@ fn the_module_map_matches_the_tree() {
         "docs/architecture.md names files that are gone: {stale:?}"
     );
     // every folder is a layer the map's list names
-    for dir in ["engine", "track", "output", "samples", "service", "tools"] {
+    for dir in ["engine", "track", "face", "output", "samples", "service", "tools"] {
         assert!(
             map.contains(&format!("**`{dir}/`**")),
             "the layer list does not name {dir}/"
@@ -172,8 +172,8 @@ fn no_module_imports_one_that_imports_it_back() {
             assert!(cycle.is_none(), "an import cycle: {cycle:?}");
         }
     }
-    // and the layers only look down: engine < track < output < samples < service
-    let layers = ["engine", "track", "output", "samples", "service"];
+    // and the layers only look down: engine < track < face < output < samples < service
+    let layers = ["engine", "track", "face", "output", "samples", "service"];
     for (from, tos) in &edges {
         for to in tos {
             let (a, b) = (

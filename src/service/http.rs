@@ -54,6 +54,35 @@ pub(crate) fn decode_image(bytes: &[u8], field: &str) -> Result<crate::track::Gr
     })
 }
 
+/// Decodes a frame image for the face models: 413 past the pixel limit (from the header, before
+/// decoding), 400 when it is not a PNG or JPEG, 422 when a side is under
+/// [`crate::face::MIN_IMAGE_SIDE`] pixels.
+pub(crate) fn decode_rgb_image(bytes: &[u8], field: &str) -> Result<image::RgbImage, ApiError> {
+    let img = crate::track::decode_rgb(bytes, MAX_IMAGE_PIXELS).map_err(|e| match e {
+        crate::track::DecodeError::TooLarge { .. } => {
+            ApiError::too_large(format!("{field}: {e}")).at(field.to_string())
+        }
+        crate::track::DecodeError::Corrupt(_) => {
+            ApiError::bad_request(format!("{field}: {e}")).at(field.to_string())
+        }
+    })?;
+    let min = crate::face::MIN_IMAGE_SIDE;
+    if img.width() < min || img.height() < min {
+        return Err(ApiError::invalid(format!(
+            "{field}: the image is {}×{} pixels; faces are found on images of at least {min}×{min}",
+            img.width(),
+            img.height()
+        ))
+        .at(field.to_string()));
+    }
+    Ok(img)
+}
+
+/// The face models, loaded once per process (a failure is a broken build: 500).
+pub(crate) fn face_models() -> Result<&'static crate::face::FaceModels, ApiError> {
+    crate::face::FaceModels::shared().map_err(ApiError::internal)
+}
+
 /// The store's errors as HTTP: 507 when full, 503 when the backend fails.
 pub(crate) fn persist_error(e: PersistError) -> ApiError {
     match e {

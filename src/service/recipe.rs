@@ -65,13 +65,19 @@ pub(crate) fn build(
     deform.max_factor_bytes = Some(max_factor_bytes);
     let source = resolve_source(&spec, plan.mesh_bytes, sample.as_deref(), &limits)?;
     let anchors = anchors(&spec, &source.mesh)?;
-    let reference_image = reference_image(&spec, plan.image_bytes, sample.as_deref())?;
-    let (handles, landmark_summary) = handles(&spec, &source)?;
-    if reference_image.is_some() && handles.reference.is_none() {
-        return Err(ApiError::invalid(
-            "reference_image needs reference_points (or landmarks.reference): the points' positions on it",
-        )
-        .at("reference_points"));
+    let (reference_image, image_bytes) =
+        reference_image(&spec, plan.image_bytes, sample.as_deref())?;
+    let (mut handles, landmark_summary) = handles(&spec, &source)?;
+    let face_points = face_points(&spec, handles.attachments.len());
+    let client_reference = handles.reference.is_some();
+    if let (Some(bytes), None) = (&image_bytes, &handles.reference) {
+        let Some(map) = &face_points else {
+            return Err(ApiError::invalid(
+                "reference_image needs reference_points (or landmarks.reference): the points' positions on it (faces are detected only for 16-feature and mediapipe-scheme sessions)",
+            )
+            .at("reference_points"));
+        };
+        handles.reference = Some(detected_reference(bytes, map)?);
     }
     let image_size = reference_image
         .as_ref()
@@ -124,6 +130,12 @@ pub(crate) fn build(
         bytes,
         reference: reference_pyramid,
         tracks: Mutex::new(std::collections::HashMap::new()),
+        face_points,
+        default_method: if client_reference {
+            crate::service::store::TrackMethod::Lk
+        } else {
+            crate::service::store::TrackMethod::Landmarks
+        },
         extra_bytes: std::sync::atomic::AtomicUsize::new(0),
         checked: Mutex::new(std::time::Instant::now()),
     })
@@ -240,11 +252,43 @@ fn anchors(spec: &SessionSpec, mesh: &Mesh) -> Result<Anchors, ApiError> {
 
 /// The neutral video frame: a multipart part, base64 in the spec, or the
 /// sample's rendered reference when the sample keeps its own features.
+/// Which landmark each session point is, when faces can be detected for this session: the 16
+/// features' MediaPipe ids, or the `mediapipe` scheme's points.
+fn face_points(spec: &SessionSpec, points: usize) -> Option<crate::face::PointMap> {
+    use crate::engine::landmarks::Scheme;
+    match &spec.landmarks {
+        Some(l) if l.scheme == Scheme::Mediapipe => Some(crate::face::PointMap::mediapipe()),
+        Some(_) => None,
+        None => (points == crate::engine::landmarks::MEDIAPIPE_FEATURES.len())
+            .then(crate::face::PointMap::features),
+    }
+}
+
+/// The session points on the reference image, from the face detected on it (3D, pixels).
+fn detected_reference(bytes: &[u8], map: &crate::face::PointMap) -> Result<Vec<Option<Vec<f64>>>, ApiError> {
+    let img = crate::service::http::decode_rgb_image(bytes, "reference_image")?;
+    let faces = crate::service::http::face_models()?
+        .faces(&img, 1)
+        .map_err(ApiError::internal)?;
+    let Some(face) = faces.first() else {
+        return Err(ApiError::invalid(
+            "no face was found on reference_image; send a frame with the face in view, or give reference_points",
+        )
+        .at("reference_image"));
+    };
+    Ok(map
+        .points(&face.landmarks.points)
+        .into_iter()
+        .map(|p| p.map(|p| p.to_vec()))
+        .collect())
+}
+
+/// The reference image (grey, for Lucas–Kanade) and, when the client sent it, its bytes.
 fn reference_image(
     spec: &SessionSpec,
     image_bytes: Option<Vec<u8>>,
     sample: Option<&crate::samples::SampleFace>,
-) -> Result<Option<crate::track::GrayImage>, ApiError> {
+) -> Result<(Option<crate::track::GrayImage>, Option<Vec<u8>>), ApiError> {
     let image_bytes = match (image_bytes, &spec.reference_image) {
         (Some(b), _) => Some(b),
         (None, Some(b64)) => {
@@ -261,14 +305,14 @@ fn reference_image(
         (None, None) => None,
     };
     Ok(match (image_bytes, sample) {
-        (Some(b), _) => Some(decode_image(&b, "reference_image")?),
+        (Some(b), _) => (Some(decode_image(&b, "reference_image")?), Some(b)),
         (None, Some(face))
             if spec.sample.is_some() && spec.features.is_none() && spec.landmarks.is_none() =>
         {
             let img = face.render(&face.mesh.positions);
-            Some(crate::track::GrayImage::from_rgb(&img))
+            (Some(crate::track::GrayImage::from_rgb(&img)), None)
         }
-        _ => None,
+        _ => (None, None),
     })
 }
 

@@ -30,6 +30,12 @@ pub struct SessionEntry {
     pub reference: Option<Arc<crate::track::Pyramid>>,
     /// Image tracks on this session, by id.
     pub tracks: Mutex<HashMap<String, Arc<Track>>>,
+    /// Which of the face models' 468 landmarks each session point is, when detection tracks can
+    /// serve this session (16 features, or the `mediapipe` scheme).
+    pub face_points: Option<crate::face::PointMap>,
+    /// The track method when `POST .../tracks` names none: `lk` when the client gave the
+    /// reference points (as before detection existed), else `landmarks`.
+    pub default_method: TrackMethod,
     /// Bytes beyond `bytes` held now: the tracks' frame pyramids and the
     /// warm streams' caches. Charged against the budget by
     /// [`SessionStore::recharge`].
@@ -63,7 +69,7 @@ impl SessionEntry {
         let per_track = self.reference.as_ref().map_or(0, |r| r.bytes());
         let tracks = self.tracks.lock().map_or(0, |g| {
             g.values()
-                .map(|t| per_track + t.state.try_lock().map_or(0, |s| s.stream.extra_bytes()))
+                .map(|t| per_track + t.state.try_lock().map_or(0, |s| s.stream().extra_bytes()))
                 .sum()
         });
         tracks + self.rig.pool_bytes()
@@ -91,7 +97,75 @@ pub struct Track {
     pub state: Arc<tokio::sync::Mutex<TrackState>>,
 }
 
-pub use crate::track::ImageTrack as TrackState;
+/// A track's state: the paper's Lucas–Kanade points, or faces found by detection.
+#[derive(Debug)]
+pub enum TrackState {
+    /// `"method": "lk"`: the session's points followed by pyramidal Lucas–Kanade.
+    Lk(crate::track::ImageTrack),
+    /// `"method": "landmarks"`: every frame's face detected, its landmarks through the pipeline.
+    Landmarks(crate::face::DetectionTrack),
+}
+
+/// A track's small, stored state (either method's).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(untagged)]
+pub enum Snapshot {
+    /// A Lucas–Kanade track's (the format stored before detection tracks existed).
+    Lk(crate::track::TrackSnapshot),
+    /// A detection track's.
+    Landmarks {
+        /// The detection state.
+        detection: crate::face::DetectionSnapshot,
+    },
+}
+
+impl Snapshot {
+    /// Frames processed.
+    pub fn frames(&self) -> usize {
+        match self {
+            Snapshot::Lk(s) => s.frames,
+            Snapshot::Landmarks { detection } => detection.frames,
+        }
+    }
+}
+
+impl TrackState {
+    /// The small state to store.
+    pub fn snapshot(&self) -> Snapshot {
+        match self {
+            TrackState::Lk(t) => Snapshot::Lk(t.snapshot()),
+            TrackState::Landmarks(t) => Snapshot::Landmarks {
+                detection: t.snapshot.clone(),
+            },
+        }
+    }
+
+    /// The pipeline stream.
+    pub fn stream(&self) -> &crate::engine::pipeline::Stream {
+        match self {
+            TrackState::Lk(t) => &t.stream,
+            TrackState::Landmarks(t) => &t.stream,
+        }
+    }
+
+    /// Frames processed.
+    pub fn frames(&self) -> usize {
+        match self {
+            TrackState::Lk(t) => t.frames,
+            TrackState::Landmarks(t) => t.snapshot.frames,
+        }
+    }
+}
+
+/// How a track follows the face.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackMethod {
+    /// Face detection and 468 landmarks on every frame (video mode).
+    Landmarks,
+    /// The paper's pyramidal Lucas–Kanade from the reference points.
+    Lk,
+}
 
 /// Why a lookup failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -101,18 +101,16 @@ pub enum DecodeError {
     },
 }
 
-/// Decodes PNG or JPEG (any colour type) to grey with the BT.601 weights
-/// `Y = 0.299R + 0.587G + 0.114B`. The header is read first, so an image
-/// over `max_pixels` is refused before its pixels are allocated.
-///
-/// # Errors
-/// [`DecodeError`].
-pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<GrayImage, DecodeError> {
+/// Reads the header, refuses an image over `max_pixels` before its pixels are allocated, then
+/// decodes it (PNG or JPEG, any colour type).
+fn decode_checked(bytes: &[u8], max_pixels: u64) -> Result<::image::DynamicImage, DecodeError> {
     use ::image::ImageReader;
-    let reader = ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
-    let (w, h) = reader
+    let reader = || {
+        ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| DecodeError::Corrupt(e.to_string()))
+    };
+    let (w, h) = reader()?
         .into_dimensions()
         .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
     if u64::from(w) * u64::from(h) > max_pixels {
@@ -122,22 +120,39 @@ pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<GrayImage, DecodeError> {
             limit: max_pixels,
         });
     }
-    let reader = ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
-    let img = reader
+    reader()?
         .decode()
-        .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+        .map_err(|e| DecodeError::Corrupt(e.to_string()))
+}
+
+/// Decodes PNG or JPEG (any colour type) to grey with the BT.601 weights
+/// `Y = 0.299R + 0.587G + 0.114B`. The header is read first, so an image
+/// over `max_pixels` is refused before its pixels are allocated.
+///
+/// # Errors
+/// [`DecodeError`].
+pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<GrayImage, DecodeError> {
+    let img = decode_checked(bytes, max_pixels)?;
     let rgb = img.to_rgb32f();
     let data = rgb
         .pixels()
         .map(|p| 255.0 * (0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2]))
         .collect();
     Ok(GrayImage {
-        width: w as usize,
-        height: h as usize,
+        width: rgb.width() as usize,
+        height: rgb.height() as usize,
         data,
     })
+}
+
+/// Decodes PNG or JPEG to 8-bit RGB, as the face models take it: grey images are spread to three
+/// channels, 16-bit ones rounded to 8 bits, alpha dropped, CMYK JPEGs converted by the decoder. The
+/// header is read first, as in [`decode`].
+///
+/// # Errors
+/// [`DecodeError`].
+pub fn decode_rgb(bytes: &[u8], max_pixels: u64) -> Result<::image::RgbImage, DecodeError> {
+    Ok(decode_checked(bytes, max_pixels)?.to_rgb8())
 }
 
 #[cfg(test)]

@@ -17,7 +17,7 @@ mod pyramid;
 pub mod video;
 
 pub use correct::{Affine, CorrectionParams, Registration};
-pub use image::{DecodeError, GrayImage, decode};
+pub use image::{DecodeError, GrayImage, decode, decode_rgb};
 pub use lk::{PointStatus, TrackedPoint, Tracker, TrackerParams};
 pub use pyramid::Pyramid;
 pub use video::{ImageTrack, TrackSnapshot, TrackStatus};

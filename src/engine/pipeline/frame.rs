@@ -2,7 +2,7 @@
 //! transfer, the masked solve.
 
 use super::input::CheckedInput;
-use super::rig::{Neutral, mat_apply};
+use super::rig::{Neutral, RigReference, mat_apply};
 use super::{FrameInput, HeadPose, Measurement, Quality, Rig, RigError, RigFrame, Stream};
 use crate::engine::geom::norm;
 use crate::engine::pose::{self, FitSettings, Pose, PoseError, PoseKind};
@@ -34,6 +34,20 @@ impl Rig {
         checked: &CheckedInput,
         stream: &mut Stream,
     ) -> Result<RigFrame, RigError> {
+        self.frame_on(&self.reference, checked, stream)
+    }
+
+    /// Runs one checked frame on `stream` against another neutral frame (from [`Rig::rebase`]):
+    /// a detection track that took its first frame as the neutral face.
+    ///
+    /// # Errors
+    /// As [`Rig::frame_checked`].
+    pub fn frame_on(
+        &self,
+        reference: &RigReference,
+        checked: &CheckedInput,
+        stream: &mut Stream,
+    ) -> Result<RigFrame, RigError> {
         let input_frame = checked.input();
         let m = self.smoothed(input_frame, stream);
         let h = self.point_of_handle.len();
@@ -48,7 +62,7 @@ impl Rig {
         };
         let mut head_pose = None;
         let mut d =
-            self.handle_displacements(&m, stream, &mut present, &mut quality, &mut head_pose)?;
+            self.handle_displacements(reference, &m, stream, &mut present, &mut quality, &mut head_pose)?;
         self.finish_displacements(&mut d, &present, input_frame.exaggeration, &mut quality);
         let mask = present.iter().any(|p| !p).then_some(&present[..]);
         let warm = if input_frame.warm_start {
@@ -96,6 +110,7 @@ impl Rig {
     /// Marks missing points in `present`.
     fn handle_displacements(
         &self,
+        reference: &RigReference,
         m: &Measurement,
         stream: &mut Stream,
         present: &mut [bool],
@@ -104,11 +119,11 @@ impl Rig {
     ) -> Result<Vec<[f64; 3]>, RigError> {
         let h = self.point_of_handle.len();
         let per_handle = |i: usize| self.point_of_handle[i].get();
-        Ok(match (m, &self.neutral) {
+        Ok(match (m, &reference.neutral) {
             (Measurement::Displacements3d(v), _) => (0..h).map(|i| v[per_handle(i)]).collect(),
             (Measurement::Displacements2d(v), _) => {
                 let dv: Vec<[f64; 2]> = (0..h).map(|i| v[per_handle(i)]).collect();
-                self.transfer.from_displacements(&dv, 1.0)?
+                reference.transfer.from_displacements(&dv, 1.0)?
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), None) => {
                 let pts: Vec<Option<[f64; 2]>> = (0..h)
@@ -121,16 +136,16 @@ impl Rig {
                 for (k, p) in pts.iter().enumerate() {
                     present[k] = p.is_some();
                 }
-                let reference = self
+                let points = reference
                     .transfer
                     .reference()
                     .ok_or(TransferError::Missing(m.field()))?;
                 let filled: Vec<[f64; 2]> = pts
                     .iter()
-                    .zip(reference)
+                    .zip(points)
                     .map(|(p, r)| p.unwrap_or(*r))
                     .collect();
-                self.transfer.from_points(&filled, 1.0)?
+                reference.transfer.from_points(&filled, 1.0)?
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
                 let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {

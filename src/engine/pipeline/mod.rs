@@ -45,7 +45,7 @@ mod rig;
 mod stream;
 
 pub use input::{CheckedInput, FrameInput, MAX_EXAGGERATION, Measurement, REACH};
-pub use rig::Rig;
+pub use rig::{Rig, RigReference};
 pub use stream::{Stream, solve_clip};
 
 use crate::engine::deform::{Attachment, DeformError, DeformOptions, Frame};

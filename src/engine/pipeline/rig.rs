@@ -43,18 +43,30 @@ pub struct Rig {
     pub(super) model_cam: Vec<[f64; 3]>,
     /// Per handle: rigidity prior for the pose fit.
     pub(super) prior: Vec<f64>,
-    /// The paper's path (`f3/f2`), on the handles.
-    pub(super) transfer: Transfer,
-    pub(super) neutral: Option<Neutral>,
+    /// The mouth corners' handles.
+    pub(super) mouth: [HandleId; 2],
+    /// What the rig takes from the session's neutral reference frame.
+    pub(super) reference: RigReference,
     pub(super) projection: Projection,
     pub(super) config: RigConfig,
     /// Bounding-box diagonal of the handles' rest positions, mesh units.
     pub(super) face_size: f64,
     pub(super) anchors: usize,
+    pub(super) pool: Mutex<Vec<PoolSlot>>,
+}
+
+/// What a rig takes from a neutral reference frame: the paper's transfer (its `f3/f2` scale and
+/// reference points), the neutral's pose fit, and the frame's points in pixels. The session's own
+/// comes from its `reference_points` or `landmarks.reference`; [`Rig::rebase`] makes another from
+/// any frame (a detection track's first frame), without refactoring anything.
+#[derive(Debug, Clone)]
+pub struct RigReference {
+    /// The paper's path (`f3/f2`), on the handles.
+    pub(super) transfer: Transfer,
+    pub(super) neutral: Option<Neutral>,
     /// Per input point: its neutral image position, pixels (tracks start
     /// here).
     pub(super) reference_px: Option<Vec<Option<[f64; 2]>>>,
-    pub(super) pool: Mutex<Vec<PoolSlot>>,
     /// See [`Rig::image_extent`].
     pub(super) image_extent: Option<f64>,
 }
@@ -109,40 +121,27 @@ impl Rig {
         )?;
         let model = session.feature_rest();
         let mouth = points.mouth_handles(handles.mouth_corners)?;
-        let reference = points.reference_per_handle(handles)?;
-        let ref2: Option<Vec<[f64; 2]>> = reference.as_ref().and_then(|r| {
-            r.iter()
-                .map(|p| p.as_ref().map(|p| [p[0], p[1]]))
-                .collect::<Option<Vec<_>>>()
-        });
-        if reference.is_some() && ref2.is_none() {
-            return Err(input(
-                handles.field,
-                "every attached point needs a reference position (the neutral frame's point)",
-            ));
-        }
-        let transfer = Transfer::new(
-            ref2.as_deref(),
-            &model,
-            [mouth[0].get(), mouth[1].get()],
-            config.projection,
-            config.scale,
-        )?;
         let prior = rigidity_priors(&model, mouth, &config);
         let (lo, hi) = crate::engine::mesh::bounds(&model);
         let face_size = norm(crate::engine::geom::sub(hi, lo)).max(f64::MIN_POSITIVE);
         let projection = projection(&config)?;
         let basis = camera_basis(&config);
         let model_cam: Vec<[f64; 3]> = model.iter().map(|&p| mat_apply(&basis, p)).collect();
-        let reference_px = handles.reference.as_ref().map(|r| {
-            r.iter()
-                .map(|p| p.as_ref().filter(|p| p.len() >= 2).map(|p| [p[0], p[1]]))
-                .collect()
-        });
-        let image_extent = image_extent(&config, reference_px.as_deref());
+        let transfer = Transfer::new(
+            None,
+            &model,
+            [mouth[0].get(), mouth[1].get()],
+            config.projection,
+            config.scale,
+        )?;
         let mut rig = Rig {
-            image_extent,
-            reference_px,
+            reference: RigReference {
+                transfer,
+                neutral: None,
+                reference_px: None,
+                image_extent: image_extent(&config, None),
+            },
+            mouth,
             anchors: session.summary().anchors,
             basis,
             model_cam,
@@ -151,28 +150,81 @@ impl Rig {
             point_of_handle: points.point_of_handle,
             model,
             prior,
-            transfer,
-            neutral: None,
             projection,
             config,
             face_size,
             pool: Mutex::new(Vec::new()),
         };
-        if rig.config.head_pose == HeadPoseMode::Remove
-            && let Some(r) = &reference
-        {
-            match rig.fit_neutral(r) {
-                Ok(n) => rig.neutral = Some(n),
-                // the default mode steps back to the paper's where a pose
-                // cannot be had (fewer than 4 points); an explicit request
-                // for it is refused
-                Err(_) if !rig.config.head_pose_explicit && rig.point_of_handle.len() < 4 => {
-                    rig.config.head_pose = HeadPoseMode::Ignore;
-                }
-                Err(e) => return Err(e),
+        if let Some(r) = &handles.reference {
+            rig.reference = rig.rebase_field(r, handles.field)?;
+            // the default mode steps back to the paper's where a pose cannot be had (fewer than
+            // 4 points)
+            if rig.reference.neutral.is_none() && rig.config.head_pose == HeadPoseMode::Remove {
+                rig.config.head_pose = HeadPoseMode::Ignore;
             }
         }
         Ok(rig)
+    }
+
+    /// This rig on another neutral frame: `reference` gives, per input point, its position in that
+    /// frame (`[x, y]` or `[x, y, z]` pixels, y down; `None` for a point not seen). Cheap: the
+    /// factored system is shared, only the transfer and the neutral's pose fit are made again.
+    ///
+    /// # Errors
+    /// [`RigError`] when the frame does not fit this rig (its length, a value, too few points for
+    /// the pose fit of an explicit `head_pose: remove`).
+    pub fn rebase(&self, reference: &[Option<Vec<f64>>]) -> Result<RigReference, RigError> {
+        self.rebase_field(reference, "reference")
+    }
+
+    fn rebase_field(
+        &self,
+        reference: &[Option<Vec<f64>>],
+        field: &'static str,
+    ) -> Result<RigReference, RigError> {
+        let per_handle = reference_per_handle(&self.handle_of_point, &self.point_of_handle, reference)?;
+        let ref2: Option<Vec<[f64; 2]>> = per_handle
+            .iter()
+            .map(|p| p.as_ref().map(|p| [p[0], p[1]]))
+            .collect();
+        let Some(ref2) = ref2 else {
+            return Err(input(
+                field,
+                "every attached point needs a reference position (the neutral frame's point)",
+            ));
+        };
+        let transfer = Transfer::new(
+            Some(&ref2),
+            &self.model,
+            [self.mouth[0].get(), self.mouth[1].get()],
+            self.config.projection,
+            self.config.scale,
+        )?;
+        let neutral = if self.config.head_pose == HeadPoseMode::Remove {
+            match self.fit_neutral(&per_handle) {
+                Ok(n) => Some(n),
+                Err(_) if !self.config.head_pose_explicit && self.point_of_handle.len() < 4 => None,
+                Err(e) => return Err(e),
+            }
+        } else {
+            None
+        };
+        let reference_px: Vec<Option<[f64; 2]>> = reference
+            .iter()
+            .map(|p| p.as_ref().filter(|p| p.len() >= 2).map(|p| [p[0], p[1]]))
+            .collect();
+        let image_extent = image_extent(&self.config, Some(&reference_px));
+        Ok(RigReference {
+            transfer,
+            neutral,
+            reference_px: Some(reference_px),
+            image_extent,
+        })
+    }
+
+    /// What the rig takes from the session's own neutral frame.
+    pub fn reference(&self) -> &RigReference {
+        &self.reference
     }
 
     fn fit_neutral(&self, reference: &[Option<Vec<f64>>]) -> Result<Neutral, RigError> {
@@ -248,7 +300,7 @@ impl Rig {
     /// Per input point, its position in the neutral frame, pixels (y down),
     /// when the session has one.
     pub fn reference_px(&self) -> Option<&[Option<[f64; 2]>]> {
-        self.reference_px.as_deref()
+        self.reference.reference_px.as_deref()
     }
 
     /// The head's pose fitted to the points found (`found[k]`: point `k`'s
@@ -257,7 +309,7 @@ impl Rig {
     /// rig has no pose model (no reference, or `head_pose: ignore`) or the
     /// fit fails. Image tracks predict the points they lose from it.
     pub fn pose_prediction(&self, found: &[Option<[f64; 2]>]) -> Option<Vec<Option<[f64; 2]>>> {
-        let neutral = self.neutral.as_ref()?;
+        let neutral = self.reference.neutral.as_ref()?;
         let h = self.point_of_handle.len();
         let mut pts = vec![[0.0; 2]; h];
         let mut prior = vec![0.0; h];
@@ -292,12 +344,12 @@ impl Rig {
 
     /// The paper's transfer (scale, reference points).
     pub fn transfer(&self) -> &Transfer {
-        &self.transfer
+        &self.reference.transfer
     }
 
     /// Whether frames of absolute points get a pose fit.
     pub fn removes_head_pose(&self) -> bool {
-        self.neutral.is_some()
+        self.reference.neutral.is_some()
     }
 
     /// Bounding-box diagonal of the handles' rest positions, mesh units.
@@ -309,7 +361,7 @@ impl Rig {
     /// image's larger side, else the diagonal of the reference points'
     /// bounding box (`None` without either). Fixed at build.
     pub fn image_extent(&self) -> Option<f64> {
-        self.image_extent
+        self.reference.image_extent
     }
 
     /// The rig's settings.
@@ -370,41 +422,35 @@ impl PointMap {
         Ok([mouth(corners[0])?, mouth(corners[1])?])
     }
 
-    /// The reference frame's position of each handle's point, checked.
-    fn reference_per_handle(
-        &self,
-        handles: &HandleSpec,
-    ) -> Result<Option<Vec<Option<Vec<f64>>>>, RigError> {
-        let n_points = self.handle_of_point.len();
-        let Some(r) = &handles.reference else {
-            return Ok(None);
-        };
-        if r.len() != n_points {
+}
+
+/// The reference frame's position of each handle's point, checked.
+fn reference_per_handle(
+    handle_of_point: &[Option<HandleId>],
+    point_of_handle: &[PointId],
+    r: &[Option<Vec<f64>>],
+) -> Result<Vec<Option<Vec<f64>>>, RigError> {
+    let n_points = handle_of_point.len();
+    if r.len() != n_points {
+        return Err(input(
+            "reference",
+            format!(
+                "has {} entries but the session takes {n_points} points",
+                r.len()
+            ),
+        ));
+    }
+    for (i, p) in r.iter().enumerate() {
+        if let Some(p) = p
+            && (!(p.len() == 2 || p.len() == 3) || p.iter().any(|x| !x.is_finite()))
+        {
             return Err(input(
-                "reference",
-                format!(
-                    "has {} entries but the session takes {n_points} points",
-                    r.len()
-                ),
+                format!("reference[{i}]"),
+                "must be [x, y] or [x, y, z] with finite numbers (pixels)",
             ));
         }
-        for (i, p) in r.iter().enumerate() {
-            if let Some(p) = p
-                && (!(p.len() == 2 || p.len() == 3) || p.iter().any(|x| !x.is_finite()))
-            {
-                return Err(input(
-                    format!("reference[{i}]"),
-                    "must be [x, y] or [x, y, z] with finite numbers (pixels)",
-                ));
-            }
-        }
-        Ok(Some(
-            self.point_of_handle
-                .iter()
-                .map(|&i| r[i.get()].clone())
-                .collect(),
-        ))
     }
+    Ok(point_of_handle.iter().map(|&i| r[i.get()].clone()).collect())
 }
 
 /// The point of `a` on `mesh` at rest (`None` for an index past the mesh).

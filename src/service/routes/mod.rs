@@ -3,6 +3,7 @@
 pub(crate) mod animations;
 pub(crate) mod frames;
 pub(crate) mod health;
+pub(crate) mod landmarks;
 pub(crate) mod samples;
 pub(crate) mod sessions;
 pub(crate) mod tracks;
@@ -24,6 +25,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/readyz"),
     ("get", "/metrics"),
     ("get", "/openapi.yaml"),
+    ("post", "/v1/landmarks"),
     ("post", "/v1/sessions"),
     ("get", "/v1/sessions"),
     ("get", "/v1/sessions/{id}"),
@@ -51,6 +53,7 @@ pub fn app(state: AppState) -> Router {
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics_text))
         .route("/openapi.yaml", get(health::openapi))
+        .route("/v1/landmarks", post(landmarks::post_landmarks))
         .route(
             "/v1/sessions",
             post(sessions::create_session).get(sessions::list_sessions),

@@ -12,8 +12,9 @@ use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::frames::weights_response;
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
-use crate::service::store::{SessionEntry, Track, TrackState};
-use crate::track::{CorrectionParams, TrackSnapshot, TrackStatus, Tracker};
+use crate::face::{DetectionTrack, TrackedFace};
+use crate::service::store::{SessionEntry, Snapshot, Track, TrackMethod, TrackState};
+use crate::track::{CorrectionParams, Tracker};
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -21,8 +22,15 @@ use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
 use std::sync::Arc;
 
-pub(crate) fn track_json(id: &str, s: &TrackSnapshot) -> Value {
-    json!({"id": id, "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
+pub(crate) fn track_json(id: &str, s: &Snapshot) -> Value {
+    match s {
+        Snapshot::Lk(s) => {
+            json!({"id": id, "method": "lk", "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
+        }
+        Snapshot::Landmarks { detection: d } => {
+            json!({"id": id, "method": "landmarks", "frames": d.frames, "points": d.points, "status": d.status, "neutral": if d.neutral.is_some() { "first_frame" } else { "session" }})
+        }
+    }
 }
 
 /// A track's state as stored beside its session's definition
@@ -36,7 +44,7 @@ pub(crate) struct TrackRecord {
     /// The process that wrote it ([`super::Shared::instance`]).
     writer: String,
     /// The small state.
-    snapshot: TrackSnapshot,
+    snapshot: Snapshot,
     /// The `Idempotency-Key` of the last batch, if it had one.
     #[serde(default)]
     last_key: Option<String>,
@@ -44,7 +52,7 @@ pub(crate) struct TrackRecord {
     /// repeating the key is run again from here, so a retried batch gets
     /// the same frame numbers.
     #[serde(default)]
-    before: Option<TrackSnapshot>,
+    before: Option<Snapshot>,
 }
 
 /// Stores `s` as the state of `track` (blocking: the store's I/O), with
@@ -54,7 +62,7 @@ pub(crate) fn save(
     id: &str,
     track: &str,
     s: &TrackState,
-    last: Option<(String, TrackSnapshot)>,
+    last: Option<(String, Snapshot)>,
 ) -> Result<(), ApiError> {
     let (last_key, before) = last.unzip();
     let record = TrackRecord {
@@ -124,9 +132,6 @@ pub(crate) async fn find_track(
     if let Some(t) = e.tracks.lock().ok().and_then(|g| g.get(track).cloned()) {
         return Ok(t);
     }
-    let Some(reference) = e.reference.clone() else {
-        return Err(no_track(id, track));
-    };
     let (st, key, tk) = (state.clone(), id.to_string(), track.to_string());
     let Some(record) = blocking(move || load(&st, &key, &tk)).await? else {
         return Err(no_track(id, track));
@@ -134,7 +139,7 @@ pub(crate) async fn find_track(
     let resumed = Arc::new(Track {
         id: track.to_string(),
         state: Arc::new(tokio::sync::Mutex::new(
-            e.rig.resume_track(reference, record.snapshot)?,
+            resume(e, record.snapshot).ok_or_else(|| no_track(id, track))??,
         )),
     });
     let t = {
@@ -147,6 +152,32 @@ pub(crate) async fn find_track(
     crate::service::routes::sessions::recharge(state, e)?;
     tracing::info!(session = %id, track = %track, "track resumed from its stored state");
     Ok(t)
+}
+
+/// A track's state from its stored snapshot: `None` when this session cannot hold that kind
+/// (an LK track without the reference image).
+fn resume(e: &SessionEntry, snapshot: Snapshot) -> Option<Result<TrackState, ApiError>> {
+    Some(match snapshot {
+        Snapshot::Lk(s) => {
+            let reference = e.reference.clone()?;
+            e.rig
+                .resume_track(reference, s)
+                .map(TrackState::Lk)
+                .map_err(ApiError::from)
+        }
+        Snapshot::Landmarks { detection } => DetectionTrack::neutral_of(&e.rig, &detection)
+            .map(|n| TrackState::Landmarks(DetectionTrack::resume(detection, n)))
+            .map_err(ApiError::from),
+    })
+}
+
+/// The body of `POST .../tracks`.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct CreateTrack {
+    /// `landmarks` or `lk`; the session's default when absent.
+    #[serde(default)]
+    method: Option<TrackMethod>,
 }
 
 /// The request's `Idempotency-Key` (at most 255 visible ASCII characters).
@@ -175,16 +206,37 @@ pub(crate) fn too_many_tracks() -> ApiError {
     )
 }
 
-/// `POST /v1/sessions/{id}/tracks`
+/// The new track's state, by `method`.
+fn start(e: &SessionEntry, method: TrackMethod) -> Result<TrackState, ApiError> {
+    match method {
+        TrackMethod::Lk => {
+            let Some(reference) = e.reference.clone() else {
+                return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames with lk").at("reference_image"));
+            };
+            Ok(TrackState::Lk(e.rig.start_track(reference)?))
+        }
+        TrackMethod::Landmarks => {
+            let Some(map) = &e.face_points else {
+                return Err(ApiError::invalid("method landmarks needs a session whose points the face models give: 16 features, or the mediapipe landmark scheme; use method lk").at("method"));
+            };
+            Ok(TrackState::Landmarks(DetectionTrack::new(map)))
+        }
+    }
+}
+
+/// `POST /v1/sessions/{id}/tracks`: an optional JSON body `{"method": "landmarks" | "lk"}`.
 pub async fn create_track(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    body: Bytes,
 ) -> Result<Response, ApiError> {
-    let e = crate::service::routes::sessions::session(&state, &id).await?;
-    let Some(reference) = e.reference.clone() else {
-        return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames").at("reference_image"));
+    let req: CreateTrack = if body.iter().all(u8::is_ascii_whitespace) {
+        CreateTrack::default()
+    } else {
+        crate::service::error::parse_json("the track body", &body)?
     };
-    let first = e.rig.start_track(reference)?;
+    let e = crate::service::routes::sessions::session(&state, &id).await?;
+    let first = start(&e, req.method.unwrap_or(e.default_method))?;
     let track = Arc::new(Track {
         id: new_id(),
         state: Arc::new(tokio::sync::Mutex::new(first)),
@@ -263,8 +315,12 @@ pub(crate) struct TrackedFrame {
     index: usize,
     frame: RigFrame,
     points: Vec<[f64; 2]>,
-    status: Vec<TrackStatus>,
-    confidence: Vec<f64>,
+    /// Per point: `TrackStatus` (lk) or `DetectionStatus` (landmarks), as JSON.
+    status: Value,
+    /// Per point (lk only).
+    confidence: Option<Vec<f64>>,
+    /// The face found (landmarks tracks only; `Some(None)`: none on this frame).
+    face: Option<Option<TrackedFace>>,
 }
 
 pub(crate) fn process(
@@ -276,21 +332,46 @@ pub(crate) fn process(
     crate::engine::cancel::check()
         .map_err(|c| ApiError::from(crate::engine::deform::DeformError::from(c)))?;
     let field = format!("frames[{index}]");
-    let img = decode_image(bytes, &field)?;
-    let frame = e.rig.track_frame(
-        &Tracker::default(),
-        Some(&CorrectionParams::default()),
-        s,
-        img,
-        &field,
-    )?;
-    Ok(TrackedFrame {
-        index: s.frames,
-        frame,
-        points: s.points.clone(),
-        status: s.status.clone(),
-        confidence: s.confidence.clone(),
-    })
+    match s {
+        TrackState::Lk(s) => {
+            let img = decode_image(bytes, &field)?;
+            let frame = e.rig.track_frame(
+                &Tracker::default(),
+                Some(&CorrectionParams::default()),
+                s,
+                img,
+                &field,
+            )?;
+            Ok(TrackedFrame {
+                index: s.frames,
+                frame,
+                points: s.points.clone(),
+                status: json!(s.status),
+                confidence: Some(s.confidence.clone()),
+                face: None,
+            })
+        }
+        TrackState::Landmarks(s) => {
+            let img = crate::service::http::decode_rgb_image(bytes, &field)?;
+            let map = e
+                .face_points
+                .as_ref()
+                .ok_or_else(|| ApiError::internal("a detection track on a session without face points"))?;
+            let models = crate::service::http::face_models()?;
+            let out = s.frame(&e.rig, map, models, &img).map_err(|err| match err {
+                crate::face::track::DetectionError::Rig(r) => ApiError::from(r),
+                crate::face::track::DetectionError::Network(n) => ApiError::internal(n),
+            })?;
+            Ok(TrackedFrame {
+                index: s.snapshot.frames,
+                frame: out.frame,
+                points: s.snapshot.points.clone(),
+                status: json!(s.snapshot.status),
+                confidence: None,
+                face: Some(out.face),
+            })
+        }
+    }
 }
 
 /// Runs `images` through track `track` in order (blocking): first brings
@@ -315,13 +396,13 @@ pub(crate) fn advance(
         let record = load(st, id, track)?.ok_or_else(|| no_track(id, track))?;
         let from = match (record.before, record.last_key) {
             (Some(before), Some(last)) if key == Some(last.as_str()) => Some(before),
-            _ if record.writer != st.instance || record.snapshot.frames != s.frames => {
+            _ if record.writer != st.instance || record.snapshot.frames() != s.frames() => {
                 Some(record.snapshot)
             }
             _ => None,
         };
-        if let (Some(snapshot), Some(reference)) = (from, e.reference.clone()) {
-            *s = e.rig.resume_track(reference, snapshot)?;
+        if let Some(resumed) = from.and_then(|snapshot| resume(e, snapshot)) {
+            *s = resumed?;
         }
     }
     let before = s.snapshot();
@@ -352,8 +433,23 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
     let mut out = frame_fields(&t.frame, e.weights(&t.frame).as_ref(), mode);
     out.insert("frame".into(), json!(t.index));
     out.insert("points".into(), json!(t.points));
-    out.insert("status".into(), json!(t.status));
-    out.insert("confidence".into(), json!(t.confidence));
+    out.insert("status".into(), t.status.clone());
+    if let Some(c) = &t.confidence {
+        out.insert("confidence".into(), json!(c));
+    }
+    if let Some(face) = &t.face {
+        if let Some(Value::Object(stats)) = out.get_mut("stats") {
+            stats.insert("face".into(), json!(face.is_some()));
+        }
+        out.insert(
+            "face".into(),
+            face.as_ref().map_or(Value::Null, |f| json!({"score": f.score, "box": f.bbox, "detected": f.detected})),
+        );
+        out.insert(
+            "landmarks".into(),
+            face.as_ref().map_or(Value::Null, |f| json!(f.landmarks.points)),
+        );
+    }
     Value::Object(out)
 }
 

@@ -1,0 +1,63 @@
+//! `/v1/landmarks`: faces and their 468 landmarks on one image (static mode), no session needed.
+
+use crate::face::Face;
+use crate::service::AppState;
+use crate::service::error::ApiError;
+use crate::service::http::{body_error, content_type, decode_rgb_image, face_models};
+use crate::service::routes::samples::{QueryResult, query};
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Request, State};
+use axum::response::{IntoResponse, Response};
+use serde_json::{Value, json};
+
+/// Faces one request may ask for.
+pub(crate) const MAX_FACES: usize = 16;
+
+/// Options of `POST /v1/landmarks` (query string).
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LandmarksQuery {
+    /// Faces to return at most, best first (1 to 16; default 1).
+    pub max_faces: Option<usize>,
+}
+
+/// A face as the API gives it: MediaPipe's pixel convention (x, y pixels with y down;
+/// z = z_norm × width, negative toward the camera).
+pub(crate) fn face_json(f: &Face) -> Value {
+    json!({"score": f.score, "box": f.bbox, "presence": f.landmarks.presence, "landmarks": f.landmarks.points})
+}
+
+/// `POST /v1/landmarks`: one `image/png` or `image/jpeg` body.
+pub async fn post_landmarks(
+    State(state): State<AppState>,
+    q: QueryResult<LandmarksQuery>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let max_faces = query(q)?.max_faces.unwrap_or(1);
+    if !(1..=MAX_FACES).contains(&max_faces) {
+        return Err(ApiError::invalid(format!(
+            "max_faces = {max_faces} must be between 1 and {MAX_FACES}"
+        ))
+        .at("max_faces"));
+    }
+    let ct = content_type(req.headers());
+    if ct != "image/png" && ct != "image/jpeg" {
+        return Err(ApiError::unsupported_media(format!(
+            "Content-Type '{ct}' is not accepted here; send one image/png or image/jpeg body"
+        )));
+    }
+    let bytes = Bytes::from_request(req, &state)
+        .await
+        .map_err(body_error)?;
+    state
+        .run_job(move || -> Result<Response, ApiError> {
+            let img = decode_rgb_image(&bytes, "body")?;
+            let faces = face_models()?
+                .faces(&img, max_faces)
+                .map_err(ApiError::internal)?;
+            let faces: Vec<Value> = faces.iter().map(face_json).collect();
+            Ok(axum::Json(json!({"width": img.width(), "height": img.height(), "faces": faces}))
+                .into_response())
+        })
+        .await?
+}

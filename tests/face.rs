@@ -1,0 +1,312 @@
+//! Face detection and landmarks: the models against Google's MediaPipe on a real photo (committed
+//! with its reference, made by `tools/reference/mediapipe_reference.py`), `/v1/landmarks`, bad
+//! images, and detection tracks through the real server.
+
+mod common;
+
+use common::{small, start};
+use image::{ImageEncoder, Rgb, RgbImage};
+use serde_json::{Value, json};
+use visage::face::FaceModels;
+
+const ASTRONAUT: &[u8] = include_bytes!("data/face/astronaut.png");
+const SHUTTLE: &[u8] = include_bytes!("data/face/shuttle.png");
+const CMYK: &[u8] = include_bytes!("data/face/cmyk.jpg");
+const REFERENCE: &str = include_str!("data/face/astronaut.mediapipe.json");
+
+/// The ICT face's 16 feature vertices (brows, eyes, nose, mouth corners, lips).
+const ICT_FEATURES: [u32; 16] = [
+    268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518,
+];
+
+fn reference() -> Value {
+    serde_json::from_str(REFERENCE).unwrap()
+}
+
+fn mean_distance(ours: &[[f32; 3]], theirs: &Value) -> (f64, f64) {
+    let theirs = theirs.as_array().unwrap();
+    assert_eq!(ours.len(), theirs.len());
+    let mut sum = 0.0;
+    let mut max: f64 = 0.0;
+    for (p, q) in ours.iter().zip(theirs) {
+        let (x, y) = (q[0].as_f64().unwrap(), q[1].as_f64().unwrap());
+        let d = ((f64::from(p[0]) - x).powi(2) + (f64::from(p[1]) - y).powi(2)).sqrt();
+        sum += d;
+        max = max.max(d);
+    }
+    (sum / ours.len() as f64, max)
+}
+
+fn decode(bytes: &[u8]) -> RgbImage {
+    image::load_from_memory(bytes).unwrap().to_rgb8()
+}
+
+fn png(img: &image::DynamicImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
+    out
+}
+
+/// The photo with everything below the nose stretched down by 15 %: the mouth and chin move.
+fn stretched_jaw() -> Vec<u8> {
+    let img = decode(ASTRONAUT);
+    let out = RgbImage::from_fn(img.width(), img.height(), |x, y| {
+        let cut = 135.0;
+        let sy = if (y as f32) < cut { y as f32 } else { cut + (y as f32 - cut) / 1.15 };
+        *img.get_pixel(x, sy.round().min(img.height() as f32 - 1.0) as u32)
+    });
+    png(&image::DynamicImage::ImageRgb8(out))
+}
+
+#[test]
+fn the_models_match_mediapipe_on_a_real_photo() {
+    let models = FaceModels::load().unwrap();
+    let img = decode(ASTRONAUT);
+    let r = reference();
+    let faces = models.faces(&img, 1).unwrap();
+    assert_eq!(faces.len(), 1);
+    let (mean, max) = mean_distance(&faces[0].landmarks.points, &r["faces"][0]);
+    assert!(mean < 0.5, "landmarks {mean} px mean from MediaPipe's");
+    assert!(max < 2.0, "landmarks {max} px max from MediaPipe's");
+    let b = &r["detections"][0]["box"];
+    for k in 0..4 {
+        let d = (f64::from(faces[0].bbox[k]) - b[k].as_f64().unwrap()).abs();
+        assert!(d < 0.5, "box[{k}] {d} px from MediaPipe's");
+    }
+    // z follows x's scale: the nose tip is toward the camera
+    assert!(faces[0].landmarks.points[1][2] < faces[0].landmarks.points[234][2]);
+}
+
+#[test]
+fn an_image_without_a_face_has_none() {
+    let models = FaceModels::load().unwrap();
+    assert!(models.faces(&decode(SHUTTLE), 4).unwrap().is_empty());
+    let grey = RgbImage::from_pixel(64, 64, Rgb([128, 128, 128]));
+    assert!(models.faces(&grey, 1).unwrap().is_empty());
+}
+
+#[test]
+fn video_mode_follows_the_face_and_detects_again_after_it_is_lost() {
+    let models = FaceModels::load().unwrap();
+    let face = decode(ASTRONAUT);
+    let empty = decode(SHUTTLE);
+    let mut state = visage::face::VideoState::default();
+    let first = state.step(&models, &face).unwrap().unwrap();
+    assert!(first.detected);
+    let second = state.step(&models, &face).unwrap().unwrap();
+    assert!(!second.detected, "the second frame's region comes from the first's landmarks");
+    let (mean, _) = mean_distance(&second.landmarks.points, &reference()["faces"][0]);
+    assert!(mean < 1.0, "tracked landmarks {mean} px from the static ones");
+    assert!(state.step(&models, &empty).unwrap().is_none());
+    // the state survives serialisation (another replica continues the track)
+    let stored = serde_json::to_string(&state).unwrap();
+    let mut state: visage::face::VideoState = serde_json::from_str(&stored).unwrap();
+    let again = state.step(&models, &face).unwrap().unwrap();
+    assert!(again.detected);
+}
+
+async fn post_image(s: &common::Server, path: &str, ct: &str, body: Vec<u8>) -> reqwest::Response {
+    s.client
+        .post(s.url(path))
+        .header("content-type", ct)
+        .body(body)
+        .send()
+        .await
+        .unwrap()
+}
+
+async fn problem(r: reqwest::Response, status: u16) -> Value {
+    assert_eq!(r.status().as_u16(), status);
+    assert_eq!(
+        r.headers()["content-type"].to_str().unwrap(),
+        "application/problem+json"
+    );
+    r.json().await.unwrap()
+}
+
+#[tokio::test]
+async fn landmarks_of_a_photo_over_http() {
+    let s = start(small()).await;
+    let r = post_image(&s, "/v1/landmarks", "image/png", ASTRONAUT.to_vec()).await;
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!((v["width"].as_u64(), v["height"].as_u64()), (Some(320), Some(240)));
+    let faces = v["faces"].as_array().unwrap();
+    assert_eq!(faces.len(), 1);
+    let ours: Vec<[f32; 3]> = serde_json::from_value(faces[0]["landmarks"].clone()).unwrap();
+    assert_eq!(ours.len(), 468);
+    let (mean, _) = mean_distance(&ours, &reference()["faces"][0]);
+    assert!(mean < 0.5, "{mean}");
+    assert!(faces[0]["score"].as_f64().unwrap() > 0.9);
+
+    let r = post_image(&s, "/v1/landmarks?max_faces=3", "image/png", SHUTTLE.to_vec()).await;
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["faces"], json!([]));
+}
+
+#[tokio::test]
+async fn bad_images_get_a_problem_and_odd_ones_are_read() {
+    let s = start(small()).await;
+    let tiny = png(&image::DynamicImage::ImageRgb8(RgbImage::new(1, 1)));
+    let p = problem(post_image(&s, "/v1/landmarks", "image/png", tiny).await, 422).await;
+    assert_eq!(p["pointer"], "body");
+    // a header declaring 20000×20000 pixels is refused before any pixel is decoded
+    let mut huge = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut huge)
+        .write_image(&[0u8; 3], 1, 1, image::ExtendedColorType::Rgb8)
+        .unwrap();
+    huge[16..20].copy_from_slice(&20000u32.to_be_bytes());
+    huge[20..24].copy_from_slice(&20000u32.to_be_bytes());
+    let crc = crc32fast::hash(&huge[12..29]);
+    huge[29..33].copy_from_slice(&crc.to_be_bytes());
+    problem(post_image(&s, "/v1/landmarks", "image/png", huge).await, 413).await;
+    let truncated = ASTRONAUT[..ASTRONAUT.len() / 2].to_vec();
+    problem(post_image(&s, "/v1/landmarks", "image/png", truncated).await, 400).await;
+    problem(post_image(&s, "/v1/landmarks", "text/plain", b"hi".to_vec()).await, 415).await;
+    problem(post_image(&s, "/v1/landmarks?max_faces=0", "image/png", ASTRONAUT.to_vec()).await, 422)
+        .await;
+    problem(post_image(&s, "/v1/landmarks?faces=2", "image/png", ASTRONAUT.to_vec()).await, 400)
+        .await;
+    // grey, 16-bit and CMYK images are real photos too: read, converted to 8-bit RGB
+    let photo = image::load_from_memory(ASTRONAUT).unwrap();
+    let grey = png(&image::DynamicImage::ImageLuma8(photo.to_luma8()));
+    let deep = png(&image::DynamicImage::ImageRgb16(photo.to_rgb16()));
+    for (what, ct, body, faces) in [
+        ("grey", "image/png", grey, 1),
+        ("16-bit", "image/png", deep, 1),
+        ("CMYK, 80×60", "image/jpeg", CMYK.to_vec(), 1),
+    ] {
+        let r = post_image(&s, "/v1/landmarks", ct, body).await;
+        assert_eq!(r.status(), 200, "{what}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["faces"].as_array().unwrap().len(), faces, "{what}");
+    }
+    // and the service is unharmed
+    let r = post_image(&s, "/v1/landmarks", "image/png", ASTRONAUT.to_vec()).await;
+    assert_eq!(r.status(), 200);
+}
+
+async fn track_frame(s: &common::Server, id: &str, track: &str, body: Vec<u8>) -> Value {
+    let r = post_image(
+        s,
+        &format!("/v1/sessions/{id}/tracks/{track}/frames"),
+        "image/png",
+        body,
+    )
+    .await;
+    assert_eq!(r.status(), 200);
+    r.json().await.unwrap()
+}
+
+fn rms_from(a: &Value, b: &Value) -> f64 {
+    let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
+    let s: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).powi(2))
+        .sum();
+    (s / a.len() as f64).sqrt()
+}
+
+/// The session's neutral mesh, from a frame of zero displacements.
+async fn rest(s: &common::Server, id: &str) -> Value {
+    let r = s
+        .frame(id, "application/json", json!({"displacements_3d": vec![[0.0; 3]; 16]}))
+        .await;
+    assert_eq!(r.status(), 200);
+    r.json().await.unwrap()
+}
+
+#[tokio::test]
+async fn a_detection_track_needs_no_points_placed_by_hand() {
+    let s = start(small()).await;
+    // the ICT face with its 16 features and nothing else: the track's first frame is the neutral
+    let (st, v) = s
+        .create(json!({"sample": "face", "features": ICT_FEATURES, "mouth_corners": [12, 13]}))
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let rest = rest(&s, &id).await;
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let t: Value = r.json().await.unwrap();
+    assert_eq!(t["method"], "landmarks");
+    let track = t["id"].as_str().unwrap().to_string();
+
+    let first = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
+    assert_eq!(first["stats"]["face"], true);
+    assert_eq!(first["status"].as_array().unwrap().len(), 16);
+    assert!(first["status"].as_array().unwrap().iter().all(|x| x == "detected"));
+    assert_eq!(first["landmarks"].as_array().unwrap().len(), 468);
+    let b = &reference()["detections"][0]["box"];
+    assert!((first["face"]["box"][0].as_f64().unwrap() - b[0].as_f64().unwrap()).abs() < 15.0);
+    // the neutral frame gives the neutral mesh
+    let moved = rms_from(&first["positions"], &rest["positions"]);
+    assert!(moved < 1e-3, "the neutral frame moved the mesh by {moved}");
+
+    let open = track_frame(&s, &id, &track, stretched_jaw()).await;
+    let moved = rms_from(&open["positions"], &rest["positions"]);
+    assert!(moved > 1e-3, "a stretched jaw did not move the mesh ({moved})");
+
+    // no face: 200, face false, the previous frame's mesh, the frame counted
+    let none = track_frame(&s, &id, &track, SHUTTLE.to_vec()).await;
+    assert_eq!(none["stats"]["face"], false);
+    assert_eq!(none["face"], Value::Null);
+    assert_eq!(none["frame"], 3);
+    assert_eq!(none["positions"], open["positions"]);
+    assert!(none["status"].as_array().unwrap().iter().all(|x| x == "missing"));
+
+    // and the face is found again
+    let back = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
+    assert_eq!(back["stats"]["face"], true);
+    assert_eq!(back["face"]["detected"], true);
+    let moved = rms_from(&back["positions"], &rest["positions"]);
+    assert!(moved < 1e-3, "back at the neutral face the mesh is {moved} from rest");
+}
+
+#[tokio::test]
+async fn the_reference_image_gives_the_neutral_and_lk_stays_available() {
+    let s = start(small()).await;
+    use base64::Engine as _;
+    let b64 = base64::engine::general_purpose::STANDARD.encode(ASTRONAUT);
+    let (st, v) = s
+        .create(json!({"sample": "face", "features": ICT_FEATURES, "mouth_corners": [12, 13], "reference_image": b64}))
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let mk = |body: Option<Value>| {
+        let mut req = s.client.post(s.url(&format!("/v1/sessions/{id}/tracks")));
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        req.send()
+    };
+    let t: Value = mk(None).await.unwrap().json().await.unwrap();
+    assert_eq!(t["method"], "landmarks");
+    assert_eq!(t["neutral"], "session");
+    let lk: Value = mk(Some(json!({"method": "lk"}))).await.unwrap().json().await.unwrap();
+    assert_eq!(lk["method"], "lk");
+    let r = mk(Some(json!({"method": "sift"}))).await.unwrap();
+    problem(r, 422).await;
+    // the reference frame itself gives (nearly) the neutral mesh on both
+    let rest = rest(&s, &id).await;
+    for t in [&t, &lk] {
+        let f = track_frame(&s, &id, t["id"].as_str().unwrap(), ASTRONAUT.to_vec()).await;
+        let moved = rms_from(&f["positions"], &rest["positions"]);
+        assert!(moved < 1e-2, "{}: {moved}", t["method"]);
+    }
+    // a reference image without a face is refused at creation, naming the field
+    let b64 = base64::engine::general_purpose::STANDARD.encode(SHUTTLE);
+    let (st, p) = s
+        .create(json!({"sample": "face", "features": ICT_FEATURES, "mouth_corners": [12, 13], "reference_image": b64}))
+        .await;
+    assert_eq!(st, 422);
+    assert_eq!(p["pointer"], "reference_image");
+}
