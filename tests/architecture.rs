@@ -49,7 +49,9 @@ fn the_module_map_matches_the_tree() {
         "docs/architecture.md names files that are gone: {stale:?}"
     );
     // every folder is a layer the map's list names
-    for dir in ["engine", "track", "face", "output", "samples", "service", "tools"] {
+    for dir in [
+        "engine", "track", "face", "output", "samples", "service", "tools",
+    ] {
         assert!(
             map.contains(&format!("**`{dir}/`**")),
             "the layer list does not name {dir}/"
@@ -123,7 +125,11 @@ fn no_module_imports_one_that_imports_it_back() {
     let mut edges: std::collections::BTreeMap<Vec<String>, BTreeSet<Vec<String>>> =
         Default::default();
     for (rel, f) in source_files() {
-        if rel.starts_with("src/tools/") || rel == "src/main.rs" || rel == "src/lib.rs" {
+        if rel.starts_with("src/tools/")
+            || rel == "src/main.rs"
+            || rel == "src/lib.rs"
+            || !rel.ends_with(".rs")
+        {
             continue;
         }
         let me = module_of(&rel);

@@ -53,7 +53,11 @@ fn stretched_jaw() -> Vec<u8> {
     let img = decode(ASTRONAUT);
     let out = RgbImage::from_fn(img.width(), img.height(), |x, y| {
         let cut = 135.0;
-        let sy = if (y as f32) < cut { y as f32 } else { cut + (y as f32 - cut) / 1.15 };
+        let sy = if (y as f32) < cut {
+            y as f32
+        } else {
+            cut + (y as f32 - cut) / 1.15
+        };
         *img.get_pixel(x, sy.round().min(img.height() as f32 - 1.0) as u32)
     });
     png(&image::DynamicImage::ImageRgb8(out))
@@ -95,9 +99,15 @@ fn video_mode_follows_the_face_and_detects_again_after_it_is_lost() {
     let first = state.step(&models, &face).unwrap().unwrap();
     assert!(first.detected);
     let second = state.step(&models, &face).unwrap().unwrap();
-    assert!(!second.detected, "the second frame's region comes from the first's landmarks");
+    assert!(
+        !second.detected,
+        "the second frame's region comes from the first's landmarks"
+    );
     let (mean, _) = mean_distance(&second.landmarks.points, &reference()["faces"][0]);
-    assert!(mean < 1.0, "tracked landmarks {mean} px from the static ones");
+    assert!(
+        mean < 1.0,
+        "tracked landmarks {mean} px from the static ones"
+    );
     assert!(state.step(&models, &empty).unwrap().is_none());
     // the state survives serialisation (another replica continues the track)
     let stored = serde_json::to_string(&state).unwrap();
@@ -131,7 +141,10 @@ async fn landmarks_of_a_photo_over_http() {
     let r = post_image(&s, "/v1/landmarks", "image/png", ASTRONAUT.to_vec()).await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
-    assert_eq!((v["width"].as_u64(), v["height"].as_u64()), (Some(320), Some(240)));
+    assert_eq!(
+        (v["width"].as_u64(), v["height"].as_u64()),
+        (Some(320), Some(240))
+    );
     let faces = v["faces"].as_array().unwrap();
     assert_eq!(faces.len(), 1);
     let ours: Vec<[f32; 3]> = serde_json::from_value(faces[0]["landmarks"].clone()).unwrap();
@@ -140,7 +153,13 @@ async fn landmarks_of_a_photo_over_http() {
     assert!(mean < 0.5, "{mean}");
     assert!(faces[0]["score"].as_f64().unwrap() > 0.9);
 
-    let r = post_image(&s, "/v1/landmarks?max_faces=3", "image/png", SHUTTLE.to_vec()).await;
+    let r = post_image(
+        &s,
+        "/v1/landmarks?max_faces=3",
+        "image/png",
+        SHUTTLE.to_vec(),
+    )
+    .await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["faces"], json!([]));
@@ -150,7 +169,11 @@ async fn landmarks_of_a_photo_over_http() {
 async fn bad_images_get_a_problem_and_odd_ones_are_read() {
     let s = start(small()).await;
     let tiny = png(&image::DynamicImage::ImageRgb8(RgbImage::new(1, 1)));
-    let p = problem(post_image(&s, "/v1/landmarks", "image/png", tiny).await, 422).await;
+    let p = problem(
+        post_image(&s, "/v1/landmarks", "image/png", tiny).await,
+        422,
+    )
+    .await;
     assert_eq!(p["pointer"], "body");
     // a header declaring 20000×20000 pixels is refused before any pixel is decoded
     let mut huge = Vec::new();
@@ -161,14 +184,38 @@ async fn bad_images_get_a_problem_and_odd_ones_are_read() {
     huge[20..24].copy_from_slice(&20000u32.to_be_bytes());
     let crc = crc32fast::hash(&huge[12..29]);
     huge[29..33].copy_from_slice(&crc.to_be_bytes());
-    problem(post_image(&s, "/v1/landmarks", "image/png", huge).await, 413).await;
+    problem(
+        post_image(&s, "/v1/landmarks", "image/png", huge).await,
+        413,
+    )
+    .await;
     let truncated = ASTRONAUT[..ASTRONAUT.len() / 2].to_vec();
-    problem(post_image(&s, "/v1/landmarks", "image/png", truncated).await, 400).await;
-    problem(post_image(&s, "/v1/landmarks", "text/plain", b"hi".to_vec()).await, 415).await;
-    problem(post_image(&s, "/v1/landmarks?max_faces=0", "image/png", ASTRONAUT.to_vec()).await, 422)
-        .await;
-    problem(post_image(&s, "/v1/landmarks?faces=2", "image/png", ASTRONAUT.to_vec()).await, 400)
-        .await;
+    problem(
+        post_image(&s, "/v1/landmarks", "image/png", truncated).await,
+        400,
+    )
+    .await;
+    problem(
+        post_image(&s, "/v1/landmarks", "text/plain", b"hi".to_vec()).await,
+        415,
+    )
+    .await;
+    problem(
+        post_image(
+            &s,
+            "/v1/landmarks?max_faces=0",
+            "image/png",
+            ASTRONAUT.to_vec(),
+        )
+        .await,
+        422,
+    )
+    .await;
+    problem(
+        post_image(&s, "/v1/landmarks?faces=2", "image/png", ASTRONAUT.to_vec()).await,
+        400,
+    )
+    .await;
     // grey, 16-bit and CMYK images are real photos too: read, converted to 8-bit RGB
     let photo = image::load_from_memory(ASTRONAUT).unwrap();
     let grey = png(&image::DynamicImage::ImageLuma8(photo.to_luma8()));
@@ -213,7 +260,11 @@ fn rms_from(a: &Value, b: &Value) -> f64 {
 /// The session's neutral mesh, from a frame of zero displacements.
 async fn rest(s: &common::Server, id: &str) -> Value {
     let r = s
-        .frame(id, "application/json", json!({"displacements_3d": vec![[0.0; 3]; 16]}))
+        .frame(
+            id,
+            "application/json",
+            json!({"displacements_3d": vec![[0.0; 3]; 16]}),
+        )
         .await;
     assert_eq!(r.status(), 200);
     r.json().await.unwrap()
@@ -243,7 +294,13 @@ async fn a_detection_track_needs_no_points_placed_by_hand() {
     let first = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
     assert_eq!(first["stats"]["face"], true);
     assert_eq!(first["status"].as_array().unwrap().len(), 16);
-    assert!(first["status"].as_array().unwrap().iter().all(|x| x == "detected"));
+    assert!(
+        first["status"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|x| x == "detected")
+    );
     assert_eq!(first["landmarks"].as_array().unwrap().len(), 468);
     let b = &reference()["detections"][0]["box"];
     assert!((first["face"]["box"][0].as_f64().unwrap() - b[0].as_f64().unwrap()).abs() < 15.0);
@@ -253,7 +310,10 @@ async fn a_detection_track_needs_no_points_placed_by_hand() {
 
     let open = track_frame(&s, &id, &track, stretched_jaw()).await;
     let moved = rms_from(&open["positions"], &rest["positions"]);
-    assert!(moved > 1e-3, "a stretched jaw did not move the mesh ({moved})");
+    assert!(
+        moved > 1e-3,
+        "a stretched jaw did not move the mesh ({moved})"
+    );
 
     // no face: 200, face false, the previous frame's mesh, the frame counted
     let none = track_frame(&s, &id, &track, SHUTTLE.to_vec()).await;
@@ -261,14 +321,23 @@ async fn a_detection_track_needs_no_points_placed_by_hand() {
     assert_eq!(none["face"], Value::Null);
     assert_eq!(none["frame"], 3);
     assert_eq!(none["positions"], open["positions"]);
-    assert!(none["status"].as_array().unwrap().iter().all(|x| x == "missing"));
+    assert!(
+        none["status"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|x| x == "missing")
+    );
 
     // and the face is found again
     let back = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
     assert_eq!(back["stats"]["face"], true);
     assert_eq!(back["face"]["detected"], true);
     let moved = rms_from(&back["positions"], &rest["positions"]);
-    assert!(moved < 1e-3, "back at the neutral face the mesh is {moved} from rest");
+    assert!(
+        moved < 1e-3,
+        "back at the neutral face the mesh is {moved} from rest"
+    );
 }
 
 #[tokio::test]
@@ -291,7 +360,12 @@ async fn the_reference_image_gives_the_neutral_and_lk_stays_available() {
     let t: Value = mk(None).await.unwrap().json().await.unwrap();
     assert_eq!(t["method"], "landmarks");
     assert_eq!(t["neutral"], "session");
-    let lk: Value = mk(Some(json!({"method": "lk"}))).await.unwrap().json().await.unwrap();
+    let lk: Value = mk(Some(json!({"method": "lk"})))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(lk["method"], "lk");
     let r = mk(Some(json!({"method": "sift"}))).await.unwrap();
     problem(r, 422).await;

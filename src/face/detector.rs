@@ -80,7 +80,11 @@ impl Detector {
     ///
     /// # Errors
     /// [`NetworkError`] when inference fails.
-    pub fn detect(&self, image: &RgbImage, max_faces: usize) -> Result<Vec<Detection>, NetworkError> {
+    pub fn detect(
+        &self,
+        image: &RgbImage,
+        max_faces: usize,
+    ) -> Result<Vec<Detection>, NetworkError> {
         let roi = Roi::letterbox(image.width(), image.height());
         let input = crop(image, &roi, DETECTOR_SIZE, (-1.0, 1.0), Border::Zero);
         let outputs = self.network.run(input)?;

@@ -58,7 +58,8 @@ impl Network {
     /// # Errors
     /// [`NetworkError`] when the bytes are not a model or it uses an unsupported operator.
     pub fn from_tflite(bytes: &[u8]) -> Result<Network, NetworkError> {
-        let model = tflite::root_as_model(bytes).map_err(|e| NetworkError::Format(e.to_string()))?;
+        let model =
+            tflite::root_as_model(bytes).map_err(|e| NetworkError::Format(e.to_string()))?;
         let (typed, input_shape) = Loader::new(model)?.load()?;
         let plan = typed
             .into_optimized()
@@ -80,7 +81,10 @@ impl Network {
     /// [`NetworkError::Tract`] when the input has the wrong length or inference fails.
     pub fn run(&self, input: Vec<f32>) -> Result<Vec<Vec<f32>>, NetworkError> {
         let tensor = Tensor::from_shape(&self.input_shape, &input).map_err(tract_err)?;
-        let outputs = self.plan.run(tvec!(tensor.into_tvalue())).map_err(tract_err)?;
+        let outputs = self
+            .plan
+            .run(tvec!(tensor.into_tvalue()))
+            .map_err(tract_err)?;
         outputs
             .iter()
             .map(|t| {
@@ -168,14 +172,20 @@ impl<'m> Loader<'m> {
                 .iter()
                 .nth(flat.opcode_index() as usize)
                 .ok_or_else(|| NetworkError::Format(format!("operator {k}: bad opcode index")))?;
-            let builtin = code
-                .builtin_code()
-                .max(tflite::BuiltinOperator(i32::from(code.deprecated_builtin_code())));
+            let builtin = code.builtin_code().max(tflite::BuiltinOperator(i32::from(
+                code.deprecated_builtin_code(),
+            )));
             let op = Op {
                 name: builtin.variant_name().unwrap_or("CUSTOM").to_string(),
                 flat,
-                inputs: flat.inputs().map(|v| v.iter().collect()).unwrap_or_default(),
-                outputs: flat.outputs().map(|v| v.iter().collect()).unwrap_or_default(),
+                inputs: flat
+                    .inputs()
+                    .map(|v| v.iter().collect())
+                    .unwrap_or_default(),
+                outputs: flat
+                    .outputs()
+                    .map(|v| v.iter().collect())
+                    .unwrap_or_default(),
             };
             let wires = self.translate(builtin, &op)?;
             if wires.len() != op.outputs.len() {
@@ -185,18 +195,17 @@ impl<'m> Loader<'m> {
                 self.wires.insert(*t, w);
             }
         }
-        let outputs = self
-            .graph
-            .outputs()
-            .ok_or_else(|| NetworkError::Format("no outputs".into()))?
-            .iter()
-            .map(|t| {
-                self.wires
-                    .get(&t)
-                    .copied()
-                    .ok_or_else(|| NetworkError::Format(format!("output tensor {t} is never made")))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let outputs =
+            self.graph
+                .outputs()
+                .ok_or_else(|| NetworkError::Format("no outputs".into()))?
+                .iter()
+                .map(|t| {
+                    self.wires.get(&t).copied().ok_or_else(|| {
+                        NetworkError::Format(format!("output tensor {t} is never made"))
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
         self.target
             .select_output_outlets(&outputs)
             .map_err(tract_err)?;
@@ -239,7 +248,11 @@ impl<'m> Loader<'m> {
         if b == 0 || b >= buffers.len() {
             return Ok(None);
         }
-        Ok(buffers.get(b).data().map(|d| d.bytes()).filter(|d| !d.is_empty()))
+        Ok(buffers
+            .get(b)
+            .data()
+            .map(|d| d.bytes())
+            .filter(|d| !d.is_empty()))
     }
 
     /// A constant tensor as f32 (from f32 or f16 data) or i32.
@@ -250,7 +263,8 @@ impl<'m> Loader<'m> {
         let shape = self.shape(id)?;
         let len: usize = shape.iter().product();
         let kind = self.tensor(id)?.type_();
-        let bad = || NetworkError::Format(format!("tensor {id}: {} bytes for {shape:?}", bytes.len()));
+        let bad =
+            || NetworkError::Format(format!("tensor {id}: {} bytes for {shape:?}", bytes.len()));
         let tensor = match kind {
             tflite::TensorType::FLOAT32 => {
                 let v = words::<4>(bytes, len).ok_or_else(bad)?;
@@ -285,9 +299,9 @@ impl<'m> Loader<'m> {
         if let Some(w) = self.wires.get(&id) {
             return Ok(*w);
         }
-        let konst = self
-            .constant(id)?
-            .ok_or_else(|| NetworkError::Format(format!("tensor {id} is used before it is made")))?;
+        let konst = self.constant(id)?.ok_or_else(|| {
+            NetworkError::Format(format!("tensor {id} is used before it is made"))
+        })?;
         let w = self
             .target
             .add_const(format!("const.{id}"), konst)
@@ -325,7 +339,9 @@ impl<'m> Loader<'m> {
             .target
             .wire_node(name, node, inputs)
             .map_err(tract_err)?;
-        w.first().copied().ok_or_else(|| op.unsupported("no output"))
+        w.first()
+            .copied()
+            .ok_or_else(|| op.unsupported("no output"))
     }
 
     fn broadcast(
@@ -336,8 +352,11 @@ impl<'m> Loader<'m> {
         inputs: &[OutletId],
     ) -> Result<OutletId, NetworkError> {
         let name = self.target.unique_name(format!("{}.{suffix}", op.name));
-        let w = wire_with_rank_broadcast(name, &mut self.target, node, inputs).map_err(tract_err)?;
-        w.first().copied().ok_or_else(|| op.unsupported("no output"))
+        let w =
+            wire_with_rank_broadcast(name, &mut self.target, node, inputs).map_err(tract_err)?;
+        w.first()
+            .copied()
+            .ok_or_else(|| op.unsupported("no output"))
     }
 
     fn scalar(&mut self, v: f32) -> Result<OutletId, NetworkError> {
@@ -435,7 +454,12 @@ impl<'m> Loader<'m> {
         let x = self.input(op, 0)?;
         let kernel = self.input(op, 1)?;
         let bias = self.input(op, 2)?;
-        let kshape = self.target.outlet_fact(kernel).map_err(tract_err)?.shape.clone();
+        let kshape = self
+            .target
+            .outlet_fact(kernel)
+            .map_err(tract_err)?
+            .shape
+            .clone();
         let kshape: Vec<usize> = kshape
             .as_concrete()
             .ok_or_else(|| op.unsupported("symbolic kernel"))?
@@ -562,9 +586,17 @@ impl<'m> Loader<'m> {
 
     fn reshape(&mut self, op: &Op) -> Result<OutletId, NetworkError> {
         let x = self.input(op, 0)?;
-        let from: TVec<TDim> = self.target.outlet_fact(x).map_err(tract_err)?.shape.to_tvec();
+        let from: TVec<TDim> = self
+            .target
+            .outlet_fact(x)
+            .map_err(tract_err)?
+            .shape
+            .to_tvec();
         // the output tensor's declared shape is the target: it is concrete in these models
-        let out = *op.outputs.first().ok_or_else(|| op.unsupported("no output"))?;
+        let out = *op
+            .outputs
+            .first()
+            .ok_or_else(|| op.unsupported("no output"))?;
         let to: TVec<TDim> = self.shape(out)?.into_iter().map(TDim::from).collect();
         let (a, b): (i64, i64) = (
             from.iter().map(|d| d.to_i64().unwrap_or(-1)).product(),

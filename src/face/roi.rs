@@ -94,7 +94,13 @@ pub fn normalize_radians(angle: f32) -> f32 {
 /// from 0–255 onto `range`. Tensor pixel `(u, v)` samples the image at
 /// `roi.to_image(u / size, v / size)` bilinearly; the sample is rounded to 8 bits before the range
 /// is applied, as MediaPipe's OpenCV crop does.
-pub fn crop(image: &RgbImage, roi: &Roi, size: usize, range: (f32, f32), border: Border) -> Vec<f32> {
+pub fn crop(
+    image: &RgbImage,
+    roi: &Roi,
+    size: usize,
+    range: (f32, f32),
+    border: Border,
+) -> Vec<f32> {
     let mut out = Vec::with_capacity(size * size * 3);
     let scale = (range.1 - range.0) / 255.0;
     let (s, c) = roi.rotation.sin_cos();

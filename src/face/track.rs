@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 use super::video::{TrackedFace, VideoState};
 use super::{FaceModels, NetworkError};
 use crate::engine::landmarks::{MEDIAPIPE_FACE_POINTS, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
-use crate::engine::pipeline::{FrameInput, Measurement, Rig, RigError, RigFrame, RigReference, Stream};
+use crate::engine::pipeline::{
+    FrameInput, Measurement, Rig, RigError, RigFrame, RigReference, Stream,
+};
 
 /// Which of MediaPipe's 468 landmarks is each of a session's points.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -152,8 +154,15 @@ impl DetectionTrack {
     ///
     /// # Errors
     /// [`RigError`] when the neutral does not fit the rig (a state from another session).
-    pub fn neutral_of(rig: &Rig, snapshot: &DetectionSnapshot) -> Result<Option<RigReference>, RigError> {
-        snapshot.neutral.as_deref().map(|n| rig.rebase(n)).transpose()
+    pub fn neutral_of(
+        rig: &Rig,
+        snapshot: &DetectionSnapshot,
+    ) -> Result<Option<RigReference>, RigError> {
+        snapshot
+            .neutral
+            .as_deref()
+            .map(|n| rig.rebase(n))
+            .transpose()
     }
 
     /// Finds the face on `image` and runs its landmarks through `rig`.
@@ -182,7 +191,8 @@ impl DetectionTrack {
         let points = map.points(&face.landmarks.points);
         let uses_own = rig.reference_px().is_none();
         if uses_own && self.neutral.is_none() {
-            let neutral: Vec<Option<Vec<f64>>> = points.iter().map(|p| p.map(|p| p.to_vec())).collect();
+            let neutral: Vec<Option<Vec<f64>>> =
+                points.iter().map(|p| p.map(|p| p.to_vec())).collect();
             self.neutral = Some(rig.rebase(&neutral)?);
             self.snapshot.neutral = Some(neutral);
         }

@@ -11,11 +11,11 @@
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use super::FaceModels;
 use super::detector::Detection;
 use super::landmarker::{FaceLandmarks, MIN_PRESENCE};
 use super::network::NetworkError;
 use super::roi::Roi;
-use super::FaceModels;
 
 /// What video mode carries from one frame to the next; small, serialisable, so another replica
 /// can continue a track.

@@ -265,7 +265,10 @@ fn face_points(spec: &SessionSpec, points: usize) -> Option<crate::face::PointMa
 }
 
 /// The session points on the reference image, from the face detected on it (3D, pixels).
-fn detected_reference(bytes: &[u8], map: &crate::face::PointMap) -> Result<Vec<Option<Vec<f64>>>, ApiError> {
+fn detected_reference(
+    bytes: &[u8],
+    map: &crate::face::PointMap,
+) -> Result<Vec<Option<Vec<f64>>>, ApiError> {
     let img = crate::service::http::decode_rgb_image(bytes, "reference_image")?;
     let faces = crate::service::http::face_models()?
         .faces(&img, 1)

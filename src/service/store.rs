@@ -101,9 +101,9 @@ pub struct Track {
 #[derive(Debug)]
 pub enum TrackState {
     /// `"method": "lk"`: the session's points followed by pyramidal Lucas–Kanade.
-    Lk(crate::track::ImageTrack),
+    Lk(Box<crate::track::ImageTrack>),
     /// `"method": "landmarks"`: every frame's face detected, its landmarks through the pipeline.
-    Landmarks(crate::face::DetectionTrack),
+    Landmarks(Box<crate::face::DetectionTrack>),
 }
 
 /// A track's small, stored state (either method's).

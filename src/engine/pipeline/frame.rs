@@ -61,8 +61,14 @@ impl Rig {
             pose_held: false,
         };
         let mut head_pose = None;
-        let mut d =
-            self.handle_displacements(reference, &m, stream, &mut present, &mut quality, &mut head_pose)?;
+        let mut d = self.handle_displacements(
+            reference,
+            &m,
+            stream,
+            &mut present,
+            &mut quality,
+            &mut head_pose,
+        )?;
         self.finish_displacements(&mut d, &present, input_frame.exaggeration, &mut quality);
         let mask = present.iter().any(|p| !p).then_some(&present[..]);
         let warm = if input_frame.warm_start {

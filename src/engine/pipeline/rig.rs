@@ -182,7 +182,8 @@ impl Rig {
         reference: &[Option<Vec<f64>>],
         field: &'static str,
     ) -> Result<RigReference, RigError> {
-        let per_handle = reference_per_handle(&self.handle_of_point, &self.point_of_handle, reference)?;
+        let per_handle =
+            reference_per_handle(&self.handle_of_point, &self.point_of_handle, reference)?;
         let ref2: Option<Vec<[f64; 2]>> = per_handle
             .iter()
             .map(|p| p.as_ref().map(|p| [p[0], p[1]]))
@@ -421,7 +422,6 @@ impl PointMap {
             };
         Ok([mouth(corners[0])?, mouth(corners[1])?])
     }
-
 }
 
 /// The reference frame's position of each handle's point, checked.
@@ -450,7 +450,10 @@ fn reference_per_handle(
             ));
         }
     }
-    Ok(point_of_handle.iter().map(|&i| r[i.get()].clone()).collect())
+    Ok(point_of_handle
+        .iter()
+        .map(|&i| r[i.get()].clone())
+        .collect())
 }
 
 /// The point of `a` on `mesh` at rest (`None` for an index past the mesh).

@@ -46,9 +46,7 @@ pub async fn post_landmarks(
             "Content-Type '{ct}' is not accepted here; send one image/png or image/jpeg body"
         )));
     }
-    let bytes = Bytes::from_request(req, &state)
-        .await
-        .map_err(body_error)?;
+    let bytes = Bytes::from_request(req, &state).await.map_err(body_error)?;
     state
         .run_job(move || -> Result<Response, ApiError> {
             let img = decode_rgb_image(&bytes, "body")?;
@@ -56,8 +54,10 @@ pub async fn post_landmarks(
                 .faces(&img, max_faces)
                 .map_err(ApiError::internal)?;
             let faces: Vec<Value> = faces.iter().map(face_json).collect();
-            Ok(axum::Json(json!({"width": img.width(), "height": img.height(), "faces": faces}))
-                .into_response())
+            Ok(
+                axum::Json(json!({"width": img.width(), "height": img.height(), "faces": faces}))
+                    .into_response(),
+            )
         })
         .await?
 }

@@ -1,6 +1,7 @@
 //! `/v1/sessions/{id}/tracks`: image tracks, video streams on a session.
 
 use crate::engine::pipeline::RigFrame;
+use crate::face::{DetectionTrack, TrackedFace};
 use crate::service::AppState;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{FrameOutput, frame_fields, weights_f32_le};
@@ -12,7 +13,6 @@ use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::frames::weights_response;
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
-use crate::face::{DetectionTrack, TrackedFace};
 use crate::service::store::{SessionEntry, Snapshot, Track, TrackMethod, TrackState};
 use crate::track::{CorrectionParams, Tracker};
 use axum::body::Bytes;
@@ -162,11 +162,11 @@ fn resume(e: &SessionEntry, snapshot: Snapshot) -> Option<Result<TrackState, Api
             let reference = e.reference.clone()?;
             e.rig
                 .resume_track(reference, s)
-                .map(TrackState::Lk)
+                .map(|t| TrackState::Lk(Box::new(t)))
                 .map_err(ApiError::from)
         }
         Snapshot::Landmarks { detection } => DetectionTrack::neutral_of(&e.rig, &detection)
-            .map(|n| TrackState::Landmarks(DetectionTrack::resume(detection, n)))
+            .map(|n| TrackState::Landmarks(Box::new(DetectionTrack::resume(detection, n))))
             .map_err(ApiError::from),
     })
 }
@@ -213,13 +213,13 @@ fn start(e: &SessionEntry, method: TrackMethod) -> Result<TrackState, ApiError> 
             let Some(reference) = e.reference.clone() else {
                 return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames with lk").at("reference_image"));
             };
-            Ok(TrackState::Lk(e.rig.start_track(reference)?))
+            Ok(TrackState::Lk(Box::new(e.rig.start_track(reference)?)))
         }
         TrackMethod::Landmarks => {
             let Some(map) = &e.face_points else {
                 return Err(ApiError::invalid("method landmarks needs a session whose points the face models give: 16 features, or the mediapipe landmark scheme; use method lk").at("method"));
             };
-            Ok(TrackState::Landmarks(DetectionTrack::new(map)))
+            Ok(TrackState::Landmarks(Box::new(DetectionTrack::new(map))))
         }
     }
 }
@@ -353,15 +353,16 @@ pub(crate) fn process(
         }
         TrackState::Landmarks(s) => {
             let img = crate::service::http::decode_rgb_image(bytes, &field)?;
-            let map = e
-                .face_points
-                .as_ref()
-                .ok_or_else(|| ApiError::internal("a detection track on a session without face points"))?;
-            let models = crate::service::http::face_models()?;
-            let out = s.frame(&e.rig, map, models, &img).map_err(|err| match err {
-                crate::face::track::DetectionError::Rig(r) => ApiError::from(r),
-                crate::face::track::DetectionError::Network(n) => ApiError::internal(n),
+            let map = e.face_points.as_ref().ok_or_else(|| {
+                ApiError::internal("a detection track on a session without face points")
             })?;
+            let models = crate::service::http::face_models()?;
+            let out = s
+                .frame(&e.rig, map, models, &img)
+                .map_err(|err| match err {
+                    crate::face::track::DetectionError::Rig(r) => ApiError::from(r),
+                    crate::face::track::DetectionError::Network(n) => ApiError::internal(n),
+                })?;
             Ok(TrackedFrame {
                 index: s.snapshot.frames,
                 frame: out.frame,
@@ -443,11 +444,15 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
         }
         out.insert(
             "face".into(),
-            face.as_ref().map_or(Value::Null, |f| json!({"score": f.score, "box": f.bbox, "detected": f.detected})),
+            face.as_ref().map_or(
+                Value::Null,
+                |f| json!({"score": f.score, "box": f.bbox, "detected": f.detected}),
+            ),
         );
         out.insert(
             "landmarks".into(),
-            face.as_ref().map_or(Value::Null, |f| json!(f.landmarks.points)),
+            face.as_ref()
+                .map_or(Value::Null, |f| json!(f.landmarks.points)),
         );
     }
     Value::Object(out)

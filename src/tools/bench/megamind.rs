@@ -183,10 +183,15 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
             Case::Track { .. } => {}
         }
     }
+    if have_images {
+        for dense in [false, true] {
+            s.push_str(&detection_case(ict, &clip, dense)?);
+        }
+    }
     s.push_str(&notes);
     let _ = writeln!(
         s,
-        "\nThe landmark rows cover the whole clip (MediaPipe detects every frame); the image-track rows cover the reference's shot (frames {}–{}), since a track from one reference image cannot follow the clip's other shots. For scale: the largest real ICT expression displacement in the set is about 1.4 mesh units; the face is about 47 units across.",
+        "\nThe detection rows run the frame images through a detection track (`{{\"method\": \"landmarks\"}}`, the default for a session without reference points): the face models in video mode on every frame, the track's first frame with a face as its neutral, head pose removed; frames without a face hold the last mesh and are not counted in the figures. The landmark rows cover the whole clip (MediaPipe detects every frame); the image-track rows cover the reference's shot (frames {}–{}), since a track from one reference image cannot follow the clip's other shots. For scale: the largest real ICT expression displacement in the set is about 1.4 mesh units; the face is about 47 units across.",
         clip.first + 1,
         clip.shot_end - 1
     );
@@ -310,6 +315,54 @@ fn track_case(
         String::new()
     };
     Ok((row, note))
+}
+
+/// A detection track's row: every frame image through the face models and the pipeline, as the
+/// service runs a `landmarks` track on a session without reference points.
+fn detection_case(ict: &Ict, clip: &Clip, dense: bool) -> Result<String, String> {
+    let rig = Rig::new(
+        &ict.neutral,
+        &HandleSpec {
+            field: "features",
+            attachments: clip.attachments(dense),
+            reference: None,
+            mouth_corners: if dense { [61, 291] } else { [12, 13] },
+        },
+        &Anchors::Auto,
+        DeformOptions::default(),
+        RigConfig::default(),
+    )
+    .map_err(|e| e.to_string())?;
+    let map = if dense {
+        visage::face::PointMap::mediapipe()
+    } else {
+        visage::face::PointMap::features()
+    };
+    let models = visage::face::FaceModels::load().map_err(|e| e.to_string())?;
+    let mut track = visage::face::DetectionTrack::new(&map);
+    let mut stats = ClipStats::default();
+    let mut faceless = 0;
+    for p in &clip.images {
+        let img = image::open(p).map_err(|e| e.to_string())?.to_rgb8();
+        let t = std::time::Instant::now();
+        let out = track
+            .frame(&rig, &map, &models, &img)
+            .map_err(|e| e.to_string())?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        match out.face {
+            Some(_) => stats.add(&out.frame, ms),
+            None => faceless += 1,
+        }
+    }
+    let label = format!(
+        "{}, detection track (frames without a face: {faceless})",
+        if dense {
+            "468 landmarks, 3D"
+        } else {
+            "16 features, 3D"
+        }
+    );
+    Ok(stats.row(&label, HeadPoseMode::Remove))
 }
 
 /// Runs the clip's frames through a track of `rig` from the reference frame.

@@ -230,7 +230,7 @@ fn ict_table(ict: &Ict) -> String {
 /// Runs every realism table that its data allows.
 ///
 /// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `pose`, `cost`, `rig`,
-/// `megamind`, `smoothing`, `drift`) runs only those tables.
+/// `megamind`, `face`, `smoothing`, `drift`) runs only those tables.
 pub fn run(data: &Path) -> String {
     let only = std::env::var("VISAGE_BENCH_ONLY").ok();
     let want = |t: &str| {
@@ -272,6 +272,14 @@ pub fn run(data: &Path) -> String {
         Ok(s) => out.push_str(&s),
         Err(e) => {
             let _ = writeln!(out, "\n(Megamind table skipped: {e})");
+        }
+    }
+    if want("face") {
+        match super::face::face_table(data) {
+            Ok(t) => out.push_str(&t),
+            Err(e) => {
+                let _ = writeln!(out, "\n(face table skipped: {e})");
+            }
         }
     }
     if want("smoothing") {
