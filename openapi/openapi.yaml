@@ -555,6 +555,17 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
+  /v1/samples/photo.png:
+    get:
+      summary: A real face photo to try face detection on
+      description: A 320x240 crop of NASA's public-domain portrait of astronaut Eileen Collins (assets/photo/NOTICE).
+      operationId: getSamplePhoto
+      responses:
+        '200':
+          description: The photo.
+          content:
+            image/png:
+              schema: {type: string, contentMediaType: image/png}
   /v1/samples/{sample}/reference.png:
     parameters:
       - {$ref: '#/components/parameters/SampleName'}
@@ -971,7 +982,7 @@ components:
               score: {type: number, minimum: 0, maximum: 1, description: "The detector's score."}
               box: {type: array, items: {type: number}, minItems: 4, maxItems: 4, description: "[x0, y0, x1, y1], pixels, the detector's box."}
               presence: {type: number, minimum: 0, maximum: 1, description: "The landmark model's face presence (faces under 0.5 are dropped)."}
-              landmarks: {type: array, minItems: 468, maxItems: 468, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "MediaPipe's 468 face landmarks, [x, y, z]: pixels, y down; z = z_norm x width, negative toward the camera."}
+              landmarks: {type: array, items: {type: array, items: {type: number}, minItems: 3, maxItems: 3}, description: "MediaPipe's 468 face landmarks (468 entries; the example shows two), [x, y, z]: pixels, y down; z = z_norm x width, negative toward the camera."}
     TrackSummary:
       type: object
       required: [id, frames, points, status]

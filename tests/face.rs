@@ -9,7 +9,7 @@ use image::{ImageEncoder, Rgb, RgbImage};
 use serde_json::{Value, json};
 use visage::face::FaceModels;
 
-const ASTRONAUT: &[u8] = include_bytes!("data/face/astronaut.png");
+const ASTRONAUT: &[u8] = include_bytes!("../assets/photo/astronaut.png");
 const SHUTTLE: &[u8] = include_bytes!("data/face/shuttle.png");
 const CMYK: &[u8] = include_bytes!("data/face/cmyk.jpg");
 const REFERENCE: &str = include_str!("data/face/astronaut.mediapipe.json");

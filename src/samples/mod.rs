@@ -28,6 +28,10 @@
 pub mod rigged;
 pub mod tracking;
 
+/// A real face photo for the face-detection endpoints: a 320×240 crop of NASA's public-domain
+/// portrait of astronaut Eileen Collins (`assets/photo/`, with its notice), PNG.
+pub const PHOTO_PNG: &[u8] = include_bytes!("../../assets/photo/astronaut.png");
+
 use crate::engine::mesh::Mesh;
 use crate::output::render::OrthoCamera;
 

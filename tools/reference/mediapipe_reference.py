@@ -3,7 +3,7 @@
 
 Run once, with `pip install mediapipe==0.10.21`:
 
-    python3 tools/reference/mediapipe_reference.py image tests/data/face/astronaut.png \
+    python3 tools/reference/mediapipe_reference.py image assets/photo/astronaut.png \
         > tests/data/face/astronaut.mediapipe.json
     python3 tools/reference/mediapipe_reference.py video ../shared/data/video/megamind/frames \
         > target/megamind.mediapipe-plain.jsonl

@@ -38,6 +38,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("delete", "/v1/sessions/{id}/tracks/{track}"),
     ("post", "/v1/sessions/{id}/tracks/{track}/frames"),
     ("post", "/v1/sessions/{id}/tracks/{track}/animation"),
+    ("get", "/v1/samples/photo.png"),
     ("get", "/v1/samples/{sample}/reference.png"),
     ("get", "/v1/samples/{sample}/frames/{file}"),
     ("get", "/v1/samples/{sample}/points"),
@@ -81,6 +82,7 @@ pub fn app(state: AppState) -> Router {
             "/v1/sessions/{id}/tracks/{track}/animation",
             post(tracks::post_track_animation),
         )
+        .route("/v1/samples/photo.png", get(samples::sample_photo))
         .route(
             "/v1/samples/{sample}/reference.png",
             get(samples::sample_reference),

@@ -69,6 +69,12 @@ pub async fn sample_reference(
     Ok(png_response(png))
 }
 
+/// `GET /v1/samples/photo.png`: a real face photo (public domain) to try `/v1/landmarks` and
+/// detection tracks on.
+pub async fn sample_photo() -> Response {
+    png_response(crate::samples::PHOTO_PNG.to_vec())
+}
+
 /// `GET /v1/samples/{sample}/rigged.glb`: the sample face with ARKit-named
 /// demo morph targets, to upload as a rigged avatar.
 pub async fn sample_rigged(
