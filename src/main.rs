@@ -55,6 +55,10 @@ enum Command {
         /// Head motion in the clip: `none` or `head`.
         #[arg(long, default_value = "none")]
         motion: String,
+        /// A folder of real frames (PNG or JPEG, in name order) to run through a detection track
+        /// instead of the sample clip.
+        #[arg(long)]
+        video: Option<std::path::PathBuf>,
     },
 }
 
@@ -113,9 +117,11 @@ fn main() {
             sample,
             vertices,
             motion,
-        }) => match demo_face(&sample, vertices, &motion)
-            .and_then(|(face, motion)| tools::demo::run(&out, face, motion))
-        {
+            video,
+        }) => match demo_face(&sample, vertices, &motion).and_then(|(face, motion)| match &video {
+            Some(dir) => tools::demo::run_video(&out, dir, face),
+            None => tools::demo::run(&out, face, motion),
+        }) {
             Ok(report) => print!("{report}"),
             Err(e) => {
                 eprintln!("visage demo: {e}");

@@ -384,3 +384,66 @@ async fn the_reference_image_gives_the_neutral_and_lk_stays_available() {
     assert_eq!(st, 422);
     assert_eq!(p["pointer"], "reference_image");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn another_replica_continues_a_detection_track() {
+    let dir = std::env::temp_dir().join(format!("visage-face-store-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = || visage::service::Config {
+        store: format!("file://{}", dir.display()),
+        ..small()
+    };
+    let (a, b) = (start(config()).await, start(config()).await);
+    let (st, v) = a
+        .create(json!({"sample": "face", "features": ICT_FEATURES, "mouth_corners": [12, 13]}))
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let r = a
+        .client
+        .post(a.url(&format!("/v1/sessions/{id}/tracks")))
+        .json(&json!({"method": "landmarks"}))
+        .send()
+        .await
+        .unwrap();
+    let track = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let first = track_frame(&a, &id, &track, stretched_jaw()).await;
+    assert_eq!(first["face"]["detected"], true);
+    // replica b: the stored state carries the region (no detector run) and the track's neutral
+    // (the stretched first frame), so it answers as a track that never moved would
+    let next = track_frame(&b, &id, &track, stretched_jaw()).await;
+    assert_eq!(next["frame"], 2);
+    assert_eq!(next["face"]["detected"], false);
+    let r = a
+        .client
+        .post(a.url(&format!("/v1/sessions/{id}/tracks")))
+        .json(&json!({"method": "landmarks"}))
+        .send()
+        .await
+        .unwrap();
+    let control = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    track_frame(&a, &id, &control, stretched_jaw()).await;
+    let same = track_frame(&a, &id, &control, stretched_jaw()).await;
+    let d = rms_from(&next["positions"], &same["positions"]);
+    assert!(
+        d < 1e-3,
+        "the resumed track answers {d} away from one that stayed"
+    );
+    // and it is near the neutral (the same face, cropped from the previous landmarks)
+    let moved = rms_from(&next["positions"], &rest(&b, &id).await["positions"]);
+    assert!(moved < 0.05, "the resumed track lost its neutral: {moved}");
+    let summary = b
+        .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+        .await;
+    assert_eq!(summary["method"], "landmarks");
+    assert_eq!(summary["neutral"], "first_frame");
+    assert_eq!(summary["frames"], 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -7,6 +7,11 @@
 //! basis encoding), `contact_sheet.png` (source frames above renders of the
 //! deformed mesh, every 10th frame) and `report.txt` (tracking error against
 //! ground truth, solves per frame).
+//!
+//! `visage demo --video DIR` runs a folder of real frames instead (PNG or JPEG, in name order): the
+//! face models find the face on every frame, a detection track drives the sample face (its first
+//! frame with a face is the neutral), and the folder gets `clip.glb` and a contact sheet of the
+//! frames with their detected landmarks drawn, above the mesh.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -115,6 +120,147 @@ pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<Stri
     Ok(report)
 }
 
+/// The frame images of `dir`, PNG or JPEG, in name order.
+fn frame_files(dir: &Path) -> Result<Vec<std::path::PathBuf>, String> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|x| x.to_str())
+                .is_some_and(|x| matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(format!("{}: no PNG or JPEG frames", dir.display()));
+    }
+    Ok(files)
+}
+
+/// `img` with `points` (pixels) drawn as small green crosses.
+fn draw_points(img: &image::RgbImage, points: &[[f32; 3]]) -> image::RgbImage {
+    let mut out = img.clone();
+    let (w, h) = (out.width() as i64, out.height() as i64);
+    for p in points {
+        let (x, y) = (p[0].round() as i64, p[1].round() as i64);
+        for (dx, dy) in [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)] {
+            let (u, v) = (x + dx, y + dy);
+            if (0..w).contains(&u) && (0..h).contains(&v) {
+                out.put_pixel(u as u32, v as u32, image::Rgb([40, 255, 80]));
+            }
+        }
+    }
+    out
+}
+
+/// Runs a folder of real frames through a detection track on `face` into `out`; returns the report.
+///
+/// # Errors
+/// I/O, model or engine errors, as text.
+pub fn run_video(out: &Path, dir: &Path, face: Arc<SampleFace>) -> Result<String, String> {
+    use visage::engine::deform::{Attachment, DeformOptions};
+    use visage::engine::pipeline::{Anchors, HandleSpec, Rig, RigConfig};
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let files = frame_files(dir)?;
+    let rig = Rig::new(
+        &face.mesh,
+        &HandleSpec {
+            field: "features",
+            attachments: face
+                .features
+                .iter()
+                .map(|&v| Some(Attachment::Vertex(v)))
+                .collect(),
+            reference: None,
+            mouth_corners: [12, 13],
+        },
+        &Anchors::Auto,
+        DeformOptions::default(),
+        RigConfig::default(),
+    )
+    .map_err(|e| e.to_string())?;
+    let models = visage::face::FaceModels::load().map_err(|e| e.to_string())?;
+    let map = visage::face::PointMap::features();
+    let mut track = visage::face::DetectionTrack::new(&map);
+    let every = files.len().div_ceil(8).max(1);
+    let (mut frames, mut sheet_cells, mut faceless, mut solves) = (Vec::new(), Vec::new(), 0, 0);
+    let t0 = std::time::Instant::now();
+    for (n, f) in files.iter().enumerate() {
+        let img = image::open(f)
+            .map_err(|e| format!("{}: {e}", f.display()))?
+            .to_rgb8();
+        let result = track
+            .frame(&rig, &map, &models, &img)
+            .map_err(|e| format!("{}: {e}", f.display()))?;
+        solves += result.frame.frame.stats.iterations;
+        faceless += usize::from(result.face.is_none());
+        if n % every == 0 {
+            let drawn = match &result.face {
+                Some(face) => draw_points(&img, &face.landmarks.points),
+                None => img.clone(),
+            };
+            sheet_cells.push((drawn, result.frame.frame.positions.clone()));
+        }
+        frames.push(result.frame.frame.positions);
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    let diagonal = rig.session.summary().diagonal;
+    let morph = MorphSet::basis(&face.mesh.positions, &frames, 1e-4 * diagonal);
+    let glb = visage::output::gltf::animated_glb(
+        None,
+        &face.mesh,
+        &face.mesh.positions,
+        &morph,
+        25.0,
+        None,
+    )
+    .map_err(|e| e.to_string())?;
+    std::fs::write(out.join("clip.glb"), &glb).map_err(|e| e.to_string())?;
+    let (w, h) = (240u32, 180u32);
+    let mut sheet = image::RgbImage::new(w * sheet_cells.len() as u32, 2 * h);
+    for (i, (src, pos)) in sheet_cells.iter().enumerate() {
+        let rendered =
+            visage::output::render::render(&face.mesh, pos, &|_| [0.75, 0.75, 0.78], &face.camera);
+        for (row, img) in [(0, src), (1, &rendered)] {
+            let small = image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
+            image::imageops::replace(
+                &mut sheet,
+                &small,
+                i64::from(w) * i as i64,
+                i64::from(h) * row,
+            );
+        }
+    }
+    sheet
+        .save(out.join("contact_sheet.png"))
+        .map_err(|e| e.to_string())?;
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "visage demo --video: {} frames from {} on the {} face ({} vertices), {faceless} without a face",
+        files.len(),
+        dir.display(),
+        face.kind.name(),
+        face.mesh.positions.len()
+    );
+    let _ = writeln!(
+        report,
+        "{:.1} ms per frame (face models and deformation), {:.2} solves per frame",
+        1e3 * elapsed / files.len() as f64,
+        solves as f64 / files.len() as f64
+    );
+    let _ = writeln!(
+        report,
+        "clip.glb: {} morph targets, {:.2} MB; wrote clip.glb, contact_sheet.png, report.txt to {}",
+        morph.targets.len(),
+        glb.len() as f64 / 1e6,
+        out.display()
+    );
+    std::fs::write(out.join("report.txt"), &report).map_err(|e| e.to_string())?;
+    Ok(report)
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -133,5 +279,26 @@ mod tests {
             .unwrap();
         assert!(err < 0.5, "{report}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn video_demo_tracks_a_folder_of_real_frames() {
+        let base = std::env::temp_dir().join(format!("visage-video-{}", std::process::id()));
+        let frames = base.join("frames");
+        std::fs::create_dir_all(&frames).unwrap();
+        let photo = image::load_from_memory(visage::samples::PHOTO_PNG).unwrap();
+        photo.save(frames.join("000.png")).unwrap();
+        photo.save(frames.join("001.png")).unwrap();
+        image::RgbImage::new(64, 64)
+            .save(frames.join("002.png"))
+            .unwrap();
+        let face = std::sync::Arc::new(visage::samples::SampleFace::procedural(1500));
+        let report = super::run_video(&base.join("out"), &frames, face).unwrap();
+        assert!(report.contains("3 frames"), "{report}");
+        assert!(report.contains("1 without a face"), "{report}");
+        for f in ["clip.glb", "contact_sheet.png", "report.txt"] {
+            assert!(base.join("out").join(f).exists(), "{f} missing");
+        }
+        let _ = std::fs::remove_dir_all(&base);
     }
 }
