@@ -447,3 +447,43 @@ async fn another_replica_continues_a_detection_track() {
     assert_eq!(summary["frames"], 2);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[tokio::test]
+async fn a_mediapipe_scheme_session_needs_no_reference_for_detection() {
+    let s = start(small()).await;
+    let (st, v) = s
+        .create(json!({"sample": "face", "landmarks": {"scheme": "mediapipe"}}))
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let track = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let first = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
+    let status = first["status"].as_array().unwrap();
+    assert_eq!(status.len(), 478);
+    assert_eq!(status.iter().filter(|x| *x == "detected").count(), 468);
+    assert_eq!(
+        status[470], "missing",
+        "the iris points are not given by this model"
+    );
+    let open = track_frame(&s, &id, &track, stretched_jaw()).await;
+    assert_eq!(open["stats"]["face"], true);
+    // frames of absolute points need a reference, which this session leaves to detection
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"landmarks": vec![[100.0, 100.0, 0.0]; 478]}),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+}

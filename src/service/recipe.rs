@@ -434,18 +434,30 @@ pub(crate) fn landmark_handles(
     mesh: &Mesh,
     features: &[usize],
 ) -> Result<(HandleSpec, Value), ApiError> {
-    let reference = lm.reference.clone().ok_or_else(|| {
-        ApiError::invalid(
-            "landmarks.reference is required: the neutral frame's points, [x, y] or [x, y, z] pixels",
-        )
-        .at("landmarks.reference")
-    })?;
-    let count = landmark_count(lm, reference.len())?;
+    use crate::engine::landmarks::{MEDIAPIPE_FACE_POINTS, Scheme};
+    // the mediapipe scheme may leave the neutral to face detection (the reference image's face, or
+    // a detection track's first frame); the other schemes' points are not detected here
+    let reference = match (&lm.reference, lm.scheme) {
+        (Some(r), _) => Some(r.clone()),
+        (None, Scheme::Mediapipe) => None,
+        (None, _) => {
+            return Err(ApiError::invalid(
+                "landmarks.reference is required: the neutral frame's points, [x, y] or [x, y, z] pixels",
+            )
+            .at("landmarks.reference"));
+        }
+    };
+    let count = landmark_count(lm, reference.as_ref().map(Vec::len))?;
     let (mut attachments, fit) = landmark_attachments(lm, count, mesh, features)?;
-    // a point without a reference position cannot be used
-    for (i, r) in reference.iter().enumerate() {
-        if r.is_none() {
-            attachments[i] = None;
+    for (i, a) in attachments.iter_mut().enumerate() {
+        let unseen = match &reference {
+            // a point without a reference position cannot be used
+            Some(r) => r[i].is_none(),
+            // the face models give the 468 face points, not the 10 iris points
+            None => i >= MEDIAPIPE_FACE_POINTS,
+        };
+        if unseen {
+            *a = None;
         }
     }
     let mouth = match (lm.mouth_corners, lm.scheme.mouth_corners()) {
@@ -463,7 +475,7 @@ pub(crate) fn landmark_handles(
         HandleSpec {
             field: "landmarks",
             attachments,
-            reference: Some(reference),
+            reference,
             mouth_corners: mouth,
         },
         summary,
@@ -472,7 +484,7 @@ pub(crate) fn landmark_handles(
 
 /// The scheme's point count (a custom scheme's from its vertices), checked
 /// against the reference's.
-fn landmark_count(lm: &LandmarkSpec, references: usize) -> Result<usize, ApiError> {
+fn landmark_count(lm: &LandmarkSpec, references: Option<usize>) -> Result<usize, ApiError> {
     let count = match (lm.scheme.points(), &lm.vertices) {
         (Some(n), _) => n,
         (None, Some(v)) => v.len(),
@@ -489,7 +501,7 @@ fn landmark_count(lm: &LandmarkSpec, references: usize) -> Result<usize, ApiErro
         ))
         .at("landmarks.vertices"));
     }
-    if references != count {
+    if let Some(references) = references.filter(|r| *r != count) {
         return Err(ApiError::invalid(format!(
             "landmarks.reference has {references} entries but scheme {:?} has {count} points",
             lm.scheme
