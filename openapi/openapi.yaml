@@ -830,8 +830,8 @@ components:
     Landmarks:
       type: object
       additionalProperties: false
-      required: [scheme, reference]
-      description: "A detector's points become the session's handles. mediapipe: 478 points (the 10 iris points are ignored), found on the mesh automatically from the 16 features unless vertices are given; ibug68 (68 points) and custom need vertices."
+      required: [scheme]
+      description: "A detector's points become the session's handles. mediapipe: 478 points (the 10 iris points are ignored), found on the mesh automatically from the 16 features unless vertices are given; ibug68 (68 points) and custom need vertices. reference is required except for mediapipe, whose neutral can come from face detection (the face on reference_image, or a detection track's first frame)."
       properties:
         scheme: {type: string, enum: [mediapipe, ibug68, custom]}
         vertices: {type: array, items: {type: [integer, 'null'], minimum: 0}, description: "Per point, its vertex (null: not attached)."}

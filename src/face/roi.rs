@@ -92,8 +92,11 @@ pub fn normalize_radians(angle: f32) -> f32 {
 
 /// Crops `roi` out of `image` into a `size × size` RGB tensor (NHWC, row-major), each channel mapped
 /// from 0–255 onto `range`. Tensor pixel `(u, v)` samples the image at
-/// `roi.to_image(u / size, v / size)` bilinearly; the sample is rounded to 8 bits before the range
-/// is applied, as MediaPipe's OpenCV crop does.
+/// `roi.to_image(u / size, v / size)`, bilinearly, the way MediaPipe's OpenCV crop does
+/// (`warpPerspective` with `INTER_LINEAR` on 8-bit pixels): the sample point rounded to 1/32 pixel,
+/// integer weights, the value rounded to 8 bits before the range is applied. Matching it to the
+/// bit matters: the landmarks of one frame set the next frame's region, so a crop that differs in
+/// the last bit drifts from MediaPipe's answers over a clip.
 pub fn crop(
     image: &RgbImage,
     roi: &Roi,
@@ -103,51 +106,100 @@ pub fn crop(
 ) -> Vec<f32> {
     let mut out = Vec::with_capacity(size * size * 3);
     let scale = (range.1 - range.0) / 255.0;
-    let (s, c) = roi.rotation.sin_cos();
-    let n = size as f32;
+    let (s, c) = (f64::from(roi.rotation).sin(), f64::from(roi.rotation).cos());
+    let (w, h, n) = (f64::from(roi.width), f64::from(roi.height), size as f64);
+    // the sample point is affine in (u, v): a start and a step along each tensor axis
+    let (du_x, du_y) = (c * w / n, s * w / n);
+    let (dv_x, dv_y) = (-s * h / n, c * h / n);
+    let (a0, b0) = (-0.5 * w, -0.5 * h);
+    let x0 = f64::from(roi.cx) + c * a0 - s * b0;
+    let y0 = f64::from(roi.cy) + s * a0 + c * b0;
+    let sampler = Sampler::new(image, border);
     for v in 0..size {
+        let (vx, vy) = (x0 + v as f64 * dv_x, y0 + v as f64 * dv_y);
         for u in 0..size {
-            let a = (u as f32 / n - 0.5) * roi.width;
-            let b = (v as f32 / n - 0.5) * roi.height;
-            let x = roi.cx + c * a - s * b;
-            let y = roi.cy + s * a + c * b;
-            let px = bilinear(image, x, y, border);
+            let px = sampler.bilinear(vx + u as f64 * du_x, vy + u as f64 * du_y);
             for ch in px {
-                out.push(ch.round().clamp(0.0, 255.0) * scale + range.0);
+                out.push(f32::from(ch) * scale + range.0);
             }
         }
     }
     out
 }
 
-/// Bilinear RGB sample at `(x, y)`, pixels, with the given border.
-fn bilinear(image: &RgbImage, x: f32, y: f32, border: Border) -> [f32; 3] {
-    let (w, h) = (image.width() as i64, image.height() as i64);
-    let (x0, y0) = (x.floor(), y.floor());
-    let (ax, ay) = (x - x0, y - y0);
-    let (xi, yi) = (x0 as i64, y0 as i64);
-    let pixel = |i: i64, j: i64| -> [f32; 3] {
-        let inside = (0..w).contains(&i) && (0..h).contains(&j);
-        if !inside && border == Border::Zero {
-            return [0.0; 3];
+/// Subpixel steps of a sample point (OpenCV's `INTER_TAB_SIZE`).
+const SUBPIXEL: f64 = 32.0;
+
+/// Bilinear sampling of an RGB image with a border rule, in OpenCV's fixed point.
+struct Sampler<'a> {
+    data: &'a [u8],
+    width: i64,
+    height: i64,
+    border: Border,
+}
+
+impl<'a> Sampler<'a> {
+    fn new(image: &'a RgbImage, border: Border) -> Sampler<'a> {
+        Sampler {
+            data: image.as_raw(),
+            width: i64::from(image.width()),
+            height: i64::from(image.height()),
+            border,
         }
-        let (i, j) = (i.clamp(0, w - 1) as u32, j.clamp(0, h - 1) as u32);
-        let p = image.get_pixel(i, j).0;
-        [f32::from(p[0]), f32::from(p[1]), f32::from(p[2])]
-    };
-    let (p00, p10, p01, p11) = (
-        pixel(xi, yi),
-        pixel(xi + 1, yi),
-        pixel(xi, yi + 1),
-        pixel(xi + 1, yi + 1),
-    );
-    let mut out = [0.0; 3];
-    for k in 0..3 {
-        let top = p00[k] * (1.0 - ax) + p10[k] * ax;
-        let bottom = p01[k] * (1.0 - ax) + p11[k] * ax;
-        out[k] = top * (1.0 - ay) + bottom * ay;
     }
-    out
+
+    /// The pixel `(i, j)` under the border rule.
+    #[inline]
+    fn pixel(&self, i: i64, j: i64) -> [u32; 3] {
+        let inside = (0..self.width).contains(&i) && (0..self.height).contains(&j);
+        if !inside && self.border == Border::Zero {
+            return [0; 3];
+        }
+        let (i, j) = (i.clamp(0, self.width - 1), j.clamp(0, self.height - 1));
+        let k = 3 * (j * self.width + i) as usize;
+        let p = &self.data[k..k + 3];
+        [u32::from(p[0]), u32::from(p[1]), u32::from(p[2])]
+    }
+
+    /// The RGB sample at `(x, y)`, pixels: the point rounded (ties to even) to 1/32 pixel, weights
+    /// `(32 − tx)(32 − ty)` … summing to 1024, the value rounded to 8 bits.
+    #[inline]
+    fn bilinear(&self, x: f64, y: f64) -> [u8; 3] {
+        let (qx, qy) = (
+            (x * SUBPIXEL).round_ties_even() as i64,
+            (y * SUBPIXEL).round_ties_even() as i64,
+        );
+        let (xi, yi) = (qx.div_euclid(32), qy.div_euclid(32));
+        let (tx, ty) = (qx.rem_euclid(32) as u32, qy.rem_euclid(32) as u32);
+        let weights = [
+            (32 - tx) * (32 - ty),
+            tx * (32 - ty),
+            (32 - tx) * ty,
+            tx * ty,
+        ];
+        let taps = if xi >= 0 && yi >= 0 && xi + 1 < self.width && yi + 1 < self.height {
+            // inside: the four pixels straight from the buffer
+            let k = 3 * (yi * self.width + xi) as usize;
+            let row = 3 * self.width as usize;
+            let d = self.data;
+            let at = |k: usize| [u32::from(d[k]), u32::from(d[k + 1]), u32::from(d[k + 2])];
+            [at(k), at(k + 3), at(k + row), at(k + row + 3)]
+        } else {
+            [
+                self.pixel(xi, yi),
+                self.pixel(xi + 1, yi),
+                self.pixel(xi, yi + 1),
+                self.pixel(xi + 1, yi + 1),
+            ]
+        };
+        let mut out = [0u8; 3];
+        for (k, o) in out.iter_mut().enumerate() {
+            let sum: u32 = taps.iter().zip(&weights).map(|(p, w)| p[k] * w).sum();
+            // at most 255 × 1024: the shift leaves 0–255
+            *o = ((sum + 512) >> 10) as u8;
+        }
+        out
+    }
 }
 
 /// Sigmoid, `1 / (1 + e^−x)`.
