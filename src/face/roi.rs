@@ -152,7 +152,7 @@ impl<'a> Sampler<'a> {
     #[inline]
     fn pixel(&self, i: i64, j: i64) -> [u32; 3] {
         let inside = (0..self.width).contains(&i) && (0..self.height).contains(&j);
-        if !inside && self.border == Border::Zero {
+        if (!inside && self.border == Border::Zero) || self.width == 0 || self.height == 0 {
             return [0; 3];
         }
         let (i, j) = (i.clamp(0, self.width - 1), j.clamp(0, self.height - 1));
@@ -250,6 +250,18 @@ mod tests {
         let t = crop(&img, &Roi::letterbox(8, 4), 8, (-1.0, 1.0), Border::Zero);
         assert_eq!(t[0], -1.0); // the top rows are padding
         assert_eq!(t[(4 * 8 + 4) * 3], 1.0); // the middle is the image
+    }
+
+    #[test]
+    fn an_empty_image_crops_to_black() {
+        let t = crop(
+            &RgbImage::new(0, 0),
+            &Roi::letterbox(4, 4),
+            4,
+            (0.0, 1.0),
+            Border::Replicate,
+        );
+        assert!(t.iter().all(|v| *v == 0.0));
     }
 
     #[test]

@@ -21,10 +21,21 @@ pub struct LandmarksQuery {
     pub max_faces: Option<usize>,
 }
 
+/// A model output for JSON, to 1/1000 (pixels for coordinates: the models agree with MediaPipe to
+/// about 1/100 pixel), so an f32 is not written with the seventeen digits of its f64 widening.
+pub(crate) fn milli(x: f32) -> f64 {
+    (f64::from(x) * 1000.0).round() / 1000.0
+}
+
+/// Landmarks for JSON, `[x, y, z]` each to 1/1000 pixel.
+pub(crate) fn points_json(points: &[[f32; 3]]) -> Value {
+    Value::Array(points.iter().map(|p| json!(p.map(milli))).collect())
+}
+
 /// A face as the API gives it: MediaPipe's pixel convention (x, y pixels with y down;
 /// z = z_norm × width, negative toward the camera).
 pub(crate) fn face_json(f: &Face) -> Value {
-    json!({"score": f.score, "box": f.bbox, "presence": f.landmarks.presence, "landmarks": f.landmarks.points})
+    json!({"score": milli(f.score), "box": f.bbox.map(milli), "presence": milli(f.landmarks.presence), "landmarks": points_json(&f.landmarks.points)})
 }
 
 /// `POST /v1/landmarks`: one `image/png` or `image/jpeg` body.

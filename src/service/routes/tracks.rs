@@ -12,6 +12,7 @@ use crate::service::http::{
 use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::frames::weights_response;
+use crate::service::routes::landmarks::{milli, points_json};
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
 use crate::service::store::{SessionEntry, Snapshot, Track, TrackMethod, TrackState};
 use crate::track::{CorrectionParams, Tracker};
@@ -446,13 +447,13 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
             "face".into(),
             face.as_ref().map_or(
                 Value::Null,
-                |f| json!({"score": f.score, "box": f.bbox, "detected": f.detected}),
+                |f| json!({"score": milli(f.score), "box": f.bbox.map(milli), "detected": f.detected}),
             ),
         );
         out.insert(
             "landmarks".into(),
             face.as_ref()
-                .map_or(Value::Null, |f| json!(f.landmarks.points)),
+                .map_or(Value::Null, |f| points_json(&f.landmarks.points)),
         );
     }
     Value::Object(out)
