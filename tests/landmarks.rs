@@ -180,8 +180,15 @@ async fn explicit_vertices_and_bad_landmark_input() {
             .contains("landmarks.vertices is required"),
         "{v}"
     );
-    // a missing reference
+    // a missing reference: required but for the mediapipe scheme, whose neutral can come from
+    // face detection (the reference image's face, or a detection track's first frame)
     let (status, v) = create(&s, json!({"scheme": "mediapipe"})).await;
+    assert_eq!(status, 201, "{v}");
+    let (status, v) = create(
+        &s,
+        json!({"scheme": "custom", "vertices": [0, 1], "mouth_corners": [0, 1]}),
+    )
+    .await;
     assert_eq!(status, 422);
     assert!(
         v["detail"]
