@@ -339,9 +339,7 @@ impl<'m> Loader<'m> {
             .target
             .wire_node(name, node, inputs)
             .map_err(tract_err)?;
-        w.first()
-            .copied()
-            .ok_or_else(|| op.unsupported("no output"))
+        first_output(op, &w)
     }
 
     fn broadcast(
@@ -354,9 +352,7 @@ impl<'m> Loader<'m> {
         let name = self.target.unique_name(format!("{}.{suffix}", op.name));
         let w =
             wire_with_rank_broadcast(name, &mut self.target, node, inputs).map_err(tract_err)?;
-        w.first()
-            .copied()
-            .ok_or_else(|| op.unsupported("no output"))
+        first_output(op, &w)
     }
 
     fn scalar(&mut self, v: f32) -> Result<OutletId, NetworkError> {
@@ -627,6 +623,14 @@ impl<'m> Loader<'m> {
         let y = self.node(op, "concat", TypedConcat { axis }, &inputs)?;
         self.activation(op, y, opts.fused_activation_function())
     }
+}
+
+/// The one output of a wired node.
+fn first_output(op: &Op, wires: &[OutletId]) -> Result<OutletId, NetworkError> {
+    wires
+        .first()
+        .copied()
+        .ok_or_else(|| op.unsupported("no output"))
 }
 
 /// `len` little-endian words of `N` bytes, or `None` when the buffer has another size.

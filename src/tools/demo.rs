@@ -66,25 +66,8 @@ pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<Stri
     )
     .map_err(|e| e.to_string())?;
     std::fs::write(out.join("clip.glb"), &glb).map_err(|e| e.to_string())?;
-    // contact sheet: source frame above the render of the deformed mesh
-    let (w, h) = (samples::IMAGE_WIDTH / 2, samples::IMAGE_HEIGHT / 2);
-    let mut sheet = image::RgbImage::new(w * sources.len() as u32, 2 * h);
-    for (i, (src, pos)) in sources.iter().enumerate() {
-        let rendered =
-            visage::output::render::render(&face.mesh, pos, &|_| [0.75, 0.75, 0.78], &face.camera);
-        for (row, img) in [(0, src), (1, &rendered)] {
-            let small = image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
-            image::imageops::replace(
-                &mut sheet,
-                &small,
-                i64::from(w) * i as i64,
-                i64::from(h) * row,
-            );
-        }
-    }
-    sheet
-        .save(out.join("contact_sheet.png"))
-        .map_err(|e| e.to_string())?;
+    let cell = (samples::IMAGE_WIDTH / 2, samples::IMAGE_HEIGHT / 2);
+    write_contact_sheet(&out.join("contact_sheet.png"), &face, &sources, cell)?;
     let mut report = String::new();
     let _ = writeln!(
         report,
@@ -118,6 +101,31 @@ pub fn run(out: &Path, face: Arc<SampleFace>, motion: ClipMotion) -> Result<Stri
     );
     std::fs::write(out.join("report.txt"), &report).map_err(|e| e.to_string())?;
     Ok(report)
+}
+
+/// Writes a contact sheet to `path`: each source frame above the render of the mesh it drove, every
+/// cell `cell` pixels (width, height).
+fn write_contact_sheet(
+    path: &Path,
+    face: &SampleFace,
+    cells: &[(image::RgbImage, Vec<[f64; 3]>)],
+    (w, h): (u32, u32),
+) -> Result<(), String> {
+    let mut sheet = image::RgbImage::new(w * cells.len() as u32, 2 * h);
+    for (i, (src, pos)) in cells.iter().enumerate() {
+        let rendered =
+            visage::output::render::render(&face.mesh, pos, &|_| [0.75, 0.75, 0.78], &face.camera);
+        for (row, img) in [(0, src), (1, &rendered)] {
+            let small = image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
+            image::imageops::replace(
+                &mut sheet,
+                &small,
+                i64::from(w) * i as i64,
+                i64::from(h) * row,
+            );
+        }
+    }
+    sheet.save(path).map_err(|e| e.to_string())
 }
 
 /// The frame images of `dir`, PNG or JPEG, in name order.
@@ -217,24 +225,12 @@ pub fn run_video(out: &Path, dir: &Path, face: Arc<SampleFace>) -> Result<String
     )
     .map_err(|e| e.to_string())?;
     std::fs::write(out.join("clip.glb"), &glb).map_err(|e| e.to_string())?;
-    let (w, h) = (240u32, 180u32);
-    let mut sheet = image::RgbImage::new(w * sheet_cells.len() as u32, 2 * h);
-    for (i, (src, pos)) in sheet_cells.iter().enumerate() {
-        let rendered =
-            visage::output::render::render(&face.mesh, pos, &|_| [0.75, 0.75, 0.78], &face.camera);
-        for (row, img) in [(0, src), (1, &rendered)] {
-            let small = image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
-            image::imageops::replace(
-                &mut sheet,
-                &small,
-                i64::from(w) * i as i64,
-                i64::from(h) * row,
-            );
-        }
-    }
-    sheet
-        .save(out.join("contact_sheet.png"))
-        .map_err(|e| e.to_string())?;
+    write_contact_sheet(
+        &out.join("contact_sheet.png"),
+        &face,
+        &sheet_cells,
+        (240, 180),
+    )?;
     let mut report = String::new();
     let _ = writeln!(
         report,
