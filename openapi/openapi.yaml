@@ -16,6 +16,53 @@ servers:
   - url: /
     description: The server this document was fetched from (`GET /openapi.yaml`); the address is VISAGE_ADDR.
 paths:
+  /:
+    get:
+      summary: The browser page (viewer, clip player, webcam mode)
+      description: |
+        A page served from the binary itself (`assets/web/`, three.js 0.187.0 under MIT): list and pick sessions,
+        create one from the sample face or an uploaded OBJ/GLB, see the neutral mesh, play the sample video or a
+        folder of frames through a track, drive the mesh from a webcam (JPEG frames to a `landmarks` track, binary
+        positions back, one frame in flight), and download the clip as GLB. It loads nothing from elsewhere.
+      operationId: getPage
+      responses:
+        '200':
+          description: The page.
+          content:
+            text/html:
+              schema: {type: string}
+              example: "<!doctype html>"
+  /viewer:
+    get:
+      summary: The browser page (the same as /)
+      operationId: getViewer
+      responses:
+        '200':
+          description: The page.
+          content:
+            text/html:
+              schema: {type: string}
+              example: "<!doctype html>"
+  /web/{file}:
+    parameters:
+      - {name: file, in: path, required: true, schema: {type: string}, description: "A file of the page, a path that may hold '/' (e.g. viewer.js, three/build/three.module.js).", example: viewer.js}
+    get:
+      summary: One of the page's static files
+      operationId: getWebFile
+      responses:
+        '200':
+          description: The file (JavaScript, CSS, HTML or text), `cache-control: no-cache`.
+          content:
+            text/javascript:
+              schema: {type: string}
+              example: "// visage's page"
+            text/css:
+              schema: {type: string}
+            text/html:
+              schema: {type: string}
+            text/plain:
+              schema: {type: string}
+        '404': {$ref: '#/components/responses/NotFound'}
   /healthz:
     get:
       summary: Liveness
@@ -236,6 +283,8 @@ paths:
     get:
       summary: The neutral mesh as GLB (the uploaded asset for GLB uploads)
       operationId: getSessionMesh
+      parameters:
+        - {name: plain, in: query, required: false, schema: {type: boolean, default: false}, description: "true: the session's mesh alone, one primitive in upload order and world units (the order binary frame positions index directly), without the uploaded asset's other meshes, materials and nodes.", example: true}
       responses:
         '200':
           description: GLB bytes.
@@ -448,6 +497,7 @@ paths:
       - $ref: '#/components/parameters/TrackId'
       - $ref: '#/components/parameters/IdempotencyKey'
       - {name: output, in: query, required: false, schema: {type: string, enum: [positions, weights]}, description: "positions (default), or weights: only the mesh's own morph-target weights per frame (JSON without positions, little-endian f32 with x-target-count, or the rig pose as GLB; 422 without morph targets).", example: positions}
+      - {name: landmarks, in: query, required: false, schema: {type: boolean, default: false}, description: "true, with binary output of positions and one frame a request: the face's 468 landmarks (f32 x, y, z, pixels) follow the positions in the body, x-landmark-count says how many (0: no face on the frame, or an lk track). 422 with JSON, GLB, weights or a batch.", example: true}
     post:
       summary: Track video frames and deform the mesh
       description: |
@@ -491,6 +541,9 @@ paths:
           headers:
             x-frame-count: {schema: {type: integer}, description: "Frames in the body (binary output)."}
             x-target-count: {schema: {type: integer}, description: "Weights per frame (binary output with output weights)."}
+            x-landmark-count: {schema: {type: integer}, description: "Landmarks after the positions (binary output with landmarks=true)."}
+            x-face: {schema: {type: string, enum: ['true', 'false']}, description: "landmarks tracks, binary output of one frame: whether a face was found."}
+            x-head-pose: {schema: {type: string}, description: "Binary output of one frame: the head pose as JSON (rotation [x, y, z, w], translation, scale), as in a JSON answer; the other stats are x-iterations, x-solve-ms, x-max-move, x-converged and the rest, as for /frames."}
           content:
             application/json:
               schema: {$ref: '#/components/schemas/TrackedFrame'}
@@ -967,6 +1020,7 @@ components:
       additionalProperties: false
       properties:
         method: {type: string, enum: [landmarks, lk], description: "landmarks: face detection and 468 landmarks on every frame; lk: the paper's Lucas-Kanade from the reference points. Default: lk when the client gave the reference points, else landmarks."}
+        neutral: {type: string, enum: [session, first_frame], description: "landmarks tracks only: where the track's neutral face comes from. session: the session's reference (422 when it has none); first_frame: the track's first frame with a face, even when the session has a reference (a webcam's face is not the reference image's). Default: session when the session has a reference, else first_frame. 422 with method lk."}
     LandmarksResult:
       type: object
       required: [width, height, faces]

@@ -5,8 +5,11 @@
 //! console holds no warning or error, and that the normals are unit length.
 //! The screenshot is kept at `target/browser/screenshot.png`.
 //!
-//! Set-up happens on first use: `three` and `playwright-core` are installed
-//! with npm into `target/browser`; Chromium is installed with apt-get when it
+//! The second test drives the service's own page (`GET /`) with a fake webcam: see
+//! [`the_page_moves_the_face_from_a_webcam_and_plays_the_sample_clip`].
+//!
+//! Set-up happens on first use: `playwright-core` is installed with npm into
+//! `target/browser` (three.js is the page's committed copy, `assets/web/three`); Chromium is installed with apt-get when it
 //! is missing and the test runs as root. Otherwise the test fails and says
 //! what to install; it never skips.
 
@@ -17,7 +20,11 @@ use std::process::Command;
 mod common;
 use common::{Server, max_diff, small, start};
 
-const THREE: &str = "three@0.187.0";
+/// The three.js the page serves, committed under `assets/web/three` (its NOTICE says how to update).
+const THREE_VERSION: &str = "0.187.0";
+
+/// One browser at a time: two Chromiums on two cores would time each other.
+static ONE_BROWSER: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 const PLAYWRIGHT: &str = "playwright-core@1.65.2";
 
 fn browser_dir() -> PathBuf {
@@ -29,15 +36,15 @@ fn browser_dir() -> PathBuf {
 fn install() {
     let dir = browser_dir();
     let modules = dir.join("node_modules");
-    if !(modules.join("three").exists() && modules.join("playwright-core").exists()) {
+    if !modules.join("playwright-core").exists() {
         std::fs::create_dir_all(&dir).unwrap();
         let st = Command::new("npm")
             .args(["install", "--no-audit", "--no-fund", "--silent", "--prefix"])
             .arg(&dir)
-            .args([THREE, PLAYWRIGHT])
+            .arg(PLAYWRIGHT)
             .status()
-            .expect("npm is needed to install three and playwright-core");
-        assert!(st.success(), "npm install {THREE} {PLAYWRIGHT} failed");
+            .expect("npm is needed to install playwright-core");
+        assert!(st.success(), "npm install {PLAYWRIGHT} failed");
     }
     let chromium = std::env::var("VISAGE_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
     if !Path::new(&chromium).exists() {
@@ -88,6 +95,7 @@ fn positions(report: &Value, case: &str) -> Vec<f64> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_js_loads_and_plays_every_glb_the_service_writes() {
+    let _one = ONE_BROWSER.lock().await;
     install();
     let s = start(small()).await;
     let (st, v) = s.create(json!({"sample": "face"})).await;
@@ -335,4 +343,218 @@ async fn rig_clip(s: &Server, sample: &Value) -> (Vec<u8>, Vec<f64>) {
         .map(|x| x.as_f64().unwrap())
         .collect();
     (glb, mid)
+}
+
+/// The fake camera: the committed photo at 640 x 480 with its jaw opening and closing (everything
+/// below the nose stretched down by up to 18 %), `frames` frames at 25 frames/s, as a y4m file
+/// (4:2:0, full-range BT.601), which Chromium loops.
+fn fake_camera(path: &Path, frames: usize) {
+    let photo = image::load_from_memory(visage::samples::PHOTO_PNG)
+        .unwrap()
+        .to_rgb8();
+    let (w, h) = (photo.width() * 2, photo.height() * 2);
+    let mut out = format!("YUV4MPEG2 W{w} H{h} F25:1 Ip A1:1 C420jpeg\n").into_bytes();
+    let cut = 135.0;
+    for k in 0..frames {
+        let open = (std::f64::consts::PI * k as f64 / frames as f64)
+            .sin()
+            .powi(2);
+        let stretch = 1.0 + 0.18 * open;
+        let rgb = |x: u32, y: u32| -> [f64; 3] {
+            let py = f64::from(y) / 2.0;
+            let sy = if py < cut {
+                py
+            } else {
+                cut + (py - cut) / stretch
+            };
+            let sy = (sy as u32).min(photo.height() - 1);
+            photo.get_pixel(x / 2, sy).0.map(f64::from)
+        };
+        out.extend_from_slice(b"FRAME\n");
+        let (mut u, mut v) = (Vec::new(), Vec::new());
+        for y in 0..h {
+            for x in 0..w {
+                let [r, g, b] = rgb(x, y);
+                out.push(
+                    (0.299 * r + 0.587 * g + 0.114 * b)
+                        .round()
+                        .clamp(0.0, 255.0) as u8,
+                );
+            }
+        }
+        for y in (0..h).step_by(2) {
+            for x in (0..w).step_by(2) {
+                let mut c = [0.0; 3];
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let p = rgb(x + dx, y + dy);
+                    for a in 0..3 {
+                        c[a] += p[a] / 4.0;
+                    }
+                }
+                let [r, g, b] = c;
+                u.push(
+                    (128.0 - 0.168736 * r - 0.331264 * g + 0.5 * b)
+                        .round()
+                        .clamp(0.0, 255.0) as u8,
+                );
+                v.push(
+                    (128.0 + 0.5 * r - 0.418688 * g - 0.081312 * b)
+                        .round()
+                        .clamp(0.0, 255.0) as u8,
+                );
+            }
+        }
+        out.extend_from_slice(&u);
+        out.extend_from_slice(&v);
+    }
+    std::fs::write(path, out).unwrap();
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// The service's own page, as a user would use it, in headless Chromium with a fake webcam (the
+/// photo, its jaw opening and closing): it creates a session from the sample face, runs webcam mode
+/// (JPEG frames to a `landmarks` track, binary positions back, one frame in flight) over 40 frames,
+/// and plays the built-in sample clip to its end, with no console warning or error; then an upload
+/// the service refuses shows the service's words on the page. Prints the frames/s and latency; with
+/// `VISAGE_VIEWER_URL` set it drives that server instead (how `docs/performance.md` measures a
+/// release server). The screenshot is kept at `target/browser/viewer.png`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_page_moves_the_face_from_a_webcam_and_plays_the_sample_clip() {
+    let _one = ONE_BROWSER.lock().await;
+    install();
+    let own;
+    let url = match std::env::var("VISAGE_VIEWER_URL") {
+        Ok(u) => u.trim_end_matches('/').to_string(),
+        Err(_) => {
+            own = start(small()).await;
+            own.base.clone()
+        }
+    };
+    let y4m = browser_dir().join(format!("camera-{}.y4m", std::process::id()));
+    fake_camera(&y4m, 50);
+    let out = tokio::task::spawn_blocking({
+        let (url, y4m) = (url.clone(), y4m.clone());
+        move || {
+            Command::new("node")
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/viewer.mjs"))
+                .arg(browser_dir())
+                .arg(&url)
+                .arg(&y4m)
+                .arg(browser_dir())
+                .output()
+                .expect("node is needed for the browser test")
+        }
+    })
+    .await
+    .unwrap();
+    let _ = std::fs::remove_file(&y4m);
+    assert!(
+        out.status.success(),
+        "the page check failed (exit {:?}): {}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["console"], json!([]), "console warnings or errors");
+    let log = report["webcam"]["log"].as_array().unwrap();
+    assert!(log.len() >= 40, "{} webcam frames", log.len());
+    assert!(
+        log.iter().all(|f| f["face"] == true),
+        "a webcam frame without a face"
+    );
+    // the jaw opens and closes: the mesh moves from frame to frame, and away from the neutral
+    let moving = log
+        .iter()
+        .filter(|f| f["fromPrevious"].as_f64().unwrap() > 1e-3)
+        .count();
+    assert!(
+        moving >= 20,
+        "the mesh moved on only {moving} of {} frames",
+        log.len()
+    );
+    let widest = log
+        .iter()
+        .map(|f| f["fromRest"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(
+        widest > 0.1,
+        "the mesh moved at most {widest} from the neutral"
+    );
+    assert_eq!(report["clip"]["frames"], 100, "the sample clip's frames");
+    assert!(report["clip"]["plays"].as_u64().unwrap() >= 1);
+    // the refusal is the service's problem, in words
+    let text = report["refusal"]["text"].as_str().unwrap();
+    assert!(
+        text.starts_with("Unprocessable Entity:") && text.contains("feature"),
+        "the page showed: {text}"
+    );
+    // frames/s over the whole run, and the latency per frame (one frame in flight)
+    let t: Vec<f64> = log.iter().map(|f| f["at"].as_f64().unwrap()).collect();
+    let fps = 1000.0 * (t.len() - 1) as f64 / (t[t.len() - 1] - t[0]);
+    let latency = median(
+        log.iter()
+            .map(|f| f["latencyMs"].as_f64().unwrap())
+            .collect(),
+    );
+    let field = |k: &str| median(log.iter().map(|f| f[k].as_f64().unwrap()).collect());
+    eprintln!(
+        "webcam mode against {url}: {fps:.1} frames/s over {} frames; per frame (medians): round trip {latency:.1} ms (server solve {:.1} ms), capture and JPEG {:.1} ms, mesh update {:.1} ms",
+        log.len(),
+        field("solveMs"),
+        field("captureMs"),
+        field("applyMs"),
+    );
+    let shot = browser_dir().join("viewer.png");
+    assert!(shot.exists(), "no screenshot");
+    eprintln!("page screenshot: {}", shot.display());
+}
+
+/// The page and every file it loads are served from the binary, with their media types; three.js
+/// is the version the NOTICE names; an unknown file is a 404 problem.
+#[tokio::test]
+async fn the_page_and_its_files_are_served_from_the_binary() {
+    let s = start(small()).await;
+    for path in ["/", "/viewer"] {
+        let r = s.client.get(s.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+        assert_eq!(r.headers()["content-type"], "text/html; charset=utf-8");
+        let html = r.text().await.unwrap();
+        assert!(html.contains("/web/viewer.js") && html.contains("importmap"));
+    }
+    let js = "text/javascript; charset=utf-8";
+    for (path, media) in [
+        ("/web/viewer.js", js),
+        ("/web/viewer.css", "text/css; charset=utf-8"),
+        ("/web/three/build/three.module.js", js),
+        ("/web/three/build/three.core.js", js),
+        ("/web/three/addons/controls/OrbitControls.js", js),
+        ("/web/three/addons/loaders/GLTFLoader.js", js),
+        ("/web/three/addons/utils/BufferGeometryUtils.js", js),
+        ("/web/three/addons/utils/SkeletonUtils.js", js),
+    ] {
+        let r = s.client.get(s.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+        assert_eq!(r.headers()["content-type"], media, "{path}");
+        assert!(!r.bytes().await.unwrap().is_empty());
+    }
+    let core = s.get_text("/web/three/build/three.core.js").await;
+    let minor = THREE_VERSION.split('.').nth(1).unwrap();
+    assert!(
+        core.contains(&format!("const REVISION = '{minor}';")),
+        "three.js is not {THREE_VERSION}"
+    );
+    let r = s
+        .client
+        .get(s.url("/web/../Cargo.toml"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    let r = s.client.get(s.url("/web/nothing.js")).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
 }

@@ -487,3 +487,93 @@ async fn a_mediapipe_scheme_session_needs_no_reference_for_detection() {
         .await;
     assert_eq!(r.status(), 422);
 }
+
+/// `neutral: first_frame` makes a webcam's face the neutral even on a session with a reference of
+/// its own (here the sample face, whose reference points are its rendered image's); `lk` refuses
+/// it. A binary answer with `landmarks=true` carries the positions, then the 468 landmarks, and
+/// the frame's stats as headers.
+#[tokio::test]
+async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in_binary() {
+    let s = start(small()).await;
+    let (st, v) = s.create(json!({"sample": "face"})).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let mk = |body: Value| {
+        s.client
+            .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+            .json(&body)
+            .send()
+    };
+    problem(
+        mk(json!({"method": "lk", "neutral": "first_frame"}))
+            .await
+            .unwrap(),
+        422,
+    )
+    .await;
+    let session: Value = mk(json!({"method": "landmarks"}))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(session["neutral"], "session");
+    let own: Value = mk(json!({"method": "landmarks", "neutral": "first_frame"}))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(own["neutral"], "first_frame");
+    let rest = rest(&s, &id).await;
+    // the photo against the rendered reference is far from neutral; as its own neutral it is neutral
+    let far = track_frame(&s, &id, session["id"].as_str().unwrap(), ASTRONAUT.to_vec()).await;
+    let near = track_frame(&s, &id, own["id"].as_str().unwrap(), ASTRONAUT.to_vec()).await;
+    let (far, near) = (
+        rms_from(&far["positions"], &rest["positions"]),
+        rms_from(&near["positions"], &rest["positions"]),
+    );
+    assert!(
+        near < 1e-2 && far > 10.0 * near,
+        "first frame {near}, session reference {far}"
+    );
+    // binary with landmarks: the jaw frame
+    let track = own["id"].as_str().unwrap();
+    let url = s.url(&format!(
+        "/v1/sessions/{id}/tracks/{track}/frames?landmarks=true"
+    ));
+    let post = |accept: &'static str| {
+        s.client
+            .post(&url)
+            .header("content-type", "image/png")
+            .header("accept", accept)
+            .body(stretched_jaw())
+            .send()
+    };
+    let r = post("application/octet-stream").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let h = r.headers().clone();
+    assert_eq!(h["x-landmark-count"], "468");
+    assert_eq!(h["x-face"], "true");
+    assert!(h.contains_key("x-head-pose") && h.contains_key("x-solve-ms"));
+    let n: usize = h["x-vertex-count"].to_str().unwrap().parse().unwrap();
+    let body = r.bytes().await.unwrap();
+    assert_eq!(body.len(), 12 * (n + 468));
+    let f: Vec<f32> = body
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    // the landmarks are in the photo's pixels (320 x 240), the positions moved from the neutral
+    let lm = &f[3 * n..];
+    assert!(
+        lm.chunks(3)
+            .all(|p| (0.0..320.0).contains(&p[0]) && (0.0..240.0).contains(&p[1]))
+    );
+    let moved = (0..3 * n)
+        .map(|i| (f64::from(f[i]) - rest["positions"][i].as_f64().unwrap()).abs())
+        .fold(0.0, f64::max);
+    assert!(moved > 0.1, "the jaw frame moved the mesh by {moved}");
+    // JSON has the landmarks already: the flag is refused there
+    let p = problem(post("application/json").await.unwrap(), 422).await;
+    assert_eq!(p["pointer"], "landmarks");
+}

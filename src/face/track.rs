@@ -89,6 +89,10 @@ pub struct DetectionSnapshot {
     pub points: Vec<[f64; 2]>,
     /// Each session point's status on the last frame.
     pub status: Vec<DetectionStatus>,
+    /// Whether the track takes its first frame with a face as its neutral even when the session
+    /// has a reference of its own (a webcam's face is not the reference image's).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub first_frame_neutral: bool,
 }
 
 /// A detection track: video mode's state, the track's neutral and its pipeline stream.
@@ -127,16 +131,23 @@ pub enum DetectionError {
 }
 
 impl DetectionTrack {
-    /// A new track on a session with `map.len()` points.
-    pub fn new(map: &PointMap) -> DetectionTrack {
+    /// A new track on a session with `map.len()` points; `first_frame_neutral`: take the first
+    /// frame with a face as the neutral even when the session has a reference.
+    pub fn new(map: &PointMap, first_frame_neutral: bool) -> DetectionTrack {
         DetectionTrack::resume(
             DetectionSnapshot {
                 points: vec![[0.0; 2]; map.len()],
                 status: vec![DetectionStatus::Missing; map.len()],
+                first_frame_neutral,
                 ..DetectionSnapshot::default()
             },
             None,
         )
+    }
+
+    /// Whether this track's neutral is its own first frame with a face (not the session's).
+    pub fn uses_own_neutral(&self, rig: &Rig) -> bool {
+        self.snapshot.first_frame_neutral || rig.reference_px().is_none()
     }
 
     /// A track continued from its stored state; `neutral` is that state's neutral rebased on the
@@ -189,7 +200,7 @@ impl DetectionTrack {
             return Ok(DetectionFrame { frame, face: None });
         };
         let points = map.points(&face.landmarks.points);
-        let uses_own = rig.reference_px().is_none();
+        let uses_own = self.uses_own_neutral(rig);
         if uses_own && self.neutral.is_none() {
             let neutral: Vec<Option<Vec<f64>>> =
                 points.iter().map(|p| p.map(|p| p.to_vec())).collect();

@@ -2,7 +2,8 @@
 // client would, plays their clips, and reports what it saw as JSON on stdout.
 //
 // usage: node browser.mjs <modules> <cases> <out>
-//   <modules>  folder whose node_modules holds three and playwright-core
+//   <modules>  folder whose node_modules holds playwright-core (three.js is the
+//              committed copy in assets/web/three)
 //   <cases>    folder with cases.json ({"cases": [{"name", "glb", "time"?}]})
 //              and the GLBs it names
 //   <out>      folder for screenshot.png
@@ -19,8 +20,9 @@
 import { createServer } from 'node:http';
 import { readFile } from 'node:fs/promises';
 import { existsSync } from 'node:fs';
-import { join, extname, normalize } from 'node:path';
+import { join, extname, normalize, dirname } from 'node:path';
 import { createRequire } from 'node:module';
+import { fileURLToPath } from 'node:url';
 
 const [modules, casesDir, outDir] = process.argv.slice(2);
 const require = createRequire(join(modules, 'package.json'));
@@ -30,11 +32,12 @@ if (!existsSync(executablePath)) {
   console.error(`Chromium is not at ${executablePath}: install Debian's package (apt-get install chromium) or set VISAGE_CHROMIUM`);
   process.exit(3);
 }
-const three = join(modules, 'node_modules', 'three');
+// the three.js the service's own page serves (assets/web/three: the npm package's files, unchanged)
+const three = join(dirname(fileURLToPath(import.meta.url)), '..', '..', 'assets', 'web', 'three');
 const types = { '.js': 'text/javascript', '.glb': 'model/gltf-binary', '.json': 'application/json', '.html': 'text/html' };
 
 const page = `<!doctype html><html><head><meta charset="utf-8">
-<script type="importmap">{"imports": {"three": "/three/build/three.module.js", "three/addons/": "/three/examples/jsm/"}}</script>
+<script type="importmap">{"imports": {"three": "/three/build/three.module.js", "three/addons/": "/three/addons/"}}</script>
 <style>body{margin:0;background:#181a1e}</style></head><body>
 <script type="module">
 import * as THREE from 'three';

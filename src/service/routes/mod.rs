@@ -7,6 +7,7 @@ pub(crate) mod landmarks;
 pub(crate) mod samples;
 pub(crate) mod sessions;
 pub(crate) mod tracks;
+pub(crate) mod web;
 
 use super::AppState;
 use axum::Router;
@@ -21,6 +22,9 @@ pub const OPENAPI_YAML: &str = include_str!("../../../openapi/openapi.yaml");
 
 /// Every route of the service as (method, path template), for the spec test.
 pub const ROUTES: &[(&str, &str)] = &[
+    ("get", "/"),
+    ("get", "/viewer"),
+    ("get", "/web/{file}"),
     ("get", "/healthz"),
     ("get", "/readyz"),
     ("get", "/metrics"),
@@ -50,6 +54,9 @@ pub fn app(state: AppState) -> Router {
     use axum::routing::post;
     let timeout = Duration::from_secs(state.config.request_timeout_secs.max(1));
     Router::new()
+        .route("/", get(web::page))
+        .route("/viewer", get(web::page))
+        .route("/web/{*file}", get(web::web_file))
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics_text))

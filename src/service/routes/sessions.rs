@@ -219,10 +219,30 @@ pub async fn delete_session(
 pub async fn get_mesh(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    q: crate::service::routes::samples::QueryResult<MeshQuery>,
 ) -> Result<Response, ApiError> {
+    let q = crate::service::routes::samples::query(q)?;
     let e = session(&state, &id).await?;
     let bytes = state
-        .run_job(move || glb_for(&e, e.session().rest_positions(), None))
+        .run_job(move || {
+            let rest = e.session().rest_positions();
+            if q.plain {
+                Ok(crate::output::gltf::mesh_glb(&e.mesh, rest))
+            } else {
+                glb_for(&e, rest, None)
+            }
+        })
         .await??;
     Ok(glb_response(bytes))
+}
+
+/// Query of `GET /v1/sessions/{id}/mesh`.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeshQuery {
+    /// `true`: the session's mesh alone as one primitive in upload order and world units (what
+    /// binary frame positions index directly), without the uploaded asset's other meshes,
+    /// materials and nodes. Default `false`: the uploaded asset itself.
+    #[serde(default)]
+    pub plain: bool,
 }

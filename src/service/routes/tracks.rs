@@ -23,13 +23,13 @@ use axum::response::{IntoResponse, Response};
 use serde_json::{Value, json};
 use std::sync::Arc;
 
-pub(crate) fn track_json(id: &str, s: &Snapshot) -> Value {
+pub(crate) fn track_json(id: &str, s: &Snapshot, e: &SessionEntry) -> Value {
     match s {
         Snapshot::Lk(s) => {
             json!({"id": id, "method": "lk", "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
         }
         Snapshot::Landmarks { detection: d } => {
-            json!({"id": id, "method": "landmarks", "frames": d.frames, "points": d.points, "status": d.status, "neutral": if d.neutral.is_some() { "first_frame" } else { "session" }})
+            json!({"id": id, "method": "landmarks", "frames": d.frames, "points": d.points, "status": d.status, "neutral": if d.neutral.is_some() || d.first_frame_neutral || e.rig.reference_px().is_none() { TrackNeutral::FirstFrame } else { TrackNeutral::Session }})
         }
     }
 }
@@ -179,6 +179,21 @@ pub(crate) struct CreateTrack {
     /// `landmarks` or `lk`; the session's default when absent.
     #[serde(default)]
     method: Option<TrackMethod>,
+    /// `session` or `first_frame` (landmarks tracks only): where the track's neutral face comes
+    /// from. The default is the session's reference when it has one, else the first frame.
+    #[serde(default)]
+    neutral: Option<TrackNeutral>,
+}
+
+/// Where a detection track's neutral face comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum TrackNeutral {
+    /// The session's reference (`reference_points`, `landmarks.reference`, or the face detected
+    /// on its `reference_image`).
+    Session,
+    /// The track's first frame with a face: a webcam's face, not the reference image's.
+    FirstFrame,
 }
 
 /// The request's `Idempotency-Key` (at most 255 visible ASCII characters).
@@ -207,9 +222,17 @@ pub(crate) fn too_many_tracks() -> ApiError {
     )
 }
 
-/// The new track's state, by `method`.
-fn start(e: &SessionEntry, method: TrackMethod) -> Result<TrackState, ApiError> {
+/// The new track's state, by `method` and `neutral`.
+fn start(
+    e: &SessionEntry,
+    method: TrackMethod,
+    neutral: Option<TrackNeutral>,
+) -> Result<TrackState, ApiError> {
     match method {
+        TrackMethod::Lk if neutral == Some(TrackNeutral::FirstFrame) => Err(ApiError::invalid(
+            "neutral first_frame is for landmarks tracks; an lk track starts from the session's reference points",
+        )
+        .at("neutral")),
         TrackMethod::Lk => {
             let Some(reference) = e.reference.clone() else {
                 return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames with lk").at("reference_image"));
@@ -220,12 +243,19 @@ fn start(e: &SessionEntry, method: TrackMethod) -> Result<TrackState, ApiError> 
             let Some(map) = &e.face_points else {
                 return Err(ApiError::invalid("method landmarks needs a session whose points the face models give: 16 features, or the mediapipe landmark scheme; use method lk").at("method"));
             };
-            Ok(TrackState::Landmarks(Box::new(DetectionTrack::new(map))))
+            if neutral == Some(TrackNeutral::Session) && e.rig.reference_px().is_none() {
+                return Err(ApiError::invalid("neutral session needs a session with a reference (reference_points, landmarks.reference or a reference_image with a face); omit it to take the first frame").at("neutral"));
+            }
+            let own = neutral == Some(TrackNeutral::FirstFrame);
+            Ok(TrackState::Landmarks(Box::new(DetectionTrack::new(
+                map, own,
+            ))))
         }
     }
 }
 
-/// `POST /v1/sessions/{id}/tracks`: an optional JSON body `{"method": "landmarks" | "lk"}`.
+/// `POST /v1/sessions/{id}/tracks`: an optional JSON body
+/// `{"method": "landmarks" | "lk", "neutral": "session" | "first_frame"}`.
 pub async fn create_track(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -237,12 +267,12 @@ pub async fn create_track(
         crate::service::error::parse_json("the track body", &body)?
     };
     let e = crate::service::routes::sessions::session(&state, &id).await?;
-    let first = start(&e, req.method.unwrap_or(e.default_method))?;
+    let first = start(&e, req.method.unwrap_or(e.default_method), req.neutral)?;
     let track = Arc::new(Track {
         id: new_id(),
         state: Arc::new(tokio::sync::Mutex::new(first)),
     });
-    let body = track_json(&track.id, &track.state.lock().await.snapshot());
+    let body = track_json(&track.id, &track.state.lock().await.snapshot(), &e);
     if let Ok(mut g) = e.tracks.lock() {
         if g.len() >= MAX_TRACKS {
             return Err(too_many_tracks());
@@ -278,12 +308,12 @@ pub async fn get_track(
     if state.definitions.shared() {
         let (st, key, tk) = (state.clone(), id.clone(), track.clone());
         return match blocking(move || load(&st, &key, &tk)).await? {
-            Some(r) => Ok(axum::Json(track_json(&track, &r.snapshot)).into_response()),
+            Some(r) => Ok(axum::Json(track_json(&track, &r.snapshot, &e)).into_response()),
             None => Err(no_track(&id, &track)),
         };
     }
     let t = find_track(&state, &e, &id, &track).await?;
-    let body = track_json(&t.id, &t.state.lock().await.snapshot());
+    let body = track_json(&t.id, &t.state.lock().await.snapshot(), &e);
     Ok(axum::Json(body).into_response())
 }
 
@@ -465,6 +495,52 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
 pub struct TrackFrameQuery {
     /// `positions` (default) or `weights`.
     pub output: Option<FrameOutput>,
+    /// With binary output of one frame of a landmarks track: the face's 468 landmarks (x, y, z
+    /// as f32, pixels) follow the positions; `x-landmark-count` says how many (0: no face).
+    #[serde(default)]
+    pub landmarks: bool,
+}
+
+/// A binary answer: the frames' positions back to back (f32 x, y, z per vertex). One frame also
+/// carries its stats as `x-*` headers, and with `landmarks` its face's landmarks after the
+/// positions.
+fn binary_frames(
+    e: &SessionEntry,
+    done: &[TrackedFrame],
+    batch: bool,
+    landmarks: bool,
+) -> Response {
+    let mut bytes: Vec<u8> = done
+        .iter()
+        .flat_map(|d| positions_f32_le(&d.frame.frame.positions))
+        .collect();
+    let face = done
+        .first()
+        .and_then(|d| d.face.as_ref())
+        .and_then(Option::as_ref);
+    let mut counts = vec![
+        ("x-frame-count", done.len()),
+        ("x-vertex-count", e.session().rest_positions().len()),
+    ];
+    if landmarks {
+        let points = face.map_or(&[][..], |f| &f.landmarks.points[..]);
+        for p in points {
+            for x in p {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        counts.push(("x-landmark-count", points.len()));
+    }
+    let mut r = octet_response(bytes, &counts);
+    if let (false, Some(d)) = (batch, done.first()) {
+        crate::service::frame_json::stats_headers(r.headers_mut(), &d.frame);
+        if let Some(face) = &d.face {
+            let v = if face.is_some() { "true" } else { "false" };
+            r.headers_mut()
+                .insert("x-face", HeaderValue::from_static(v));
+        }
+    }
+    r
 }
 
 /// `POST /v1/sessions/{id}/tracks/{track}/frames`: one `image/png` or
@@ -475,7 +551,9 @@ pub async fn post_track_frames(
     q: QueryResult<TrackFrameQuery>,
     req: Request,
 ) -> Result<Response, ApiError> {
-    let mode = query(q)?.output.unwrap_or_default();
+    let q = query(q)?;
+    let mode = q.output.unwrap_or_default();
+    let with_landmarks = q.landmarks;
     let accept = req
         .headers()
         .get(header::ACCEPT)
@@ -489,7 +567,19 @@ pub async fn post_track_frames(
         require_targets(&e, "output")?;
     }
     let t = find_track(&state, &e, &id, &track).await?;
+    if with_landmarks && !(output == Output::Binary && mode == FrameOutput::Positions) {
+        return Err(ApiError::invalid(
+            "landmarks=true adds the face's landmarks to a binary answer of positions (Accept: application/octet-stream); JSON answers carry them already",
+        )
+        .at("landmarks"));
+    }
     let (images, batch) = read_images(&ct, req, &state).await?;
+    if with_landmarks && batch {
+        return Err(
+            ApiError::invalid("landmarks=true is for one frame a request, not a batch")
+                .at("landmarks"),
+        );
+    }
     if batch && output == Output::Glb {
         return Err(ApiError::new(
             StatusCode::NOT_ACCEPTABLE,
@@ -527,19 +617,7 @@ pub async fn post_track_frames(
                         .ok_or_else(|| ApiError::internal("the session's weight fit is missing"))?;
                     weights_response(&e, f, &fitted, Output::Glb)?
                 }
-                Output::Binary => {
-                    let bytes: Vec<u8> = done
-                        .iter()
-                        .flat_map(|d| positions_f32_le(&d.frame.frame.positions))
-                        .collect();
-                    octet_response(
-                        bytes,
-                        &[
-                            ("x-frame-count", done.len()),
-                            ("x-vertex-count", e.session().rest_positions().len()),
-                        ],
-                    )
-                }
+                Output::Binary => binary_frames(&e, &done, batch, with_landmarks),
                 Output::Glb => {
                     let f = &done[0].frame;
                     glb_response(glb_for(&e, &f.frame.positions, f.head_pose.as_ref())?)
