@@ -51,7 +51,7 @@ paths:
       operationId: getWebFile
       responses:
         '200':
-          description: The file (JavaScript, CSS, HTML or text), `cache-control: no-cache`.
+          description: "The file (JavaScript, CSS, HTML or text), with cache-control no-cache."
           content:
             text/javascript:
               schema: {type: string}

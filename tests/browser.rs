@@ -418,10 +418,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// The service's own page, as a user would use it, in headless Chromium with a fake webcam (the
 /// photo, its jaw opening and closing): it creates a session from the sample face, runs webcam mode
 /// (JPEG frames to a `landmarks` track, binary positions back, one frame in flight) over 40 frames,
-/// and plays the built-in sample clip to its end, with no console warning or error; then an upload
-/// the service refuses shows the service's words on the page. Prints the frames/s and latency; with
-/// `VISAGE_VIEWER_URL` set it drives that server instead (how `docs/performance.md` measures a
-/// release server). The screenshot is kept at `target/browser/viewer.png`.
+/// plays the built-in sample clip to its end and downloads it as GLB, with no console warning or
+/// error; then an upload the service refuses shows the service's words on the page. Prints the
+/// frames/s and latency; with `VISAGE_VIEWER_URL` set it drives that server instead (how
+/// `docs/performance.md` measures a release server). The screenshots are kept at
+/// `target/browser/viewer-webcam.png` and `target/browser/viewer.png`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_page_moves_the_face_from_a_webcam_and_plays_the_sample_clip() {
     let _one = ONE_BROWSER.lock().await;
@@ -486,6 +487,10 @@ async fn the_page_moves_the_face_from_a_webcam_and_plays_the_sample_clip() {
     );
     assert_eq!(report["clip"]["frames"], 100, "the sample clip's frames");
     assert!(report["clip"]["plays"].as_u64().unwrap() >= 1);
+    let d = &report["downloaded"];
+    assert_eq!(d["name"], "clip.glb");
+    assert_eq!(d["magic"], "glTF", "the download is not a GLB");
+    assert!(d["bytes"].as_u64().unwrap() > 100_000, "{d}");
     // the refusal is the service's problem, in words
     let text = report["refusal"]["text"].as_str().unwrap();
     assert!(

@@ -19,19 +19,11 @@
 
 import { createServer } from 'node:http';
 import { readFile } from 'node:fs/promises';
-import { existsSync } from 'node:fs';
 import { join, extname, normalize, dirname } from 'node:path';
-import { createRequire } from 'node:module';
+import { launch, driverNote } from './chromium.mjs';
 import { fileURLToPath } from 'node:url';
 
 const [modules, casesDir, outDir] = process.argv.slice(2);
-const require = createRequire(join(modules, 'package.json'));
-const { chromium } = require('playwright-core');
-const executablePath = process.env.VISAGE_CHROMIUM || '/usr/bin/chromium';
-if (!existsSync(executablePath)) {
-  console.error(`Chromium is not at ${executablePath}: install Debian's package (apt-get install chromium) or set VISAGE_CHROMIUM`);
-  process.exit(3);
-}
 // the three.js the service's own page serves (assets/web/three: the npm package's files, unchanged)
 const three = join(dirname(fileURLToPath(import.meta.url)), '..', '..', 'assets', 'web', 'three');
 const types = { '.js': 'text/javascript', '.glb': 'model/gltf-binary', '.json': 'application/json', '.html': 'text/html' };
@@ -148,25 +140,12 @@ await new Promise((r) => server.listen(0, '127.0.0.1', r));
 const port = server.address().port;
 
 const timer = setTimeout(() => { console.error('browser check timed out after 180 s'); process.exit(4); }, 180_000);
-let browser;
-try {
-  browser = await chromium.launch({
-    executablePath,
-    headless: true,
-    args: ['--no-sandbox', '--disable-gpu', '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-      '--disable-quic', '--no-first-run', '--disable-background-networking',
-      '--disable-component-update', '--disable-sync'],
-  });
-} catch (e) {
-  console.error(`Chromium (${executablePath}) did not start: ${e.message}`);
-  process.exit(3);
-}
+const browser = await launch(modules);
 const tab = await browser.newPage();
 const consoleLog = [];
 const driverNotes = [];
 // SwiftShader's performance notes about its own pixel read-back (the
 // screenshot) are the browser's, not the asset's: kept apart, reported.
-const driverNote = /^\[\.WebGL-[0-9a-fx]+\]GL Driver Message \(OpenGL, Performance, [A-Z_]+, \w+\): GPU stall due to ReadPixels$/;
 tab.on('console', (m) => {
   if (m.type() !== 'warning' && m.type() !== 'error') return;
   if (driverNote.test(m.text())) driverNotes.push(m.text());

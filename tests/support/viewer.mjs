@@ -7,50 +7,28 @@
 //   <modules>  folder whose node_modules holds playwright-core
 //   <url>      the service, e.g. http://127.0.0.1:8080
 //   <y4m>      the fake camera's video
-//   <out>      folder for viewer.png (the screenshot)
+//   <out>      folder for viewer-webcam.png and viewer.png (webcam mode, then the clip's end)
 //
 // The report: `console` (warnings, errors and page errors before the deliberate refusal), `webcam`
 // (the page's per-frame log: latency, how far the mesh moved from the previous frame and from the
-// neutral, whether a face was found), `clip` (frames tracked, plays finished), `refusal` (the
+// neutral, whether a face was found), `clip` (frames tracked, plays finished), `downloaded` (the
+// clip GLB the page saved: name, size, magic), `refusal` (the
 // error text the page showed, and the console lines of that step). Chromium is Debian's
 // (/usr/bin/chromium, or $VISAGE_CHROMIUM).
 
-import { existsSync } from 'node:fs';
 import { join } from 'node:path';
-import { createRequire } from 'node:module';
+import { readFile } from 'node:fs/promises';
+import { launch, driverNote } from './chromium.mjs';
 
 const [modules, url, y4m, outDir] = process.argv.slice(2);
-const require = createRequire(join(modules, 'package.json'));
-const { chromium } = require('playwright-core');
-const executablePath = process.env.VISAGE_CHROMIUM || '/usr/bin/chromium';
-if (!existsSync(executablePath)) {
-  console.error(`Chromium is not at ${executablePath}: install Debian's package (apt-get install chromium) or set VISAGE_CHROMIUM`);
-  process.exit(3);
-}
 const webcamFrames = Number(process.env.VISAGE_VIEWER_FRAMES || 40);
 const timer = setTimeout(() => { console.error('viewer check timed out after 300 s'); process.exit(4); }, 300_000);
-
-let browser;
-try {
-  browser = await chromium.launch({
-    executablePath,
-    headless: true,
-    args: ['--no-sandbox', '--disable-gpu', '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-      '--use-fake-ui-for-media-stream', '--use-fake-device-for-media-stream',
-      `--use-file-for-fake-video-capture=${y4m}`,
-      '--disable-quic', '--no-first-run', '--disable-background-networking',
-      '--disable-component-update', '--disable-sync'],
-  });
-} catch (e) {
-  console.error(`Chromium (${executablePath}) did not start: ${e.message}`);
-  process.exit(3);
-}
+const browser = await launch(modules, ['--use-fake-ui-for-media-stream', '--use-fake-device-for-media-stream',
+  `--use-file-for-fake-video-capture=${y4m}`]);
 const context = await browser.newContext({ viewport: { width: 1400, height: 640 } });
 await context.grantPermissions(['camera'], { origin: url });
 const tab = await context.newPage();
 let consoleLog = [];
-// SwiftShader's notes about its own pixel read-back are the browser's, not the page's
-const driverNote = /GL Driver Message \(OpenGL, Performance, [A-Z_]+, \w+\): GPU stall due to ReadPixels( \(this message will no longer repeat\))?$/;
 tab.on('console', (m) => {
   if (m.type() !== 'warning' && m.type() !== 'error') return;
   if (!driverNote.test(m.text())) consoleLog.push(`${m.type()}: ${m.text()}`);
@@ -84,6 +62,7 @@ await tab.click('#webcam');
 await tab.waitForFunction((n) => window.visage.webcam.frames >= n || window.visage.errors.length > 0, webcamFrames, { timeout: 180_000 })
   .catch((e) => fail(`webcam mode did not reach its frames (${e.message.split('\n')[0]})`));
 const webcam = await state(() => ({ frames: window.visage.webcam.frames, fps: window.visage.webcam.fps, log: window.visage.webcam.log }));
+await tab.screenshot({ path: join(outDir, 'viewer-webcam.png') });
 await tab.click('#webcam');
 await tab.waitForFunction(() => !window.visage.webcam.on);
 if ((await state(() => window.visage.errors.length)) > 0) await fail('webcam mode failed');
@@ -95,6 +74,13 @@ await tab.waitForFunction(() => window.visage.clipPlays >= 1 || window.visage.er
 if ((await state(() => window.visage.errors.length)) > 0) await fail('the sample clip failed');
 const clip = await state(() => ({ frames: window.visage.clip.frames.length, plays: window.visage.clipPlays }));
 await tab.screenshot({ path: join(outDir, 'viewer.png') });
+// the clip as GLB, built by the service from the same frames
+const [download] = await Promise.all([tab.waitForEvent('download', { timeout: 240_000 }), tab.click('#download')])
+  .catch((e) => fail(`no download (${e.message.split('\n')[0]})`));
+const glbPath = join(outDir, 'viewer-clip.glb');
+await download.saveAs(glbPath);
+const glb = await readFile(glbPath);
+const downloaded = { name: download.suggestedFilename(), bytes: glb.length, magic: glb.subarray(0, 4).toString('latin1') };
 const seen = consoleLog;
 
 // a refusal, shown in words: an upload whose features do not fit the mesh
@@ -111,4 +97,4 @@ const refusal = { text: await tab.$eval('#error', (e) => e.textContent), console
 
 await browser.close();
 clearTimeout(timer);
-process.stdout.write(JSON.stringify({ console: seen, webcam, clip, refusal }));
+process.stdout.write(JSON.stringify({ console: seen, webcam, clip, downloaded, refusal }));
