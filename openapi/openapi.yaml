@@ -291,6 +291,7 @@ paths:
           content:
             model/gltf-binary:
               schema: {type: string, contentMediaType: model/gltf-binary}
+        '400': {$ref: '#/components/responses/BadRequest'}
         '404': {$ref: '#/components/responses/NotFound'}
   /v1/sessions/{id}/frames:
     parameters:
