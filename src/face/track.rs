@@ -95,6 +95,14 @@ pub struct DetectionSnapshot {
     pub first_frame_neutral: bool,
 }
 
+impl DetectionSnapshot {
+    /// Whether the track's neutral is (or will be) its own first frame with a face: asked for, or
+    /// the session has no reference of its own.
+    pub fn uses_own_neutral(&self, rig: &Rig) -> bool {
+        self.first_frame_neutral || self.neutral.is_some() || rig.reference_px().is_none()
+    }
+}
+
 /// A detection track: video mode's state, the track's neutral and its pipeline stream.
 #[derive(Debug)]
 pub struct DetectionTrack {
@@ -147,7 +155,7 @@ impl DetectionTrack {
 
     /// Whether this track's neutral is its own first frame with a face (not the session's).
     pub fn uses_own_neutral(&self, rig: &Rig) -> bool {
-        self.snapshot.first_frame_neutral || rig.reference_px().is_none()
+        self.snapshot.uses_own_neutral(rig)
     }
 
     /// A track continued from its stored state; `neutral` is that state's neutral rebased on the

@@ -29,7 +29,7 @@ pub(crate) fn track_json(id: &str, s: &Snapshot, e: &SessionEntry) -> Value {
             json!({"id": id, "method": "lk", "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
         }
         Snapshot::Landmarks { detection: d } => {
-            json!({"id": id, "method": "landmarks", "frames": d.frames, "points": d.points, "status": d.status, "neutral": if d.neutral.is_some() || d.first_frame_neutral || e.rig.reference_px().is_none() { TrackNeutral::FirstFrame } else { TrackNeutral::Session }})
+            json!({"id": id, "method": "landmarks", "frames": d.frames, "points": d.points, "status": d.status, "neutral": if d.uses_own_neutral(&e.rig) { TrackNeutral::FirstFrame } else { TrackNeutral::Session }})
         }
     }
 }
