@@ -35,6 +35,11 @@ enum Command {
         /// Run only the realism tables (landmarks, head pose, the real clip, smoothing).
         #[arg(long)]
         realism_only: bool,
+        /// Run only the speed table (the ICT face's solves per frame, ms per
+        /// frame in the engine and over HTTP, and the NumPy + CHOLMOD
+        /// reference when VISAGE_REFERENCE_PYTHON is set)
+        #[arg(long)]
+        speed_only: bool,
         /// Folder of the shared data (ICT-FaceKit, MediaPipe, the Megamind clip) for the realism tables.
         #[arg(long, default_value = "../shared/data")]
         data: std::path::PathBuf,
@@ -97,8 +102,13 @@ fn main() {
             http,
             http_only,
             realism_only,
+            speed_only,
             data,
         }) => {
+            if speed_only {
+                print!("{}", tools::bench::speed_table());
+                return;
+            }
             if !http_only && !realism_only {
                 print!("{}", tools::bench::run(&files, &sizes));
             }

@@ -674,3 +674,38 @@ fn barycentric_attachments() {
         Err(DeformError::BadWeights { position: 0, .. })
     ));
 }
+
+#[test]
+fn system_export_is_the_solved_system() {
+    let f = face();
+    let anchors = f.auto_anchors(1e-6);
+    let s =
+        DeformationSession::new(&f.mesh, &f.features, &anchors, DeformOptions::default()).unwrap();
+    let e = s.system_export();
+    assert_eq!(e.positions.len(), s.summary().solve_vertices);
+    assert_eq!(e.anchors.len(), s.summary().anchors);
+    assert!(e.anchor_weight > 0.0);
+    assert!(
+        e.triangles
+            .iter()
+            .flatten()
+            .all(|&v| (v as usize) < e.positions.len())
+    );
+    // the rest state is the exported positions, and a frame's state is in their order
+    let mut ws = Workspace::default();
+    let rest = s.solve(&vec![[0.0; 3]; 16], None, &mut ws).unwrap();
+    assert!(max_dist(rest.warm.solve_positions(), &e.positions) <= 1e-9 * f.mesh.diagonal());
+    let moved = s
+        .solve(&smile(0.02 * f.mesh.diagonal()), None, &mut ws)
+        .unwrap();
+    let features: Vec<usize> = e.features.iter().map(|v| v.unwrap()).collect();
+    let fr = s.feature_rest();
+    for (k, &v) in features.iter().enumerate() {
+        let a = sub(fr[k], fr[0]);
+        let b = sub(e.positions[v], e.positions[features[0]]);
+        assert!(norm(sub(a, b)) <= 1e-9 * f.mesh.diagonal());
+        let at = moved.warm.solve_positions()[v];
+        let want = sub(at, e.positions[v]);
+        assert!(norm(want) > 0.0, "feature {k} did not move");
+    }
+}

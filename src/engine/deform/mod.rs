@@ -34,7 +34,7 @@ mod session;
 mod sweeps;
 
 pub use sequence::solve_sequence;
-pub use session::{DeformationSession, SessionSummary, Workspace};
+pub use session::{DeformationSession, SessionSummary, SystemExport, Workspace};
 
 use crate::engine::laplacian::dual::BoundaryMode;
 use crate::engine::mesh::MeshError;
@@ -377,4 +377,12 @@ pub struct Frame {
 pub struct WarmStart {
     /// Solve-domain positions (centred), one per solve vertex.
     pub(crate) state: std::sync::Arc<Vec<[f64; 3]>>,
+}
+
+impl WarmStart {
+    /// The state: centred positions of the solve vertices, mesh units (the
+    /// order of [`DeformationSession::system_export`]).
+    pub fn solve_positions(&self) -> &[[f64; 3]] {
+        &self.state
+    }
 }

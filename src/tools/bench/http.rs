@@ -4,7 +4,64 @@
 use super::{ms, percentile};
 use std::fmt::Write as _;
 use std::time::Instant;
+use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use visage::samples::{self, SampleFace};
+
+/// One keep-alive HTTP/1.1 request on `stream`: status, body, and the
+/// `x-iterations` and `x-solve-ms` headers (0 when absent).
+pub(super) async fn request(
+    stream: &mut BufReader<tokio::net::TcpStream>,
+    method: &str,
+    path: &str,
+    accept: &str,
+    body: &str,
+) -> Result<(u16, Vec<u8>, f64, f64), String> {
+    let req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nAccept: {accept}\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    stream
+        .get_mut()
+        .write_all(req.as_bytes())
+        .await
+        .map_err(|e| e.to_string())?;
+    let mut line = String::new();
+    stream
+        .read_line(&mut line)
+        .await
+        .map_err(|e| e.to_string())?;
+    let status: u16 = line
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .ok_or("bad status line")?;
+    let mut len = 0usize;
+    let (mut iters, mut solve_ms) = (0.0, 0.0);
+    loop {
+        line.clear();
+        stream
+            .read_line(&mut line)
+            .await
+            .map_err(|e| e.to_string())?;
+        if line == "\r\n" || line.is_empty() {
+            break;
+        }
+        let lower = line.to_ascii_lowercase();
+        if let Some(v) = lower.strip_prefix("content-length:") {
+            len = v.trim().parse().unwrap_or(0);
+        } else if let Some(v) = lower.strip_prefix("x-iterations:") {
+            iters = v.trim().parse().unwrap_or(0.0);
+        } else if let Some(v) = lower.strip_prefix("x-solve-ms:") {
+            solve_ms = v.trim().parse().unwrap_or(0.0);
+        }
+    }
+    let mut body = vec![0u8; len];
+    stream
+        .read_exact(&mut body)
+        .await
+        .map_err(|e| e.to_string())?;
+    Ok((status, body, iters, solve_ms))
+}
 
 /// HTTP load benchmark: starts the service on loopback, creates the 13k
 /// sample session and posts `frames` frames of the clip from `clients`
@@ -13,7 +70,6 @@ use visage::samples::{self, SampleFace};
 /// # Errors
 /// When the server cannot start or a request fails.
 pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
-    use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
     let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|e| e.to_string())?;
@@ -22,33 +78,6 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
         tokio::spawn(async move {
             let _ = axum::serve(listener, visage::service::app(state)).await;
         });
-        async fn request(stream: &mut BufReader<tokio::net::TcpStream>, method: &str, path: &str, accept: &str, body: &str) -> Result<(u16, Vec<u8>, f64, f64), String> {
-            let req = format!("{method} {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nAccept: {accept}\r\nContent-Length: {}\r\n\r\n{body}", body.len());
-            stream.get_mut().write_all(req.as_bytes()).await.map_err(|e| e.to_string())?;
-            let mut line = String::new();
-            stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
-            let status: u16 = line.split_whitespace().nth(1).and_then(|s| s.parse().ok()).ok_or("bad status line")?;
-            let mut len = 0usize;
-            let (mut iters, mut solve_ms) = (0.0, 0.0);
-            loop {
-                line.clear();
-                stream.read_line(&mut line).await.map_err(|e| e.to_string())?;
-                if line == "\r\n" || line.is_empty() {
-                    break;
-                }
-                let lower = line.to_ascii_lowercase();
-                if let Some(v) = lower.strip_prefix("content-length:") {
-                    len = v.trim().parse().unwrap_or(0);
-                } else if let Some(v) = lower.strip_prefix("x-iterations:") {
-                    iters = v.trim().parse().unwrap_or(0.0);
-                } else if let Some(v) = lower.strip_prefix("x-solve-ms:") {
-                    solve_ms = v.trim().parse().unwrap_or(0.0);
-                }
-            }
-            let mut body = vec![0u8; len];
-            stream.read_exact(&mut body).await.map_err(|e| e.to_string())?;
-            Ok((status, body, iters, solve_ms))
-        }
         let mut out = format!("\nHTTP load: the built-in samples, {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| sample | vertices | frames | seconds | frames/s | latency median ms | latency p95 ms | solves per frame | server solve median ms |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for (name, face) in [
             ("procedural", SampleFace::procedural(13_000)),

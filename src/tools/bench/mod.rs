@@ -12,9 +12,11 @@ mod http;
 mod megamind;
 pub mod realism;
 mod rig;
+mod speed;
 mod tracking;
 
 pub use http::http_load;
+pub use speed::speed_table;
 pub use tracking::{correction_name, corrections, drift_table, tracking_table};
 
 use std::fmt::Write as _;

@@ -98,6 +98,22 @@ pub struct BuildTimings {
 }
 
 /// The shape rows and how their targets follow the surface.
+/// The system a session solves, as plain arrays (see
+/// [`DeformationSession::system_export`]); indices are solve vertices.
+#[derive(Debug, Clone)]
+pub struct SystemExport {
+    /// Centred rest positions, mesh units.
+    pub positions: Vec<[f64; 3]>,
+    /// Triangles over `positions`.
+    pub triangles: Vec<[u32; 3]>,
+    /// Each feature's vertex, when it sits on one.
+    pub features: Vec<Option<usize>>,
+    /// Vertices held at rest.
+    pub anchors: Vec<usize>,
+    /// `w_a`, the anchors' weight (0 without anchors).
+    pub anchor_weight: f64,
+}
+
 #[derive(Debug)]
 enum Shape {
     Dual(DualLaplacian),
@@ -225,6 +241,29 @@ impl DeformationSession {
     /// Absolute convergence tolerance, mesh units.
     pub fn tolerance(&self) -> f64 {
         self.tolerance
+    }
+
+    /// The solved system as plain arrays, for an outside implementation of
+    /// the same method (the bench's NumPy reference): the centred rest
+    /// positions of the solve vertices (mesh units), their triangles, each
+    /// feature's solve vertex (`None` for a feature inside a triangle), the
+    /// anchors' solve vertices and `w_a`.
+    pub fn system_export(&self) -> SystemExport {
+        SystemExport {
+            positions: self.v0.clone(),
+            triangles: self.triangles.clone(),
+            features: self
+                .handles
+                .iter()
+                .map(|h| (h.w[1] == 0.0 && h.w[2] == 0.0).then(|| h.v[0].get()))
+                .collect(),
+            anchors: self
+                .residual
+                .as_ref()
+                .map(|r| r.anchors.iter().map(|a| a.get()).collect())
+                .unwrap_or_default(),
+            anchor_weight: self.residual.as_ref().map_or(0.0, |r| r.anchor_w2.sqrt()),
+        }
     }
 
     /// Maps centred solve positions to upload order (held vertices at rest).

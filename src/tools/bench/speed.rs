@@ -1,0 +1,281 @@
+//! The speed table: the built-in ICT face as a client's default session
+//! makes it, its solves per frame (cold, warm), ms per frame in the engine
+//! and over HTTP (binary and JSON output, one client), and the paper's
+//! method in NumPy + CHOLMOD (`tools/reference/paper_reference.py`) on the
+//! same clip in the same run, with the largest difference of its answers
+//! from visage's.
+
+use super::http::request;
+use super::{ms, percentile, sequence, time_frames};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::Instant;
+use tokio::io::BufReader;
+use visage::engine::deform::{DeformOptions, DeformationSession, Workspace};
+use visage::samples::{self, SampleFace};
+
+/// Frames of the clip in the side-by-side comparison (2 s at 25 frames/s).
+const FRAMES: usize = 50;
+
+/// The speed table. The reference runs when `VISAGE_REFERENCE_PYTHON`
+/// names a Python with numpy, scipy and scikit-sparse (the script is
+/// `tools/reference/paper_reference.py`, or `VISAGE_REFERENCE_SCRIPT`).
+pub fn speed_table() -> String {
+    let mut out = String::new();
+    let face = match SampleFace::ict() {
+        Ok(f) => f,
+        Err(e) => return format!("error: built-in face: {e}\n"),
+    };
+    let options = DeformOptions::default();
+    let anchors = face.auto_anchors(options.weld_tolerance);
+    let t = Instant::now();
+    let session = match DeformationSession::new(&face.mesh, &face.features, &anchors, options) {
+        Ok(s) => s,
+        Err(e) => return format!("error: built-in face session: {e}\n"),
+    };
+    let build_ms = ms(t);
+    let seq = sequence(&session, 100);
+    let cold = time_frames(&session, &seq, false);
+    let warm = time_frames(&session, &seq, true);
+    let http = http_frames(&face);
+    let _ = writeln!(
+        out,
+        "\nSpeed: the built-in ICT face ({} vertices) as a session makes it (auto anchors, f32 factor), the sample clip at 25 frames/s\n\n| measure | value |\n|---|---:|\n| build ms | {build_ms:.0} |\n| contraction rate ρ (plain map) | {:.3} |\n| solves per frame, cold (100 frames, each from rest) | {:.2} |\n| solves per frame, warm (100 frames, one stream) | {:.2} |\n| engine ms per frame, cold median | {:.2} |\n| engine ms per frame, warm median | {:.2} |",
+        face.mesh.positions.len(),
+        session.summary().contraction_rate,
+        cold.2,
+        warm.2,
+        cold.0,
+        warm.0,
+    );
+    let visage_http = match &http {
+        Ok(h) => {
+            for (label, r) in [("binary", &h.binary), ("JSON", &h.json)] {
+                let _ = writeln!(
+                    out,
+                    "| HTTP {label}, one client, {FRAMES} frames: ms per frame median | {:.2} |\n| HTTP {label}: frames/s | {:.0} |\n| HTTP {label}: response bytes | {} |",
+                    r.median_ms, r.frames_per_s, r.bytes
+                );
+            }
+            let _ = writeln!(
+                out,
+                "| HTTP binary: server solve ms median / solves per frame (headers) | {:.2} / {:.2} |",
+                h.binary.solve_ms, h.binary.solves
+            );
+            let _ = writeln!(
+                out,
+                "| JSON encoding and transfer: ms per frame over binary | {:.2} |",
+                h.json.median_ms - h.binary.median_ms
+            );
+            Some(h.binary.median_ms)
+        }
+        Err(e) => {
+            let _ = writeln!(out, "| HTTP | error: {e} |");
+            None
+        }
+    };
+    match reference(&session, &seq[..FRAMES]) {
+        Ok(Some(r)) => {
+            let _ = writeln!(
+                out,
+                "| reference (NumPy + CHOLMOD, spec §2.5, warm): build ms | {:.0} |\n| reference: ms per frame median | {:.1} |\n| reference: solves per frame | {:.2} |\n| reference / visage HTTP binary, per frame | {} |\n| largest vertex difference, reference − visage engine (mesh units; tolerances) | {:.2e}; {:.2} |",
+                r.build_ms,
+                r.median_ms,
+                r.solves,
+                visage_http.map_or("–".into(), |v| format!("{:.1}×", r.median_ms / v)),
+                r.max_difference,
+                r.max_difference / session.tolerance(),
+            );
+        }
+        Ok(None) => {
+            out.push_str(
+                "| reference | not run: set VISAGE_REFERENCE_PYTHON (docs/performance.md) |\n",
+            );
+        }
+        Err(e) => {
+            let _ = writeln!(out, "| reference | error: {e} |");
+        }
+    }
+    out
+}
+
+/// One HTTP run's figures.
+struct HttpRun {
+    median_ms: f64,
+    frames_per_s: f64,
+    solve_ms: f64,
+    solves: f64,
+    bytes: usize,
+}
+
+/// Binary and JSON runs of the same clip, each on its own session.
+struct HttpFrames {
+    binary: HttpRun,
+    json: HttpRun,
+}
+
+/// Posts the clip's tracked points to the real router on loopback, one
+/// keep-alive client, once with binary and once with JSON output.
+fn http_frames(face: &SampleFace) -> Result<HttpFrames, String> {
+    let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .map_err(|e| e.to_string())?;
+        let addr = listener.local_addr().map_err(|e| e.to_string())?;
+        let state = visage::service::Shared::new(visage::service::Config::default());
+        tokio::spawn(async move {
+            let _ = axum::serve(listener, visage::service::app(state)).await;
+        });
+        let mut runs = Vec::new();
+        for accept in ["application/octet-stream", "application/json"] {
+            let mut s = BufReader::new(
+                tokio::net::TcpStream::connect(addr)
+                    .await
+                    .map_err(|e| e.to_string())?,
+            );
+            let body = serde_json::json!({"sample": face.kind.name()}).to_string();
+            let (status, b, _, _) =
+                request(&mut s, "POST", "/v1/sessions", "application/json", &body).await?;
+            if status != 201 {
+                return Err(format!("create: {status} {}", String::from_utf8_lossy(&b)));
+            }
+            let v: serde_json::Value = serde_json::from_slice(&b).map_err(|e| e.to_string())?;
+            let id = v["id"].as_str().unwrap_or("").to_string();
+            let path = format!("/v1/sessions/{id}/frames");
+            let (mut lat, mut solve, mut iters, mut bytes) = (Vec::new(), Vec::new(), 0.0, 0);
+            let t = Instant::now();
+            for k in 0..FRAMES {
+                let pts = face.clip_points(k as f64 / 25.0 % samples::CLIP_SECONDS);
+                let body = serde_json::json!({ "points": pts }).to_string();
+                let t1 = Instant::now();
+                let (status, b, it, sm) = request(&mut s, "POST", &path, accept, &body).await?;
+                if status != 200 {
+                    return Err(format!("frame: {status} {}", String::from_utf8_lossy(&b)));
+                }
+                lat.push(ms(t1));
+                solve.push(sm);
+                iters += it;
+                bytes = b.len();
+            }
+            let secs = t.elapsed().as_secs_f64();
+            runs.push(HttpRun {
+                median_ms: percentile(&mut lat, 0.5),
+                frames_per_s: FRAMES as f64 / secs,
+                solve_ms: percentile(&mut solve, 0.5),
+                solves: iters / FRAMES as f64,
+                bytes,
+            });
+        }
+        let json = runs.pop().ok_or("no JSON run")?;
+        let binary = runs.pop().ok_or("no binary run")?;
+        Ok(HttpFrames { binary, json })
+    })
+}
+
+/// The reference's figures.
+struct Reference {
+    build_ms: f64,
+    median_ms: f64,
+    solves: f64,
+    max_difference: f64,
+}
+
+/// Runs the NumPy + CHOLMOD reference on `frames` (engine displacements)
+/// and compares its answers with visage's warm stream on the same frames.
+/// `Ok(None)` when no reference Python is configured.
+fn reference(
+    session: &DeformationSession,
+    frames: &[Vec<[f64; 3]>],
+) -> Result<Option<Reference>, String> {
+    let Ok(python) = std::env::var("VISAGE_REFERENCE_PYTHON") else {
+        return Ok(None);
+    };
+    let script = std::env::var("VISAGE_REFERENCE_SCRIPT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from("tools/reference/paper_reference.py"));
+    let system = session.system_export();
+    let features: Vec<usize> = system
+        .features
+        .iter()
+        .map(|f| f.ok_or("a feature inside a triangle: the reference takes vertices"))
+        .collect::<Result<_, _>>()?;
+    let o = session.options();
+    let job = serde_json::json!({
+        "vertices": system.positions,
+        "triangles": system.triangles,
+        "features": features,
+        "anchors": system.anchors,
+        "handle_weight": o.handle_weight,
+        "anchor_weight": system.anchor_weight,
+        "regularizer": session.summary().regularizer,
+        "tolerance": o.tolerance,
+        "max_iterations": o.max_iterations,
+        "frames": frames,
+    });
+    let dir = std::env::temp_dir();
+    let job_path = dir.join(format!("visage-reference-{}.json", std::process::id()));
+    let out_path = dir.join(format!("visage-reference-{}.f32", std::process::id()));
+    std::fs::write(&job_path, job.to_string()).map_err(|e| e.to_string())?;
+    let run = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(&job_path)
+        .arg(&out_path)
+        .output()
+        .map_err(|e| format!("{python}: {e}"));
+    let _ = std::fs::remove_file(&job_path);
+    let run = run?;
+    if !run.status.success() {
+        return Err(format!(
+            "{}: {}",
+            script.display(),
+            String::from_utf8_lossy(&run.stderr)
+                .lines()
+                .last()
+                .unwrap_or("failed")
+        ));
+    }
+    let bytes = std::fs::read(&out_path).map_err(|e| e.to_string());
+    let _ = std::fs::remove_file(&out_path);
+    let bytes = bytes?;
+    let report: serde_json::Value =
+        serde_json::from_slice(&run.stdout).map_err(|e| format!("reference output: {e}"))?;
+    let mut times: Vec<f64> = report["ms"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+        .unwrap_or_default();
+    let solves: Vec<f64> = report["solves"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+        .unwrap_or_default();
+    let n = system.positions.len();
+    if bytes.len() != frames.len() * n * 12 {
+        return Err(format!("reference wrote {} bytes", bytes.len()));
+    }
+    // visage's answers on the same frames, one warm stream
+    let mut ws = Workspace::default();
+    let mut warm = None;
+    let mut max_difference = 0.0f64;
+    for (k, d) in frames.iter().enumerate() {
+        let frame = session
+            .solve(d, warm.as_ref(), &mut ws)
+            .map_err(|e| e.to_string())?;
+        for (i, p) in frame.warm.solve_positions().iter().enumerate() {
+            let o = (k * n + i) * 12;
+            let mut d2 = 0.0;
+            for a in 0..3 {
+                let b = &bytes[o + 4 * a..o + 4 * a + 4];
+                let r = f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64;
+                d2 += (r - p[a]) * (r - p[a]);
+            }
+            max_difference = max_difference.max(d2.sqrt());
+        }
+        warm = Some(frame.warm);
+    }
+    Ok(Some(Reference {
+        build_ms: report["build_ms"].as_f64().unwrap_or(f64::NAN),
+        median_ms: percentile(&mut times, 0.5),
+        solves: solves.iter().sum::<f64>() / solves.len().max(1) as f64,
+        max_difference,
+    }))
+}
