@@ -56,7 +56,7 @@ impl Anderson {
         if self.memory == 0 {
             return;
         }
-        let norm = f.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let norm = dot(f, f).sqrt();
         if self.have_last && norm > self.last_norm {
             // the residual grew: restart from the plain step
             self.df.clear();
@@ -93,11 +93,11 @@ impl Anderson {
         let mut b = DVector::<f64>::zeros(m);
         for i in 0..m {
             for j in i..m {
-                let s: f64 = self.df[i].iter().zip(&self.df[j]).map(|(x, y)| x * y).sum();
+                let s = dot(&self.df[i], &self.df[j]);
                 a[(i, j)] = s;
                 a[(j, i)] = s;
             }
-            b[i] = self.df[i].iter().zip(f).map(|(x, y)| x * y).sum();
+            b[i] = dot(&self.df[i], f);
         }
         let trace: f64 = (0..m).map(|i| a[(i, i)]).sum();
         if !(trace > 0.0) || !trace.is_finite() {
@@ -121,9 +121,40 @@ impl Anderson {
     }
 }
 
+/// `aᵀb` over the common length, with eight independent partial sums so
+/// the loop vectorises (a single running sum is bound by the latency of
+/// one addition per element; these vectors have 3·n entries).
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut lanes = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            lanes[k] += x[k] * y[k];
+        }
+    }
+    let tail: f64 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    lanes.iter().sum::<f64>() + tail
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dot_matches_the_plain_sum() {
+        for n in [0, 1, 7, 8, 9, 100, 1001] {
+            let a: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();
+            let b: Vec<f64> = (0..n).map(|i| (i as f64 * 1.3).cos()).collect();
+            let plain: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            assert!(
+                (dot(&a, &b) - plain).abs() <= 1e-12 * (1.0 + plain.abs()),
+                "n = {n}"
+            );
+        }
+    }
 
     #[test]
     fn accelerates_a_slow_linear_contraction() {
