@@ -124,7 +124,7 @@ impl Anderson {
 /// `aᵀb` over the common length, with eight independent partial sums so
 /// the loop vectorises (a single running sum is bound by the latency of
 /// one addition per element; these vectors have 3·n entries).
-pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+fn dot(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut lanes = [0.0f64; 8];

@@ -63,6 +63,49 @@ pub(super) async fn request(
     Ok((status, body, iters, solve_ms))
 }
 
+/// Starts the service (default configuration) on a loopback port of the
+/// current runtime; its address.
+pub(super) async fn serve_loopback() -> Result<std::net::SocketAddr, String> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .map_err(|e| e.to_string())?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let state = visage::service::Shared::new(visage::service::Config::default());
+    tokio::spawn(async move {
+        let _ = axum::serve(listener, visage::service::app(state)).await;
+    });
+    Ok(addr)
+}
+
+/// A keep-alive connection to `addr`.
+pub(super) async fn connect(
+    addr: std::net::SocketAddr,
+) -> Result<BufReader<tokio::net::TcpStream>, String> {
+    Ok(BufReader::new(
+        tokio::net::TcpStream::connect(addr)
+            .await
+            .map_err(|e| e.to_string())?,
+    ))
+}
+
+/// Creates a session from the built-in sample `face` on `stream`: the
+/// service's answer (`id`, `uploaded_vertices`, …).
+pub(super) async fn create_sample_session(
+    stream: &mut BufReader<tokio::net::TcpStream>,
+    face: &SampleFace,
+) -> Result<serde_json::Value, String> {
+    let body = serde_json::json!({"sample": face.kind.name()}).to_string();
+    let (status, body, _, _) =
+        request(stream, "POST", "/v1/sessions", "application/json", &body).await?;
+    if status != 201 {
+        return Err(format!(
+            "create: {status} {}",
+            String::from_utf8_lossy(&body)
+        ));
+    }
+    serde_json::from_slice(&body).map_err(|e| e.to_string())
+}
+
 /// HTTP load benchmark: starts the service on loopback, creates the 13k
 /// sample session and posts `frames` frames of the clip from `clients`
 /// concurrent keep-alive connections, binary output. Returns a table.
@@ -72,24 +115,14 @@ pub(super) async fn request(
 pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
     let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
     rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|e| e.to_string())?;
-        let addr = listener.local_addr().map_err(|e| e.to_string())?;
-        let state = visage::service::Shared::new(visage::service::Config::default());
-        tokio::spawn(async move {
-            let _ = axum::serve(listener, visage::service::app(state)).await;
-        });
+        let addr = serve_loopback().await?;
         let mut out = format!("\nHTTP load: the built-in samples, {clients} concurrent keep-alive clients, binary output, clip frames as tracked points\n\n| sample | vertices | frames | seconds | frames/s | latency median ms | latency p95 ms | solves per frame | server solve median ms |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for (name, face) in [
             ("procedural", SampleFace::procedural(13_000)),
             ("face (ICT)", SampleFace::ict().map_err(|e| e.to_string())?),
         ] {
-        let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
-        let body = serde_json::json!({"sample": face.kind.name()}).to_string();
-        let (status, body, _, _) = request(&mut s, "POST", "/v1/sessions", "application/json", &body).await?;
-        if status != 201 {
-            return Err(format!("create: {status} {}", String::from_utf8_lossy(&body)));
-        }
-        let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| e.to_string())?;
+        let mut s = connect(addr).await?;
+        let v = create_sample_session(&mut s, &face).await?;
         let id = v["id"].as_str().unwrap_or("").to_string();
         let vertices = v["uploaded_vertices"].as_u64().unwrap_or(0);
         let per = frames / clients;
@@ -99,7 +132,7 @@ pub fn http_load(clients: usize, frames: usize) -> Result<String, String> {
             let id = id.clone();
             let face = face.clone();
             tasks.push(tokio::spawn(async move {
-                let mut s = BufReader::new(tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?);
+                let mut s = connect(addr).await?;
                 let mut lat = Vec::new();
                 let mut solves = Vec::new();
                 for k in 0..per {

@@ -5,12 +5,11 @@
 //! same clip in the same run, with the largest difference of its answers
 //! from visage's.
 
-use super::http::request;
+use super::http::{connect, create_sample_session, request, serve_loopback};
 use super::{ms, percentile, sequence, time_frames};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
-use tokio::io::BufReader;
 use visage::engine::deform::{DeformOptions, DeformationSession, Workspace};
 use visage::samples::{self, SampleFace};
 
@@ -119,28 +118,11 @@ struct HttpFrames {
 fn http_frames(face: &SampleFace) -> Result<HttpFrames, String> {
     let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
     rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .map_err(|e| e.to_string())?;
-        let addr = listener.local_addr().map_err(|e| e.to_string())?;
-        let state = visage::service::Shared::new(visage::service::Config::default());
-        tokio::spawn(async move {
-            let _ = axum::serve(listener, visage::service::app(state)).await;
-        });
+        let addr = serve_loopback().await?;
         let mut runs = Vec::new();
         for accept in ["application/octet-stream", "application/json"] {
-            let mut s = BufReader::new(
-                tokio::net::TcpStream::connect(addr)
-                    .await
-                    .map_err(|e| e.to_string())?,
-            );
-            let body = serde_json::json!({"sample": face.kind.name()}).to_string();
-            let (status, b, _, _) =
-                request(&mut s, "POST", "/v1/sessions", "application/json", &body).await?;
-            if status != 201 {
-                return Err(format!("create: {status} {}", String::from_utf8_lossy(&b)));
-            }
-            let v: serde_json::Value = serde_json::from_slice(&b).map_err(|e| e.to_string())?;
+            let mut s = connect(addr).await?;
+            let v = create_sample_session(&mut s, face).await?;
             let id = v["id"].as_str().unwrap_or("").to_string();
             let path = format!("/v1/sessions/{id}/frames");
             let (mut lat, mut solve, mut iters, mut bytes) = (Vec::new(), Vec::new(), 0.0, 0);

@@ -97,7 +97,6 @@ pub struct BuildTimings {
     pub total_ms: f64,
 }
 
-/// The shape rows and how their targets follow the surface.
 /// The system a session solves, as plain arrays (see
 /// [`DeformationSession::system_export`]); indices are solve vertices.
 #[derive(Debug, Clone)]
@@ -114,6 +113,7 @@ pub struct SystemExport {
     pub anchor_weight: f64,
 }
 
+/// The shape rows and how their targets follow the surface.
 #[derive(Debug)]
 enum Shape {
     Dual(DualLaplacian),
