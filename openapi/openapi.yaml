@@ -1093,7 +1093,7 @@ components:
       properties:
         iterations: {type: integer, description: "Linear solves used."}
         max_move: {type: number, description: "Largest vertex move of the last step, mesh units."}
-        fixed_point_distance: {type: [number, 'null'], description: "Estimated distance of the answer from the fixed point, mesh units: 2·max_move·ρ/(1−ρ) with ρ the session's contraction_rate. Converged frames have it under the tolerance, so the same input gives the same answer within the tolerance whatever came before."}
+        fixed_point_distance: {type: [number, 'null'], description: "Estimated distance of the answer from the fixed point, mesh units: 2·max_move·ρ/(1−ρ) with ρ the session's contraction_rate, or, when smaller, the Anderson secants' estimate (the part of the residual they explain, plus the rate's bound on the rest). Converged frames have it under the tolerance, so the same input gives the same answer within the tolerance whatever came before."}
         max_feature_error: {type: number, description: "Largest feature-to-target distance, mesh units."}
         converged: {type: boolean, description: "Both max_move and fixed_point_distance went under the tolerance before the iteration cap."}
         solve_ms: {type: number}

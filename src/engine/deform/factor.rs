@@ -378,6 +378,31 @@ impl Factor {
     }
 }
 
+impl Factor {
+    /// Solves `M X = B` in place through faer for `columns` right-hand
+    /// sides stored column-major (`rhs.len() = dim × columns`), all against
+    /// one pass over the factor. Returns `false`, leaving `rhs` untouched,
+    /// when the values are stored in f32 or the length does not match.
+    /// The bench's measure of what sharing one read of the factor across
+    /// frames is worth (`columns = 3 × frames`).
+    pub fn solve_columns_faer(
+        &self,
+        rhs: &mut [f64],
+        columns: usize,
+        scratch: &mut Solve3Scratch,
+    ) -> bool {
+        let Values::Double(values) = &self.values else {
+            return false;
+        };
+        if columns == 0 || rhs.len() != self.n * columns {
+            return false;
+        }
+        let s = scratch.faer.get_or_insert_with(|| self.scratch(columns));
+        self.solve_in_place(values, rhs, columns, s);
+        true
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -433,6 +458,47 @@ mod tests {
             }
         }
         t.to_csc()
+    }
+
+    #[test]
+    fn many_columns_solve_like_one_at_a_time() {
+        let side = 40;
+        let f = Factor::new(&grid_matrix(side)).unwrap();
+        let n = side * side;
+        let frames: Vec<Vec<[f64; 3]>> = (0..4)
+            .map(|k| {
+                (0..n)
+                    .map(|i| {
+                        let x = (i + 7 * k) as f64;
+                        [x.sin(), (0.3 * x).cos(), k as f64 - 1.0]
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut cm = vec![0.0; 12 * n];
+        for (k, b) in frames.iter().enumerate() {
+            for (i, v) in b.iter().enumerate() {
+                for q in 0..3 {
+                    cm[(3 * k + q) * n + i] = v[q];
+                }
+            }
+        }
+        let mut s = Solve3Scratch::default();
+        assert!(f.solve_columns_faer(&mut cm, 12, &mut s));
+        assert!(
+            !f.solve_columns_faer(&mut cm[..5], 12, &mut s),
+            "length checked"
+        );
+        for (k, b) in frames.iter().enumerate() {
+            let mut one = b.clone();
+            f.solve3(&mut one, &mut s);
+            for (i, v) in one.iter().enumerate() {
+                for q in 0..3 {
+                    let got = cm[(3 * k + q) * n + i];
+                    assert!((got - v[q]).abs() < 1e-12 * (1.0 + v[q].abs()));
+                }
+            }
+        }
     }
 
     #[test]

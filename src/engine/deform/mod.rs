@@ -12,10 +12,14 @@
 //! current coordinates, then re-orient every coordinate along the new
 //! surface keeping its length) runs until the largest vertex move of one
 //! step, `max_i ‖Φ(V)_i − V_i‖`, is below the tolerance. The iteration is a
-//! fixed point, so it is accelerated with Anderson mixing (default memory 5):
-//! the stopping test and the returned state `Φ(V)` are exactly those of the
-//! plain iteration, only the points at which `Φ` is evaluated differ, and
-//! `iterations` counts every solve.
+//! fixed point, so it is accelerated with Anderson mixing (default memory 5),
+//! and `iterations` counts every solve. The stopping test bounds the
+//! distance to the fixed point: by the contraction rate alone, or, where
+//! the Anderson history's secants explain most of the last residual, by
+//! that explained part plus the rate's bound on the rest; the answer is
+//! `Φ(V)` or Anderson's extrapolation from it, whichever has the smaller
+//! bound. Either is within the tolerance of the fixed point, so answers do
+//! not depend on the history that led to them.
 //!
 //! A solve is bound by the bytes of the factor it reads, so by default the
 //! f64 factor is stored rounded to f32 (`factor_precision`), and `Φ` is

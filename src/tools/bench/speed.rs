@@ -6,11 +6,12 @@
 //! from visage's.
 
 use super::http::{connect, create_sample_session, request, serve_loopback};
-use super::{ms, percentile, sequence, time_frames};
+use super::{ms, percentile, sequence, time_frames, time_frames_interleaved};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
-use visage::engine::deform::{DeformOptions, DeformationSession, Workspace};
+use visage::engine::deform::factor::Solve3Scratch;
+use visage::engine::deform::{DeformOptions, DeformationSession, FactorPrecision, Workspace};
 use visage::samples::{self, SampleFace};
 
 /// Frames of the clip in the side-by-side comparison (2 s at 25 frames/s).
@@ -36,6 +37,9 @@ pub fn speed_table() -> String {
     let seq = sequence(&session, 100);
     let cold = time_frames(&session, &seq, false);
     let warm = time_frames(&session, &seq, true);
+    let memory = memory_sweep(&face, &anchors, &seq);
+    let batch = batch_solves(&face, &anchors);
+    let exact = exactness(&face, &anchors, &session, &seq[..FRAMES]);
     let http = http_frames(&face);
     let _ = writeln!(
         out,
@@ -47,6 +51,49 @@ pub fn speed_table() -> String {
         cold.0,
         warm.0,
     );
+    match memory {
+        Ok(rows) => {
+            for (m, (median, _, solves)) in rows {
+                let _ = writeln!(
+                    out,
+                    "| Anderson memory {m}, interleaved: warm ms per frame median, solves per frame | {median:.2}, {solves:.2} |"
+                );
+            }
+        }
+        Err(e) => {
+            let _ = writeln!(out, "| Anderson memory | error: {e} |");
+        }
+    }
+    match batch {
+        Ok(b) => {
+            let _ = writeln!(
+                out,
+                "| bare solve, f64 factor: visage's n×3 kernel ms | {:.2} |",
+                b.own_ms
+            );
+            for (frames, per_frame) in b.faer {
+                let _ = writeln!(
+                    out,
+                    "| bare solve, f64 factor, faer n×{}: ms per frame ({frames} frames against one read of the factor) | {per_frame:.2} |",
+                    3 * frames
+                );
+            }
+        }
+        Err(e) => {
+            let _ = writeln!(out, "| batched solves | error: {e} |");
+        }
+    }
+    match exact {
+        Ok((c, w)) => {
+            let _ = writeln!(
+                out,
+                "| largest distance to the fixed point (a 1e-9 solve), {FRAMES} frames, cold / warm (tolerances) | {c:.2} / {w:.2} |"
+            );
+        }
+        Err(e) => {
+            let _ = writeln!(out, "| distance to the fixed point | error: {e} |");
+        }
+    }
     let visage_http = match &http {
         Ok(h) => {
             for (label, r) in [("binary", &h.binary), ("JSON", &h.json)] {
@@ -96,6 +143,132 @@ pub fn speed_table() -> String {
         }
     }
     out
+}
+
+/// Median and p95 ms per frame and mean solves per frame.
+type FrameTimes = (f64, f64, f64);
+
+/// Anderson memories to compare in the speed table.
+const MEMORIES: [usize; 4] = [5, 10, 15, 20];
+
+/// Warm frames of the clip for each Anderson memory in [`MEMORIES`], the
+/// sessions' frames interleaved so all see the same machine load.
+fn memory_sweep(
+    face: &SampleFace,
+    anchors: &[usize],
+    seq: &[Vec<[f64; 3]>],
+) -> Result<Vec<(usize, FrameTimes)>, String> {
+    let sessions = MEMORIES
+        .iter()
+        .map(|&m| {
+            let options = DeformOptions {
+                anderson_memory: m,
+                ..DeformOptions::default()
+            };
+            DeformationSession::new(&face.mesh, &face.features, anchors, options)
+                .map_err(|e| e.to_string())
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let refs: Vec<&DeformationSession> = sessions.iter().collect();
+    let rows = time_frames_interleaved(&refs, seq, true);
+    Ok(MEMORIES.iter().copied().zip(rows).collect())
+}
+
+/// Bare solves of an f64 factor of the same system: visage's n×3 kernel,
+/// and faer's generic solve with `3 × frames` columns, per frame.
+struct BatchSolves {
+    own_ms: f64,
+    faer: Vec<(usize, f64)>,
+}
+
+/// Frames per batch measured in [`batch_solves`].
+const BATCHES: [usize; 4] = [1, 2, 4, 8];
+
+/// What one read of the factor for several frames is worth: each width
+/// timed 15 times, all widths alternated so they see the same load.
+fn batch_solves(face: &SampleFace, anchors: &[usize]) -> Result<BatchSolves, String> {
+    let options = DeformOptions {
+        factor_precision: FactorPrecision::Double,
+        ..DeformOptions::default()
+    };
+    let session = DeformationSession::new(&face.mesh, &face.features, anchors, options)
+        .map_err(|e| e.to_string())?;
+    let f = session.factor();
+    let n = f.dim();
+    let mut scratch: Vec<Solve3Scratch> =
+        BATCHES.iter().map(|_| Solve3Scratch::default()).collect();
+    let mut own_scratch = Solve3Scratch::default();
+    let mut rhs3: Vec<[f64; 3]> = (0..n)
+        .map(|i| [1.0, (i % 7) as f64, -(i as f64).sqrt()])
+        .collect();
+    let mut times = vec![Vec::new(); BATCHES.len()];
+    let mut own = Vec::new();
+    for _ in 0..15 {
+        let t = Instant::now();
+        f.solve3(&mut rhs3, &mut own_scratch);
+        own.push(ms(t));
+        for ((k, s), ts) in BATCHES.iter().zip(&mut scratch).zip(&mut times) {
+            let mut cm: Vec<f64> = (0..3 * k * n).map(|i| ((i % 97) as f64).sin()).collect();
+            let t = Instant::now();
+            if !f.solve_columns_faer(&mut cm, 3 * k, s) {
+                return Err("the f64 factor did not take the columns".into());
+            }
+            ts.push(ms(t) / *k as f64);
+        }
+    }
+    Ok(BatchSolves {
+        own_ms: percentile(&mut own, 0.5),
+        faer: BATCHES
+            .iter()
+            .zip(&mut times)
+            .map(|(&k, t)| (k, percentile(t, 0.5)))
+            .collect(),
+    })
+}
+
+/// The largest distance of cold and of warm answers from the fixed point,
+/// in tolerances, against a session of the same system solved to 1e-9.
+fn exactness(
+    face: &SampleFace,
+    anchors: &[usize],
+    session: &DeformationSession,
+    seq: &[Vec<[f64; 3]>],
+) -> Result<(f64, f64), String> {
+    let tight = DeformationSession::new(
+        &face.mesh,
+        &face.features,
+        anchors,
+        DeformOptions {
+            tolerance: 1e-9,
+            max_iterations: 1000,
+            ..session.options().clone()
+        },
+    )
+    .map_err(|e| e.to_string())?;
+    let (mut cold, mut warm) = (0.0f64, 0.0f64);
+    let (mut ws, mut wt) = (Workspace::default(), Workspace::default());
+    let mut prev = None;
+    for d in seq {
+        let exact = tight.solve(d, None, &mut wt).map_err(|e| e.to_string())?;
+        let c = session
+            .solve(d, None, &mut Workspace::default())
+            .map_err(|e| e.to_string())?;
+        let w = session
+            .solve(d, prev.as_ref(), &mut ws)
+            .map_err(|e| e.to_string())?;
+        cold = cold.max(max_distance(&c.positions, &exact.positions));
+        warm = warm.max(max_distance(&w.positions, &exact.positions));
+        prev = Some(w.warm);
+    }
+    Ok((cold / session.tolerance(), warm / session.tolerance()))
+}
+
+/// `max_i ‖a_i − b_i‖`.
+fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| visage::engine::geom::norm(visage::engine::geom::sub(*p, *q)))
+        .fold(0.0, f64::max)
 }
 
 /// One HTTP run's figures.

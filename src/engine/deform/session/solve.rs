@@ -6,7 +6,7 @@
 use super::missing::MissingCorrection;
 use super::rows::add_gt_b;
 use super::{DeformationSession, Shape};
-use crate::engine::deform::anderson::Anderson;
+use crate::engine::deform::anderson::{Anderson, Estimate};
 use crate::engine::deform::factor::Solve3Scratch;
 use crate::engine::deform::{ConstraintKind, DeformError, Frame, FrameStats, WarmStart};
 use crate::engine::geom::{add, norm, normalize_or, scale, sub};
@@ -62,7 +62,11 @@ struct Motion {
 }
 
 impl Motion {
-    const MEMORY: usize = 4;
+    /// Pairs kept: on the sample clip 2–3 extrapolate best (warm solves
+    /// per frame 2.10 / 2.13 / 2.20 / 2.26 for 2 / 3 / 4 / 8 pairs; over
+    /// HTTP 3.26 / 3.18 / 3.54 / 3.62); older motion misleads more than
+    /// it adds.
+    const MEMORY: usize = 3;
 
     /// Least-squares coefficients of `dc` on the stored target changes, when
     /// they explain most of it.
@@ -111,6 +115,15 @@ struct Start {
     zero: bool,
     /// Target changes since the last frame, flattened (when chained).
     dc: Vec<f64>,
+}
+
+/// Which point a converged iteration returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Answer {
+    /// `Φ(x)`, the plain iteration's next state.
+    Mapped,
+    /// Anderson's extrapolation `Φ(x) − ΔG γ`.
+    Extrapolated,
 }
 
 /// Where the iteration ended.
@@ -597,35 +610,60 @@ impl DeformationSession {
                 x.copy_from_slice(&ws.g);
                 continue;
             }
-            it.distance = self.distance_bound(max_move);
-            if max_move < self.tolerance && it.distance < self.tolerance {
+            let estimate = aa.step(&ws.g, &ws.f, &mut ws.next);
+            let (distance, answer) = self.distance_bound(max_move, estimate);
+            it.distance = distance;
+            if max_move < self.tolerance && distance < self.tolerance {
+                if answer == Answer::Extrapolated {
+                    std::mem::swap(&mut ws.g, &mut ws.next);
+                }
                 it.converged = true;
                 break;
             }
             if it.iterations >= self.options.max_iterations {
                 break;
             }
-            aa.step(&ws.g, &ws.f, &mut ws.next);
             std::mem::swap(&mut x, &mut ws.next);
         }
         ws.x = x;
         it
     }
 
-    /// The answer Φ(x) is within ρ/(1−ρ)·‖Φ(x) − x‖ of the fixed point
-    /// when Φ contracts at rate ρ (measured at build), so the stopping test
-    /// bounds the distance to the fixed point, not only the last step: the
-    /// same input gives the same answer within the tolerance whatever the
-    /// start. The rate varies a little with the frame, so the estimate
-    /// carries a safety factor of 2.
-    fn distance_bound(&self, max_move: f64) -> f64 {
+    /// A bound on the distance to the fixed point of the better of two
+    /// answers, and which one it is.
+    ///
+    /// With `Φ` contracting at rate ρ (measured at build), `g = Φ(x)` is
+    /// within `ρ/(1−ρ)·‖Φ(x) − x‖` of it; the rate varies a little with the
+    /// frame, so the bound carries a safety factor of 2. The Anderson
+    /// history splits the residual `f = ΔF γ + r`: for a locally linear map
+    /// the explained part of `g`'s error is `ΔG γ` exactly, so only `r`
+    /// needs the rate's bound, and the extrapolated point `g − ΔG γ` is
+    /// within that bound of `r` alone. The extrapolation is trusted only
+    /// when its step stays inside the plain bound (the secant model may not
+    /// contradict the rate). Either way the stopping test bounds the
+    /// distance to the fixed point, not only the last step: the same input
+    /// gives the same answer within the tolerance whatever the start.
+    fn distance_bound(&self, max_move: f64, estimate: Option<Estimate>) -> (f64, Answer) {
         let rho = self.contraction;
-        if max_move == 0.0 {
-            0.0
-        } else if rho < 1.0 {
-            2.0 * max_move * rho / (1.0 - rho)
+        let amplify = |m: f64| {
+            if m == 0.0 {
+                0.0
+            } else if rho < 1.0 {
+                2.0 * m * rho / (1.0 - rho)
+            } else {
+                f64::INFINITY
+            }
+        };
+        let plain = amplify(max_move);
+        let Some(e) = estimate else {
+            return (plain, Answer::Mapped);
+        };
+        let mapped = plain.min(e.explained + amplify(e.unexplained));
+        let extrapolated = amplify(e.unexplained);
+        if e.explained <= plain && extrapolated < mapped {
+            (extrapolated, Answer::Extrapolated)
         } else {
-            f64::INFINITY
+            (mapped, Answer::Mapped)
         }
     }
 
