@@ -36,9 +36,9 @@ pub struct Anderson {
     last_g: Vec<f64>,
     last_norm: f64,
     have_last: bool,
-    /// `df_i · f` for the current `f`, computed with the Gram row.
+    /// `df_i · f` for the `f` of the last pushed pair, computed with its
+    /// Gram row.
     b: Vec<f64>,
-    b_ready: bool,
 }
 
 impl Anderson {
@@ -74,13 +74,13 @@ impl Anderson {
     /// and returns the secant model's estimate of `g`'s error (`None`
     /// without a usable history).
     pub fn step(&mut self, g: &[f64], f: &[f64], next: &mut Vec<f64>) -> Option<Estimate> {
-        self.b_ready = false;
         next.clear();
         next.extend_from_slice(g);
         if self.memory == 0 {
             return None;
         }
         let norm = dot(f, f).sqrt();
+        let pushed = self.have_last && norm <= self.last_norm;
         if self.have_last && norm > self.last_norm {
             // the residual grew: restart from the plain step
             self.df.clear();
@@ -95,9 +95,8 @@ impl Anderson {
         self.last_g.extend_from_slice(g);
         self.last_norm = norm;
         self.have_last = true;
-        let gamma = self.coefficients(f);
-        self.b_ready = false;
-        Some(self.extrapolate(&gamma?, f, next))
+        let gamma = self.coefficients(f, pushed)?;
+        Some(self.extrapolate(&gamma, f, next))
     }
 
     /// Appends the pair `(f − f_last, g − g_last)`, dropping the oldest when
@@ -130,20 +129,20 @@ impl Anderson {
         let (a, b) = dot2(&dfv, &dfv, f);
         row.push_back(a);
         self.b.push(b);
-        self.b_ready = true;
         self.gram.push_back(row);
         self.df.push_back(dfv);
         self.dg.push_back(dgv);
     }
 
-    /// `γ = argmin ‖f − ΔF γ‖₂` by ridge-regularised normal equations.
-    fn coefficients(&self, f: &[f64]) -> Option<DVector<f64>> {
+    /// `γ = argmin ‖f − ΔF γ‖₂` by ridge-regularised normal equations;
+    /// `pushed`: a pair was just pushed for this `f`, so `ΔFᵀf` is in `b`.
+    fn coefficients(&self, f: &[f64], pushed: bool) -> Option<DVector<f64>> {
         let m = self.df.len();
         if m == 0 {
             return None;
         }
-        let a = DMatrix::<f64>::from_fn(m, m, |i, j| self.gram[i][j]);
-        let b = if self.b_ready {
+        let mut a = DMatrix::<f64>::from_fn(m, m, |i, j| self.gram[i][j]);
+        let b = if pushed {
             DVector::from_column_slice(&self.b)
         } else {
             DVector::<f64>::from_iterator(m, self.df.iter().map(|d| dot(d, f)))
@@ -152,7 +151,6 @@ impl Anderson {
         if !(trace > 0.0) || !trace.is_finite() {
             return None;
         }
-        let mut a = a;
         for i in 0..m {
             a[(i, i)] += 1e-10 * trace / m as f64;
         }
