@@ -358,7 +358,7 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/FrameResult'}
-              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1, head_pose: {rotation: [0.01, 0.13, 0.0, 0.99], translation: [0.4, -0.1, 0.0], scale: 1.02}, pose_rms_px: 0.6, outliers: [14, 15], missing: [], max_displacement: 0.8, implausible: false, pose_held: false}}
+              example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1, head_pose: {rotation: [0.01, 0.13, 0.0, 0.99], translation: [0.4, -0.1, 0.0], scale: 1.02}, pose_rms_px: 0.6, outliers: [14, 15], missing: [], expression_share: 0.93, expression_residual: 0.02, max_displacement: 0.8, implausible: false, pose_held: false}}
             application/octet-stream:
               schema: {type: string, contentMediaType: application/octet-stream}
             model/gltf-binary:
@@ -874,7 +874,7 @@ components:
             - {type: string, enum: [auto]}
             - {type: array, items: {type: integer, minimum: 0}}
         landmarks: {$ref: '#/components/schemas/Landmarks'}
-        head_pose: {type: string, enum: [remove, ignore], description: "remove (default): fit the head's rigid motion to each frame of points and transfer expression only; ignore: the paper's behaviour. Sessions with fewer than 4 points cannot fit a pose: there the default steps back to ignore (the summary says so), and an explicit remove is refused with 422."}
+        head_pose: {type: string, enum: [remove, ignore], description: "remove (default): fit the head's rigid motion to each frame of points, jointly with a learned expression model at the handles (so an expression is not read as head motion), and transfer expression only; ignore: the paper's behaviour (every motion is expression; with 3D landmarks and a 3D reference the depth change is kept). Sessions with fewer than 4 points cannot fit a pose: there the default steps back to ignore (the summary says so), and an explicit remove is refused with 422."}
         camera: {$ref: '#/components/schemas/Camera'}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         implausible_fraction: {type: number, exclusiveMinimum: 0, maximum: 10, description: "A frame is flagged implausible when a handle moves more than this fraction of the handles' bounding-box diagonal (default 0.25)."}
@@ -1101,6 +1101,8 @@ components:
         pose_rms_px: {type: [number, 'null'], description: "Pose-fit RMS over the rigid points, pixels."}
         outliers: {type: array, items: {type: integer}, description: "Points the pose fit treated as outliers (usually those that moved with expression)."}
         missing: {type: array, items: {type: integer}, description: "Points missing in this frame."}
+        expression_share: {type: [number, 'null'], minimum: 0, maximum: 1, description: "With head_pose remove: the share of the handles' head-frame motion that the expression model (fitted jointly with the pose) explains, 1 − Σ|q − Bc|² / Σ|q|²; null when no pose was fitted or the frame has too few points for the expression model (fewer than 42 in 2D, 28 in 3D, where the plain robust fit runs)."}
+        expression_residual: {type: [number, 'null'], description: "With head_pose remove: RMS over the handles of the motion the expression model leaves, mesh units (it still goes to the mesh); null as for expression_share."}
         max_displacement: {type: number, description: "Largest handle displacement, mesh units."}
         implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}
         weights_residual_rms: {type: number, description: "What the fitted weights leave unexplained: area-weighted RMS over the vertices the targets move, mesh units (with weights)."}

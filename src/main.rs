@@ -46,6 +46,16 @@ enum Command {
         /// Mesh files (OBJ, GLB, glTF, JSON) to add to the table.
         files: Vec<String>,
     },
+    /// Derive the expression model (`assets/ict-facekit/expression_model.json`) from
+    /// ICT-FaceKit's development expressions in the shared data.
+    ExpressionModel {
+        /// Folder of the shared data (ICT-FaceKit).
+        #[arg(long, default_value = "../shared/data")]
+        data: std::path::PathBuf,
+        /// Where to write the model.
+        #[arg(long, default_value = "assets/ict-facekit/expression_model.json")]
+        out: std::path::PathBuf,
+    },
     /// Run the whole pipeline offline on the built-in sample clip: render, track, transfer, write outputs.
     Demo {
         /// Output folder.
@@ -119,6 +129,15 @@ fn main() {
                 match tools::bench::http_load(2, 1500) {
                     Ok(s) => print!("{s}"),
                     Err(e) => eprintln!("http bench failed: {e}"),
+                }
+            }
+        }
+        Some(Command::ExpressionModel { data, out }) => {
+            match tools::expression_model::run(&data, &out) {
+                Ok(report) => print!("{report}"),
+                Err(e) => {
+                    eprintln!("visage expression-model: {e}");
+                    std::process::exit(1);
                 }
             }
         }

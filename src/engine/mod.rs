@@ -7,6 +7,7 @@
 
 pub mod cancel;
 pub mod deform;
+pub mod expression;
 pub mod geom;
 pub mod index;
 pub mod landmarks;

@@ -160,6 +160,7 @@ impl From<crate::engine::pipeline::RigError> for ApiError {
             RigError::Transfer(t) => t.into(),
             RigError::Deform(d) => d.into(),
             RigError::Pose(_) => ApiError::invalid(e.to_string()),
+            RigError::Expression(_) => ApiError::internal(e),
             RigError::Input { ref field, .. } => {
                 let f = field.clone();
                 ApiError::invalid(e.to_string()).at(f)

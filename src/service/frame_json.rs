@@ -260,6 +260,8 @@ pub fn stats_json(f: &RigFrame) -> Value {
         "pose_rms_px": f.quality.pose_rms_px,
         "outliers": f.quality.outliers,
         "missing": f.quality.missing,
+        "expression_share": f.quality.expression_share,
+        "expression_residual": f.quality.expression_residual,
         "max_displacement": f.quality.max_displacement,
         "implausible": f.quality.implausible,
         "pose_held": f.quality.pose_held,

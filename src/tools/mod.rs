@@ -3,3 +3,4 @@
 
 pub mod bench;
 pub mod demo;
+pub mod expression_model;

@@ -56,6 +56,8 @@ impl Rig {
             pose_rms_px: None,
             outliers: Vec::new(),
             missing: Vec::new(),
+            expression_share: None,
+            expression_residual: None,
             max_displacement: 0.0,
             implausible: false,
             pose_held: false,
@@ -151,7 +153,11 @@ impl Rig {
                     .zip(points)
                     .map(|(p, r)| p.unwrap_or(*r))
                     .collect();
-                reference.transfer.from_points(&filled, 1.0)?
+                let mut d = reference.transfer.from_points(&filled, 1.0)?;
+                if let (Measurement::Points3d(p), Some(depth)) = (m, &reference.depth) {
+                    self.add_depth(&mut d, p, depth, reference);
+                }
+                d
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
                 let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
@@ -162,6 +168,30 @@ impl Rig {
                 self.posed_displacements(m, neutral, present, quality, head_pose, last)?
             }
         })
+    }
+
+    /// `head_pose: ignore` with depth: adds each present handle's depth
+    /// change (MediaPipe's z, pixels; negative toward the camera) along the
+    /// mesh's toward-camera direction, at the transfer's `f3/f2` scale.
+    fn add_depth(
+        &self,
+        d: &mut [[f64; 3]],
+        points: &[Option<[f64; 3]>],
+        depth: &[f64],
+        reference: &RigReference,
+    ) {
+        let Some(s) = reference.transfer.scale() else {
+            return;
+        };
+        let toward = [self.basis[(2, 0)], self.basis[(2, 1)], self.basis[(2, 2)]];
+        for (k, dk) in d.iter_mut().enumerate() {
+            if let Some(q) = points[self.point_of_handle[k].get()] {
+                let dz = -s * (q[2] - depth[k]);
+                for c in 0..3 {
+                    dk[c] += dz * toward[c];
+                }
+            }
+        }
     }
 
     /// Zeroes missing handles, applies the exaggeration `r`, flushes
@@ -213,7 +243,7 @@ impl Rig {
         let rigid = present
             .iter()
             .zip(&self.prior)
-            .filter(|(p, w)| **p && **w >= 0.999 * top)
+            .filter(|(p, w)| **p && **w >= pose::RIGID_FRACTION * top)
             .count();
         let fit = fit.and_then(|f| {
             let (r, _, scale) = pose::relative(reference, &f.pose, kind);
@@ -273,7 +303,22 @@ impl Rig {
                         q.unwrap_or([0.0; 3])
                     })
                     .collect();
-                let fit = pose::fit_3d(model3, &pts, &self.prior_of(present), &settings);
+                let prior = self.prior_of(present);
+                let joint = if self.joint_fit(present, 3) {
+                    pose::fit_3d_with_expression(
+                        model3,
+                        &pts,
+                        &prior,
+                        &self.expression_basis(),
+                        &FitSettings::landmarks_3d(),
+                    )
+                } else {
+                    pose::fit_3d(model3, &pts, &prior, &settings).map(pose::ExpressionFit::plain)
+                };
+                let offsets = joint
+                    .as_ref()
+                    .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
+                let fit = joint.map(|j| j.fit);
                 let fit = self.trusted(
                     fit,
                     present,
@@ -288,25 +333,33 @@ impl Rig {
                     &fit.pose,
                     PoseKind::Similarity3d,
                 )));
-                let d = (0..h)
-                    .map(|k| {
-                        mat_apply(
-                            &bt,
-                            pose::head_displacement_3d(&fit.pose, model3[k], pts[k]),
-                        )
-                    })
+                let q: Vec<[f64; 3]> = (0..h)
+                    .map(|k| pose::head_displacement_3d(&fit.pose, model3[k], pts[k]))
                     .collect();
+                record_expression(quality, &q, &offsets, present);
+                let d = q.iter().map(|&x| mat_apply(&bt, x)).collect();
                 (fit, d)
             }
             _ => {
                 let pts = self.points_2d(m, present);
-                let fit = pose::fit_2d(
-                    &neutral.model2,
-                    &pts,
-                    &self.prior_of(present),
-                    self.projection,
-                    &settings,
-                );
+                let prior = self.prior_of(present);
+                let joint = if self.joint_fit(present, 2) {
+                    pose::fit_2d_with_expression(
+                        &neutral.model2,
+                        &pts,
+                        &prior,
+                        self.projection,
+                        &self.expression_basis(),
+                        &settings,
+                    )
+                } else {
+                    pose::fit_2d(&neutral.model2, &pts, &prior, self.projection, &settings)
+                        .map(pose::ExpressionFit::plain)
+                };
+                let offsets = joint
+                    .as_ref()
+                    .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
+                let fit = joint.map(|j| j.fit);
                 let fit = self.trusted(
                     fit,
                     present,
@@ -321,17 +374,18 @@ impl Rig {
                     &fit.pose,
                     neutral.kind2,
                 )));
-                let d = (0..h)
+                // the basis gives the expression's depth; the rest of the image
+                // residual is taken in the head's image plane
+                let q: Vec<[f64; 3]> = (0..h)
                     .map(|k| {
-                        let x = pose::head_displacement(
-                            &fit.pose,
-                            self.projection,
-                            neutral.model2[k],
-                            pts[k],
-                        );
-                        mat_apply(&bt, x)
+                        let o = offsets[k];
+                        let at = crate::engine::geom::add(neutral.model2[k], o);
+                        let x = pose::head_displacement(&fit.pose, self.projection, at, pts[k]);
+                        crate::engine::geom::add(o, x)
                     })
                     .collect();
+                record_expression(quality, &q, &offsets, present);
+                let d = q.iter().map(|&x| mat_apply(&bt, x)).collect();
                 (fit, d)
             }
         };
@@ -360,6 +414,27 @@ impl Rig {
             .collect()
     }
 
+    /// Whether a frame with these points present (`dim` coordinates each)
+    /// gets the joint pose-and-expression fit: at least
+    /// [`OBSERVATIONS_PER_UNKNOWN`] numbers per unknown (the pose's 6 and
+    /// the basis's coefficients). With fewer (16 points in 2D or 3D) the
+    /// basis can mimic a head turn, so the plain robust fit runs (measured
+    /// in `visage bench`, "Pose apart from expression").
+    fn joint_fit(&self, present: &[bool], dim: usize) -> bool {
+        let n = present.iter().filter(|&&p| p).count();
+        let unknowns = 6 + self.expression.basis.len();
+        dim * n >= OBSERVATIONS_PER_UNKNOWN * unknowns
+    }
+
+    /// The expression model at the handles for the joint pose fit.
+    fn expression_basis(&self) -> pose::ExpressionBasis<'_> {
+        pose::ExpressionBasis {
+            components: &self.expression.basis,
+            sigma: &self.expression.sigma,
+            noise: self.expression_noise,
+        }
+    }
+
     /// The rigidity priors of the handles present (0 for the missing).
     fn prior_of(&self, present: &[bool]) -> Vec<f64> {
         self.prior
@@ -382,6 +457,36 @@ impl Rig {
         }
     }
 }
+
+/// Records how much of the head-frame motion `q` the expression offsets
+/// explain, over the handles present (see [`Quality::expression_share`]).
+fn record_expression(
+    quality: &mut Quality,
+    q: &[[f64; 3]],
+    offsets: &[[f64; 3]],
+    present: &[bool],
+) {
+    let (mut total, mut left, mut n) = (0.0, 0.0, 0usize);
+    for ((x, o), &p) in q.iter().zip(offsets).zip(present) {
+        if p {
+            total += crate::engine::geom::dot(*x, *x);
+            let r = crate::engine::geom::sub(*x, *o);
+            left += crate::engine::geom::dot(r, r);
+            n += 1;
+        }
+    }
+    if n > 0 && offsets.iter().any(|o| *o != [0.0; 3]) {
+        quality.expression_residual = Some((left / n as f64).sqrt());
+        quality.expression_share = Some(if total > 0.0 {
+            (1.0 - left / total).clamp(0.0, 1.0)
+        } else {
+            0.0
+        });
+    }
+}
+
+/// See [`Rig::joint_fit`].
+const OBSERVATIONS_PER_UNKNOWN: usize = 4;
 
 fn smooth<const K: usize>(
     state: &mut OneEuroState,

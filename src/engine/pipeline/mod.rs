@@ -158,6 +158,9 @@ pub enum RigError {
     /// From the solver.
     #[error(transparent)]
     Deform(#[from] DeformError),
+    /// The shipped expression model is broken (a build defect, not input).
+    #[error(transparent)]
+    Expression(#[from] crate::engine::expression::ExpressionError),
     /// The head pose could not be fitted.
     #[error("head pose: {0}")]
     Pose(#[from] PoseError),
@@ -210,6 +213,13 @@ pub struct Quality {
     pub outliers: Vec<usize>,
     /// Input points missing in this frame (and attached).
     pub missing: Vec<usize>,
+    /// The share of the handles' head-frame motion that the expression
+    /// model explains, `1 − Σ|q − Bc|² / Σ|q|²` over the handles present,
+    /// in `[0, 1]` (`None` when no pose was fitted).
+    pub expression_share: Option<f64>,
+    /// RMS over the handles present of what the expression model leaves,
+    /// `|q − Bc|`, mesh units: it still goes to the mesh.
+    pub expression_residual: Option<f64>,
     /// Largest handle displacement, mesh units.
     pub max_displacement: f64,
     /// The frame's own pose fit was not trusted (too few rigid points, or

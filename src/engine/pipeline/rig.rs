@@ -5,6 +5,7 @@ use super::stream::PoolSlot;
 use super::{Anchors, HandleSpec, HeadPoseMode, RigConfig, RigError, RigSpec, input};
 use crate::engine::deform::anchors::{AUTO_ANCHOR_FACTOR, auto_anchors};
 use crate::engine::deform::{Attachment, DeformError, DeformOptions, DeformationSession};
+use crate::engine::expression::{self, FaceFrame, HandleModel};
 use crate::engine::geom::norm;
 use crate::engine::index::{HandleId, PointId};
 use crate::engine::mesh::Mesh;
@@ -43,6 +44,11 @@ pub struct Rig {
     pub(super) model_cam: Vec<[f64; 3]>,
     /// Per handle: rigidity prior for the pose fit.
     pub(super) prior: Vec<f64>,
+    /// The expression model at the handles, camera axes, mesh units (the
+    /// joint fit's basis).
+    pub(super) expression: HandleModel,
+    /// The joint fit's noise: what the basis does not explain, mesh units.
+    pub(super) expression_noise: f64,
     /// The mouth corners' handles.
     pub(super) mouth: [HandleId; 2],
     /// What the rig takes from the session's neutral reference frame.
@@ -69,6 +75,10 @@ pub struct RigReference {
     pub(super) reference_px: Option<Vec<Option<[f64; 2]>>>,
     /// See [`Rig::image_extent`].
     pub(super) image_extent: Option<f64>,
+    /// Per handle: the reference frame's depth (MediaPipe's z, pixels),
+    /// when every handle's reference has one (`head_pose: ignore` keeps
+    /// depth with it).
+    pub(super) depth: Option<Vec<f64>>,
 }
 
 impl Rig {
@@ -121,12 +131,22 @@ impl Rig {
         )?;
         let model = session.feature_rest();
         let mouth = points.mouth_handles(handles.mouth_corners)?;
-        let prior = rigidity_priors(&model, mouth, &config);
+        let (expression, face_frame) = handle_expression(&model, mouth, &config)?;
+        let prior = rigidity_priors(&model, &expression, &face_frame);
         let (lo, hi) = crate::engine::mesh::bounds(&model);
         let face_size = norm(crate::engine::geom::sub(hi, lo)).max(f64::MIN_POSITIVE);
         let projection = projection(&config)?;
         let basis = camera_basis(&config);
         let model_cam: Vec<[f64; 3]> = model.iter().map(|&p| mat_apply(&basis, p)).collect();
+        let expression_noise = EXPRESSION_NOISE * face_frame.width;
+        let expression = HandleModel {
+            basis: expression
+                .basis
+                .iter()
+                .map(|b| b.iter().map(|&v| mat_apply(&basis, v)).collect())
+                .collect(),
+            ..expression
+        };
         let transfer = Transfer::new(
             None,
             &model,
@@ -140,11 +160,14 @@ impl Rig {
                 neutral: None,
                 reference_px: None,
                 image_extent: image_extent(&config, None),
+                depth: None,
             },
             mouth,
             anchors: session.summary().anchors,
             basis,
             model_cam,
+            expression,
+            expression_noise,
             session,
             handle_of_point: points.handle_of_point,
             point_of_handle: points.point_of_handle,
@@ -215,11 +238,16 @@ impl Rig {
             .map(|p| p.as_ref().filter(|p| p.len() >= 2).map(|p| [p[0], p[1]]))
             .collect();
         let image_extent = image_extent(&self.config, Some(&reference_px));
+        let depth = per_handle
+            .iter()
+            .map(|p| p.as_ref().filter(|p| p.len() == 3).map(|p| p[2]))
+            .collect();
         Ok(RigReference {
             transfer,
             neutral,
             reference_px: Some(reference_px),
             image_extent,
+            depth,
         })
     }
 
@@ -509,19 +537,49 @@ fn resolve_anchors(
     }
 }
 
-/// Per handle, its rigidity prior for the pose fit, in the projection
-/// frame (mouth, jaw and brows weigh little).
-fn rigidity_priors(model: &[[f64; 3]], mouth: [HandleId; 2], config: &RigConfig) -> Vec<f64> {
-    let (ha, hb) = (mouth[0].get(), mouth[1].get());
-    let right = crate::engine::geom::normalize_or(config.projection.right, [1.0, 0.0, 0.0]);
-    let up = crate::engine::geom::normalize_or(config.projection.up, [0.0, 1.0, 0.0]);
-    let mid = crate::engine::geom::scale(crate::engine::geom::add(model[ha], model[hb]), 0.5);
-    let width = norm(crate::engine::geom::sub(model[ha], model[hb])).max(f64::MIN_POSITIVE);
+/// The expression model at the handles ([`crate::engine::expression`]), in the projection frame,
+/// and the face frame it was carried over in.
+fn handle_expression(
+    model: &[[f64; 3]],
+    mouth: [HandleId; 2],
+    config: &RigConfig,
+) -> Result<(HandleModel, FaceFrame), RigError> {
+    let frame = FaceFrame::new(
+        model[mouth[0].get()],
+        model[mouth[1].get()],
+        config.projection.right,
+        config.projection.up,
+    );
+    let shipped = expression::model()?;
+    Ok((shipped.at_handles(model, &frame), frame))
+}
+
+/// The joint pose-and-expression fit's noise, mouth widths: the size of
+/// what the expression basis does not explain.
+const EXPRESSION_NOISE: f64 = 0.01;
+
+/// Per handle, its rigidity prior for the pose fit. Dense handle sets (at
+/// least [`DENSE_HANDLES`]: MediaPipe's, a custom list spread over the face)
+/// take the prior learned from how much the expression model's points move
+/// ([`HandleModel::rigidity`]); sparse ones (16 features) keep the regions
+/// of [`crate::engine::landmarks::rigidity`]. On the ICT expressions the
+/// learned prior is as good for 16 points, but on faces whose proportions
+/// differ from ICT's (the procedural sample) the mouth-width face
+/// coordinates carry a few points' weights badly, and with 16 points each
+/// weight matters.
+fn rigidity_priors(model: &[[f64; 3]], handles: &HandleModel, frame: &FaceFrame) -> Vec<f64> {
+    if model.len() >= DENSE_HANDLES {
+        return handles.rigidity(frame.width);
+    }
+    let [right, up, _] = frame.axes;
     model
         .iter()
-        .map(|&p| crate::engine::landmarks::rigidity(p, mid, width, up, right))
+        .map(|&p| crate::engine::landmarks::rigidity(p, frame.mouth, frame.width, up, right))
         .collect()
 }
+
+/// Handles from which a rig counts as dense (see [`rigidity_priors`]).
+pub(super) const DENSE_HANDLES: usize = 28;
 
 /// The pose fit's projection: weak perspective, or the session's camera.
 fn projection(config: &RigConfig) -> Result<Projection, RigError> {

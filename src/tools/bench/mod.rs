@@ -7,6 +7,7 @@
 //! solves per frame and memory. For the ICT-FaceKit face it also prints the
 //! fidelity against the twelve real expressions. Single thread, wall clock.
 
+pub(crate) mod expression;
 mod face;
 mod http;
 mod megamind;

@@ -23,15 +23,15 @@ use visage::engine::pipeline::{
 use visage::engine::pose::{Camera, rotation_angle};
 
 /// Narrow face area of ICT-FaceKit.
-const FACE_AREA: usize = 6706;
+pub(super) const FACE_AREA: usize = 6706;
 
-pub(super) struct Ict {
-    pub(super) neutral: Mesh,
-    pub(super) expressions: Vec<(String, Mesh)>,
+pub(crate) struct Ict {
+    pub(crate) neutral: Mesh,
+    pub(crate) expressions: Vec<(String, Mesh)>,
     ibug68: Vec<usize>,
 }
 
-fn load_ict(data: &Path) -> Result<Ict, String> {
+pub(crate) fn load_ict(data: &Path) -> Result<Ict, String> {
     let dir = data.join("ict-facekit");
     let (neutral, _) = load_file(&dir.join("face_neutral_tri.obj"))?;
     let mut entries: Vec<_> = std::fs::read_dir(dir.join("expressions"))
@@ -73,7 +73,10 @@ fn load_ict(data: &Path) -> Result<Ict, String> {
 }
 
 /// A scheme's attachments on the ICT face.
-fn attachments(ict: &Ict, scheme: &str) -> Result<(Vec<Option<Attachment>>, String), String> {
+pub(crate) fn attachments(
+    ict: &Ict,
+    scheme: &str,
+) -> Result<(Vec<Option<Attachment>>, String), String> {
     Ok(match scheme {
         "16 features" => (
             ICT_FEATURES
@@ -102,7 +105,7 @@ fn attachments(ict: &Ict, scheme: &str) -> Result<(Vec<Option<Attachment>>, Stri
     })
 }
 
-fn point_at(a: &Attachment, p: &[[f64; 3]]) -> [f64; 3] {
+pub(crate) fn point_at(a: &Attachment, p: &[[f64; 3]]) -> [f64; 3] {
     match *a {
         Attachment::Vertex(v) => p[v],
         Attachment::Triangle { vertices, weights } => {
@@ -117,7 +120,7 @@ fn point_at(a: &Attachment, p: &[[f64; 3]]) -> [f64; 3] {
     }
 }
 
-fn face_error(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+pub(super) fn face_error(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
     (0..FACE_AREA).map(|i| norm(sub(a[i], b[i]))).sum::<f64>() / FACE_AREA as f64
 }
 
@@ -242,6 +245,9 @@ pub fn run(data: &Path) -> String {
         Ok(ict) => {
             if want("ict") {
                 out.push_str(&ict_table(&ict));
+            }
+            if want("expr") {
+                out.push_str(&super::expression::expression_table(&ict));
             }
             if want("pose") {
                 out.push_str(&pose_table(&ict));
@@ -416,8 +422,15 @@ fn pose_table(ict: &Ict) -> String {
             (Cam::Ortho, "orthographic"),
             (Cam::Lens, "50 mm lens, camera given"),
         ] {
-            let Ok(rig) = synthetic_rig(ict, &atts, cam, centre) else {
-                continue;
+            let rig = match synthetic_rig(ict, &atts, cam, centre) {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = writeln!(
+                        s,
+                        "| {scheme} | {expression} | {cam_label} | (failed: {e}) | |"
+                    );
+                    continue;
+                }
             };
             let mut rot = Vec::new();
             let mut rel = Vec::new();
@@ -557,11 +570,30 @@ fn cost_table(ict: &Ict) -> String {
         let over: Vec<f64> = total.iter().zip(&solve).map(|(a, b)| a - b).collect();
         let _ = writeln!(
             s,
-            "| ICT face, {scheme} | {} | {:.3} | {:.3} | {:.3} |",
+            "| ICT face, {scheme}, 2D points | {} | {:.3} | {:.3} | {:.3} |",
             atts.len(),
             percentile(&mut total, 0.5),
             percentile(&mut solve, 0.5),
             percentile(&mut over.clone(), 0.5)
+        );
+    }
+    if let Ok((rig, frame)) = super::expression::mediapipe_3d(ict) {
+        let mut stream = Stream::default();
+        let (mut total, mut over) = (Vec::new(), Vec::new());
+        for k in 0..200 {
+            let m = frame(0.2 * (k as f64 * 0.05).sin());
+            let t = Instant::now();
+            let Ok(out) = rig.frame(&FrameInput::new(m), &mut stream) else {
+                continue;
+            };
+            total.push(ms(t));
+            over.push(total[total.len() - 1] - out.frame.stats.solve_ms);
+        }
+        let _ = writeln!(
+            s,
+            "| ICT face, 468 MediaPipe (automatic), 3D landmarks | 478 | {:.3} | | {:.3} |",
+            percentile(&mut total, 0.5),
+            percentile(&mut over, 0.5)
         );
     }
     s

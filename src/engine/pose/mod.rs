@@ -27,6 +27,10 @@
 //! MediaPipe's face-geometry module performs with fixed weights in its
 //! weighted Procrustes.
 
+mod joint;
+
+pub use joint::{ExpressionBasis, ExpressionFit, fit_2d_with_expression, fit_3d_with_expression};
+
 use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -100,7 +104,7 @@ pub enum PoseError {
     /// Too few of the points that do not move with expression (eye
     /// corners, nose) are present to trust a fit.
     #[error(
-        "only {0} of the rigid points (eye corners, nose) are present; a trusted head pose needs at least {1}"
+        "only {0} of the rigid points (those that move little with expression: eye corners, nose, temples) are present; a trusted head pose needs at least {1}"
     )]
     TooFewRigid(usize, usize),
     /// The points are degenerate (collinear, or all weights zero).
@@ -128,6 +132,22 @@ impl Default for FitSettings {
             steps: 6,
             cauchy: 2.5,
             min_sigma: 0.75,
+        }
+    }
+}
+
+impl FitSettings {
+    /// The settings for 3D landmarks fitted with an expression model: the
+    /// fit has hundreds of points in three coordinates, so it affords a
+    /// harder Cauchy constant (1.5) and a smaller noise floor (0.25 px),
+    /// which reject an expression the basis does not span instead of
+    /// reading it as head motion (measured in `visage bench`, "Pose apart
+    /// from expression").
+    pub fn landmarks_3d() -> FitSettings {
+        FitSettings {
+            cauchy: 1.5,
+            min_sigma: 0.25,
+            ..FitSettings::default()
         }
     }
 }
@@ -208,7 +228,7 @@ pub fn head_displacement(
 }
 
 /// `∂ project / ∂ x` (2×3) at the model point `x`.
-fn jacobian_x(pose: &Pose, projection: Projection, x: [f64; 3]) -> SMatrix<f64, 2, 3> {
+pub(crate) fn jacobian_x(pose: &Pose, projection: Projection, x: [f64; 3]) -> SMatrix<f64, 2, 3> {
     let r = pose.rotation.matrix();
     match projection {
         Projection::Weak => {
@@ -351,12 +371,16 @@ impl PoseFit {
     }
 }
 
-/// RMS of `res` over the points with the largest prior weight.
+/// A point counts as rigid (for the fit's RMS and the trust check) when its
+/// prior weight is at least this fraction of the largest.
+pub const RIGID_FRACTION: f64 = 0.5;
+
+/// RMS of `res` over the rigid points ([`RIGID_FRACTION`]).
 fn rms_of_rigid(res: &[f64], prior: &[f64]) -> f64 {
     let top = prior.iter().copied().fold(0.0, f64::max);
     let (mut s, mut k) = (0.0, 0usize);
     for (&r, &p) in res.iter().zip(prior) {
-        if p > 0.0 && p >= 0.999 * top {
+        if p > 0.0 && p >= RIGID_FRACTION * top {
             s += r * r;
             k += 1;
         }

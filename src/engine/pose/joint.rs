@@ -1,0 +1,401 @@
+//! The head pose fitted jointly with a linear expression model at the
+//! points: `points ≈ pose(model + Σⱼ cⱼ·bⱼ) + residual`, so a brow raise is
+//! explained by the brow components, not by a pitch.
+//!
+//! Alternation: with the coefficients `c` fixed, the robust pose fit of the
+//! module runs on the expressed model `model + B·c`; with the pose fixed,
+//! `c` is the ridge solution `(Σₖ wₖ JₖᵀJₖ + diag(ν²/σⱼ²))·c = Σₖ wₖ Jₖᵀ eₖ`
+//! over the points, where `eₖ` is point `k`'s residual from the neutral
+//! model, `Jₖ` maps coefficients to that residual (3D: the basis itself in
+//! the head frame; 2D: the projection's Jacobian times the basis), `wₖ` a
+//! robust weight of what the basis leaves of the point's residual (absent
+//! points weigh nothing),
+//! `σⱼ` the coefficient's prior scale and `ν` the noise of what the basis
+//! does not explain. Starting from `c = 0` the first pass is the plain fit.
+
+use super::{
+    FitSettings, PoseError, PoseFit, Projection, camera_frame, fit_2d, fit_3d, jacobian_x, project,
+};
+use nalgebra::{DMatrix, DVector, Vector3};
+
+/// Alternations between the pose and the coefficients.
+const ALTERNATIONS: usize = 4;
+
+/// A linear expression model at a fit's points, in the model's frame.
+#[derive(Debug, Clone, Copy)]
+pub struct ExpressionBasis<'a> {
+    /// Per component, per point: its displacement, mesh units (the model's
+    /// axes).
+    pub components: &'a [Vec<[f64; 3]>],
+    /// Per component: its coefficient's prior standard deviation.
+    pub sigma: &'a [f64],
+    /// Standard deviation of what the basis does not explain, mesh units
+    /// (sets the ridge: a smaller noise trusts the basis more).
+    pub noise: f64,
+}
+
+/// A joint fit: the pose, the expression coefficients and each point's
+/// expression offset `Σⱼ cⱼ·bⱼ` (mesh units, the model's axes).
+#[derive(Debug, Clone)]
+pub struct ExpressionFit {
+    /// The pose fit on the expressed model.
+    pub fit: PoseFit,
+    /// Per component: its coefficient.
+    pub coefficients: Vec<f64>,
+    /// Per point: the basis's offset, mesh units.
+    pub offsets: Vec<[f64; 3]>,
+}
+
+impl ExpressionFit {
+    /// A plain pose fit as a joint fit with no expression.
+    pub fn plain(fit: PoseFit) -> ExpressionFit {
+        let n = fit.robust.len();
+        ExpressionFit {
+            fit,
+            coefficients: Vec::new(),
+            offsets: vec![[0.0; 3]; n],
+        }
+    }
+}
+
+/// [`fit_3d`] with an expression model: 3D image points (MediaPipe
+/// convention, pixels).
+///
+/// # Errors
+/// As [`fit_3d`].
+pub fn fit_3d_with_expression(
+    model: &[[f64; 3]],
+    points: &[[f64; 3]],
+    prior: &[f64],
+    basis: &ExpressionBasis<'_>,
+    settings: &FitSettings,
+) -> Result<ExpressionFit, PoseError> {
+    let ys: Vec<Vector3<f64>> = points.iter().map(|&p| camera_frame(p)).collect();
+    let k = basis.components.len();
+    let mut rows = Rows::new(3, model.len(), k);
+    alternate(model, basis, |expressed| {
+        let fit = fit_3d(expressed, points, prior, settings)?;
+        let inv = fit.pose.rotation.inverse();
+        // per point: the residual from the neutral model in the head frame,
+        // and the basis as its Jacobian (the identity map of offsets)
+        for (i, x) in model.iter().enumerate() {
+            let q = inv * (ys[i] - fit.pose.translation) / fit.pose.scale - Vector3::from(*x);
+            for (r, v) in [q.x, q.y, q.z].into_iter().enumerate() {
+                rows.e[3 * i + r] = v;
+            }
+            for (j, b) in basis.components.iter().enumerate() {
+                for (r, v) in b[i].iter().enumerate() {
+                    rows.j[(3 * i + r, j)] = *v;
+                }
+            }
+        }
+        let c = coefficients(&rows, &fit.robust, basis, 1.0);
+        Ok((fit, c))
+    })
+}
+
+/// [`fit_2d`] with an expression model: 2D image points (pixels, y down).
+///
+/// # Errors
+/// As [`fit_2d`].
+pub fn fit_2d_with_expression(
+    model: &[[f64; 3]],
+    image: &[[f64; 2]],
+    prior: &[f64],
+    projection: Projection,
+    basis: &ExpressionBasis<'_>,
+    settings: &FitSettings,
+) -> Result<ExpressionFit, PoseError> {
+    let k = basis.components.len();
+    let mut rows = Rows::new(2, model.len(), k);
+    alternate(model, basis, |expressed| {
+        let fit = fit_2d(expressed, image, prior, projection, settings)?;
+        let mut gain = 0.0;
+        for (i, x) in model.iter().enumerate() {
+            let p = project(&fit.pose, projection, *x);
+            let jx = jacobian_x(&fit.pose, projection, *x);
+            gain += jx.norm_squared() / 2.0;
+            rows.e[2 * i] = image[i][0] - p[0];
+            rows.e[2 * i + 1] = image[i][1] - p[1];
+            for (j, b) in basis.components.iter().enumerate() {
+                let v = jx * Vector3::from(b[i]);
+                rows.j[(2 * i, j)] = v.x;
+                rows.j[(2 * i + 1, j)] = v.y;
+            }
+        }
+        // pixels per mesh unit, for the noise
+        let units = (gain / model.len().max(1) as f64).sqrt();
+        let c = coefficients(&rows, &fit.robust, basis, units);
+        Ok((fit, c))
+    })
+}
+
+/// The coefficient problem's rows: per point its residual from the neutral
+/// model (`dim` rows of `e`) and, per component, the residual a unit
+/// coefficient explains (the same rows of `j`, one column a component).
+struct Rows {
+    dim: usize,
+    e: DVector<f64>,
+    j: DMatrix<f64>,
+}
+
+impl Rows {
+    fn new(dim: usize, n: usize, k: usize) -> Rows {
+        Rows {
+            dim,
+            e: DVector::zeros(n * dim),
+            j: DMatrix::zeros(n * dim, k),
+        }
+    }
+}
+
+/// Coefficient changes below this (in units of the largest prior scale)
+/// end the alternation.
+const SETTLED: f64 = 1e-4;
+
+/// The alternation: `step` fits the pose to an expressed model and returns
+/// the fit and the coefficients it implies.
+fn alternate(
+    model: &[[f64; 3]],
+    basis: &ExpressionBasis<'_>,
+    mut step: impl FnMut(&[[f64; 3]]) -> Result<(PoseFit, Vec<f64>), PoseError>,
+) -> Result<ExpressionFit, PoseError> {
+    let k = basis.components.len();
+    let top = basis.sigma.iter().copied().fold(0.0, f64::max);
+    let mut c = vec![0.0; k];
+    let mut expressed = model.to_vec();
+    let mut fit = None;
+    for _ in 0..ALTERNATIONS {
+        let (f, next) = step(&expressed)?;
+        fit = Some(f);
+        let change = next
+            .iter()
+            .zip(&c)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        c = next;
+        if k == 0 || change <= SETTLED * top {
+            break;
+        }
+        expressed = express(model, basis, &c);
+    }
+    let fit = match fit {
+        Some(f) => f,
+        None => step(&expressed)?.0,
+    };
+    let offsets = express(&vec![[0.0; 3]; model.len()], basis, &c);
+    Ok(ExpressionFit {
+        fit,
+        coefficients: c,
+        offsets,
+    })
+}
+
+/// Reweighting rounds of the coefficient fit.
+const COEFFICIENT_ROUNDS: usize = 2;
+
+/// The robust ridge solution for the coefficients (see the module doc):
+/// every present point (`presence > 0`) starts at weight 1 and is
+/// reweighted by a Cauchy function of what the basis leaves of its residual
+/// (scale: 1.4826 × the median, at least the noise), so an outlier neither
+/// drives the coefficients nor, as the pose fit's own robust factors would,
+/// hides the very points an expression moves. `units` converts mesh units
+/// into the residuals' units.
+fn coefficients(
+    rows: &Rows,
+    presence: &[f64],
+    basis: &ExpressionBasis<'_>,
+    units: f64,
+) -> Vec<f64> {
+    let noise = basis.noise * units;
+    let mut w: Vec<f64> = presence
+        .iter()
+        .map(|&p| if p > 0.0 { 1.0 } else { 0.0 })
+        .collect();
+    let mut c = vec![0.0; rows.j.ncols()];
+    for round in 0..COEFFICIENT_ROUNDS {
+        c = ridge(rows, &w, basis, noise);
+        if round + 1 == COEFFICIENT_ROUNDS {
+            break;
+        }
+        let left = leftover(rows, &c);
+        let mut sorted: Vec<f64> = left
+            .iter()
+            .zip(&w)
+            .filter(|(_, w)| **w > 0.0)
+            .map(|(r, _)| *r)
+            .collect();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+        let scale = 2.5 * (1.4826 * median).max(noise);
+        for (wi, r) in w.iter_mut().zip(&left) {
+            if *wi > 0.0 {
+                *wi = 1.0 / (1.0 + (r / scale).powi(2));
+            }
+        }
+    }
+    c
+}
+
+/// Per point, the length of its residual that `c` leaves.
+fn leftover(rows: &Rows, c: &[f64]) -> Vec<f64> {
+    let r = &rows.e - &rows.j * DVector::from_column_slice(c);
+    r.as_slice()
+        .chunks(rows.dim)
+        .map(|v| v.iter().map(|x| x * x).sum::<f64>().sqrt())
+        .collect()
+}
+
+/// The weighted ridge solution for the coefficients.
+fn ridge(rows: &Rows, weights: &[f64], basis: &ExpressionBasis<'_>, noise: f64) -> Vec<f64> {
+    let k = rows.j.ncols();
+    let mut wj = rows.j.clone();
+    for (r, mut row) in wj.row_iter_mut().enumerate() {
+        row *= weights[r / rows.dim].max(0.0);
+    }
+    let mut a = wj.tr_mul(&rows.j);
+    let b = wj.tr_mul(&rows.e);
+    for p in 0..k {
+        a[(p, p)] += (noise / basis.sigma[p].max(f64::MIN_POSITIVE)).powi(2);
+    }
+    match a.cholesky() {
+        Some(ch) => ch.solve(&b).iter().copied().collect(),
+        None => vec![0.0; k],
+    }
+}
+
+/// `model + Σⱼ cⱼ·bⱼ` per point.
+fn express(model: &[[f64; 3]], basis: &ExpressionBasis<'_>, c: &[f64]) -> Vec<[f64; 3]> {
+    model
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| {
+            let mut p = x;
+            for (b, &cj) in basis.components.iter().zip(c) {
+                for d in 0..3 {
+                    p[d] += cj * b[i][d];
+                }
+            }
+            p
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Pose, rotation_angle};
+    use super::*;
+    use nalgebra::Rotation3;
+
+    /// A small face-like cloud, a one-component basis that raises its top
+    /// points, and a frame that raises them under a turned head.
+    /// Model points, basis components, pose.
+    type Scene = (Vec<[f64; 3]>, Vec<Vec<[f64; 3]>>, Pose);
+
+    fn scene() -> Scene {
+        let mut model = Vec::new();
+        for i in 0..8 {
+            for j in 0..6 {
+                let (x, y) = (f64::from(i) - 3.5, f64::from(j) - 2.5);
+                model.push([x, y, 2.0 - 0.1 * (x * x + y * y)]);
+            }
+        }
+        let raise: Vec<[f64; 3]> = model
+            .iter()
+            .map(|p| {
+                if p[1] > 1.0 {
+                    [0.0, 0.3, 0.0]
+                } else {
+                    [0.0; 3]
+                }
+            })
+            .collect();
+        let pose = Pose {
+            rotation: Rotation3::from_euler_angles(0.1, -0.3, 0.05),
+            scale: 20.0,
+            translation: Vector3::new(300.0, -200.0, 0.0),
+        };
+        (model, vec![raise], pose)
+    }
+
+    #[test]
+    fn a_raise_in_the_basis_is_not_read_as_a_pitch() {
+        let (model, basis, pose) = scene();
+        let c_true = 1.5;
+        let points: Vec<[f64; 3]> = model
+            .iter()
+            .zip(&basis[0])
+            .map(|(x, b)| {
+                let p = Vector3::new(x[0] + c_true * b[0], x[1] + c_true * b[1], x[2]);
+                let q = pose.scale * (pose.rotation * p) + pose.translation;
+                [q.x, -q.y, -q.z]
+            })
+            .collect();
+        let prior = vec![1.0; model.len()];
+        let sigma = [1.0];
+        let eb = ExpressionBasis {
+            components: &basis,
+            sigma: &sigma,
+            noise: 1e-3,
+        };
+        let settings = FitSettings::default();
+        let plain = fit_3d(&model, &points, &prior, &settings).unwrap();
+        let joint = fit_3d_with_expression(&model, &points, &prior, &eb, &settings).unwrap();
+        let err = |p: &Pose| rotation_angle(&(p.rotation.inverse() * pose.rotation)).to_degrees();
+        // four alternations converge linearly on this strongly coupled
+        // scene (a quarter of the points raised): most of the way, not all
+        let (e_joint, e_plain) = (err(&joint.fit.pose), err(&plain.pose));
+        assert!(
+            e_joint < 0.2 * e_plain,
+            "joint {e_joint}°, plain {e_plain}°"
+        );
+        assert!((joint.coefficients[0] - c_true).abs() < 0.1 * c_true);
+    }
+
+    #[test]
+    fn the_2d_fit_recovers_the_raise_and_its_depth() {
+        let (model, mut basis, pose) = scene();
+        // give the component depth, which 2D points cannot show head-on
+        for (b, x) in basis[0].iter_mut().zip(&model) {
+            if x[1] > 1.0 {
+                b[2] = 0.2;
+            }
+        }
+        let c_true = 1.0;
+        let image: Vec<[f64; 2]> = model
+            .iter()
+            .zip(&basis[0])
+            .map(|(x, b)| {
+                let p = [
+                    x[0] + c_true * b[0],
+                    x[1] + c_true * b[1],
+                    x[2] + c_true * b[2],
+                ];
+                project(&pose, Projection::Weak, p)
+            })
+            .collect();
+        let prior = vec![1.0; model.len()];
+        let sigma = [1.0];
+        let eb = ExpressionBasis {
+            components: &basis,
+            sigma: &sigma,
+            noise: 1e-3,
+        };
+        let fit = fit_2d_with_expression(
+            &model,
+            &image,
+            &prior,
+            Projection::Weak,
+            &eb,
+            &FitSettings::default(),
+        )
+        .unwrap();
+        assert!(
+            (fit.coefficients[0] - c_true).abs() < 0.2,
+            "{:?}",
+            fit.coefficients
+        );
+        let top = model.iter().position(|p| p[1] > 1.0).unwrap();
+        assert!((fit.offsets[top][2] - 0.2).abs() < 0.04);
+    }
+}

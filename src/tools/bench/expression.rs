@@ -1,0 +1,350 @@
+//! Pose apart from expression (issue 20's measure): the ICT expressions
+//! sent the way a client sends them, as absolute landmarks in pixels with
+//! the neutral face as the reference, through [`Rig::frame`] with the
+//! client's defaults (pose removal on). Error ÷ do-nothing per expression
+//! (0 exact, 1 no better than not moving), the development expressions and
+//! the held-out ones ([`HELD_OUT`]) apart.
+
+use super::ICT_FEATURES;
+use super::realism::{FACE_AREA, Ict, attachments, face_error, point_at};
+use nalgebra::{Rotation3, Vector3};
+use std::fmt::Write as _;
+use visage::engine::deform::{Attachment, DeformOptions};
+use visage::engine::pipeline::{
+    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, Rig, RigConfig, Stream,
+};
+
+/// Expressions no prior or basis may be fitted to; reported apart.
+pub const HELD_OUT: [&str; 4] = ["browOuterUp_R", "eyeSquint_R", "mouthPucker", "noseSneer_L"];
+
+/// Pixels per mesh unit of the synthetic camera (a face about 330 px wide).
+const PX: f64 = 23.3;
+/// Image centre, pixels.
+const CENTRE: [f64; 2] = [360.0, 264.0];
+
+/// MediaPipe-convention 3D image point (pixels, y down, z negative toward
+/// the camera) of a mesh point turned by `r` about `c` (mesh units, y up,
+/// the face looking down +Z).
+fn shoot3(p: [f64; 3], c: Vector3<f64>, r: &Rotation3<f64>, scale: f64, t: [f64; 2]) -> [f64; 3] {
+    let q = r * (Vector3::from(p) - c);
+    let s = PX * scale;
+    [
+        CENTRE[0] + t[0] + s * q.x,
+        CENTRE[1] + t[1] - s * q.y,
+        -s * q.z,
+    ]
+}
+
+/// The poses of the head-motion rows: yaw ±30°, pitch ±20°, roll ±15°,
+/// with scale and shifts (as the synthetic pose table).
+fn poses() -> Vec<(Rotation3<f64>, f64, [f64; 2])> {
+    let mut v = Vec::new();
+    for yaw in [-30.0f64, 0.0, 30.0] {
+        for pitch in [-20.0f64, 20.0] {
+            for roll in [-15.0f64, 0.0, 15.0] {
+                if yaw == 0.0 && roll == 0.0 && pitch < 0.0 {
+                    continue;
+                }
+                let r = Rotation3::from_euler_angles(
+                    pitch.to_radians(),
+                    yaw.to_radians(),
+                    roll.to_radians(),
+                );
+                v.push((r, 1.0 + yaw / 300.0, [pitch, roll]));
+            }
+        }
+    }
+    v
+}
+
+/// One row's input: which points, in 2D or 3D, and the head's motion.
+struct Case {
+    label: &'static str,
+    scheme: Scheme,
+    depth: bool,
+    mode: HeadPoseMode,
+    moving: bool,
+}
+
+#[derive(Clone, Copy)]
+enum Scheme {
+    MediaPipe,
+    /// 468 vertices spread over the face area, as a custom scheme.
+    Spread,
+    Features16,
+}
+
+/// Every 14th vertex of the narrow face area: 468 points spread over the
+/// face, attached as vertices (a `custom` scheme's shape).
+fn spread() -> Vec<Option<Attachment>> {
+    (0..FACE_AREA)
+        .step_by(FACE_AREA / 468 + 1)
+        .take(468)
+        .map(|v| Some(Attachment::Vertex(v)))
+        .collect()
+}
+
+fn scheme_points(
+    ict: &Ict,
+    scheme: Scheme,
+) -> Result<(Vec<Option<Attachment>>, [usize; 2]), String> {
+    Ok(match scheme {
+        Scheme::MediaPipe => {
+            let (mut a, _) = attachments(ict, "468 MediaPipe (automatic)")?;
+            a.resize(visage::engine::landmarks::MEDIAPIPE_POINTS, None);
+            (a, [61, 291])
+        }
+        Scheme::Spread => {
+            let a = spread();
+            // the spread points nearest the ICT mouth corners
+            let corner = |v: usize| {
+                let p = ict.neutral.positions[v];
+                (0..a.len())
+                    .min_by(|&i, &j| {
+                        let d = |k: usize| {
+                            let q = a[k].map_or([1e9; 3], |x| point_at(&x, &ict.neutral.positions));
+                            visage::engine::geom::norm(visage::engine::geom::sub(p, q))
+                        };
+                        d(i).total_cmp(&d(j))
+                    })
+                    .unwrap_or(0)
+            };
+            let m = [corner(ICT_FEATURES[12]), corner(ICT_FEATURES[13])];
+            (a, m)
+        }
+        Scheme::Features16 => (
+            ICT_FEATURES
+                .iter()
+                .map(|&v| Some(Attachment::Vertex(v)))
+                .collect(),
+            [12, 13],
+        ),
+    })
+}
+
+/// The measurement of `positions` (a mesh's vertices) at the scheme's
+/// points under a head pose.
+fn measure(
+    atts: &[Option<Attachment>],
+    positions: &[[f64; 3]],
+    c: Vector3<f64>,
+    pose: &(Rotation3<f64>, f64, [f64; 2]),
+    depth: bool,
+) -> Measurement {
+    let pts: Vec<Option<[f64; 3]>> = atts
+        .iter()
+        .map(|a| a.map(|a| shoot3(point_at(&a, positions), c, &pose.0, pose.1, pose.2)))
+        .collect();
+    if depth {
+        Measurement::Points3d(pts)
+    } else {
+        Measurement::Points2d(pts.iter().map(|p| p.map(|q| [q[0], q[1]])).collect())
+    }
+}
+
+/// The MediaPipe-scheme rig with a 3D reference and a frame maker for a
+/// head turn of `yaw` radians (the cost table's 3D row).
+pub(super) fn mediapipe_3d(ict: &Ict) -> Result<(Rig, impl Fn(f64) -> Measurement + '_), String> {
+    let (atts, mouth) = scheme_points(ict, Scheme::MediaPipe)?;
+    let c = Vector3::zeros();
+    let rig = case_rig(ict, &atts, mouth, c, true, HeadPoseMode::Remove)?;
+    let frame = move |yaw: f64| {
+        let pose = (Rotation3::from_euler_angles(0.0, yaw, 0.0), 1.0, [0.0; 2]);
+        measure(&atts, &ict.neutral.positions, c, &pose, true)
+    };
+    Ok((rig, frame))
+}
+
+fn case_rig(
+    ict: &Ict,
+    atts: &[Option<Attachment>],
+    mouth: [usize; 2],
+    c: Vector3<f64>,
+    depth: bool,
+    mode: HeadPoseMode,
+) -> Result<Rig, String> {
+    let still = (Rotation3::identity(), 1.0, [0.0; 2]);
+    let reference = match measure(atts, &ict.neutral.positions, c, &still, depth) {
+        Measurement::Points3d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
+        Measurement::Points2d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
+        _ => Vec::new(),
+    };
+    Rig::new(
+        &ict.neutral,
+        &HandleSpec {
+            field: "landmarks",
+            attachments: atts.to_vec(),
+            reference: Some(reference),
+            mouth_corners: mouth,
+        },
+        &Anchors::Auto,
+        DeformOptions::default(),
+        RigConfig {
+            head_pose: mode,
+            ..Default::default()
+        },
+    )
+    .map_err(|e| e.to_string())
+}
+
+/// Per expression, error ÷ do-nothing of the case (the mean over poses
+/// when the head moves), and the rotation errors, degrees.
+fn run_case(ict: &Ict, case: &Case, c: Vector3<f64>) -> Result<(Vec<f64>, Vec<f64>), String> {
+    let (atts, mouth) = scheme_points(ict, case.scheme)?;
+    let rig = case_rig(ict, &atts, mouth, c, case.depth, case.mode)?;
+    let poses = if case.moving {
+        poses()
+    } else {
+        vec![(Rotation3::identity(), 1.0, [0.0; 2])]
+    };
+    let mut ratios = Vec::new();
+    let mut rotation = Vec::new();
+    for (_, expr) in &ict.expressions {
+        let nothing = face_error(&ict.neutral.positions, &expr.positions);
+        let mut sum = 0.0;
+        for pose in &poses {
+            let m = measure(&atts, &expr.positions, c, pose, case.depth);
+            let out = rig
+                .frame(&FrameInput::new(m), &mut Stream::default())
+                .map_err(|e| e.to_string())?;
+            sum += face_error(&out.frame.positions, &expr.positions) / nothing.max(1e-300);
+            if let Some(hp) = out.head_pose {
+                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    hp.rotation[3],
+                    hp.rotation[0],
+                    hp.rotation[1],
+                    hp.rotation[2],
+                ));
+                let err = q.to_rotation_matrix().inverse() * pose.0;
+                rotation.push(visage::engine::pose::rotation_angle(&err).to_degrees());
+            }
+        }
+        ratios.push(sum / poses.len() as f64);
+    }
+    Ok((ratios, rotation))
+}
+
+/// The table: rows of schemes × depth × head-pose mode × head motion.
+pub(super) fn expression_table(ict: &Ict) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\nPose apart from expression: ICT expressions sent as landmarks in pixels (reference = the neutral's), through the client's path; error ÷ do-nothing over the face area per expression (dev = fitted on, held out = {}); moving = {} poses (yaw ±30°, pitch ±20°, roll ±15°, scale, shifts; orthographic), mean over poses\n",
+        HELD_OUT.join(", "),
+        poses().len()
+    );
+    let names: Vec<&str> = ict.expressions.iter().map(|(n, _)| n.as_str()).collect();
+    let _ = write!(
+        s,
+        "| input | head_pose | head | dev mean | held-out mean | max | rotation error mean / max ° |"
+    );
+    for n in &names {
+        let _ = write!(s, " {n} |");
+    }
+    let _ = writeln!(s);
+    let _ = writeln!(
+        s,
+        "|---|---|---|---:|---:|---:|---:|{}",
+        "---:|".repeat(names.len())
+    );
+    let cases = [
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+        },
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Ignore,
+            moving: false,
+        },
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: true,
+        },
+        Case {
+            label: "custom 468 spread, 3D",
+            scheme: Scheme::Spread,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+        },
+        Case {
+            label: "MediaPipe 478, X–Y",
+            scheme: Scheme::MediaPipe,
+            depth: false,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+        },
+        Case {
+            label: "16 features, X–Y",
+            scheme: Scheme::Features16,
+            depth: false,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+        },
+    ];
+    let centre = {
+        let (lo, hi) = visage::engine::mesh::bounds(&ict.neutral.positions[..FACE_AREA]);
+        Vector3::new(
+            0.5 * (lo[0] + hi[0]),
+            0.5 * (lo[1] + hi[1]),
+            0.5 * (lo[2] + hi[2]),
+        )
+    };
+    for case in &cases {
+        if std::env::var("VISAGE_BENCH_QUICK").is_ok() && case.moving {
+            continue;
+        }
+        let (ratios, rotation) = match run_case(ict, case, centre) {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = writeln!(s, "| {} | (failed: {e}) |", case.label);
+                continue;
+            }
+        };
+        let split = |held: bool| {
+            let v: Vec<f64> = names
+                .iter()
+                .zip(&ratios)
+                .filter(|(n, _)| HELD_OUT.contains(n) == held)
+                .map(|(_, r)| *r)
+                .collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let max = ratios.iter().copied().fold(0.0, f64::max);
+        let rot = if rotation.is_empty() {
+            "–".to_string()
+        } else {
+            format!(
+                "{:.2} / {:.2}",
+                rotation.iter().sum::<f64>() / rotation.len() as f64,
+                rotation.iter().copied().fold(0.0, f64::max)
+            )
+        };
+        let mode = match case.mode {
+            HeadPoseMode::Remove => "remove",
+            HeadPoseMode::Ignore => "ignore",
+        };
+        let head = if case.moving { "moving" } else { "still" };
+        let _ = write!(
+            s,
+            "| {} | {mode} | {head} | {:.3} | {:.3} | {max:.3} | {rot} |",
+            case.label,
+            split(false),
+            split(true)
+        );
+        for r in &ratios {
+            let _ = write!(s, " {r:.2} |");
+        }
+        let _ = writeln!(s);
+    }
+    s
+}
