@@ -17,18 +17,7 @@ use visage::samples::SampleFace;
 const PX: f64 = 23.0;
 
 fn point_at(a: &Attachment, p: &[[f64; 3]]) -> [f64; 3] {
-    match *a {
-        Attachment::Vertex(v) => p[v],
-        Attachment::Triangle { vertices, weights } => {
-            let mut q = [0.0; 3];
-            for k in 0..3 {
-                for c in 0..3 {
-                    q[c] += weights[k] * p[vertices[k]][c];
-                }
-            }
-            q
-        }
-    }
+    a.point(p).unwrap()
 }
 
 /// MediaPipe-convention image points of mesh points turned by `r` about

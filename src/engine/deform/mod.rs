@@ -345,6 +345,27 @@ pub enum Attachment {
     },
 }
 
+impl Attachment {
+    /// The attachment's point on vertex positions `p` (mesh units): the
+    /// vertex, or the barycentric blend of the triangle's vertices; `None`
+    /// for a vertex id past `p`.
+    pub fn point(&self, p: &[[f64; 3]]) -> Option<[f64; 3]> {
+        match *self {
+            Attachment::Vertex(v) => p.get(v).copied(),
+            Attachment::Triangle { vertices, weights } => {
+                let mut q = [0.0; 3];
+                for (v, w) in vertices.iter().zip(weights) {
+                    let x = p.get(*v)?;
+                    for c in 0..3 {
+                        q[c] += w * x[c];
+                    }
+                }
+                Some(q)
+            }
+        }
+    }
+}
+
 /// Per-frame solver statistics.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 pub struct FrameStats {

@@ -484,23 +484,6 @@ fn reference_per_handle(
         .collect())
 }
 
-/// The point of `a` on `mesh` at rest (`None` for an index past the mesh).
-fn attachment_point(mesh: &Mesh, a: &Attachment) -> Option<[f64; 3]> {
-    match *a {
-        Attachment::Vertex(v) => mesh.positions.get(v).copied(),
-        Attachment::Triangle { vertices, weights } => {
-            let mut p = [0.0; 3];
-            for k in 0..3 {
-                let q = mesh.positions.get(vertices[k])?;
-                for c in 0..3 {
-                    p[c] += weights[k] * q[c];
-                }
-            }
-            Some(p)
-        }
-    }
-}
-
 /// The anchor vertices: a list as given, or found from the handles.
 fn resolve_anchors(
     mesh: &Mesh,
@@ -518,7 +501,7 @@ fn resolve_anchors(
                     Attachment::Vertex(v) => verts.push(v),
                     Attachment::Triangle { vertices, .. } => verts.extend(vertices),
                 }
-                if let Some(p) = attachment_point(mesh, a) {
+                if let Some(p) = a.point(&mesh.positions) {
                     pts.push(p);
                 }
             }

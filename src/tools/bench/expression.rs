@@ -6,13 +6,11 @@
 //! the held-out ones ([`HELD_OUT`]) apart.
 
 use super::ICT_FEATURES;
-use super::realism::{FACE_AREA, Ict, attachments, face_error, point_at};
+use super::realism::{FACE_AREA, Ict, attachments, face_centre, face_error, point_at};
 use nalgebra::{Rotation3, Vector3};
 use std::fmt::Write as _;
-use visage::engine::deform::{Attachment, DeformOptions};
-use visage::engine::pipeline::{
-    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, Rig, RigConfig, Stream,
-};
+use visage::engine::deform::Attachment;
+use visage::engine::pipeline::{FrameInput, HeadPoseMode, Measurement, Rig, Stream};
 
 /// Expressions no prior or basis may be fitted to; reported apart.
 pub const HELD_OUT: [&str; 4] = ["browOuterUp_R", "eyeSquint_R", "mouthPucker", "noseSneer_L"];
@@ -37,7 +35,7 @@ fn shoot3(p: [f64; 3], c: Vector3<f64>, r: &Rotation3<f64>, scale: f64, t: [f64;
 
 /// The poses of the head-motion rows: yaw ±30°, pitch ±20°, roll ±15°,
 /// with scale and shifts (as the synthetic pose table).
-fn poses() -> Vec<(Rotation3<f64>, f64, [f64; 2])> {
+pub(super) fn poses() -> Vec<(Rotation3<f64>, f64, [f64; 2])> {
     let mut v = Vec::new();
     for yaw in [-30.0f64, 0.0, 30.0] {
         for pitch in [-20.0f64, 20.0] {
@@ -55,6 +53,20 @@ fn poses() -> Vec<(Rotation3<f64>, f64, [f64; 2])> {
         }
     }
     v
+}
+
+/// The angle between a fitted head pose's rotation and the truth, degrees.
+pub(super) fn rotation_error(
+    hp: &visage::engine::pipeline::HeadPose,
+    truth: &Rotation3<f64>,
+) -> f64 {
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        hp.rotation[3],
+        hp.rotation[0],
+        hp.rotation[1],
+        hp.rotation[2],
+    ));
+    visage::engine::pose::rotation_angle(&(q.to_rotation_matrix().inverse() * truth)).to_degrees()
 }
 
 /// One row's input: which points, in 2D or 3D, and the head's motion.
@@ -169,22 +181,7 @@ fn case_rig(
         Measurement::Points2d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
         _ => Vec::new(),
     };
-    Rig::new(
-        &ict.neutral,
-        &HandleSpec {
-            field: "landmarks",
-            attachments: atts.to_vec(),
-            reference: Some(reference),
-            mouth_corners: mouth,
-        },
-        &Anchors::Auto,
-        DeformOptions::default(),
-        RigConfig {
-            head_pose: mode,
-            ..Default::default()
-        },
-    )
-    .map_err(|e| e.to_string())
+    super::megamind::ict_rig(ict, "landmarks", atts.to_vec(), reference, mouth, mode)
 }
 
 /// Per expression, error ÷ do-nothing of the case (the mean over poses
@@ -209,14 +206,7 @@ fn run_case(ict: &Ict, case: &Case, c: Vector3<f64>) -> Result<(Vec<f64>, Vec<f6
                 .map_err(|e| e.to_string())?;
             sum += face_error(&out.frame.positions, &expr.positions) / nothing.max(1e-300);
             if let Some(hp) = out.head_pose {
-                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                    hp.rotation[3],
-                    hp.rotation[0],
-                    hp.rotation[1],
-                    hp.rotation[2],
-                ));
-                let err = q.to_rotation_matrix().inverse() * pose.0;
-                rotation.push(visage::engine::pose::rotation_angle(&err).to_degrees());
+                rotation.push(rotation_error(&hp, &pose.0));
             }
         }
         ratios.push(sum / poses.len() as f64);
@@ -291,14 +281,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             moving: false,
         },
     ];
-    let centre = {
-        let (lo, hi) = visage::engine::mesh::bounds(&ict.neutral.positions[..FACE_AREA]);
-        Vector3::new(
-            0.5 * (lo[0] + hi[0]),
-            0.5 * (lo[1] + hi[1]),
-            0.5 * (lo[2] + hi[2]),
-        )
-    };
+    let centre = face_centre(ict);
     for case in &cases {
         if std::env::var("VISAGE_BENCH_QUICK").is_ok() && case.moving {
             continue;

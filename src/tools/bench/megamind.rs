@@ -513,13 +513,27 @@ fn megamind_rig(
     dense: bool,
     mode: visage::engine::pipeline::HeadPoseMode,
 ) -> Result<Rig, String> {
+    let mouth = if dense { [61, 291] } else { [12, 13] };
+    ict_rig(ict, field, attachments, reference, mouth, mode)
+}
+
+/// A client's default rig on the ICT face (auto anchors, default options)
+/// for these points, their neutral reference and mouth corners.
+pub(super) fn ict_rig(
+    ict: &Ict,
+    field: &'static str,
+    attachments: Vec<Option<Attachment>>,
+    reference: Vec<Option<Vec<f64>>>,
+    mouth_corners: [usize; 2],
+    mode: visage::engine::pipeline::HeadPoseMode,
+) -> Result<Rig, String> {
     Rig::new(
         &ict.neutral,
         &HandleSpec {
             field,
             attachments,
             reference: Some(reference),
-            mouth_corners: if dense { [61, 291] } else { [12, 13] },
+            mouth_corners,
         },
         &Anchors::Auto,
         DeformOptions::default(),

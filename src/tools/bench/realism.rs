@@ -20,7 +20,7 @@ use visage::engine::mesh::Mesh;
 use visage::engine::pipeline::{
     Anchors, FrameInput, HandleSpec, Measurement, Rig, RigConfig, Stream,
 };
-use visage::engine::pose::{Camera, rotation_angle};
+use visage::engine::pose::Camera;
 
 /// Narrow face area of ICT-FaceKit.
 pub(super) const FACE_AREA: usize = 6706;
@@ -105,19 +105,21 @@ pub(crate) fn attachments(
     })
 }
 
+/// An attachment's point on `p` (the bench's attachments are on the ICT
+/// face, so every id is in range).
 pub(crate) fn point_at(a: &Attachment, p: &[[f64; 3]]) -> [f64; 3] {
-    match *a {
-        Attachment::Vertex(v) => p[v],
-        Attachment::Triangle { vertices, weights } => {
-            let mut q = [0.0; 3];
-            for k in 0..3 {
-                for c in 0..3 {
-                    q[c] += weights[k] * p[vertices[k]][c];
-                }
-            }
-            q
-        }
-    }
+    a.point(p).unwrap_or([0.0; 3])
+}
+
+/// The centre of the face area's bounding box (the synthetic poses turn
+/// about it), mesh units.
+pub(super) fn face_centre(ict: &Ict) -> Vector3<f64> {
+    let (lo, hi) = visage::engine::mesh::bounds(&ict.neutral.positions[..FACE_AREA]);
+    Vector3::new(
+        0.5 * (lo[0] + hi[0]),
+        0.5 * (lo[1] + hi[1]),
+        0.5 * (lo[2] + hi[2]),
+    )
 }
 
 pub(super) fn face_error(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
@@ -400,14 +402,7 @@ fn pose_table(ict: &Ict) -> String {
         "| handles | expression | camera | rotation error mean / max ° | expression rel RMS mean / max (vs the same expression, no head motion) |"
     );
     let _ = writeln!(s, "|---|---|---|---:|---:|");
-    let centre = {
-        let (lo, hi) = visage::engine::mesh::bounds(&ict.neutral.positions[..FACE_AREA]);
-        Vector3::new(
-            0.5 * (lo[0] + hi[0]),
-            0.5 * (lo[1] + hi[1]),
-            0.5 * (lo[2] + hi[2]),
-        )
-    };
+    let centre = face_centre(ict);
     for (scheme, flat) in [
         ("16 features", true),
         ("16 features", false),
@@ -466,46 +461,21 @@ fn pose_table(ict: &Ict) -> String {
                     .take(FACE_AREA)
                     .map(|(a, b)| norm(sub(*a, *b)).powi(2))
                     .sum();
-                for yaw in [-30.0f64, 0.0, 30.0] {
-                    for pitch in [-20.0f64, 20.0] {
-                        for roll in [-15.0f64, 0.0, 15.0] {
-                            if yaw == 0.0 && roll == 0.0 && pitch < 0.0 {
-                                continue;
-                            }
-                            let r = Rotation3::from_euler_angles(
-                                pitch.to_radians(),
-                                yaw.to_radians(),
-                                roll.to_radians(),
-                            );
-                            let sc = 1.0 + yaw / 300.0;
-                            let t = [pitch, roll];
-                            let Ok(out) = frame(&r, sc, t) else {
-                                continue;
-                            };
-                            let Some(hp) = out.head_pose else { continue };
-                            let q = nalgebra::UnitQuaternion::from_quaternion(
-                                nalgebra::Quaternion::new(
-                                    hp.rotation[3],
-                                    hp.rotation[0],
-                                    hp.rotation[1],
-                                    hp.rotation[2],
-                                ),
-                            );
-                            rot.push(
-                                rotation_angle(&(q.to_rotation_matrix().inverse() * r))
-                                    .to_degrees(),
-                            );
-                            let num: f64 = out
-                                .frame
-                                .positions
-                                .iter()
-                                .zip(&still.frame.positions)
-                                .take(FACE_AREA)
-                                .map(|(a, b)| norm(sub(*a, *b)).powi(2))
-                                .sum();
-                            rel.push((num / den.max(1e-300)).sqrt());
-                        }
-                    }
+                for (r, sc, t) in super::expression::poses() {
+                    let Ok(out) = frame(&r, sc, t) else {
+                        continue;
+                    };
+                    let Some(hp) = out.head_pose else { continue };
+                    rot.push(super::expression::rotation_error(&hp, &r));
+                    let num: f64 = out
+                        .frame
+                        .positions
+                        .iter()
+                        .zip(&still.frame.positions)
+                        .take(FACE_AREA)
+                        .map(|(a, b)| norm(sub(*a, *b)).powi(2))
+                        .sum();
+                    rel.push((num / den.max(1e-300)).sqrt());
                 }
                 if std::env::var("VISAGE_BENCH_DEBUG").is_ok() {
                     let k = (rot.len() - r0).max(1) as f64;
