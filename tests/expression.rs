@@ -2,14 +2,16 @@
 //! face and MediaPipe landmarks: an expression the shipped model spans is
 //! not read as head motion, under a still and a turned head; `head_pose:
 //! ignore` keeps the depth of 3D landmarks; the stats say how much of the
-//! motion the model explained.
+//! motion the model explained. A neutral that is neutral: a reference with
+//! an expression is estimated and taken away (`neutral: estimate`), and a
+//! stream refines its neutral from a calmer frame of the same face.
 
 use nalgebra::{Rotation3, Vector3};
 use visage::engine::deform::{Attachment, DeformOptions};
 use visage::engine::expression::{FaceFrame, model};
 use visage::engine::landmarks::{MEDIAPIPE_POINTS, correspond_mediapipe};
 use visage::engine::pipeline::{
-    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, Rig, RigConfig, Stream,
+    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, NeutralMode, Rig, RigConfig, Stream,
 };
 use visage::engine::pose::rotation_angle;
 use visage::samples::SampleFace;
@@ -66,10 +68,20 @@ fn scene() -> Scene {
 }
 
 fn rig(s: &Scene, mode: HeadPoseMode) -> Rig {
-    let reference = shoot(&s.rest, s.centre, &Rotation3::identity())
-        .into_iter()
-        .map(|p| p.map(|p| p.to_vec()))
-        .collect();
+    rig_on(
+        s,
+        &s.rest,
+        RigConfig {
+            head_pose: mode,
+            ..Default::default()
+        },
+    )
+}
+
+/// A rig whose reference frame shows the face's landmarks at `reference`
+/// (mesh units), head-on.
+fn rig_on(s: &Scene, reference: &[Option<[f64; 3]>], config: RigConfig) -> Rig {
+    let reference = points(&shoot(reference, s.centre, &Rotation3::identity()));
     Rig::new(
         &s.face.mesh,
         &HandleSpec {
@@ -80,12 +92,14 @@ fn rig(s: &Scene, mode: HeadPoseMode) -> Rig {
         },
         &Anchors::Auto,
         DeformOptions::default(),
-        RigConfig {
-            head_pose: mode,
-            ..Default::default()
-        },
+        config,
     )
     .unwrap()
+}
+
+/// Image points as a reference frame's entries.
+fn points(p: &[Option<[f64; 3]>]) -> Vec<Option<Vec<f64>>> {
+    p.iter().map(|p| p.map(|p| p.to_vec())).collect()
 }
 
 /// The landmarks moved by `amount` of the shipped model's first component
@@ -178,4 +192,120 @@ fn ignore_keeps_the_depth_of_3d_landmarks() {
     // f3/f2 turns the 23 px per unit back into mesh units
     assert!((d[2] - 0.5).abs() < 0.01, "{d:?}");
     assert!(d[0].abs() < 1e-6 && d[1].abs() < 1e-6, "{d:?}");
+}
+
+/// The mesh a rig gives for the face's landmarks at `at` (mesh units), seen
+/// head-on.
+fn mesh_for(s: &Scene, r: &Rig, at: &[Option<[f64; 3]>]) -> Vec<[f64; 3]> {
+    let m = Measurement::Points3d(shoot(at, s.centre, &Rotation3::identity()));
+    r.frame(&FrameInput::new(m), &mut Stream::default())
+        .unwrap()
+        .frame
+        .positions
+}
+
+/// Mean distance between two vertex lists, mesh units.
+fn apart(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+fn neutral(mode: NeutralMode) -> RigConfig {
+    RigConfig {
+        neutral: Some(mode),
+        ..Default::default()
+    }
+}
+
+#[test]
+fn an_estimated_neutral_takes_the_references_expression_away() {
+    let s = scene();
+    let talking = expressed(&s, 0.3);
+    let rest = &s.face.mesh.positions;
+    let paper = rig_on(&s, &talking, neutral(NeutralMode::Reference));
+    let estimated = rig_on(&s, &talking, neutral(NeutralMode::Estimate));
+    // the reference's expression as the mesh shows it, for scale
+    let truth = mesh_for(&s, &rig(&s, HeadPoseMode::Remove), &talking);
+    let size = apart(&truth, rest);
+    assert!(size > 0.01, "the expression moves the mesh ({size})");
+    // a neutral frame: the paper's neutral shows the expression reversed;
+    // the estimate shows the neutral mesh
+    let calm_paper = apart(&mesh_for(&s, &paper, &s.rest), rest);
+    let calm = apart(&mesh_for(&s, &estimated, &s.rest), rest);
+    assert!(calm_paper > 0.6 * size, "{calm_paper} of {size}");
+    assert!(calm < 0.1 * size, "{calm} of {size}");
+    // the reference frame itself shows its expression, not the neutral mesh
+    let own = apart(&mesh_for(&s, &estimated, &talking), &truth);
+    assert!(own < 0.1 * size, "{own} of {size}");
+    assert!(apart(&mesh_for(&s, &paper, &talking), rest) < 1e-6);
+    // what the estimate found: the first component, near the amount put in
+    let e = estimated.reference().expression().unwrap();
+    assert_eq!(estimated.reference().mode(), NeutralMode::Estimate);
+    assert!(
+        (e.coefficients[0] - 0.3).abs() < 0.05,
+        "{:?}",
+        e.coefficients
+    );
+    assert!(
+        e.residual < 0.2 * e.size,
+        "{} against {}",
+        e.residual,
+        e.size
+    );
+    assert!(paper.reference().expression().is_none());
+}
+
+#[test]
+fn with_a_neutral_reference_the_estimate_changes_nothing() {
+    let s = scene();
+    let plain = rig_on(&s, &s.rest, neutral(NeutralMode::Reference));
+    let estimated = rig_on(&s, &s.rest, neutral(NeutralMode::Estimate));
+    let frame = expressed(&s, 0.4);
+    let a = mesh_for(&s, &plain, &frame);
+    let b = mesh_for(&s, &estimated, &frame);
+    let size = apart(&a, &s.face.mesh.positions);
+    assert!(apart(&a, &b) < 0.01 * size, "{} of {size}", apart(&a, &b));
+    assert!(estimated.reference().expression().unwrap().size < 1e-3);
+}
+
+#[test]
+fn a_stream_refines_its_neutral_from_a_calmer_frame_of_the_same_face() {
+    let s = scene();
+    let r = rig_on(&s, &expressed(&s, 0.3), neutral(NeutralMode::Estimate));
+    let current = r.reference().clone();
+    let turn = Rotation3::from_euler_angles(0.1, 0.3, 0.0);
+    let seen = |at: &[Option<[f64; 3]>], rot: &Rotation3<f64>| points(&shoot(at, s.centre, rot));
+    // a more expressive frame is no better neutral
+    assert!(
+        r.refine(&current, &seen(&expressed(&s, 0.5), &turn))
+            .is_none()
+    );
+    // another face (its eyes and mouth a fifth wider apart) is not this one's neutral
+    let other: Vec<Option<[f64; 3]>> = s
+        .rest
+        .iter()
+        .map(|p| p.map(|p| [s.centre[0] + 1.2 * (p[0] - s.centre[0]), p[1], p[2]]))
+        .collect();
+    assert!(
+        r.refine(&current, &seen(&other, &Rotation3::identity()))
+            .is_none()
+    );
+    // a calm frame, with the head turned, is
+    let calm = r.refine(&current, &seen(&s.rest, &turn)).unwrap();
+    assert!(calm.expression().unwrap().size < 0.1 * current.expression().unwrap().size);
+    // and the head pose stays relative to the first reference
+    let checked = r
+        .check(FrameInput::new(Measurement::Points3d(shoot(
+            &s.rest, s.centre, &turn,
+        ))))
+        .unwrap();
+    let out = r.frame_on(&calm, &checked, &mut Stream::default()).unwrap();
+    let err = angle(&out.head_pose.unwrap(), &turn);
+    assert!(err < 0.1, "rotation error {err}°");
+    assert!(out.quality.max_displacement < 1e-3 * r.face_size());
 }

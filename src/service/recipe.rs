@@ -70,6 +70,7 @@ pub(crate) fn build(
     let (mut handles, landmark_summary) = handles(&spec, &source)?;
     let face_points = face_points(&spec, handles.attachments.len());
     let client_reference = handles.reference.is_some();
+    let mut reference_detected = false;
     if let (Some(bytes), None) = (&image_bytes, &handles.reference) {
         let Some(map) = &face_points else {
             return Err(ApiError::invalid(
@@ -78,11 +79,12 @@ pub(crate) fn build(
             .at("reference_points"));
         };
         handles.reference = Some(detected_reference(bytes, map)?);
+        reference_detected = true;
     }
     let image_size = reference_image
         .as_ref()
         .map(|i| (i.width as u32, i.height as u32));
-    let config = rig_config(&spec, &options, image_size)?;
+    let config = rig_config(&spec, &options, image_size, reference_detected)?;
     let has_reference_points = handles.reference.is_some();
     let handle_points: Vec<crate::engine::deform::Attachment> =
         handles.attachments.iter().flatten().copied().collect();
@@ -348,6 +350,7 @@ fn rig_config(
     spec: &SessionSpec,
     options: &OptionsSpec,
     image_size: Option<(u32, u32)>,
+    reference_detected: bool,
 ) -> Result<RigConfig, ApiError> {
     let implausible_fraction = spec
         .implausible_fraction
@@ -370,6 +373,8 @@ fn rig_config(
         implausible_fraction,
         projection: options.projection,
         scale: options.scale,
+        neutral: spec.neutral,
+        reference_detected,
     })
 }
 
@@ -408,6 +413,7 @@ fn summary_json(p: SummaryParts<'_>) -> Value {
         "anchors": s.anchors,
         "anchors_mode": if p.anchors_auto { "auto" } else { "list" },
         "head_pose": if p.rig.removes_head_pose() { "remove" } else { "ignore" },
+        "neutral": neutral_json(p.rig.reference()),
         "landmarks": p.landmarks,
         "factor_nnz": s.factor_nnz,
         "factor_bytes": s.factor_bytes,
@@ -425,6 +431,23 @@ fn summary_json(p: SummaryParts<'_>) -> Value {
         "rig": p.blendshapes.map(|b| b.kind()),
         "build_ms": p.build_ms,
         "timings": s.timings,
+    })
+}
+
+/// How a reference frame's neutral was had, for a summary: `{"mode", "expression"}`, the
+/// expression (when estimated) as its model coefficients, its size and the fit's residual (RMS
+/// over the handles, mesh units). `null` before there is a reference.
+pub(crate) fn neutral_json(r: &crate::engine::pipeline::RigReference) -> Value {
+    if r.reference_px().is_none() {
+        return Value::Null;
+    }
+    json!({
+        "mode": r.mode(),
+        "expression": r.expression().map(|e| json!({
+            "coefficients": e.coefficients,
+            "size": e.size,
+            "residual": e.residual,
+        })),
     })
 }
 

@@ -8,7 +8,7 @@
 use crate::engine::deform::DeformOptions;
 use crate::engine::landmarks::Scheme;
 use crate::engine::mesh::json::FlatMesh;
-use crate::engine::pipeline::HeadPoseMode;
+use crate::engine::pipeline::{HeadPoseMode, NeutralMode};
 use crate::engine::pose::Camera;
 use crate::engine::smoothing::OneEuro;
 use crate::engine::transfer::ProjectionFrame;
@@ -47,6 +47,11 @@ pub(crate) struct SessionSpec {
     /// `remove` (default) or `ignore` (the paper).
     #[serde(default)]
     pub(crate) head_pose: Option<HeadPoseMode>,
+    /// `estimate` or `reference`: how the neutral face is had from the
+    /// reference frame (default: `estimate` for a detected reference,
+    /// `reference` for points the client gives).
+    #[serde(default)]
+    pub(crate) neutral: Option<NeutralMode>,
     /// A pinhole camera for perspective pose fits.
     #[serde(default)]
     pub(crate) camera: Option<Camera>,

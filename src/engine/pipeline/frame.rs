@@ -131,7 +131,9 @@ impl Rig {
             (Measurement::Displacements3d(v), _) => (0..h).map(|i| v[per_handle(i)]).collect(),
             (Measurement::Displacements2d(v), _) => {
                 let dv: Vec<[f64; 2]> = (0..h).map(|i| v[per_handle(i)]).collect();
-                reference.transfer.from_displacements(&dv, 1.0)?
+                let mut d = reference.transfer.from_displacements(&dv, 1.0)?;
+                add_reference_expression(&mut d, reference);
+                d
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), None) => {
                 let pts: Vec<Option<[f64; 2]>> = (0..h)
@@ -157,6 +159,7 @@ impl Rig {
                 if let (Measurement::Points3d(p), Some(depth)) = (m, &reference.depth) {
                     self.add_depth(&mut d, p, depth, reference);
                 }
+                add_reference_expression(&mut d, reference);
                 d
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
@@ -427,11 +430,12 @@ impl Rig {
     }
 
     /// The expression model at the handles for the joint pose fit.
-    fn expression_basis(&self) -> pose::ExpressionBasis<'_> {
+    pub(super) fn expression_basis(&self) -> pose::ExpressionBasis<'_> {
         pose::ExpressionBasis {
             components: &self.expression.basis,
             sigma: &self.expression.sigma,
             noise: self.expression_noise,
+            alternations: pose::ALTERNATIONS,
         }
     }
 
@@ -454,6 +458,17 @@ impl Rig {
             rotation: [q.i, q.j, q.k, q.w],
             translation: mat_apply(&bt, rel.1),
             scale: rel.2,
+        }
+    }
+}
+
+/// On the paths that measure from the reference frame without a pose model (2D displacements,
+/// `head_pose: ignore`): adds the reference's estimated expression, so the displacement is from
+/// the neutral face.
+fn add_reference_expression(d: &mut [[f64; 3]], reference: &RigReference) {
+    if let Some(e) = &reference.expression {
+        for (dk, o) in d.iter_mut().zip(&e.offsets) {
+            *dk = crate::engine::geom::add(*dk, *o);
         }
     }
 }

@@ -45,7 +45,7 @@ mod rig;
 mod stream;
 
 pub use input::{CheckedInput, FrameInput, MAX_EXAGGERATION, Measurement, REACH};
-pub use rig::{Rig, RigReference};
+pub use rig::{ReferenceExpression, Rig, RigReference};
 pub use stream::{Stream, solve_clip};
 
 use crate::engine::deform::{Attachment, DeformError, DeformOptions, Frame};
@@ -63,6 +63,33 @@ pub enum HeadPoseMode {
     Remove,
     /// The paper's behaviour: every motion of a point is expression.
     Ignore,
+}
+
+/// How the neutral face is had from the reference frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NeutralMode {
+    /// Estimate the reference's expression with the expression model and
+    /// take it away: the neutral is the reference minus that expression, so
+    /// a clip that starts mid-word still has a neutral face (the person's
+    /// own shape is kept: only what the model explains is removed).
+    Estimate,
+    /// The reference frame is the neutral face, as in the paper.
+    Reference,
+}
+
+impl NeutralMode {
+    /// The mode a reference gets when the client did not choose one:
+    /// [`NeutralMode::Estimate`] for a detected reference (a reference
+    /// image, a track's first frame), [`NeutralMode::Reference`] for one the
+    /// client gave (its points are taken to be a neutral face).
+    pub fn by_source(chosen: Option<NeutralMode>, detected: bool) -> NeutralMode {
+        chosen.unwrap_or(if detected {
+            NeutralMode::Estimate
+        } else {
+            NeutralMode::Reference
+        })
+    }
 }
 
 /// The handles of a rig, one entry per input point.
@@ -131,6 +158,12 @@ pub struct RigConfig {
     pub projection: ProjectionFrame,
     /// Explicit mesh units per pixel (overrides `f3/f2` on the paper path).
     pub scale: Option<f64>,
+    /// The client's choice of how the neutral face is had from a reference
+    /// frame (`None`: by the reference's source, [`NeutralMode::by_source`]).
+    pub neutral: Option<NeutralMode>,
+    /// Whether the session's own reference was detected (on its reference
+    /// image) rather than given as points.
+    pub reference_detected: bool,
 }
 
 impl Default for RigConfig {
@@ -144,6 +177,8 @@ impl Default for RigConfig {
             implausible_fraction: DEFAULT_IMPLAUSIBLE_FRACTION,
             projection: ProjectionFrame::default(),
             scale: None,
+            neutral: None,
+            reference_detected: false,
         }
     }
 }

@@ -18,8 +18,9 @@ use super::{
 };
 use nalgebra::{DMatrix, DVector, Vector3};
 
-/// Alternations between the pose and the coefficients.
-const ALTERNATIONS: usize = 4;
+/// Alternations between the pose and the coefficients (the default of
+/// [`ExpressionBasis::alternations`]).
+pub const ALTERNATIONS: usize = 4;
 
 /// A linear expression model at a fit's points, in the model's frame.
 #[derive(Debug, Clone, Copy)]
@@ -32,6 +33,10 @@ pub struct ExpressionBasis<'a> {
     /// Standard deviation of what the basis does not explain, mesh units
     /// (sets the ridge: a smaller noise trusts the basis more).
     pub noise: f64,
+    /// Pose fits at most ([`ALTERNATIONS`] by default); 1 fits the pose
+    /// plainly and the coefficients at that pose (for sparse point sets,
+    /// where the basis could mimic a head turn).
+    pub alternations: usize,
 }
 
 /// A joint fit: the pose, the expression coefficients and each point's
@@ -165,7 +170,7 @@ fn alternate(
     let mut c = vec![0.0; k];
     let mut expressed = model.to_vec();
     let mut fit = None;
-    for _ in 0..ALTERNATIONS {
+    for _ in 0..basis.alternations.max(1) {
         let (f, next) = step(&expressed)?;
         fit = Some(f);
         let change = next
@@ -337,6 +342,7 @@ mod tests {
             components: &basis,
             sigma: &sigma,
             noise: 1e-3,
+            alternations: ALTERNATIONS,
         };
         let settings = FitSettings::default();
         let plain = fit_3d(&model, &points, &prior, &settings).unwrap();
@@ -380,6 +386,7 @@ mod tests {
             components: &basis,
             sigma: &sigma,
             noise: 1e-3,
+            alternations: ALTERNATIONS,
         };
         let fit = fit_2d_with_expression(
             &model,

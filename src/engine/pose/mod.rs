@@ -29,7 +29,9 @@
 
 mod joint;
 
-pub use joint::{ExpressionBasis, ExpressionFit, fit_2d_with_expression, fit_3d_with_expression};
+pub use joint::{
+    ALTERNATIONS, ExpressionBasis, ExpressionFit, fit_2d_with_expression, fit_3d_with_expression,
+};
 
 use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};

@@ -79,7 +79,7 @@ struct Case {
 }
 
 #[derive(Clone, Copy)]
-enum Scheme {
+pub(super) enum Scheme {
     MediaPipe,
     /// 468 vertices spread over the face area, as a custom scheme.
     Spread,
@@ -96,7 +96,7 @@ fn spread() -> Vec<Option<Attachment>> {
         .collect()
 }
 
-fn scheme_points(
+pub(super) fn scheme_points(
     ict: &Ict,
     scheme: Scheme,
 ) -> Result<(Vec<Option<Attachment>>, [usize; 2]), String> {
@@ -136,7 +136,7 @@ fn scheme_points(
 
 /// The measurement of `positions` (a mesh's vertices) at the scheme's
 /// points under a head pose.
-fn measure(
+pub(super) fn measure(
     atts: &[Option<Attachment>],
     positions: &[[f64; 3]],
     c: Vector3<f64>,

@@ -11,6 +11,7 @@ pub(crate) mod expression;
 mod face;
 mod http;
 mod megamind;
+mod neutral;
 pub mod realism;
 mod rig;
 mod speed;

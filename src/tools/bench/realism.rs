@@ -234,7 +234,7 @@ fn ict_table(ict: &Ict) -> String {
 
 /// Runs every realism table that its data allows.
 ///
-/// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `pose`, `cost`, `rig`,
+/// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `expr`, `neutral`, `pose`, `cost`, `rig`,
 /// `megamind`, `face`, `smoothing`, `drift`) runs only those tables.
 pub fn run(data: &Path) -> String {
     let only = std::env::var("VISAGE_BENCH_ONLY").ok();
@@ -250,6 +250,15 @@ pub fn run(data: &Path) -> String {
             }
             if want("expr") {
                 out.push_str(&super::expression::expression_table(&ict));
+            }
+            if want("neutral") {
+                out.push_str(&super::neutral::neutral_table(&ict));
+                match super::megamind::megamind_neutral(data, &ict) {
+                    Ok(t) => out.push_str(&t),
+                    Err(e) => {
+                        let _ = writeln!(out, "\n(Megamind neutral table failed: {e})");
+                    }
+                }
             }
             if want("pose") {
                 out.push_str(&pose_table(&ict));
