@@ -442,8 +442,9 @@ paths:
         Two methods. `landmarks`: every frame's face is detected (MediaPipe's short-range detector and 468-point
         landmark model, run in video mode) and its 3D landmarks go through the pipeline as `{"landmarks": ...}`
         frames do; the session needs 16 features or the `mediapipe` landmark scheme, and no reference image. Its
-        neutral face is the session's reference (`reference_points`, `landmarks.reference`, or the face detected on
-        `reference_image`), else the track's first frame with a face. `lk`: the paper's pyramidal Lucas-Kanade from
+        reference frame is the session's reference (`reference_points`, `landmarks.reference`, or the face detected on
+        `reference_image`), else the track's first frame with a face; a detected reference has its expression
+        estimated and taken away (the session's `neutral`), and `neutral_refine` moves the neutral on to calmer frames. `lk`: the paper's pyramidal Lucas-Kanade from
         the reference points on the session's reference_image. Without a body (or without `method`) the method is
         `lk` when the client gave the reference points at creation, else `landmarks`. The track's state is stored
         beside the session's definition, so every replica sharing the store can continue it.
@@ -544,6 +545,7 @@ paths:
             x-target-count: {schema: {type: integer}, description: "Weights per frame (binary output with output weights)."}
             x-landmark-count: {schema: {type: integer}, description: "Landmarks after the positions (binary output with landmarks=true)."}
             x-face: {schema: {type: string, enum: ['true', 'false']}, description: "landmarks tracks, binary output of one frame: whether a face was found."}
+            x-neutral-revision: {schema: {type: integer}, description: "landmarks tracks, binary output of one frame: stats.neutral_revision."}
             x-head-pose: {schema: {type: string}, description: "Binary output of one frame: the head pose as JSON (rotation [x, y, z, w], translation, scale), as in a JSON answer; the other stats are x-iterations, x-solve-ms, x-max-move, x-converged and the rest, as for /frames."}
           content:
             application/json:
@@ -875,6 +877,7 @@ components:
             - {type: array, items: {type: integer, minimum: 0}}
         landmarks: {$ref: '#/components/schemas/Landmarks'}
         head_pose: {type: string, enum: [remove, ignore], description: "remove (default): fit the head's rigid motion to each frame of points, jointly with a learned expression model at the handles (so an expression is not read as head motion), and transfer expression only; ignore: the paper's behaviour (every motion is expression; with 3D landmarks and a 3D reference the depth change is kept). Sessions with fewer than 4 points cannot fit a pose: there the default steps back to ignore (the summary says so), and an explicit remove is refused with 422."}
+        neutral: {type: string, enum: [estimate, reference], description: "How the neutral face is had from the reference frame. estimate: the reference's expression is fitted with the shipped expression model (jointly with its head pose) and taken away, so a clip that starts mid-word still has a neutral; the person's own face shape (what the model does not explain) is kept. reference: the reference frame is the neutral (the paper's). Default: estimate when the reference was detected (the face found on reference_image, or a landmarks track's first frame); reference when the client gives reference_points or landmarks.reference. An explicit estimate is refused with 422 where the reference's head pose cannot be fitted (fewer than 4 points). The summary's neutral reports the estimate."}
         camera: {$ref: '#/components/schemas/Camera'}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         implausible_fraction: {type: number, exclusiveMinimum: 0, maximum: 10, description: "A frame is flagged implausible when a handle moves more than this fraction of the handles' bounding-box diagonal (default 0.25)."}
@@ -952,6 +955,7 @@ components:
         reference_points: {type: [array, 'null'], items: {type: array, items: {type: number}}, description: "The features on the neutral frame, pixels (y down)."}
         anchors_mode: {type: string, enum: [auto, list]}
         head_pose: {type: string, enum: [remove, ignore]}
+        neutral: {$ref: '#/components/schemas/Neutral'}
         landmarks:
           type: [object, 'null']
           properties:
@@ -1016,12 +1020,29 @@ components:
         encoding: {type: string, enum: [frames, basis, rig], description: "Morph-target encoding (default basis); rig: the mesh's own morph targets driven by fitted weights, no new targets (422 without morph targets)."}
         tolerance: {type: [number, 'null'], exclusiveMinimum: 0, maximum: 0.1, description: "Largest vertex error of the basis encoding, fraction of the bounding-box diagonal (default 1e-4)."}
         exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration for frames that give none (default 1)."}
+    Neutral:
+      type: [object, 'null']
+      description: "How the neutral face was had from the reference frame; null before there is one (a landmarks track before its first face)."
+      required: [mode, expression]
+      properties:
+        mode: {type: string, enum: [estimate, reference]}
+        expression:
+          type: [object, 'null']
+          description: "The reference's estimated expression (mode estimate; null with reference, or when it could not be fitted with the default mode)."
+          required: [coefficients, size, residual]
+          properties:
+            coefficients: {type: array, items: {type: number}, description: "Per component of the shipped expression model (15, largest first), its coefficient, mouth widths."}
+            size: {type: number, description: "RMS over the handles of the expression taken away, mesh units."}
+            residual: {type: number, description: "RMS over the handles of what the model leaves of the reference's offset from the mesh, mesh units: the person's own face shape (kept in the neutral) and expression the model cannot explain."}
+      example: {mode: estimate, expression: {coefficients: [0.18, 0.02, -0.05, 0.78, 0.87, 0.0, 0.0, 0.0, -0.19, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], size: 0.305, residual: 0.621}}
     CreateTrack:
       type: object
       additionalProperties: false
       properties:
         method: {type: string, enum: [landmarks, lk], description: "landmarks: face detection and 468 landmarks on every frame; lk: the paper's Lucas-Kanade from the reference points. Default: lk when the client gave the reference points, else landmarks."}
-        neutral: {type: string, enum: [session, first_frame], description: "landmarks tracks only: where the track's neutral face comes from. session: the session's reference (422 when it has none); first_frame: the track's first frame with a face, even when the session has a reference (a webcam's face is not the reference image's). Default: session when the session has a reference, else first_frame. 422 with method lk."}
+        reference: {type: string, enum: [session, first_frame], description: "landmarks tracks only: where the track's reference frame comes from. session: the session's reference (422 when it has none); first_frame: the track's first frame with a face, even when the session has a reference (a webcam's face is not the reference image's); a detected frame, so its neutral is estimated unless the session chose neutral reference. Default: session when the session has a reference, else first_frame. 422 with method lk."}
+        neutral: {type: string, enum: [session, first_frame], deprecated: true, description: "The former name of reference, still taken."}
+        neutral_refine: {type: boolean, description: "landmarks tracks only (422 with lk, with reference session, or on a session with neutral reference): the track's neutral moves on to a calmer frame of the same face when one comes: a frame whose estimated expression is under 0.8 of the current neutral's, that fits no worse and whose face is the same (a scene cut to another face is not taken). Head poses stay relative to the first reference. Each move counts a revision (stats.neutral_revision); the refined neutral is part of the track's stored state. Default false."}
     LandmarksResult:
       type: object
       required: [width, height, faces]
@@ -1044,7 +1065,10 @@ components:
       properties:
         id: {type: string}
         method: {type: string, enum: [landmarks, lk]}
-        neutral: {type: string, enum: [session, first_frame], description: "landmarks tracks: where the neutral face comes from, the session's reference or the track's first frame with a face."}
+        reference: {type: string, enum: [session, first_frame], description: "landmarks tracks: where the reference frame comes from, the session's reference or the track's first frame with a face."}
+        neutral: {$ref: '#/components/schemas/Neutral'}
+        neutral_refine: {type: boolean, description: "landmarks tracks: whether the neutral is refined from calmer frames."}
+        neutral_revision: {type: integer, minimum: 0, description: "landmarks tracks: how many times the neutral was refined."}
         frames: {type: integer}
         points: {type: array, items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}}
         status: {type: array, items: {$ref: '#/components/schemas/PointStatus'}}
@@ -1108,6 +1132,7 @@ components:
         weights_residual_rms: {type: number, description: "What the fitted weights leave unexplained: area-weighted RMS over the vertices the targets move, mesh units (with weights)."}
         weights_ms: {type: number, description: "Time of the weight fit, ms (with weights)."}
         face: {type: boolean, description: "landmarks tracks: whether a face was found on this frame."}
+        neutral_revision: {type: integer, minimum: 0, description: "landmarks tracks: the revision of the neutral this frame was solved against (0: the first reference; see neutral_refine)."}
         pose_held: {type: boolean, description: "This frame's pose fit was not trusted (fewer than 4 rigid points present, or more than 75° or a factor 4 of scale from the reference), so the stream's previous pose was used."}
     Weights:
       type: array

@@ -259,11 +259,16 @@ fn rms_from(a: &Value, b: &Value) -> f64 {
 
 /// The session's neutral mesh, from a frame of zero displacements.
 async fn rest(s: &common::Server, id: &str) -> Value {
+    rest_of(s, id, 16).await
+}
+
+/// The neutral mesh of a session of `points` points.
+async fn rest_of(s: &common::Server, id: &str, points: usize) -> Value {
     let r = s
         .frame(
             id,
             "application/json",
-            json!({"displacements_3d": vec![[0.0; 3]; 16]}),
+            json!({"displacements_3d": vec![[0.0; 3]; points]}),
         )
         .await;
     assert_eq!(r.status(), 200);
@@ -273,9 +278,10 @@ async fn rest(s: &common::Server, id: &str) -> Value {
 #[tokio::test]
 async fn a_detection_track_needs_no_points_placed_by_hand() {
     let s = start(small()).await;
-    // the ICT face with its 16 features and nothing else: the track's first frame is the neutral
+    // the ICT face with its 16 features and nothing else: the track's first frame is the
+    // reference, here taken as the neutral as it is (the paper's)
     let (st, v) = s
-        .create(json!({"sample": "face", "features": ICT_FEATURES, "mouth_corners": [12, 13]}))
+        .create(json!({"sample": "face", "features": ICT_FEATURES, "mouth_corners": [12, 13], "neutral": "reference"}))
         .await;
     assert_eq!(st, 201, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
@@ -289,6 +295,11 @@ async fn a_detection_track_needs_no_points_placed_by_hand() {
     assert_eq!(r.status(), 201);
     let t: Value = r.json().await.unwrap();
     assert_eq!(t["method"], "landmarks");
+    assert_eq!(
+        t["neutral"],
+        Value::Null,
+        "no reference before the first face"
+    );
     let track = t["id"].as_str().unwrap().to_string();
 
     let first = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
@@ -357,9 +368,22 @@ async fn the_reference_image_gives_the_neutral_and_lk_stays_available() {
         }
         req.send()
     };
+    // a detected reference has its expression estimated (the default); this photo's, a slight
+    // smile, is within what a face of another shape reads as, so nothing is taken away
+    assert_eq!(v["neutral"]["mode"], "estimate", "{}", v["neutral"]);
+    assert_eq!(v["neutral"]["expression"]["size"], 0.0, "{}", v["neutral"]);
+    assert!(v["neutral"]["expression"]["residual"].as_f64().unwrap() > 0.0);
+    assert_eq!(
+        v["neutral"]["expression"]["coefficients"]
+            .as_array()
+            .unwrap()
+            .len(),
+        15
+    );
     let t: Value = mk(None).await.unwrap().json().await.unwrap();
     assert_eq!(t["method"], "landmarks");
-    assert_eq!(t["neutral"], "session");
+    assert_eq!(t["reference"], "session");
+    assert_eq!(t["neutral"], v["neutral"]);
     let lk: Value = mk(Some(json!({"method": "lk"})))
         .await
         .unwrap()
@@ -436,14 +460,16 @@ async fn another_replica_continues_a_detection_track() {
         d < 1e-3,
         "the resumed track answers {d} away from one that stayed"
     );
-    // and it is near the neutral (the same face, cropped from the previous landmarks)
-    let moved = rms_from(&next["positions"], &rest(&b, &id).await["positions"]);
+    // and it is near the first frame's answer (the same face, cropped from the previous
+    // landmarks): the resumed track kept its reference and the estimate on it
+    let moved = rms_from(&next["positions"], &first["positions"]);
     assert!(moved < 0.05, "the resumed track lost its neutral: {moved}");
     let summary = b
         .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
         .await;
     assert_eq!(summary["method"], "landmarks");
-    assert_eq!(summary["neutral"], "first_frame");
+    assert_eq!(summary["reference"], "first_frame");
+    assert_eq!(summary["neutral"]["mode"], "estimate");
     assert_eq!(summary["frames"], 2);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -488,15 +514,19 @@ async fn a_mediapipe_scheme_session_needs_no_reference_for_detection() {
     assert_eq!(r.status(), 422);
 }
 
-/// `neutral: first_frame` makes a webcam's face the neutral even on a session with a reference of
-/// its own (here the sample face, whose reference points are its rendered image's); `lk` refuses
-/// it. A binary answer with `landmarks=true` carries the positions, then the 468 landmarks, and
+/// `reference: first_frame` (formerly `neutral`) makes a webcam's face the reference even on a
+/// session with a reference of its own (here the sample face, whose reference points are its
+/// rendered image's); `lk` refuses it. A binary answer with `landmarks=true` carries the positions, then the 468 landmarks, and
 /// the frame's stats as headers.
 #[tokio::test]
 async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in_binary() {
     let s = start(small()).await;
-    let (st, v) = s.create(json!({"sample": "face"})).await;
+    let (st, v) = s
+        .create(json!({"sample": "face", "neutral": "reference"}))
+        .await;
     assert_eq!(st, 201, "{v}");
+    assert_eq!(v["neutral"]["mode"], "reference");
+    assert_eq!(v["neutral"]["expression"], Value::Null);
     let id = v["id"].as_str().unwrap().to_string();
     let mk = |body: Value| {
         s.client
@@ -517,14 +547,14 @@ async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in
         .json()
         .await
         .unwrap();
-    assert_eq!(session["neutral"], "session");
+    assert_eq!(session["reference"], "session");
     let own: Value = mk(json!({"method": "landmarks", "neutral": "first_frame"}))
         .await
         .unwrap()
         .json()
         .await
         .unwrap();
-    assert_eq!(own["neutral"], "first_frame");
+    assert_eq!(own["reference"], "first_frame");
     let rest = rest(&s, &id).await;
     // the photo against the rendered reference is far from neutral; as its own neutral it is neutral
     let far = track_frame(&s, &id, session["id"].as_str().unwrap(), ASTRONAUT.to_vec()).await;
@@ -576,4 +606,122 @@ async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in
     // JSON has the landmarks already: the flag is refused there
     let p = problem(post("application/json").await.unwrap(), 422).await;
     assert_eq!(p["pointer"], "landmarks");
+}
+
+/// A track's first frame mid-expression: its expression is estimated and shown (`neutral:
+/// estimate`, the default for a detected reference); with `neutral_refine` a calmer frame of the
+/// same face becomes the neutral, counted in the stats and kept in the track's summary.
+#[tokio::test]
+async fn a_track_estimates_its_first_frames_expression_and_refines_its_neutral() {
+    let s = start(small()).await;
+    let (st, v) = s
+        .create(json!({"sample": "face", "landmarks": {"scheme": "mediapipe"}}))
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let mk = |body: Value| {
+        s.client
+            .post(s.url(&format!("/v1/sessions/{id}/tracks")))
+            .json(&body)
+            .send()
+    };
+    // refining is for landmarks tracks on their own frames
+    let p = problem(
+        mk(json!({"method": "lk", "neutral_refine": true}))
+            .await
+            .unwrap(),
+        422,
+    )
+    .await;
+    assert_eq!(p["pointer"], "neutral_refine");
+    let p = problem(mk(json!({"neutral_refine": "yes"})).await.unwrap(), 422).await;
+    assert!(
+        p["detail"].as_str().unwrap().contains("neutral_refine"),
+        "{p}"
+    );
+    let t: Value = mk(json!({"neutral_refine": true}))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(t["neutral_refine"], true);
+    let track = t["id"].as_str().unwrap().to_string();
+    let rest = rest_of(&s, &id, 478).await;
+    let plain: Value = mk(json!({})).await.unwrap().json().await.unwrap();
+    // the sample clip rendered: its most expressive frame first, then its neutral face (the same
+    // face as the mesh, so the estimate is not held back by a shape of another face)
+    let clip = visage::samples::SampleClip::new(
+        std::sync::Arc::new(visage::samples::SampleFace::ict().unwrap()),
+        visage::samples::ClipMotion::None,
+    )
+    .unwrap();
+    let moved = |n: usize| -> f64 {
+        clip.points[n]
+            .iter()
+            .zip(&clip.face.reference_points)
+            .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
+            .sum()
+    };
+    let most = (0..clip.points.len())
+        .max_by(|&a, &b| moved(a).total_cmp(&moved(b)))
+        .unwrap();
+    let expressive = clip.frame_image(most).unwrap();
+    let open = visage::samples::png(&expressive);
+    let calm = visage::samples::png(&clip.reference_image());
+    let first = track_frame(&s, &id, &track, open.clone()).await;
+    assert_eq!(first["stats"]["face"], true);
+    assert_eq!(first["stats"]["neutral_revision"], 0);
+    let shown = rms_from(&first["positions"], &rest["positions"]);
+    assert!(
+        shown > 1e-3,
+        "the reference's expression is shown ({shown})"
+    );
+    let summary = s
+        .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+        .await;
+    let size = summary["neutral"]["expression"]["size"].as_f64().unwrap();
+    assert_eq!(summary["neutral"]["mode"], "estimate");
+    assert!(size > 0.0);
+    // then the calm face. Whether it becomes the neutral depends on the two estimates, which the
+    // detector's own offsets from the mesh's points hold back here (the engine's tests check the
+    // rule with synthetic truth); the frame's revision and the summary's agree either way, and a
+    // refined neutral is a calmer one
+    let settled = track_frame(&s, &id, &track, calm.clone()).await;
+    let revision = settled["stats"]["neutral_revision"].as_u64().unwrap();
+    let summary = s
+        .get_json(&format!("/v1/sessions/{id}/tracks/{track}"))
+        .await;
+    assert_eq!(summary["neutral_revision"], revision);
+    let now = summary["neutral"]["expression"]["size"].as_f64().unwrap();
+    assert!(
+        revision == 0 && now == size || revision == 1 && now < 0.8 * size,
+        "{revision}: {now} against {size}"
+    );
+    // a track that does not refine keeps its first neutral
+    let plain_id = plain["id"].as_str().unwrap();
+    track_frame(&s, &id, plain_id, open).await;
+    let kept = track_frame(&s, &id, plain_id, calm).await;
+    assert_eq!(kept["stats"]["neutral_revision"], 0);
+    // and a session can refuse the estimate: then refining has nothing to compare
+    let (st, v) = s
+        .create(
+            json!({"sample": "face", "landmarks": {"scheme": "mediapipe"}, "neutral": "reference"}),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let other = v["id"].as_str().unwrap();
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{other}/tracks")))
+        .json(&json!({"neutral_refine": true}))
+        .send()
+        .await
+        .unwrap();
+    problem(r, 422).await;
+    let (st, p) = s
+        .create(json!({"sample": "face", "neutral": "guess"}))
+        .await;
+    assert!(st == 400 || st == 422, "{st}");
+    assert!(p["detail"].as_str().unwrap().contains("neutral"), "{p}");
 }

@@ -229,7 +229,7 @@ async function createTrack(id, body) {
  * the session's own method when it has no landmark mapping. */
 async function faceTrack(id) {
   try {
-    const body = { method: 'landmarks', neutral: 'first_frame' };
+    const body = { method: 'landmarks', reference: 'first_frame' };
     return { id: await createTrack(id, body), body };
   } catch (e) {
     if (e.status !== 422) throw e;

@@ -23,7 +23,9 @@ use image::RgbImage;
 pub use detector::{Detection, Detector};
 pub use landmarker::{FaceLandmarks, Landmarker, NUM_LANDMARKS};
 pub use network::{Network, NetworkError};
-pub use track::{DetectionFrame, DetectionSnapshot, DetectionStatus, DetectionTrack, PointMap};
+pub use track::{
+    DetectionFrame, DetectionSnapshot, DetectionStatus, DetectionTrack, NeutralChoice, PointMap,
+};
 pub use video::{TrackedFace, VideoState};
 
 /// MediaPipe's short-range face detector, as published.

@@ -7,9 +7,11 @@
 //! landmark scheme, the landmarks themselves (its 10 iris points, which this model does not give,
 //! are missing).
 //!
-//! The neutral face: the session's own reference when it has one (`reference_points`,
-//! `landmarks.reference`, or the landmarks detected on its `reference_image`), else the track's
-//! first frame with a face, which is then taken as the neutral ([`Rig::rebase`]).
+//! The reference: the session's own when it has one (`reference_points`, `landmarks.reference`, or
+//! the landmarks detected on its `reference_image`), else the track's first frame with a face
+//! ([`Rig::rebase`]: a detected frame, so its neutral is estimated unless the session chose
+//! `neutral: reference`). With `neutral_refine` the track's neutral moves on to a calmer frame of
+//! the same face when one comes ([`Rig::refine`]); each move counts a revision.
 //!
 //! Pixels, y down; z at the scale of x, negative toward the camera.
 
@@ -93,13 +95,39 @@ pub struct DetectionSnapshot {
     /// has a reference of its own (a webcam's face is not the reference image's).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub first_frame_neutral: bool,
+    /// Whether the track refines its neutral from calmer frames ([`Rig::refine`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub neutral_refine: bool,
+    /// How many times the neutral was refined (0: the first frame's).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub neutral_revision: u32,
+    /// The track's first neutral frame, kept once the neutral was refined: head poses stay
+    /// relative to it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin: Option<Vec<Option<Vec<f64>>>>,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
+/// How a detection track takes its neutral face.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NeutralChoice {
+    /// Take the first frame with a face as the reference even when the session has one.
+    pub first_frame: bool,
+    /// Refine the neutral from calmer frames (implies `first_frame`).
+    pub refine: bool,
 }
 
 impl DetectionSnapshot {
     /// Whether the track's neutral is (or will be) its own first frame with a face: asked for, or
     /// the session has no reference of its own.
     pub fn uses_own_neutral(&self, rig: &Rig) -> bool {
-        self.first_frame_neutral || self.neutral.is_some() || rig.reference_px().is_none()
+        self.first_frame_neutral
+            || self.neutral_refine
+            || self.neutral.is_some()
+            || rig.reference_px().is_none()
     }
 }
 
@@ -139,18 +167,23 @@ pub enum DetectionError {
 }
 
 impl DetectionTrack {
-    /// A new track on a session with `map.len()` points; `first_frame_neutral`: take the first
-    /// frame with a face as the neutral even when the session has a reference.
-    pub fn new(map: &PointMap, first_frame_neutral: bool) -> DetectionTrack {
+    /// A new track on a session with `map.len()` points, taking its neutral as `choice` says.
+    pub fn new(map: &PointMap, choice: NeutralChoice) -> DetectionTrack {
         DetectionTrack::resume(
             DetectionSnapshot {
                 points: vec![[0.0; 2]; map.len()],
                 status: vec![DetectionStatus::Missing; map.len()],
-                first_frame_neutral,
+                first_frame_neutral: choice.first_frame,
+                neutral_refine: choice.refine,
                 ..DetectionSnapshot::default()
             },
             None,
         )
+    }
+
+    /// The track's own reference, once it has one (see [`DetectionTrack::uses_own_neutral`]).
+    pub fn own_reference(&self) -> Option<&RigReference> {
+        self.neutral.as_ref()
     }
 
     /// Whether this track's neutral is its own first frame with a face (not the session's).
@@ -177,11 +210,15 @@ impl DetectionTrack {
         rig: &Rig,
         snapshot: &DetectionSnapshot,
     ) -> Result<Option<RigReference>, RigError> {
-        snapshot
-            .neutral
-            .as_deref()
-            .map(|n| rig.rebase(n))
-            .transpose()
+        let Some(neutral) = snapshot.neutral.as_deref() else {
+            return Ok(None);
+        };
+        match snapshot.origin.as_deref() {
+            Some(origin) => rig
+                .rebase_keeping_pose(neutral, &rig.rebase(origin)?)
+                .map(Some),
+            None => rig.rebase(neutral).map(Some),
+        }
     }
 
     /// Finds the face on `image` and runs its landmarks through `rig`.
@@ -209,11 +246,24 @@ impl DetectionTrack {
         };
         let points = map.points(&face.landmarks.points);
         let uses_own = self.uses_own_neutral(rig);
-        if uses_own && self.neutral.is_none() {
-            let neutral: Vec<Option<Vec<f64>>> =
-                points.iter().map(|p| p.map(|p| p.to_vec())).collect();
-            self.neutral = Some(rig.rebase(&neutral)?);
-            self.snapshot.neutral = Some(neutral);
+        let frame_points: Vec<Option<Vec<f64>>> =
+            points.iter().map(|p| p.map(|p| p.to_vec())).collect();
+        match &self.neutral {
+            None if uses_own => {
+                self.neutral = Some(rig.rebase(&frame_points)?);
+                self.snapshot.neutral = Some(frame_points);
+            }
+            Some(current) if self.snapshot.neutral_refine => {
+                if let Some(calmer) = rig.refine(current, &frame_points) {
+                    self.neutral = Some(calmer);
+                    if self.snapshot.origin.is_none() {
+                        self.snapshot.origin = self.snapshot.neutral.take();
+                    }
+                    self.snapshot.neutral = Some(frame_points);
+                    self.snapshot.neutral_revision += 1;
+                }
+            }
+            _ => {}
         }
         let input = FrameInput::new(Measurement::Points3d(points.clone()));
         let checked = rig.check(input)?;

@@ -190,7 +190,7 @@ pub fn run_video(out: &Path, dir: &Path, face: Arc<SampleFace>) -> Result<String
     .map_err(|e| e.to_string())?;
     let models = visage::face::FaceModels::load().map_err(|e| e.to_string())?;
     let map = visage::face::PointMap::features();
-    let mut track = visage::face::DetectionTrack::new(&map, false);
+    let mut track = visage::face::DetectionTrack::new(&map, visage::face::NeutralChoice::default());
     let every = files.len().div_ceil(8).max(1);
     let (mut frames, mut sheet_cells, mut faceless, mut solves) = (Vec::new(), Vec::new(), 0, 0);
     let t0 = std::time::Instant::now();

@@ -324,6 +324,12 @@ impl Rig {
     /// refits with that residual as the noise ([`IDENTITY_NOISE`] times its RMS per coordinate,
     /// at least the frames' noise), which shrinks the coefficients the data do not clearly call
     /// for. On the mesh's own face the residual is small and the passes agree.
+    ///
+    /// Even so, another person's neutral face has the basis explain part of its shape (measured:
+    /// MediaPipe's canonical face, neutral, reads as an expression of 0.3 times its residual). So
+    /// the estimate is shrunk by [`IDENTITY_LEAK`] times the residual (a soft threshold on its
+    /// size): a neutral reference of another face keeps nothing taken away, a reference whose
+    /// expression is clearly beyond its shape keeps the excess.
     fn estimate_expression(
         &self,
         reference: &[Option<Vec<f64>>],
@@ -341,11 +347,29 @@ impl Rig {
         let (first, head) = self.reference_fit(reference, &basis)?;
         let left = rms(&mut head.iter().zip(&first.offsets).map(|(&q, &o)| sub(q, o)));
         basis.noise = basis.noise.max(IDENTITY_NOISE * left / 3f64.sqrt());
-        let (fit, head) = self.reference_fit(reference, &basis)?;
+        let (mut fit, head) = self.reference_fit(reference, &basis)?;
+        let size = rms(&mut fit.offsets.iter().copied());
+        let residual = rms(&mut head.iter().zip(&fit.offsets).map(|(&q, &o)| sub(q, o)));
+        // what another face's shape alone would have the basis explain is not taken away
+        let keep = if size > 0.0 {
+            let depth = reference
+                .iter()
+                .all(|p| p.as_ref().is_some_and(|p| p.len() == 3));
+            let leak = IDENTITY_LEAK[usize::from(!depth)];
+            ((size - leak * residual) / size).max(0.0)
+        } else {
+            0.0
+        };
+        for c in &mut fit.coefficients {
+            *c *= keep;
+        }
+        for o in &mut fit.offsets {
+            *o = crate::engine::geom::scale(*o, keep);
+        }
         let bt = self.basis.transpose();
         let expression = ReferenceExpression {
-            size: rms(&mut fit.offsets.iter().copied()),
-            residual: rms(&mut head.iter().zip(&fit.offsets).map(|(&q, &o)| sub(q, o))),
+            size: keep * size,
+            residual,
             offsets: fit.offsets.iter().map(|&o| mat_apply(&bt, o)).collect(),
             coefficients: fit.coefficients,
         };
@@ -442,15 +466,23 @@ impl Rig {
         if !(calmer && apart <= REFINE_SAME_FACE * (e.size + now.size)) {
             return None;
         }
-        // the head pose stays relative to the stream's first reference
-        if let (Some(c), Some(n)) = (&mut candidate.neutral, &current.neutral) {
-            c.pose2 = n.pose2;
-            c.kind2 = n.kind2;
-            if let (Some((_, p)), Some((_, q))) = (&mut c.model3, &n.model3) {
-                *p = *q;
-            }
-        }
+        keep_pose(&mut candidate, current);
         Some(candidate)
+    }
+
+    /// [`Rig::rebase`] on `frame`, with the head pose kept relative to `origin` (a stream's first
+    /// reference): how a stored refined neutral ([`Rig::refine`]) is made again.
+    ///
+    /// # Errors
+    /// As [`Rig::rebase`].
+    pub fn rebase_keeping_pose(
+        &self,
+        frame: &[Option<Vec<f64>>],
+        origin: &RigReference,
+    ) -> Result<RigReference, RigError> {
+        let mut r = self.rebase(frame)?;
+        keep_pose(&mut r, origin);
+        Ok(r)
     }
 
     /// What the rig takes from the session's own neutral frame.
@@ -797,6 +829,17 @@ pub const REFINE_RESIDUAL: f64 = 1.25;
 /// See [`Rig::refine`].
 pub const REFINE_SAME_FACE: f64 = 1.25;
 
+/// Gives `r` the reference poses of `origin`, so head poses stay relative to `origin`'s frame.
+fn keep_pose(r: &mut RigReference, origin: &RigReference) {
+    if let (Some(c), Some(n)) = (&mut r.neutral, &origin.neutral) {
+        c.pose2 = n.pose2;
+        c.kind2 = n.kind2;
+        if let (Some((_, p)), Some((_, q))) = (&mut c.model3, &n.model3) {
+            *p = *q;
+        }
+    }
+}
+
 /// RMS over the points of their distance, mesh units.
 fn rms_apart(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
     use crate::engine::geom::{dot, sub};
@@ -808,6 +851,14 @@ fn rms_apart(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
         / n)
         .sqrt()
 }
+
+/// The soft threshold of the reference estimate, in units of its residual
+/// ([`Rig::estimate_expression`]), for a reference with depth and one in 2D
+/// (where the basis gives the depth, so it explains more of a face's shape):
+/// chosen so MediaPipe's canonical face, a neutral face that is not the
+/// mesh's, keeps nothing taken away (it reads as 0.099 for a 0.333 residual
+/// in 3D, 0.178 for 0.255 in 2D).
+const IDENTITY_LEAK: [f64; 2] = [0.35, 0.8];
 
 /// Handles from which a rig counts as dense (see [`rigidity_priors`]).
 pub(super) const DENSE_HANDLES: usize = 28;

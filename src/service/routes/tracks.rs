@@ -1,7 +1,8 @@
 //! `/v1/sessions/{id}/tracks`: image tracks, video streams on a session.
 
+use crate::engine::pipeline::NeutralMode;
 use crate::engine::pipeline::RigFrame;
-use crate::face::{DetectionTrack, TrackedFace};
+use crate::face::{DetectionTrack, NeutralChoice, TrackedFace};
 use crate::service::AppState;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{FrameOutput, frame_fields, weights_f32_le};
@@ -11,6 +12,7 @@ use crate::service::http::{
 };
 use crate::service::ids::new_id;
 use crate::service::negotiate::{self, Output};
+use crate::service::recipe::neutral_json;
 use crate::service::routes::frames::weights_response;
 use crate::service::routes::landmarks::{milli, points_json};
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
@@ -29,7 +31,26 @@ pub(crate) fn track_json(id: &str, s: &Snapshot, e: &SessionEntry) -> Value {
             json!({"id": id, "method": "lk", "frames": s.frames, "points": s.points, "status": s.status, "confidence": s.confidence, "texture": s.texture})
         }
         Snapshot::Landmarks { detection: d } => {
-            json!({"id": id, "method": "landmarks", "frames": d.frames, "points": d.points, "status": d.status, "neutral": if d.uses_own_neutral(&e.rig) { TrackNeutral::FirstFrame } else { TrackNeutral::Session }})
+            let own = d.uses_own_neutral(&e.rig);
+            let neutral = if own {
+                DetectionTrack::neutral_of(&e.rig, d)
+                    .ok()
+                    .flatten()
+                    .map_or(Value::Null, |r| neutral_json(&r))
+            } else {
+                neutral_json(e.rig.reference())
+            };
+            json!({
+                "id": id,
+                "method": "landmarks",
+                "frames": d.frames,
+                "points": d.points,
+                "status": d.status,
+                "reference": if own { TrackReference::FirstFrame } else { TrackReference::Session },
+                "neutral": neutral,
+                "neutral_refine": d.neutral_refine,
+                "neutral_revision": d.neutral_revision,
+            })
         }
     }
 }
@@ -179,16 +200,21 @@ pub(crate) struct CreateTrack {
     /// `landmarks` or `lk`; the session's default when absent.
     #[serde(default)]
     method: Option<TrackMethod>,
-    /// `session` or `first_frame` (landmarks tracks only): where the track's neutral face comes
-    /// from. The default is the session's reference when it has one, else the first frame.
+    /// `session` or `first_frame` (landmarks tracks only): where the track's reference frame
+    /// comes from. The default is the session's reference when it has one, else the first frame.
+    /// `neutral` is its former name, still taken.
+    #[serde(default, alias = "neutral")]
+    reference: Option<TrackReference>,
+    /// Refine the neutral from calmer frames of the same face (landmarks tracks only; the
+    /// reference is then the track's first frame). Off by default.
     #[serde(default)]
-    neutral: Option<TrackNeutral>,
+    neutral_refine: bool,
 }
 
-/// Where a detection track's neutral face comes from.
+/// Where a detection track's reference frame comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub(crate) enum TrackNeutral {
+pub(crate) enum TrackReference {
     /// The session's reference (`reference_points`, `landmarks.reference`, or the face detected
     /// on its `reference_image`).
     Session,
@@ -222,17 +248,18 @@ pub(crate) fn too_many_tracks() -> ApiError {
     )
 }
 
-/// The new track's state, by `method` and `neutral`.
-fn start(
-    e: &SessionEntry,
-    method: TrackMethod,
-    neutral: Option<TrackNeutral>,
-) -> Result<TrackState, ApiError> {
+/// The new track's state, by `method`, `reference` and `neutral_refine`.
+fn start(e: &SessionEntry, method: TrackMethod, req: &CreateTrack) -> Result<TrackState, ApiError> {
+    let reference = req.reference;
     match method {
-        TrackMethod::Lk if neutral == Some(TrackNeutral::FirstFrame) => Err(ApiError::invalid(
-            "neutral first_frame is for landmarks tracks; an lk track starts from the session's reference points",
+        TrackMethod::Lk if reference == Some(TrackReference::FirstFrame) => Err(ApiError::invalid(
+            "reference first_frame is for landmarks tracks; an lk track starts from the session's reference points",
         )
-        .at("neutral")),
+        .at("reference")),
+        TrackMethod::Lk if req.neutral_refine => Err(ApiError::invalid(
+            "neutral_refine is for landmarks tracks; an lk track keeps the session's reference",
+        )
+        .at("neutral_refine")),
         TrackMethod::Lk => {
             let Some(reference) = e.reference.clone() else {
                 return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames with lk").at("reference_image"));
@@ -243,19 +270,28 @@ fn start(
             let Some(map) = &e.face_points else {
                 return Err(ApiError::invalid("method landmarks needs a session whose points the face models give: 16 features, or the mediapipe landmark scheme; use method lk").at("method"));
             };
-            if neutral == Some(TrackNeutral::Session) && e.rig.reference_px().is_none() {
-                return Err(ApiError::invalid("neutral session needs a session with a reference (reference_points, landmarks.reference or a reference_image with a face); omit it to take the first frame").at("neutral"));
+            if reference == Some(TrackReference::Session) && e.rig.reference_px().is_none() {
+                return Err(ApiError::invalid("reference session needs a session with a reference (reference_points, landmarks.reference or a reference_image with a face); omit it to take the first frame").at("reference"));
             }
-            let own = neutral == Some(TrackNeutral::FirstFrame);
+            if req.neutral_refine && reference == Some(TrackReference::Session) {
+                return Err(ApiError::invalid("neutral_refine takes the track's own frames as its neutral; it cannot keep the session's reference (omit reference, or give first_frame)").at("neutral_refine"));
+            }
+            if req.neutral_refine && e.rig.config().neutral == Some(NeutralMode::Reference) {
+                return Err(ApiError::invalid("neutral_refine compares estimated expressions; this session chose neutral: reference").at("neutral_refine"));
+            }
+            let choice = NeutralChoice {
+                first_frame: reference == Some(TrackReference::FirstFrame),
+                refine: req.neutral_refine,
+            };
             Ok(TrackState::Landmarks(Box::new(DetectionTrack::new(
-                map, own,
+                map, choice,
             ))))
         }
     }
 }
 
 /// `POST /v1/sessions/{id}/tracks`: an optional JSON body
-/// `{"method": "landmarks" | "lk", "neutral": "session" | "first_frame"}`.
+/// `{"method": "landmarks" | "lk", "reference": "session" | "first_frame", "neutral_refine": bool}`.
 pub async fn create_track(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -267,7 +303,7 @@ pub async fn create_track(
         crate::service::error::parse_json("the track body", &body)?
     };
     let e = crate::service::routes::sessions::session(&state, &id).await?;
-    let first = start(&e, req.method.unwrap_or(e.default_method), req.neutral)?;
+    let first = start(&e, req.method.unwrap_or(e.default_method), &req)?;
     let track = Arc::new(Track {
         id: new_id(),
         state: Arc::new(tokio::sync::Mutex::new(first)),
@@ -352,6 +388,8 @@ pub(crate) struct TrackedFrame {
     confidence: Option<Vec<f64>>,
     /// The face found (landmarks tracks only; `Some(None)`: none on this frame).
     face: Option<Option<TrackedFace>>,
+    /// The neutral's revision the frame was solved against (landmarks tracks only).
+    neutral_revision: Option<u32>,
 }
 
 pub(crate) fn process(
@@ -380,6 +418,7 @@ pub(crate) fn process(
                 status: json!(s.status),
                 confidence: Some(s.confidence.clone()),
                 face: None,
+                neutral_revision: None,
             })
         }
         TrackState::Landmarks(s) => {
@@ -401,6 +440,7 @@ pub(crate) fn process(
                 status: json!(s.snapshot.status),
                 confidence: None,
                 face: Some(out.face),
+                neutral_revision: Some(s.snapshot.neutral_revision),
             })
         }
     }
@@ -472,6 +512,7 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
     if let Some(face) = &t.face {
         if let Some(Value::Object(stats)) = out.get_mut("stats") {
             stats.insert("face".into(), json!(face.is_some()));
+            stats.insert("neutral_revision".into(), json!(t.neutral_revision));
         }
         out.insert(
             "face".into(),
@@ -538,6 +579,10 @@ fn binary_frames(
             let v = if face.is_some() { "true" } else { "false" };
             r.headers_mut()
                 .insert("x-face", HeaderValue::from_static(v));
+        }
+        if let Some(n) = d.neutral_revision {
+            r.headers_mut()
+                .insert("x-neutral-revision", HeaderValue::from(n));
         }
     }
     r

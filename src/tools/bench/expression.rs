@@ -145,7 +145,21 @@ pub(super) fn measure(
 ) -> Measurement {
     let pts: Vec<Option<[f64; 3]>> = atts
         .iter()
-        .map(|a| a.map(|a| shoot3(point_at(&a, positions), c, &pose.0, pose.1, pose.2)))
+        .map(|a| a.map(|a| point_at(&a, positions)))
+        .collect();
+    measure_points(&pts, c, pose, depth)
+}
+
+/// The measurement of points (mesh units) under a head pose.
+pub(super) fn measure_points(
+    points: &[Option<[f64; 3]>],
+    c: Vector3<f64>,
+    pose: &(Rotation3<f64>, f64, [f64; 2]),
+    depth: bool,
+) -> Measurement {
+    let pts: Vec<Option<[f64; 3]>> = points
+        .iter()
+        .map(|p| p.map(|p| shoot3(p, c, &pose.0, pose.1, pose.2)))
         .collect();
     if depth {
         Measurement::Points3d(pts)

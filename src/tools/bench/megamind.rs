@@ -339,7 +339,7 @@ fn detection_case(ict: &Ict, clip: &Clip, dense: bool) -> Result<String, String>
         visage::face::PointMap::features()
     };
     let models = visage::face::FaceModels::load().map_err(|e| e.to_string())?;
-    let mut track = visage::face::DetectionTrack::new(&map, false);
+    let mut track = visage::face::DetectionTrack::new(&map, visage::face::NeutralChoice::default());
     let mut stats = ClipStats::default();
     let mut faceless = 0;
     for p in &clip.images {

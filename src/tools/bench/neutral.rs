@@ -7,7 +7,7 @@
 //! reference's expression. `neutral: reference` (the paper's: the reference
 //! is the neutral) beside `neutral: estimate`.
 
-use super::expression::{HELD_OUT, Scheme, measure, scheme_points};
+use super::expression::{HELD_OUT, Scheme, measure, measure_points, scheme_points};
 use super::realism::{Ict, face_centre, face_error};
 use nalgebra::{Rotation3, Vector3};
 use std::fmt::Write as _;
@@ -161,6 +161,94 @@ fn neutral_reference(ict: &Ict, row: &Row, mode: NeutralMode) -> Result<f64, Str
     Ok(mean(&v))
 }
 
+/// Another person's neutral face at the row's points: MediaPipe's canonical face (its landmark
+/// `i` is point `i`; the 16 features are its [`MEDIAPIPE_FEATURES`]), moved and scaled onto the
+/// ICT points (both look down +Z with y up), mesh units.
+fn canonical_person(
+    row: &Row,
+    ict: &Ict,
+    atts: &[Option<visage::engine::deform::Attachment>],
+) -> Result<Vec<Option<[f64; 3]>>, String> {
+    use visage::engine::landmarks::{MEDIAPIPE_FEATURES, canonical};
+    let canon = canonical().map_err(|e| e.to_string())?;
+    let id = |k: usize| match row.scheme {
+        Scheme::Features16 => MEDIAPIPE_FEATURES.get(k).copied(),
+        _ => Some(k),
+    };
+    let (mut keys, mut from, mut to) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, a) in atts.iter().enumerate() {
+        if let (Some(a), Some(c)) = (a, id(k).and_then(|i| canon.positions.get(i))) {
+            keys.push(k);
+            from.push(*c);
+            to.push(super::realism::point_at(a, &ict.neutral.positions));
+        }
+    }
+    let centre = |v: &[[f64; 3]]| {
+        let n = v.len().max(1) as f64;
+        v.iter()
+            .fold([0.0; 3], |m, p| [0, 1, 2].map(|d| m[d] + p[d] / n))
+    };
+    let spread = |v: &[[f64; 3]], m: [f64; 3]| {
+        v.iter()
+            .map(|p| visage::engine::geom::norm(visage::engine::geom::sub(*p, m)))
+            .sum::<f64>()
+    };
+    let (mc, mi) = (centre(&from), centre(&to));
+    let scale = spread(&to, mi) / spread(&from, mc).max(1e-300);
+    let mut out = vec![None; atts.len()];
+    for (k, c) in keys.iter().zip(&from) {
+        out[*k] = Some([0, 1, 2].map(|d| mi[d] + scale * (c[d] - mc[d])));
+    }
+    Ok(out)
+}
+
+/// With another person (MediaPipe's canonical face, neutral) as the reference, and the ICT
+/// expressions' motions at the points added to that face as the frames: the mean error ÷
+/// do-nothing over all expressions. The person's shape is not the mesh's, so what `estimate`
+/// takes for the reference's expression is the shape it should have kept.
+fn other_person(ict: &Ict, row: &Row, mode: NeutralMode) -> Result<(f64, f64), String> {
+    let (atts, mouth) = scheme_points(ict, row.scheme)?;
+    let person = canonical_person(row, ict, &atts)?;
+    let still = (Rotation3::identity(), 1.0, [0.0; 2]);
+    let c = face_centre(ict);
+    let reference = match measure_points(&person, c, &still, row.depth) {
+        Measurement::Points3d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
+        Measurement::Points2d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
+        _ => Vec::new(),
+    };
+    let config = RigConfig {
+        neutral: Some(mode),
+        ..Default::default()
+    };
+    let rig =
+        super::megamind::ict_rig_with(ict, "landmarks", atts.clone(), reference, mouth, config)?;
+    let mut v = Vec::new();
+    for (_, e) in &ict.expressions {
+        let frame: Vec<Option<[f64; 3]>> = atts
+            .iter()
+            .zip(&person)
+            .map(|(a, p)| {
+                let (a, p) = ((*a)?, (*p)?);
+                let d = visage::engine::geom::sub(
+                    super::realism::point_at(&a, &e.positions),
+                    super::realism::point_at(&a, &ict.neutral.positions),
+                );
+                Some(visage::engine::geom::add(p, d))
+            })
+            .collect();
+        let m = measure_points(&frame, c, &still, row.depth);
+        let got = rig
+            .frame(&FrameInput::new(m), &mut Stream::default())
+            .map_err(|e| e.to_string())?
+            .frame
+            .positions;
+        let nothing = face_error(&ict.neutral.positions, &e.positions).max(1e-300);
+        v.push(face_error(&got, &e.positions) / nothing);
+    }
+    let size = rig.reference().expression().map_or(0.0, |e| e.size);
+    Ok((mean(&v), size))
+}
+
 /// The table.
 pub(super) fn neutral_table(ict: &Ict) -> String {
     let mut s = String::new();
@@ -175,14 +263,14 @@ pub(super) fn neutral_table(ict: &Ict) -> String {
         .collect();
     let _ = writeln!(
         s,
-        "\nA neutral that is neutral: the reference is a talking face, the frames the other ICT expressions alone, as landmarks in pixels through the client's path (pose removal on). frames = mean over frames of mesh error ÷ the frame's own expression size (dev / held-out frames); own = the reference frame's mesh error ÷ its expression; rest = a neutral frame's mesh error ÷ the reference's expression. References: A = {}; B = {}; C = {}; H (held out) = {}. Last column: error ÷ do-nothing over all 12 expressions with the neutral itself as the reference\n",
+        "\nA neutral that is neutral: the reference is a talking face, the frames the other ICT expressions alone, as landmarks in pixels through the client's path (pose removal on). frames = mean over frames of mesh error ÷ the frame's own expression size (dev / held-out frames); own = the reference frame's mesh error ÷ its expression; rest = a neutral frame's mesh error ÷ the reference's expression. References: A = {}; B = {}; C = {}; H (held out) = {}. Last columns: error ÷ do-nothing over all 12 expressions with the neutral itself as the reference, and with another person's neutral face (MediaPipe's canonical face at the points) as the reference and the expressions' motions added to it as the frames (with the expression size `estimate` took away from that neutral reference, mesh units)\n",
         names[0], names[1], names[2], names[3]
     );
     let _ = writeln!(
         s,
-        "| input | neutral | dev refs: frames dev / held-out | own | rest | H: frames dev / held-out | H own | neutral reference |"
+        "| input | neutral | dev refs: frames dev / held-out | own | rest | H: frames dev / held-out | H own | neutral reference | another person's neutral reference (size taken) |"
     );
-    let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|---:|");
     for row in &ROWS {
         for (mode, label) in [
             (NeutralMode::Reference, "reference"),
@@ -202,9 +290,13 @@ pub(super) fn neutral_table(ict: &Ict) -> String {
             let h = figures[REFERENCES.len() - 1];
             let fidelity = neutral_reference(ict, row, mode)
                 .map_or_else(|e| format!("(failed: {e})"), |v| format!("{v:.3}"));
+            let other = other_person(ict, row, mode).map_or_else(
+                |e| format!("(failed: {e})"),
+                |(v, size)| format!("{v:.3} ({size:.3})"),
+            );
             let _ = writeln!(
                 s,
-                "| {} | {label} | {:.2} / {:.2} | {:.2} | {:.2} | {:.2} / {:.2} | {:.2} | {fidelity} |",
+                "| {} | {label} | {:.2} / {:.2} | {:.2} | {:.2} | {:.2} / {:.2} | {:.2} | {fidelity} | {other} |",
                 row.label,
                 avg(|f| f.0),
                 avg(|f| f.1),
