@@ -320,13 +320,27 @@ paths:
         holds only the weights: JSON `{weights, stats}`, application/octet-stream little-endian f32 weights
         (`x-target-count`), or model/gltf-binary the uploaded asset unchanged with its meshes' `weights` set
         (the rig pose). A session without morph targets answers `output: weights` with 422.
+        A batch, `{"frames": [...], "stream", "output", "exaggeration"}`, solves its frames in order on one
+        stream in one job (each warm-starts from the one before: the answers are those of the same frames sent
+        one at a time with one `stream` key) and answers JSON `{"frames": [...]}`, each entry a single frame's
+        answer, or application/octet-stream, the frames' buffers back to back (`x-frame-count`; `x-iterations`
+        and `x-converged` one per frame, comma-separated). At most the server's animation frame limit per batch
+        (413); model/gltf-binary is a 406 (a clip as one glTF is `/animations`). An error in a frame names it
+        (`frames[2].points[5]`); no frame of a failed batch is answered, the frames before it stay in the
+        stream's warm start.
       operationId: postFrame
       requestBody:
         required: true
         content:
           application/json:
-            schema: {$ref: '#/components/schemas/FrameRequest'}
+            schema:
+              oneOf:
+                - {$ref: '#/components/schemas/FrameRequest'}
+                - {$ref: '#/components/schemas/FrameBatch'}
             examples:
+              batch:
+                summary: Three frames of one stream in one request
+                value: {stream: clip-7, frames: [{displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-2, -1], [2, -1], [0, 0], [0, 3]]}, {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-4, -3], [4, -3], [0, -1], [0, 6]]}, {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-8, -6], [8, -6], [0, -2], [0, 10]]}]}
               points:
                 value: {points: [[230, 154], [294, 160], [346, 160], [410, 154], [236, 200], [284, 200], [356, 200], [404, 200], [320, 260], [294, 272], [346, 272], [320, 286], [258, 334], [382, 334], [320, 330], [320, 352]]}
               displacements:
@@ -345,11 +359,12 @@ paths:
           headers:
             x-vertex-count: {schema: {type: integer}, description: "Vertices in the body (binary output)."}
             x-target-count: {schema: {type: integer}, description: "Weights in the body (binary output with output weights)."}
-            x-iterations: {schema: {type: integer}, description: "Linear solves used."}
+            x-iterations: {schema: {type: string}, description: "Linear solves used (a batch: one per frame, comma-separated)."}
+            x-frame-count: {schema: {type: integer}, description: "Frames in the body (a batch, binary output)."}
             x-max-move: {schema: {type: string}, description: "Last step's largest vertex move, mesh units (binary output)."}
             x-max-feature-error: {schema: {type: string}, description: "Largest feature-to-target distance, mesh units (binary output)."}
             x-solve-ms: {schema: {type: string}, description: "Solve time, ms (binary output)."}
-            x-converged: {schema: {type: string}, description: "true when the tolerance was reached (binary output)."}
+            x-converged: {schema: {type: string}, description: "true when the tolerance was reached (binary output; a batch: one per frame, comma-separated)."}
             x-head-pose: {schema: {type: string}, description: "The head pose as compact JSON {rotation, translation, scale} (binary and GLB output, when fitted)."}
             x-pose-rms-px: {schema: {type: string}, description: "Pose-fit RMS over the rigid points, pixels (when fitted)."}
             x-implausible: {schema: {type: string}, description: "true when the largest displacement is implausibly large (tracking has probably failed)."}
@@ -357,7 +372,10 @@ paths:
             x-missing-points: {schema: {type: integer}, description: "Points missing in this frame (when any)."}
           content:
             application/json:
-              schema: {$ref: '#/components/schemas/FrameResult'}
+              schema:
+                oneOf:
+                  - {$ref: '#/components/schemas/FrameResult'}
+                  - {$ref: '#/components/schemas/FrameBatchResult'}
               example: {positions: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0], stats: {iterations: 2, max_move: 1.2e-6, max_feature_error: 3.0e-6, converged: true, solve_ms: 4.1, head_pose: {rotation: [0.01, 0.13, 0.0, 0.99], translation: [0.4, -0.1, 0.0], scale: 1.02}, pose_rms_px: 0.6, outliers: [14, 15], missing: [], expression_share: 0.93, expression_residual: 0.02, max_displacement: 0.8, implausible: false, pose_held: false}}
             application/octet-stream:
               schema: {type: string, contentMediaType: application/octet-stream}
@@ -1138,6 +1156,21 @@ components:
       type: array
       items: {type: number, minimum: 0, maximum: 1}
       description: "One weight per morph target of the mesh, in the summary's morph_targets order: the bounded least-squares fit of the targets to the solved mesh (present when the mesh has morph targets)."
+    FrameBatch:
+      type: object
+      additionalProperties: false
+      required: [frames]
+      description: "Frames of one stream, solved in order in one job."
+      properties:
+        frames: {type: array, minItems: 1, items: {$ref: '#/components/schemas/FrameRequest'}, description: "The frames, each as a single /frames request (without stream and output, which are the batch's: 422 in a frame)."}
+        stream: {type: string, maxLength: 128, description: "The stream the frames continue (as a single frame's stream key)."}
+        output: {type: string, enum: [positions, weights], description: "positions (default) or weights, for every frame."}
+        exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration for frames that give none (default 1)."}
+    FrameBatchResult:
+      type: object
+      required: [frames]
+      properties:
+        frames: {type: array, items: {$ref: '#/components/schemas/FrameResult'}, description: "One answer per frame, in order."}
     FrameResult:
       type: object
       required: [stats]

@@ -496,3 +496,120 @@ async fn concurrent_frames_on_one_session() {
         assert_eq!(t.await.unwrap(), 200);
     }
 }
+
+#[tokio::test]
+async fn a_batch_of_frames_answers_as_the_same_frames_one_at_a_time() {
+    let s = start(small()).await;
+    let face = SampleFace::procedural(2000);
+    let id = s.sample().await;
+    let clip: Vec<Vec<[f64; 2]>> = [0.2, 0.4, 0.6, 0.8]
+        .iter()
+        .map(|&t| face.clip_points(t))
+        .collect();
+    let batch: Vec<Value> = clip.iter().map(|p| json!({"points": p})).collect();
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"frames": batch, "stream": "batched"}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), clip.len());
+    let floats = |v: &Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    // the same frames one at a time on a new stream of the same session
+    for (k, p) in clip.iter().enumerate() {
+        let one: Value = s
+            .frame(
+                &id,
+                "application/json",
+                json!({"points": p, "stream": "one-by-one"}),
+            )
+            .await
+            .json()
+            .await
+            .unwrap();
+        let (a, b) = (floats(&frames[k]["positions"]), floats(&one["positions"]));
+        assert_eq!(a.len(), b.len());
+        let d = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(d < 1e-9, "frame {k}: {d}");
+        assert_eq!(frames[k]["stats"]["iterations"], one["stats"]["iterations"]);
+    }
+    // the frames after the first warm-start from the one before
+    let first = frames[0]["stats"]["iterations"].as_u64().unwrap();
+    assert!(first > 0);
+
+    // binary: the buffers back to back, counts and per-frame solves in headers
+    let r = s
+        .frame(
+            &id,
+            "application/octet-stream",
+            json!({"frames": batch, "stream": "binary"}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let n: usize = r.headers()["x-vertex-count"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(r.headers()["x-frame-count"], "4");
+    let its = r.headers()["x-iterations"].to_str().unwrap().to_string();
+    assert_eq!(its.split(',').count(), 4, "{its}");
+    let bytes = r.bytes().await.unwrap();
+    assert_eq!(bytes.len(), 4 * n * 12);
+    let last = floats(&frames[3]["positions"]);
+    let off = 3 * n * 12;
+    for (i, x) in last.iter().enumerate() {
+        let b = &bytes[off + 4 * i..off + 4 * i + 4];
+        let y = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        assert!((f64::from(y) - x).abs() < 1e-4, "{i}");
+    }
+
+    // errors name the frame and the field
+    let mut bad = batch.clone();
+    bad[2] = json!({"points": [[1.0, 2.0]]});
+    let p = problem(
+        s.frame(&id, "application/json", json!({"frames": bad}))
+            .await,
+        422,
+    )
+    .await;
+    assert!(
+        p["pointer"].as_str().unwrap().starts_with("frames[2]"),
+        "{p}"
+    );
+    let mut bad = batch.clone();
+    bad[1] = json!({"points": clip[1], "stream": "x"});
+    let p = problem(
+        s.frame(&id, "application/json", json!({"frames": bad}))
+            .await,
+        422,
+    )
+    .await;
+    assert_eq!(p["pointer"], "frames[1].stream");
+    problem(
+        s.frame(&id, "application/json", json!({"frames": []}))
+            .await,
+        422,
+    )
+    .await;
+    problem(
+        s.frame(&id, "model/gltf-binary", json!({"frames": batch}))
+            .await,
+        406,
+    )
+    .await;
+}

@@ -27,6 +27,15 @@ fn resolve<'a>(root: &'a Value, v: &'a Value) -> &'a Value {
 /// A small JSON-Schema checker for the keywords the spec uses.
 fn check(root: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
     let schema = resolve(root, schema);
+    if let Some(alts) = schema.get("oneOf").and_then(Value::as_array)
+        && !alts.iter().any(|a| check(root, a, v, at).is_ok())
+    {
+        let why: Vec<String> = alts
+            .iter()
+            .filter_map(|a| check(root, a, v, at).err())
+            .collect();
+        return Err(format!("{at}: matches none of oneOf: {}", why.join("; ")));
+    }
     if let Some(t) = schema.get("type") {
         let types: Vec<&str> = match t {
             Value::String(s) => vec![s.as_str()],

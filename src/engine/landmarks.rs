@@ -30,6 +30,35 @@ use serde::{Deserialize, Serialize};
 /// MediaPipe's canonical face model (OBJ text; vertex `i` is landmark `i`).
 pub const CANONICAL_OBJ: &str = include_str!("../../assets/mediapipe/canonical_face_model.obj");
 
+/// MediaPipe's Procrustes landmark basis (the rigid points of its
+/// face-geometry pose fit), pbtxt text with its licence header.
+const PROCRUSTES_PBTXT: &str =
+    include_str!("../../assets/mediapipe/procrustes_landmark_basis.pbtxt");
+
+/// MediaPipe's own rigid points and their weights (summing to about 1), as
+/// its face-geometry module weighs them in its Procrustes pose fit:
+/// `(landmark id, weight)`, 33 points on the forehead, nose bridge, eye
+/// corners and cheekbones.
+pub fn mediapipe_procrustes_weights() -> Vec<(usize, f64)> {
+    PROCRUSTES_PBTXT
+        .lines()
+        .filter(|l| !l.trim_start().starts_with('#'))
+        .filter_map(|l| {
+            let mut words = l.split_whitespace();
+            let mut id = None;
+            let mut weight = None;
+            while let Some(w) = words.next() {
+                match w {
+                    "landmark_id:" => id = words.next().and_then(|v| v.parse().ok()),
+                    "weight:" => weight = words.next().and_then(|v| v.parse().ok()),
+                    _ => {}
+                }
+            }
+            Some((id?, weight?))
+        })
+        .collect()
+}
+
 /// MediaPipe landmark ids of the 16 features, in feature order (brows R
 /// outer/inner, L inner/outer; eyes R outer/inner, L inner/outer; nose tip,
 /// R/L ala, subnasale; mouth R/L corner, upper/lower lip centre).
@@ -505,6 +534,22 @@ pub fn rigidity(p: [f64; 3], mouth: [f64; 3], width: f64, up: [f64; 3], right: [
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mediapipe_procrustes_weights_are_the_33_symmetric_points() {
+        let w = mediapipe_procrustes_weights();
+        assert_eq!(w.len(), 33);
+        let total: f64 = w.iter().map(|p| p.1).sum();
+        assert!((total - 1.0).abs() < 0.1, "{total}");
+        assert!(
+            w.iter()
+                .all(|&(id, x)| id < MEDIAPIPE_FACE_POINTS && x > 0.0)
+        );
+        // the alae (129, 358) weigh the same and the most
+        let of = |id: usize| w.iter().find(|p| p.0 == id).map(|p| p.1);
+        assert_eq!(of(129), of(358));
+        assert!(of(129).is_some_and(|x| w.iter().all(|p| p.1 <= x)));
+    }
 
     #[test]
     fn closest_point_regions() {

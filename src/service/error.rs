@@ -72,6 +72,20 @@ impl ApiError {
         self.pointer = Some(pointer.into());
         self
     }
+
+    /// The error as one of frame `k` of a batch or clip: its detail and
+    /// pointer under `frames[k]`.
+    pub fn in_frame(self, k: usize) -> ApiError {
+        let pointer = Some(match &self.pointer {
+            Some(p) => format!("frames[{k}].{p}"),
+            None => format!("frames[{k}]"),
+        });
+        ApiError {
+            detail: format!("frames[{k}]: {}", self.detail),
+            pointer,
+            ..self
+        }
+    }
 }
 
 /// The problem+json body for `status` and `detail`.

@@ -490,6 +490,27 @@ impl Rig {
         &self.reference
     }
 
+    /// Per handle, its input point's id and its rigidity prior for the pose
+    /// fit (unitless, the largest about 1).
+    pub fn rigidity(&self) -> Vec<(usize, f64)> {
+        self.point_of_handle
+            .iter()
+            .map(|p| p.get())
+            .zip(self.prior.iter().copied())
+            .collect()
+    }
+
+    /// Replaces each handle's rigidity prior by `weight(point id, current
+    /// prior)`; a weight that is negative or not finite counts as 0. The
+    /// reference frame's own fit, made at build, keeps the priors it had;
+    /// `visage bench` compares priors with it.
+    pub fn set_rigidity(&mut self, weight: impl Fn(usize, f64) -> f64) {
+        for (p, w) in self.point_of_handle.iter().zip(self.prior.iter_mut()) {
+            let x = weight(p.get(), *w);
+            *w = if x.is_finite() && x > 0.0 { x } else { 0.0 };
+        }
+    }
+
     /// The neutral face in the head frame, fitted to the reference frame (per handle, all
     /// present): the mesh's handles, carried onto the reference's points under its pose, less the
     /// estimated expression `offsets` (camera axes; `None`: the reference is the neutral).

@@ -55,6 +55,50 @@ impl Rig {
         out
     }
 
+    /// Runs a batch of frames, in order, on one pooled stream (chosen as
+    /// [`Rig::frame_pooled`] chooses it for the first frame): each frame
+    /// warm-starts from the one before, so the answers are those of the
+    /// same frames sent one at a time with one stream key. The stream goes
+    /// back to the pool with the last frame's input, also when a frame
+    /// fails (the frames before it stand).
+    ///
+    /// # Errors
+    /// The first failing frame's index and [`RigError`].
+    pub fn frames_pooled(
+        &self,
+        inputs: &[CheckedInput],
+        key: Option<&str>,
+    ) -> Result<Vec<RigFrame>, (usize, RigError)> {
+        let Some(first) = inputs.first() else {
+            return Ok(Vec::new());
+        };
+        let (slot, mut stream) = self.take(&first.input().measurement.flat(), key);
+        let mut out = Vec::with_capacity(inputs.len());
+        let mut last = first;
+        let mut failed = None;
+        for (k, f) in inputs.iter().enumerate() {
+            if let Err(c) = crate::engine::cancel::check() {
+                failed = Some((k, RigError::Deform(DeformError::from(c))));
+                break;
+            }
+            match self.frame_checked(f, &mut stream) {
+                Ok(r) => {
+                    out.push(r);
+                    last = f;
+                }
+                Err(e) => {
+                    failed = Some((k, e));
+                    break;
+                }
+            }
+        }
+        self.put(slot, last.input().measurement.flat(), key, stream);
+        match failed {
+            Some(e) => Err(e),
+            None => Ok(out),
+        }
+    }
+
     fn lock_pool(&self) -> std::sync::MutexGuard<'_, Vec<PoolSlot>> {
         self.pool.lock().unwrap_or_else(|p| p.into_inner())
     }

@@ -94,12 +94,7 @@ pub async fn post_animation(
             )
             .at(format!("frames[{k}].output")));
         }
-        inputs.push(
-            to_input(&e.rig, f, req.exaggeration).map_err(|err| ApiError {
-                detail: format!("frames[{k}]: {}", err.detail),
-                ..err
-            })?,
-        );
+        inputs.push(to_input(&e.rig, f, req.exaggeration).map_err(|err| err.in_frame(k))?);
     }
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
@@ -107,15 +102,8 @@ pub async fn post_animation(
     let st = state.clone();
     state
         .run_job(move || -> Result<Response, ApiError> {
-            let frames = crate::engine::pipeline::solve_clip(&e.rig, &inputs, threads).map_err(
-                |(k, err)| {
-                    let err = ApiError::from(err);
-                    ApiError {
-                        detail: format!("frames[{k}]: {}", err.detail),
-                        ..err
-                    }
-                },
-            )?;
+            let frames = crate::engine::pipeline::solve_clip(&e.rig, &inputs, threads)
+                .map_err(|(k, err)| ApiError::from(err).in_frame(k))?;
             for f in &frames {
                 st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
                 st.metrics

@@ -76,6 +76,47 @@ struct Case {
     depth: bool,
     mode: HeadPoseMode,
     moving: bool,
+    prior: Prior,
+}
+
+/// The rigidity prior of a case's pose fit.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Prior {
+    /// The rig's own (learned from the expression model's motion, for
+    /// dense schemes).
+    Rig,
+    /// MediaPipe's Procrustes basis alone: its 33 points at their weights
+    /// (scaled so the largest is 1), every other point 0.
+    Procrustes,
+    /// The rig's own plus MediaPipe's (scaled so its largest is 1).
+    RigPlusProcrustes,
+}
+
+impl Prior {
+    fn label(self) -> &'static str {
+        match self {
+            Prior::Rig => "learned",
+            Prior::Procrustes => "MediaPipe Procrustes",
+            Prior::RigPlusProcrustes => "learned + Procrustes",
+        }
+    }
+
+    /// Applies the prior to a MediaPipe-scheme rig.
+    fn apply(self, rig: &mut Rig) {
+        let weights = visage::engine::landmarks::mediapipe_procrustes_weights();
+        let top = weights.iter().map(|w| w.1).fold(0.0, f64::max).max(1e-300);
+        let of = |id: usize| {
+            weights
+                .iter()
+                .find(|w| w.0 == id)
+                .map_or(0.0, |w| w.1 / top)
+        };
+        match self {
+            Prior::Rig => {}
+            Prior::Procrustes => rig.set_rigidity(|id, _| of(id)),
+            Prior::RigPlusProcrustes => rig.set_rigidity(|id, w| w + of(id)),
+        }
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -202,7 +243,8 @@ fn case_rig(
 /// when the head moves), and the rotation errors, degrees.
 fn run_case(ict: &Ict, case: &Case, c: Vector3<f64>) -> Result<(Vec<f64>, Vec<f64>), String> {
     let (atts, mouth) = scheme_points(ict, case.scheme)?;
-    let rig = case_rig(ict, &atts, mouth, c, case.depth, case.mode)?;
+    let mut rig = case_rig(ict, &atts, mouth, c, case.depth, case.mode)?;
+    case.prior.apply(&mut rig);
     let poses = if case.moving {
         poses()
     } else {
@@ -240,7 +282,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
     let names: Vec<&str> = ict.expressions.iter().map(|(n, _)| n.as_str()).collect();
     let _ = write!(
         s,
-        "| input | head_pose | head | dev mean | held-out mean | max | rotation error mean / max ° |"
+        "| input | head_pose | head | rigidity prior | dev mean | held-out mean | max | rotation error mean / max ° |"
     );
     for n in &names {
         let _ = write!(s, " {n} |");
@@ -248,7 +290,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
     let _ = writeln!(s);
     let _ = writeln!(
         s,
-        "|---|---|---|---:|---:|---:|---:|{}",
+        "|---|---|---|---|---:|---:|---:|---:|{}",
         "---:|".repeat(names.len())
     );
     let cases = [
@@ -258,6 +300,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             depth: true,
             mode: HeadPoseMode::Remove,
             moving: false,
+            prior: Prior::Rig,
         },
         Case {
             label: "MediaPipe 478, 3D",
@@ -265,6 +308,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             depth: true,
             mode: HeadPoseMode::Ignore,
             moving: false,
+            prior: Prior::Rig,
         },
         Case {
             label: "MediaPipe 478, 3D",
@@ -272,6 +316,39 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             depth: true,
             mode: HeadPoseMode::Remove,
             moving: true,
+            prior: Prior::Rig,
+        },
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+            prior: Prior::Procrustes,
+        },
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+            prior: Prior::RigPlusProcrustes,
+        },
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: true,
+            prior: Prior::Procrustes,
+        },
+        Case {
+            label: "MediaPipe 478, 3D",
+            scheme: Scheme::MediaPipe,
+            depth: true,
+            mode: HeadPoseMode::Remove,
+            moving: true,
+            prior: Prior::RigPlusProcrustes,
         },
         Case {
             label: "custom 468 spread, 3D",
@@ -279,6 +356,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             depth: true,
             mode: HeadPoseMode::Remove,
             moving: false,
+            prior: Prior::Rig,
         },
         Case {
             label: "MediaPipe 478, X–Y",
@@ -286,6 +364,23 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             depth: false,
             mode: HeadPoseMode::Remove,
             moving: false,
+            prior: Prior::Rig,
+        },
+        Case {
+            label: "MediaPipe 478, X–Y",
+            scheme: Scheme::MediaPipe,
+            depth: false,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+            prior: Prior::Procrustes,
+        },
+        Case {
+            label: "MediaPipe 478, X–Y",
+            scheme: Scheme::MediaPipe,
+            depth: false,
+            mode: HeadPoseMode::Remove,
+            moving: false,
+            prior: Prior::RigPlusProcrustes,
         },
         Case {
             label: "16 features, X–Y",
@@ -293,6 +388,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
             depth: false,
             mode: HeadPoseMode::Remove,
             moving: false,
+            prior: Prior::Rig,
         },
     ];
     let centre = face_centre(ict);
@@ -333,8 +429,9 @@ pub(super) fn expression_table(ict: &Ict) -> String {
         let head = if case.moving { "moving" } else { "still" };
         let _ = write!(
             s,
-            "| {} | {mode} | {head} | {:.3} | {:.3} | {max:.3} | {rot} |",
+            "| {} | {mode} | {head} | {} | {:.3} | {:.3} | {max:.3} | {rot} |",
             case.label,
+            case.prior.label(),
             split(false),
             split(true)
         );

@@ -50,7 +50,11 @@ pub(super) async fn request(
         if let Some(v) = lower.strip_prefix("content-length:") {
             len = v.trim().parse().unwrap_or(0);
         } else if let Some(v) = lower.strip_prefix("x-iterations:") {
-            iters = v.trim().parse().unwrap_or(0.0);
+            // a batch lists one count per frame: their sum
+            iters = v
+                .split(',')
+                .map(|x| x.trim().parse::<f64>().unwrap_or(0.0))
+                .sum();
         } else if let Some(v) = lower.strip_prefix("x-solve-ms:") {
             solve_ms = v.trim().parse().unwrap_or(0.0);
         }

@@ -113,6 +113,13 @@ pub fn speed_table() -> String {
                 "| JSON encoding and transfer: ms per frame over binary | {:.2} |",
                 h.json.median_ms - h.binary.median_ms
             );
+            for (size, r) in &h.batched {
+                let _ = writeln!(
+                    out,
+                    "| HTTP binary, batches of {size} frames: ms per frame median / frames/s / solves per frame | {:.2} / {:.0} / {:.2} |",
+                    r.median_ms, r.frames_per_s, r.solves
+                );
+            }
             Some(h.binary.median_ms)
         }
         Err(e) => {
@@ -280,11 +287,18 @@ struct HttpRun {
     bytes: usize,
 }
 
-/// Binary and JSON runs of the same clip, each on its own session.
+/// Binary and JSON runs of the same clip, each on its own session, and
+/// the binary run again as batches (`{"frames": [...]}` requests).
 struct HttpFrames {
     binary: HttpRun,
     json: HttpRun,
+    /// Frames per batch, and the run (`median_ms` per frame: a batch's
+    /// latency ÷ its frames).
+    batched: Vec<(usize, HttpRun)>,
 }
+
+/// Frames per request of the batched HTTP runs.
+const HTTP_BATCHES: [usize; 2] = [5, 25];
 
 /// Posts the clip's tracked points to the real router on loopback, one
 /// keep-alive client, once with binary and once with JSON output.
@@ -324,7 +338,59 @@ fn http_frames(face: &SampleFace) -> Result<HttpFrames, String> {
         }
         let json = runs.pop().ok_or("no JSON run")?;
         let binary = runs.pop().ok_or("no binary run")?;
-        Ok(HttpFrames { binary, json })
+        let mut batched = Vec::new();
+        for size in HTTP_BATCHES {
+            batched.push((size, http_batched(addr, face, size).await?));
+        }
+        Ok(HttpFrames {
+            binary,
+            json,
+            batched,
+        })
+    })
+}
+
+/// The clip's frames as batches of `size` frames, binary output, on a
+/// session of their own: one stream key, one request per batch.
+async fn http_batched(
+    addr: std::net::SocketAddr,
+    face: &SampleFace,
+    size: usize,
+) -> Result<HttpRun, String> {
+    let accept = "application/octet-stream";
+    let mut s = connect(addr).await?;
+    let v = create_sample_session(&mut s, face).await?;
+    let id = v["id"].as_str().unwrap_or("").to_string();
+    let path = format!("/v1/sessions/{id}/frames");
+    let (mut lat, mut iters, mut bytes) = (Vec::new(), 0.0, 0);
+    let t = Instant::now();
+    let mut k = 0;
+    while k < FRAMES {
+        let frames: Vec<serde_json::Value> = (k..(k + size).min(FRAMES))
+            .map(|j| {
+                let pts = face.clip_points(j as f64 / 25.0 % samples::CLIP_SECONDS);
+                serde_json::json!({ "points": pts })
+            })
+            .collect();
+        let n = frames.len();
+        let body = serde_json::json!({ "frames": frames, "stream": "bench" }).to_string();
+        let t1 = Instant::now();
+        let (status, b, it, _) = request(&mut s, "POST", &path, accept, &body).await?;
+        if status != 200 {
+            return Err(format!("batch: {status} {}", String::from_utf8_lossy(&b)));
+        }
+        lat.push(ms(t1) / n as f64);
+        iters += it;
+        bytes = b.len();
+        k += n;
+    }
+    let secs = t.elapsed().as_secs_f64();
+    Ok(HttpRun {
+        median_ms: percentile(&mut lat, 0.5),
+        frames_per_s: FRAMES as f64 / secs,
+        solve_ms: 0.0,
+        solves: iters / FRAMES as f64,
+        bytes,
     })
 }
 
