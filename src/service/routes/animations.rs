@@ -60,17 +60,7 @@ pub async fn post_animation(
     if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
         return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
     }
-    let limit = state.config.max_animation_frames;
-    if req.frames.len() > limit {
-        return Err(ApiError::too_large(format!(
-            "frames has {} entries, more than the limit of {limit} per request",
-            req.frames.len()
-        ))
-        .at("frames"));
-    }
-    if req.frames.is_empty() {
-        return Err(ApiError::invalid("frames is empty").at("frames"));
-    }
+    check_frame_count(req.frames.len(), state.config.max_animation_frames)?;
     let tol = req
         .tolerance
         .unwrap_or(crate::output::animation::DEFAULT_BASIS_TOLERANCE);
@@ -113,6 +103,23 @@ pub async fn post_animation(
             clip_response(&e, frames, output, req.encoding, tol, fps, max_out)
         })
         .await?
+}
+
+/// Refuses an empty list of frames (422) and one longer than `limit` (413).
+///
+/// # Errors
+/// As above, naming `frames`.
+pub(crate) fn check_frame_count(count: usize, limit: usize) -> Result<(), ApiError> {
+    if count > limit {
+        return Err(ApiError::too_large(format!(
+            "frames has {count} entries, more than the limit of {limit} per request"
+        ))
+        .at("frames"));
+    }
+    if count == 0 {
+        return Err(ApiError::invalid("frames is empty").at("frames"));
+    }
+    Ok(())
 }
 
 /// Refuses, before any solve, a clip whose solved positions (f64, 24 bytes

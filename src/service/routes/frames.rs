@@ -175,17 +175,10 @@ fn batch_inputs(
             "a batch of frames answers application/json or application/octet-stream; for a clip as one glTF use POST /v1/sessions/{id}/animations",
         ));
     }
-    let limit = state.config.max_animation_frames;
-    if req.frames.len() > limit {
-        return Err(ApiError::too_large(format!(
-            "frames has {} entries, more than the limit of {limit} per request",
-            req.frames.len()
-        ))
-        .at("frames"));
-    }
-    if req.frames.is_empty() {
-        return Err(ApiError::invalid("frames is empty").at("frames"));
-    }
+    crate::service::routes::animations::check_frame_count(
+        req.frames.len(),
+        state.config.max_animation_frames,
+    )?;
     if req.stream.as_ref().is_some_and(|s| s.chars().count() > 128) {
         return Err(ApiError::invalid("stream must be at most 128 characters").at("stream"));
     }

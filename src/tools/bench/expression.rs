@@ -79,6 +79,26 @@ struct Case {
     prior: Prior,
 }
 
+impl Case {
+    fn new(
+        label: &'static str,
+        scheme: Scheme,
+        depth: bool,
+        mode: HeadPoseMode,
+        moving: bool,
+        prior: Prior,
+    ) -> Case {
+        Case {
+            label,
+            scheme,
+            depth,
+            mode,
+            moving,
+            prior,
+        }
+    }
+}
+
 /// The rigidity prior of a case's pose fit.
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Prior {
@@ -293,103 +313,26 @@ pub(super) fn expression_table(ict: &Ict) -> String {
         "|---|---|---|---|---:|---:|---:|---:|{}",
         "---:|".repeat(names.len())
     );
+    use HeadPoseMode::{Ignore, Remove};
+    use Prior::{Procrustes as Mp, Rig as Own, RigPlusProcrustes as Both};
+    use Scheme::{Features16, MediaPipe, Spread};
+    const MP3: &str = "MediaPipe 478, 3D";
+    const MP2: &str = "MediaPipe 478, X–Y";
+    const SPREAD3: &str = "custom 468 spread, 3D";
+    const F16: &str = "16 features, X–Y";
     let cases = [
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::Rig,
-        },
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Ignore,
-            moving: false,
-            prior: Prior::Rig,
-        },
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: true,
-            prior: Prior::Rig,
-        },
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::Procrustes,
-        },
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::RigPlusProcrustes,
-        },
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: true,
-            prior: Prior::Procrustes,
-        },
-        Case {
-            label: "MediaPipe 478, 3D",
-            scheme: Scheme::MediaPipe,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: true,
-            prior: Prior::RigPlusProcrustes,
-        },
-        Case {
-            label: "custom 468 spread, 3D",
-            scheme: Scheme::Spread,
-            depth: true,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::Rig,
-        },
-        Case {
-            label: "MediaPipe 478, X–Y",
-            scheme: Scheme::MediaPipe,
-            depth: false,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::Rig,
-        },
-        Case {
-            label: "MediaPipe 478, X–Y",
-            scheme: Scheme::MediaPipe,
-            depth: false,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::Procrustes,
-        },
-        Case {
-            label: "MediaPipe 478, X–Y",
-            scheme: Scheme::MediaPipe,
-            depth: false,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::RigPlusProcrustes,
-        },
-        Case {
-            label: "16 features, X–Y",
-            scheme: Scheme::Features16,
-            depth: false,
-            mode: HeadPoseMode::Remove,
-            moving: false,
-            prior: Prior::Rig,
-        },
+        Case::new(MP3, MediaPipe, true, Remove, false, Own),
+        Case::new(MP3, MediaPipe, true, Ignore, false, Own),
+        Case::new(MP3, MediaPipe, true, Remove, true, Own),
+        Case::new(MP3, MediaPipe, true, Remove, false, Mp),
+        Case::new(MP3, MediaPipe, true, Remove, false, Both),
+        Case::new(MP3, MediaPipe, true, Remove, true, Mp),
+        Case::new(MP3, MediaPipe, true, Remove, true, Both),
+        Case::new(SPREAD3, Spread, true, Remove, false, Own),
+        Case::new(MP2, MediaPipe, false, Remove, false, Own),
+        Case::new(MP2, MediaPipe, false, Remove, false, Mp),
+        Case::new(MP2, MediaPipe, false, Remove, false, Both),
+        Case::new(F16, Features16, false, Remove, false, Own),
     ];
     let centre = face_centre(ict);
     for case in &cases {
