@@ -224,14 +224,18 @@ fn coefficients(
             break;
         }
         let left = leftover(rows, &c);
-        let mut sorted: Vec<f64> = left
+        let mut kept: Vec<f64> = left
             .iter()
             .zip(&w)
             .filter(|(_, w)| **w > 0.0)
             .map(|(r, _)| *r)
             .collect();
-        sorted.sort_by(f64::total_cmp);
-        let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+        let mid = kept.len() / 2;
+        let median = if kept.is_empty() {
+            0.0
+        } else {
+            *kept.select_nth_unstable_by(mid, f64::total_cmp).1
+        };
         let scale = 2.5 * (1.4826 * median).max(noise);
         for (wi, r) in w.iter_mut().zip(&left) {
             if *wi > 0.0 {

@@ -268,19 +268,40 @@ fn skew(v: Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
 
-/// Weighted median of `v` (weights `w`, positive sum).
+/// Weighted median of `v` (weights `w`; entries of weight ≤ 0 are left
+/// out): the smallest value at which the cumulative weight in ascending
+/// order reaches half the total; 0 when no weight is positive.
+///
+/// A weighted quickselect, O(n) expected: the partition around the middle
+/// element keeps the half that holds the median, carrying the weight left
+/// behind it.
 fn weighted_median(v: &[f64], w: &[f64]) -> f64 {
-    let mut idx: Vec<usize> = (0..v.len()).filter(|&i| w[i] > 0.0).collect();
-    idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-    let total: f64 = idx.iter().map(|&i| w[i]).sum();
-    let mut acc = 0.0;
-    for &i in &idx {
-        acc += w[i];
-        if acc >= 0.5 * total {
-            return v[i];
+    let mut items: Vec<(f64, f64)> = v
+        .iter()
+        .zip(w)
+        .filter(|(_, w)| **w > 0.0)
+        .map(|(&v, &w)| (v, w))
+        .collect();
+    let total: f64 = items.iter().map(|p| p.1).sum();
+    let target = 0.5 * total;
+    let (mut lo, mut hi, mut below) = (0, items.len(), 0.0);
+    while lo < hi {
+        let part = &mut items[lo..hi];
+        let mid = part.len() / 2;
+        part.select_nth_unstable_by(mid, |a, b| a.0.total_cmp(&b.0));
+        let left: f64 = part[..mid].iter().map(|p| p.1).sum();
+        if below + left >= target {
+            hi = lo + mid;
+        } else if below + left + part[mid].1 >= target {
+            return part[mid].0;
+        } else {
+            below += left + part[mid].1;
+            lo += mid + 1;
         }
     }
-    0.0
+    // only when rounding kept the running sum under half the total: the
+    // largest value
+    items.iter().map(|p| p.0).reduce(f64::max).unwrap_or(0.0)
 }
 
 /// Cauchy reweighting from residual norms: `1 / (1 + (r/(cσ))²)`.
@@ -642,6 +663,35 @@ pub fn relative(reference: &Pose, frame: &Pose, kind: PoseKind) -> (Rotation3<f6
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    /// The weighted median by sorting, as the definition reads.
+    fn weighted_median_sorted(v: &[f64], w: &[f64]) -> f64 {
+        let mut idx: Vec<usize> = (0..v.len()).filter(|&i| w[i] > 0.0).collect();
+        idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+        let total: f64 = idx.iter().map(|&i| w[i]).sum();
+        let mut acc = 0.0;
+        for &i in &idx {
+            acc += w[i];
+            if acc >= 0.5 * total {
+                return v[i];
+            }
+        }
+        0.0
+    }
+
+    proptest! {
+        // integer weights keep every partial sum exact, so both orders of
+        // summation agree on where half the total is reached
+        #[test]
+        fn the_weighted_quickselect_is_the_sorted_weighted_median(
+            pairs in proptest::collection::vec((-50i32..50, 0u8..4), 0..200)
+        ) {
+            let v: Vec<f64> = pairs.iter().map(|p| f64::from(p.0) * 0.25).collect();
+            let w: Vec<f64> = pairs.iter().map(|p| f64::from(p.1)).collect();
+            prop_assert_eq!(weighted_median(&v, &w), weighted_median_sorted(&v, &w));
+        }
+    }
 
     fn model() -> Vec<[f64; 3]> {
         // a face-like point set: eyes, nose, mouth, brows (mesh units)
