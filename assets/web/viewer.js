@@ -87,7 +87,9 @@ function softwareGl() {
 }
 const software = softwareGl();
 const renderer = new THREE.WebGLRenderer({ antialias: !software });
-renderer.setPixelRatio(software ? 1 : Math.min(window.devicePixelRatio, 2));
+// Under software GL (no GPU: headless runs, some servers) every pixel costs CPU the service shares, so
+// the mesh is drawn at half resolution there (webcam mode, 2 cores: 9-10 -> 15-17 frames/s).
+renderer.setPixelRatio(software ? 0.5 : Math.min(window.devicePixelRatio, 2));
 view.appendChild(renderer.domElement);
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x1b1e24);
@@ -258,12 +260,15 @@ async function trackFrame(id, track, image, type) {
 
 // ---------------------------------------------------------------- the source frames
 const overlay = $('overlay');
-function drawLandmarks(landmarks, width, height) {
+/** Draws `landmarks` (flat x, y, z in the frame's pixels) over the source frames; with `source` (a
+ * canvas: the very frame they were found on) that frame goes under them. */
+function drawLandmarks(landmarks, width, height, source) {
   const box = overlay.getBoundingClientRect();
   const w = Math.max(1, Math.round(box.width)), h = Math.max(1, Math.round(box.height));
   if (overlay.width !== w || overlay.height !== h) { overlay.width = w; overlay.height = h; }
   const g = overlay.getContext('2d');
   g.clearRect(0, 0, overlay.width, overlay.height);
+  if (source) g.drawImage(source, 0, 0, overlay.width, overlay.height);
   if (!landmarks || !width) return;
   const k = overlay.width / width, ky = overlay.height / height;
   g.fillStyle = '#4fe08a';
@@ -272,6 +277,7 @@ function drawLandmarks(landmarks, width, height) {
 
 function showImage(url) {
   $('video').hidden = true;
+  $('frame-box').style.aspectRatio = '';
   const img = $('frame');
   img.hidden = false;
   img.src = url;
@@ -386,6 +392,10 @@ async function download() {
 
 // ---------------------------------------------------------------- webcam
 const RECORD_LIMIT = 300;
+/** Webcam frames are sent at most this wide (pixels): the landmark model sees the face at 192 px, so
+ * a 320-px frame of a face that fills a third of it loses little, and it costs a quarter of 640's
+ * capture, JPEG, upload and decoding. */
+const CAPTURE_WIDTH = 320;
 let stream = null;
 
 function stopWebcam() {
@@ -402,9 +412,14 @@ async function startWebcam() {
   stream = await navigator.mediaDevices.getUserMedia({ video: { width: { ideal: 640 }, height: { ideal: 480 } }, audio: false });
   const video = $('video');
   video.srcObject = stream;
-  video.hidden = false;
+  // The camera's video is the source, not the picture: the page shows each frame it sent, under the
+  // landmarks found on it, so the two always agree, and the browser composites nothing at the
+  // camera's own rate.
+  video.hidden = true;
   $('frame').hidden = true;
   await video.play();
+  while (!video.videoWidth) await new Promise((r) => requestAnimationFrame(r));
+  $('frame-box').style.aspectRatio = `${video.videoWidth} / ${video.videoHeight}`;
   const track = await faceTrack(id);
 
   state.clip = null;
@@ -413,28 +428,31 @@ async function startWebcam() {
   $('webcam').textContent = 'Stop the webcam';
   $('replay').disabled = true;
   $('download').disabled = false;
-  const canvas = document.createElement('canvas');
-  // a CPU-backed canvas: the frame is read back for JPEG every time, so keep it off the GPU
-  const g = canvas.getContext('2d', { willReadFrequently: true });
+  // Two CPU-backed canvases, taken in turn: the frame on the server stays drawn while the next is
+  // captured (read back for JPEG every time, so kept off the GPU).
+  const canvases = [document.createElement('canvas'), document.createElement('canvas')];
+  let turn = 0;
   const done = [];
   let previous = state.rest.slice();
   /** The camera's current frame as JPEG, and how long that took. */
   const capture = async () => {
-    while (!video.videoWidth) await new Promise((r) => requestAnimationFrame(r));
-    if (canvas.width !== video.videoWidth || canvas.height !== video.videoHeight) {
-      canvas.width = video.videoWidth; canvas.height = video.videoHeight;
-    }
+    const canvas = canvases[turn];
+    turn = 1 - turn;
+    const g = canvas.getContext('2d', { willReadFrequently: true });
+    const k = Math.min(1, CAPTURE_WIDTH / video.videoWidth);
+    const w = Math.round(video.videoWidth * k), h = Math.round(video.videoHeight * k);
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
     const tc = performance.now();
-    g.drawImage(video, 0, 0);
+    g.drawImage(video, 0, 0, w, h);
     const blob = await new Promise((r) => canvas.toBlob(r, 'image/jpeg', 0.85));
-    return { blob, ms: performance.now() - tc };
+    return { blob, canvas, ms: performance.now() - tc };
   };
   // One frame in flight: the server never holds more than one of ours, so a slow server drops
   // frames instead of queueing them. The next frame is captured and encoded while this one is
   // on the server.
   let next = capture();
   while (state.webcam.on && state.session?.id === id) {
-    const { blob, ms: captureMs } = await next;
+    const { blob, canvas, ms: captureMs } = await next;
     const t0 = performance.now();
     const answer = trackFrame(id, track.id, blob, 'image/jpeg');
     next = capture();
@@ -449,7 +467,7 @@ async function startWebcam() {
     if (!state.webcam.on) break;
     if (state.recording.images.length < RECORD_LIMIT) state.recording.images.push({ blob, type: 'image/jpeg' });
     showFrame(f.positions, f.pose);
-    drawLandmarks(f.landmarks, canvas.width, canvas.height);
+    drawLandmarks(f.landmarks, canvas.width, canvas.height, canvas);
     const applyMs = performance.now() - t1;
     let fromPrevious = 0, fromRest = 0;
     for (let i = 0; i < f.positions.length; i++) {

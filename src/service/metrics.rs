@@ -180,6 +180,13 @@ impl Default for Metrics {
 }
 
 impl Metrics {
+    /// Records one solved frame: its solve time (seconds) and fixed-point
+    /// iterations.
+    pub fn observe_frame(&self, stats: &crate::engine::deform::FrameStats) {
+        self.solve.observe(stats.solve_ms / 1e3);
+        self.iterations.observe(stats.iterations as f64);
+    }
+
     /// Text exposition format.
     pub fn encode(&self) -> String {
         let mut s = String::new();

@@ -78,23 +78,22 @@ pub fn fit_3d_with_expression(
     let ys: Vec<Vector3<f64>> = points.iter().map(|&p| camera_frame(p)).collect();
     let k = basis.components.len();
     let mut rows = Rows::new(3, model.len(), k);
+    // the basis itself is the Jacobian (the identity map of offsets), the
+    // same at every pose
+    for (col, b) in rows.j.iter_mut().zip(basis.components) {
+        for (i, v) in b.iter().enumerate().take(model.len()) {
+            col[3 * i..3 * i + 3].copy_from_slice(v);
+        }
+    }
     alternate(model, basis, |expressed| {
         let fit = fit_3d(expressed, points, prior, settings)?;
         let inv = fit.pose.rotation.inverse();
-        // per point: the residual from the neutral model in the head frame,
-        // and the basis as its Jacobian (the identity map of offsets)
+        // per point: the residual from the neutral model in the head frame
         for (i, x) in model.iter().enumerate() {
             let q = inv * (ys[i] - fit.pose.translation) / fit.pose.scale - Vector3::from(*x);
-            for (r, v) in [q.x, q.y, q.z].into_iter().enumerate() {
-                rows.e[3 * i + r] = v;
-            }
-            for (j, b) in basis.components.iter().enumerate() {
-                for (r, v) in b[i].iter().enumerate() {
-                    rows.j[(3 * i + r, j)] = *v;
-                }
-            }
+            rows.e[3 * i..3 * i + 3].copy_from_slice(&[q.x, q.y, q.z]);
         }
-        let c = coefficients(&rows, &fit.robust, basis, 1.0);
+        let c = coefficients(&mut rows, &fit.robust, basis, 1.0);
         Ok((fit, c))
     })
 }
@@ -122,34 +121,38 @@ pub fn fit_2d_with_expression(
             gain += jx.norm_squared() / 2.0;
             rows.e[2 * i] = image[i][0] - p[0];
             rows.e[2 * i + 1] = image[i][1] - p[1];
-            for (j, b) in basis.components.iter().enumerate() {
+            for (col, b) in rows.j.iter_mut().zip(basis.components) {
                 let v = jx * Vector3::from(b[i]);
-                rows.j[(2 * i, j)] = v.x;
-                rows.j[(2 * i + 1, j)] = v.y;
+                col[2 * i] = v.x;
+                col[2 * i + 1] = v.y;
             }
         }
         // pixels per mesh unit, for the noise
         let units = (gain / model.len().max(1) as f64).sqrt();
-        let c = coefficients(&rows, &fit.robust, basis, units);
+        let c = coefficients(&mut rows, &fit.robust, basis, units);
         Ok((fit, c))
     })
 }
 
 /// The coefficient problem's rows: per point its residual from the neutral
 /// model (`dim` rows of `e`) and, per component, the residual a unit
-/// coefficient explains (the same rows of `j`, one column a component).
+/// coefficient explains (the same rows of `j[component]`; columns are
+/// contiguous, so the Gram matrix is dot products of long vectors).
 struct Rows {
     dim: usize,
-    e: DVector<f64>,
-    j: DMatrix<f64>,
+    e: Vec<f64>,
+    j: Vec<Vec<f64>>,
+    /// Scratch: the per-row weights of [`ridge`].
+    row_weight: Vec<f64>,
 }
 
 impl Rows {
     fn new(dim: usize, n: usize, k: usize) -> Rows {
         Rows {
             dim,
-            e: DVector::zeros(n * dim),
-            j: DMatrix::zeros(n * dim, k),
+            e: vec![0.0; n * dim],
+            j: vec![vec![0.0; n * dim]; k],
+            row_weight: vec![0.0; n * dim],
         }
     }
 }
@@ -207,7 +210,7 @@ const COEFFICIENT_ROUNDS: usize = 2;
 /// hides the very points an expression moves. `units` converts mesh units
 /// into the residuals' units.
 fn coefficients(
-    rows: &Rows,
+    rows: &mut Rows,
     presence: &[f64],
     basis: &ExpressionBasis<'_>,
     units: f64,
@@ -217,7 +220,7 @@ fn coefficients(
         .iter()
         .map(|&p| if p > 0.0 { 1.0 } else { 0.0 })
         .collect();
-    let mut c = vec![0.0; rows.j.ncols()];
+    let mut c = vec![0.0; rows.j.len()];
     for round in 0..COEFFICIENT_ROUNDS {
         c = ridge(rows, &w, basis, noise);
         if round + 1 == COEFFICIENT_ROUNDS {
@@ -248,29 +251,61 @@ fn coefficients(
 
 /// Per point, the length of its residual that `c` leaves.
 fn leftover(rows: &Rows, c: &[f64]) -> Vec<f64> {
-    let r = &rows.e - &rows.j * DVector::from_column_slice(c);
-    r.as_slice()
-        .chunks(rows.dim)
+    let mut r = rows.e.clone();
+    for (col, &cj) in rows.j.iter().zip(c) {
+        r.iter_mut().zip(col).for_each(|(x, v)| *x -= cj * v);
+    }
+    r.chunks(rows.dim)
         .map(|v| v.iter().map(|x| x * x).sum::<f64>().sqrt())
         .collect()
 }
 
-/// The weighted ridge solution for the coefficients.
-fn ridge(rows: &Rows, weights: &[f64], basis: &ExpressionBasis<'_>, noise: f64) -> Vec<f64> {
-    let k = rows.j.ncols();
-    let mut wj = rows.j.clone();
-    for (r, mut row) in wj.row_iter_mut().enumerate() {
-        row *= weights[r / rows.dim].max(0.0);
+/// The weighted ridge solution for the coefficients: the upper triangle of
+/// `JᵀWJ` and `JᵀWe` as dot products of the weighted columns.
+fn ridge(rows: &mut Rows, weights: &[f64], basis: &ExpressionBasis<'_>, noise: f64) -> Vec<f64> {
+    let k = rows.j.len();
+    let dim = rows.dim;
+    for (r, w) in rows.row_weight.iter_mut().enumerate() {
+        *w = weights[r / dim].max(0.0);
     }
-    let mut a = wj.tr_mul(&rows.j);
-    let b = wj.tr_mul(&rows.e);
+    let mut a = DMatrix::<f64>::zeros(k, k);
+    let mut b = DVector::<f64>::zeros(k);
+    let mut wcol = vec![0.0; rows.e.len()];
     for p in 0..k {
+        wcol.iter_mut()
+            .zip(&rows.j[p])
+            .zip(&rows.row_weight)
+            .for_each(|((o, v), w)| *o = v * w);
+        for q in p..k {
+            let v = dot(&wcol, &rows.j[q]);
+            a[(p, q)] = v;
+            a[(q, p)] = v;
+        }
+        b[p] = dot(&wcol, &rows.e);
         a[(p, p)] += (noise / basis.sigma[p].max(f64::MIN_POSITIVE)).powi(2);
     }
     match a.cholesky() {
         Some(ch) => ch.solve(&b).iter().copied().collect(),
         None => vec![0.0; k],
     }
+}
+
+/// `x · y`, four partial sums so the loop vectorises.
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (xc, yc) = (x.chunks_exact(4), y.chunks_exact(4));
+    let tail: f64 = xc
+        .remainder()
+        .iter()
+        .zip(yc.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (a, b) in xc.zip(yc) {
+        for i in 0..4 {
+            acc[i] += a[i] * b[i];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 /// `model + Σⱼ cⱼ·bⱼ` per point.

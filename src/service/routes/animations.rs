@@ -95,10 +95,7 @@ pub async fn post_animation(
             let frames = crate::engine::pipeline::solve_clip(&e.rig, &inputs, threads)
                 .map_err(|(k, err)| ApiError::from(err).in_frame(k))?;
             for f in &frames {
-                st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
-                st.metrics
-                    .iterations
-                    .observe(f.frame.stats.iterations as f64);
+                st.metrics.observe_frame(&f.frame.stats);
             }
             clip_response(&e, frames, output, req.encoding, tol, fps, max_out)
         })

@@ -120,10 +120,7 @@ pub async fn post_frame(
     let resp = state
         .run_job(move || -> Result<Response, ApiError> {
             let f = e.rig.frame_pooled(&input, req.stream.as_deref())?;
-            st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
-            st.metrics
-                .iterations
-                .observe(f.frame.stats.iterations as f64);
+            st.metrics.observe_frame(&f.frame.stats);
             let r = frame_response(&e, &f, output, mode);
             let _ = recharge(&st, &e);
             r
@@ -230,10 +227,7 @@ async fn post_batch(
                 .frames_pooled(&inputs, req.stream.as_deref())
                 .map_err(|(k, err)| ApiError::from(err).in_frame(k))?;
             for f in &frames {
-                st.metrics.solve.observe(f.frame.stats.solve_ms / 1e3);
-                st.metrics
-                    .iterations
-                    .observe(f.frame.stats.iterations as f64);
+                st.metrics.observe_frame(&f.frame.stats);
             }
             let _ = recharge(&st, &e);
             batch_response(&e, &frames, output, mode)

@@ -482,7 +482,10 @@ pub(crate) fn advance(
     let mut failed = None;
     for (k, img) in images.iter().enumerate() {
         match process(e, s, img, k) {
-            Ok(d) => done.push(d),
+            Ok(d) => {
+                st.metrics.observe_frame(&d.frame.frame.stats);
+                done.push(d);
+            }
             Err(err) => {
                 failed = Some(err);
                 break;
