@@ -392,9 +392,9 @@ async function download() {
 
 // ---------------------------------------------------------------- webcam
 const RECORD_LIMIT = 300;
-/** Webcam frames are sent at most this wide (pixels): the landmark model sees the face at 192 px, so
- * a 320-px frame of a face that fills a third of it loses little, and it costs a quarter of 640's
- * capture, JPEG, upload and decoding. */
+/** Webcam frames are sent at most this wide (pixels). It costs a quarter of 640's capture, JPEG,
+ * upload and decoding; the landmark model sees the face at 192 px either way, so a face that fills a
+ * third of a 640-px frame (213 px) is upsampled from 107 px instead: less detail for small faces. */
 const CAPTURE_WIDTH = 320;
 let stream = null;
 
