@@ -898,6 +898,7 @@ components:
         neutral: {type: string, enum: [estimate, reference], description: "How the neutral face is had from the reference frame. estimate: the reference's expression is fitted with the shipped expression model (jointly with its head pose) and taken away, so a clip that starts mid-word still has a neutral; the person's own face shape (what the model does not explain) is kept. reference: the reference frame is the neutral (the paper's). Default: estimate when the reference was detected (the face found on reference_image, or a landmarks track's first frame); reference when the client gives reference_points or landmarks.reference. An explicit estimate is refused with 422 where the reference's head pose cannot be fitted (fewer than 4 points). The summary's neutral reports the estimate."}
         camera: {$ref: '#/components/schemas/Camera'}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
+        pose_smoothing: {$ref: '#/components/schemas/PoseSmoothing'}
         implausible_fraction: {type: number, exclusiveMinimum: 0, maximum: 10, description: "A frame is flagged implausible when a handle moves more than this fraction of the handles' bounding-box diagonal (default 0.25)."}
         options: {$ref: '#/components/schemas/Options'}
         gltf_mesh: {type: integer, minimum: 0, description: "For glTF uploads, use only this mesh index."}
@@ -922,6 +923,17 @@ components:
         center: {type: array, items: {type: number}, minItems: 2, maxItems: 2, description: "Principal point, pixels (default: the reference image's centre; required without a reference image)."}
     Smoothing:
       description: "One-Euro filter settings for point and landmark input (off by default, so that a frame is a pure function of its input); true = the recommended settings, false = off."
+      oneOf:
+        - type: boolean
+        - type: object
+          additionalProperties: false
+          properties:
+            min_cutoff: {type: number, description: "Hz (default 1.0)."}
+            beta: {type: number, description: "Hz per pixel/s (default 0.01)."}
+            d_cutoff: {type: number, description: "Hz (default 1.0)."}
+            rate: {type: number, description: "Frames per second when frames carry no time (default 30)."}
+    PoseSmoothing:
+      description: "A temporal prior on a stream's reported head pose (head_pose remove; off by default): the head pose a frame answers (and a GLB's root node) is One-Euro filtered, so a still head does not shake with its landmarks' noise. The expression is still taken in each frame's own fitted head frame (filtering the pose before that was measured to leave the rigid part of the landmarks' noise in the mesh). The settings are those of Smoothing and mean the same in pixels: the rotation is filtered as the arc it moves the face's points through, the translation as it is, the scale as the face's growth. A fast head turn keeps little lag (beta). true = the recommended settings, false = off (a frame's own false overrides the session's default)."
       oneOf:
         - type: boolean
         - type: object
@@ -1025,7 +1037,8 @@ components:
         exaggeration: {type: [number, 'null'], minimum: -10, maximum: 10, description: "Exaggeration ratio r (default 1, in [-10, 10])."}
         warm_start: {type: boolean, description: "Start from the stream's recent frame (default true)."}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
-        time: {type: number, description: "Capture time, seconds (for smoothing; default one frame period after the last)."}
+        pose_smoothing: {$ref: '#/components/schemas/PoseSmoothing'}
+        time: {type: number, description: "Capture time, seconds (for smoothing and pose_smoothing; default one frame period after the last)."}
         stream: {type: string, maxLength: 128, description: "A client's stream key: frames with the same key share warm starts and smoothing state."}
         output: {type: string, enum: [positions, weights], description: "positions (default): the solved mesh (plus weights in JSON when the mesh has morph targets); weights: only the mesh's own morph-target weights (422 without morph targets). /frames only: a clip's frames use encoding rig (422 here)."}
     AnimationRequest:

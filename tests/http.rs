@@ -87,6 +87,29 @@ async fn session_lifecycle_and_every_output_format() {
         .collect();
     assert_eq!(pos.len(), 3 * n);
     assert!(v["stats"]["converged"].as_bool().unwrap());
+    // the head pose's temporal prior is taken per frame, and leaves the mesh alone
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"points": pts, "pose_smoothing": true, "stream": "prior"}),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let w: Value = r.json().await.unwrap();
+    assert!(
+        w["stats"]["head_pose"]["rotation"].is_array(),
+        "{}",
+        w["stats"]
+    );
+    let apart = w["positions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(&pos)
+        .map(|(a, b)| (a.as_f64().unwrap() - b).abs())
+        .fold(0.0, f64::max);
+    assert!(apart < 1e-3, "{apart}");
     // features moved to their targets (r = 1, the scale from the pose fit;
     // the clip's smile also lifts the eye corners and alae a little, which
     // the head-pose fit partly reads as head motion, hence 1e-2, 2 % of the
@@ -339,6 +362,20 @@ async fn every_error_status_is_problem_json() {
         422,
     )
     .await;
+    let v = problem(
+        s.frame(
+            &id,
+            "application/json",
+            json!({"points": vec![[0.0, 0.0]; 16], "pose_smoothing": {"min_cutoff": -1.0}}),
+        )
+        .await,
+        422,
+    )
+    .await;
+    assert!(
+        v["pointer"] == "/pose_smoothing" || v.to_string().contains("pose_smoothing"),
+        "{v}"
+    );
     let gltf = json!({"asset": {"version": "2.0"}, "buffers": [{"uri": "file:///etc/passwd", "byteLength": 36}]}).to_string();
     let form = reqwest::multipart::Form::new()
         .part(

@@ -323,6 +323,77 @@ fn missing_points_are_reported_and_ignored() {
 }
 
 #[test]
+fn the_pose_prior_steadies_a_still_head_and_is_off_by_default() {
+    let f = face();
+    let r = rig(&f, Cam::Ortho);
+    let rest = r.session.feature_rest();
+    let zero = vec![[0.0; 3]; 16];
+    let base = shoot(
+        &rest,
+        &zero,
+        &Rotation3::identity(),
+        1.0,
+        [0.0; 2],
+        Cam::Ortho,
+    );
+    // per setting: the head pose's frame-to-frame turn (degrees) and the
+    // displacements' frame-to-frame change, summed over frames 11..40
+    let mut turn = [0.0f64; 3];
+    let mut jitter = [0.0f64; 3];
+    let mut answers: Vec<Vec<Vec<[f64; 3]>>> = vec![Vec::new(); 3];
+    let settings = [
+        None,
+        Some(None),
+        Some(Some(visage::engine::smoothing::OneEuro::default())),
+    ];
+    for (k, pose_smoothing) in settings.into_iter().enumerate() {
+        let mut stream = Stream::default();
+        let mut seed = 11u64;
+        let mut prev: Option<(Rotation3<f64>, Vec<[f64; 3]>)> = None;
+        for n in 0..40 {
+            let pts: Vec<Option<[f64; 2]>> = base
+                .iter()
+                .map(|p| {
+                    let p = p.unwrap();
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    let a = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    let b = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
+                    Some([p[0] + 0.6 * a, p[1] + 0.6 * b])
+                })
+                .collect();
+            let mut input = FrameInput::new(Measurement::Points2d(pts));
+            input.pose_smoothing = pose_smoothing;
+            let out = r.frame(&input, &mut stream).unwrap();
+            let q = out.head_pose.unwrap().rotation;
+            let rot = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                q[3], q[0], q[1], q[2],
+            ))
+            .to_rotation_matrix();
+            if n > 10
+                && let Some((pr, pd)) = &prev
+            {
+                turn[k] += rotation_angle(&(pr.inverse() * rot)).to_degrees();
+                jitter[k] += out
+                    .displacements
+                    .iter()
+                    .zip(pd)
+                    .map(|(a, b)| visage::engine::geom::norm(visage::engine::geom::sub(*a, *b)))
+                    .sum::<f64>();
+            }
+            answers[k].push(out.displacements.clone());
+            prev = Some((rot, out.displacements));
+        }
+    }
+    // off by default: the rig's default and an explicit off are the same frames
+    assert_eq!(answers[0], answers[1]);
+    assert!(turn[2] < 0.5 * turn[0], "head turn per frame {turn:?}");
+    // the expression is taken at each frame's own fit: the prior does not move it
+    assert_eq!(answers[0], answers[2]);
+    assert_eq!(jitter[0], jitter[2]);
+}
+
+#[test]
 fn smoothing_reduces_jitter_on_a_still_face() {
     let f = face();
     let r = rig(&f, Cam::Ortho);

@@ -40,6 +40,10 @@ pub struct FrameRequest {
     /// session's default off.
     #[serde(default)]
     pub smoothing: Option<Value>,
+    /// The head pose's temporal prior for this frame: One-Euro settings,
+    /// or `false` to turn the session's default off.
+    #[serde(default)]
+    pub pose_smoothing: Option<Value>,
     /// Capture time, seconds (smoothing).
     #[serde(default)]
     pub time: Option<f64>,
@@ -148,6 +152,10 @@ pub fn to_input(
         None => None,
         Some(v) => Some(parse_smoothing(v, "smoothing")?),
     };
+    let pose_smoothing = match &f.pose_smoothing {
+        None => None,
+        Some(v) => Some(parse_smoothing(v, "pose_smoothing")?),
+    };
     if let Some(t) = f.time
         && !t.is_finite()
     {
@@ -162,6 +170,7 @@ pub fn to_input(
         measurement,
         exaggeration: f.exaggeration.or(exaggeration).unwrap_or(1.0),
         smoothing,
+        pose_smoothing,
         time: f.time,
         warm_start: f.warm_start.unwrap_or(true),
     };

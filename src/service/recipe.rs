@@ -370,6 +370,7 @@ fn rig_config(
         camera: spec.camera,
         image_size,
         smoothing: spec.smoothing.and_then(|s| s.0),
+        pose_smoothing: spec.pose_smoothing.and_then(|s| s.0),
         implausible_fraction,
         projection: options.projection,
         scale: options.scale,

@@ -58,6 +58,9 @@ pub(crate) struct SessionSpec {
     /// Default One-Euro smoothing of point input (off when absent).
     #[serde(default)]
     pub(crate) smoothing: Option<SmoothingSpec>,
+    /// Default temporal prior on a stream's head pose (off when absent).
+    #[serde(default)]
+    pub(crate) pose_smoothing: Option<PoseSmoothingSpec>,
     /// Fraction of the face size past which a frame is flagged implausible.
     #[serde(default)]
     pub(crate) implausible_fraction: Option<f64>,
@@ -173,6 +176,21 @@ impl TryFrom<Value> for SmoothingSpec {
 
     fn try_from(v: Value) -> Result<Self, String> {
         smoothing_from(&v, "smoothing").map(SmoothingSpec)
+    }
+}
+
+/// `pose_smoothing`: the head pose's temporal prior, One-Euro settings in
+/// pixels as for `smoothing` (`true` for the defaults, `false` or `null`
+/// for off).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(try_from = "Value")]
+pub(crate) struct PoseSmoothingSpec(pub(crate) Option<OneEuro>);
+
+impl TryFrom<Value> for PoseSmoothingSpec {
+    type Error = String;
+
+    fn try_from(v: Value) -> Result<Self, String> {
+        smoothing_from(&v, "pose_smoothing").map(PoseSmoothingSpec)
     }
 }
 

@@ -66,6 +66,7 @@ impl Rig {
         let mut d = self.handle_displacements(
             reference,
             &m,
+            input_frame,
             stream,
             &mut present,
             &mut quality,
@@ -116,10 +117,12 @@ impl Rig {
     /// given (3D), by the paper's transfer (2D displacements, or points
     /// without a pose model), or in the head frame after the pose fit.
     /// Marks missing points in `present`.
+    #[allow(clippy::too_many_arguments)]
     fn handle_displacements(
         &self,
         reference: &RigReference,
         m: &Measurement,
+        input_frame: &FrameInput,
         stream: &mut Stream,
         present: &mut [bool],
         quality: &mut Quality,
@@ -163,12 +166,26 @@ impl Rig {
                 d
             }
             (Measurement::Points2d(_) | Measurement::Points3d(_), Some(neutral)) => {
+                let Stream {
+                    last_pose2,
+                    last_pose3,
+                    pose_filter,
+                    ..
+                } = stream;
                 let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
-                    &mut stream.last_pose3
+                    last_pose3
                 } else {
-                    &mut stream.last_pose2
+                    last_pose2
                 };
-                self.posed_displacements(m, neutral, present, quality, head_pose, last)?
+                let mut prior = PosePrior {
+                    settings: match input_frame.pose_smoothing {
+                        Some(s) => s,
+                        None => self.config.pose_smoothing,
+                    },
+                    time: input_frame.time,
+                    state: pose_filter,
+                };
+                self.posed_displacements(m, neutral, present, quality, head_pose, last, &mut prior)?
             }
         })
     }
@@ -285,6 +302,7 @@ impl Rig {
 
     /// Pose fit and head-frame displacements of absolute points: a 3D fit
     /// when both the frame and the reference have depth, else a 2D one.
+    #[allow(clippy::too_many_arguments)]
     fn posed_displacements(
         &self,
         m: &Measurement,
@@ -293,6 +311,7 @@ impl Rig {
         quality: &mut Quality,
         head_pose: &mut Option<HeadPose>,
         last: &mut Option<Pose>,
+        pose_prior: &mut PosePrior<'_>,
     ) -> Result<Vec<[f64; 3]>, RigError> {
         let h = present.len();
         let settings = FitSettings::default();
@@ -331,9 +350,12 @@ impl Rig {
                     last,
                     quality,
                 )?;
+                // the prior steadies the pose the client gets; the expression is
+                // taken at the frame's own fit (see `PosePrior`)
+                let reported = pose_prior.apply(fit.pose, model3, false);
                 *head_pose = Some(self.to_head_pose(pose::relative(
                     pose3,
-                    &fit.pose,
+                    &reported,
                     PoseKind::Similarity3d,
                 )));
                 let q: Vec<[f64; 3]> = (0..h)
@@ -372,9 +394,11 @@ impl Rig {
                     last,
                     quality,
                 )?;
+                let metric = matches!(self.projection, pose::Projection::Perspective { .. });
+                let reported = pose_prior.apply(fit.pose, &neutral.model2, metric);
                 *head_pose = Some(self.to_head_pose(pose::relative(
                     &neutral.pose2,
-                    &fit.pose,
+                    &reported,
                     neutral.kind2,
                 )));
                 // the basis gives the expression's depth; the rest of the image
@@ -502,6 +526,77 @@ fn record_expression(
 
 /// See [`Rig::joint_fit`].
 const OBSERVATIONS_PER_UNKNOWN: usize = 4;
+
+/// A stream's temporal prior on the head pose for one frame: its One-Euro
+/// settings (`None`: off), the frame's capture time, seconds, and the
+/// stream's filter state. It steadies the head pose a frame reports (which
+/// drives the mesh's node); the expression is still taken in the frame's
+/// own fitted head frame. Taking it in the filtered frame instead was
+/// measured worse: on a still head with noisy points the per-frame fit
+/// removes the rigid part of the noise, and the filtered pose leaves it in
+/// the displacements (their frame-to-frame jitter rose by half in
+/// `tests/pipeline.rs`).
+struct PosePrior<'a> {
+    settings: Option<OneEuro>,
+    time: Option<f64>,
+    state: &'a mut OneEuroState,
+}
+
+impl PosePrior<'_> {
+    /// `pose` with the prior applied. The seven channels are filtered in
+    /// image pixels: the rotation vector and the log scale times the face's
+    /// radius in pixels (the arc, and the growth, they give the face's
+    /// points), and the translation as it is (pixels), or times the scale
+    /// when it is in mesh units (`metric`: a perspective fit, whose scale
+    /// is `f / depth`). Off, the pose is returned as fitted.
+    fn apply(&mut self, pose: Pose, model: &[[f64; 3]], metric: bool) -> Pose {
+        let Some(settings) = self.settings else {
+            return pose;
+        };
+        let radius = face_radius(model) * pose.scale;
+        if !(radius.is_finite() && radius > 0.0 && pose.scale > 0.0) {
+            return pose;
+        }
+        let r = pose.rotation.scaled_axis() * radius;
+        let px = if metric { pose.scale } else { 1.0 };
+        let t = pose.translation * px;
+        let mut channels = [r.x, r.y, r.z, t.x, t.y, t.z, pose.scale.ln() * radius].map(Some);
+        self.state.filter(&settings, &mut channels, self.time);
+        let [rx, ry, rz, tx, ty, tz, ls] = channels.map(|c| c.unwrap_or(0.0));
+        let rotation =
+            nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::new(rx, ry, rz) / radius);
+        let scale = (ls / radius).exp();
+        if ![rx, ry, rz, tx, ty, tz, scale]
+            .iter()
+            .all(|x| x.is_finite())
+        {
+            return pose;
+        }
+        Pose {
+            rotation,
+            scale,
+            translation: nalgebra::Vector3::new(tx, ty, tz) / px,
+        }
+    }
+}
+
+/// RMS distance of the model's points from their centroid, model units.
+fn face_radius(model: &[[f64; 3]]) -> f64 {
+    let n = model.len().max(1) as f64;
+    let c = model
+        .iter()
+        .fold([0.0; 3], |a, p| crate::engine::geom::add(a, *p));
+    let c = crate::engine::geom::scale(c, 1.0 / n);
+    (model
+        .iter()
+        .map(|p| {
+            let d = crate::engine::geom::sub(*p, c);
+            crate::engine::geom::dot(d, d)
+        })
+        .sum::<f64>()
+        / n)
+        .sqrt()
+}
 
 fn smooth<const K: usize>(
     state: &mut OneEuroState,

@@ -69,6 +69,10 @@ pub struct FrameInput {
     /// Smoothing for this frame: `None` takes the rig's default,
     /// `Some(None)` turns it off.
     pub smoothing: Option<Option<OneEuro>>,
+    /// The temporal prior on the head pose for this frame: `None` takes
+    /// the rig's default ([`crate::engine::pipeline::RigConfig::pose_smoothing`]),
+    /// `Some(None)` turns it off.
+    pub pose_smoothing: Option<Option<OneEuro>>,
     /// Capture time, seconds (for smoothing; `None`: one frame period
     /// after the last).
     pub time: Option<f64>,
@@ -83,6 +87,7 @@ impl FrameInput {
             measurement,
             exaggeration: 1.0,
             smoothing: None,
+            pose_smoothing: None,
             time: None,
             warm_start: true,
         }
@@ -145,6 +150,9 @@ impl Rig {
             .into());
         }
         self.check_reach(m, &flat)?;
+        if let Some(Some(s)) = frame.pose_smoothing {
+            s.validate().map_err(|e| input("pose_smoothing", e))?;
+        }
         if let Some(Some(s)) = frame.smoothing {
             s.validate().map_err(|e| input("smoothing", e))?;
         }

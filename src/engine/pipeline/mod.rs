@@ -151,6 +151,12 @@ pub struct RigConfig {
     pub image_size: Option<(u32, u32)>,
     /// Default smoothing of point input (`None`: off).
     pub smoothing: Option<OneEuro>,
+    /// Default temporal prior on a stream's reported head pose (`None`:
+    /// off): the fitted pose is One-Euro filtered in pixels (rotation as the
+    /// arc it moves the face's points through, translation, log scale times
+    /// the face's radius), so the settings mean what they mean for points.
+    /// The expression is taken at each frame's own fit.
+    pub pose_smoothing: Option<OneEuro>,
     /// A frame is flagged implausible when a handle moves by more than this
     /// fraction of the handles' bounding-box diagonal (default 0.25).
     pub implausible_fraction: f64,
@@ -174,6 +180,7 @@ impl Default for RigConfig {
             camera: None,
             image_size: None,
             smoothing: None,
+            pose_smoothing: None,
             implausible_fraction: DEFAULT_IMPLAUSIBLE_FRACTION,
             projection: ProjectionFrame::default(),
             scale: None,

@@ -12,6 +12,8 @@ pub struct Stream {
     pub(super) warm: Option<WarmStart>,
     pub(super) ws: Workspace,
     pub(super) filter: OneEuroState,
+    /// The head pose's temporal prior (`pose_smoothing`).
+    pub(super) pose_filter: OneEuroState,
     /// The last trusted poses of 2D and 3D frames.
     pub(super) last_pose2: Option<Pose>,
     pub(super) last_pose3: Option<Pose>,

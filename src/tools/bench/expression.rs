@@ -144,6 +144,8 @@ pub(super) enum Scheme {
     MediaPipe,
     /// 468 vertices spread over the face area, as a custom scheme.
     Spread,
+    /// ICT-FaceKit's own iBUG 68 vertices (the `ibug68` scheme).
+    Ibug68,
     Features16,
 }
 
@@ -185,6 +187,7 @@ pub(super) fn scheme_points(
             let m = [corner(ICT_FEATURES[12]), corner(ICT_FEATURES[13])];
             (a, m)
         }
+        Scheme::Ibug68 => (attachments(ict, "iBUG 68")?.0, [48, 54]),
         Scheme::Features16 => (
             ICT_FEATURES
                 .iter()
@@ -315,11 +318,13 @@ pub(super) fn expression_table(ict: &Ict) -> String {
     );
     use HeadPoseMode::{Ignore, Remove};
     use Prior::{Procrustes as Mp, Rig as Own, RigPlusProcrustes as Both};
-    use Scheme::{Features16, MediaPipe, Spread};
+    use Scheme::{Features16, Ibug68, MediaPipe, Spread};
     const MP3: &str = "MediaPipe 478, 3D";
     const MP2: &str = "MediaPipe 478, X–Y";
     const SPREAD3: &str = "custom 468 spread, 3D";
     const F16: &str = "16 features, X–Y";
+    const IBUG3: &str = "iBUG 68, 3D";
+    const IBUG2: &str = "iBUG 68, X–Y";
     let cases = [
         Case::new(MP3, MediaPipe, true, Remove, false, Own),
         Case::new(MP3, MediaPipe, true, Ignore, false, Own),
@@ -329,9 +334,13 @@ pub(super) fn expression_table(ict: &Ict) -> String {
         Case::new(MP3, MediaPipe, true, Remove, true, Mp),
         Case::new(MP3, MediaPipe, true, Remove, true, Both),
         Case::new(SPREAD3, Spread, true, Remove, false, Own),
+        Case::new(IBUG3, Ibug68, true, Remove, false, Own),
+        Case::new(IBUG3, Ibug68, true, Ignore, false, Own),
+        Case::new(IBUG3, Ibug68, true, Remove, true, Own),
         Case::new(MP2, MediaPipe, false, Remove, false, Own),
         Case::new(MP2, MediaPipe, false, Remove, false, Mp),
         Case::new(MP2, MediaPipe, false, Remove, false, Both),
+        Case::new(IBUG2, Ibug68, false, Remove, false, Own),
         Case::new(F16, Features16, false, Remove, false, Own),
     ];
     let centre = face_centre(ict);
