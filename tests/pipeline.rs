@@ -322,20 +322,37 @@ fn missing_points_are_reported_and_ignored() {
     );
 }
 
-#[test]
-fn the_pose_prior_steadies_a_still_head_and_is_off_by_default() {
-    let f = face();
-    let r = rig(&f, Cam::Ortho);
+/// The rig's handles in the image, head-on and still (no expression).
+fn still_points(r: &Rig) -> Vec<Option<[f64; 2]>> {
     let rest = r.session.feature_rest();
-    let zero = vec![[0.0; 3]; 16];
-    let base = shoot(
+    let zero = vec![[0.0; 3]; rest.len()];
+    shoot(
         &rest,
         &zero,
         &Rotation3::identity(),
         1.0,
         [0.0; 2],
         Cam::Ortho,
-    );
+    )
+}
+
+/// `base` with uniform noise of `amplitude` pixels peak to peak on each
+/// coordinate, from a deterministic generator at `seed`.
+fn noisy(base: &[Option<[f64; 2]>], seed: &mut u64, amplitude: f64) -> Vec<Option<[f64; 2]>> {
+    let mut next = || {
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+        ((*seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+    };
+    base.iter()
+        .map(|p| p.map(|p| [p[0] + amplitude * next(), p[1] + amplitude * next()]))
+        .collect()
+}
+
+#[test]
+fn the_pose_prior_steadies_a_still_head_and_is_off_by_default() {
+    let f = face();
+    let r = rig(&f, Cam::Ortho);
+    let base = still_points(&r);
     // per setting: the head pose's frame-to-frame turn (degrees) and the
     // displacements' frame-to-frame change, summed over frames 11..40
     let mut turn = [0.0f64; 3];
@@ -351,17 +368,7 @@ fn the_pose_prior_steadies_a_still_head_and_is_off_by_default() {
         let mut seed = 11u64;
         let mut prev: Option<(Rotation3<f64>, Vec<[f64; 3]>)> = None;
         for n in 0..40 {
-            let pts: Vec<Option<[f64; 2]>> = base
-                .iter()
-                .map(|p| {
-                    let p = p.unwrap();
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-                    let a = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-                    let b = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
-                    Some([p[0] + 0.6 * a, p[1] + 0.6 * b])
-                })
-                .collect();
+            let pts = noisy(&base, &mut seed, 0.6);
             let mut input = FrameInput::new(Measurement::Points2d(pts));
             input.pose_smoothing = pose_smoothing;
             let out = r.frame(&input, &mut stream).unwrap();
@@ -397,16 +404,7 @@ fn the_pose_prior_steadies_a_still_head_and_is_off_by_default() {
 fn smoothing_reduces_jitter_on_a_still_face() {
     let f = face();
     let r = rig(&f, Cam::Ortho);
-    let rest = r.session.feature_rest();
-    let zero = vec![[0.0; 3]; 16];
-    let base = shoot(
-        &rest,
-        &zero,
-        &Rotation3::identity(),
-        1.0,
-        [0.0; 2],
-        Cam::Ortho,
-    );
+    let base = still_points(&r);
     let mut jitter = [0.0f64; 2];
     for (k, smoothing) in [None, Some(visage::engine::smoothing::OneEuro::default())]
         .into_iter()
@@ -416,17 +414,7 @@ fn smoothing_reduces_jitter_on_a_still_face() {
         let mut seed = 7u64;
         let mut prev: Option<Vec<[f64; 3]>> = None;
         for n in 0..40 {
-            let pts: Vec<Option<[f64; 2]>> = base
-                .iter()
-                .map(|p| {
-                    let p = p.unwrap();
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-                    let a = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-                    let b = ((seed >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
-                    Some([p[0] + a, p[1] + b])
-                })
-                .collect();
+            let pts = noisy(&base, &mut seed, 1.0);
             let mut input = FrameInput::new(Measurement::Points2d(pts));
             input.smoothing = Some(smoothing);
             let out = r.frame(&input, &mut stream).unwrap();
