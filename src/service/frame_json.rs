@@ -148,14 +148,16 @@ pub fn to_input(
     } else {
         landmarks(f.landmarks.as_deref().unwrap_or_default(), n, &here)?
     };
-    let smoothing = match &f.smoothing {
-        None => None,
-        Some(v) => Some(parse_smoothing(v, "smoothing")?),
-    };
-    let pose_smoothing = match &f.pose_smoothing {
-        None => None,
-        Some(v) => Some(parse_smoothing(v, "pose_smoothing")?),
-    };
+    let smoothing = f
+        .smoothing
+        .as_ref()
+        .map(|v| parse_smoothing(v, "smoothing"))
+        .transpose()?;
+    let pose_smoothing = f
+        .pose_smoothing
+        .as_ref()
+        .map(|v| parse_smoothing(v, "pose_smoothing"))
+        .transpose()?;
     if let Some(t) = f.time
         && !t.is_finite()
     {

@@ -99,10 +99,7 @@ impl Rig {
     /// (or the rig's default) asks for it.
     fn smoothed(&self, input_frame: &FrameInput, stream: &mut Stream) -> Measurement {
         let mut m = input_frame.measurement.clone();
-        let smoothing = match input_frame.smoothing {
-            Some(s) => s,
-            None => self.config.smoothing,
-        };
+        let smoothing = input_frame.smoothing.unwrap_or(self.config.smoothing);
         if let Some(s) = smoothing {
             match &mut m {
                 Measurement::Points2d(p) => smooth(&mut stream.filter, &s, p, input_frame.time),
@@ -178,10 +175,9 @@ impl Rig {
                     last_pose2
                 };
                 let mut prior = PosePrior {
-                    settings: match input_frame.pose_smoothing {
-                        Some(s) => s,
-                        None => self.config.pose_smoothing,
-                    },
+                    settings: input_frame
+                        .pose_smoothing
+                        .unwrap_or(self.config.pose_smoothing),
                     time: input_frame.time,
                     state: pose_filter,
                 };
