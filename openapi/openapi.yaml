@@ -972,7 +972,9 @@ components:
         boundary_edges: {type: integer}
         nonmanifold_edges: {type: integer}
         tolerance: {type: number, description: "Absolute tolerance, mesh units."}
-        contraction_rate: {type: number, description: "Contraction rate ρ of the plain iteration, measured at build (12 solves); the stopping test's bound on the distance to the fixed point."}
+        contraction_rate: {type: number, description: "Contraction rate ρ of the iteration map, measured at build (12 solves, 24 with a slow region); the stopping test's bound on the distance to the fixed point."}
+        plain_contraction_rate: {type: number, description: "The plain map's rate, before the slow region's Newton block; equal to contraction_rate without one."}
+        slow_region_vertices: {type: integer, description: "Vertices of the slow region (where the plain map converges slowly, found at build) whose damped Newton block each iteration applies; 0 when the slow modes are not local. Answers are the same fixed point either way: it changes how many solves a frame takes, not the result."}
         sample: {type: [string, 'null'], enum: [face, procedural, null], description: "The built-in sample the session was made from, if any."}
         source_format: {type: string, enum: [mesh, gltf]}
         has_reference_points: {type: boolean}

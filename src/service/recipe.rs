@@ -425,6 +425,8 @@ fn summary_json(p: SummaryParts<'_>) -> Value {
         "nonmanifold_edges": s.nonmanifold_edges,
         "tolerance": s.tolerance,
         "contraction_rate": s.contraction_rate,
+        "plain_contraction_rate": s.plain_contraction_rate,
+        "slow_region_vertices": s.slow_region_vertices,
         "source_format": if p.source.gltf.is_some() { "gltf" } else { "mesh" },
         "has_reference_points": p.has_reference_points,
         "has_reference_image": p.has_reference_image,

@@ -129,6 +129,12 @@ pub struct DeformOptions {
     /// from its session budget, not by clients.
     #[serde(skip)]
     pub max_factor_bytes: Option<usize>,
+    /// Whether the build looks for a slow region and applies its Newton
+    /// block each step (`session/slow.rs`; on by default, not a client
+    /// setting: answers are the same fixed point either way). The bench
+    /// turns it off to compare.
+    #[serde(skip)]
+    pub slow_region: bool,
 }
 
 impl Default for DeformOptions {
@@ -148,6 +154,7 @@ impl Default for DeformOptions {
             ordering: Ordering::Amd,
             factor_precision: FactorPrecision::Single,
             max_factor_bytes: None,
+            slow_region: true,
         }
     }
 }

@@ -38,6 +38,7 @@ pub fn speed_table() -> String {
     let cold = time_frames(&session, &seq, false);
     let warm = time_frames(&session, &seq, true);
     let memory = memory_sweep(&face, &anchors, &seq);
+    let slow = slow_region_sweep(&face, &anchors, &seq);
     let batch = batch_solves(&face, &anchors);
     let exact = exactness(&face, &anchors, &session, &seq[..FRAMES]);
     let http = http_frames(&face);
@@ -51,6 +52,31 @@ pub fn speed_table() -> String {
         cold.0,
         warm.0,
     );
+    let _ = writeln!(
+        out,
+        "| slow region: vertices; plain rate → rate with its Newton block | {}; {:.3} → {:.3} |",
+        session.summary().slow_region_vertices,
+        session.summary().plain_contraction_rate,
+        session.summary().contraction_rate,
+    );
+    match slow {
+        Ok(rows) => {
+            for (on, cold, warm) in rows {
+                let _ = writeln!(
+                    out,
+                    "| slow region {}, interleaved: cold ms median / solves, warm ms median / solves | {:.2} / {:.2}, {:.2} / {:.2} |",
+                    if on { "on" } else { "off" },
+                    cold.0,
+                    cold.2,
+                    warm.0,
+                    warm.2
+                );
+            }
+        }
+        Err(e) => {
+            let _ = writeln!(out, "| slow region | error: {e} |");
+        }
+    }
     match memory {
         Ok(rows) => {
             for (m, (median, _, solves)) in rows {
@@ -179,6 +205,35 @@ fn memory_sweep(
     let refs: Vec<&DeformationSession> = sessions.iter().collect();
     let rows = time_frames_interleaved(&refs, seq, true);
     Ok(MEMORIES.iter().copied().zip(rows).collect())
+}
+
+/// Sessions without and with the slow region's Newton block, their frames
+/// interleaved: (on, cold, warm).
+fn slow_region_sweep(
+    face: &SampleFace,
+    anchors: &[usize],
+    seq: &[Vec<[f64; 3]>],
+) -> Result<Vec<(bool, FrameTimes, FrameTimes)>, String> {
+    let sessions = [false, true]
+        .iter()
+        .map(|&on| {
+            let options = DeformOptions {
+                slow_region: on,
+                ..DeformOptions::default()
+            };
+            DeformationSession::new(&face.mesh, &face.features, anchors, options)
+                .map_err(|e| e.to_string())
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let refs: Vec<&DeformationSession> = sessions.iter().collect();
+    let cold = time_frames_interleaved(&refs, seq, false);
+    let warm = time_frames_interleaved(&refs, seq, true);
+    Ok([false, true]
+        .into_iter()
+        .zip(cold)
+        .zip(warm)
+        .map(|((on, c), w)| (on, c, w))
+        .collect())
 }
 
 /// Bare solves of an f64 factor of the same system: visage's n×3 kernel,

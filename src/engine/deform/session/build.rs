@@ -175,6 +175,8 @@ impl DeformationSession {
             tolerance: options.tolerance * sm.diagonal,
             diagonal: sm.diagonal,
             contraction_rate: 0.0,
+            plain_contraction_rate: 0.0,
+            slow_region_vertices: 0,
             timings: BuildTimings {
                 weld_ms,
                 operators_ms,
@@ -202,11 +204,15 @@ impl DeformationSession {
             const_rhs: asm.const_rhs,
             factor,
             residual,
+            slow: None,
             contraction: 0.0,
             summary,
         };
         let t_rate = Instant::now();
-        session.contraction = session.measure_contraction();
+        let (plain, step) = session.measure_contraction();
+        session.contraction = plain;
+        session.summary.plain_contraction_rate = plain;
+        session.add_slow_region(plain, step);
         session.summary.contraction_rate = session.contraction;
         let rate_ms = ms_since(t_rate);
         session.summary.timings.contraction_ms = rate_ms;
@@ -214,13 +220,35 @@ impl DeformationSession {
         Ok(session)
     }
 
-    /// Measures the contraction rate of the plain iteration map Φ: a probe
+    /// Puts in the slow region found from the plain probe's last `step`
+    /// when it lowers the measured rate below `plain` (twelve more solves).
+    fn add_slow_region(&mut self, plain: f64, step: Option<Vec<f64>>) {
+        if !(plain > 0.0 && self.options.slow_region) {
+            return;
+        }
+        let Some(region) = step.and_then(|s| self.slow_region(&s)) else {
+            return;
+        };
+        let (bytes, vertices) = (region.bytes(), region.vertices);
+        self.slow = Some(region);
+        let (rate, _) = self.measure_contraction();
+        if rate > 0.0 && rate < plain {
+            self.contraction = rate;
+            self.summary.slow_region_vertices = vertices;
+            self.summary.session_bytes += bytes;
+        } else {
+            self.slow = None;
+        }
+    }
+
+    /// Measures the contraction rate of the iteration map: a probe
     /// frame (every handle moved by 2 % of the diagonal, a tilt of the
     /// handle layout plus a deterministic scatter) is iterated without
     /// acceleration, and the rate is the mean residual ratio of the last
-    /// four of twelve steps, when the fast modes have died out. Costs twelve
-    /// solves at build.
-    fn measure_contraction(&self) -> f64 {
+    /// four of twelve steps, when the fast modes have died out; and the last
+    /// step (flattened free unknowns), which the slow modes dominate. Costs
+    /// twelve solves at build.
+    fn measure_contraction(&self) -> (f64, Option<Vec<f64>>) {
         const STEPS: usize = 12;
         let d = 0.02 * self.summary.diagonal;
         let rest: Vec<[f64; 3]> = self.handles.iter().map(|h| h.at(&self.v0)).collect();
@@ -248,13 +276,13 @@ impl DeformationSession {
             .is_err()
             || residuals.len() < STEPS
         {
-            return 0.0;
+            return (0.0, None);
         }
         let (a, b) = (residuals[STEPS - 5], residuals[STEPS - 1]);
         if !(a > 0.0 && b.is_finite()) || b == 0.0 {
-            return 0.0;
+            return (0.0, None);
         }
-        (b / a).powf(0.25).min(0.995)
+        ((b / a).powf(0.25).min(0.995), Some(ws.take_last_step()))
     }
 }
 

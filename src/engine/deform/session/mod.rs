@@ -13,6 +13,7 @@
 mod build;
 mod missing;
 mod rows;
+mod slow;
 mod solve;
 
 pub use solve::Workspace;
@@ -74,6 +75,12 @@ pub struct SessionSummary {
     /// measured): frames stop when both the last step and 2ρ/(1−ρ) times it
     /// are under the tolerance.
     pub contraction_rate: f64,
+    /// The plain map's rate, before the slow region's Newton block (equal
+    /// to `contraction_rate` without one).
+    pub plain_contraction_rate: f64,
+    /// Vertices of the slow region whose Newton block each step applies (0:
+    /// none).
+    pub slow_region_vertices: usize,
     /// Build time breakdown, milliseconds.
     pub timings: BuildTimings,
 }
@@ -172,6 +179,9 @@ pub struct DeformationSession {
     /// When the factor is stored in f32: the pieces of `M` that the f64
     /// residual `b − M x` is computed from, row block by row block.
     residual: Option<ResidualTerms>,
+    /// The Newton block of the region where the plain map is slow
+    /// (residual path only; `None` when the slow modes are not local).
+    slow: Option<slow::SlowRegion>,
     tolerance: f64,
     /// Contraction rate of the plain iteration map, measured at build
     /// (0 when unknown): the stopping test's bound on the distance to the

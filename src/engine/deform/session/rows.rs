@@ -162,6 +162,17 @@ impl PackedRows {
         self.ptr.len() * 4 + self.idx.len() * 4 + self.val.len() * 8
     }
 
+    /// Number of rows.
+    pub(super) fn len(&self) -> usize {
+        self.ptr.len().saturating_sub(1)
+    }
+
+    /// Row `r`: its column indices and coefficients.
+    pub(super) fn row(&self, r: usize) -> (&[u32], &[f64]) {
+        let (lo, hi) = (self.ptr[r] as usize, self.ptr[r + 1] as usize);
+        (&self.idx[lo..hi], &self.val[lo..hi])
+    }
+
     /// `w Gᵀ(t − G v)` added into `out` over free columns: one pass over
     /// the rows, gathering `v` (the full state) and scattering into the free
     /// unknowns (`free_of = None`: all free, identity numbering).

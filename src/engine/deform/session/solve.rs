@@ -28,6 +28,8 @@ pub struct Workspace {
     g: Vec<f64>,
     f: Vec<f64>,
     next: Vec<f64>,
+    /// The slow region's Newton step of the current iteration.
+    slow_step: Vec<f64>,
     anderson: Option<Anderson>,
     motion: Motion,
     /// The low-rank correction for the current frame's missing handles,
@@ -40,6 +42,11 @@ impl Workspace {
     /// correction), for memory accounting.
     pub fn extra_bytes(&self) -> usize {
         self.missing.as_ref().map_or(0, MissingCorrection::bytes)
+    }
+
+    /// The last step `Φ(x) − x` of the latest frame, flattened free unknowns.
+    pub(super) fn take_last_step(&mut self) -> Vec<f64> {
+        std::mem::take(&mut self.f)
     }
 
     /// Whether handle `k` is missing in the current frame.
@@ -149,6 +156,7 @@ impl DeformationSession {
             g,
             b,
             missing,
+            slow_step,
             ..
         } = ws;
         let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
@@ -176,12 +184,19 @@ impl DeformationSession {
                     full,
                     b,
                 );
+                // Ψ(x) = x + U s + M̃⁻¹(r − A_S s) (`slow.rs`)
+                if let Some(slow) = &self.slow {
+                    slow.correct(b, slow_step);
+                }
                 self.factor.solve3(b, scratch);
                 if let Some(m) = missing {
                     m.apply(b);
                 }
                 g.clear();
                 g.extend(b.iter().flatten().zip(x).map(|(d, x)| x + d));
+                if let Some(slow) = &self.slow {
+                    slow.shift(slow_step, g);
+                }
             }
             None => {
                 b.extend_from_slice(frame_rhs);
@@ -257,6 +272,31 @@ impl DeformationSession {
         for &a in anchors {
             pull(a.get(), anchor_w2, self.v0[a.get()]);
         }
+    }
+
+    /// `F(x) = b(x) − M x` at the free unknowns `x` (flattened), the
+    /// residual path's pre-solve vector (for the slow region's tests).
+    #[cfg(test)]
+    pub(super) fn residual_at(&self, x: &[f64], displacements: &[[f64; 3]]) -> Vec<f64> {
+        let mut ws = Workspace::default();
+        let ht = self.handle_targets(displacements, &ws);
+        let mut full = Vec::new();
+        self.scatter(x, &ht, &mut full);
+        let Some(terms) = &self.residual else {
+            return Vec::new();
+        };
+        ws.targets.resize(self.shape.rest().len(), [0.0; 3]);
+        self.shape_targets(&full, &mut ws.centroids, &mut ws.targets);
+        let free_of = (self.n_free != self.v0.len()).then_some(&self.free_of[..]);
+        let mut b = vec![[0.0; 3]; self.n_free];
+        terms
+            .shape
+            .add_gt_residual(&ws.targets, 1.0, &full, free_of, &mut b);
+        if let Some((l, eps, lv0)) = &terms.regularizer {
+            l.add_gt_residual(lv0, *eps, &full, free_of, &mut b);
+        }
+        self.add_pulls(&ht, None, &terms.anchors, terms.anchor_w2, &full, &mut b);
+        b.into_iter().flatten().collect()
     }
 
     /// Writes free unknowns `x` (and handle targets in hard mode) into `full`.
