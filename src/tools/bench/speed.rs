@@ -184,6 +184,21 @@ type FrameTimes = (f64, f64, f64);
 /// Anderson memories to compare in the speed table.
 const MEMORIES: [usize; 4] = [5, 10, 15, 20];
 
+/// One session of the face per set of options.
+fn sessions_with(
+    face: &SampleFace,
+    anchors: &[usize],
+    options: impl IntoIterator<Item = DeformOptions>,
+) -> Result<Vec<DeformationSession>, String> {
+    options
+        .into_iter()
+        .map(|o| {
+            DeformationSession::new(&face.mesh, &face.features, anchors, o)
+                .map_err(|e| e.to_string())
+        })
+        .collect()
+}
+
 /// Warm frames of the clip for each Anderson memory in [`MEMORIES`], the
 /// sessions' frames interleaved so all see the same machine load.
 fn memory_sweep(
@@ -191,17 +206,14 @@ fn memory_sweep(
     anchors: &[usize],
     seq: &[Vec<[f64; 3]>],
 ) -> Result<Vec<(usize, FrameTimes)>, String> {
-    let sessions = MEMORIES
-        .iter()
-        .map(|&m| {
-            let options = DeformOptions {
-                anderson_memory: m,
-                ..DeformOptions::default()
-            };
-            DeformationSession::new(&face.mesh, &face.features, anchors, options)
-                .map_err(|e| e.to_string())
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let sessions = sessions_with(
+        face,
+        anchors,
+        MEMORIES.iter().map(|&m| DeformOptions {
+            anderson_memory: m,
+            ..DeformOptions::default()
+        }),
+    )?;
     let refs: Vec<&DeformationSession> = sessions.iter().collect();
     let rows = time_frames_interleaved(&refs, seq, true);
     Ok(MEMORIES.iter().copied().zip(rows).collect())
@@ -214,17 +226,14 @@ fn slow_region_sweep(
     anchors: &[usize],
     seq: &[Vec<[f64; 3]>],
 ) -> Result<Vec<(bool, FrameTimes, FrameTimes)>, String> {
-    let sessions = [false, true]
-        .iter()
-        .map(|&on| {
-            let options = DeformOptions {
-                slow_region: on,
-                ..DeformOptions::default()
-            };
-            DeformationSession::new(&face.mesh, &face.features, anchors, options)
-                .map_err(|e| e.to_string())
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let sessions = sessions_with(
+        face,
+        anchors,
+        [false, true].map(|on| DeformOptions {
+            slow_region: on,
+            ..DeformOptions::default()
+        }),
+    )?;
     let refs: Vec<&DeformationSession> = sessions.iter().collect();
     let cold = time_frames_interleaved(&refs, seq, false);
     let warm = time_frames_interleaved(&refs, seq, true);
