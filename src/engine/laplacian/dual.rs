@@ -198,11 +198,7 @@ impl DualLaplacian {
     ) {
         // Face sums stand in for centroids: the plane normal's direction is
         // scale invariant.
-        centroids.clear();
-        centroids.extend(triangles.iter().map(|t| {
-            let (a, b, c) = (v[t[0] as usize], v[t[1] as usize], v[t[2] as usize]);
-            [a[0] + b[0] + c[0], a[1] + b[1] + c[1], a[2] + b[2] + c[2]]
-        }));
+        face_sums(v, triangles, centroids);
         for (r, (&f, hf)) in self.row_face.iter().zip(&self.h).enumerate() {
             out[r] = match hf {
                 Some(hf) => {
@@ -223,6 +219,17 @@ impl DualLaplacian {
             };
         }
     }
+}
+
+/// Each face's vertex sum (three times its centroid) into `out`: what the
+/// rotating rows' plane normals are taken over (their direction is scale
+/// invariant).
+pub fn face_sums(v: &[[f64; 3]], triangles: &[[u32; 3]], out: &mut Vec<[f64; 3]>) {
+    out.clear();
+    out.extend(triangles.iter().map(|t| {
+        let (a, b, c) = (v[t[0] as usize], v[t[1] as usize], v[t[2] as usize]);
+        [a[0] + b[0] + c[0], a[1] + b[1] + c[1], a[2] + b[2] + c[2]]
+    }));
 }
 
 /// Is the mesh vertex-3-colourable with every triangle using three colours?

@@ -26,7 +26,7 @@ use super::rows::{PackedRows, ResidualTerms};
 use super::{DeformationSession, Shape};
 use crate::engine::deform::ConstraintKind;
 use crate::engine::geom::{cross, dot, norm, scale, sub};
-use crate::engine::laplacian::dual::DualLaplacian;
+use crate::engine::laplacian::dual::{DualLaplacian, face_sums};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::Lu;
 use faer::sparse::{SparseColMat, Triplet};
@@ -85,12 +85,9 @@ impl SlowRegion {
     /// The Newton step on the region: `s = A_SS⁻¹ r_S` into `s`, and
     /// `r −= A_S s` (the residual the full solve then sees).
     pub(super) fn correct(&self, r: &mut [[f64; 3]], s: &mut Vec<f64>) {
+        let r = r.as_flattened_mut();
         s.clear();
-        s.extend(
-            self.unknowns
-                .iter()
-                .map(|&u| r[u as usize / 3][u as usize % 3]),
-        );
+        s.extend(self.unknowns.iter().map(|&u| r[u as usize]));
         let k = s.len();
         self.lu
             .solve_in_place(faer::MatMut::from_column_major_slice_mut(s, k, 1));
@@ -98,7 +95,7 @@ impl SlowRegion {
         for (j, &sj) in s.iter().enumerate() {
             let (lo, hi) = (self.col_ptr[j] as usize, self.col_ptr[j + 1] as usize);
             for (&i, &a) in self.rows[lo..hi].iter().zip(&self.vals[lo..hi]) {
-                r[i as usize / 3][i as usize % 3] -= a * sj;
+                r[i as usize] -= a * sj;
             }
         }
     }
@@ -136,12 +133,10 @@ impl DeformationSession {
         let mut col_ptr = vec![0u32];
         let (mut rows, mut vals) = (Vec::new(), Vec::new());
         let mut acc = Accumulator::new(3 * self.n_free);
-        let mut order: Vec<usize> = (0..free.len()).collect();
-        order.sort_by_key(|&k| free[k]);
-        for &k in &order {
+        for (k, &f) in free.iter().enumerate() {
             for axis in 0..3 {
                 columns.column(k, axis, &mut acc);
-                unknowns.push((3 * free[k] + axis) as u32);
+                unknowns.push((3 * f + axis) as u32);
                 acc.drain(&mut rows, &mut vals);
                 col_ptr.push(rows.len() as u32);
             }
@@ -160,8 +155,8 @@ impl DeformationSession {
     }
 }
 
-/// The free vertices holding [`ENERGY`] of `step`'s squared length, or
-/// `None` for a zero step.
+/// The free vertices holding [`ENERGY`] of `step`'s squared length, in
+/// increasing order, or `None` for a zero step.
 fn region_of(step: &[f64]) -> Option<Vec<usize>> {
     let energy: Vec<f64> = step
         .chunks_exact(3)
@@ -182,6 +177,7 @@ fn region_of(step: &[f64]) -> Option<Vec<usize>> {
         held += energy[i];
         out.push(i);
     }
+    out.sort_unstable();
     Some(out)
 }
 
@@ -406,15 +402,9 @@ fn turning_rows(
     at: &[u32],
     k: usize,
 ) -> Vec<Vec<(u32, [[f64; 3]; 3])>> {
-    let v = &session.v0;
     let tris = &session.triangles;
-    let sums: Vec<[f64; 3]> = tris
-        .iter()
-        .map(|t| {
-            let (a, b, c) = (v[t[0] as usize], v[t[1] as usize], v[t[2] as usize]);
-            [a[0] + b[0] + c[0], a[1] + b[1] + c[1], a[2] + b[2] + c[2]]
-        })
-        .collect();
+    let mut sums = Vec::new();
+    face_sums(&session.v0, tris, &mut sums);
     let mut out: Vec<Vec<(u32, [[f64; 3]; 3])>> = vec![Vec::new(); k];
     for (r, (&f, hf)) in dual.row_face.iter().zip(&dual.h).enumerate() {
         let Some(h) = *hf else { continue };

@@ -4,7 +4,7 @@
 //! point.
 
 use super::missing::MissingCorrection;
-use super::rows::add_gt_b;
+use super::rows::{ResidualTerms, add_gt_b};
 use super::{DeformationSession, Shape};
 use crate::engine::deform::anderson::{Anderson, Estimate};
 use crate::engine::deform::factor::Solve3Scratch;
@@ -162,28 +162,10 @@ impl DeformationSession {
         let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
         targets.resize(self.shape.rest().len(), [0.0; 3]);
         self.shape_targets(full, centroids, targets);
-        let free_of = if self.n_free == self.v0.len() {
-            None
-        } else {
-            Some(&self.free_of[..])
-        };
-        b.clear();
         match &self.residual {
             Some(terms) => {
                 // b − M x, then x + M̃⁻¹(b − M x).
-                b.resize(self.n_free, [0.0; 3]);
-                terms.shape.add_gt_residual(targets, 1.0, full, free_of, b);
-                if let Some((l, eps, lv0)) = &terms.regularizer {
-                    l.add_gt_residual(lv0, *eps, full, free_of, b);
-                }
-                self.add_pulls(
-                    handle_targets,
-                    missing,
-                    &terms.anchors,
-                    terms.anchor_w2,
-                    full,
-                    b,
-                );
+                self.residual_into(terms, targets, handle_targets, missing, full, b);
                 // Ψ(x) = x + U s + M̃⁻¹(r − A_S s) (`slow.rs`)
                 if let Some(slow) = &self.slow {
                     slow.correct(b, slow_step);
@@ -199,8 +181,9 @@ impl DeformationSession {
                 }
             }
             None => {
+                b.clear();
                 b.extend_from_slice(frame_rhs);
-                add_gt_b(self.shape.rows(), targets, 1.0, free_of, b);
+                add_gt_b(self.shape.rows(), targets, 1.0, self.free_map(), b);
                 self.factor.solve3(b, scratch);
                 if let Some(m) = missing {
                     m.apply(b);
@@ -274,6 +257,40 @@ impl DeformationSession {
         }
     }
 
+    /// The free unknown of each solve vertex, or `None` when every vertex is
+    /// free (the unknowns are then the solve vertices in order).
+    fn free_map(&self) -> Option<&[Option<FreeUnknown>]> {
+        (self.n_free != self.v0.len()).then_some(&self.free_of[..])
+    }
+
+    /// `b − M x` at the state `full` into `b` (the f64 residual path's
+    /// pre-solve vector), with `targets` the shape rows' targets at `full`.
+    fn residual_into(
+        &self,
+        terms: &ResidualTerms,
+        targets: &[[f64; 3]],
+        handle_targets: &[[f64; 3]],
+        missing: Option<&MissingCorrection>,
+        full: &[[f64; 3]],
+        b: &mut Vec<[f64; 3]>,
+    ) {
+        let free_of = self.free_map();
+        b.clear();
+        b.resize(self.n_free, [0.0; 3]);
+        terms.shape.add_gt_residual(targets, 1.0, full, free_of, b);
+        if let Some((l, eps, lv0)) = &terms.regularizer {
+            l.add_gt_residual(lv0, *eps, full, free_of, b);
+        }
+        self.add_pulls(
+            handle_targets,
+            missing,
+            &terms.anchors,
+            terms.anchor_w2,
+            full,
+            b,
+        );
+    }
+
     /// `F(x) = b(x) − M x` at the free unknowns `x` (flattened), the
     /// residual path's pre-solve vector (for the slow region's tests).
     #[cfg(test)]
@@ -287,15 +304,8 @@ impl DeformationSession {
         };
         ws.targets.resize(self.shape.rest().len(), [0.0; 3]);
         self.shape_targets(&full, &mut ws.centroids, &mut ws.targets);
-        let free_of = (self.n_free != self.v0.len()).then_some(&self.free_of[..]);
-        let mut b = vec![[0.0; 3]; self.n_free];
-        terms
-            .shape
-            .add_gt_residual(&ws.targets, 1.0, &full, free_of, &mut b);
-        if let Some((l, eps, lv0)) = &terms.regularizer {
-            l.add_gt_residual(lv0, *eps, &full, free_of, &mut b);
-        }
-        self.add_pulls(&ht, None, &terms.anchors, terms.anchor_w2, &full, &mut b);
+        let mut b = Vec::new();
+        self.residual_into(terms, &ws.targets, &ht, None, &full, &mut b);
         b.into_iter().flatten().collect()
     }
 
