@@ -379,18 +379,27 @@ async fn tracks_and_their_pyramids_count_against_the_budget() {
     assert_eq!(codes, [201, 201, 413]);
 }
 
+/// The timed-out clip's face: 2,000 vertices take tens of seconds for its
+/// 4000 frames in a debug build, but under a second in a release build.
+const CLIP_FACE_VERTICES: usize = if cfg!(debug_assertions) { 2000 } else { 8000 };
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_timed_out_clip_stops_and_frees_its_cpu_slot() {
     let s = start(Config {
         request_timeout_secs: 1,
         max_concurrent_solves: 1,
         max_animation_frames: 5000,
+        // a face big enough that the clip outlasts the deadline in a
+        // release build too, small enough that a debug build makes the
+        // session within it
+        sample_vertices: CLIP_FACE_VERTICES,
+        max_output_bytes: 1 << 30,
         ..small()
     })
     .await;
     let id = s.sample().await;
-    let face = visage::samples::SampleFace::procedural(2000);
-    // 4000 different frames: tens of seconds of solving in this build
+    let face = visage::samples::SampleFace::procedural(CLIP_FACE_VERTICES);
+    // 4000 different frames: seconds of solving in either build
     let frames: Vec<serde_json::Value> = (0..4000)
         .map(|k| json!({"points": face.clip_points(k as f64 * 0.013 % 4.0)}))
         .collect();

@@ -21,6 +21,11 @@ pub struct Estimate {
     pub explained: f64,
     /// `max_i ‖(f − ΔF γ)_i‖`, mesh units.
     pub unexplained: f64,
+    /// The largest gain `‖Δg‖₂ / ‖Δx‖₂` of the stored secant pairs
+    /// (`Δx = Δg − Δf`): the map's local rate in the directions the
+    /// iteration has moved in, a lower bound on its local Lipschitz
+    /// constant (dimensionless).
+    pub secant_rate: f64,
 }
 
 /// History and scratch of one accelerated iteration.
@@ -39,6 +44,8 @@ pub struct Anderson {
     /// `df_i · f` for the `f` of the last pushed pair, computed with its
     /// Gram row.
     b: Vec<f64>,
+    /// `‖dg_i‖ / ‖dg_i − df_i‖` per stored pair.
+    gains: VecDeque<f64>,
 }
 
 impl Anderson {
@@ -67,6 +74,7 @@ impl Anderson {
         self.df.clear();
         self.dg.clear();
         self.gram.clear();
+        self.gains.clear();
         self.have_last = false;
     }
 
@@ -86,6 +94,7 @@ impl Anderson {
             self.df.clear();
             self.dg.clear();
             self.gram.clear();
+            self.gains.clear();
         } else if self.have_last {
             self.push_pair(f, g);
         }
@@ -108,6 +117,7 @@ impl Anderson {
             dfv = self.df.pop_front().unwrap_or_default();
             dgv = self.dg.pop_front().unwrap_or_default();
             self.gram.pop_front();
+            self.gains.pop_front();
             for row in &mut self.gram {
                 row.pop_front();
             }
@@ -130,6 +140,11 @@ impl Anderson {
         row.push_back(a);
         self.b.push(b);
         self.gram.push_back(row);
+        // ‖dx‖² = ‖dg‖² − 2 dg·df + ‖df‖²
+        let (gg, gf) = dot2(&dgv, &dgv, &dfv);
+        let dx2 = gg - 2.0 * gf + a;
+        self.gains
+            .push_back(if dx2 > 0.0 { (gg / dx2).sqrt() } else { 0.0 });
         self.df.push_back(dfv);
         self.dg.push_back(dgv);
     }
@@ -193,6 +208,7 @@ impl Anderson {
         Estimate {
             explained: explained.sqrt(),
             unexplained: unexplained.sqrt(),
+            secant_rate: self.gains.iter().copied().fold(0.0, f64::max),
         }
     }
 }

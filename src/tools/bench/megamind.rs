@@ -28,6 +28,8 @@ enum Case {
         depth: bool,
         smoothing: bool,
         mode: HeadPoseMode,
+        /// Also measure how far the answers are from the fixed point.
+        exactness: bool,
     },
     /// The clip's frame images through an image track of the 16 features
     /// (or every landmark: `dense`), with one drift correction.
@@ -47,9 +49,20 @@ fn cases() -> Vec<Case> {
         depth,
         smoothing,
         mode,
+        exactness: false,
+    };
+    let exact = |case: Case| match case {
+        Case::Landmarks { .. } => {
+            let mut c = case;
+            if let Case::Landmarks { exactness, .. } = &mut c {
+                *exactness = true;
+            }
+            c
+        }
+        other => other,
     };
     let mut out = vec![
-        lm("478 landmarks, 3D", true, true, false, Remove),
+        exact(lm("478 landmarks, 3D", true, true, false, Remove)),
         lm(
             "478 landmarks, 3D, One-Euro (recommended settings)",
             true,
@@ -58,7 +71,7 @@ fn cases() -> Vec<Case> {
             Remove,
         ),
         lm("478 landmarks, X–Y", true, false, false, Remove),
-        lm("16 features, X–Y", false, false, false, Remove),
+        exact(lm("16 features, X–Y", false, false, false, Remove)),
         lm("16 features, X–Y", false, false, false, Ignore),
         lm("478 landmarks, X–Y", true, false, false, Ignore),
     ];
@@ -160,6 +173,8 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     let _ = writeln!(s, "|---|---|---|---|---|---|---:|---:|---:|---:|");
     let have_images = clip.images.iter().all(|p| p.exists());
     let mut notes = String::new();
+    // VISAGE_BENCH_QUICK: the landmark rows only (no image or detection tracks)
+    let quick = std::env::var("VISAGE_BENCH_QUICK").is_ok();
     for case in cases() {
         match case {
             Case::Landmarks {
@@ -168,14 +183,18 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
                 depth,
                 smoothing,
                 mode,
-            } => s.push_str(&landmark_case(
-                ict, &clip, label, dense, depth, smoothing, mode,
-            )?),
+                exactness,
+            } => {
+                let (row, note) =
+                    landmark_case(ict, &clip, label, dense, depth, smoothing, mode, exactness)?;
+                s.push_str(&row);
+                notes.push_str(&note);
+            }
             Case::Track {
                 dense,
                 mode,
                 correction,
-            } if have_images => {
+            } if have_images && !quick => {
                 let (row, note) = track_case(ict, &clip, dense, mode, correction.as_ref())?;
                 s.push_str(&row);
                 notes.push_str(&note);
@@ -183,7 +202,7 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
             Case::Track { .. } => {}
         }
     }
-    if have_images {
+    if have_images && !quick {
         for dense in [false, true] {
             s.push_str(&detection_case(ict, &clip, dense)?);
         }
@@ -199,6 +218,7 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
 }
 
 /// A landmark case's row: every frame of the clip through one stream.
+#[allow(clippy::too_many_arguments)]
 fn landmark_case(
     ict: &Ict,
     clip: &Clip,
@@ -207,7 +227,8 @@ fn landmark_case(
     depth: bool,
     smoothing: bool,
     mode: HeadPoseMode,
-) -> Result<String, String> {
+    exactness: bool,
+) -> Result<(String, String), String> {
     let ids = point_ids(dense);
     let pick = |lm: &[[f64; 3]]| -> Vec<Option<Vec<f64>>> {
         ids.iter()
@@ -217,17 +238,26 @@ fn landmark_case(
             })
             .collect()
     };
-    let rig = megamind_rig(
-        ict,
-        "landmarks",
-        clip.attachments(dense),
-        pick(&clip.reference),
-        dense,
-        mode,
-    )?;
+    let build = |options| {
+        megamind_rig(
+            ict,
+            "landmarks",
+            clip.attachments(dense),
+            pick(&clip.reference),
+            dense,
+            mode,
+            options,
+        )
+    };
+    let rig = build(DeformOptions::default())?;
+    let mut exact = if exactness {
+        Some(Exactness::new(build(Exactness::options())?))
+    } else {
+        None
+    };
     let mut stream = Stream::default();
     let mut stats = ClipStats::default();
-    for lm in clip.lms.iter().flatten() {
+    for (k, lm) in clip.lms.iter().flatten().enumerate() {
         let pts = pick(lm);
         let m = if depth {
             Measurement::Points3d(
@@ -250,9 +280,111 @@ fn landmark_case(
         }
         if let Ok(out) = rig.frame(&input, &mut stream) {
             stats.add(&out, ms(t));
+            if let Some(e) = exact.as_mut()
+                && k % Exactness::EVERY == 0
+            {
+                e.add(&out, rig.session.tolerance());
+            }
         }
     }
-    Ok(stats.row(label, mode))
+    let note = exact.map_or(String::new(), |e| e.note(label, mode, &rig));
+    Ok((stats.row(label, mode), note))
+}
+
+/// How far a clip's answers are from the fixed point: every
+/// [`Exactness::EVERY`]-th frame the stream answered as converged, against
+/// a 1e-9 solve of the same displacements and missing points, once from
+/// rest and once from the answer itself (the fixed point the answer is
+/// near). Distances are largest vertex distances in tolerances.
+struct Exactness {
+    tight: Rig,
+    ws: visage::engine::deform::Workspace,
+    frames: usize,
+    from_rest: f64,
+    from_answer: f64,
+    /// Answers more than one tolerance from the fixed point they are near.
+    over: usize,
+    /// Answers within the tolerance of a fixed point other than the one a
+    /// cold start reaches.
+    elsewhere: usize,
+    /// Frames whose 1e-9 solve did not settle (not counted).
+    unsettled: usize,
+}
+
+impl Exactness {
+    const EVERY: usize = 5;
+
+    fn options() -> DeformOptions {
+        DeformOptions {
+            tolerance: 1e-9,
+            max_iterations: 1000,
+            ..DeformOptions::default()
+        }
+    }
+
+    fn new(tight: Rig) -> Exactness {
+        Exactness {
+            tight,
+            ws: visage::engine::deform::Workspace::default(),
+            frames: 0,
+            from_rest: 0.0,
+            from_answer: 0.0,
+            over: 0,
+            elsewhere: 0,
+            unsettled: 0,
+        }
+    }
+
+    fn add(&mut self, out: &visage::engine::pipeline::RigFrame, tolerance: f64) {
+        if !out.frame.stats.converged {
+            return;
+        }
+        let session = &self.tight.session;
+        let mut distance = |warm| {
+            session
+                .solve_masked(&out.displacements, Some(&out.measured), warm, &mut self.ws)
+                .ok()
+                .filter(|f| f.stats.converged)
+                .map(|f| max_distance(&out.frame.positions, &f.positions) / tolerance)
+        };
+        let (Some(rest), Some(answer)) = (distance(None), distance(Some(&out.frame.warm))) else {
+            self.unsettled += 1;
+            return;
+        };
+        self.frames += 1;
+        self.from_rest = self.from_rest.max(rest);
+        self.from_answer = self.from_answer.max(answer);
+        if answer > 1.0 {
+            self.over += 1;
+        } else if rest > 1.0 {
+            self.elsewhere += 1;
+        }
+    }
+
+    fn note(&self, label: &str, mode: HeadPoseMode, rig: &Rig) -> String {
+        let s = rig.session.summary();
+        format!(
+            "\n{label}, {mode:?}: the session's measured rate {:.3} (plain map {:.3}, slow region {} vertices). Against a 1e-9 solve, every {}th converged frame ({} frames; {} whose 1e-9 solve did not settle in 1000 solves are left out): largest distance from the fixed point the answer is near {:.2} tolerances, {} frames over one tolerance; from the cold start's fixed point {:.2} tolerances, {} frames within the tolerance of a different fixed point than the cold start's.\n",
+            s.contraction_rate,
+            s.plain_contraction_rate,
+            s.slow_region_vertices,
+            Self::EVERY,
+            self.frames,
+            self.unsettled,
+            self.from_answer,
+            self.over,
+            self.from_rest,
+            self.elsewhere,
+        )
+    }
+}
+
+/// `max_i ‖a_i − b_i‖`.
+fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| norm(sub(*p, *q)))
+        .fold(0.0, f64::max)
 }
 
 /// What an image track did over the clip.
@@ -297,6 +429,7 @@ fn track_case(
         reference_px,
         dense,
         mode,
+        DeformOptions::default(),
     )?;
     let run = run_track(&rig, clip, dense, correction)?;
     let label = format!(
@@ -512,9 +645,14 @@ fn megamind_rig(
     reference: Vec<Option<Vec<f64>>>,
     dense: bool,
     mode: visage::engine::pipeline::HeadPoseMode,
+    options: DeformOptions,
 ) -> Result<Rig, String> {
     let mouth = if dense { [61, 291] } else { [12, 13] };
-    ict_rig(ict, field, attachments, reference, mouth, mode)
+    let config = RigConfig {
+        head_pose: mode,
+        ..Default::default()
+    };
+    ict_rig_options(ict, field, attachments, reference, mouth, options, config)
 }
 
 /// A client's default rig on the ICT face (auto anchors, default options)
@@ -543,6 +681,27 @@ pub(super) fn ict_rig_with(
     mouth_corners: [usize; 2],
     config: RigConfig,
 ) -> Result<Rig, String> {
+    ict_rig_options(
+        ict,
+        field,
+        attachments,
+        reference,
+        mouth_corners,
+        DeformOptions::default(),
+        config,
+    )
+}
+
+/// [`ict_rig_with`] with these deformation options.
+fn ict_rig_options(
+    ict: &Ict,
+    field: &'static str,
+    attachments: Vec<Option<Attachment>>,
+    reference: Vec<Option<Vec<f64>>>,
+    mouth_corners: [usize; 2],
+    options: DeformOptions,
+    config: RigConfig,
+) -> Result<Rig, String> {
     Rig::new(
         &ict.neutral,
         &HandleSpec {
@@ -552,7 +711,7 @@ pub(super) fn ict_rig_with(
             mouth_corners,
         },
         &Anchors::Auto,
-        DeformOptions::default(),
+        options,
         config,
     )
     .map_err(|e| e.to_string())

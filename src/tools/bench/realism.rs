@@ -235,7 +235,9 @@ fn ict_table(ict: &Ict) -> String {
 /// Runs every realism table that its data allows.
 ///
 /// `VISAGE_BENCH_ONLY` (a comma list of `ict`, `expr`, `neutral`, `pose`, `cost`, `rig`,
-/// `megamind`, `face`, `smoothing`, `drift`) runs only those tables.
+/// `megamind`, `face`, `smoothing`, `drift`) runs only those tables;
+/// `VISAGE_BENCH_QUICK` leaves out the slow cases (the expression table's
+/// moving heads, the Megamind table's image and detection tracks).
 pub fn run(data: &Path) -> String {
     let only = std::env::var("VISAGE_BENCH_ONLY").ok();
     let want = |t: &str| {

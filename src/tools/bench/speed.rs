@@ -40,11 +40,13 @@ pub fn speed_table() -> String {
     let memory = memory_sweep(&face, &anchors, &seq);
     let slow = slow_region_sweep(&face, &anchors, &seq);
     let batch = batch_solves(&face, &anchors);
+    let lagged = lagged_starts(&session, &seq);
+    let spread = warm_spread(&session, &seq);
     let exact = exactness(&face, &anchors, &session, &seq[..FRAMES]);
     let http = http_frames(&face);
     let _ = writeln!(
         out,
-        "\nSpeed: the built-in ICT face ({} vertices) as a session makes it (auto anchors, f32 factor), the sample clip at 25 frames/s\n\n| measure | value |\n|---|---:|\n| build ms | {build_ms:.0} |\n| contraction rate ρ (plain map) | {:.3} |\n| solves per frame, cold (100 frames, each from rest) | {:.2} |\n| solves per frame, warm (100 frames, one stream) | {:.2} |\n| engine ms per frame, cold median | {:.2} |\n| engine ms per frame, warm median | {:.2} |",
+        "\nSpeed: the built-in ICT face ({} vertices) as a session makes it (auto anchors, f32 factor), the sample clip at 25 frames/s\n\n| measure | value |\n|---|---:|\n| build ms | {build_ms:.0} |\n| contraction rate ρ (the session's: with the slow region when kept) | {:.3} |\n| solves per frame, cold (100 frames, each from rest) | {:.2} |\n| solves per frame, warm (100 frames, one stream) | {:.2} |\n| engine ms per frame, cold median | {:.2} |\n| engine ms per frame, warm median | {:.2} |",
         face.mesh.positions.len(),
         session.summary().contraction_rate,
         cold.2,
@@ -108,6 +110,21 @@ pub fn speed_table() -> String {
         Err(e) => {
             let _ = writeln!(out, "| batched solves | error: {e} |");
         }
+    }
+    let _ = writeln!(
+        out,
+        "| warm frames taking 1 / 2 / 3 / 4 or more solves (of {}) | {} / {} / {} / {} |",
+        seq.len(),
+        spread[0],
+        spread[1],
+        spread[2],
+        spread[3]
+    );
+    for (lag, with_history, state_only) in lagged {
+        let _ = writeln!(
+            out,
+            "| a frame started from the answer {lag} frame(s) back: solves per frame with the stream's history / from the state alone | {with_history:.2} / {state_only:.2} |"
+        );
     }
     match exact {
         Ok((c, w)) => {
@@ -563,4 +580,67 @@ fn reference(
         solves: solves.iter().sum::<f64>() / solves.len().max(1) as f64,
         max_difference,
     }))
+}
+
+/// How many warm frames of one stream take 1, 2, 3 and 4 or more solves.
+fn warm_spread(session: &DeformationSession, seq: &[Vec<[f64; 3]>]) -> [usize; 4] {
+    let mut out = [0; 4];
+    let mut ws = Workspace::default();
+    let mut prev = None;
+    for d in seq {
+        if let Ok(f) = session.solve(d, prev.as_ref(), &mut ws) {
+            out[f.stats.iterations.clamp(1, 4) - 1] += 1;
+            prev = Some(f.warm);
+        }
+    }
+    out
+}
+
+/// Lags measured in [`lagged_starts`].
+const LAGS: [usize; 3] = [1, 2, 4];
+
+/// What a lockstep batch would cost in solves. In lockstep every frame of
+/// a batch starts before the one before it is answered, so frame `j`
+/// starts from an answer `j` frames back. Per lag `d`: mean solves per
+/// frame starting from the answer `d` frames back, (1) with the stream's
+/// history (its secant pairs and Anderson's, which a batch could carry
+/// over: the clip taken every `d`-th frame, one stream) and (2) with a
+/// fresh workspace (the state alone).
+fn lagged_starts(session: &DeformationSession, seq: &[Vec<[f64; 3]>]) -> Vec<(usize, f64, f64)> {
+    let mut answers = Vec::with_capacity(seq.len());
+    let mut ws = Workspace::default();
+    let mut prev = None;
+    for d in seq {
+        let Ok(f) = session.solve(d, prev.as_ref(), &mut ws) else {
+            return Vec::new();
+        };
+        prev = Some(f.warm.clone());
+        answers.push(f.warm);
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    LAGS.iter()
+        .map(|&lag| {
+            let mut ws = Workspace::default();
+            let mut prev = None;
+            let mut with_history = Vec::new();
+            for (j, d) in seq.iter().step_by(lag).enumerate() {
+                if let Ok(f) = session.solve(d, prev.as_ref(), &mut ws) {
+                    // the first frames build the history up
+                    if j > 2 {
+                        with_history.push(f.stats.iterations as f64);
+                    }
+                    prev = Some(f.warm);
+                }
+            }
+            let state_only: Vec<f64> = (LAGS[LAGS.len() - 1]..seq.len())
+                .filter_map(|k| {
+                    session
+                        .solve(&seq[k], Some(&answers[k - lag]), &mut Workspace::default())
+                        .ok()
+                        .map(|f| f.stats.iterations as f64)
+                })
+                .collect();
+            (lag, mean(&with_history), mean(&state_only))
+        })
+        .collect()
 }

@@ -210,9 +210,10 @@ impl DeformationSession {
         };
         let t_rate = Instant::now();
         let (plain, step) = session.measure_contraction();
+        let plain_cost = probe_cost(plain, ms_since(t_rate));
         session.contraction = plain;
         session.summary.plain_contraction_rate = plain;
-        session.add_slow_region(plain, step);
+        session.add_slow_region(plain, plain_cost, step);
         session.summary.contraction_rate = session.contraction;
         let rate_ms = ms_since(t_rate);
         session.summary.timings.contraction_ms = rate_ms;
@@ -221,8 +222,10 @@ impl DeformationSession {
     }
 
     /// Puts in the slow region found from the plain probe's last `step`
-    /// when it lowers the measured rate below `plain` (twelve more solves).
-    fn add_slow_region(&mut self, plain: f64, step: Option<Vec<f64>>) {
+    /// when it lowers the measured rate below `plain` and the time per
+    /// decade of error below [`SLOW_REGION_GAIN`] of the plain map's
+    /// (`plain_cost`, from [`probe_cost`]; twelve more solves).
+    fn add_slow_region(&mut self, plain: f64, plain_cost: f64, step: Option<Vec<f64>>) {
         if !(plain > 0.0 && self.options.slow_region) {
             return;
         }
@@ -231,8 +234,10 @@ impl DeformationSession {
         };
         let (bytes, vertices) = (region.bytes(), region.vertices);
         self.slow = Some(region);
+        let t = Instant::now();
         let (rate, _) = self.measure_contraction();
-        if rate > 0.0 && rate < plain {
+        let cost = probe_cost(rate, ms_since(t));
+        if rate > 0.0 && rate < plain && cost < SLOW_REGION_GAIN * plain_cost {
             self.contraction = rate;
             self.summary.slow_region_vertices = vertices;
             self.summary.session_bytes += bytes;
@@ -242,14 +247,19 @@ impl DeformationSession {
     }
 
     /// Measures the contraction rate of the iteration map: a probe
-    /// frame (every handle moved by 2 % of the diagonal, a tilt of the
-    /// handle layout plus a deterministic scatter) is iterated without
-    /// acceleration, and the rate is the mean residual ratio of the last
-    /// four of twelve steps, when the fast modes have died out; and the last
-    /// step (flattened free unknowns), which the slow modes dominate. Costs
-    /// twelve solves at build.
+    /// frame (every handle moved by up to 2 % of the diagonal, a smooth
+    /// function of its rest position: a tilt plus low-frequency waves) is
+    /// iterated without acceleration, and the rate is the mean residual
+    /// ratio of the last four of twelve steps, when the fast modes have died
+    /// out; and the last step (flattened free unknowns), which the slow modes
+    /// dominate. Costs twelve solves at build.
+    ///
+    /// The probe is smooth because faces move smoothly: an earlier probe
+    /// that scattered each handle by its index crumpled the surface between
+    /// MediaPipe's 407 handles and measured a rate of 0.880 there (0.750
+    /// now), and made the slow region's block look useless (0.995).
     fn measure_contraction(&self) -> (f64, Option<Vec<f64>>) {
-        const STEPS: usize = 12;
+        const STEPS: usize = PROBE_STEPS;
         let d = 0.02 * self.summary.diagonal;
         let rest: Vec<[f64; 3]> = self.handles.iter().map(|h| h.at(&self.v0)).collect();
         let r = rest
@@ -259,13 +269,12 @@ impl DeformationSession {
             .max(f64::MIN_POSITIVE);
         let probe: Vec<[f64; 3]> = rest
             .iter()
-            .enumerate()
-            .map(|(k, p)| {
-                let s = k as f64;
+            .map(|p| {
+                let (x, y) = (p[0] / r, p[1] / r);
                 [
-                    d * (0.5 * (1.7 * s).sin()),
-                    d * (p[0] / r + 0.5 * (2.3 * s).cos()),
-                    d * 0.3 * (0.9 * s).sin(),
+                    d * (0.5 * (2.0 * y + 1.7 * x + 0.4).sin()),
+                    d * (x + 0.5 * (2.3 * x - 1.1 * y).cos()),
+                    d * 0.3 * (1.9 * x + 0.9 * y).sin(),
                 ]
             })
             .collect();
@@ -283,6 +292,29 @@ impl DeformationSession {
             return (0.0, None);
         }
         ((b / a).powf(0.25).min(0.995), Some(ws.take_last_step()))
+    }
+}
+
+/// Steps of the contraction probe.
+const PROBE_STEPS: usize = 12;
+
+/// The slow region's block is kept only when it brings the time per decade
+/// of error below this share of the plain map's. A margin, so that timing
+/// noise does not flip the choice: on the ICT face with 16 features the
+/// block takes it to about a quarter; with MediaPipe's 407 handles its
+/// 1,957-vertex block made each step about 1.7× dearer for a rate of 0.644
+/// against 0.750, about 10 % more time per decade (Megamind: 26.2 against
+/// 20.2 ms a frame), so it is dropped.
+const SLOW_REGION_GAIN: f64 = 0.8;
+
+/// Milliseconds per decade of error of a map contracting at `rate` whose
+/// probe of [`PROBE_STEPS`] steps took `probe_ms`: step time ÷ −log₁₀ ρ
+/// (infinite when the map does not contract).
+fn probe_cost(rate: f64, probe_ms: f64) -> f64 {
+    if rate > 0.0 && rate < 1.0 {
+        probe_ms / PROBE_STEPS as f64 / -rate.log10()
+    } else {
+        f64::INFINITY
     }
 }
 

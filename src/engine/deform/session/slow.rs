@@ -32,15 +32,16 @@ use faer::sparse::linalg::solvers::Lu;
 use faer::sparse::{SparseColMat, Triplet};
 
 /// The share of the region's Newton step taken. The block is `A` at rest;
-/// far from rest the full step overshoots (the build's probe, every handle
-/// moved by 2 % of the diagonal: rate 0.97 with the full step, 0.64 with
-/// 0.7 of it, the plain map 0.86), while on the sample clip 0.7 costs
-/// little (0.6 either way). With `θ < 1` the fixed points are still those
+/// far from rest the full step overshoots (the build's earlier, scattered
+/// probe, every handle moved by 2 % of the diagonal: rate 0.97 with the
+/// full step, 0.64 with 0.7 of it, the plain map 0.86), while on the
+/// sample clip 0.7 costs little (0.6 either way). Not re-tuned for the
+/// smooth probe (`build.rs`). With `θ < 1` the fixed points are still those
 /// of `F(x) = 0`: `Ψ(x) = x` gives `((1 − θ)A_SS + θUᵀM̃U) s = 0`.
 const DAMPING: f64 = 0.7;
 /// Share of a late probe step's energy the region must hold. On the ICT
-/// face (speed table, interleaved with the plain map; cold / warm solves
-/// per frame, plain 10.44 / 2.13): 0.99 takes 469 vertices, rate 0.707,
+/// face with the earlier, scattered probe (speed table, interleaved with
+/// the plain map; cold / warm solves per frame, plain 10.44 / 2.13): 0.99 takes 469 vertices, rate 0.707,
 /// 7.69 / 1.68; 0.995 takes 558, rate 0.670, 7.11 / 1.61; 0.999 takes 1,370,
 /// rate 0.659, 6.47 / 1.57, but its block's solve costs 1.2 ms a step (the
 /// full solve 1.8), so the warm frame got slower.

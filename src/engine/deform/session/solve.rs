@@ -684,7 +684,12 @@ impl DeformationSession {
     ///
     /// With `Φ` contracting at rate ρ (measured at build), `g = Φ(x)` is
     /// within `ρ/(1−ρ)·‖Φ(x) − x‖` of it; the rate varies a little with the
-    /// frame, so the bound carries a safety factor of 2. The Anderson
+    /// frame, so the bound carries a safety factor of 2. Where the stored
+    /// secant pairs show the map slower than the build's rate (a pair's
+    /// gain `‖Δg‖/‖Δx‖`, a lower bound on the local rate), their gain
+    /// stands in for ρ: on the Megamind clip with 407 handles this is what
+    /// keeps the answers of frames in slow states within the tolerance
+    /// (docs/performance.md). The Anderson
     /// history splits the residual `f = ΔF γ + r`: for a locally linear map
     /// the explained part of `g`'s error is `ΔG γ` exactly, so only `r`
     /// needs the rate's bound, and the extrapolated point `g − ΔG γ` is
@@ -694,7 +699,9 @@ impl DeformationSession {
     /// distance to the fixed point, not only the last step: the same input
     /// gives the same answer within the tolerance whatever the start.
     fn distance_bound(&self, max_move: f64, estimate: Option<Estimate>) -> (f64, Answer) {
-        let rho = self.contraction;
+        // the build's rate, or the secant pairs' when they show the map
+        // slower here
+        let rho = estimate.map_or(self.contraction, |e| self.contraction.max(e.secant_rate));
         let amplify = |m: f64| {
             if m == 0.0 {
                 0.0
