@@ -652,7 +652,7 @@ fn megamind_rig(
         head_pose: mode,
         ..Default::default()
     };
-    ict_rig_options(ict, field, attachments, reference, mouth, options, config)
+    ict_rig_with(ict, field, attachments, reference, mouth, options, config)
 }
 
 /// A client's default rig on the ICT face (auto anchors, default options)
@@ -669,19 +669,7 @@ pub(super) fn ict_rig(
         head_pose: mode,
         ..Default::default()
     };
-    ict_rig_with(ict, field, attachments, reference, mouth_corners, config)
-}
-
-/// [`ict_rig`] with these settings.
-pub(super) fn ict_rig_with(
-    ict: &Ict,
-    field: &'static str,
-    attachments: Vec<Option<Attachment>>,
-    reference: Vec<Option<Vec<f64>>>,
-    mouth_corners: [usize; 2],
-    config: RigConfig,
-) -> Result<Rig, String> {
-    ict_rig_options(
+    ict_rig_with(
         ict,
         field,
         attachments,
@@ -692,8 +680,8 @@ pub(super) fn ict_rig_with(
     )
 }
 
-/// [`ict_rig_with`] with these deformation options.
-fn ict_rig_options(
+/// [`ict_rig`] with these deformation options and settings.
+pub(super) fn ict_rig_with(
     ict: &Ict,
     field: &'static str,
     attachments: Vec<Option<Attachment>>,
@@ -864,6 +852,7 @@ fn neutral_note(ict: &Ict, clip: &Clip, have_images: bool) -> Result<String, Str
             clip.attachments(true),
             pick(&clip.reference),
             [61, 291],
+            DeformOptions::default(),
             config,
         )?;
         if let Some(e) = rig.reference().expression() {

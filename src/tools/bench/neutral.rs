@@ -11,6 +11,7 @@ use super::expression::{HELD_OUT, Scheme, measure, measure_points, scheme_points
 use super::realism::{Ict, face_centre, face_error};
 use nalgebra::{Rotation3, Vector3};
 use std::fmt::Write as _;
+use visage::engine::deform::DeformOptions;
 use visage::engine::pipeline::{FrameInput, Measurement, NeutralMode, Rig, RigConfig, Stream};
 
 /// The talking references: expression weights. The last is made of
@@ -88,7 +89,15 @@ fn row_rig(
         neutral: Some(mode),
         ..Default::default()
     };
-    let rig = super::megamind::ict_rig_with(ict, "landmarks", atts.clone(), points, mouth, config)?;
+    let rig = super::megamind::ict_rig_with(
+        ict,
+        "landmarks",
+        atts.clone(),
+        points,
+        mouth,
+        DeformOptions::default(),
+        config,
+    )?;
     Ok((rig, atts))
 }
 
@@ -220,8 +229,15 @@ fn other_person(ict: &Ict, row: &Row, mode: NeutralMode) -> Result<(f64, f64), S
         neutral: Some(mode),
         ..Default::default()
     };
-    let rig =
-        super::megamind::ict_rig_with(ict, "landmarks", atts.clone(), reference, mouth, config)?;
+    let rig = super::megamind::ict_rig_with(
+        ict,
+        "landmarks",
+        atts.clone(),
+        reference,
+        mouth,
+        DeformOptions::default(),
+        config,
+    )?;
     let mut v = Vec::new();
     for (_, e) in &ict.expressions {
         let frame: Vec<Option<[f64; 3]>> = atts
