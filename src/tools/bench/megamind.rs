@@ -51,15 +51,11 @@ fn cases() -> Vec<Case> {
         mode,
         exactness: false,
     };
-    let exact = |case: Case| match case {
-        Case::Landmarks { .. } => {
-            let mut c = case;
-            if let Case::Landmarks { exactness, .. } = &mut c {
-                *exactness = true;
-            }
-            c
+    let exact = |mut case: Case| {
+        if let Case::Landmarks { exactness, .. } = &mut case {
+            *exactness = true;
         }
-        other => other,
+        case
     };
     let mut out = vec![
         exact(lm("478 landmarks, 3D", true, true, false, Remove)),
@@ -345,7 +341,7 @@ impl Exactness {
                 .solve_masked(&out.displacements, Some(&out.measured), warm, &mut self.ws)
                 .ok()
                 .filter(|f| f.stats.converged)
-                .map(|f| max_distance(&out.frame.positions, &f.positions) / tolerance)
+                .map(|f| super::max_distance(&out.frame.positions, &f.positions) / tolerance)
         };
         let (Some(rest), Some(answer)) = (distance(None), distance(Some(&out.frame.warm))) else {
             self.unsettled += 1;
@@ -377,14 +373,6 @@ impl Exactness {
             self.elsewhere,
         )
     }
-}
-
-/// `max_i ‖a_i − b_i‖`.
-fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| norm(sub(*p, *q)))
-        .fold(0.0, f64::max)
 }
 
 /// What an image track did over the clip.

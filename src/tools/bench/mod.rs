@@ -95,6 +95,14 @@ fn time_frames(session: &DeformationSession, seq: &[Vec<[f64; 3]>], warm: bool) 
     time_frames_interleaved(&[session], seq, warm)[0]
 }
 
+/// `max_i ‖a_i − b_i‖`, the largest distance between matching vertices.
+fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| visage::engine::geom::norm(visage::engine::geom::sub(*p, *q)))
+        .fold(0.0, f64::max)
+}
+
 /// Median and p95 ms per frame and mean solves, for each session, with the
 /// sessions' frames interleaved so all of them see the same machine load.
 fn time_frames_interleaved(

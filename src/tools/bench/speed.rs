@@ -6,12 +6,14 @@
 //! from visage's.
 
 use super::http::{connect, create_sample_session, request, serve_loopback};
-use super::{ms, percentile, sequence, time_frames, time_frames_interleaved};
+use super::{max_distance, ms, percentile, sequence, time_frames, time_frames_interleaved};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 use visage::engine::deform::factor::Solve3Scratch;
-use visage::engine::deform::{DeformOptions, DeformationSession, FactorPrecision, Workspace};
+use visage::engine::deform::{
+    DeformOptions, DeformationSession, FactorPrecision, WarmStart, Workspace,
+};
 use visage::samples::{self, SampleFace};
 
 /// Frames of the clip in the side-by-side comparison (2 s at 25 frames/s).
@@ -40,8 +42,9 @@ pub fn speed_table() -> String {
     let memory = memory_sweep(&face, &anchors, &seq);
     let slow = slow_region_sweep(&face, &anchors, &seq);
     let batch = batch_solves(&face, &anchors);
-    let lagged = lagged_starts(&session, &seq);
-    let spread = warm_spread(&session, &seq);
+    let stream = warm_answers(&session, &seq);
+    let spread = warm_spread(&stream);
+    let lagged = lagged_starts(&session, &seq, &stream);
     let exact = exactness(&face, &anchors, &session, &seq[..FRAMES]);
     let http = http_frames(&face);
     let _ = writeln!(
@@ -351,14 +354,6 @@ fn exactness(
     Ok((cold / session.tolerance(), warm / session.tolerance()))
 }
 
-/// `max_i ‖a_i − b_i‖`.
-fn max_distance(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| visage::engine::geom::norm(visage::engine::geom::sub(*p, *q)))
-        .fold(0.0, f64::max)
-}
-
 /// One HTTP run's figures.
 struct HttpRun {
     median_ms: f64,
@@ -582,16 +577,25 @@ fn reference(
     }))
 }
 
-/// How many warm frames of one stream take 1, 2, 3 and 4 or more solves.
-fn warm_spread(session: &DeformationSession, seq: &[Vec<[f64; 3]>]) -> [usize; 4] {
-    let mut out = [0; 4];
+/// The clip's frames as one warm stream: each answer's warm state and its
+/// solves, up to the first frame that fails.
+fn warm_answers(session: &DeformationSession, seq: &[Vec<[f64; 3]>]) -> Vec<(WarmStart, usize)> {
+    let mut out: Vec<(WarmStart, usize)> = Vec::with_capacity(seq.len());
     let mut ws = Workspace::default();
-    let mut prev = None;
     for d in seq {
-        if let Ok(f) = session.solve(d, prev.as_ref(), &mut ws) {
-            out[f.stats.iterations.clamp(1, 4) - 1] += 1;
-            prev = Some(f.warm);
-        }
+        let Ok(f) = session.solve(d, out.last().map(|(w, _)| w), &mut ws) else {
+            break;
+        };
+        out.push((f.warm, f.stats.iterations));
+    }
+    out
+}
+
+/// How many frames of a warm stream took 1, 2, 3 and 4 or more solves.
+fn warm_spread(stream: &[(WarmStart, usize)]) -> [usize; 4] {
+    let mut out = [0; 4];
+    for &(_, iterations) in stream {
+        out[iterations.clamp(1, 4) - 1] += 1;
     }
     out
 }
@@ -605,17 +609,14 @@ const LAGS: [usize; 3] = [1, 2, 4];
 /// frame starting from the answer `d` frames back, (1) with the stream's
 /// history (its secant pairs and Anderson's, which a batch could carry
 /// over: the clip taken every `d`-th frame, one stream) and (2) with a
-/// fresh workspace (the state alone).
-fn lagged_starts(session: &DeformationSession, seq: &[Vec<[f64; 3]>]) -> Vec<(usize, f64, f64)> {
-    let mut answers = Vec::with_capacity(seq.len());
-    let mut ws = Workspace::default();
-    let mut prev = None;
-    for d in seq {
-        let Ok(f) = session.solve(d, prev.as_ref(), &mut ws) else {
-            return Vec::new();
-        };
-        prev = Some(f.warm.clone());
-        answers.push(f.warm);
+/// fresh workspace (the state alone), from `stream`'s answers.
+fn lagged_starts(
+    session: &DeformationSession,
+    seq: &[Vec<[f64; 3]>],
+    stream: &[(WarmStart, usize)],
+) -> Vec<(usize, f64, f64)> {
+    if stream.len() != seq.len() {
+        return Vec::new();
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     LAGS.iter()
@@ -635,7 +636,7 @@ fn lagged_starts(session: &DeformationSession, seq: &[Vec<[f64; 3]>]) -> Vec<(us
             let state_only: Vec<f64> = (LAGS[LAGS.len() - 1]..seq.len())
                 .filter_map(|k| {
                     session
-                        .solve(&seq[k], Some(&answers[k - lag]), &mut Workspace::default())
+                        .solve(&seq[k], Some(&stream[k - lag].0), &mut Workspace::default())
                         .ok()
                         .map(|f| f.stats.iterations as f64)
                 })
