@@ -974,6 +974,7 @@ components:
         tolerance: {type: number, description: "Absolute tolerance, mesh units."}
         contraction_rate: {type: number, description: "Contraction rate ρ of the iteration map, measured at build (12 solves, 24 with a slow region); the stopping test's bound on the distance to the fixed point."}
         plain_contraction_rate: {type: number, description: "The plain map's rate, before the slow region's Newton block; equal to contraction_rate without one."}
+        response_columns: {type: integer, description: "Handle coordinates (3 per feature) whose effect on the fixed point the build measured, so that a frame starts where the surface will turn (sessions with up to 32 features; 0 otherwise). Like the slow region it changes how many solves a frame takes, not the result."}
         slow_region_vertices: {type: integer, description: "Vertices of the slow region (where the plain map converges slowly, found at build) whose damped Newton block each iteration applies; 0 when the slow modes are not local. Answers are the same fixed point either way: it changes how many solves a frame takes, not the result."}
         sample: {type: [string, 'null'], enum: [face, procedural, null], description: "The built-in sample the session was made from, if any."}
         source_format: {type: string, enum: [mesh, gltf]}
@@ -1020,6 +1021,7 @@ components:
             symbolic_ms: {type: number}
             numeric_ms: {type: number}
             contraction_ms: {type: number}
+            response_ms: {type: number, description: "Measuring the start response (response_columns)."}
             total_ms: {type: number}
     FrameRequest:
       type: object

@@ -427,6 +427,7 @@ fn summary_json(p: SummaryParts<'_>) -> Value {
         "contraction_rate": s.contraction_rate,
         "plain_contraction_rate": s.plain_contraction_rate,
         "slow_region_vertices": s.slow_region_vertices,
+        "response_columns": s.response_columns,
         "source_format": if p.source.gltf.is_some() { "gltf" } else { "mesh" },
         "has_reference_points": p.has_reference_points,
         "has_reference_image": p.has_reference_image,

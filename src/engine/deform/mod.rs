@@ -135,6 +135,12 @@ pub struct DeformOptions {
     /// turns it off to compare.
     #[serde(skip)]
     pub slow_region: bool,
+    /// Whether the build measures the fixed point's response to each handle
+    /// and frames start from it (`session/response.rs`; sparse handle sets
+    /// only; on by default, not a client setting: answers are the same
+    /// fixed point either way). The bench turns it off to compare.
+    #[serde(skip)]
+    pub start_response: bool,
 }
 
 impl Default for DeformOptions {
@@ -155,6 +161,7 @@ impl Default for DeformOptions {
             factor_precision: FactorPrecision::Single,
             max_factor_bytes: None,
             slow_region: true,
+            start_response: true,
         }
     }
 }

@@ -410,7 +410,7 @@ fn pose_table(ict: &Ict) -> String {
     );
     let _ = writeln!(
         s,
-        "| handles | expression | camera | rotation error mean / max ° | expression rel RMS mean / max (vs the same expression, no head motion) |"
+        "| handles | expression | camera | rotation error mean / max ° | expression rel RMS median / mean / max (vs the same expression, no head motion) |"
     );
     let _ = writeln!(s, "|---|---|---|---:|---:|");
     let centre = face_centre(ict);
@@ -501,9 +501,10 @@ fn pose_table(ict: &Ict) -> String {
             let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
             let _ = writeln!(
                 s,
-                "| {scheme} | {expression} | {cam_label} | {:.2} / {:.2} | {:.3} / {:.3} |",
+                "| {scheme} | {expression} | {cam_label} | {:.2} / {:.2} | {:.3} / {:.3} / {:.3} |",
                 mean(&rot),
                 max(&rot),
+                super::percentile(&mut rel.clone(), 0.5),
                 mean(&rel),
                 max(&rel)
             );

@@ -40,7 +40,7 @@ pub fn speed_table() -> String {
     let cold = time_frames(&session, &seq, false);
     let warm = time_frames(&session, &seq, true);
     let memory = memory_sweep(&face, &anchors, &seq);
-    let slow = slow_region_sweep(&face, &anchors, &seq);
+    let levers = lever_sweep(&face, &anchors, &seq);
     let batch = batch_solves(&face, &anchors);
     let stream = warm_answers(&session, &seq);
     let spread = warm_spread(&stream);
@@ -64,22 +64,24 @@ pub fn speed_table() -> String {
         session.summary().plain_contraction_rate,
         session.summary().contraction_rate,
     );
-    match slow {
+    let _ = writeln!(
+        out,
+        "| start response: handle coordinates measured at build, ms of the build | {}; {:.0} |",
+        session.summary().response_columns,
+        session.summary().timings.response_ms,
+    );
+    match levers {
         Ok(rows) => {
-            for (on, cold, warm) in rows {
+            for (label, build, cold, warm) in rows {
                 let _ = writeln!(
                     out,
-                    "| slow region {}, interleaved: cold ms median / solves, warm ms median / solves | {:.2} / {:.2}, {:.2} / {:.2} |",
-                    if on { "on" } else { "off" },
-                    cold.0,
-                    cold.2,
-                    warm.0,
-                    warm.2
+                    "| {label}, interleaved: build ms, cold ms median / solves, warm ms median / solves | {build:.0}, {:.2} / {:.2}, {:.2} / {:.2} |",
+                    cold.0, cold.2, warm.0, warm.2
                 );
             }
         }
         Err(e) => {
-            let _ = writeln!(out, "| slow region | error: {e} |");
+            let _ = writeln!(out, "| levers | error: {e} |");
         }
     }
     match memory {
@@ -239,29 +241,60 @@ fn memory_sweep(
     Ok(MEMORIES.iter().copied().zip(rows).collect())
 }
 
-/// Sessions without and with the slow region's Newton block, their frames
-/// interleaved: (on, cold, warm).
-fn slow_region_sweep(
+/// The build's two levers, each off and on with the other at its default
+/// (the slow region's Newton block, the start response), their frames
+/// interleaved: (label, build ms, cold, warm).
+fn lever_sweep(
     face: &SampleFace,
     anchors: &[usize],
     seq: &[Vec<[f64; 3]>],
-) -> Result<Vec<(bool, FrameTimes, FrameTimes)>, String> {
-    let sessions = sessions_with(
-        face,
-        anchors,
-        [false, true].map(|on| DeformOptions {
-            slow_region: on,
-            ..DeformOptions::default()
-        }),
-    )?;
+) -> Result<Vec<(&'static str, f64, FrameTimes, FrameTimes)>, String> {
+    let d = DeformOptions::default;
+    let variants = [
+        (
+            "slow region off",
+            DeformOptions {
+                slow_region: false,
+                ..d()
+            },
+        ),
+        (
+            "slow region on",
+            DeformOptions {
+                slow_region: true,
+                ..d()
+            },
+        ),
+        (
+            "start response off",
+            DeformOptions {
+                start_response: false,
+                ..d()
+            },
+        ),
+        (
+            "start response on",
+            DeformOptions {
+                start_response: true,
+                ..d()
+            },
+        ),
+    ];
+    let mut build = Vec::new();
+    let mut sessions = Vec::new();
+    for (_, o) in &variants {
+        let t = Instant::now();
+        sessions.extend(sessions_with(face, anchors, [o.clone()])?);
+        build.push(ms(t));
+    }
     let refs: Vec<&DeformationSession> = sessions.iter().collect();
     let cold = time_frames_interleaved(&refs, seq, false);
     let warm = time_frames_interleaved(&refs, seq, true);
-    Ok([false, true]
-        .into_iter()
-        .zip(cold)
-        .zip(warm)
-        .map(|((on, c), w)| (on, c, w))
+    Ok(variants
+        .iter()
+        .zip(build)
+        .zip(cold.into_iter().zip(warm))
+        .map(|(((label, _), b), (c, w))| (*label, b, c, w))
         .collect())
 }
 

@@ -177,6 +177,7 @@ impl DeformationSession {
             contraction_rate: 0.0,
             plain_contraction_rate: 0.0,
             slow_region_vertices: 0,
+            response_columns: 0,
             timings: BuildTimings {
                 weld_ms,
                 operators_ms,
@@ -184,6 +185,7 @@ impl DeformationSession {
                 symbolic_ms: factor.symbolic_ms,
                 numeric_ms: factor.numeric_ms,
                 contraction_ms: 0.0,
+                response_ms: 0.0,
                 total_ms: ms_since(t_start),
             },
         };
@@ -205,6 +207,7 @@ impl DeformationSession {
             factor,
             residual,
             slow: None,
+            response: None,
             contraction: 0.0,
             summary,
         };
@@ -217,8 +220,26 @@ impl DeformationSession {
         session.summary.contraction_rate = session.contraction;
         let rate_ms = ms_since(t_rate);
         session.summary.timings.contraction_ms = rate_ms;
-        session.summary.timings.total_ms += rate_ms;
+        let t_response = Instant::now();
+        session.add_response();
+        let response_ms = ms_since(t_response);
+        session.summary.timings.response_ms = response_ms;
+        session.summary.timings.total_ms += rate_ms + response_ms;
         Ok(session)
+    }
+
+    /// Measures the fixed point's response to each handle (when the
+    /// options ask for it and the handle set is sparse), on every core.
+    fn add_response(&mut self) {
+        if !self.options.start_response {
+            return;
+        }
+        let threads = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+        self.response = self.measure_response(threads);
+        if let Some(r) = &self.response {
+            self.summary.session_bytes += r.bytes();
+            self.summary.response_columns = r.columns();
+        }
     }
 
     /// Puts in the slow region found from the plain probe's last `step`

@@ -12,6 +12,7 @@
 
 mod build;
 mod missing;
+mod response;
 mod rows;
 mod slow;
 mod solve;
@@ -81,6 +82,9 @@ pub struct SessionSummary {
     /// Vertices of the slow region whose Newton block each step applies (0:
     /// none).
     pub slow_region_vertices: usize,
+    /// Handle coordinates whose measured response frames start from (3 per
+    /// handle; 0: none, a dense handle set).
+    pub response_columns: usize,
     /// Build time breakdown, milliseconds.
     pub timings: BuildTimings,
 }
@@ -100,6 +104,9 @@ pub struct BuildTimings {
     pub numeric_ms: f64,
     /// Measuring the iteration's contraction rate (twelve plain solves).
     pub contraction_ms: f64,
+    /// Measuring the fixed point's response to each handle coordinate (a
+    /// few plain solves each).
+    pub response_ms: f64,
     /// Total.
     pub total_ms: f64,
 }
@@ -182,6 +189,9 @@ pub struct DeformationSession {
     /// The Newton block of the region where the plain map is slow
     /// (residual path only; `None` when the slow modes are not local).
     slow: Option<slow::SlowRegion>,
+    /// The fixed point's measured response to each handle (sparse handle
+    /// sets; `response.rs`), for start points.
+    response: Option<response::Response>,
     tolerance: f64,
     /// Contraction rate of the plain iteration map, measured at build
     /// (0 when unknown): the stopping test's bound on the distance to the

@@ -586,11 +586,42 @@ impl DeformationSession {
         } else {
             Vec::new()
         };
-        if chained
-            && !zero
-            && let Some(gamma) = ws.motion.fit(&dc)
-        {
-            self.extrapolate(&gamma, ws);
+        let gamma = if chained && !zero {
+            ws.motion.fit(&dc)
+        } else {
+            None
+        };
+        if let Some(gamma) = &gamma {
+            self.extrapolate(gamma, ws);
+        }
+        let complete = ws.missing.as_ref().is_none_or(|m| m.handles.is_empty());
+        if let Some(r) = self.response.as_ref().filter(|_| !zero && complete) {
+            // the part of the handles' motion the stream's secants do not
+            // predict, through the measured response
+            let mut left: Vec<f64> = if chained {
+                dc.clone()
+            } else {
+                self.handles
+                    .iter()
+                    .zip(targets)
+                    .flat_map(|(h, t)| sub(*t, h.at(start)))
+                    .collect()
+            };
+            if let Some(gamma) = &gamma {
+                for (g, d) in gamma.iter().zip(&ws.motion.dc) {
+                    left.iter_mut().zip(d).for_each(|(l, d)| *l -= g * d);
+                }
+            }
+            // the tangent at rest: far from rest it would throw the start
+            // off, so such frames start without it
+            let motion = displacements
+                .iter()
+                .flatten()
+                .chain(&left)
+                .fold(0.0f64, |a, v| a.max(v.abs()));
+            if motion <= r.reach() {
+                r.add_to(&mut ws.x, &left);
+            }
         }
         Start { chained, zero, dc }
     }
