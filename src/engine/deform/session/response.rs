@@ -278,6 +278,16 @@ mod tests {
             .collect()
     }
 
+    /// One cold frame of `d` on each session.
+    fn cold_pair(
+        s: [&DeformationSession; 2],
+        d: &[[f64; 3]],
+    ) -> (crate::engine::deform::Frame, crate::engine::deform::Frame) {
+        let solve =
+            |s: &DeformationSession| s.solve(d, None, &mut Workspace::default()).expect("frame");
+        (solve(s[0]), solve(s[1]))
+    }
+
     #[test]
     fn the_columns_are_the_fixed_points_derivative() {
         let face = SampleFace::procedural(1500);
@@ -316,13 +326,7 @@ mod tests {
     fn a_cold_frame_takes_fewer_solves_and_gives_the_same_answer() {
         let face = SampleFace::procedural(1500);
         let [off, on] = sessions(&face);
-        let d = expression(&face, 0.4);
-        let a = off
-            .solve(&d, None, &mut Workspace::default())
-            .expect("frame");
-        let b = on
-            .solve(&d, None, &mut Workspace::default())
-            .expect("frame");
+        let (a, b) = cold_pair([&off, &on], &expression(&face, 0.4));
         assert!(a.stats.converged && b.stats.converged);
         assert!(
             b.stats.iterations < a.stats.iterations,
@@ -345,13 +349,7 @@ mod tests {
         let [off, on] = sessions(&face);
         let reach = on.response.as_ref().expect("response").reach();
         // every handle far beyond the reach: both sessions start alike
-        let d = expression(&face, 20.0 * reach);
-        let a = off
-            .solve(&d, None, &mut Workspace::default())
-            .expect("frame");
-        let b = on
-            .solve(&d, None, &mut Workspace::default())
-            .expect("frame");
+        let (a, b) = cold_pair([&off, &on], &expression(&face, 20.0 * reach));
         assert_eq!(a.stats.iterations, b.stats.iterations);
     }
 
