@@ -124,6 +124,15 @@ struct Start {
     dc: Vec<f64>,
 }
 
+/// What a frame's handle motion is measured from, for the start response.
+#[derive(Clone, Copy)]
+enum Since<'a> {
+    /// The stream's last frame: the flattened target changes.
+    Last(&'a [f64]),
+    /// The start state (rest, or a warm state outside the chain).
+    Start(&'a [[f64; 3]]),
+}
+
 /// Which point a converged iteration returns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Answer {
@@ -539,7 +548,8 @@ impl DeformationSession {
     }
 
     /// Fills `ws.x` with the start point: rest, the warm state, plus the
-    /// stream's secant extrapolation when the frame continues its chain.
+    /// stream's secant extrapolation when the frame continues its chain,
+    /// plus the start response for what that leaves (sparse handle sets).
     fn start_point(
         &self,
         displacements: &[[f64; 3]],
@@ -595,35 +605,53 @@ impl DeformationSession {
             self.extrapolate(gamma, ws);
         }
         let complete = ws.missing.as_ref().is_none_or(|m| m.handles.is_empty());
-        if let Some(r) = self.response.as_ref().filter(|_| !zero && complete) {
-            // the part of the handles' motion the stream's secants do not
-            // predict, through the measured response
-            let mut left: Vec<f64> = if chained {
-                dc.clone()
+        if !zero && complete {
+            let since = if chained {
+                Since::Last(&dc)
             } else {
-                self.handles
-                    .iter()
-                    .zip(targets)
-                    .flat_map(|(h, t)| sub(*t, h.at(start)))
-                    .collect()
+                Since::Start(start)
             };
-            if let Some(gamma) = &gamma {
-                for (g, d) in gamma.iter().zip(&ws.motion.dc) {
-                    left.iter_mut().zip(d).for_each(|(l, d)| *l -= g * d);
-                }
-            }
-            // the tangent at rest: far from rest it would throw the start
-            // off, so such frames start without it
-            let motion = displacements
-                .iter()
-                .flatten()
-                .chain(&left)
-                .fold(0.0f64, |a, v| a.max(v.abs()));
-            if motion <= r.reach() {
-                r.add_to(&mut ws.x, &left);
-            }
+            self.respond(displacements, targets, since, gamma.as_deref(), ws);
         }
         Start { chained, zero, dc }
+    }
+
+    /// Adds the start response (`response.rs`) for the handles' motion
+    /// `since` the start that the stream's secants (`gamma`, when they
+    /// extrapolated) do not predict; not for frames beyond its reach.
+    fn respond(
+        &self,
+        displacements: &[[f64; 3]],
+        targets: &[[f64; 3]],
+        since: Since<'_>,
+        gamma: Option<&[f64]>,
+        ws: &mut Workspace,
+    ) {
+        let Some(r) = &self.response else { return };
+        let mut left: Vec<f64> = match since {
+            Since::Last(dc) => dc.to_vec(),
+            Since::Start(start) => self
+                .handles
+                .iter()
+                .zip(targets)
+                .flat_map(|(h, t)| sub(*t, h.at(start)))
+                .collect(),
+        };
+        if let Some(gamma) = gamma {
+            for (g, d) in gamma.iter().zip(&ws.motion.dc) {
+                left.iter_mut().zip(d).for_each(|(l, d)| *l -= g * d);
+            }
+        }
+        // the tangent at rest: far from rest it would throw the start off,
+        // so such frames start without it
+        let motion = displacements
+            .iter()
+            .flatten()
+            .chain(&left)
+            .fold(0.0f64, |a, v| a.max(v.abs()));
+        if motion <= r.reach() {
+            r.add_to(&mut ws.x, &left);
+        }
     }
 
     /// `x += Σ γ_k ΔV_k` over the free unknowns.
