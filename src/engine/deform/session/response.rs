@@ -16,12 +16,11 @@
 use super::{DeformationSession, Workspace};
 #[cfg(test)]
 use crate::engine::geom::{norm, sub};
-use crate::engine::index::FreeUnknown;
 
 /// Handle coordinates up to which the response is built: 16 features are
 /// 48. MediaPipe's 407 handles would be 1,221 columns (165 MB on the ICT
 /// face) and about 5,000 solves at build.
-pub(super) const MAX_COLUMNS: usize = 96;
+const MAX_COLUMNS: usize = 96;
 
 /// The probe's displacement, as a fraction of the diagonal: the session's
 /// tolerance (1e-5 by default) is a per cent of it, and it is small enough
@@ -232,12 +231,8 @@ impl DeformationSession {
 
     /// The free unknowns of the full solve state `full`, flattened.
     fn free_values(&self, full: &[[f64; 3]]) -> Vec<f64> {
-        let mut x = vec![0.0; 3 * self.n_free];
-        for (s, f) in self.free_of.iter().enumerate() {
-            if let Some(f) = f.map(FreeUnknown::get) {
-                x[3 * f..3 * f + 3].copy_from_slice(&full[s]);
-            }
-        }
+        let mut x = Vec::new();
+        self.gather(full, &mut x);
         x
     }
 }

@@ -506,12 +506,8 @@ mod tests {
         let terms = s.residual.as_ref().expect("f32 session");
         let vertices: Vec<usize> = (0..s.v0.len()).step_by(7).collect();
         let cols = NewtonColumns::new(&s, dual, terms, &vertices);
-        let mut x0 = vec![0.0; 3 * s.n_free];
-        for (v, f) in s.free_of.iter().enumerate() {
-            if let Some(f) = f {
-                x0[3 * f.get()..3 * f.get() + 3].copy_from_slice(&s.v0[v]);
-            }
-        }
+        let mut x0 = Vec::new();
+        s.gather(&s.v0, &mut x0);
         let h = 1e-6;
         let mut acc = Accumulator::new(3 * s.n_free);
         let mut worst: f64 = 0.0;

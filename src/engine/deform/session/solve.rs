@@ -318,6 +318,18 @@ impl DeformationSession {
         b.into_iter().flatten().collect()
     }
 
+    /// The free unknowns of the full solve state `full` into `x`, flattened
+    /// (the inverse of [`Self::scatter`]).
+    pub(super) fn gather(&self, full: &[[f64; 3]], x: &mut Vec<f64>) {
+        x.clear();
+        x.resize(3 * self.n_free, 0.0);
+        for (s, f) in self.free_of.iter().enumerate() {
+            if let Some(f) = f.map(FreeUnknown::get) {
+                x[3 * f..3 * f + 3].copy_from_slice(&full[s]);
+            }
+        }
+    }
+
     /// Writes free unknowns `x` (and handle targets in hard mode) into `full`.
     fn scatter(&self, x: &[f64], targets: &[[f64; 3]], full: &mut Vec<[f64; 3]>) {
         full.resize(self.v0.len(), [0.0; 3]);
@@ -558,7 +570,6 @@ impl DeformationSession {
         same_missing: bool,
         ws: &mut Workspace,
     ) -> Start {
-        let n = self.n_free;
         let zero = displacements
             .iter()
             .enumerate()
@@ -567,14 +578,7 @@ impl DeformationSession {
             Some(w) if !zero && w.state.len() == self.v0.len() => &w.state,
             _ => &self.v0,
         };
-        ws.x.clear();
-        ws.x.resize(3 * n, 0.0);
-        for (s, f) in self.free_of.iter().enumerate() {
-            if let Some(f) = f {
-                let f = f.get();
-                ws.x[3 * f..3 * f + 3].copy_from_slice(&start[s]);
-            }
-        }
+        self.gather(start, &mut ws.x);
         let chained = match (warm, &ws.motion.last_state) {
             (Some(w), Some(last)) => {
                 same_missing
