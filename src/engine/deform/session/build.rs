@@ -141,11 +141,12 @@ impl DeformationSession {
         let assembly_ms = ms_since(t_asm);
         let mut factor = factorise(&asm, &sm.v0, &options)?;
         let single = options.factor_precision == FactorPrecision::Single;
+        let free_of = (asm.n_free != sm.v0.len()).then_some(&asm.free_of[..]);
         let residual = (single && factor.into_single()).then(|| ResidualTerms {
-            shape: PackedRows::new(ops.shape.rows()),
+            shape: PackedRows::new(ops.shape.rows(), free_of),
             regularizer: ops.lu.take().map(|l| {
                 let t = apply(&l, &sm.v0);
-                (PackedRows::new(&l), ops.regularizer, t)
+                (PackedRows::new(&l, free_of), ops.regularizer, t)
             }),
             anchors: sm.anchors.clone(),
             anchor_w2: asm.anchor_weight * asm.anchor_weight,

@@ -127,18 +127,25 @@ pub(super) fn assemble_normal(
 }
 
 /// Rows of a sparse operator (CSR) with u32 indices, for the per-iteration
-/// residual passes: half the index bytes of sprs's `usize` storage.
+/// residual passes: half the index bytes of sprs's `usize` storage, and
+/// each entry's free unknown looked up once, at build.
 #[derive(Debug)]
 pub(super) struct PackedRows {
     ptr: Vec<u32>,
     idx: Vec<u32>,
     val: Vec<f64>,
+    /// Per entry, the free unknown of its column, or [`NOT_FREE`].
+    free: Vec<u32>,
 }
+
+/// The `free` entry of a column that is not a free unknown.
+const NOT_FREE: u32 = u32::MAX;
 
 impl PackedRows {
     /// Packs CSR `rows` (at most `u32::MAX` non-zeros: meshes are limited
-    /// far below that).
-    pub(super) fn new(rows: &CsMat<f64>) -> PackedRows {
+    /// far below that), with `free_of` the free unknown of each solve vertex
+    /// (`None`: all free, identity numbering).
+    pub(super) fn new(rows: &CsMat<f64>, free_of: Option<&[Option<FreeUnknown>]>) -> PackedRows {
         let csr;
         let rows = if rows.is_csr() {
             rows
@@ -146,6 +153,18 @@ impl PackedRows {
             csr = rows.to_csr();
             &csr
         };
+        let idx: Vec<u32> = rows.indices().iter().map(|&i| i as u32).collect();
+        let free = idx
+            .iter()
+            .map(|&i| match free_of {
+                None => i,
+                Some(map) => map
+                    .get(i as usize)
+                    .copied()
+                    .flatten()
+                    .map_or(NOT_FREE, FreeUnknown::raw),
+            })
+            .collect();
         PackedRows {
             ptr: rows
                 .indptr()
@@ -153,13 +172,14 @@ impl PackedRows {
                 .iter()
                 .map(|&p| p as u32)
                 .collect(),
-            idx: rows.indices().iter().map(|&i| i as u32).collect(),
+            idx,
             val: rows.data().to_vec(),
+            free,
         }
     }
 
     pub(super) fn bytes(&self) -> usize {
-        self.ptr.len() * 4 + self.idx.len() * 4 + self.val.len() * 8
+        self.ptr.len() * 4 + self.idx.len() * 8 + self.val.len() * 8
     }
 
     /// Number of rows.
@@ -173,20 +193,19 @@ impl PackedRows {
         (&self.idx[lo..hi], &self.val[lo..hi])
     }
 
-    /// `w Gᵀ(t − G v)` added into `out` over free columns: one pass over
+    /// `w Gᵀ(t − G v)` added into `out` over the free columns: one pass over
     /// the rows, gathering `v` (the full state) and scattering into the free
-    /// unknowns (`free_of = None`: all free, identity numbering).
+    /// unknowns (numbered as at [`PackedRows::new`]).
     pub(super) fn add_gt_residual(
         &self,
         t: &[[f64; 3]],
         w: f64,
         v: &[[f64; 3]],
-        free_of: Option<&[Option<FreeUnknown>]>,
         out: &mut [[f64; 3]],
     ) {
         for (row, tr) in self.ptr.windows(2).zip(t) {
             let (lo, hi) = (row[0] as usize, row[1] as usize);
-            let (ri, rv) = (&self.idx[lo..hi], &self.val[lo..hi]);
+            let (ri, rv, rf) = (&self.idx[lo..hi], &self.val[lo..hi], &self.free[lo..hi]);
             let mut s = *tr;
             for (&i, &g) in ri.iter().zip(rv) {
                 let p = v[i as usize];
@@ -194,16 +213,12 @@ impl PackedRows {
                 s[1] -= g * p[1];
                 s[2] -= g * p[2];
             }
-            for (&i, &g) in ri.iter().zip(rv) {
-                let c = match free_of {
-                    None => i as usize,
-                    Some(map) => match map[i as usize] {
-                        None => continue,
-                        Some(f) => f.get(),
-                    },
-                };
+            for (&c, &g) in rf.iter().zip(rv) {
+                if c == NOT_FREE {
+                    continue;
+                }
                 let g = w * g;
-                let o = &mut out[c];
+                let o = &mut out[c as usize];
                 o[0] += g * s[0];
                 o[1] += g * s[1];
                 o[2] += g * s[2];

@@ -30,6 +30,8 @@ pub struct Workspace {
     next: Vec<f64>,
     /// The slow region's Newton step of the current iteration.
     slow_step: Vec<f64>,
+    /// The same in f32, the block's solve.
+    slow_step32: Vec<f32>,
     anderson: Option<Anderson>,
     motion: Motion,
     /// The low-rank correction for the current frame's missing handles,
@@ -166,6 +168,7 @@ impl DeformationSession {
             b,
             missing,
             slow_step,
+            slow_step32,
             ..
         } = ws;
         let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
@@ -177,7 +180,7 @@ impl DeformationSession {
                 self.residual_into(terms, targets, handle_targets, missing, full, b);
                 // Ψ(x) = x + U s + M̃⁻¹(r − A_S s) (`slow.rs`)
                 if let Some(slow) = &self.slow {
-                    slow.correct(b, slow_step);
+                    slow.correct(b, slow_step, slow_step32);
                 }
                 self.factor.solve3(b, scratch);
                 if let Some(m) = missing {
@@ -283,12 +286,11 @@ impl DeformationSession {
         full: &[[f64; 3]],
         b: &mut Vec<[f64; 3]>,
     ) {
-        let free_of = self.free_map();
         b.clear();
         b.resize(self.n_free, [0.0; 3]);
-        terms.shape.add_gt_residual(targets, 1.0, full, free_of, b);
+        terms.shape.add_gt_residual(targets, 1.0, full, b);
         if let Some((l, eps, lv0)) = &terms.regularizer {
-            l.add_gt_residual(lv0, *eps, full, free_of, b);
+            l.add_gt_residual(lv0, *eps, full, b);
         }
         self.add_pulls(
             handle_targets,
