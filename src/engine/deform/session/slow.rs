@@ -61,9 +61,8 @@ pub(super) struct SlowRegion {
     col_ptr: Vec<u32>,
     rows: Vec<u32>,
     vals: Vec<f64>,
-    /// `A_SS = A[S, S]`, rounded to f32 and factored (a correction's
-    /// solve: module docs and [`SlowRegion::correct`]).
-    lu: Lu<u32, f32>,
+    /// `A_SS = A[S, S]`, factored.
+    lu: Lu<u32, f64>,
     /// Vertices of the region.
     pub(super) vertices: usize,
     bytes: usize,
@@ -85,20 +84,15 @@ impl SlowRegion {
     }
 
     /// The Newton step on the region: `s = A_SS⁻¹ r_S` into `s`, and
-    /// `r −= A_S s` (the residual the full solve then sees). The block's
-    /// solve runs in f32 (`s32` is its scratch): `s` is a correction inside
-    /// the iteration, whose fixed points do not depend on it (module
-    /// docs), and the f32 factor is read in about 0.7 of the f64 one's time.
-    pub(super) fn correct(&self, r: &mut [[f64; 3]], s: &mut Vec<f64>, s32: &mut Vec<f32>) {
+    /// `r −= A_S s` (the residual the full solve then sees).
+    pub(super) fn correct(&self, r: &mut [[f64; 3]], s: &mut Vec<f64>) {
         let r = r.as_flattened_mut();
-        s32.clear();
-        // rounding to f32 is the point: the block's solve is a correction
-        s32.extend(self.unknowns.iter().map(|&u| r[u as usize] as f32));
-        let k = s32.len();
-        self.lu
-            .solve_in_place(faer::MatMut::from_column_major_slice_mut(s32, k, 1));
         s.clear();
-        s.extend(s32.iter().map(|&x| f64::from(x) * DAMPING));
+        s.extend(self.unknowns.iter().map(|&u| r[u as usize]));
+        let k = s.len();
+        self.lu
+            .solve_in_place(faer::MatMut::from_column_major_slice_mut(s, k, 1));
+        s.iter_mut().for_each(|x| *x *= DAMPING);
         for (j, &sj) in s.iter().enumerate() {
             let (lo, hi) = (self.col_ptr[j] as usize, self.col_ptr[j + 1] as usize);
             for (&i, &a) in self.rows[lo..hi].iter().zip(&self.vals[lo..hi]) {
@@ -188,15 +182,14 @@ fn region_of(step: &[f64]) -> Option<Vec<usize>> {
     Some(out)
 }
 
-/// `A_SS` (the rows of the columns that fall in the region), rounded to f32
-/// and LU-factored.
+/// `A_SS` (the rows of the columns that fall in the region), LU-factored.
 fn block_lu(
     unknowns: &[u32],
     col_ptr: &[u32],
     rows: &[u32],
     vals: &[f64],
     n: usize,
-) -> Option<Lu<u32, f32>> {
+) -> Option<Lu<u32, f64>> {
     let mut pos = vec![u32::MAX; n];
     for (k, &u) in unknowns.iter().enumerate() {
         pos[u as usize] = k as u32;
@@ -206,15 +199,15 @@ fn block_lu(
         for k in col_ptr[j] as usize..col_ptr[j + 1] as usize {
             let p = pos[rows[k] as usize];
             if p != u32::MAX {
-                triplets.push(Triplet::new(p, j as u32, vals[k] as f32));
+                triplets.push(Triplet::new(p, j as u32, vals[k]));
             }
         }
     }
     let m = unknowns.len();
-    let block = SparseColMat::<u32, f32>::try_new_from_triplets(m, m, &triplets).ok()?;
+    let block = SparseColMat::<u32, f64>::try_new_from_triplets(m, m, &triplets).ok()?;
     let lu = block.sp_lu().ok()?;
     // A singular or badly conditioned block shows as a non-finite solve.
-    let mut probe = vec![1.0f32; m];
+    let mut probe = vec![1.0; m];
     lu.solve_in_place(faer::MatMut::from_column_major_slice_mut(&mut probe, m, 1));
     probe.iter().all(|x| x.is_finite()).then_some(lu)
 }

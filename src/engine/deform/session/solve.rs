@@ -30,8 +30,6 @@ pub struct Workspace {
     next: Vec<f64>,
     /// The slow region's Newton step of the current iteration.
     slow_step: Vec<f64>,
-    /// The same in f32, the block's solve.
-    slow_step32: Vec<f32>,
     anderson: Option<Anderson>,
     motion: Motion,
     /// The low-rank correction for the current frame's missing handles,
@@ -168,7 +166,6 @@ impl DeformationSession {
             b,
             missing,
             slow_step,
-            slow_step32,
             ..
         } = ws;
         let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
@@ -180,7 +177,7 @@ impl DeformationSession {
                 self.residual_into(terms, targets, handle_targets, missing, full, b);
                 // Ψ(x) = x + U s + M̃⁻¹(r − A_S s) (`slow.rs`)
                 if let Some(slow) = &self.slow {
-                    slow.correct(b, slow_step, slow_step32);
+                    slow.correct(b, slow_step);
                 }
                 self.factor.solve3(b, scratch);
                 if let Some(m) = missing {
