@@ -138,7 +138,9 @@ pub(super) struct PackedRows {
     free: Vec<u32>,
 }
 
-/// The `free` entry of a column that is not a free unknown.
+/// The `free` entry of a column that is not a free unknown. A marker in a
+/// private packed array rather than `Option<FreeUnknown>`, which would take
+/// 8 bytes an entry on the residual's hot path instead of 4.
 const NOT_FREE: u32 = u32::MAX;
 
 impl PackedRows {
