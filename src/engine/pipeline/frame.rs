@@ -364,19 +364,22 @@ impl Rig {
             _ => {
                 let pts = self.points_2d(m, present);
                 let prior = self.prior_of(present);
-                let joint = if self.joint_fit(present, 2) {
-                    pose::fit_2d_with_expression(
-                        &neutral.model2,
-                        &pts,
-                        &prior,
-                        self.projection,
-                        &self.expression_basis(),
-                        &settings,
-                    )
+                // dense rigs fit pose and expression together; sparse ones fit the
+                // pose plainly and the expression at that pose, for its depth only
+                let dense = self.joint_fit(present, 2);
+                let basis = if dense {
+                    self.expression_basis()
                 } else {
-                    pose::fit_2d(&neutral.model2, &pts, &prior, self.projection, &settings)
-                        .map(pose::ExpressionFit::plain)
+                    self.depth_basis()
                 };
+                let joint = pose::fit_2d_with_expression(
+                    &neutral.model2,
+                    &pts,
+                    &prior,
+                    self.projection,
+                    &basis,
+                    &settings,
+                );
                 let offsets = joint
                     .as_ref()
                     .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
@@ -399,7 +402,7 @@ impl Rig {
                 )));
                 // the basis gives the expression's depth; the rest of the image
                 // residual is taken in the head's image plane
-                let q: Vec<[f64; 3]> = (0..h)
+                let mut q: Vec<[f64; 3]> = (0..h)
                     .map(|k| {
                         let o = offsets[k];
                         let at = crate::engine::geom::add(neutral.model2[k], o);
@@ -408,6 +411,11 @@ impl Rig {
                     })
                     .collect();
                 record_expression(quality, &q, &offsets, present);
+                if !dense {
+                    // a sparse rig's depth reads the image motion but does not
+                    // reach the mesh (see `depth_basis`)
+                    q.iter_mut().for_each(|x| x[2] = 0.0);
+                }
                 let d = q.iter().map(|&x| mat_apply(&bt, x)).collect();
                 (fit, d)
             }
@@ -441,8 +449,10 @@ impl Rig {
     /// gets the joint pose-and-expression fit: at least
     /// [`OBSERVATIONS_PER_UNKNOWN`] numbers per unknown (the pose's 6 and
     /// the basis's coefficients). With fewer (16 points in 2D or 3D) the
-    /// basis can mimic a head turn, so the plain robust fit runs (measured
-    /// in `visage bench`, "Pose apart from expression").
+    /// basis can mimic a head turn, so the pose is the plain robust fit
+    /// (measured in `visage bench`, "Pose apart from expression"); in 2D the
+    /// expression is then fitted at that pose for its depth
+    /// ([`Self::depth_basis`]).
     fn joint_fit(&self, present: &[bool], dim: usize) -> bool {
         let n = present.iter().filter(|&&p| p).count();
         let unknowns = 6 + self.expression.basis.len();
@@ -456,6 +466,24 @@ impl Rig {
             sigma: &self.expression.sigma,
             noise: self.expression_noise,
             alternations: pose::ALTERNATIONS,
+        }
+    }
+
+    /// The expression model for a sparse rig's 2D points (fewer than
+    /// [`Self::joint_fit`] needs): one alternation, so the pose is the plain
+    /// robust fit (with few points the basis could mimic a head turn) and the
+    /// coefficients are fitted at that pose, with [`SPARSE_DEPTH_NOISE`] times
+    /// the joint fit's noise. Their depth is how the image motion is read
+    /// under a turned head, so a depth motion is not taken for a sideways
+    /// one; the mesh gets the in-plane reading with depth 0, as a head-on
+    /// frame gives (measured in `visage bench`, "Head pose with synthetic
+    /// truth": the model's depth written to the mesh from 16 points made the
+    /// held-out expressions worse than none).
+    pub(super) fn depth_basis(&self) -> pose::ExpressionBasis<'_> {
+        pose::ExpressionBasis {
+            noise: SPARSE_DEPTH_NOISE * self.expression_noise,
+            alternations: 1,
+            ..self.expression_basis()
         }
     }
 
@@ -522,6 +550,13 @@ fn record_expression(
 
 /// See [`Rig::joint_fit`].
 const OBSERVATIONS_PER_UNKNOWN: usize = 4;
+
+/// The ridge of a sparse rig's depth fit ([`Rig::depth_basis`]) against the
+/// joint fit's noise: measured 0.15 / 0.3 / 0.5 / 1 in `visage bench`
+/// ("Head pose with synthetic truth", 16 features, 3D expressions, median
+/// over the development expressions orthographic / lens: 0.186 / 0.188,
+/// 0.177 / 0.197, 0.197 / 0.192, 0.203 / 0.207).
+const SPARSE_DEPTH_NOISE: f64 = 0.3;
 
 /// A stream's temporal prior on the head pose for one frame: its One-Euro
 /// settings (`None`: off), the frame's capture time, seconds, and the

@@ -410,9 +410,9 @@ fn pose_table(ict: &Ict) -> String {
     );
     let _ = writeln!(
         s,
-        "| handles | expression | camera | rotation error mean / max ° | expression rel RMS median / mean / max (vs the same expression, no head motion) |"
+        "| handles | expression | camera | rotation error mean / max ° | expression rel RMS median / mean / max (vs the same expression, no head motion) | median, development / held-out |"
     );
-    let _ = writeln!(s, "|---|---|---|---:|---:|");
+    let _ = writeln!(s, "|---|---|---|---:|---:|---:|");
     let centre = face_centre(ict);
     for (scheme, flat) in [
         ("16 features", true),
@@ -440,6 +440,8 @@ fn pose_table(ict: &Ict) -> String {
             };
             let mut rot = Vec::new();
             let mut rel = Vec::new();
+            // per expression sample: whether it is held out
+            let mut held = Vec::new();
             for (name, expr) in &ict.expressions {
                 let (r0, l0) = (rot.len(), rel.len());
                 let pts: Vec<[f64; 3]> = atts
@@ -487,6 +489,7 @@ fn pose_table(ict: &Ict) -> String {
                         .map(|(a, b)| norm(sub(*a, *b)).powi(2))
                         .sum();
                     rel.push((num / den.max(1e-300)).sqrt());
+                    held.push(super::expression::HELD_OUT.contains(&name.as_str()));
                 }
                 if std::env::var("VISAGE_BENCH_DEBUG").is_ok() {
                     let k = (rot.len() - r0).max(1) as f64;
@@ -499,14 +502,23 @@ fn pose_table(ict: &Ict) -> String {
             }
             let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
             let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+            let part = |h: bool| -> Vec<f64> {
+                rel.iter()
+                    .zip(&held)
+                    .filter(|(_, x)| **x == h)
+                    .map(|(r, _)| *r)
+                    .collect()
+            };
             let _ = writeln!(
                 s,
-                "| {scheme} | {expression} | {cam_label} | {:.2} / {:.2} | {:.3} / {:.3} / {:.3} |",
+                "| {scheme} | {expression} | {cam_label} | {:.2} / {:.2} | {:.3} / {:.3} / {:.3} | {:.3} / {:.3} |",
                 mean(&rot),
                 max(&rot),
                 super::percentile(&mut rel.clone(), 0.5),
                 mean(&rel),
-                max(&rel)
+                max(&rel),
+                super::percentile(&mut part(false), 0.5),
+                super::percentile(&mut part(true), 0.5),
             );
         }
     }
