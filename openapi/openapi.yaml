@@ -1160,7 +1160,7 @@ components:
         pose_rms_px: {type: [number, 'null'], description: "Pose-fit RMS over the rigid points, pixels."}
         outliers: {type: array, items: {type: integer}, description: "Points the pose fit treated as outliers (usually those that moved with expression)."}
         missing: {type: array, items: {type: integer}, description: "Points missing in this frame."}
-        expression_share: {type: [number, 'null'], minimum: 0, maximum: 1, description: "With head_pose remove: the share of the handles' head-frame motion that the expression model (fitted jointly with the pose) explains, 1 − Σ|q − Bc|² / Σ|q|²; null when no pose was fitted or the frame has too few points for the expression model (fewer than 42 in 2D, 28 in 3D, where the plain robust fit runs)."}
+        expression_share: {type: [number, 'null'], minimum: 0, maximum: 1, description: "With head_pose remove: the share of the handles' head-frame motion that the expression model explains, 1 − Σ|q − Bc|² / Σ|q|² (the model is fitted jointly with the pose, or, with fewer than 42 points in 2D, at the plain fit's pose for the expression's depth); null when no pose was fitted or the frame has fewer than 28 points in 3D, where the plain robust fit runs alone."}
         expression_residual: {type: [number, 'null'], description: "With head_pose remove: RMS over the handles of the motion the expression model leaves, mesh units (it still goes to the mesh); null as for expression_share."}
         max_displacement: {type: number, description: "Largest handle displacement, mesh units."}
         implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}

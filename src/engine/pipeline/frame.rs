@@ -555,8 +555,10 @@ const OBSERVATIONS_PER_UNKNOWN: usize = 4;
 /// joint fit's noise: measured 0.15 / 0.3 / 0.5 / 1 in `visage bench`
 /// ("Head pose with synthetic truth", 16 features, 3D expressions, median
 /// over the development expressions orthographic / lens: 0.186 / 0.188,
-/// 0.177 / 0.197, 0.197 / 0.192, 0.203 / 0.207).
-const SPARSE_DEPTH_NOISE: f64 = 0.3;
+/// 0.177 / 0.197, 0.197 / 0.192, 0.203 / 0.207). 0.5 rather than 0.3 for
+/// the real clip: on Megamind's 16 features (X–Y landmarks and four image
+/// tracks) 0.3 raised the jitter 0–5 %, 0.5 by at most 2.6 % on one row.
+const SPARSE_DEPTH_NOISE: f64 = 0.5;
 
 /// A stream's temporal prior on the head pose for one frame: its One-Euro
 /// settings (`None`: off), the frame's capture time, seconds, and the
