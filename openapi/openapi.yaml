@@ -899,6 +899,7 @@ components:
         camera: {$ref: '#/components/schemas/Camera'}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         pose_smoothing: {$ref: '#/components/schemas/PoseSmoothing'}
+        expression_drift: {$ref: '#/components/schemas/ExpressionDrift'}
         implausible_fraction: {type: number, exclusiveMinimum: 0, maximum: 10, description: "A frame is flagged implausible when a handle moves more than this fraction of the handles' bounding-box diagonal (default 0.25)."}
         options: {$ref: '#/components/schemas/Options'}
         gltf_mesh: {type: integer, minimum: 0, description: "For glTF uploads, use only this mesh index."}
@@ -943,6 +944,11 @@ components:
             beta: {type: number, description: "Hz per pixel/s (default 0.01)."}
             d_cutoff: {type: number, description: "Hz (default 1.0)."}
             rate: {type: number, description: "Frames per second when frames carry no time (default 30)."}
+    ExpressionDrift:
+      description: "A temporal prior on the expression fitted with the head pose, for 2D points of a dense session (at least 4 points per expression component, e.g. MediaPipe's 478 or iBUG's 68; head_pose remove): a ridge toward the stream's previous coefficients, as strong as the frame's points are noisy (clean points are not held back), which steadies the depth 2D points cannot show and, through it, the pose. The number is how far a coefficient may move in one frame at 30 frames/s, as a fraction of its prior scale (it grows with the square root of the time between frames; after 1 s without a frame the stream starts afresh). On by default (0.1) for frames with a stream key, batches and clips; a frame without a stream key is always fitted on its own. true = the default, false = off (a frame's own false overrides the session's)."
+      oneOf:
+        - type: boolean
+        - {type: number, exclusiveMinimum: 0, maximum: 100}
     HeadPose:
       type: object
       required: [rotation, translation, scale]
@@ -1042,6 +1048,7 @@ components:
         warm_start: {type: boolean, description: "Start from the stream's recent frame (default true)."}
         smoothing: {$ref: '#/components/schemas/Smoothing'}
         pose_smoothing: {$ref: '#/components/schemas/PoseSmoothing'}
+        expression_drift: {$ref: '#/components/schemas/ExpressionDrift'}
         time: {type: number, description: "Capture time, seconds (for smoothing and pose_smoothing; default one frame period after the last)."}
         stream: {type: string, maxLength: 128, description: "A client's stream key: frames with the same key share warm starts and smoothing state."}
         output: {type: string, enum: [positions, weights], description: "positions (default): the solved mesh (plus weights in JSON when the mesh has morph targets); weights: only the mesh's own morph-target weights (422 without morph targets). /frames only: a clip's frames use encoding rig (422 here)."}

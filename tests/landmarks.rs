@@ -282,3 +282,116 @@ async fn explicit_vertices_and_bad_landmark_input() {
     let v: Value = r.json().await.unwrap();
     assert!(v["detail"].as_str().unwrap().contains("head pose"), "{v}");
 }
+
+/// `shoot` in X–Y with a deterministic spread of `amplitude` pixels.
+fn noisy_xy(r: &Rotation3<f64>, seed: &mut u64, amplitude: f64) -> Vec<Value> {
+    let mut next = || {
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 7;
+        *seed ^= *seed << 17;
+        (*seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    };
+    shoot(r, false)
+        .iter()
+        .map(|p| {
+            let (x, y) = (p[0].as_f64().unwrap(), p[1].as_f64().unwrap());
+            json!([x + amplitude * next(), y + amplitude * next()])
+        })
+        .collect()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[tokio::test]
+async fn a_named_stream_carries_the_expression_prior_and_a_lone_frame_does_not() {
+    let s = common::start(common::small()).await;
+    let reference = shoot(&Rotation3::identity(), false);
+    let (status, v) = create(&s, json!({"scheme": "mediapipe", "reference": reference})).await;
+    assert_eq!(status, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let mut seed = 0x9E37_79B9_7F4A_7C15u64;
+    let frames: Vec<Vec<Value>> = (0..3)
+        .map(|k| {
+            noisy_xy(
+                &Rotation3::from_euler_angles(0.0, 0.02 * k as f64, 0.0),
+                &mut seed,
+                6.0,
+            )
+        })
+        .collect();
+    let answer = |body: Value| {
+        let s = &s;
+        let id = id.clone();
+        async move {
+            let r = s.frame(&id, "application/json", body).await;
+            assert_eq!(r.status(), 200);
+            let v: Value = r.json().await.unwrap();
+            floats(&v["positions"])
+        }
+    };
+    let mut largest = 0.0f64;
+    for (k, pts) in frames.iter().enumerate() {
+        let held =
+            answer(json!({"landmarks": pts, "stream": "live", "time": k as f64 / 30.0, "warm_start": false})).await;
+        let own =
+            answer(json!({"landmarks": pts, "stream": "plain", "expression_drift": false, "warm_start": false})).await;
+        let lone = answer(json!({"landmarks": pts, "warm_start": false})).await;
+        // a frame without a stream key is fitted on its own (every solve
+        // cold, so the answers are exactly comparable)
+        let apart = lone
+            .iter()
+            .zip(&own)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            apart < 1e-6,
+            "frame {k}: lone and unprimed differ by {apart}"
+        );
+        let moved = held
+            .iter()
+            .zip(&own)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        if k == 0 {
+            assert!(moved < 1e-9, "the first frame has no prior, moved {moved}");
+        }
+        largest = largest.max(moved);
+    }
+    assert!(largest > 1e-4, "the prior never acted ({largest})");
+
+    // bad values, at the session and per frame
+    let r = s
+        .frame(
+            &id,
+            "application/json",
+            json!({"landmarks": frames[0], "stream": "live", "expression_drift": -1}),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["pointer"], "expression_drift", "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("(0, 100]"), "{v}");
+    let r = s
+        .create_multipart(form(json!({
+            "features": MEDIAPIPE_FEATURES,
+            "mouth_corners": [12, 13],
+            "landmarks": {"scheme": "mediapipe"},
+            "expression_drift": "slow",
+        })))
+        .await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("expression_drift must be a number"),
+        "{v}"
+    );
+}

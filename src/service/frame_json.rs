@@ -44,6 +44,10 @@ pub struct FrameRequest {
     /// or `false` to turn the session's default off.
     #[serde(default)]
     pub pose_smoothing: Option<Value>,
+    /// The temporal prior on a stream's dense 2D expression fit for this
+    /// frame: a number, or `false` to turn the session's default off.
+    #[serde(default)]
+    pub expression_drift: Option<Value>,
     /// Capture time, seconds (smoothing).
     #[serde(default)]
     pub time: Option<f64>,
@@ -158,6 +162,14 @@ pub fn to_input(
         .as_ref()
         .map(|v| parse_smoothing(v, "pose_smoothing"))
         .transpose()?;
+    let expression_drift = f
+        .expression_drift
+        .as_ref()
+        .map(|v| {
+            crate::service::spec::drift_from(v, "expression_drift")
+                .map_err(|e| ApiError::invalid(e).at("expression_drift"))
+        })
+        .transpose()?;
     if let Some(t) = f.time
         && !t.is_finite()
     {
@@ -173,6 +185,7 @@ pub fn to_input(
         exaggeration: f.exaggeration.or(exaggeration).unwrap_or(1.0),
         smoothing,
         pose_smoothing,
+        expression_drift,
         time: f.time,
         warm_start: f.warm_start.unwrap_or(true),
     };

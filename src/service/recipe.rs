@@ -371,6 +371,10 @@ fn rig_config(
         image_size,
         smoothing: spec.smoothing.and_then(|s| s.0),
         pose_smoothing: spec.pose_smoothing.and_then(|s| s.0),
+        expression_drift: spec.expression_drift.map_or(
+            Some(crate::engine::pipeline::DEFAULT_EXPRESSION_DRIFT),
+            |d| d.0,
+        ),
         implausible_fraction,
         projection: options.projection,
         scale: options.scale,

@@ -61,6 +61,11 @@ pub(crate) struct SessionSpec {
     /// Default temporal prior on a stream's head pose (off when absent).
     #[serde(default)]
     pub(crate) pose_smoothing: Option<PoseSmoothingSpec>,
+    /// Default temporal prior on a stream's dense 2D expression fit: a
+    /// number, or `false` for off (default
+    /// [`crate::engine::pipeline::DEFAULT_EXPRESSION_DRIFT`]).
+    #[serde(default)]
+    pub(crate) expression_drift: Option<DriftSpec>,
     /// Fraction of the face size past which a frame is flagged implausible.
     #[serde(default)]
     pub(crate) implausible_fraction: Option<f64>,
@@ -191,6 +196,38 @@ impl TryFrom<Value> for PoseSmoothingSpec {
 
     fn try_from(v: Value) -> Result<Self, String> {
         smoothing_from(&v, "pose_smoothing").map(PoseSmoothingSpec)
+    }
+}
+
+/// `expression_drift`: a number in (0, 100], `true` for the default, or
+/// `false` for off.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(try_from = "Value")]
+pub(crate) struct DriftSpec(pub(crate) Option<f64>);
+
+impl TryFrom<Value> for DriftSpec {
+    type Error = String;
+
+    fn try_from(v: Value) -> Result<Self, String> {
+        drift_from(&v, "expression_drift").map(DriftSpec)
+    }
+}
+
+/// Parses an `expression_drift` value named `field` in errors: a number
+/// (validated), `true` for the default, `false` for off.
+///
+/// # Errors
+/// What is wrong, naming `field`.
+pub(crate) fn drift_from(v: &Value, field: &str) -> Result<Option<f64>, String> {
+    match v {
+        Value::Bool(false) => Ok(None),
+        Value::Bool(true) => Ok(Some(crate::engine::pipeline::DEFAULT_EXPRESSION_DRIFT)),
+        Value::Number(n) => {
+            let d = n.as_f64().unwrap_or(f64::NAN);
+            crate::engine::pipeline::check_drift(d).map_err(|e| format!("{field} {e}"))?;
+            Ok(Some(d))
+        }
+        _ => Err(format!("{field} must be a number, true or false")),
     }
 }
 

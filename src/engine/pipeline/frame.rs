@@ -48,6 +48,31 @@ impl Rig {
         checked: &CheckedInput,
         stream: &mut Stream,
     ) -> Result<RigFrame, RigError> {
+        let prepared = self.prepare_on(reference, checked, stream)?;
+        self.solve_prepared(prepared, stream)
+    }
+
+    /// A frame's first half, on the rig's own reference: the handles'
+    /// displacements from its input, with the stream's input state
+    /// (smoothing, the pose's and the expression's priors, the last pose)
+    /// and not its solver state.
+    ///
+    /// # Errors
+    /// As [`Rig::frame_checked`].
+    pub(super) fn prepare(
+        &self,
+        checked: &CheckedInput,
+        stream: &mut Stream,
+    ) -> Result<Prepared, RigError> {
+        self.prepare_on(&self.reference, checked, stream)
+    }
+
+    fn prepare_on(
+        &self,
+        reference: &RigReference,
+        checked: &CheckedInput,
+        stream: &mut Stream,
+    ) -> Result<Prepared, RigError> {
         let input_frame = checked.input();
         let m = self.smoothed(input_frame, stream);
         let h = self.point_of_handle.len();
@@ -73,8 +98,39 @@ impl Rig {
             &mut head_pose,
         )?;
         self.finish_displacements(&mut d, &present, input_frame.exaggeration, &mut quality);
+        Ok(Prepared {
+            displacements: d,
+            present,
+            quality,
+            head_pose,
+            depth: matches!(
+                m,
+                Measurement::Points3d(_) | Measurement::Displacements3d(_)
+            ),
+            warm_start: input_frame.warm_start,
+        })
+    }
+
+    /// A frame's second half: the masked solve of prepared displacements,
+    /// on the stream's solver state (its warm start and workspace).
+    ///
+    /// # Errors
+    /// As [`Rig::frame_checked`].
+    pub(super) fn solve_prepared(
+        &self,
+        prepared: Prepared,
+        stream: &mut Stream,
+    ) -> Result<RigFrame, RigError> {
+        let Prepared {
+            displacements: d,
+            present,
+            quality,
+            head_pose,
+            depth,
+            warm_start,
+        } = prepared;
         let mask = present.iter().any(|p| !p).then_some(&present[..]);
-        let warm = if input_frame.warm_start {
+        let warm = if warm_start {
             stream.warm.as_ref()
         } else {
             None
@@ -88,10 +144,7 @@ impl Rig {
             quality,
             displacements: d,
             measured: present,
-            depth: matches!(
-                m,
-                Measurement::Points3d(_) | Measurement::Displacements3d(_)
-            ),
+            depth,
         })
     }
 
@@ -167,6 +220,8 @@ impl Rig {
                     last_pose2,
                     last_pose3,
                     pose_filter,
+                    last_coefficients,
+                    independent,
                     ..
                 } = stream;
                 let last = if neutral.model3.is_some() && matches!(m, Measurement::Points3d(_)) {
@@ -181,7 +236,24 @@ impl Rig {
                     time: input_frame.time,
                     state: pose_filter,
                 };
-                self.posed_displacements(m, neutral, present, quality, head_pose, last, &mut prior)?
+                let mut memory = ExpressionMemory {
+                    drift: input_frame
+                        .expression_drift
+                        .unwrap_or(self.config.expression_drift)
+                        .filter(|_| !*independent),
+                    time: input_frame.time,
+                    last: last_coefficients,
+                };
+                self.posed_displacements(
+                    m,
+                    neutral,
+                    present,
+                    quality,
+                    head_pose,
+                    last,
+                    &mut prior,
+                    &mut memory,
+                )?
             }
         })
     }
@@ -308,6 +380,7 @@ impl Rig {
         head_pose: &mut Option<HeadPose>,
         last: &mut Option<Pose>,
         pose_prior: &mut PosePrior<'_>,
+        memory: &mut ExpressionMemory<'_>,
     ) -> Result<Vec<[f64; 3]>, RigError> {
         let h = present.len();
         let settings = FitSettings::default();
@@ -367,8 +440,13 @@ impl Rig {
                 // dense rigs fit pose and expression together; sparse ones fit the
                 // pose plainly and the expression at that pose, for its depth only
                 let dense = self.joint_fit(present, 2);
+                let previous = memory.previous().filter(|_| dense);
                 let basis = if dense {
-                    self.expression_basis()
+                    pose::ExpressionBasis {
+                        noise_from_fit: true,
+                        previous: previous.as_ref().map(|(c, d)| (&c[..], *d)),
+                        ..self.expression_basis()
+                    }
                 } else {
                     self.depth_basis()
                 };
@@ -383,6 +461,13 @@ impl Rig {
                 let offsets = joint
                     .as_ref()
                     .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
+                memory.remember(
+                    joint
+                        .as_ref()
+                        .ok()
+                        .filter(|_| dense)
+                        .map(|j| j.coefficients.clone()),
+                );
                 let fit = joint.map(|j| j.fit);
                 let fit = self.trusted(
                     fit,
@@ -466,6 +551,8 @@ impl Rig {
             sigma: &self.expression.sigma,
             noise: self.expression_noise,
             alternations: pose::ALTERNATIONS,
+            noise_from_fit: false,
+            previous: None,
         }
     }
 
@@ -559,6 +646,63 @@ const OBSERVATIONS_PER_UNKNOWN: usize = 4;
 /// the real clip: on Megamind's 16 features (X–Y landmarks and four image
 /// tracks) 0.3 raised the jitter 0–5 %, 0.5 by at most 2.6 % on one row.
 const SPARSE_DEPTH_NOISE: f64 = 0.5;
+
+/// A frame's displacements before its solve ([`Rig::prepare`]): what
+/// [`RigFrame`] carries beyond the solve's answer.
+#[derive(Debug, Clone)]
+pub(super) struct Prepared {
+    /// Per handle, mesh units.
+    displacements: Vec<[f64; 3]>,
+    /// Per handle, whether it was measured.
+    present: Vec<bool>,
+    quality: Quality,
+    head_pose: Option<HeadPose>,
+    /// Whether the input had depth.
+    depth: bool,
+    /// Whether the solve starts from the stream's last answer.
+    warm_start: bool,
+}
+
+/// A stream's temporal prior on a dense 2D fit's expression coefficients
+/// (`expression_drift`): the last frame's coefficients and capture time.
+/// The coefficients move the mesh only through the depth they give the
+/// points (the in-plane motion is read from each frame's image), so the
+/// prior steadies the depth that 2D points cannot show, and leaves the
+/// image's motion as it is.
+struct ExpressionMemory<'a> {
+    /// How far a coefficient may move in one frame at 30 frames/s, as a
+    /// fraction of its prior scale (`None`: off).
+    drift: Option<f64>,
+    /// This frame's capture time, seconds.
+    time: Option<f64>,
+    last: &'a mut Option<(Vec<f64>, Option<f64>)>,
+}
+
+impl ExpressionMemory<'_> {
+    /// The previous coefficients and the drift since them: `drift` times
+    /// the square root of the frames elapsed (a random walk; one frame when
+    /// either time is unknown), `None` when off, when there is no previous
+    /// frame, or when more than [`FORGET_AFTER_S`] passed.
+    fn previous(&self) -> Option<(Vec<f64>, f64)> {
+        let drift = self.drift?;
+        let (c, then) = self.last.as_ref()?;
+        let frames = match (then, self.time) {
+            (Some(a), Some(b)) if b - a > FORGET_AFTER_S => return None,
+            (Some(a), Some(b)) if b > *a => (b - a) * 30.0,
+            _ => 1.0,
+        };
+        Some((c.clone(), drift * frames.sqrt()))
+    }
+
+    /// Keeps `c` (or forgets, on a frame without a dense fit) for the next
+    /// frame.
+    fn remember(&mut self, c: Option<Vec<f64>>) {
+        *self.last = c.filter(|_| self.drift.is_some()).map(|c| (c, self.time));
+    }
+}
+
+/// A stream's expression prior forgets frames older than this, seconds.
+const FORGET_AFTER_S: f64 = 1.0;
 
 /// A stream's temporal prior on the head pose for one frame: its One-Euro
 /// settings (`None`: off), the frame's capture time, seconds, and the

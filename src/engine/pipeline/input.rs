@@ -73,6 +73,11 @@ pub struct FrameInput {
     /// the rig's default ([`crate::engine::pipeline::RigConfig::pose_smoothing`]),
     /// `Some(None)` turns it off.
     pub pose_smoothing: Option<Option<OneEuro>>,
+    /// The temporal prior on a dense 2D fit's expression for this frame:
+    /// `None` takes the rig's default
+    /// ([`crate::engine::pipeline::RigConfig::expression_drift`]),
+    /// `Some(None)` turns it off.
+    pub expression_drift: Option<Option<f64>>,
     /// Capture time, seconds (for smoothing; `None`: one frame period
     /// after the last).
     pub time: Option<f64>,
@@ -88,6 +93,7 @@ impl FrameInput {
             exaggeration: 1.0,
             smoothing: None,
             pose_smoothing: None,
+            expression_drift: None,
             time: None,
             warm_start: true,
         }
@@ -153,6 +159,9 @@ impl Rig {
         if let Some(Some(s)) = frame.pose_smoothing {
             s.validate().map_err(|e| input("pose_smoothing", e))?;
         }
+        if let Some(Some(d)) = frame.expression_drift {
+            check_drift(d).map_err(|e| input("expression_drift", e))?;
+        }
         if let Some(Some(s)) = frame.smoothing {
             s.validate().map_err(|e| input("smoothing", e))?;
         }
@@ -182,5 +191,24 @@ impl Rig {
                 ),
             )),
         }
+    }
+}
+
+/// The largest `expression_drift`: beyond it the prior pulls less than a
+/// thousandth of the data, and is as good as off.
+pub const MAX_EXPRESSION_DRIFT: f64 = 100.0;
+
+/// Refuses an `expression_drift` that is not a positive finite fraction up
+/// to [`MAX_EXPRESSION_DRIFT`].
+///
+/// # Errors
+/// What is wrong with `d`, for the client.
+pub fn check_drift(d: f64) -> Result<(), String> {
+    if d.is_finite() && d > 0.0 && d <= MAX_EXPRESSION_DRIFT {
+        Ok(())
+    } else {
+        Err(format!(
+            "must be a number in (0, {MAX_EXPRESSION_DRIFT}] (a fraction of a coefficient's prior scale per frame), got {d}"
+        ))
     }
 }

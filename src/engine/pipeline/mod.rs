@@ -44,7 +44,10 @@ mod input;
 mod rig;
 mod stream;
 
-pub use input::{CheckedInput, FrameInput, MAX_EXAGGERATION, Measurement, REACH};
+pub use input::{
+    CheckedInput, FrameInput, MAX_EXAGGERATION, MAX_EXPRESSION_DRIFT, Measurement, REACH,
+    check_drift,
+};
 pub use rig::{ReferenceExpression, Rig, RigReference};
 pub use stream::{Stream, solve_clip};
 
@@ -135,6 +138,10 @@ pub struct RigSpec {
 /// is flagged implausible, when the session does not say.
 pub const DEFAULT_IMPLAUSIBLE_FRACTION: f64 = 0.25;
 
+/// The default [`RigConfig::expression_drift`] (measured in `visage bench`:
+/// "Expressions in motion" and the Megamind table).
+pub const DEFAULT_EXPRESSION_DRIFT: f64 = 0.1;
+
 /// Per-rig settings beyond the solver's.
 #[derive(Debug, Clone)]
 pub struct RigConfig {
@@ -157,6 +164,12 @@ pub struct RigConfig {
     /// the face's radius), so the settings mean what they mean for points.
     /// The expression is taken at each frame's own fit.
     pub pose_smoothing: Option<OneEuro>,
+    /// Default temporal prior on a stream's dense 2D expression fit
+    /// (`None`: off; default [`DEFAULT_EXPRESSION_DRIFT`]): how far each
+    /// expression coefficient may move in a frame at 30 frames/s, as a
+    /// fraction of its prior scale. It applies to named streams, batches
+    /// and clips, never between unnamed single frames.
+    pub expression_drift: Option<f64>,
     /// A frame is flagged implausible when a handle moves by more than this
     /// fraction of the handles' bounding-box diagonal (default 0.25).
     pub implausible_fraction: f64,
@@ -181,6 +194,7 @@ impl Default for RigConfig {
             image_size: None,
             smoothing: None,
             pose_smoothing: None,
+            expression_drift: Some(DEFAULT_EXPRESSION_DRIFT),
             implausible_fraction: DEFAULT_IMPLAUSIBLE_FRACTION,
             projection: ProjectionFrame::default(),
             scale: None,

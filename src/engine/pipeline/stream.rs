@@ -17,6 +17,12 @@ pub struct Stream {
     /// The last trusted poses of 2D and 3D frames.
     pub(super) last_pose2: Option<Pose>,
     pub(super) last_pose3: Option<Pose>,
+    /// The last dense 2D frame's expression coefficients and its capture
+    /// time (seconds), the next frame's temporal prior (`expression_drift`).
+    pub(super) last_coefficients: Option<(Vec<f64>, Option<f64>)>,
+    /// A pooled stream serving unnamed single frames: frames that need not
+    /// be one sequence, so no temporal prior carries between them.
+    pub(super) independent: bool,
     /// Frames this stream has solved.
     pub frames: u64,
 }
@@ -52,6 +58,8 @@ impl Rig {
     ) -> Result<RigFrame, RigError> {
         let flat = input_frame.input().measurement.flat();
         let (slot, mut stream) = self.take(&flat, key);
+        // unnamed frames need not be one sequence: no prior between them
+        stream.independent = key.is_none();
         let out = self.frame_checked(input_frame, &mut stream);
         self.put(slot, flat, key, stream);
         out
@@ -75,6 +83,11 @@ impl Rig {
             return Ok(Vec::new());
         };
         let (slot, mut stream) = self.take(&first.input().measurement.flat(), key);
+        // a batch is one sequence; without a key it starts its own
+        stream.independent = false;
+        if key.is_none() {
+            stream.last_coefficients = None;
+        }
         let mut out = Vec::with_capacity(inputs.len());
         let mut last = first;
         let mut failed = None;
@@ -173,9 +186,12 @@ impl Rig {
     }
 }
 
-/// Solves a clip of inputs in order, warm-chained, cut into one contiguous
-/// chunk per thread (the first frame of a chunk starts cold; each frame
-/// converges to the same tolerance, so the chunks agree).
+/// Solves a clip of inputs in order: the displacements on this thread,
+/// frame after frame on one stream's input state (smoothing, the pose's
+/// and the expression's temporal priors), then the solves warm-chained,
+/// cut into one contiguous chunk per thread (the first frame of a chunk
+/// starts cold; each frame converges to the same tolerance, so the chunks
+/// agree, and the answers do not depend on the threads).
 ///
 /// # Errors
 /// The first failing frame's [`RigError`], with its index.
@@ -184,17 +200,23 @@ pub fn solve_clip(
     inputs: &[CheckedInput],
     threads: usize,
 ) -> Result<Vec<RigFrame>, (usize, RigError)> {
+    let mut input_state = Stream::default();
+    let mut prepared = Vec::with_capacity(inputs.len());
+    for (k, f) in inputs.iter().enumerate() {
+        crate::engine::cancel::check().map_err(|c| (k, RigError::Deform(DeformError::from(c))))?;
+        prepared.push(rig.prepare(f, &mut input_state).map_err(|e| (k, e))?);
+    }
     crate::engine::cancel::in_chunks(
-        inputs,
+        &prepared,
         threads,
         |first, chunk| {
             let mut stream = Stream::default();
             let mut out = Vec::with_capacity(chunk.len());
-            for (k, f) in chunk.iter().enumerate() {
+            for (k, p) in chunk.iter().enumerate() {
                 crate::engine::cancel::check()
                     .map_err(|c| (first + k, RigError::Deform(DeformError::from(c))))?;
                 out.push(
-                    rig.frame_checked(f, &mut stream)
+                    rig.solve_prepared(p.clone(), &mut stream)
                         .map_err(|e| (first + k, e))?,
                 );
             }

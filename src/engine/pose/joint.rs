@@ -12,6 +12,12 @@
 //! points weigh nothing),
 //! `σⱼ` the coefficient's prior scale and `ν` the noise of what the basis
 //! does not explain. Starting from `c = 0` the first pass is the plain fit.
+//!
+//! Two options serve noisy real points ([`ExpressionBasis::noise_from_fit`],
+//! [`ExpressionBasis::previous`]): `ν` estimated from the frame's own
+//! leftover, so points noisier than the model's are trusted less, and a
+//! stream's temporal prior, a ridge toward the previous frame's
+//! coefficients as strong as the points are noisy.
 
 use super::{
     FitSettings, PoseError, PoseFit, Projection, camera_frame, fit_2d, fit_3d, jacobian_x, project,
@@ -37,6 +43,18 @@ pub struct ExpressionBasis<'a> {
     /// plainly and the coefficients at that pose (for sparse point sets,
     /// where the basis could mimic a head turn).
     pub alternations: usize,
+    /// Estimate `noise` from the frame (at least `noise`): 1.4826 × the
+    /// median of what the first ridge solution leaves of the points'
+    /// residuals, an empirical-Bayes reading of the ridge. Clean points
+    /// keep the model's ridge; detector noise strengthens it.
+    pub noise_from_fit: bool,
+    /// A stream's temporal prior: the previous frame's coefficients and
+    /// how far a coefficient may move from them since, as a fraction of its
+    /// prior scale (the ridge toward them is `(η/(drift·σⱼ))²`, with `η`
+    /// the points' own noise: what the frame's leftover spread has beyond
+    /// `noise`, in quadrature, so clean points are not held back). `None`
+    /// fits the frame on its own.
+    pub previous: Option<(&'a [f64], f64)>,
 }
 
 /// A joint fit: the pose, the expression coefficients and each point's
@@ -220,13 +238,24 @@ fn coefficients(
         .iter()
         .map(|&p| if p > 0.0 { 1.0 } else { 0.0 })
         .collect();
-    let mut c = vec![0.0; rows.j.len()];
-    for round in 0..COEFFICIENT_ROUNDS {
-        c = ridge(rows, &w, basis, noise);
-        if round + 1 == COEFFICIENT_ROUNDS {
-            break;
+    let mut ridge_noise = noise;
+    // the points' own noise, once the first round's leftover shows it
+    let mut temporal_noise = 0.0;
+    let mut round = 0;
+    loop {
+        let (a, b) = gram(rows, &w, basis, ridge_noise);
+        round += 1;
+        if round == COEFFICIENT_ROUNDS {
+            return match basis.previous {
+                Some((previous, drift)) => {
+                    let (a, b) = pull(a, b, basis.sigma, previous, drift, temporal_noise);
+                    solve(a, b)
+                }
+                None => solve(a, b),
+            };
         }
-        let left = leftover(rows, &c);
+        let free = solve(a, b);
+        let left = leftover(rows, &free);
         let mut kept: Vec<f64> = left
             .iter()
             .zip(&w)
@@ -239,14 +268,26 @@ fn coefficients(
         } else {
             *kept.select_nth_unstable_by(mid, f64::total_cmp).1
         };
-        let scale = 2.5 * (1.4826 * median).max(noise);
+        let spread = (1.4826 * median).max(noise);
+        if basis.noise_from_fit {
+            ridge_noise = spread;
+        }
+        temporal_noise = detector_noise(1.4826 * median, noise);
+        let scale = 2.5 * spread;
         for (wi, r) in w.iter_mut().zip(&left) {
             if *wi > 0.0 {
                 *wi = 1.0 / (1.0 + (r / scale).powi(2));
             }
         }
     }
-    c
+}
+
+/// The part of a frame's leftover `spread` beyond the model's own `noise`
+/// (both as standard deviations, so in quadrature): the points' noise,
+/// which changes from frame to frame, where the model's misfit does not.
+/// Clean points give 0, so a stream's temporal prior does not lag them.
+fn detector_noise(spread: f64, noise: f64) -> f64 {
+    (spread * spread - noise * noise).max(0.0).sqrt()
 }
 
 /// Per point, the length of its residual that `c` leaves.
@@ -260,9 +301,15 @@ fn leftover(rows: &Rows, c: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// The weighted ridge solution for the coefficients: the upper triangle of
-/// `JᵀWJ` and `JᵀWe` as dot products of the weighted columns.
-fn ridge(rows: &mut Rows, weights: &[f64], basis: &ExpressionBasis<'_>, noise: f64) -> Vec<f64> {
+/// The weighted ridge system for the coefficients: the upper triangle of
+/// `JᵀWJ` and `JᵀWe` as dot products of the weighted columns, plus the
+/// prior `(noise/σⱼ)²` on the diagonal.
+fn gram(
+    rows: &mut Rows,
+    weights: &[f64],
+    basis: &ExpressionBasis<'_>,
+    noise: f64,
+) -> (DMatrix<f64>, DVector<f64>) {
     let k = rows.j.len();
     let dim = rows.dim;
     for (r, w) in rows.row_weight.iter_mut().enumerate() {
@@ -282,8 +329,34 @@ fn ridge(rows: &mut Rows, weights: &[f64], basis: &ExpressionBasis<'_>, noise: f
             a[(q, p)] = v;
         }
         b[p] = dot(&wcol, &rows.e);
-        a[(p, p)] += (noise / basis.sigma[p].max(f64::MIN_POSITIVE)).powi(2);
+        let sigma = basis.sigma[p].max(f64::MIN_POSITIVE);
+        a[(p, p)] += (noise / sigma).powi(2);
     }
+    (a, b)
+}
+
+/// The ridge system with a pull toward `previous`: `(η/(drift·σⱼ))²` on
+/// the diagonal and times `previous` on the right, `η` the points' noise.
+fn pull(
+    mut a: DMatrix<f64>,
+    mut b: DVector<f64>,
+    sigma: &[f64],
+    previous: &[f64],
+    drift: f64,
+    noise: f64,
+) -> (DMatrix<f64>, DVector<f64>) {
+    for p in 0..b.len() {
+        let s = sigma.get(p).copied().unwrap_or(0.0) * drift;
+        let w = (noise / s.max(f64::MIN_POSITIVE)).powi(2);
+        a[(p, p)] += w;
+        b[p] += w * previous.get(p).copied().unwrap_or(0.0);
+    }
+    (a, b)
+}
+
+/// The solution of a ridge system (zero if it is singular).
+fn solve(a: DMatrix<f64>, b: DVector<f64>) -> Vec<f64> {
+    let k = b.len();
     match a.cholesky() {
         Some(ch) => ch.solve(&b).iter().copied().collect(),
         None => vec![0.0; k],
@@ -382,6 +455,8 @@ mod tests {
             sigma: &sigma,
             noise: 1e-3,
             alternations: ALTERNATIONS,
+            noise_from_fit: false,
+            previous: None,
         };
         let settings = FitSettings::default();
         let plain = fit_3d(&model, &points, &prior, &settings).unwrap();
@@ -426,6 +501,8 @@ mod tests {
             sigma: &sigma,
             noise: 1e-3,
             alternations: ALTERNATIONS,
+            noise_from_fit: false,
+            previous: None,
         };
         let fit = fit_2d_with_expression(
             &model,
@@ -443,5 +520,81 @@ mod tests {
         );
         let top = model.iter().position(|p| p[1] > 1.0).unwrap();
         assert!((fit.offsets[top][2] - 0.2).abs() < 0.04);
+    }
+
+    /// The raised scene's points seen in 3D, with a deterministic spread of
+    /// `noise` (image units) on every coordinate.
+    fn raised_points(
+        model: &[[f64; 3]],
+        basis: &[[f64; 3]],
+        pose: &Pose,
+        c: f64,
+        noise: f64,
+    ) -> Vec<[f64; 3]> {
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        model
+            .iter()
+            .zip(basis)
+            .map(|(x, b)| {
+                let p = Vector3::new(x[0] + c * b[0], x[1] + c * b[1], x[2]);
+                let q = pose.scale * (pose.rotation * p) + pose.translation;
+                [
+                    q.x + noise * next(),
+                    -q.y + noise * next(),
+                    -q.z + noise * next(),
+                ]
+            })
+            .collect()
+    }
+
+    fn fitted_coefficient(noise: f64, previous: Option<(&[f64], f64)>) -> f64 {
+        let (model, basis, pose) = scene();
+        let points = raised_points(&model, &basis[0], &pose, 1.5, noise);
+        let prior = vec![1.0; model.len()];
+        let sigma = [1.0];
+        let eb = ExpressionBasis {
+            components: &basis,
+            sigma: &sigma,
+            noise: 0.05,
+            alternations: ALTERNATIONS,
+            noise_from_fit: true,
+            previous,
+        };
+        fit_3d_with_expression(&model, &points, &prior, &eb, &FitSettings::default())
+            .map(|f| f.coefficients[0])
+            .unwrap_or(f64::NAN)
+    }
+
+    #[test]
+    fn clean_points_are_not_held_back_by_the_previous_frame() {
+        // a steady stream: the previous frame had nearly this expression
+        // (1.5), and a strong prior toward it costs nothing
+        let free = fitted_coefficient(0.0, None);
+        let held = fitted_coefficient(0.0, Some((&[1.3], 0.01)));
+        assert!((held - 1.5).abs() <= (free - 1.5).abs(), "{held} vs {free}");
+    }
+
+    #[test]
+    fn noisy_points_are_pulled_toward_the_previous_frame() {
+        let before = 0.5;
+        let free = fitted_coefficient(2.0, None);
+        let held = fitted_coefficient(2.0, Some((&[before], 0.01)));
+        assert!((free - 1.5).abs() < 0.3, "{free}");
+        assert!(
+            (held - before).abs() < 0.5 * (free - before).abs(),
+            "held {held}, free {free}"
+        );
+    }
+
+    #[test]
+    fn the_detector_noise_is_the_spread_beyond_the_models() {
+        assert_eq!(detector_noise(0.5, 1.0), 0.0);
+        assert!((detector_noise(5.0, 3.0) - 4.0).abs() < 1e-12);
     }
 }

@@ -394,3 +394,158 @@ pub(super) fn expression_table(ict: &Ict) -> String {
     }
     s
 }
+
+/// Frames of one expression's clip in [`motion_table`] (1.5 s at 30 frames/s).
+const MOTION_FRAMES: usize = 45;
+
+/// The expression's weight at frame `t` of its clip: rest for 6 frames, a
+/// smooth rise over 8, held for 16, a smooth fall over 8, rest.
+fn motion_weight(t: usize) -> f64 {
+    let ease = |x: f64| {
+        let x = x.clamp(0.0, 1.0);
+        x * x * (3.0 - 2.0 * x)
+    };
+    let t = t as f64;
+    ease((t - 6.0) / 8.0) - ease((t - 30.0) / 8.0)
+}
+
+/// The head at frame `t`: a slow turn (yaw ±15°, pitch ±5°).
+fn motion_pose(t: usize) -> (Rotation3<f64>, f64, [f64; 2]) {
+    let tau = std::f64::consts::TAU;
+    let yaw = 15f64.to_radians() * (tau * t as f64 / MOTION_FRAMES as f64).sin();
+    let pitch = 5f64.to_radians() * (tau * t as f64 / 30.0).sin();
+    (Rotation3::from_euler_angles(pitch, yaw, 0.0), 1.0, [0.0; 2])
+}
+
+/// Deterministic Gaussian noise (splitmix64 and Box–Muller), pixels.
+struct Noise(u64);
+
+impl Noise {
+    fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    fn gauss(&mut self, sigma: f64) -> f64 {
+        let (u, v) = (self.uniform(), self.uniform());
+        sigma * (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+}
+
+/// One motion row's figures: per expression the clip's error ÷ do-nothing
+/// (summed over its frames), and the mean per-frame change of the face
+/// while the expression is held (mesh units).
+fn motion_case(
+    ict: &Ict,
+    scheme: Scheme,
+    noise_px: f64,
+    drift: Option<f64>,
+    c: Vector3<f64>,
+) -> Result<(Vec<f64>, f64), String> {
+    let (atts, mouth) = scheme_points(ict, scheme)?;
+    let rig = case_rig(ict, &atts, mouth, c, false, HeadPoseMode::Remove)?;
+    let rest = &ict.neutral.positions;
+    let mut ratios = Vec::new();
+    let mut hold = Vec::new();
+    for (e, (_, expr)) in ict.expressions.iter().enumerate() {
+        let mut stream = Stream::default();
+        let mut noise = Noise(0x5EED + e as u64);
+        let (mut err, mut nothing) = (0.0, 0.0);
+        let mut prev: Option<Vec<[f64; 3]>> = None;
+        for t in 0..MOTION_FRAMES {
+            let w = motion_weight(t);
+            let truth: Vec<[f64; 3]> = rest
+                .iter()
+                .zip(&expr.positions)
+                .map(|(a, b)| std::array::from_fn(|d| a[d] + w * (b[d] - a[d])))
+                .collect();
+            let mut m = measure(&atts, &truth, c, &motion_pose(t), false);
+            if let Measurement::Points2d(p) = &mut m {
+                for q in p.iter_mut().flatten() {
+                    q[0] += noise.gauss(noise_px);
+                    q[1] += noise.gauss(noise_px);
+                }
+            }
+            let mut input = FrameInput::new(m);
+            input.expression_drift = Some(drift);
+            input.time = Some(t as f64 / 30.0);
+            let out = rig.frame(&input, &mut stream).map_err(|e| e.to_string())?;
+            err += face_error(&out.frame.positions, &truth);
+            nothing += face_error(rest, &truth);
+            if (16..30).contains(&t) {
+                if let Some(p) = &prev {
+                    hold.push(face_error(&out.frame.positions, p));
+                }
+                prev = Some(out.frame.positions.clone());
+            }
+        }
+        ratios.push(err / nothing.max(1e-300));
+    }
+    let jitter = hold.iter().sum::<f64>() / hold.len().max(1) as f64;
+    Ok((ratios, jitter))
+}
+
+/// Expressions in motion through one stream, with ground truth: each ICT
+/// expression rises, holds and falls over a 1.5 s clip under a slow head
+/// turn, sent as X–Y landmarks with detector-like noise, by the client's
+/// path; the stream's expression prior (`expression_drift`) off and on.
+pub(super) fn motion_table(ict: &Ict) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\nExpressions in motion: each ICT expression rises (8 frames), holds (16) and falls (8) in a {MOTION_FRAMES}-frame clip at 30 frames/s under a slow head turn (yaw ±15°, pitch ±5°), X–Y landmarks with Gaussian noise, one stream per clip, pose removed; error ÷ do-nothing summed over the clip's frames (dev = fitted on, held out = {}), and the face's mean per-frame change while the expression is held (mesh units; 0 for a perfect answer)\n",
+        HELD_OUT.join(", ")
+    );
+    let _ = writeln!(
+        s,
+        "| input | noise px | expression_drift | dev mean | held-out mean | max | held-face jitter |"
+    );
+    let _ = writeln!(s, "|---|---:|---|---:|---:|---:|---:|");
+    let names: Vec<&str> = ict.expressions.iter().map(|(n, _)| n.as_str()).collect();
+    let centre = face_centre(ict);
+    let default = Some(visage::engine::pipeline::DEFAULT_EXPRESSION_DRIFT);
+    let rows: Vec<(&str, Scheme, f64, Option<f64>)> = vec![
+        ("MediaPipe 478, X–Y", Scheme::MediaPipe, 0.0, None),
+        ("MediaPipe 478, X–Y", Scheme::MediaPipe, 0.0, default),
+        ("MediaPipe 478, X–Y", Scheme::MediaPipe, 1.0, None),
+        ("MediaPipe 478, X–Y", Scheme::MediaPipe, 1.0, Some(0.03)),
+        ("MediaPipe 478, X–Y", Scheme::MediaPipe, 1.0, default),
+        ("MediaPipe 478, X–Y", Scheme::MediaPipe, 1.0, Some(0.3)),
+        ("iBUG 68, X–Y", Scheme::Ibug68, 1.0, None),
+        ("iBUG 68, X–Y", Scheme::Ibug68, 1.0, default),
+    ];
+    for (label, scheme, noise, drift) in rows {
+        let (ratios, jitter) = match motion_case(ict, scheme, noise, drift, centre) {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = writeln!(s, "| {label} | (failed: {e}) |");
+                continue;
+            }
+        };
+        let split = |held: bool| {
+            let v: Vec<f64> = names
+                .iter()
+                .zip(&ratios)
+                .filter(|(n, _)| HELD_OUT.contains(n) == held)
+                .map(|(_, r)| *r)
+                .collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let max = ratios.iter().copied().fold(0.0, f64::max);
+        let drift = drift.map_or("off".to_string(), |d| {
+            let tag = if Some(d) == default { " (default)" } else { "" };
+            format!("{d}{tag}")
+        });
+        let _ = writeln!(
+            s,
+            "| {label} | {noise} | {drift} | {:.3} | {:.3} | {max:.3} | {jitter:.4} |",
+            split(false),
+            split(true)
+        );
+    }
+    s
+}

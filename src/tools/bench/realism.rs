@@ -253,6 +253,9 @@ pub fn run(data: &Path) -> String {
             if want("expr") {
                 out.push_str(&super::expression::expression_table(&ict));
             }
+            if want("motion") {
+                out.push_str(&super::expression::motion_table(&ict));
+            }
             if want("neutral") {
                 out.push_str(&super::neutral::neutral_table(&ict));
                 match super::megamind::megamind_neutral(data, &ict) {
