@@ -44,7 +44,7 @@ pub struct FrameRequest {
     /// or `false` to turn the session's default off.
     #[serde(default)]
     pub pose_smoothing: Option<Value>,
-    /// The temporal prior on a stream's dense 2D expression fit for this
+    /// The temporal prior on a stream's dense joint expression fit for this
     /// frame: a number, or `false` to turn the session's default off.
     #[serde(default)]
     pub expression_drift: Option<Value>,

@@ -61,7 +61,7 @@ pub(crate) struct SessionSpec {
     /// Default temporal prior on a stream's head pose (off when absent).
     #[serde(default)]
     pub(crate) pose_smoothing: Option<PoseSmoothingSpec>,
-    /// Default temporal prior on a stream's dense 2D expression fit: a
+    /// Default temporal prior on a stream's dense joint expression fit: a
     /// number, or `false` for off (default
     /// [`crate::engine::pipeline::DEFAULT_EXPRESSION_DRIFT`]).
     #[serde(default)]

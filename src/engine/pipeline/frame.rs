@@ -395,17 +395,30 @@ impl Rig {
                     })
                     .collect();
                 let prior = self.prior_of(present);
-                let joint = if self.joint_fit(present, 3) {
+                let dense = self.joint_fit(present, 3);
+                let previous = memory.previous().filter(|_| dense);
+                let joint = if dense {
                     pose::fit_3d_with_expression(
                         model3,
                         &pts,
                         &prior,
-                        &self.expression_basis(),
+                        &pose::ExpressionBasis {
+                            noise_from_fit: true,
+                            previous: previous.as_ref().map(|(c, d)| (&c[..], *d)),
+                            ..self.expression_basis()
+                        },
                         &FitSettings::landmarks_3d(),
                     )
                 } else {
                     pose::fit_3d(model3, &pts, &prior, &settings).map(pose::ExpressionFit::plain)
                 };
+                memory.remember(
+                    joint
+                        .as_ref()
+                        .ok()
+                        .filter(|_| dense)
+                        .map(|j| j.coefficients.clone()),
+                );
                 let offsets = joint
                     .as_ref()
                     .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
@@ -663,12 +676,13 @@ pub(super) struct Prepared {
     warm_start: bool,
 }
 
-/// A stream's temporal prior on a dense 2D fit's expression coefficients
-/// (`expression_drift`): the last frame's coefficients and capture time.
-/// The coefficients move the mesh only through the depth they give the
-/// points (the in-plane motion is read from each frame's image), so the
-/// prior steadies the depth that 2D points cannot show, and leaves the
-/// image's motion as it is.
+/// A stream's temporal prior on a dense joint fit's expression
+/// coefficients (`expression_drift`): the last frame's coefficients and
+/// capture time. The coefficients move the mesh only through the pose they
+/// imply and, for 2D points, the depth they give them (the points' own
+/// motion is read from each frame), so the prior steadies the pose and the
+/// depth that 2D points cannot show, and leaves the measured motion as it
+/// is.
 struct ExpressionMemory<'a> {
     /// How far a coefficient may move in one frame at 30 frames/s, as a
     /// fraction of its prior scale (`None`: off).

@@ -73,7 +73,7 @@ pub struct FrameInput {
     /// the rig's default ([`crate::engine::pipeline::RigConfig::pose_smoothing`]),
     /// `Some(None)` turns it off.
     pub pose_smoothing: Option<Option<OneEuro>>,
-    /// The temporal prior on a dense 2D fit's expression for this frame:
+    /// The temporal prior on a dense joint fit's expression for this frame:
     /// `None` takes the rig's default
     /// ([`crate::engine::pipeline::RigConfig::expression_drift`]),
     /// `Some(None)` turns it off.

@@ -164,7 +164,7 @@ pub struct RigConfig {
     /// the face's radius), so the settings mean what they mean for points.
     /// The expression is taken at each frame's own fit.
     pub pose_smoothing: Option<OneEuro>,
-    /// Default temporal prior on a stream's dense 2D expression fit
+    /// Default temporal prior on a stream's dense joint expression fit
     /// (`None`: off; default [`DEFAULT_EXPRESSION_DRIFT`]): how far each
     /// expression coefficient may move in a frame at 30 frames/s, as a
     /// fraction of its prior scale. It applies to named streams, batches

@@ -17,7 +17,7 @@ pub struct Stream {
     /// The last trusted poses of 2D and 3D frames.
     pub(super) last_pose2: Option<Pose>,
     pub(super) last_pose3: Option<Pose>,
-    /// The last dense 2D frame's expression coefficients and its capture
+    /// The last dense frame's expression coefficients and its capture
     /// time (seconds), the next frame's temporal prior (`expression_drift`).
     pub(super) last_coefficients: Option<(Vec<f64>, Option<f64>)>,
     /// A pooled stream serving unnamed single frames: frames that need not
