@@ -448,3 +448,27 @@ fn smoothing_reduces_jitter_on_a_still_face() {
     }
     assert!(jitter[1] < 0.5 * jitter[0], "{jitter:?}");
 }
+
+/// A clip's smoothing runs over the whole clip, in order, whatever the
+/// thread count: every frame's handle displacements (the smoothed input,
+/// before the solve) are the same with one thread and with two.
+#[test]
+fn a_clips_smoothing_does_not_depend_on_the_threads() {
+    let f = face();
+    let r = rig(&f, Cam::Ortho);
+    let base = still_points(&r);
+    let mut seed = 11u64;
+    let inputs: Vec<_> = (0..12)
+        .map(|_| {
+            let mut input = FrameInput::new(Measurement::Points2d(noisy(&base, &mut seed, 1.0)));
+            input.smoothing = Some(Some(visage::engine::smoothing::OneEuro::default()));
+            r.check(input).unwrap()
+        })
+        .collect();
+    let one = visage::engine::pipeline::solve_clip(&r, &inputs, 1).unwrap();
+    let two = visage::engine::pipeline::solve_clip(&r, &inputs, 2).unwrap();
+    assert_eq!(one.len(), two.len());
+    for (k, (a, b)) in one.iter().zip(&two).enumerate() {
+        assert_eq!(a.displacements, b.displacements, "frame {k}");
+    }
+}
