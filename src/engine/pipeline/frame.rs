@@ -402,23 +402,13 @@ impl Rig {
                         model3,
                         &pts,
                         &prior,
-                        &pose::ExpressionBasis {
-                            noise_from_fit: true,
-                            previous: previous.as_ref().map(|(c, d)| (&c[..], *d)),
-                            ..self.expression_basis()
-                        },
+                        &self.dense_basis(previous.as_ref()),
                         &FitSettings::landmarks_3d(),
                     )
                 } else {
                     pose::fit_3d(model3, &pts, &prior, &settings).map(pose::ExpressionFit::plain)
                 };
-                memory.remember(
-                    joint
-                        .as_ref()
-                        .ok()
-                        .filter(|_| dense)
-                        .map(|j| j.coefficients.clone()),
-                );
+                memory.remember_fit(joint.as_ref().ok().filter(|_| dense));
                 let offsets = joint
                     .as_ref()
                     .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
@@ -455,11 +445,7 @@ impl Rig {
                 let dense = self.joint_fit(present, 2);
                 let previous = memory.previous().filter(|_| dense);
                 let basis = if dense {
-                    pose::ExpressionBasis {
-                        noise_from_fit: true,
-                        previous: previous.as_ref().map(|(c, d)| (&c[..], *d)),
-                        ..self.expression_basis()
-                    }
+                    self.dense_basis(previous.as_ref())
                 } else {
                     self.depth_basis()
                 };
@@ -474,13 +460,7 @@ impl Rig {
                 let offsets = joint
                     .as_ref()
                     .map_or_else(|_| vec![[0.0; 3]; h], |j| j.offsets.clone());
-                memory.remember(
-                    joint
-                        .as_ref()
-                        .ok()
-                        .filter(|_| dense)
-                        .map(|j| j.coefficients.clone()),
-                );
+                memory.remember_fit(joint.as_ref().ok().filter(|_| dense));
                 let fit = joint.map(|j| j.fit);
                 let fit = self.trusted(
                     fit,
@@ -566,6 +546,21 @@ impl Rig {
             alternations: pose::ALTERNATIONS,
             noise_from_fit: false,
             previous: None,
+        }
+    }
+
+    /// The expression model for a dense rig's joint fit on a stream: the
+    /// ridge's noise taken from the frame ([`pose::ExpressionBasis::noise_from_fit`])
+    /// and the pull toward the stream's `previous` coefficients and their
+    /// drift, when it has them.
+    fn dense_basis<'a>(
+        &'a self,
+        previous: Option<&'a (Vec<f64>, f64)>,
+    ) -> pose::ExpressionBasis<'a> {
+        pose::ExpressionBasis {
+            noise_from_fit: true,
+            previous: previous.map(|(c, d)| (&c[..], *d)),
+            ..self.expression_basis()
         }
     }
 
@@ -708,10 +703,12 @@ impl ExpressionMemory<'_> {
         Some((c.clone(), drift * frames.sqrt()))
     }
 
-    /// Keeps `c` (or forgets, on a frame without a dense fit) for the next
-    /// frame.
-    fn remember(&mut self, c: Option<Vec<f64>>) {
-        *self.last = c.filter(|_| self.drift.is_some()).map(|c| (c, self.time));
+    /// Keeps a dense joint fit's coefficients for the next frame (or
+    /// forgets, on a frame without one).
+    fn remember_fit(&mut self, joint: Option<&pose::ExpressionFit>) {
+        *self.last = joint
+            .filter(|_| self.drift.is_some())
+            .map(|j| (j.coefficients.clone(), self.time));
     }
 }
 

@@ -15,6 +15,18 @@ use visage::engine::pipeline::{FrameInput, HeadPoseMode, Measurement, Rig, Strea
 /// Expressions no prior or basis may be fitted to; reported apart.
 pub const HELD_OUT: [&str; 4] = ["browOuterUp_R", "eyeSquint_R", "mouthPucker", "noseSneer_L"];
 
+/// The mean of `ratios` (one per expression of `names`) over the held-out
+/// expressions (`held`) or the development ones; 0 for none.
+fn split_mean(names: &[&str], ratios: &[f64], held: bool) -> f64 {
+    let v: Vec<f64> = names
+        .iter()
+        .zip(ratios)
+        .filter(|(n, _)| HELD_OUT.contains(n) == held)
+        .map(|(_, r)| *r)
+        .collect();
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
 /// Pixels per mesh unit of the synthetic camera (a face about 330 px wide).
 const PX: f64 = 23.3;
 /// Image centre, pixels.
@@ -355,15 +367,7 @@ pub(super) fn expression_table(ict: &Ict) -> String {
                 continue;
             }
         };
-        let split = |held: bool| {
-            let v: Vec<f64> = names
-                .iter()
-                .zip(&ratios)
-                .filter(|(n, _)| HELD_OUT.contains(n) == held)
-                .map(|(_, r)| *r)
-                .collect();
-            v.iter().sum::<f64>() / v.len().max(1) as f64
-        };
+        let split = |held: bool| split_mean(&names, &ratios, held);
         let max = ratios.iter().copied().fold(0.0, f64::max);
         let rot = if rotation.is_empty() {
             "–".to_string()
@@ -526,15 +530,7 @@ pub(super) fn motion_table(ict: &Ict) -> String {
                 continue;
             }
         };
-        let split = |held: bool| {
-            let v: Vec<f64> = names
-                .iter()
-                .zip(&ratios)
-                .filter(|(n, _)| HELD_OUT.contains(n) == held)
-                .map(|(_, r)| *r)
-                .collect();
-            v.iter().sum::<f64>() / v.len().max(1) as f64
-        };
+        let split = |held: bool| split_mean(&names, &ratios, held);
         let max = ratios.iter().copied().fold(0.0, f64::max);
         let drift = drift.map_or("off".to_string(), |d| {
             let tag = if Some(d) == default { " (default)" } else { "" };
