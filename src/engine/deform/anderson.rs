@@ -21,11 +21,6 @@ pub struct Estimate {
     pub explained: f64,
     /// `max_i ‖(f − ΔF γ)_i‖`, mesh units.
     pub unexplained: f64,
-    /// The largest gain `‖Δg‖₂ / ‖Δx‖₂` of the stored secant pairs
-    /// (`Δx = Δg − Δf`): the map's local rate in the directions the
-    /// iteration has moved in, a lower bound on its local Lipschitz
-    /// constant (dimensionless).
-    pub secant_rate: f64,
 }
 
 /// History and scratch of one accelerated iteration.
@@ -44,8 +39,11 @@ pub struct Anderson {
     /// `df_i · f` for the `f` of the last pushed pair, computed with its
     /// Gram row.
     b: Vec<f64>,
-    /// `‖dg_i‖ / ‖dg_i − df_i‖` per stored pair.
+    /// `‖dg_i‖ / ‖dg_i − df_i‖` per stored pair (`Δx = Δg − Δf`).
     gains: VecDeque<f64>,
+    /// The largest gain of any pair made in this frame (also those since
+    /// dropped) or kept from the last one.
+    seen: f64,
 }
 
 impl Anderson {
@@ -67,6 +65,19 @@ impl Anderson {
     /// to the map) but forgets the last residual.
     pub fn new_frame(&mut self) {
         self.have_last = false;
+        self.seen = self.gains.iter().copied().fold(0.0, f64::max);
+    }
+
+    /// The largest gain `‖Δg‖₂ / ‖Δx‖₂` of the secant pairs this frame has
+    /// made (also those dropped since, by the memory or by a restart) and of
+    /// those it kept from the last frame (dimensionless; 0 before the first
+    /// pair). Each is a lower bound on the map's local Lipschitz constant
+    /// where the iteration has been, so a stopping test must not assume a
+    /// lower rate: on the Megamind clip, forgetting a dropped pair's 0.94
+    /// (the memory) or 0.71 (a restart) let answers stop 1.6 and 3.1
+    /// tolerances from their fixed point (docs/performance.md).
+    pub fn rate_seen(&self) -> f64 {
+        self.seen
     }
 
     /// Clears the history (reuses allocations).
@@ -75,6 +86,7 @@ impl Anderson {
         self.dg.clear();
         self.gram.clear();
         self.gains.clear();
+        self.seen = 0.0;
         self.have_last = false;
     }
 
@@ -143,8 +155,9 @@ impl Anderson {
         // ‖dx‖² = ‖dg‖² − 2 dg·df + ‖df‖²
         let (gg, gf) = dot2(&dgv, &dgv, &dfv);
         let dx2 = gg - 2.0 * gf + a;
-        self.gains
-            .push_back(if dx2 > 0.0 { (gg / dx2).sqrt() } else { 0.0 });
+        let gain = if dx2 > 0.0 { (gg / dx2).sqrt() } else { 0.0 };
+        self.seen = self.seen.max(gain);
+        self.gains.push_back(gain);
         self.df.push_back(dfv);
         self.dg.push_back(dgv);
     }
@@ -208,7 +221,6 @@ impl Anderson {
         Estimate {
             explained: explained.sqrt(),
             unexplained: unexplained.sqrt(),
-            secant_rate: self.gains.iter().copied().fold(0.0, f64::max),
         }
     }
 }
@@ -310,6 +322,30 @@ mod tests {
             (e.explained - err).abs() <= 1e-6 * (1.0 + err),
             "{e:?} vs {err}"
         );
+    }
+
+    #[test]
+    fn the_rate_seen_outlives_the_pairs_of_its_frame() {
+        // Φ(x) = K x + c, K = diag(0.95, 0.1, 0.1), evaluated at chosen
+        // points: the first pair moves along the slow axis (gain 0.95), the
+        // second along a fast one (gain 0.1), and with memory 1 the second
+        // drops the first.
+        let phi = |x: [f64; 3]| [0.95 * x[0] + 10.0, 0.1 * x[1] + 10.0, 0.1 * x[2] + 10.0];
+        let mut aa = Anderson::new(1);
+        let mut next = Vec::new();
+        for x in [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]] {
+            let g = phi(x);
+            let f: Vec<f64> = g.iter().zip(&x).map(|(a, b)| a - b).collect();
+            aa.step(&g, &f, &mut next);
+        }
+        assert_eq!(aa.gains.len(), 1);
+        assert!((aa.gains[0] - 0.1).abs() < 1e-12, "{:?}", aa.gains);
+        assert!((aa.rate_seen() - 0.95).abs() < 1e-12, "{}", aa.rate_seen());
+        // a new frame keeps what its kept pairs show, not what was dropped
+        aa.new_frame();
+        assert!((aa.rate_seen() - 0.1).abs() < 1e-12, "{}", aa.rate_seen());
+        aa.reset();
+        assert_eq!(aa.rate_seen(), 0.0);
     }
 
     #[test]

@@ -277,7 +277,7 @@ fn landmark_case(
         if let Ok(out) = rig.frame(&input, &mut stream) {
             stats.add(&out, ms(t));
             if let Some(e) = exact.as_mut()
-                && k % Exactness::EVERY == 0
+                && k % Exactness::every() == 0
             {
                 e.add(&out, rig.session.tolerance());
             }
@@ -288,7 +288,7 @@ fn landmark_case(
 }
 
 /// How far a clip's answers are from the fixed point: every
-/// [`Exactness::EVERY`]-th frame the stream answered as converged, against
+/// [`Exactness::every`]-th frame the stream answered as converged, against
 /// a 1e-9 solve of the same displacements and missing points, once from
 /// rest and once from the answer itself (the fixed point the answer is
 /// near). Distances are largest vertex distances in tolerances.
@@ -308,7 +308,15 @@ struct Exactness {
 }
 
 impl Exactness {
-    const EVERY: usize = 5;
+    /// Every how many frames an answer is checked: 5, or
+    /// `VISAGE_BENCH_EXACT_EVERY` (1 checks every frame).
+    fn every() -> usize {
+        std::env::var("VISAGE_BENCH_EXACT_EVERY")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or(5)
+    }
 
     fn options() -> DeformOptions {
         DeformOptions {
@@ -364,7 +372,7 @@ impl Exactness {
             s.contraction_rate,
             s.plain_contraction_rate,
             s.slow_region_vertices,
-            Self::EVERY,
+            Self::every(),
             self.frames,
             self.unsettled,
             self.from_answer,

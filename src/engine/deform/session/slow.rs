@@ -21,6 +21,9 @@
 //! `F(x) = 0`. Answers stay what they are; the rate the stopping test uses
 //! is measured again, on the same probe, with the region in place (on the
 //! ICT face 0.858 → 0.670), and the region is dropped when it does not help.
+//! Far from rest the block can make a frame slower than the plain map: when
+//! a frame's secant pairs show a gain above the plain map's rate, the rest
+//! of that frame iterates the plain map (`solve.rs`, `Workspace::slow_off`).
 
 use super::rows::{PackedRows, ResidualTerms};
 use super::{DeformationSession, Shape};

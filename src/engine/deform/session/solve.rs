@@ -30,6 +30,9 @@ pub struct Workspace {
     next: Vec<f64>,
     /// The slow region's Newton step of the current iteration.
     slow_step: Vec<f64>,
+    /// The current frame iterates the plain map: the slow region's block,
+    /// made at rest, was slower than the plain map here.
+    slow_off: bool,
     anderson: Option<Anderson>,
     motion: Motion,
     /// The low-rank correction for the current frame's missing handles,
@@ -166,8 +169,10 @@ impl DeformationSession {
             b,
             missing,
             slow_step,
+            slow_off,
             ..
         } = ws;
+        let slow = self.slow.as_ref().filter(|_| !*slow_off);
         let missing = missing.as_ref().filter(|m| !m.handles.is_empty());
         targets.resize(self.shape.rest().len(), [0.0; 3]);
         self.shape_targets(full, centroids, targets);
@@ -176,7 +181,7 @@ impl DeformationSession {
                 // b − M x, then x + M̃⁻¹(b − M x).
                 self.residual_into(terms, targets, handle_targets, missing, full, b);
                 // Ψ(x) = x + U s + M̃⁻¹(r − A_S s) (`slow.rs`)
-                if let Some(slow) = &self.slow {
+                if let Some(slow) = slow {
                     slow.correct(b, slow_step);
                 }
                 self.factor.solve3(b, scratch);
@@ -185,7 +190,7 @@ impl DeformationSession {
                 }
                 g.clear();
                 g.extend(b.iter().flatten().zip(x).map(|(d, x)| x + d));
-                if let Some(slow) = &self.slow {
+                if let Some(slow) = slow {
                     slow.shift(slow_step, g);
                 }
             }
@@ -414,6 +419,7 @@ impl DeformationSession {
             aa.reset();
         }
         let mut full = std::mem::take(&mut ws.full);
+        ws.slow_off = false;
         let it = self.iterate(&targets, &mut aa, &mut full, ws, probe);
         ws.anderson = Some(aa);
         // Result: Φ(x), the state the plain iteration would return.
@@ -723,7 +729,28 @@ impl DeformationSession {
                 continue;
             }
             let estimate = aa.step(&ws.g, &ws.f, &mut ws.next);
-            let (distance, answer) = self.distance_bound(max_move, estimate);
+            if self.slow.is_some()
+                && !ws.slow_off
+                && aa.rate_seen() > self.summary.plain_contraction_rate
+            {
+                // the block is a Newton step at rest; far from it the map
+                // with it can be slower than without: the rest of the frame
+                // iterates the plain map (same fixed point) from Φ(x)
+                ws.slow_off = true;
+                aa.reset();
+                x.copy_from_slice(&ws.g);
+                if it.iterations >= self.options.max_iterations {
+                    break;
+                }
+                continue;
+            }
+            let rate = if ws.slow_off {
+                self.summary.plain_contraction_rate
+            } else {
+                self.contraction
+            };
+            let (distance, answer) =
+                self.distance_bound(max_move, estimate, rate.max(aa.rate_seen()));
             it.distance = distance;
             if max_move < self.tolerance && distance < self.tolerance {
                 if answer == Answer::Extrapolated {
@@ -746,10 +773,11 @@ impl DeformationSession {
     ///
     /// With `Φ` contracting at rate ρ (measured at build), `g = Φ(x)` is
     /// within `ρ/(1−ρ)·‖Φ(x) − x‖` of it; the rate varies a little with the
-    /// frame, so the bound carries a safety factor of 2. Where the stored
-    /// secant pairs show the map slower than the build's rate (a pair's
-    /// gain `‖Δg‖/‖Δx‖`, a lower bound on the local rate), their gain
-    /// stands in for ρ: on the Megamind clip with 407 handles this is what
+    /// frame, so the bound carries a safety factor of 2. `rho` is the
+    /// build's rate of the map the frame iterates, or the secant pairs'
+    /// where they show the map slower here (the largest gain `‖Δg‖/‖Δx‖`
+    /// of any pair this frame made or kept, a lower bound on the local
+    /// rate: [`Anderson::rate_seen`]): on the Megamind clip this is what
     /// keeps the answers of frames in slow states within the tolerance
     /// (docs/performance.md). The Anderson
     /// history splits the residual `f = ΔF γ + r`: for a locally linear map
@@ -760,10 +788,7 @@ impl DeformationSession {
     /// contradict the rate). Either way the stopping test bounds the
     /// distance to the fixed point, not only the last step: the same input
     /// gives the same answer within the tolerance whatever the start.
-    fn distance_bound(&self, max_move: f64, estimate: Option<Estimate>) -> (f64, Answer) {
-        // the build's rate, or the secant pairs' when they show the map
-        // slower here
-        let rho = estimate.map_or(self.contraction, |e| self.contraction.max(e.secant_rate));
+    fn distance_bound(&self, max_move: f64, estimate: Option<Estimate>, rho: f64) -> (f64, Answer) {
         let amplify = |m: f64| {
             if m == 0.0 {
                 0.0
