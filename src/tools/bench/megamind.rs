@@ -277,7 +277,7 @@ fn landmark_case(
         if let Ok(out) = rig.frame(&input, &mut stream) {
             stats.add(&out, ms(t));
             if let Some(e) = exact.as_mut()
-                && k % Exactness::every() == 0
+                && k % e.every == 0
             {
                 e.add(&out, rig.session.tolerance());
             }
@@ -288,12 +288,14 @@ fn landmark_case(
 }
 
 /// How far a clip's answers are from the fixed point: every
-/// [`Exactness::every`]-th frame the stream answered as converged, against
+/// [`Exactness::every_from_env`]-th frame the stream answered as converged, against
 /// a 1e-9 solve of the same displacements and missing points, once from
 /// rest and once from the answer itself (the fixed point the answer is
 /// near). Distances are largest vertex distances in tolerances.
 struct Exactness {
     tight: Rig,
+    /// Every how many frames an answer is checked ([`Exactness::every_from_env`]).
+    every: usize,
     ws: visage::engine::deform::Workspace,
     frames: usize,
     from_rest: f64,
@@ -310,7 +312,7 @@ struct Exactness {
 impl Exactness {
     /// Every how many frames an answer is checked: 5, or
     /// `VISAGE_BENCH_EXACT_EVERY` (1 checks every frame).
-    fn every() -> usize {
+    fn every_from_env() -> usize {
         std::env::var("VISAGE_BENCH_EXACT_EVERY")
             .ok()
             .and_then(|v| v.parse().ok())
@@ -329,6 +331,7 @@ impl Exactness {
     fn new(tight: Rig) -> Exactness {
         Exactness {
             tight,
+            every: Self::every_from_env(),
             ws: visage::engine::deform::Workspace::default(),
             frames: 0,
             from_rest: 0.0,
@@ -372,7 +375,7 @@ impl Exactness {
             s.contraction_rate,
             s.plain_contraction_rate,
             s.slow_region_vertices,
-            Self::every(),
+            self.every,
             self.frames,
             self.unsettled,
             self.from_answer,
