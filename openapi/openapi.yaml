@@ -364,10 +364,12 @@ paths:
             x-max-move: {schema: {type: string}, description: "Last step's largest vertex move, mesh units (binary output)."}
             x-max-feature-error: {schema: {type: string}, description: "Largest feature-to-target distance, mesh units (binary output)."}
             x-solve-ms: {schema: {type: string}, description: "Solve time, ms (binary output)."}
-            x-converged: {schema: {type: string}, description: "true when the tolerance was reached (binary output; a batch: one per frame, comma-separated)."}
+            x-converged: {schema: {type: string}, description: "true when the frame met its stopping rule (see FrameStats.settled; binary output; a batch: one per frame, comma-separated)."}
+            x-settled: {schema: {type: string, enum: [fixed_point, stalled, capped, recovered]}, description: "How the frame's iteration ended, as FrameStats.settled (one frame)."}
+            x-implausible-reason: {schema: {type: string, enum: [displacement, diverged]}, description: "Why the frame is implausible, when it is (FrameStats.implausible_reason)."}
             x-head-pose: {schema: {type: string}, description: "The head pose as compact JSON {rotation, translation, scale} (binary and GLB output, when fitted)."}
             x-pose-rms-px: {schema: {type: string}, description: "Pose-fit RMS over the rigid points, pixels (when fitted)."}
-            x-implausible: {schema: {type: string}, description: "true when the largest displacement is implausibly large (tracking has probably failed)."}
+            x-implausible: {schema: {type: string}, description: "true when the answer should not be trusted: the largest displacement is implausibly large, or the solve diverged and the answer is the stream's last good mesh (x-implausible-reason)."}
             x-max-displacement: {schema: {type: string}, description: "Largest handle displacement, mesh units."}
             x-missing-points: {schema: {type: integer}, description: "Points missing in this frame (when any)."}
           content:
@@ -870,6 +872,7 @@ components:
         anchor_weight: {type: [number, 'null'], description: "Weight of anchor rows (default: handle_weight)."}
         regularizer: {type: number, description: "epsilon of the displacement regulariser (default 1e-6)."}
         tolerance: {type: number, description: "Convergence tolerance, fraction of the bounding-box diagonal (default 1e-5): the largest vertex move of the last step and the estimated distance to the fixed point must both fall under it."}
+        stall_tolerance: {type: number, description: "Where the iteration map does not contract near a frame's answer (a fold), the precision the frame settles for: its steps under this fraction of the diagonal (default 5e-4, at least tolerance; at most 0.1). Equal to tolerance for the strict rule."}
         max_iterations: {type: integer, description: "Solves per frame at most (default 40; frames stop earlier once within the tolerance of the fixed point)."}
         weld_tolerance: {type: number, description: "Seam welding tolerance, fraction of the diagonal (default 1e-6; 0 = identical positions only)."}
         anderson_memory: {type: integer, description: "Anderson acceleration memory (default 5; 0 = plain iteration)."}
@@ -1161,7 +1164,8 @@ components:
         max_move: {type: number, description: "Largest vertex move of the last step, mesh units."}
         fixed_point_distance: {type: [number, 'null'], description: "Estimated distance of the answer from the fixed point, mesh units: 2·max_move·ρ/(1−ρ) with ρ the session's contraction_rate, or, when smaller, the Anderson secants' estimate (the part of the residual they explain, plus the rate's bound on the rest). Converged frames have it under the tolerance, so the same input gives the same answer within the tolerance whatever came before."}
         max_feature_error: {type: number, description: "Largest feature-to-target distance, mesh units."}
-        converged: {type: boolean, description: "Both max_move and fixed_point_distance went under the tolerance before the iteration cap."}
+        converged: {type: boolean, description: "The frame met its stopping rule before the iteration cap: settled is fixed_point (max_move and fixed_point_distance under the tolerance) or stalled."}
+        settled: {type: string, enum: [fixed_point, stalled, capped, recovered], description: "How the iteration ended. fixed_point: within the tolerance of its fixed point. stalled: the map does not contract near the answer (a fold, such as a mouth corner pushed into the lips, circles its fixed point), and the steps stayed under options.stall_tolerance. capped: the iteration cap came first; the answer is the iterate with the smallest step. recovered: the iteration grew and restarted once from its best iterate with the plain map; the answer is the best iterate (or, with implausible_reason diverged, the stream's last good mesh). Every answer is finite and within ten bounding-box diagonals of the mesh's centre."}
         solve_ms: {type: number}
         head_pose: {oneOf: [{type: 'null'}, {$ref: '#/components/schemas/HeadPose'}]}
         pose_rms_px: {type: [number, 'null'], description: "Pose-fit RMS over the rigid points, pixels."}
@@ -1170,7 +1174,8 @@ components:
         expression_share: {type: [number, 'null'], minimum: 0, maximum: 1, description: "With head_pose remove: the share of the handles' head-frame motion that the expression model explains, 1 − Σ|q − Bc|² / Σ|q|² (the model is fitted jointly with the pose, or, with fewer than 42 points in 2D, at the plain fit's pose for the expression's depth); null when no pose was fitted or the frame has fewer than 28 points in 3D, where the plain robust fit runs alone."}
         expression_residual: {type: [number, 'null'], description: "With head_pose remove: RMS over the handles of the motion the expression model leaves, mesh units (it still goes to the mesh); null as for expression_share."}
         max_displacement: {type: number, description: "Largest handle displacement, mesh units."}
-        implausible: {type: boolean, description: "The largest displacement is over implausible_fraction of the face: tracking has probably failed."}
+        implausible: {type: boolean, description: "The answer should not be trusted; implausible_reason says why."}
+        implausible_reason: {type: [string, 'null'], enum: [displacement, diverged, null], description: "displacement: the largest displacement is over implausible_fraction of the face (tracking has probably failed). diverged: the solve diverged even from rest with the plain map; the answer is the stream's last good mesh (the rest mesh before any), and the stream's solver state was reset so the next frame starts clean."}
         weights_residual_rms: {type: number, description: "What the fitted weights leave unexplained: area-weighted RMS over the vertices the targets move, mesh units (with weights)."}
         weights_ms: {type: number, description: "Time of the weight fit, ms (with weights)."}
         face: {type: boolean, description: "landmarks tracks: whether a face was found on this frame."}

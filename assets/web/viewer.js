@@ -255,7 +255,18 @@ async function trackFrame(id, track, image, type) {
     pose: pose ? JSON.parse(pose) : null,
     face: r.headers.get('x-face') !== 'false',
     solveMs: Number(r.headers.get('x-solve-ms') || 0),
+    warning: frameWarning(r.headers),
   };
+}
+
+/** A frame's flags in words, or '' when the answer can be trusted (`x-implausible`, `x-settled`). */
+function frameWarning(headers) {
+  const reason = headers.get('x-implausible-reason');
+  if (reason === 'diverged') return 'the solve diverged on this frame: showing the last good face, and the track starts clean';
+  if (reason === 'displacement') return 'implausible frame: the points moved further than a face can (tracking has probably failed)';
+  if (headers.get('x-implausible') === 'true') return 'implausible frame';
+  if (headers.get('x-settled') === 'capped' || headers.get('x-settled') === 'recovered') return 'this frame did not converge: the face shown is the closest the solve came';
+  return '';
 }
 
 // ---------------------------------------------------------------- the source frames
@@ -299,7 +310,7 @@ async function runClip(images, fps, trackBody) {
       const url = URL.createObjectURL(im.blob);
       frames.push({ ...f, url });
       bar.value = k + 1;
-      $('frame-info').textContent = `tracking frame ${k + 1} of ${images.length}`;
+      $('frame-info').textContent = `tracking frame ${k + 1} of ${images.length}` + (f.warning ? ` · ⚠ ${f.warning}` : '');
       showImage(url);
       showFrame(f.positions, f.pose);
     }
@@ -484,7 +495,7 @@ async function startWebcam() {
     w.log.push({ latencyMs: w.latencyMs, captureMs, applyMs, fromPrevious, fromRest, face: f.face, solveMs: f.solveMs, at: t1 });
     if (w.log.length > 1000) w.log.shift();
     $('webcam-stats').textContent = `${w.fps.toFixed(1)} frames/s · ${w.latencyMs.toFixed(0)} ms a frame (solve ${f.solveMs.toFixed(1)} ms)` +
-      ` · ${f.face ? 'face' : 'no face'} · frame ${w.frames}`;
+      ` · ${f.face ? 'face' : 'no face'} · frame ${w.frames}` + (f.warning ? ` · ⚠ ${f.warning}` : '');
   }
 }
 

@@ -279,6 +279,7 @@ pub fn stats_json(f: &RigFrame) -> Value {
         "fixed_point_distance": s.fixed_point_distance.is_finite().then_some(s.fixed_point_distance),
         "max_feature_error": s.max_feature_error,
         "converged": s.converged,
+        "settled": s.settled.as_str(),
         "solve_ms": s.solve_ms,
         "head_pose": f.head_pose,
         "pose_rms_px": f.quality.pose_rms_px,
@@ -288,6 +289,7 @@ pub fn stats_json(f: &RigFrame) -> Value {
         "expression_residual": f.quality.expression_residual,
         "max_displacement": f.quality.max_displacement,
         "implausible": f.quality.implausible,
+        "implausible_reason": f.quality.implausible_reason.map(|r| r.as_str()),
         "pose_held": f.quality.pose_held,
     })
 }
@@ -309,6 +311,10 @@ pub fn stats_headers(h: &mut HeaderMap, f: &RigFrame) {
     let flag = |b: bool| HeaderValue::from_static(if b { "true" } else { "false" });
     h.insert("x-converged", flag(s.converged));
     h.insert("x-implausible", flag(f.quality.implausible));
+    h.insert("x-settled", HeaderValue::from_static(s.settled.as_str()));
+    if let Some(r) = f.quality.implausible_reason {
+        h.insert("x-implausible-reason", HeaderValue::from_static(r.as_str()));
+    }
     if let Some(rms) = f.quality.pose_rms_px
         && let Ok(v) = HeaderValue::from_str(&format!("{rms:e}"))
     {

@@ -111,6 +111,15 @@ pub struct DeformOptions {
     /// (default 1e-5): both the largest vertex move of the last step and
     /// the estimated distance to the fixed point must fall below it.
     pub tolerance: f64,
+    /// Where the iteration map does not contract near a frame's answer, the
+    /// precision the frame settles for, as a fraction of the bounding-box
+    /// diagonal (default 5e-4, at least `tolerance`). A fold has no stable
+    /// fixed point: a mouth corner pushed into the lips makes the plain
+    /// iteration circle its fixed point by a few thousandths of the
+    /// diagonal, so no number of solves reaches `tolerance` there. Such a
+    /// frame stops once its steps stay under this (its stats say
+    /// `settled: "stalled"`); set it equal to `tolerance` for the strict rule.
+    pub stall_tolerance: f64,
     /// Iteration cap per frame (default 40: a slowly contracting mesh, the ICT head with its separate parts, needs up to ~30 cold solves to come within the tolerance of the fixed point).
     pub max_iterations: usize,
     /// Weld tolerance as a fraction of the bounding-box diagonal (default
@@ -153,6 +162,7 @@ impl Default for DeformOptions {
             anchor_weight: None,
             regularizer: 1e-6,
             tolerance: 1e-5,
+            stall_tolerance: 5e-4,
             max_iterations: 40,
             weld_tolerance: 1e-6,
             anderson_memory: 5,
@@ -198,6 +208,18 @@ impl DeformOptions {
             return bad(
                 "tolerance",
                 format!("{} must be in (0, 0.1]", self.tolerance),
+            );
+        }
+        if !(self.stall_tolerance.is_finite()
+            && self.stall_tolerance >= self.tolerance
+            && self.stall_tolerance <= 0.1)
+        {
+            return bad(
+                "stall_tolerance",
+                format!(
+                    "{} must be in [tolerance, 0.1] (tolerance is {})",
+                    self.stall_tolerance, self.tolerance
+                ),
             );
         }
         if self.max_iterations == 0 || self.max_iterations > 1000 {
@@ -334,6 +356,15 @@ pub enum DeformError {
         "the mesh has no usable triangle: all {0} triangles have zero area (coincident or collinear vertices)"
     )]
     NoUsableTriangle(usize),
+    /// The iteration left every bound (non-finite, or outside ten times the
+    /// mesh's size) even from rest with the plain map: no answer to give.
+    #[error(
+        "the solve diverged on this frame even from rest (largest step {step:e} mesh units); the displacements fold the mesh beyond what it can follow"
+    )]
+    Diverged {
+        /// The largest vertex move of the last step, mesh units.
+        step: f64,
+    },
     /// A frame target is NaN or infinite.
     #[error("{field}[{index}] is not finite")]
     NonFinite {
@@ -393,11 +424,45 @@ pub struct FrameStats {
     pub fixed_point_distance: f64,
     /// Largest distance between a feature vertex and its target, mesh units.
     pub max_feature_error: f64,
-    /// Whether `max_move` and `fixed_point_distance` both went below the
-    /// tolerance before the iteration cap.
+    /// Whether the frame met its stopping rule before the iteration cap:
+    /// `max_move` and `fixed_point_distance` both below the tolerance
+    /// ([`Settled::FixedPoint`]), or, where the map does not contract, its
+    /// steps below the stall tolerance ([`Settled::Stalled`]).
     pub converged: bool,
+    /// How the frame ended.
+    pub settled: Settled,
     /// Wall time of the solve, milliseconds.
     pub solve_ms: f64,
+}
+
+/// How a frame's iteration ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Settled {
+    /// Within the tolerance of its fixed point (the bound held).
+    #[default]
+    FixedPoint,
+    /// The map does not contract near the answer (a fold); the steps stayed
+    /// under the stall tolerance, so the answer is within about that of
+    /// every point the iteration circles.
+    Stalled,
+    /// The cap came first: the answer is the iterate with the smallest step.
+    Capped,
+    /// The iteration grew instead of contracting and restarted from a safe
+    /// point with the plain map; the answer is the best iterate it found.
+    Recovered,
+}
+
+impl Settled {
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Settled::FixedPoint => "fixed_point",
+            Settled::Stalled => "stalled",
+            Settled::Capped => "capped",
+            Settled::Recovered => "recovered",
+        }
+    }
 }
 
 /// A solved frame.

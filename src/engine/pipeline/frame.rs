@@ -3,7 +3,10 @@
 
 use super::input::CheckedInput;
 use super::rig::{Neutral, RigReference, mat_apply};
-use super::{FrameInput, HeadPose, Measurement, Quality, Rig, RigError, RigFrame, Stream};
+use super::{
+    FrameInput, HeadPose, Implausible, Measurement, Quality, Rig, RigError, RigFrame, Stream,
+};
+use crate::engine::deform::{DeformError, Frame, Workspace};
 use crate::engine::geom::norm;
 use crate::engine::pose::{self, FitSettings, Pose, PoseError, PoseKind};
 use crate::engine::smoothing::{OneEuro, OneEuroState};
@@ -85,6 +88,7 @@ impl Rig {
             expression_residual: None,
             max_displacement: 0.0,
             implausible: false,
+            implausible_reason: None,
             pose_held: false,
         };
         let mut head_pose = None;
@@ -135,7 +139,16 @@ impl Rig {
         } else {
             None
         };
-        let frame = self.session.solve_masked(&d, mask, warm, &mut stream.ws)?;
+        let mut quality = quality;
+        let frame = match self.session.solve_masked(&d, mask, warm, &mut stream.ws) {
+            Ok(frame) => frame,
+            Err(DeformError::Diverged { step }) => {
+                quality.implausible = true;
+                quality.implausible_reason = Some(Implausible::Diverged);
+                self.last_good(stream, step)
+            }
+            Err(e) => return Err(e.into()),
+        };
         stream.warm = Some(frame.warm.clone());
         stream.frames += 1;
         Ok(RigFrame {
@@ -146,6 +159,21 @@ impl Rig {
             measured: present,
             depth,
         })
+    }
+
+    /// The stream's last good mesh as a frame (the rest mesh before any),
+    /// for a frame whose solve diverged; the stream's solver state starts
+    /// over (the session already forgot its secants and motion).
+    fn last_good(&self, stream: &mut Stream, step: f64) -> Frame {
+        let warm = stream.warm.take();
+        stream.ws = Workspace::default();
+        let frame = self.session.frame_at(warm.as_ref());
+        tracing::warn!(
+            frames = stream.frames,
+            step,
+            "a frame's solve diverged even from rest; answered the stream's last good mesh"
+        );
+        frame
     }
 
     /// The measurement, smoothed when it is absolute points and the frame
@@ -310,6 +338,7 @@ impl Rig {
         quality.max_displacement = d.iter().map(|v| norm(*v)).fold(0.0, f64::max);
         quality.implausible =
             quality.max_displacement > self.config.implausible_fraction * self.face_size;
+        quality.implausible_reason = quality.implausible.then_some(Implausible::Displacement);
     }
 
     /// The pose to use for a frame: the fit when enough rigid points support

@@ -281,9 +281,33 @@ pub struct Quality {
     /// The frame's own pose fit was not trusted (too few rigid points, or
     /// an implausible pose), so the stream's previous pose was used.
     pub pose_held: bool,
-    /// The largest displacement is over the plausible fraction of the face:
-    /// tracking has probably failed.
+    /// The frame's answer should not be trusted: see `implausible_reason`.
     pub implausible: bool,
+    /// Why the frame is implausible (`None` when it is not).
+    pub implausible_reason: Option<Implausible>,
+}
+
+/// Why a frame was flagged implausible.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Implausible {
+    /// The largest displacement is over the plausible fraction of the face:
+    /// tracking has probably failed. The answer is the solve of it.
+    Displacement,
+    /// The solve diverged even from rest with the plain map: the answer is
+    /// the stream's last good mesh (the rest mesh before any), and the
+    /// stream's solver state was reset so the next frame starts clean.
+    Diverged,
+}
+
+impl Implausible {
+    /// The wire name (`stats.implausible_reason`, `x-implausible-reason`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Implausible::Displacement => "displacement",
+            Implausible::Diverged => "diverged",
+        }
+    }
 }
 
 /// A frame through the whole pipeline.

@@ -19,8 +19,8 @@ mod solve;
 
 pub use solve::Workspace;
 
-use super::DeformOptions;
 use super::factor::Factor;
+use super::{DeformOptions, Frame, WarmStart};
 use crate::engine::geom::{norm, sub};
 use crate::engine::index::{FreeUnknown, SolveVertex};
 use crate::engine::laplacian::dual::DualLaplacian;
@@ -283,6 +283,29 @@ impl DeformationSession {
                 .map(|r| r.anchors.iter().map(|a| a.get()).collect())
                 .unwrap_or_default(),
             anchor_weight: self.residual.as_ref().map_or(0.0, |r| r.anchor_w2.sqrt()),
+        }
+    }
+
+    /// The frame whose state is `warm` (a stream's last answer), or the rest
+    /// mesh: what a frame answers when its own solve has nothing sane to
+    /// give. Its stats say no solve ran (`settled: recovered`).
+    pub fn frame_at(&self, warm: Option<&WarmStart>) -> Frame {
+        let state = match warm {
+            Some(w) if w.state.len() == self.v0.len() => w.state.clone(),
+            _ => std::sync::Arc::new(self.v0.clone()),
+        };
+        Frame {
+            positions: self.to_upload(&state),
+            stats: crate::engine::deform::FrameStats {
+                iterations: 0,
+                max_move: 0.0,
+                fixed_point_distance: f64::INFINITY,
+                max_feature_error: 0.0,
+                converged: false,
+                settled: crate::engine::deform::Settled::Recovered,
+                solve_ms: 0.0,
+            },
+            warm: WarmStart { state },
         }
     }
 

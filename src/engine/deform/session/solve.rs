@@ -8,7 +8,7 @@ use super::rows::{ResidualTerms, add_gt_b};
 use super::{DeformationSession, Shape};
 use crate::engine::deform::anderson::{Anderson, Estimate};
 use crate::engine::deform::factor::Solve3Scratch;
-use crate::engine::deform::{ConstraintKind, DeformError, Frame, FrameStats, WarmStart};
+use crate::engine::deform::{ConstraintKind, DeformError, Frame, FrameStats, Settled, WarmStart};
 use crate::engine::geom::{add, norm, normalize_or, scale, sub};
 use crate::engine::index::{FreeUnknown, HandleId};
 use crate::engine::laplacian::cotan::apply;
@@ -50,6 +50,14 @@ impl Workspace {
     /// The last step `Φ(x) − x` of the latest frame, flattened free unknowns.
     pub(super) fn take_last_step(&mut self) -> Vec<f64> {
         std::mem::take(&mut self.f)
+    }
+
+    /// Forgets what the stream carried into the next frame (Anderson's
+    /// secants, the motion model's pairs and last state): after a frame
+    /// with no sane answer, the next starts clean.
+    pub(super) fn forget_stream(&mut self) {
+        self.anderson = None;
+        self.motion = Motion::default();
     }
 
     /// Whether handle `k` is missing in the current frame.
@@ -151,6 +159,81 @@ struct Iterated {
     max_move: f64,
     distance: f64,
     converged: bool,
+    settled: Settled,
+}
+
+/// Growth of a step over the frame's smallest so far that marks the
+/// iteration as diverging (Anderson restarts on any growth, so a healthy
+/// frame never comes near it; the webcam stream's divergence grew about
+/// 2.4× a step).
+const DIVERGING_GROWTH: f64 = 10.0;
+
+/// How far from the centre any coordinate of an iterate may be, in
+/// bounding-box diagonals (centred solve positions): past it the iterate is
+/// diverging, whatever its step.
+const BOUND_DIAGONALS: f64 = 10.0;
+
+/// Steps after which a frame whose smallest step has not halved for
+/// [`STAGNANT_STEPS`] steps counts as stalled.
+const STAGNANT_AFTER: usize = 12;
+
+/// See [`STAGNANT_AFTER`].
+const STAGNANT_STEPS: usize = 6;
+
+/// Solves a frame takes at least before a non-contracting map (secant gain
+/// at least 1) may stop on the stall tolerance.
+const STALL_AFTER: usize = 6;
+
+/// The frame's guard against an iteration that grows instead of
+/// contracting: the best sane iterate `Φ(x)` so far (smallest step,
+/// finite, inside the bound), and whether the frame already restarted from
+/// it with the plain map.
+struct Guard {
+    limit: f64,
+    best: Option<Vec<f64>>,
+    best_move: f64,
+    best_at: usize,
+    restarted: bool,
+}
+
+impl Guard {
+    fn new(diagonal: f64) -> Guard {
+        Guard {
+            limit: BOUND_DIAGONALS * diagonal,
+            best: None,
+            best_move: f64::INFINITY,
+            best_at: 0,
+            restarted: false,
+        }
+    }
+
+    /// Whether `g` (flattened coordinates) is finite and inside the bound.
+    fn sane(&self, g: &[f64], max_move: f64) -> bool {
+        max_move.is_finite() && g.iter().all(|v| v.abs() <= self.limit)
+    }
+
+    /// Records a sane iterate with step `max_move` at solve `at`.
+    fn observe(&mut self, g: &[f64], max_move: f64, at: usize) {
+        if max_move < self.best_move {
+            if max_move < 0.5 * self.best_move {
+                self.best_at = at;
+            }
+            self.best_move = max_move;
+            let best = self.best.get_or_insert_with(Vec::new);
+            best.clear();
+            best.extend_from_slice(g);
+        }
+    }
+
+    /// Whether a step of `max_move` is growth, not a transient.
+    fn growing(&self, max_move: f64) -> bool {
+        max_move > DIVERGING_GROWTH * self.best_move
+    }
+
+    /// Whether the smallest step has stopped shrinking.
+    fn stagnant(&self, iterations: usize) -> bool {
+        iterations >= STAGNANT_AFTER && iterations - self.best_at >= STAGNANT_STEPS
+    }
 }
 
 impl DeformationSession {
@@ -421,7 +504,17 @@ impl DeformationSession {
         let mut full = std::mem::take(&mut ws.full);
         ws.slow_off = false;
         let it = self.iterate(&targets, &mut aa, &mut full, ws, probe);
-        ws.anderson = Some(aa);
+        ws.full = full;
+        let Some(it) = it else {
+            // nothing sane to answer: the stream starts clean next frame
+            let step = ws.f.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+            ws.forget_stream();
+            return Err(DeformError::Diverged { step });
+        };
+        let mut full = std::mem::take(&mut ws.full);
+        // a frame that did not settle at its fixed point leaves no secants
+        // for the next: they would extrapolate along the modes that grew
+        ws.anderson = (it.settled == Settled::FixedPoint).then_some(aa);
         // Result: Φ(x), the state the plain iteration would return.
         let g = std::mem::take(&mut ws.g);
         self.scatter(&g, &targets, &mut full);
@@ -436,7 +529,14 @@ impl DeformationSession {
             .fold(0.0, f64::max);
         let positions = self.to_upload(&full);
         let state = Arc::new(full.clone());
-        self.remember_motion(&start, &full, &state, targets, ws);
+        if it.settled == Settled::FixedPoint {
+            self.remember_motion(&start, &full, &state, targets, ws);
+        } else {
+            ws.motion.dc.clear();
+            ws.motion.dv.clear();
+            ws.motion.last_state = Some(state.clone());
+            ws.motion.last_c = targets;
+        }
         ws.full = full;
         Ok(Frame {
             positions,
@@ -446,6 +546,7 @@ impl DeformationSession {
                 fixed_point_distance: it.distance,
                 max_feature_error,
                 converged: it.converged,
+                settled: it.settled,
                 solve_ms: t0.elapsed().as_secs_f64() * 1e3,
             },
             warm: WarmStart { state },
@@ -682,9 +783,16 @@ impl DeformationSession {
         }
     }
 
-    /// The accelerated fixed-point loop from `ws.x`; leaves `Φ(x)` in
-    /// `ws.g`. With `probe`, exactly `steps` plain steps, each step's
-    /// largest move recorded.
+    /// The accelerated fixed-point loop from `ws.x`; leaves the answer in
+    /// `ws.g` (`Φ(x)` or Anderson's extrapolation when the bound held, else
+    /// the best sane iterate). With `probe`, exactly `steps` plain steps,
+    /// each step's largest move recorded.
+    ///
+    /// The guard: a step that is not finite, leaves the bound, or grows
+    /// [`DIVERGING_GROWTH`]-fold over the frame's smallest restarts the
+    /// frame once from its best iterate (or rest) with the plain map, no
+    /// Anderson and no slow-region block; growth after that ends the frame
+    /// on the best iterate. `None`: no sane iterate at all.
     fn iterate(
         &self,
         targets: &[[f64; 3]],
@@ -692,14 +800,16 @@ impl DeformationSession {
         full: &mut Vec<[f64; 3]>,
         ws: &mut Workspace,
         mut probe: Option<(&mut Vec<f64>, usize)>,
-    ) -> Iterated {
-        let n = self.n_free;
+    ) -> Option<Iterated> {
         let mut it = Iterated {
             iterations: 0,
             max_move: 0.0,
             distance: 0.0,
             converged: false,
+            settled: Settled::Capped,
         };
+        let stall_tolerance = self.options.stall_tolerance * self.summary.diagonal;
+        let mut guard = Guard::new(self.summary.diagonal);
         let mut x = std::mem::take(&mut ws.x);
         loop {
             self.scatter(&x, targets, full);
@@ -707,17 +817,7 @@ impl DeformationSession {
             self.phi(&x, targets, ws);
             *full = std::mem::take(&mut ws.full);
             it.iterations += 1;
-            ws.f.resize(3 * n, 0.0);
-            let mut max_move = 0.0f64;
-            for i in 0..n {
-                let d = [
-                    ws.g[3 * i] - x[3 * i],
-                    ws.g[3 * i + 1] - x[3 * i + 1],
-                    ws.g[3 * i + 2] - x[3 * i + 2],
-                ];
-                ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
-                max_move = max_move.max(norm(d));
-            }
+            let max_move = self.step_into(&x, ws);
             it.max_move = max_move;
             if let Some((residuals, steps)) = probe.as_mut() {
                 residuals.push(max_move);
@@ -728,7 +828,29 @@ impl DeformationSession {
                 x.copy_from_slice(&ws.g);
                 continue;
             }
-            let estimate = aa.step(&ws.g, &ws.f, &mut ws.next);
+            let sane = guard.sane(&ws.g, max_move);
+            if !sane || guard.growing(max_move) {
+                if guard.restarted || it.iterations >= self.options.max_iterations {
+                    break;
+                }
+                // the safe iteration: the plain map from the best iterate
+                guard.restarted = true;
+                ws.slow_off = true;
+                aa.reset();
+                match &guard.best {
+                    Some(best) => x.copy_from_slice(best),
+                    None => self.gather(&self.v0, &mut x),
+                }
+                continue;
+            }
+            guard.observe(&ws.g, max_move, it.iterations);
+            let estimate = if guard.restarted {
+                ws.next.clear();
+                ws.next.extend_from_slice(&ws.g);
+                None
+            } else {
+                aa.step(&ws.g, &ws.f, &mut ws.next)
+            };
             if self.slow.is_some()
                 && !ws.slow_off
                 && aa.rate_seen() > self.summary.plain_contraction_rate
@@ -749,14 +871,22 @@ impl DeformationSession {
             } else {
                 self.contraction
             };
-            let (distance, answer) =
-                self.distance_bound(max_move, estimate, rate.max(aa.rate_seen()));
+            let rate = rate.max(aa.rate_seen());
+            let (distance, answer) = self.distance_bound(max_move, estimate, rate);
             it.distance = distance;
             if max_move < self.tolerance && distance < self.tolerance {
                 if answer == Answer::Extrapolated {
                     std::mem::swap(&mut ws.g, &mut ws.next);
                 }
                 it.converged = true;
+                it.settled = Settled::FixedPoint;
+                break;
+            }
+            let not_contracting =
+                (rate >= 1.0 && it.iterations >= STALL_AFTER) || guard.stagnant(it.iterations);
+            if not_contracting && guard.best_move < stall_tolerance {
+                it.converged = true;
+                it.settled = Settled::Stalled;
                 break;
             }
             if it.iterations >= self.options.max_iterations {
@@ -765,7 +895,41 @@ impl DeformationSession {
             std::mem::swap(&mut x, &mut ws.next);
         }
         ws.x = x;
-        it
+        if probe.is_some() || it.settled == Settled::FixedPoint {
+            return Some(it);
+        }
+        // not at a bounded fixed point: answer the best sane iterate
+        let best = guard.best?;
+        ws.g.clear();
+        ws.g.extend_from_slice(&best);
+        it.max_move = guard.best_move;
+        it.distance = f64::INFINITY;
+        if guard.restarted && it.settled == Settled::Capped {
+            it.settled = Settled::Recovered;
+        }
+        Some(it)
+    }
+
+    /// `ws.f = ws.g − x` (the step, flattened) and its largest vertex norm,
+    /// mesh units (NaN when a coordinate is not finite).
+    fn step_into(&self, x: &[f64], ws: &mut Workspace) -> f64 {
+        let n = self.n_free;
+        ws.f.resize(3 * n, 0.0);
+        let mut max_move = 0.0f64;
+        for i in 0..n {
+            let d = [
+                ws.g[3 * i] - x[3 * i],
+                ws.g[3 * i + 1] - x[3 * i + 1],
+                ws.g[3 * i + 2] - x[3 * i + 2],
+            ];
+            ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
+            let m = norm(d);
+            if !m.is_finite() {
+                return f64::NAN;
+            }
+            max_move = max_move.max(m);
+        }
+        max_move
     }
 
     /// A bound on the distance to the fixed point of the better of two
