@@ -252,3 +252,79 @@ fn alternating_wild_frames_never_leave_the_bound() {
         bounded(f, &out.frame.positions).unwrap();
     }
 }
+
+/// A synthetic fold (the shape of the webcam stream's frames that circled):
+/// the right mouth corner pushed inward, up and toward the camera while the
+/// lower lip rises. The plain iteration has no stable fixed point there, so
+/// the strict rule runs to the cap; by default the frame settles as
+/// `stalled` within the stall tolerance, in far fewer solves.
+#[test]
+fn a_fold_at_the_mouth_corner_settles_as_stalled() {
+    use visage::engine::deform::DeformOptions;
+    let face = SampleFace::ict().expect("the ICT face parses");
+    let fold: Vec<[f64; 3]> = vec![
+        [0.16, 0.03, -0.07],
+        [0.10, -0.13, -0.02],
+        [0.07, -0.02, -0.05],
+        [0.26, 0.30, -0.17],
+        [0.02, -0.13, 0.06],
+        [-0.13, -0.04, -0.02],
+        [0.05, 0.0, 0.10],
+        [0.11, 0.02, -0.04],
+        [-0.07, -0.09, -0.08],
+        [-0.05, 0.07, 0.09],
+        [0.01, 0.06, -0.08],
+        [-0.07, 0.06, 0.03],
+        [0.18, 0.17, 0.16],
+        [-0.05, 0.06, 0.22],
+        [-0.11, 0.16, 0.09],
+        [-0.13, 0.43, -0.10],
+    ];
+    let solve = |options: DeformOptions| {
+        let rig = visage::engine::pipeline::Rig::new(
+            &face.mesh,
+            &visage::engine::pipeline::HandleSpec {
+                field: "features",
+                attachments: face
+                    .features
+                    .iter()
+                    .map(|&v| Some(visage::engine::deform::Attachment::Vertex(v)))
+                    .collect(),
+                reference: None,
+                mouth_corners: visage::samples::MOUTH_CORNERS,
+            },
+            &visage::engine::pipeline::Anchors::Auto,
+            options,
+            visage::engine::pipeline::RigConfig::default(),
+        )
+        .expect("the ICT rig builds");
+        let out = rig
+            .frame(
+                &FrameInput::new(Measurement::Displacements3d(fold.clone())),
+                &mut Stream::default(),
+            )
+            .expect("the frame is answered");
+        (out, rig.session.summary().diagonal)
+    };
+    let strict = DeformOptions {
+        stall_tolerance: DeformOptions::default().tolerance,
+        ..DeformOptions::default()
+    };
+    let (capped, _) = solve(strict);
+    assert_eq!(
+        capped.frame.stats.settled,
+        Settled::Capped,
+        "{:?}",
+        capped.frame.stats
+    );
+    let (out, diagonal) = solve(DeformOptions::default());
+    let s = out.frame.stats;
+    assert_eq!(s.settled, Settled::Stalled, "{s:?}");
+    assert!(s.converged);
+    assert!(
+        s.max_move < DeformOptions::default().stall_tolerance * diagonal,
+        "{s:?}"
+    );
+    assert!(s.iterations < capped.frame.stats.iterations, "{s:?}");
+    assert!(out.frame.positions.iter().flatten().all(|v| v.is_finite()));
+}
