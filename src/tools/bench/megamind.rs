@@ -9,7 +9,7 @@ use super::{ICT_FEATURES, ms, percentile};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use visage::engine::deform::{Attachment, DeformOptions};
+use visage::engine::deform::{Attachment, DeformOptions, Settled};
 use visage::engine::geom::{norm, sub};
 use visage::engine::landmarks::{self, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
 use visage::engine::pipeline::{
@@ -164,7 +164,7 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     );
     let _ = writeln!(
         s,
-        "| input | head pose | yaw range ° | pitch range ° | roll range ° | largest displacement median / p95 / max (mesh units) | jitter (mean per-frame change of the displacements) | frames implausible / pose held | ms per frame median | solves per frame mean (unconverged frames) |"
+        "| input | head pose | yaw range ° | pitch range ° | roll range ° | largest displacement median / p95 / max (mesh units) | jitter (mean per-frame change of the displacements) | frames implausible / pose held | ms per frame median | solves per frame mean (unconverged frames; stalled) |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---:|---:|---:|---:|");
     let have_images = clip.images.iter().all(|p| p.exists());
@@ -307,6 +307,11 @@ struct Exactness {
     elsewhere: usize,
     /// Frames whose 1e-9 solve did not settle (not counted).
     unsettled: usize,
+    /// Checked frames that settled as stalled (counted apart: their promise
+    /// is the stall tolerance).
+    stalled: usize,
+    /// Their largest distance from the fixed point they are near, tolerances.
+    stalled_from_answer: f64,
 }
 
 impl Exactness {
@@ -339,11 +344,14 @@ impl Exactness {
             over: 0,
             elsewhere: 0,
             unsettled: 0,
+            stalled: 0,
+            stalled_from_answer: 0.0,
         }
     }
 
     fn add(&mut self, out: &visage::engine::pipeline::RigFrame, tolerance: f64) {
-        if !out.frame.stats.converged {
+        let stalled = out.frame.stats.settled == Settled::Stalled;
+        if !(out.frame.stats.settled == Settled::FixedPoint || stalled) {
             return;
         }
         let session = &self.tight.session;
@@ -358,6 +366,12 @@ impl Exactness {
             self.unsettled += 1;
             return;
         };
+        if stalled {
+            // the promise is the stall tolerance, not the tolerance: counted apart
+            self.stalled += 1;
+            self.stalled_from_answer = self.stalled_from_answer.max(answer);
+            return;
+        }
         self.frames += 1;
         self.from_rest = self.from_rest.max(rest);
         self.from_answer = self.from_answer.max(answer);
@@ -371,7 +385,7 @@ impl Exactness {
     fn note(&self, label: &str, mode: HeadPoseMode, rig: &Rig) -> String {
         let s = rig.session.summary();
         format!(
-            "\n{label}, {mode:?}: the session's measured rate {:.3} (plain map {:.3}, slow region {} vertices). Against a 1e-9 solve, every {}th converged frame ({} frames; {} whose 1e-9 solve did not settle in 1000 solves are left out): largest distance from the fixed point the answer is near {:.2} tolerances, {} frames over one tolerance; from the cold start's fixed point {:.2} tolerances, {} frames within the tolerance of a different fixed point than the cold start's.\n",
+            "\n{label}, {mode:?}: the session's measured rate {:.3} (plain map {:.3}, slow region {} vertices). Against a 1e-9 solve, every {}th converged frame ({} frames; {} whose 1e-9 solve did not settle in 1000 solves are left out): largest distance from the fixed point the answer is near {:.2} tolerances, {} frames over one tolerance; from the cold start's fixed point {:.2} tolerances, {} frames within the tolerance of a different fixed point than the cold start's. Checked frames that settled as stalled: {}, at most {:.2} tolerances from the fixed point they are near (the stall tolerance is {:.0}).\n",
             s.contraction_rate,
             s.plain_contraction_rate,
             s.slow_region_vertices,
@@ -382,6 +396,9 @@ impl Exactness {
             self.over,
             self.from_rest,
             self.elsewhere,
+            self.stalled,
+            self.stalled_from_answer,
+            rig.session.options().stall_tolerance / rig.session.options().tolerance,
         )
     }
 }
@@ -715,6 +732,7 @@ struct ClipStats {
     solves: Vec<f64>,
     jitter: Vec<f64>,
     unconverged: usize,
+    stalled: usize,
     implausible: usize,
     held: usize,
     prev: Option<Vec<[f64; 3]>>,
@@ -725,6 +743,7 @@ impl ClipStats {
         self.times.push(ms);
         self.solves.push(out.frame.stats.iterations as f64);
         self.unconverged += usize::from(!out.frame.stats.converged);
+        self.stalled += usize::from(out.frame.stats.settled == Settled::Stalled);
         if let Some(hp) = out.head_pose {
             let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
                 hp.rotation[3],
@@ -768,7 +787,7 @@ impl ClipStats {
         };
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         format!(
-            "| {label} | {mode:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {:.4} | {} / {} | {:.2} | {:.2} ({}) |\n",
+            "| {label} | {mode:?} | {} | {} | {} | {:.2} / {:.2} / {:.2} | {:.4} | {} / {} | {:.2} | {:.2} ({}; {} stalled) |\n",
             range(&self.yaw),
             range(&self.pitch),
             range(&self.roll),
@@ -780,7 +799,8 @@ impl ClipStats {
             self.held,
             percentile(&mut self.times.clone(), 0.5),
             mean(&self.solves),
-            self.unconverged
+            self.unconverged,
+            self.stalled
         )
     }
 }
@@ -831,7 +851,7 @@ fn neutral_note(ict: &Ict, clip: &Clip, have_images: bool) -> Result<String, Str
     let shot: Vec<usize> = (clip.first..clip.shot_end).collect();
     let sheet_frames: Vec<usize> = (0..8).map(|k| shot[k * (shot.len() - 1) / 7]).collect();
     let mut s = String::from(
-        "\n\nA neutral that is neutral, on the clip (478 landmarks, 3D, reference = the first frame, pose removed): the reference taken as the neutral, and its expression estimated and taken away (`neutral: estimate`, the default for a detected reference)\n\n| neutral | head pose | yaw range ° | pitch range ° | roll range ° | largest displacement median / p95 / max (mesh units) | jitter | frames implausible / pose held | ms per frame median | solves per frame mean (unconverged frames) |\n|---|---|---|---|---|---|---:|---:|---:|---:|\n",
+        "\n\nA neutral that is neutral, on the clip (478 landmarks, 3D, reference = the first frame, pose removed): the reference taken as the neutral, and its expression estimated and taken away (`neutral: estimate`, the default for a detected reference)\n\n| neutral | head pose | yaw range ° | pitch range ° | roll range ° | largest displacement median / p95 / max (mesh units) | jitter | frames implausible / pose held | ms per frame median | solves per frame mean (unconverged frames; stalled) |\n|---|---|---|---|---|---|---:|---:|---:|---:|\n",
     );
     let mut sheet_rows = Vec::new();
     let mut estimate_line = String::new();

@@ -30,6 +30,8 @@ pub struct Workspace {
     next: Vec<f64>,
     /// The slow region's Newton step of the current iteration.
     slow_step: Vec<f64>,
+    /// The frame's best sane iterate so far (the guard's; see `Guard`).
+    best: Vec<f64>,
     /// The current frame iterates the plain map: the slow region's block,
     /// made at rest, was slower than the plain map here.
     slow_off: bool,
@@ -163,10 +165,16 @@ struct Iterated {
 }
 
 /// Growth of a step over the frame's smallest so far that marks the
-/// iteration as diverging (Anderson restarts on any growth, so a healthy
-/// frame never comes near it; the webcam stream's divergence grew about
-/// 2.4× a step).
+/// iteration as diverging, once the steps have also grown
+/// [`GROWING_STEPS`] times in a row (Anderson restarts on any growth, so a
+/// healthy frame's growth is a transient; the webcam stream's divergence
+/// grew about 2.4× a step, every step).
 const DIVERGING_GROWTH: f64 = 10.0;
+
+/// See [`DIVERGING_GROWTH`]: a single 10× transient is no divergence, and
+/// restarting on one trades Anderson and the slow region's block for the
+/// plain map's slower contraction.
+const GROWING_STEPS: usize = 3;
 
 /// How far from the centre any coordinate of an iterate may be, in
 /// bounding-box diagonals (centred solve positions): past it the iterate is
@@ -190,44 +198,55 @@ const STALL_AFTER: usize = 6;
 /// it with the plain map.
 struct Guard {
     limit: f64,
-    best: Option<Vec<f64>>,
+    /// Whether `Workspace::best` holds this frame's best iterate.
+    has_best: bool,
     best_move: f64,
     best_at: usize,
     restarted: bool,
+    /// The last sane step and how many steps in a row grew.
+    last_move: f64,
+    growth_run: usize,
 }
 
 impl Guard {
     fn new(diagonal: f64) -> Guard {
         Guard {
             limit: BOUND_DIAGONALS * diagonal,
-            best: None,
+            has_best: false,
             best_move: f64::INFINITY,
             best_at: 0,
             restarted: false,
+            last_move: f64::INFINITY,
+            growth_run: 0,
         }
     }
 
-    /// Whether `g` (flattened coordinates) is finite and inside the bound.
-    fn sane(&self, g: &[f64], max_move: f64) -> bool {
-        max_move.is_finite() && g.iter().all(|v| v.abs() <= self.limit)
-    }
-
-    /// Records a sane iterate with step `max_move` at solve `at`.
-    fn observe(&mut self, g: &[f64], max_move: f64, at: usize) {
+    /// Records a sane iterate `g` with step `max_move` at solve `at`,
+    /// keeping it in `best` when its step is the frame's smallest.
+    fn observe(&mut self, g: &[f64], best: &mut Vec<f64>, max_move: f64, at: usize) {
+        self.growth_run = if max_move > self.last_move {
+            self.growth_run + 1
+        } else {
+            0
+        };
+        self.last_move = max_move;
         if max_move < self.best_move {
             if max_move < 0.5 * self.best_move {
                 self.best_at = at;
             }
             self.best_move = max_move;
-            let best = self.best.get_or_insert_with(Vec::new);
+            self.has_best = true;
             best.clear();
             best.extend_from_slice(g);
         }
     }
 
-    /// Whether a step of `max_move` is growth, not a transient.
+    /// Whether a step of `max_move` is growth, not a transient: far over
+    /// the smallest, after steps that kept growing.
     fn growing(&self, max_move: f64) -> bool {
         max_move > DIVERGING_GROWTH * self.best_move
+            && max_move > self.last_move
+            && self.growth_run + 1 >= GROWING_STEPS
     }
 
     /// Whether the smallest step has stopped shrinking.
@@ -514,7 +533,11 @@ impl DeformationSession {
         let mut full = std::mem::take(&mut ws.full);
         // a frame that did not settle at its fixed point leaves no secants
         // for the next: they would extrapolate along the modes that grew
-        ws.anderson = (it.settled == Settled::FixedPoint).then_some(aa);
+        // (keeping a stalled frame's changed Megamind's solves a frame by
+        // under 1 %, and let one stalled answer lie 96 tolerances from its
+        // fixed point)
+        let settled = it.settled == Settled::FixedPoint;
+        ws.anderson = settled.then_some(aa);
         // Result: Φ(x), the state the plain iteration would return.
         let g = std::mem::take(&mut ws.g);
         self.scatter(&g, &targets, &mut full);
@@ -529,7 +552,7 @@ impl DeformationSession {
             .fold(0.0, f64::max);
         let positions = self.to_upload(&full);
         let state = Arc::new(full.clone());
-        if it.settled == Settled::FixedPoint {
+        if settled {
             self.remember_motion(&start, &full, &state, targets, ws);
         } else {
             ws.motion.dc.clear();
@@ -817,7 +840,7 @@ impl DeformationSession {
             self.phi(&x, targets, ws);
             *full = std::mem::take(&mut ws.full);
             it.iterations += 1;
-            let max_move = self.step_into(&x, ws);
+            let max_move = self.step_into(&x, guard.limit, ws);
             it.max_move = max_move;
             if let Some((residuals, steps)) = probe.as_mut() {
                 residuals.push(max_move);
@@ -828,22 +851,24 @@ impl DeformationSession {
                 x.copy_from_slice(&ws.g);
                 continue;
             }
-            let sane = guard.sane(&ws.g, max_move);
-            if !sane || guard.growing(max_move) {
+            if !max_move.is_finite() || guard.growing(max_move) {
                 if guard.restarted || it.iterations >= self.options.max_iterations {
                     break;
                 }
                 // the safe iteration: the plain map from the best iterate
                 guard.restarted = true;
+                guard.last_move = f64::INFINITY;
+                guard.growth_run = 0;
                 ws.slow_off = true;
                 aa.reset();
-                match &guard.best {
-                    Some(best) => x.copy_from_slice(best),
-                    None => self.gather(&self.v0, &mut x),
+                if guard.has_best {
+                    x.copy_from_slice(&ws.best);
+                } else {
+                    self.gather(&self.v0, &mut x);
                 }
                 continue;
             }
-            guard.observe(&ws.g, max_move, it.iterations);
+            guard.observe(&ws.g, &mut ws.best, max_move, it.iterations);
             let estimate = if guard.restarted {
                 ws.next.clear();
                 ws.next.extend_from_slice(&ws.g);
@@ -899,9 +924,10 @@ impl DeformationSession {
             return Some(it);
         }
         // not at a bounded fixed point: answer the best sane iterate
-        let best = guard.best?;
-        ws.g.clear();
-        ws.g.extend_from_slice(&best);
+        if !guard.has_best {
+            return None;
+        }
+        std::mem::swap(&mut ws.g, &mut ws.best);
         it.max_move = guard.best_move;
         it.distance = f64::INFINITY;
         if guard.restarted && it.settled == Settled::Capped {
@@ -911,11 +937,15 @@ impl DeformationSession {
     }
 
     /// `ws.f = ws.g − x` (the step, flattened) and its largest vertex norm,
-    /// mesh units (NaN when a coordinate is not finite).
-    fn step_into(&self, x: &[f64], ws: &mut Workspace) -> f64 {
+    /// mesh units; NaN when a coordinate of `ws.g` is not finite or farther
+    /// than `limit` from the centre (the guard's bound).
+    fn step_into(&self, x: &[f64], limit: f64, ws: &mut Workspace) -> f64 {
         let n = self.n_free;
         ws.f.resize(3 * n, 0.0);
         let mut max_move = 0.0f64;
+        if !ws.g.iter().all(|v| v.abs() <= limit) {
+            return f64::NAN;
+        }
         for i in 0..n {
             let d = [
                 ws.g[3 * i] - x[3 * i],
