@@ -151,14 +151,22 @@ fn check(name: &str, seen: &Replay) {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_webcam_stream_that_broke_the_solve_stays_finite_and_converged() {
-    let dir = Path::new("../shared/data/video/webcam-stream");
-    let Some(images) = jpeg_files(dir) else {
+/// The frames of `dir` read by `read`, or `None` after saying the test is skipped.
+fn shared_frames(dir: &Path, read: fn(&Path) -> Option<Vec<Vec<u8>>>) -> Option<Vec<Vec<u8>>> {
+    let images = read(dir);
+    if images.is_none() {
         eprintln!(
             "skipped: {} is absent (the shared data is not beside this checkout)",
             dir.display()
         );
+    }
+    images
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_webcam_stream_that_broke_the_solve_stays_finite_and_converged() {
+    let dir = Path::new("../shared/data/video/webcam-stream");
+    let Some(images) = shared_frames(dir, jpeg_files) else {
         return;
     };
     let seen = replay(images).await;
@@ -169,11 +177,7 @@ async fn the_webcam_stream_that_broke_the_solve_stays_finite_and_converged() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn megamind_at_webcam_size_stays_finite_and_converged() {
     let dir = Path::new("../shared/data/video/megamind/frames");
-    let Some(images) = as_webcam(dir) else {
-        eprintln!(
-            "skipped: {} is absent (the shared data is not beside this checkout)",
-            dir.display()
-        );
+    let Some(images) = shared_frames(dir, as_webcam) else {
         return;
     };
     let seen = replay(images).await;
