@@ -362,7 +362,7 @@ pub enum DeformError {
         "the solve diverged on this frame even from rest (largest step {step:e} mesh units); the displacements fold the mesh beyond what it can follow"
     )]
     Diverged {
-        /// The largest vertex move of the last step, mesh units.
+        /// The largest coordinate of the last step, mesh units.
         step: f64,
     },
     /// A frame target is NaN or infinite.

@@ -6,7 +6,7 @@ use super::rig::{Neutral, RigReference, mat_apply};
 use super::{
     FrameInput, HeadPose, Implausible, Measurement, Quality, Rig, RigError, RigFrame, Stream,
 };
-use crate::engine::deform::{DeformError, Frame, Workspace};
+use crate::engine::deform::{DeformError, Frame};
 use crate::engine::geom::norm;
 use crate::engine::pose::{self, FitSettings, Pose, PoseError, PoseKind};
 use crate::engine::smoothing::{OneEuro, OneEuroState};
@@ -162,11 +162,10 @@ impl Rig {
     }
 
     /// The stream's last good mesh as a frame (the rest mesh before any),
-    /// for a frame whose solve diverged; the stream's solver state starts
-    /// over (the session already forgot its secants and motion).
+    /// for a frame whose solve diverged; the session's solve already left
+    /// the stream's workspace without its secants and motion.
     fn last_good(&self, stream: &mut Stream, step: f64) -> Frame {
         let warm = stream.warm.take();
-        stream.ws = Workspace::default();
         let frame = self.session.frame_at(warm.as_ref());
         tracing::warn!(
             frames = stream.frames,

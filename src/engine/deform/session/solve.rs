@@ -522,15 +522,13 @@ impl DeformationSession {
         }
         let mut full = std::mem::take(&mut ws.full);
         ws.slow_off = false;
-        let it = self.iterate(&targets, &mut aa, &mut full, ws, probe);
-        ws.full = full;
-        let Some(it) = it else {
+        let Some(it) = self.iterate(&targets, &mut aa, &mut full, ws, probe) else {
             // nothing sane to answer: the stream starts clean next frame
+            ws.full = full;
             let step = ws.f.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             ws.forget_stream();
             return Err(DeformError::Diverged { step });
         };
-        let mut full = std::mem::take(&mut ws.full);
         // a frame that did not settle at its fixed point leaves no secants
         // for the next: they would extrapolate along the modes that grew
         // (keeping a stalled frame's changed Megamind's solves a frame by
@@ -552,14 +550,7 @@ impl DeformationSession {
             .fold(0.0, f64::max);
         let positions = self.to_upload(&full);
         let state = Arc::new(full.clone());
-        if settled {
-            self.remember_motion(&start, &full, &state, targets, ws);
-        } else {
-            ws.motion.dc.clear();
-            ws.motion.dv.clear();
-            ws.motion.last_state = Some(state.clone());
-            ws.motion.last_c = targets;
-        }
+        self.remember_motion(&start, settled, &full, &state, targets, ws);
         ws.full = full;
         Ok(Frame {
             positions,
@@ -943,18 +934,13 @@ impl DeformationSession {
         let n = self.n_free;
         ws.f.resize(3 * n, 0.0);
         let mut max_move = 0.0f64;
-        if !ws.g.iter().all(|v| v.abs() <= limit) {
-            return f64::NAN;
-        }
         for i in 0..n {
-            let d = [
-                ws.g[3 * i] - x[3 * i],
-                ws.g[3 * i + 1] - x[3 * i + 1],
-                ws.g[3 * i + 2] - x[3 * i + 2],
-            ];
+            let g = [ws.g[3 * i], ws.g[3 * i + 1], ws.g[3 * i + 2]];
+            let d = [g[0] - x[3 * i], g[1] - x[3 * i + 1], g[2] - x[3 * i + 2]];
             ws.f[3 * i..3 * i + 3].copy_from_slice(&d);
             let m = norm(d);
-            if !m.is_finite() {
+            // false for NaN too
+            if !(m.is_finite() && g.iter().all(|v| v.abs() <= limit)) {
                 return f64::NAN;
             }
             max_move = max_move.max(m);
@@ -1006,16 +992,21 @@ impl DeformationSession {
     }
 
     /// Records the frame's target and state changes in the stream's motion
-    /// model, and the frame as the chain's last.
+    /// model (or, for a frame that did not settle at its fixed point,
+    /// forgets the model's pairs), and the frame as the chain's last.
     fn remember_motion(
         &self,
         start: &Start,
+        settled: bool,
         full: &[[f64; 3]],
         state: &Arc<Vec<[f64; 3]>>,
         targets: Vec<[f64; 3]>,
         ws: &mut Workspace,
     ) {
-        if start.chained && !start.zero {
+        if !settled {
+            ws.motion.dc.clear();
+            ws.motion.dv.clear();
+        } else if start.chained && !start.zero {
             if ws.motion.dc.len() >= Motion::MEMORY {
                 ws.motion.dc.pop_front();
                 ws.motion.dv.pop_front();
