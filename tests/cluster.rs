@@ -618,8 +618,12 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
     // build-on-miss: a frame on a replica that does not hold the session
     let mut miss = Vec::new();
     let mut warm = Vec::new();
-    for (s, id) in ids.iter().enumerate().take(10) {
-        let k = (0..3).find(|k| !held[*k].contains(id)).unwrap();
+    // (under load the proxy's retries can leave a session on every replica: those have no miss)
+    let missing_somewhere = ids
+        .iter()
+        .enumerate()
+        .filter_map(|(s, id)| (0..3).find(|k| !held[*k].contains(id)).map(|k| (s, id, k)));
+    for (s, id, k) in missing_somewhere.take(10) {
         let base_k = c.replica_url(k, "");
         let t = Instant::now();
         frame(&client, &base_k, id, &input(s, 0, features))
