@@ -16,6 +16,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates
 COPY --from=build /src/target/release/visage /usr/local/bin/visage
 USER visage
 ENV VISAGE_ADDR=0.0.0.0:8080
+# API keys (docs/security.md): mount a keys file here, e.g. `docker run -v $PWD/keys:/etc/visage/keys:ro ...`;
+# on 0.0.0.0 the service refuses to start without keys (or VISAGE_INSECURE_NO_AUTH=true)
+ENV VISAGE_API_KEYS_FILE=/etc/visage/keys
 # session definitions (mesh, config, reference image) survive restarts here
 ENV VISAGE_STORE=file:///var/lib/visage
 VOLUME /var/lib/visage

@@ -1,7 +1,10 @@
 # Three visage replicas behind NGINX (deploy/nginx.conf), with session definitions and track states in an
 # S3-compatible server (moto's server mode; any S3 works: set the AWS_* variables and VISAGE_STORE).
+#   cargo run --release -- key --tenant demo > deploy/keys.new   # line 1: the key; line 2: its line
+#   tail -n 1 deploy/keys.new > deploy/keys; KEY=$(head -n 1 deploy/keys.new); rm deploy/keys.new
 #   docker compose -f deploy/compose.yaml up --build
-#   curl -s -X POST localhost:8080/v1/sessions -H 'content-type: application/json' -d '{"sample":"face"}'
+#   curl -s -X POST localhost:8080/v1/sessions -H "authorization: Bearer $KEY" \
+#     -H 'content-type: application/json' -d '{"sample":"face"}'
 # Kill a replica (docker compose kill visage-2): its sessions move to the next replica on the hash
 # ring, which builds them from the bucket on first use; frames are retried there by NGINX.
 x-visage: &visage
@@ -9,6 +12,8 @@ x-visage: &visage
   environment: &env
     VISAGE_ADDR: 0.0.0.0:8080
     VISAGE_STORE: s3://visage/sessions
+    # API keys (docs/security.md); the replicas refuse to start on 0.0.0.0 without them
+    VISAGE_API_KEYS_FILE: /run/secrets/visage-keys
     AWS_ENDPOINT_URL: http://s3:5000
     AWS_ALLOW_HTTP: "true"
     AWS_ACCESS_KEY_ID: visage
@@ -17,10 +22,15 @@ x-visage: &visage
     # sized from the bench: about 15 MB of factor per 13k-vertex session
     VISAGE_MAX_SESSION_BYTES: "1610612736"
     RUST_LOG: info
+  secrets: [visage-keys]
   depends_on:
     bucket:
       condition: service_completed_successfully
   restart: unless-stopped
+
+secrets:
+  visage-keys:
+    file: ./keys
 
 services:
   s3:

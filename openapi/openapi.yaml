@@ -12,6 +12,8 @@ info:
     the vertex order is every triangle primitive of every mesh in the default scene, depth-first in
     scene-graph order, primitives in order, node transforms applied (a mesh instanced twice counts once);
     `gltf_mesh` selects a single mesh instead. Errors are RFC 9457 problem+json.
+security:
+  - apiKey: []
 servers:
   - url: /
     description: The server this document was fetched from (`GET /openapi.yaml`); the address is VISAGE_ADDR.
@@ -25,6 +27,7 @@ paths:
         folder of frames through a track, drive the mesh from a webcam (JPEG frames to a `landmarks` track, binary
         positions back, one frame in flight), and download the clip as GLB. It loads nothing from elsewhere.
       operationId: getPage
+      security: []
       responses:
         '200':
           description: The page.
@@ -36,6 +39,7 @@ paths:
     get:
       summary: The browser page (the same as /)
       operationId: getViewer
+      security: []
       responses:
         '200':
           description: The page.
@@ -49,6 +53,7 @@ paths:
     get:
       summary: One of the page's static files
       operationId: getWebFile
+      security: []
       responses:
         '200':
           description: "The file (JavaScript, CSS, HTML or text), with cache-control no-cache."
@@ -67,6 +72,7 @@ paths:
     get:
       summary: Liveness
       operationId: healthz
+      security: []
       responses:
         '200':
           description: The process is alive.
@@ -78,6 +84,7 @@ paths:
     get:
       summary: Readiness (503 while shutting down)
       operationId: readyz
+      security: []
       responses:
         '200':
           description: Ready for traffic.
@@ -91,6 +98,8 @@ paths:
       summary: Prometheus metrics
       operationId: metrics
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '403': {$ref: '#/components/responses/Forbidden'}
         '200':
           description: Text exposition format (requests by route and status, latency histograms, sessions live, session bytes, solve time and iterations).
           content:
@@ -101,6 +110,7 @@ paths:
     get:
       summary: This document
       operationId: openapi
+      security: []
       responses:
         '200':
           description: The OpenAPI document.
@@ -127,6 +137,8 @@ paths:
           image/jpeg:
             schema: {type: string, contentMediaType: image/jpeg}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
         '200':
           description: The faces found, best first.
           content:
@@ -192,6 +204,8 @@ paths:
             example:
               config: {features: [268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518], mouth_corners: [12, 13], reference_points: [[210, 160], [280, 168], [360, 168], [430, 160], [222, 210], [282, 212], [358, 212], [418, 210], [320, 290], [292, 306], [348, 306], [320, 318], [268, 372], [372, 372], [320, 360], [320, 392]]}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
         '201':
           description: Created. `Location` names the session.
           headers:
@@ -240,6 +254,7 @@ paths:
       summary: List sessions (most recently used first)
       operationId: listSessions
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: Summaries of sessions in memory, and the ids of stored sessions whose factor is not built now (after a restart or an eviction; any request to one rebuilds it with the same id).
           content:
@@ -264,6 +279,7 @@ paths:
       summary: One session's summary
       operationId: getSession
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: The summary.
           content:
@@ -275,6 +291,7 @@ paths:
       summary: Delete a session
       operationId: deleteSession
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '204': {description: Deleted.}
         '404': {$ref: '#/components/responses/NotFound'}
   /v1/sessions/{id}/mesh:
@@ -286,6 +303,7 @@ paths:
       parameters:
         - {name: plain, in: query, required: false, schema: {type: boolean, default: false}, description: "true: the session's mesh alone, one primitive in upload order and world units (the order binary frame positions index directly), without the uploaded asset's other meshes, materials and nodes.", example: true}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: GLB bytes.
           content:
@@ -354,6 +372,8 @@ paths:
                 summary: Only the avatar's own morph-target weights (a session with morph targets)
                 value: {displacements_3d: [[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0.2], [0, -0.5, 0.1]], output: weights}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
         '200':
           description: The deformed mesh, or its morph-target weights.
           headers:
@@ -423,6 +443,8 @@ paths:
                 - {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-4, -3], [4, -3], [0, -1], [0, 5]]}
                 - {displacements: [[0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [0, 0], [-8, -6], [8, -6], [0, -2], [0, 10]], exaggeration: 1.5}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
         '200':
           description: The clip.
           headers:
@@ -476,6 +498,7 @@ paths:
             schema: {$ref: '#/components/schemas/CreateTrack'}
             example: {method: landmarks}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '201':
           description: Created; `Location` names the track.
           headers:
@@ -500,6 +523,7 @@ paths:
       summary: A track's state
       operationId: getTrack
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: Frames processed, last good points and their status.
           content:
@@ -511,6 +535,7 @@ paths:
       summary: Delete a track
       operationId: deleteTrack
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '204': {description: Deleted.}
         '404': {$ref: '#/components/responses/NotFound'}
   /v1/sessions/{id}/tracks/{track}/frames:
@@ -558,6 +583,8 @@ paths:
               type: object
               additionalProperties: {type: string, contentMediaType: image/png}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
         '200':
           description: The deformed mesh with the tracked points.
           headers:
@@ -606,6 +633,8 @@ paths:
           image/jpeg:
             schema: {type: string, contentMediaType: image/jpeg}
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
         '200':
           description: The clip.
           headers:
@@ -637,6 +666,7 @@ paths:
       description: A 320x240 crop of NASA's public-domain portrait of astronaut Eileen Collins (assets/photo/NOTICE).
       operationId: getSamplePhoto
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: The photo.
           content:
@@ -649,6 +679,7 @@ paths:
       summary: A built-in sample face's neutral frame (640x480), the reference image of its sessions
       operationId: sampleReference
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: PNG.
           content:
@@ -669,6 +700,7 @@ paths:
       summary: One rendered frame of the sample clip
       operationId: sampleFrame
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: PNG.
           content:
@@ -689,6 +721,7 @@ paths:
         of your own. Built once per face (about a second).
       operationId: getSampleRigged
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: The rigged GLB.
           content:
@@ -704,6 +737,7 @@ paths:
       summary: Ground-truth feature positions of every frame of the sample clip
       operationId: samplePoints
       responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
           description: Pixels, y down, in feature order.
           content:
@@ -762,7 +796,39 @@ components:
       description: Random track id (32 hex digits).
       schema: {type: string}
       example: 9c1d0a7e3b5f4e2a8d6c4b2a0e8f6d4c
+  securitySchemes:
+    apiKey:
+      type: http
+      scheme: bearer
+      description: |
+        An API key from the deployment's keys file (VISAGE_API_KEYS_FILE; `visage key --tenant NAME` makes one), sent
+        as `Authorization: Bearer <key>`. Each key belongs to a tenant, which sees only its own sessions and tracks:
+        another tenant's id answers 404 exactly as an absent one. With no keys file (the default on a loopback
+        address) the service is open and every request is the one tenant `public`. Health, the page and this
+        document are always open.
   responses:
+    Unauthorized:
+      description: No API key, or one that is not known (keys are configured). `WWW-Authenticate` carries the Bearer challenge (RFC 6750).
+      headers:
+        WWW-Authenticate: {schema: {type: string}, example: 'Bearer realm="visage", error="invalid_token"'}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Unauthorized, status: 401, detail: "this service needs an API key: send Authorization: Bearer <key>"}
+    Forbidden:
+      description: The key's role may not do this (`/metrics` is for admin keys).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Forbidden, status: 403, detail: "/metrics is for admin keys; this key's role is user"}
+    TooManyRequests:
+      description: A quota of the key's tenant is reached (sessions held, stored bytes, or frames a second); the detail names it. Retry after `Retry-After` seconds.
+      headers:
+        Retry-After: {schema: {type: integer}}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Too Many Requests, status: 429, detail: "quota fps: tenant 'acme' may send 30 frames a second (burst 30); retry in 1 s"}
     BadRequest:
       description: Malformed request (JSON syntax, multipart framing, unparsable mesh file).
       content:
@@ -812,7 +878,7 @@ components:
       content:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
-          example: {type: about:blank, title: Service Unavailable, status: 503, detail: "256 jobs are already waiting for a CPU slot; retry shortly"}
+          example: {type: about:blank, title: Service Unavailable, status: 503, detail: "256 of your jobs are already waiting for a CPU slot; retry shortly"}
   schemas:
     Health:
       type: object

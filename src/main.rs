@@ -56,6 +56,16 @@ enum Command {
         #[arg(long, default_value = "assets/ict-facekit/expression_model.json")]
         out: std::path::PathBuf,
     },
+    /// Make a new random API key and print its line for the keys file
+    /// (`VISAGE_API_KEYS_FILE`): the key itself is printed once and stored nowhere.
+    Key {
+        /// The tenant the key belongs to.
+        #[arg(long)]
+        tenant: String,
+        /// `user` (its own sessions) or `admin` (also lists every session and reads /metrics).
+        #[arg(long, default_value = "user")]
+        role: String,
+    },
     /// Run the whole pipeline offline on the built-in sample clip: render, track, transfer, write outputs.
     Demo {
         /// Output folder.
@@ -132,6 +142,21 @@ fn main() {
                 }
             }
         }
+        Some(Command::Key { tenant, role }) => match visage::service::auth::new_key(&tenant, &role)
+        {
+            Ok((key, line)) => {
+                eprintln!("# the key, for the client's Authorization: Bearer header (shown once):");
+                println!("{key}");
+                eprintln!(
+                    "# its line for the keys file (append quotas such as sessions=100 fps=60):"
+                );
+                println!("{line}");
+            }
+            Err(e) => {
+                eprintln!("visage key: {e}");
+                std::process::exit(2);
+            }
+        },
         Some(Command::ExpressionModel { data, out }) => {
             match tools::expression_model::run(&data, &out) {
                 Ok(report) => print!("{report}"),

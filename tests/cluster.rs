@@ -202,10 +202,19 @@ impl Cluster {
             std::env::temp_dir().join(format!("visage-cluster-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        let client = reqwest::Client::builder()
-            .timeout(Duration::from_secs(60))
-            .build()
-            .unwrap();
+        // keys on: the scenario runs as an admin of tenant "ops" (it reads
+        // /metrics and every replica's list); tenant "globex" checks that it
+        // sees none of it on any replica
+        std::fs::write(
+            dir.join("keys"),
+            format!(
+                "ops admin {}\nglobex user {}\n",
+                sha256_hex(ADMIN_KEY),
+                sha256_hex(OTHER_KEY)
+            ),
+        )
+        .unwrap();
+        let client = keyed_client(ADMIN_KEY);
         let (backend, moto) = if s3 {
             let port = free_port();
             let moto = Proc(
@@ -220,7 +229,10 @@ impl Cluster {
             let t = Instant::now();
             // moto accepts an unsigned bucket creation
             loop {
-                if let Ok(r) = client.put(format!("{endpoint}/visage")).send().await
+                if let Ok(r) = reqwest::Client::new()
+                    .put(format!("{endpoint}/visage"))
+                    .send()
+                    .await
                     && r.status().is_success()
                 {
                     break;
@@ -260,6 +272,7 @@ impl Cluster {
     fn spawn(&self, k: usize) -> Proc {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_visage"));
         cmd.env("VISAGE_ADDR", format!("127.0.0.1:{}", self.ports[k]))
+            .env("VISAGE_API_KEYS_FILE", self.dir.join("keys"))
             .env("VISAGE_SAMPLE_VERTICES", "600")
             .env("VISAGE_MAX_CONCURRENT_SOLVES", "1")
             .env("VISAGE_STORE_RECHECK_MS", "500")
@@ -346,6 +359,70 @@ impl Cluster {
             .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
             .sum()
     }
+}
+
+const ADMIN_KEY: &str = "cluster-admin-key";
+const OTHER_KEY: &str = "cluster-other-tenant-key";
+
+fn sha256_hex(s: &str) -> String {
+    ring::digest::digest(&ring::digest::SHA256, s.as_bytes())
+        .as_ref()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// A client that sends `key` on every request.
+fn keyed_client(key: &str) -> reqwest::Client {
+    let mut headers = reqwest::header::HeaderMap::new();
+    headers.insert(
+        reqwest::header::AUTHORIZATION,
+        reqwest::header::HeaderValue::from_str(&format!("Bearer {key}")).unwrap(),
+    );
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .default_headers(headers)
+        .build()
+        .unwrap()
+}
+
+/// Another tenant, on every replica and through NGINX, finds none of
+/// `ids`: 404 on each, an empty list, and its deletes remove nothing.
+async fn other_tenant_sees_nothing(c: &Cluster, base: &str, ids: &[String]) {
+    let other = keyed_client(OTHER_KEY);
+    let live = (0..3).filter(|k| c.replicas[*k].is_some());
+    for k in live {
+        let v: Value = other
+            .get(c.replica_url(k, "/v1/sessions"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(v, json!({"sessions": [], "stored": []}), "replica {k}");
+        for id in ids.iter().take(5) {
+            let r = other
+                .get(c.replica_url(k, &format!("/v1/sessions/{id}")))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 404, "replica {k}, session {id}");
+        }
+    }
+    let r = other
+        .delete(format!("{base}/v1/sessions/{}", ids[0]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    let r = c
+        .client
+        .get(format!("{base}/v1/sessions/{}", ids[0]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "the owner's session is still there");
 }
 
 /// The displacement input number `r` (pixels) for session number `s`.
@@ -779,6 +856,14 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
     assert_eq!(st, 200, "{v}");
     assert_eq!(v["frame"], 9);
 
+    // after the failover, ownership holds on every replica (S3 or the directory)
+    other_tenant_sees_nothing(&c, &base, &ids).await;
+    writeln!(
+        report,
+        "- another tenant's key, on every replica after the failover: every session 404, an empty list, its DELETE 404"
+    )
+    .unwrap();
+
     // DELETE through NGINX reaches a replica that still holds the factor:
     // a session of the victim was built on another replica during the failover
     let mut found = None;
@@ -898,10 +983,11 @@ fn store_times(endpoint: &str, dir: &Path) -> String {
         for k in 0..9 {
             let d = def(k + 1);
             let t = Instant::now();
-            store.put(&d).unwrap();
+            let key = visage::service::tenant::Tenant::public().key(&d.id);
+            store.put(&key, &d).unwrap();
             put.push(t.elapsed().as_secs_f64() * 1e3);
             let t = Instant::now();
-            assert_eq!(store.get(&d.id).unwrap().unwrap(), d);
+            assert_eq!(store.get(&key).unwrap().unwrap(), d);
             get.push(t.elapsed().as_secs_f64() * 1e3);
         }
         write!(

@@ -44,16 +44,52 @@ async function problemOf(r) {
   return e;
 }
 
-/** fetch that throws the service's problem on a non-2xx answer. */
+// The API key, when the service wants one: asked for on the first 401, kept in this tab's
+// sessionStorage (never in localStorage, never in the page's URL), sent as a Bearer header.
+const KEY_SLOT = 'visage.apiKey';
+let asking = null;
+/** Shows the key form and resolves with what the user enters. */
+function askForKey(why) {
+  if (asking) return asking;
+  const form = $('key-form');
+  $('key-why').textContent = why;
+  form.hidden = false;
+  $('api-key').focus();
+  asking = new Promise((resolve) => {
+    form.onsubmit = (ev) => {
+      ev.preventDefault();
+      const key = $('api-key').value.trim();
+      if (!key) return;
+      sessionStorage.setItem(KEY_SLOT, key);
+      form.hidden = true;
+      asking = null;
+      resolve(key);
+    };
+  });
+  return asking;
+}
+
+/** fetch with the tab's API key that throws the service's problem on a non-2xx answer. */
 async function api(path, options = {}) {
-  let r;
-  try {
-    r = await fetch(path, options);
-  } catch (e) {
-    throw new Error(`the service did not answer ${path}: ${e.message}`);
+  for (;;) {
+    const key = sessionStorage.getItem(KEY_SLOT);
+    const headers = new Headers(options.headers || {});
+    if (key) headers.set('authorization', `Bearer ${key}`);
+    let r;
+    try {
+      r = await fetch(path, { ...options, headers });
+    } catch (e) {
+      throw new Error(`the service did not answer ${path}: ${e.message}`);
+    }
+    if (r.status === 401) {
+      const p = await problemOf(r);
+      sessionStorage.removeItem(KEY_SLOT);
+      await askForKey(key ? `That key was refused (${p.message}). Enter another.` : 'This service needs an API key.');
+      continue;
+    }
+    if (!r.ok) throw await problemOf(r);
+    return r;
   }
-  if (!r.ok) throw await problemOf(r);
-  return r;
 }
 
 const json = (body) => ({ method: 'POST', headers: { 'content-type': 'application/json' }, body: JSON.stringify(body) });

@@ -29,10 +29,16 @@ spec:
             - {name: VISAGE_STORE, value: "s3://visage-sessions/prod"}
             - {name: VISAGE_MAX_SESSION_BYTES, value: "1610612736"}
             - {name: VISAGE_DRAIN_SECS, value: "5"}
+            # API keys (docs/security.md): `visage key --tenant NAME` prints a key and its line;
+            # kubectl create secret generic visage-keys --from-file=keys=./keys
+            - {name: VISAGE_API_KEYS_FILE, value: /etc/visage/keys}
             - {name: AWS_DEFAULT_REGION, value: "eu-west-1"}
           envFrom:
             # AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, or use IRSA (AWS_WEB_IDENTITY_TOKEN_FILE)
             - secretRef: {name: visage-s3, optional: true}
+          volumeMounts:
+            # a Secret volume is updated in place when the Secret changes; the file is re-read every 10 s
+            - {name: keys, mountPath: /etc/visage, readOnly: true}
           resources:
             requests: {cpu: "2", memory: 2Gi}
             limits: {memory: 3Gi}
@@ -44,6 +50,9 @@ spec:
             httpGet: {path: /healthz, port: http}
             periodSeconds: 10
             failureThreshold: 3
+      volumes:
+        - name: keys
+          secret: {secretName: visage-keys}
 ---
 apiVersion: v1
 kind: Service

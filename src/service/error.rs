@@ -18,8 +18,10 @@ pub struct ApiError {
     pub detail: String,
     /// JSON pointer or field name at fault, when known.
     pub pointer: Option<String>,
-    /// Extra headers (e.g. `Retry-After`).
+    /// Seconds for `Retry-After` (503, 429).
     pub retry_after: Option<u64>,
+    /// The `WWW-Authenticate` challenge of a 401.
+    pub challenge: Option<&'static str>,
 }
 
 impl ApiError {
@@ -30,6 +32,7 @@ impl ApiError {
             detail: detail.into(),
             pointer: None,
             retry_after: None,
+            challenge: None,
         }
     }
     /// 400 Bad Request: malformed syntax.
@@ -66,6 +69,11 @@ impl ApiError {
             StatusCode::INTERNAL_SERVER_ERROR,
             "internal error; it has been logged",
         )
+    }
+    /// Sets the `WWW-Authenticate` challenge.
+    pub fn challenge(mut self, challenge: &'static str) -> ApiError {
+        self.challenge = Some(challenge);
+        self
     }
     /// Sets the field at fault.
     pub fn at(mut self, pointer: impl Into<String>) -> ApiError {
@@ -113,6 +121,10 @@ impl IntoResponse for ApiError {
         if let Some(s) = self.retry_after {
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        if let Some(c) = self.challenge {
+            resp.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(c));
         }
         resp
     }

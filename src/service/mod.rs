@@ -15,10 +15,12 @@
 //!   state, and notices a deletion within `store_recheck_ms`. Routing is
 //!   left to a load balancer hashing the session id (`deploy/nginx.conf`).
 
+pub mod auth;
 pub mod error;
 mod frame_json;
 mod http;
 mod ids;
+mod jobs;
 pub mod metrics;
 pub mod negotiate;
 pub mod persist;
@@ -26,6 +28,7 @@ mod recipe;
 mod routes;
 mod spec;
 pub mod store;
+pub mod tenant;
 
 pub use routes::{OPENAPI_YAML, ROUTES, app};
 
@@ -39,6 +42,28 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
+
+tokio::task_local! {
+    /// The tenant whose request the current task serves (set by the key
+    /// check), so the job pool can take tenants in turn.
+    static JOB_TENANT: Arc<str>;
+}
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// The definition store could not be opened.
+    #[error(transparent)]
+    Store(#[from] persist::PersistError),
+    /// The keys file could not be read or parsed.
+    #[error("API keys: {0}")]
+    Keys(#[from] auth::KeyFileError),
+    /// A non-loopback address without keys or `--insecure-no-auth`.
+    #[error(
+        "{0} is not a loopback address and no API keys are configured: set VISAGE_API_KEYS_FILE (see docs/security.md; `visage key --tenant NAME` makes a key), or pass --insecure-no-auth to serve every client as one open tenant"
+    )]
+    Open(std::net::SocketAddr),
+}
 
 /// Service configuration (flags and environment).
 #[derive(Debug, Clone, clap::Args)]
@@ -105,6 +130,24 @@ pub struct Config {
     /// exits anyway.
     #[arg(long, env = "VISAGE_SHUTDOWN_GRACE_SECS", default_value_t = 20)]
     pub shutdown_grace_secs: u64,
+    /// File of API keys, one `TENANT ROLE SHA256HEX [quota=value ...]` a
+    /// line (docs/security.md). With it, every route but health, the page
+    /// and the contract needs `Authorization: Bearer <key>`.
+    #[arg(long, env = "VISAGE_API_KEYS_FILE")]
+    pub api_keys_file: Option<std::path::PathBuf>,
+    /// Seconds between re-reads of the keys file (it is also re-read on
+    /// SIGHUP); 0 re-reads only on SIGHUP.
+    #[arg(long, env = "VISAGE_API_KEYS_RELOAD_SECS", default_value_t = 10)]
+    pub api_keys_reload_secs: u64,
+    /// Serve without keys on a non-loopback address (every client is one
+    /// open tenant). Without keys the service otherwise binds only loopback.
+    #[arg(long, env = "VISAGE_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
+    /// Origins that browsers may call the API from (CORS), comma-separated,
+    /// e.g. `https://app.example.com`; empty (the default) sends no CORS
+    /// headers, so only same-origin pages can read answers.
+    #[arg(long, env = "VISAGE_CORS_ORIGINS", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
 }
 
 impl Default for Config {
@@ -127,6 +170,10 @@ impl Default for Config {
             max_connections: 512,
             drain_secs: 5,
             shutdown_grace_secs: 20,
+            api_keys_file: None,
+            api_keys_reload_secs: 10,
+            insecure_no_auth: false,
+            cors_origins: Vec::new(),
         }
     }
 }
@@ -141,10 +188,13 @@ pub struct Shared {
     /// Prometheus metrics.
     pub metrics: metrics::Metrics,
     /// Bounds CPU-heavy jobs to the cores we have, so a burst of builds
-    /// cannot starve frames or the async workers.
-    pub jobs: Arc<Semaphore>,
-    /// Jobs waiting for a permit; past `max_queue` new jobs get 503.
+    /// cannot starve frames or the async workers; tenants take free slots
+    /// in turn.
+    jobs: Arc<jobs::FairPool>,
+    /// Jobs waiting for a slot (all tenants').
     pub waiting: AtomicUsize,
+    /// API keys and quotas.
+    pub auth: auth::Auth,
     /// The built-in sample faces (ICT, procedural at the configured size),
     /// built on first use.
     samples: [OnceLock<Arc<SampleFace>>; 2],
@@ -170,28 +220,41 @@ pub struct Shared {
 pub type AppState = Arc<Shared>;
 
 impl Shared {
-    /// State for `config`, opening its definition store.
+    /// State for `config`, opening its definition store and reading its
+    /// keys file.
     ///
     /// # Errors
     /// When `config.store` is not a known URL or its directory cannot be
-    /// opened.
-    pub fn try_new(config: Config) -> Result<AppState, persist::PersistError> {
+    /// opened, or the keys file cannot be read or parsed.
+    pub fn try_new(config: Config) -> Result<AppState, StartError> {
         let definitions = persist::Definitions::open(&config.store, config.store_max_bytes)?;
-        Ok(Self::with_definitions(config, definitions))
+        let auth = match &config.api_keys_file {
+            Some(path) => auth::Auth::from_file(path)?,
+            None => auth::Auth::open(),
+        };
+        Ok(Self::with_parts(config, definitions, auth))
     }
 
     /// State for `config`; a store that cannot be opened is logged and
-    /// replaced by `memory:` (use [`Shared::try_new`] to refuse instead).
+    /// replaced by `memory:`, and a keys file that cannot be read refuses
+    /// every key until it can (use [`Shared::try_new`] to refuse instead).
     pub fn new(config: Config) -> AppState {
         let definitions = persist::Definitions::open(&config.store, config.store_max_bytes)
             .unwrap_or_else(|e| {
                 tracing::error!(error = %e, "definition store unavailable; keeping definitions in memory");
                 persist::Definitions::memory(config.store_max_bytes)
             });
-        Self::with_definitions(config, definitions)
+        let auth = match &config.api_keys_file {
+            Some(path) => auth::Auth::from_file(path).unwrap_or_else(|e| {
+                tracing::error!(error = %e, "keys file unusable; every key is refused until it is fixed");
+                auth::Auth::closed(path)
+            }),
+            None => auth::Auth::open(),
+        };
+        Self::with_parts(config, definitions, auth)
     }
 
-    fn with_definitions(config: Config, definitions: persist::Definitions) -> AppState {
+    fn with_parts(config: Config, definitions: persist::Definitions, auth: auth::Auth) -> AppState {
         let permits = if config.max_concurrent_solves == 0 {
             std::thread::available_parallelism()
                 .map(|n| n.get())
@@ -202,8 +265,9 @@ impl Shared {
         let state = Arc::new(Shared {
             store: store::SessionStore::new(config.max_session_bytes),
             metrics: metrics::Metrics::default(),
-            jobs: Arc::new(Semaphore::new(permits)),
+            jobs: jobs::FairPool::new(permits, config.max_queue),
             waiting: AtomicUsize::new(0),
+            auth,
             samples: Default::default(),
             clips: Default::default(),
             rigged: Default::default(),
@@ -288,7 +352,8 @@ impl Shared {
         Ok(slot.get_or_init(|| Arc::new(glb)).clone())
     }
 
-    /// Runs CPU-heavy `f` on the blocking pool once a job slot is free.
+    /// Runs CPU-heavy `f` on the blocking pool once a job slot is free
+    /// (tenants take slots in turn: see [`jobs`]).
     ///
     /// The wait is counted by a drop guard, so a request that is dropped
     /// while it waits (client gone, timeout) gives its place back; the
@@ -296,7 +361,7 @@ impl Shared {
     /// the CPU work, even when the request is cancelled meanwhile.
     ///
     /// # Errors
-    /// 503 when the queue is full; 500 if the job panicked.
+    /// 503 when the tenant's queue is full; 500 if the job panicked.
     pub async fn run_job<T: Send + 'static>(
         &self,
         f: impl FnOnce() -> T + Send + 'static,
@@ -312,21 +377,18 @@ impl Shared {
                 self.1.dec();
             }
         }
-        let queued = self.waiting.fetch_add(1, Ordering::SeqCst);
+        self.waiting.fetch_add(1, Ordering::SeqCst);
         self.metrics.jobs_waiting.inc();
         let waiting = Waiting(&self.waiting, &self.metrics.jobs_waiting);
-        if queued >= self.config.max_queue {
-            return Err(ApiError::busy(
-                format!("{queued} jobs are already waiting for a CPU slot; retry shortly"),
+        let tenant = JOB_TENANT
+            .try_with(Arc::clone)
+            .unwrap_or_else(|_| Arc::from(tenant::PUBLIC));
+        let permit = self.jobs.acquire(&tenant).await.map_err(|queued| {
+            ApiError::busy(
+                format!("{queued} of your jobs are already waiting for a CPU slot; retry shortly"),
                 1,
-            ));
-        }
-        let permit = self
-            .jobs
-            .clone()
-            .acquire_owned()
-            .await
-            .map_err(ApiError::internal)?;
+            )
+        })?;
         drop(waiting);
         /// Cancels the job's token if the request is dropped before the
         /// job finishes (client gone, request timeout).
@@ -368,6 +430,27 @@ impl Shared {
         self.metrics.definitions.set(d as i64);
         self.metrics.definition_bytes.set(dbytes as i64);
     }
+}
+
+/// Checks the request's API key and puts its [`auth::Caller`] into the
+/// request. A frame route takes its first frame from the tenant's rate
+/// quota here, before the body is read, so a flood is refused cheaply.
+async fn require_key(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
+    let caller = match state.auth.authenticate(req.headers()) {
+        Ok(c) => c,
+        Err(e) => return e.into_response(),
+    };
+    let frames = req.method() == axum::http::Method::POST
+        && req
+            .extensions()
+            .get::<MatchedPath>()
+            .is_some_and(|p| routes::takes_frames(p.as_str()));
+    if frames && let Err(e) = state.auth.charge_frames(&caller, 1) {
+        return e.into_response();
+    }
+    let tenant: Arc<str> = Arc::from(caller.tenant.name());
+    req.extensions_mut().insert(caller);
+    JOB_TENANT.scope(tenant, next.run(req)).await
 }
 
 /// Records request metrics and turns any bare error response (unknown
@@ -455,17 +538,70 @@ async fn observe(State(state): State<AppState>, req: Request, next: Next) -> Res
 /// requests in flight.
 ///
 /// # Errors
-/// When the address cannot be bound.
+/// When the address cannot be bound, the store or the keys file cannot be
+/// opened, or the address is not loopback and no keys are configured
+/// (without `--insecure-no-auth`).
 pub async fn serve(config: Config) -> std::io::Result<()> {
     let listener = tokio::net::TcpListener::bind(&config.addr).await?;
-    tracing::info!(addr = %listener.local_addr()?, "visage listening");
+    let addr = listener.local_addr()?;
+    let open = config.api_keys_file.is_none();
+    if open && !addr.ip().is_loopback() && !config.insecure_no_auth {
+        return Err(std::io::Error::other(StartError::Open(addr)));
+    }
     let state = Shared::try_new(config).map_err(std::io::Error::other)?;
+    match state.auth.file() {
+        None if addr.ip().is_loopback() => tracing::warn!(
+            %addr,
+            "no API keys configured: open to every client of this machine (set VISAGE_API_KEYS_FILE to require keys)"
+        ),
+        None => {
+            tracing::warn!(%addr, "--insecure-no-auth: open to every client that reaches this address")
+        }
+        Some(path) => tracing::info!(keys_file = %path.display(), "API keys required"),
+    }
+    tracing::info!(%addr, "visage listening");
     let (n, bytes) = state.definitions.usage();
     tracing::info!(store = %state.definitions.describe(), definitions = n, bytes, "session store opened");
     if state.definitions.shared() {
         tokio::spawn(refresh_store_index(Arc::downgrade(&state)));
     }
+    if state.auth.enabled() {
+        tokio::spawn(reload_keys(Arc::downgrade(&state)));
+    }
     serve_listener(listener, state, shutdown_signal()).await
+}
+
+/// Reads the keys file again on SIGHUP and every `api_keys_reload_secs`.
+async fn reload_keys(state: std::sync::Weak<Shared>) {
+    let every = state.upgrade().map_or(0, |s| s.config.api_keys_reload_secs);
+    #[cfg(unix)]
+    let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
+    loop {
+        let tick = async {
+            if every == 0 {
+                std::future::pending::<()>().await;
+            }
+            tokio::time::sleep(Duration::from_secs(every)).await;
+        };
+        #[cfg(unix)]
+        let signal = async {
+            match hup.as_mut() {
+                Some(h) => {
+                    h.recv().await;
+                }
+                None => std::future::pending::<()>().await,
+            }
+        };
+        #[cfg(not(unix))]
+        let signal = std::future::pending::<()>();
+        let why = tokio::select! { () = tick => "interval", () = signal => "SIGHUP" };
+        let Some(st) = state.upgrade() else { return };
+        match st.auth.reload() {
+            Ok(n) if why == "SIGHUP" => tracing::info!(keys = n, "keys file re-read (SIGHUP)"),
+            Ok(_) => {}
+            Err(e) => tracing::error!(error = %e, "keys file not re-read; the keys in force stay"),
+        }
+    }
 }
 
 /// Lists the store every minute, so that what other replicas wrote or

@@ -53,9 +53,10 @@ pub(crate) fn build(
     plan: Plan,
     limits: MeshLimits,
     sample: Option<Arc<crate::samples::SampleFace>>,
-    id: String,
+    key: crate::service::tenant::StoreKey,
     max_factor_bytes: usize,
 ) -> Result<SessionEntry, ApiError> {
+    let id = key.id().to_string();
     let t0 = std::time::Instant::now();
     let spec = plan.req;
     let options = spec.options.clone().unwrap_or_default();
@@ -124,6 +125,7 @@ pub(crate) fn build(
     });
     Ok(SessionEntry {
         id,
+        key,
         rig,
         mesh: source.mesh,
         gltf: source.gltf,
@@ -761,11 +763,11 @@ pub(crate) async fn read_create(state: &AppState, req: Request) -> Result<Plan, 
     }
 }
 
-/// Builds a plan into a session with `id` on the job pool.
+/// Builds a plan into the session `key` on the job pool.
 pub(crate) async fn build_entry(
     state: &AppState,
     plan: Plan,
-    id: String,
+    key: crate::service::tenant::StoreKey,
 ) -> Result<SessionEntry, ApiError> {
     let limits = MeshLimits {
         max_vertices: state.config.max_vertices,
@@ -782,7 +784,7 @@ pub(crate) async fn build_entry(
                 Some((kind, None)) => Some(job_state.sample(kind)?),
                 Some((_, Some(n))) => Some(Arc::new(crate::samples::SampleFace::procedural(n))),
             };
-            build(plan, limits, face, id, max_factor_bytes)
+            build(plan, limits, face, key, max_factor_bytes)
         })
         .await??;
     state.metrics.build.observe(t.elapsed().as_secs_f64());

@@ -5,6 +5,7 @@ use crate::engine::deform::DeformationSession;
 use crate::engine::mesh::Mesh;
 use crate::engine::mesh::gltf_in::GltfSource;
 use crate::engine::pipeline::Rig;
+use crate::service::tenant::StoreKey;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 
@@ -13,6 +14,9 @@ use std::sync::{Arc, Mutex};
 pub struct SessionEntry {
     /// Random, unguessable id.
     pub id: String,
+    /// Where the session lives: its tenant's space and its id. The store
+    /// maps are keyed by it, so another tenant never finds it.
+    pub key: crate::service::tenant::StoreKey,
     /// The factored system with its point map, pose model and transfer;
     /// it also owns the pool of warm streams that stateless frames use.
     pub rig: Rig,
@@ -185,7 +189,8 @@ struct Inner {
     evicted_set: HashSet<String>,
 }
 
-/// Sessions by id. The mutex guards only map operations, never a solve.
+/// Sessions by [`StoreKey`] (tenant and id). The mutex guards only map
+/// operations, never a solve.
 #[derive(Debug)]
 pub struct SessionStore {
     inner: Mutex<Inner>,
@@ -216,16 +221,17 @@ impl SessionStore {
             return Err(self.budget);
         }
         let mut g = self.lock();
-        let out = Self::make_room(&mut g, self.budget, need, &entry.id);
+        let scoped = entry.key.scoped();
+        let out = Self::make_room(&mut g, self.budget, need, &scoped);
         g.tick += 1;
         let t = g.tick;
         g.bytes += need;
-        g.map.insert(entry.id.clone(), (entry, t));
+        g.map.insert(scoped, (entry, t));
         Ok(out)
     }
 
-    /// Evicts least-recently-used sessions other than `keep` until `need`
-    /// more bytes fit; returns their ids.
+    /// Evicts least-recently-used sessions other than `keep` (a scoped key)
+    /// until `need` more bytes fit; returns their scoped keys.
     fn make_room(g: &mut Inner, budget: usize, need: usize, keep: &str) -> Vec<String> {
         let mut out = Vec::new();
         while g.bytes + need > budget {
@@ -263,31 +269,33 @@ impl SessionStore {
         if entry.bytes + extra > self.budget {
             return Err(self.budget);
         }
+        let scoped = entry.key.scoped();
         let mut g = self.lock();
-        if !g.map.contains_key(&entry.id) {
+        if !g.map.contains_key(&scoped) {
             entry.extra_bytes.store(extra, Relaxed);
             return Ok(Vec::new());
         }
         let old = entry.extra_bytes.swap(extra, Relaxed);
         g.bytes = g.bytes.saturating_sub(old);
-        let out = Self::make_room(&mut g, self.budget, extra, &entry.id);
+        let out = Self::make_room(&mut g, self.budget, extra, &scoped);
         g.bytes += extra;
         Ok(out)
     }
 
-    /// Looks a session up and marks it recently used.
+    /// Looks a session up in its tenant's space and marks it recently used.
     ///
     /// # Errors
     /// [`Missing`] saying whether it was evicted.
-    pub fn get(&self, id: &str) -> Result<Arc<SessionEntry>, Missing> {
+    pub fn get(&self, key: &StoreKey) -> Result<Arc<SessionEntry>, Missing> {
+        let id = key.scoped();
         let mut g = self.lock();
         g.tick += 1;
         let t = g.tick;
-        if let Some(v) = g.map.get_mut(id) {
+        if let Some(v) = g.map.get_mut(&id) {
             v.1 = t;
             return Ok(v.0.clone());
         }
-        Err(if g.evicted_set.contains(id) {
+        Err(if g.evicted_set.contains(&id) {
             Missing::Evicted
         } else {
             Missing::Unknown
@@ -295,9 +303,9 @@ impl SessionStore {
     }
 
     /// Removes a session; `false` when absent.
-    pub fn remove(&self, id: &str) -> bool {
+    pub fn remove(&self, key: &StoreKey) -> bool {
         let mut g = self.lock();
-        match g.map.remove(id) {
+        match g.map.remove(&key.scoped()) {
             Some((e, _)) => {
                 g.bytes = g.bytes.saturating_sub(e.charged());
                 true

@@ -41,7 +41,8 @@ pub enum PersistError {
 ///
 /// Names are relative paths of lowercase hex digits, dots and `/`:
 /// `<id>.def` for a session's definition and `tracks/<id>/<track>` for a
-/// track's state. Every replica pointed at the same store sees the same
+/// track's state, either under a tenant's folder `t/<hex>/` (see
+/// `service::tenant`). Every replica pointed at the same store sees the same
 /// objects; a put is atomic (a reader sees the old value, the new one, or
 /// nothing, never a part).
 pub trait DefinitionStore: Send + Sync + std::fmt::Debug {
@@ -72,6 +73,12 @@ pub trait DefinitionStore: Send + Sync + std::fmt::Debug {
     /// # Errors
     /// The backend's.
     fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError>;
+    /// The folders directly under the folder `dir`, by name (objects sit
+    /// in them or deeper).
+    ///
+    /// # Errors
+    /// The backend's.
+    fn list_dirs(&self, dir: &str) -> Result<Vec<String>, PersistError>;
     /// Where the objects live, for logs.
     fn describe(&self) -> String;
     /// Whether other processes may write the same objects (a directory or

@@ -46,6 +46,20 @@ impl DefinitionStore for MemoryStore {
             })
             .collect())
     }
+    fn list_dirs(&self, dir: &str) -> Result<Vec<String>, PersistError> {
+        let prefix = format!("{dir}/");
+        let mut dirs: Vec<String> = self
+            .lock()
+            .keys()
+            .filter_map(|k| {
+                let (first, _) = k.strip_prefix(&prefix)?.split_once('/')?;
+                Some(first.to_string())
+            })
+            .collect();
+        dirs.sort();
+        dirs.dedup();
+        Ok(dirs)
+    }
     fn describe(&self) -> String {
         "memory: (definitions do not survive a restart)".into()
     }
@@ -143,6 +157,21 @@ impl DefinitionStore for FileStore {
             let Ok(meta) = e.metadata() else { continue };
             if meta.is_file() && !name.starts_with('.') {
                 out.push((name, meta.len()));
+            }
+        }
+        Ok(out)
+    }
+    fn list_dirs(&self, dir: &str) -> Result<Vec<String>, PersistError> {
+        let mut out = Vec::new();
+        let entries = match std::fs::read_dir(self.path(dir)) {
+            Ok(d) => d,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+            Err(e) => return Err(e.into()),
+        };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if e.file_type().is_ok_and(|t| t.is_dir()) && !name.starts_with('.') {
+                out.push(name);
             }
         }
         Ok(out)

@@ -38,6 +38,7 @@ pub use backend::{DefinitionStore, PersistError};
 pub use local::{FileStore, MemoryStore};
 
 use crate::service::ids::is_session_id;
+use crate::service::tenant::{StoreKey, Tenant, is_tenant_dir};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -161,7 +162,7 @@ impl Definition {
 pub struct Definitions {
     backend: Box<dyn DefinitionStore>,
     limit: u64,
-    sizes: Mutex<HashMap<String, u64>>,
+    sizes: Mutex<HashMap<StoreKey, u64>>,
 }
 
 impl Definitions {
@@ -210,27 +211,32 @@ impl Definitions {
         Ok(d)
     }
 
-    /// Lists the store again, so that definitions written or deleted by
-    /// other replicas count in [`Definitions::usage`], [`Definitions::ids`]
-    /// and the byte limit.
+    /// Lists the store again (the public space and every tenant folder), so
+    /// that definitions written or deleted by other replicas count in
+    /// [`Definitions::usage`], [`Definitions::keys`] and the byte limit.
     ///
     /// # Errors
     /// The backend's.
     pub fn refresh(&self) -> Result<(), PersistError> {
-        let listed: HashMap<String, u64> = self
-            .backend
-            .list("")?
-            .into_iter()
-            .filter_map(|(name, size)| {
-                let id = name.strip_suffix(".def")?;
-                is_session_id(id).then(|| (id.to_string(), size))
-            })
-            .collect();
+        let mut dirs = vec![String::new()];
+        for d in self.backend.list_dirs("t")? {
+            if is_tenant_dir(&d) {
+                dirs.push(format!("t/{d}"));
+            }
+        }
+        let mut listed = HashMap::new();
+        for dir in &dirs {
+            for (name, size) in self.backend.list(dir)? {
+                if let Some(key) = StoreKey::from_listing(dir, &name) {
+                    listed.insert(key, size);
+                }
+            }
+        }
         *self.sizes() = listed;
         Ok(())
     }
 
-    fn sizes(&self) -> std::sync::MutexGuard<'_, HashMap<String, u64>> {
+    fn sizes(&self) -> std::sync::MutexGuard<'_, HashMap<StoreKey, u64>> {
         self.sizes.lock().unwrap_or_else(|p| p.into_inner())
     }
 
@@ -241,21 +247,30 @@ impl Definitions {
         (s.len(), s.values().sum())
     }
 
+    /// (definitions, bytes) of `tenant`, as [`Definitions::usage`] counts.
+    pub fn usage_of(&self, tenant: &Tenant) -> (usize, u64) {
+        let s = self.sizes();
+        s.iter()
+            .filter(|(k, _)| k.belongs_to(tenant))
+            .fold((0, 0), |(n, b), (_, size)| (n + 1, b + size))
+    }
+
     /// Whether other processes may write the same store.
     pub fn shared(&self) -> bool {
         self.backend.shared()
     }
 
-    /// Stores `def`, refusing past the limit (nothing stored is dropped).
+    /// Stores `def` under `key`, refusing past the limit (nothing stored is
+    /// dropped).
     ///
     /// # Errors
     /// [`PersistError::Full`], or the backend's.
-    pub fn put(&self, def: &Definition) -> Result<(), PersistError> {
+    pub fn put(&self, key: &StoreKey, def: &Definition) -> Result<(), PersistError> {
         let bytes = def.encode();
         let needed = bytes.len() as u64;
         {
             let s = self.sizes();
-            let used: u64 = s.values().sum::<u64>() - s.get(&def.id).copied().unwrap_or(0);
+            let used: u64 = s.values().sum::<u64>() - s.get(key).copied().unwrap_or(0);
             if used + needed > self.limit {
                 return Err(PersistError::Full {
                     used,
@@ -264,102 +279,102 @@ impl Definitions {
                 });
             }
         }
-        self.backend.put(&def_name(&def.id), &bytes)?;
-        self.sizes().insert(def.id.clone(), needed);
+        self.backend.put(&key.def_name(), &bytes)?;
+        self.sizes().insert(key.clone(), needed);
         Ok(())
     }
 
-    /// The definition of `id`, if stored.
+    /// The definition under `key`, if stored.
     ///
     /// # Errors
     /// [`PersistError::Corrupt`], or the backend's.
-    pub fn get(&self, id: &str) -> Result<Option<Definition>, PersistError> {
-        if !is_session_id(id) {
+    pub fn get(&self, key: &StoreKey) -> Result<Option<Definition>, PersistError> {
+        if !key.well_formed() {
             return Ok(None);
         }
-        match self.backend.get(&def_name(id))? {
+        match self.backend.get(&key.def_name())? {
             None => {
-                self.sizes().remove(id);
+                self.sizes().remove(key);
                 Ok(None)
             }
             Some(b) => {
-                self.sizes().insert(id.to_string(), b.len() as u64);
-                Definition::decode(id, &b).map(Some)
+                self.sizes().insert(key.clone(), b.len() as u64);
+                Definition::decode(key.id(), &b).map(Some)
             }
         }
     }
 
-    /// Whether `id` is still stored (another replica may have deleted it).
+    /// Whether `key` is still stored (another replica may have deleted it).
     ///
     /// # Errors
     /// The backend's.
-    pub fn exists(&self, id: &str) -> Result<bool, PersistError> {
-        if !is_session_id(id) {
+    pub fn exists(&self, key: &StoreKey) -> Result<bool, PersistError> {
+        if !key.well_formed() {
             return Ok(false);
         }
-        let found = self.backend.exists(&def_name(id))?;
+        let found = self.backend.exists(&key.def_name())?;
         if !found {
-            self.sizes().remove(id);
+            self.sizes().remove(key);
         }
         Ok(found)
     }
 
-    /// Removes `id`'s definition and its tracks' states; `false` when there
+    /// Removes `key`'s definition and its tracks' states; `false` when there
     /// was no definition.
     ///
     /// # Errors
     /// The backend's.
-    pub fn delete(&self, id: &str) -> Result<bool, PersistError> {
-        if !is_session_id(id) {
+    pub fn delete(&self, key: &StoreKey) -> Result<bool, PersistError> {
+        if !key.well_formed() {
             return Ok(false);
         }
         // the definition first: once it is gone, no replica resumes a track
-        let found = self.backend.delete(&def_name(id))?;
-        self.sizes().remove(id);
-        for (track, _) in self.backend.list(&format!("tracks/{id}"))? {
+        let found = self.backend.delete(&key.def_name())?;
+        self.sizes().remove(key);
+        for (track, _) in self.backend.list(&key.tracks_dir())? {
             if is_session_id(&track) {
-                self.backend.delete(&track_name(id, &track))?;
+                self.backend.delete(&key.track_name(&track))?;
             }
         }
         Ok(found)
     }
 
-    /// Stores the state of track `track` of session `id` (small: see
+    /// Stores the state of track `track` of session `key` (small: see
     /// `service::routes::tracks`).
     ///
     /// # Errors
     /// The backend's.
-    pub fn put_track(&self, id: &str, track: &str, bytes: &[u8]) -> Result<(), PersistError> {
-        if !(is_session_id(id) && is_session_id(track)) {
+    pub fn put_track(&self, key: &StoreKey, track: &str, bytes: &[u8]) -> Result<(), PersistError> {
+        if !(key.well_formed() && is_session_id(track)) {
             return Ok(());
         }
-        self.backend.put(&track_name(id, track), bytes)
+        self.backend.put(&key.track_name(track), bytes)
     }
 
-    /// The stored state of track `track` of session `id`.
+    /// The stored state of track `track` of session `key`.
     ///
     /// # Errors
     /// The backend's.
-    pub fn get_track(&self, id: &str, track: &str) -> Result<Option<Vec<u8>>, PersistError> {
-        if !(is_session_id(id) && is_session_id(track)) {
+    pub fn get_track(&self, key: &StoreKey, track: &str) -> Result<Option<Vec<u8>>, PersistError> {
+        if !(key.well_formed() && is_session_id(track)) {
             return Ok(None);
         }
-        self.backend.get(&track_name(id, track))
+        self.backend.get(&key.track_name(track))
     }
 
     /// Removes the stored state of a track; `false` when there was none.
     ///
     /// # Errors
     /// The backend's.
-    pub fn delete_track(&self, id: &str, track: &str) -> Result<bool, PersistError> {
-        if !(is_session_id(id) && is_session_id(track)) {
+    pub fn delete_track(&self, key: &StoreKey, track: &str) -> Result<bool, PersistError> {
+        if !(key.well_formed() && is_session_id(track)) {
             return Ok(false);
         }
-        self.backend.delete(&track_name(id, track))
+        self.backend.delete(&key.track_name(track))
     }
 
-    /// Ids of every stored definition.
-    pub fn ids(&self) -> Vec<String> {
+    /// Keys of every stored definition (all tenants').
+    pub fn keys(&self) -> Vec<StoreKey> {
         self.sizes().keys().cloned().collect()
     }
 
@@ -367,14 +382,6 @@ impl Definitions {
     pub fn describe(&self) -> String {
         self.backend.describe()
     }
-}
-
-fn def_name(id: &str) -> String {
-    format!("{id}.def")
-}
-
-fn track_name(id: &str, track: &str) -> String {
-    format!("tracks/{id}/{track}")
 }
 
 #[cfg(test)]
@@ -428,18 +435,24 @@ mod tests {
             !dir.join(format!(".{ID}.x.tmp")).exists(),
             "temporary file removed"
         );
-        s.put(&d).unwrap();
-        assert_eq!(s.get(ID).unwrap().unwrap(), d);
+        let k = Tenant::public().key(ID);
+        s.put(&k, &d).unwrap();
+        assert_eq!(s.get(&k).unwrap().unwrap(), d);
         // rewriting the same id fits; a second one does not
-        s.put(&d).unwrap();
+        s.put(&k, &d).unwrap();
         let other = def("abcdef0123456789abcdef0123456789");
-        assert!(matches!(s.put(&other), Err(PersistError::Full { .. })));
+        let ko = Tenant::public().key(&other.id);
+        assert!(matches!(s.put(&ko, &other), Err(PersistError::Full { .. })));
         // reopened: still there
         let s = Definitions::open(&format!("file://{}", dir.display()), 1 << 20).unwrap();
-        assert_eq!(s.ids(), vec![ID.to_string()]);
-        assert!(s.get("../etc/passwd").unwrap().is_none());
-        assert!(s.delete(ID).unwrap());
-        assert!(s.get(ID).unwrap().is_none());
+        assert_eq!(s.keys(), vec![k.clone()]);
+        assert!(
+            s.get(&Tenant::public().key("../etc/passwd"))
+                .unwrap()
+                .is_none()
+        );
+        assert!(s.delete(&k).unwrap());
+        assert!(s.get(&k).unwrap().is_none());
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -453,24 +466,33 @@ mod tests {
             Definitions::open(&format!("file://{}", dir.display()), 1 << 20).unwrap(),
         ];
         for s in &stores {
-            s.put(&def(ID)).unwrap();
-            s.put_track(ID, TRACK, b"{}").unwrap();
-            assert_eq!(s.get_track(ID, TRACK).unwrap().as_deref(), Some(&b"{}"[..]));
-            // track states are not definitions
-            assert_eq!(s.ids(), vec![ID.to_string()]);
-            s.refresh().unwrap();
-            assert_eq!(s.usage().0, 1);
-            assert!(s.exists(ID).unwrap());
-            // names that are not ids never reach the backend
-            assert!(s.get_track(ID, "../../etc").unwrap().is_none());
-            assert!(s.delete(ID).unwrap());
-            assert!(!s.exists(ID).unwrap());
-            assert!(
-                s.get_track(ID, TRACK).unwrap().is_none(),
-                "{}",
-                s.describe()
-            );
-            assert!(!s.delete_track(ID, TRACK).unwrap());
+            for tenant in [Tenant::public(), Tenant::new("acme")] {
+                let k = tenant.key(ID);
+                s.put(&k, &def(ID)).unwrap();
+                s.put_track(&k, TRACK, b"{}").unwrap();
+                assert_eq!(s.get_track(&k, TRACK).unwrap().as_deref(), Some(&b"{}"[..]));
+                // track states are not definitions
+                assert_eq!(s.keys(), vec![k.clone()]);
+                s.refresh().unwrap();
+                assert_eq!(s.usage().0, 1);
+                assert_eq!(s.usage_of(&tenant).0, 1);
+                assert!(s.exists(&k).unwrap());
+                // another tenant's space does not hold it
+                let b = Tenant::new("globex").key(ID);
+                assert!(!s.exists(&b).unwrap() && s.get(&b).unwrap().is_none());
+                assert!(s.get_track(&b, TRACK).unwrap().is_none());
+                assert!(!s.delete(&b).unwrap() && s.exists(&k).unwrap());
+                // names that are not ids never reach the backend
+                assert!(s.get_track(&k, "../../etc").unwrap().is_none());
+                assert!(s.delete(&k).unwrap());
+                assert!(!s.exists(&k).unwrap());
+                assert!(
+                    s.get_track(&k, TRACK).unwrap().is_none(),
+                    "{}",
+                    s.describe()
+                );
+                assert!(!s.delete_track(&k, TRACK).unwrap());
+            }
         }
         assert!(!stores[0].shared() && stores[1].shared());
         let _ = std::fs::remove_dir_all(&dir);

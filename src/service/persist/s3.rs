@@ -200,6 +200,21 @@ impl DefinitionStore for S3Store {
         })
     }
 
+    fn list_dirs(&self, dir: &str) -> Result<Vec<String>, PersistError> {
+        let (store, prefix) = (self.store.clone(), self.path(dir));
+        self.run(async move {
+            let listed = store
+                .list_with_delimiter(Some(&prefix))
+                .await
+                .map_err(remote)?;
+            Ok(listed
+                .common_prefixes
+                .into_iter()
+                .filter_map(|p| Some(p.filename()?.to_string()))
+                .collect())
+        })
+    }
+
     fn describe(&self) -> String {
         format!("s3://{}/{}", self.bucket, self.prefix)
     }

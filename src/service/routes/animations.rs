@@ -3,6 +3,7 @@
 use crate::engine::pipeline::RigFrame;
 use crate::output::animation::Encoding;
 use crate::service::AppState;
+use crate::service::auth::Caller;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{
     FrameOutput, FrameRequest, frame_fields, to_input, weights_f32_le,
@@ -13,6 +14,7 @@ use crate::service::http::{
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::sessions::session;
 use crate::service::store::SessionEntry;
+use axum::Extension;
 use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, header};
@@ -45,6 +47,7 @@ pub struct AnimationRequest {
 /// `POST /v1/sessions/{id}/animations`
 pub async fn post_animation(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     headers: HeaderMap,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
@@ -55,7 +58,10 @@ pub async fn post_animation(
     )
     .ok_or_else(not_acceptable)?;
     let req: AnimationRequest = json_body(&headers, body)?;
-    let e = session(&state, &id).await?;
+    state
+        .auth
+        .debit(&caller, req.frames.len().saturating_sub(1));
+    let e = session(&state, &caller.tenant.key(&id)).await?;
     let fps = req.fps.unwrap_or(crate::output::animation::DEFAULT_FPS);
     if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
         return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));

@@ -3,6 +3,7 @@
 
 use crate::engine::pipeline::RigFrame;
 use crate::service::AppState;
+use crate::service::auth::Caller;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{
     FittedWeights, FrameOutput, FrameRequest, frame_fields, stats_headers, to_input, weights_f32_le,
@@ -14,6 +15,7 @@ use crate::service::http::{
 use crate::service::negotiate::{self, Output};
 use crate::service::routes::sessions::{recharge, session};
 use crate::service::store::SessionEntry;
+use axum::Extension;
 use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, header};
@@ -98,6 +100,7 @@ pub(crate) fn weights_response(
 /// `POST /v1/sessions/{id}/frames`
 pub async fn post_frame(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     headers: HeaderMap,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
@@ -107,10 +110,10 @@ pub async fn post_frame(
     let body = body.map(|b| (is_batch(&b), b));
     if let Ok((true, _)) = &body {
         let req: FrameBatchRequest = json_body(&headers, body.map(|(_, b)| b))?;
-        return post_batch(state, id, output, req).await;
+        return post_batch(state, caller, id, output, req).await;
     }
     let req: FrameRequest = json_body(&headers, body.map(|(_, b)| b))?;
-    let e = session(&state, &id).await?;
+    let e = session(&state, &caller.tenant.key(&id)).await?;
     let mode = req.output.unwrap_or_default();
     if mode == FrameOutput::Weights {
         require_targets(&e, "output")?;
@@ -212,11 +215,15 @@ fn batch_inputs(
 /// as a single frame's JSON) or as the frames' buffers back to back.
 async fn post_batch(
     state: AppState,
+    caller: Caller,
     id: String,
     output: Output,
     req: FrameBatchRequest,
 ) -> Result<Response, ApiError> {
-    let e = session(&state, &id).await?;
+    state
+        .auth
+        .debit(&caller, req.frames.len().saturating_sub(1));
+    let e = session(&state, &caller.tenant.key(&id)).await?;
     let inputs = batch_inputs(&state, &e, output, &req)?;
     let mode = req.output.unwrap_or_default();
     let st = state.clone();

@@ -2,7 +2,9 @@
 
 use super::OPENAPI_YAML;
 use crate::service::AppState;
+use crate::service::auth::{Caller, Role};
 use crate::service::error::ApiError;
+use axum::Extension;
 use axum::extract::State;
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
@@ -24,7 +26,18 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
     }
 }
 
-pub(crate) async fn metrics_text(State(state): State<AppState>) -> Response {
+/// `/metrics`: for an admin key when keys are configured (403 for a user).
+pub(crate) async fn metrics_text(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
+) -> Response {
+    if caller.role != Role::Admin {
+        return ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "/metrics is for admin keys; this key's role is user",
+        )
+        .into_response();
+    }
     state.refresh_gauges();
     let mut r = state.metrics.encode().into_response();
     r.headers_mut().insert(

@@ -49,18 +49,108 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/samples/{sample}/rigged.glb"),
 ];
 
-/// Builds the router.
+/// Whether POSTs to the route template `path` carry frames (they count in
+/// the tenant's `fps` quota).
+pub(crate) fn takes_frames(path: &str) -> bool {
+    matches!(
+        path,
+        "/v1/landmarks"
+            | "/v1/sessions/{id}/frames"
+            | "/v1/sessions/{id}/animations"
+            | "/v1/sessions/{id}/tracks/{track}/frames"
+            | "/v1/sessions/{id}/tracks/{track}/animation"
+    )
+}
+
+/// Builds the router: health, the page and the contract are open; every
+/// other route needs a key when keys are configured.
 pub fn app(state: AppState) -> Router {
-    use axum::routing::post;
     let timeout = Duration::from_secs(state.config.request_timeout_secs.max(1));
-    Router::new()
+    let open = Router::new()
         .route("/", get(web::page))
         .route("/viewer", get(web::page))
         .route("/web/{*file}", get(web::web_file))
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
+        .route("/openapi.yaml", get(health::openapi));
+    let keyed = api_routes().route_layer(middleware::from_fn_with_state(
+        state.clone(),
+        super::require_key,
+    ));
+    let mut router = open
+        .merge(keyed)
+        .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            timeout,
+        ))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            super::observe,
+        ))
+        .layer(tower_http::trace::TraceLayer::new_for_http());
+    if let Some(cors) = cors(&state.config.cors_origins) {
+        router = router.layer(cors);
+    }
+    router.with_state(state)
+}
+
+/// The CORS layer for an allow-list of origins; `None` (no CORS headers,
+/// the default) when the list is empty.
+fn cors(origins: &[String]) -> Option<tower_http::cors::CorsLayer> {
+    use axum::http::{HeaderName, HeaderValue, Method, header};
+    let allowed: Vec<HeaderValue> = origins
+        .iter()
+        .map(|o| o.trim())
+        .filter(|o| !o.is_empty())
+        .filter_map(|o| HeaderValue::from_str(o).ok())
+        .collect();
+    if allowed.is_empty() {
+        return None;
+    }
+    // every x- header an answer may carry, so a page on an allowed origin can read them
+    let exposed = [
+        "x-converged",
+        "x-face",
+        "x-frame-count",
+        "x-head-pose",
+        "x-implausible",
+        "x-implausible-reason",
+        "x-iterations",
+        "x-landmark-count",
+        "x-max-displacement",
+        "x-max-feature-error",
+        "x-max-move",
+        "x-missing-points",
+        "x-neutral-revision",
+        "x-pose-rms-px",
+        "x-settled",
+        "x-solve-ms",
+        "x-target-count",
+        "x-vertex-count",
+        "retry-after",
+    ]
+    .map(HeaderName::from_static);
+    Some(
+        tower_http::cors::CorsLayer::new()
+            .allow_origin(allowed)
+            .allow_methods([Method::GET, Method::POST, Method::DELETE])
+            .allow_headers([
+                header::AUTHORIZATION,
+                header::CONTENT_TYPE,
+                header::ACCEPT,
+                HeaderName::from_static("idempotency-key"),
+            ])
+            .expose_headers(exposed)
+            .max_age(Duration::from_secs(600)),
+    )
+}
+
+/// The routes that need a key (when keys are configured).
+fn api_routes() -> Router<AppState> {
+    use axum::routing::post;
+    Router::new()
         .route("/metrics", get(health::metrics_text))
-        .route("/openapi.yaml", get(health::openapi))
         .route("/v1/landmarks", post(landmarks::post_landmarks))
         .route(
             "/v1/sessions",
@@ -103,15 +193,4 @@ pub fn app(state: AppState) -> Router {
             "/v1/samples/{sample}/rigged.glb",
             get(samples::sample_rigged),
         )
-        .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
-        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
-            StatusCode::REQUEST_TIMEOUT,
-            timeout,
-        ))
-        .layer(middleware::from_fn_with_state(
-            state.clone(),
-            super::observe,
-        ))
-        .layer(tower_http::trace::TraceLayer::new_for_http())
-        .with_state(state)
 }

@@ -1,6 +1,8 @@
 //! `/v1/sessions`: create, list, get, delete, and the neutral mesh.
 
 use crate::service::AppState;
+use crate::service::auth::Caller;
+use crate::service::auth::{Role, quota_error};
 use crate::service::error::ApiError;
 use crate::service::http::{glb_for, glb_response, missing, persist_error};
 use crate::service::ids::new_id;
@@ -8,6 +10,8 @@ use crate::service::persist::{Definition, PersistError};
 use crate::service::recipe::{Plan, build_entry, read_create};
 use crate::service::spec::SessionSpec;
 use crate::service::store::{Missing, SessionEntry};
+use crate::service::tenant::StoreKey;
+use axum::Extension;
 use axum::extract::{Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -48,8 +52,10 @@ pub(crate) fn admit(state: &AppState, entry: Arc<SessionEntry>) -> Result<(), Ap
 /// (atomically, before answering), then answers 201.
 pub async fn create_session(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     req: Request,
 ) -> Result<Response, ApiError> {
+    check_session_quota(&state, &caller)?;
     let plan = read_create(&state, req).await?;
     let mut def = Definition {
         id: new_id(),
@@ -58,10 +64,12 @@ pub async fn create_session(
         image: plan.image_bytes.clone(),
         summary: Value::Null,
     };
-    let entry = Arc::new(build_entry(&state, plan, def.id.clone()).await?);
+    let key = caller.tenant.key(&def.id);
+    let entry = Arc::new(build_entry(&state, plan, key.clone()).await?);
     def.summary = entry.summary.clone();
+    check_bytes_quota(&state, &caller, def.encode().len())?;
     let st = state.clone();
-    tokio::task::spawn_blocking(move || st.definitions.put(&def))
+    tokio::task::spawn_blocking(move || st.definitions.put(&key, &def))
         .await
         .map_err(ApiError::internal)?
         .map_err(persist_error)?;
@@ -74,22 +82,65 @@ pub async fn create_session(
     Ok(resp)
 }
 
-/// A session by id: in memory, or rebuilt from its stored definition (the
+/// 429 when the caller's tenant already stores its quota of sessions.
+fn check_session_quota(state: &AppState, caller: &Caller) -> Result<(), ApiError> {
+    let Some(limit) = caller.quotas.sessions else {
+        return Ok(());
+    };
+    let (held, _) = state.definitions.usage_of(&caller.tenant);
+    if held as u64 >= limit {
+        return Err(quota_error(
+            format!(
+                "quota sessions: tenant '{}' stores {held} of its {limit} sessions; delete one first",
+                caller.tenant.name()
+            ),
+            60,
+        ));
+    }
+    Ok(())
+}
+
+/// 429 when `needed` more bytes would take the caller's tenant past its
+/// stored-bytes quota.
+fn check_bytes_quota(state: &AppState, caller: &Caller, needed: usize) -> Result<(), ApiError> {
+    let Some(limit) = caller.quotas.stored_bytes else {
+        return Ok(());
+    };
+    let (_, used) = state.definitions.usage_of(&caller.tenant);
+    if used + needed as u64 > limit {
+        return Err(quota_error(
+            format!(
+                "quota stored_bytes: tenant '{}' stores {used} of its {limit} bytes and this session needs {needed}; delete sessions first",
+                caller.tenant.name()
+            ),
+            60,
+        ));
+    }
+    Ok(())
+}
+
+/// A session by key: in memory, or rebuilt from its stored definition (the
 /// first request after a restart or an eviction builds it; concurrent ones
-/// wait for that one build).
-pub(crate) async fn session(state: &AppState, id: &str) -> Result<Arc<SessionEntry>, ApiError> {
-    if let Ok(e) = state.store.get(id) {
+/// wait for that one build). The key is in the caller's space, so another
+/// tenant's session is not found here, by the same path as an absent one.
+pub(crate) async fn session(
+    state: &AppState,
+    key: &StoreKey,
+) -> Result<Arc<SessionEntry>, ApiError> {
+    let id = key.id();
+    if let Ok(e) = state.store.get(key) {
         return still_stored(state, e).await;
     }
-    let gate = state.building_gate(id);
+    let scoped = key.scoped();
+    let gate = state.building_gate(&scoped);
     let _g = gate.lock().await;
     let result = async {
-        if let Ok(e) = state.store.get(id) {
+        if let Ok(e) = state.store.get(key) {
             return Ok(e);
         }
         let st = state.clone();
-        let key = id.to_string();
-        let def = tokio::task::spawn_blocking(move || st.definitions.get(&key))
+        let k = key.clone();
+        let def = tokio::task::spawn_blocking(move || st.definitions.get(&k))
             .await
             .map_err(ApiError::internal)?;
         let def = match def {
@@ -116,14 +167,14 @@ pub(crate) async fn session(state: &AppState, id: &str) -> Result<Arc<SessionEnt
             req,
             config_raw: def.config,
         };
-        let entry = Arc::new(build_entry(state, plan, id.to_string()).await?);
+        let entry = Arc::new(build_entry(state, plan, key.clone()).await?);
         state.metrics.rebuilds.inc();
         tracing::info!(session = %id, "rebuilt from its stored definition");
         admit(state, entry.clone())?;
         Ok(entry)
     }
     .await;
-    state.release_gate(id);
+    state.release_gate(&scoped);
     result
 }
 
@@ -140,7 +191,7 @@ pub(crate) async fn still_stored(
         return Ok(e);
     }
     let st = state.clone();
-    let key = e.id.clone();
+    let key = e.key.clone();
     let found = tokio::task::spawn_blocking(move || st.definitions.exists(&key))
         .await
         .map_err(ApiError::internal)?
@@ -151,7 +202,7 @@ pub(crate) async fn still_stored(
         }
         return Ok(e);
     }
-    state.store.remove(&e.id);
+    state.store.remove(&e.key);
     state.refresh_gauges();
     tracing::info!(session = %e.id, "deleted from the store by another replica; dropped here");
     Err(ApiError::not_found(format!(
@@ -160,10 +211,13 @@ pub(crate) async fn still_stored(
     )))
 }
 
-/// `GET /v1/sessions`: the summaries of sessions in memory, and the ids
-/// of stored sessions whose factor is not built now (any request to one
-/// builds it).
-pub async fn list_sessions(State(state): State<AppState>) -> Response {
+/// `GET /v1/sessions`: the summaries of the caller's sessions in memory,
+/// and the ids of its stored sessions whose factor is not built now (any
+/// request to one builds it). An admin sees every tenant's.
+pub async fn list_sessions(
+    State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
+) -> Response {
     if state.definitions.shared() {
         // other replicas' sessions too
         let st = state.clone();
@@ -171,13 +225,21 @@ pub async fn list_sessions(State(state): State<AppState>) -> Response {
             tracing::warn!(error = %e, "listing the session store failed");
         }
     }
-    let live = state.store.list();
-    let live_ids: std::collections::HashSet<&str> = live.iter().map(|e| e.id.as_str()).collect();
+    let all = caller.role == Role::Admin;
+    let mine = |k: &StoreKey| all || k.belongs_to(&caller.tenant);
+    let live: Vec<_> = state
+        .store
+        .list()
+        .into_iter()
+        .filter(|e| mine(&e.key))
+        .collect();
+    let live_keys: std::collections::HashSet<&StoreKey> = live.iter().map(|e| &e.key).collect();
     let mut stored: Vec<String> = state
         .definitions
-        .ids()
+        .keys()
         .into_iter()
-        .filter(|id| !live_ids.contains(id.as_str()))
+        .filter(|k| mine(k) && !live_keys.contains(k))
+        .map(|k| k.id().to_string())
         .collect();
     stored.sort();
     let list: Vec<Value> = live.iter().map(|e| e.summary.clone()).collect();
@@ -187,28 +249,31 @@ pub async fn list_sessions(State(state): State<AppState>) -> Response {
 /// `GET /v1/sessions/{id}`
 pub async fn get_session(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let e = session(&state, &id).await?;
+    let e = session(&state, &caller.tenant.key(&id)).await?;
     Ok(axum::Json(e.summary.clone()).into_response())
 }
 
 /// `DELETE /v1/sessions/{id}`
 pub async fn delete_session(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
+    let key = caller.tenant.key(&id);
     let st = state.clone();
-    let key = id.clone();
-    let stored = tokio::task::spawn_blocking(move || st.definitions.delete(&key))
+    let k = key.clone();
+    let stored = tokio::task::spawn_blocking(move || st.definitions.delete(&k))
         .await
         .map_err(ApiError::internal)?
         .map_err(persist_error)?;
-    let live = state.store.remove(&id);
+    let live = state.store.remove(&key);
     if !(stored || live) {
         return Err(missing(
             &id,
-            state.store.get(&id).err().unwrap_or(Missing::Unknown),
+            state.store.get(&key).err().unwrap_or(Missing::Unknown),
         ));
     }
     state.refresh_gauges();
@@ -218,11 +283,12 @@ pub async fn delete_session(
 /// `GET /v1/sessions/{id}/mesh`: the neutral mesh as GLB.
 pub async fn get_mesh(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     q: crate::service::routes::samples::QueryResult<MeshQuery>,
 ) -> Result<Response, ApiError> {
     let q = crate::service::routes::samples::query(q)?;
-    let e = session(&state, &id).await?;
+    let e = session(&state, &caller.tenant.key(&id)).await?;
     let bytes = state
         .run_job(move || {
             let rest = e.session().rest_positions();

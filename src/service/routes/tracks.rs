@@ -4,6 +4,7 @@ use crate::engine::pipeline::NeutralMode;
 use crate::engine::pipeline::RigFrame;
 use crate::face::{DetectionTrack, NeutralChoice, TrackedFace};
 use crate::service::AppState;
+use crate::service::auth::Caller;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{FrameOutput, frame_fields, weights_f32_le};
 use crate::service::http::{
@@ -17,7 +18,9 @@ use crate::service::routes::frames::weights_response;
 use crate::service::routes::landmarks::{milli, points_json};
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
 use crate::service::store::{SessionEntry, Snapshot, Track, TrackMethod, TrackState};
+use crate::service::tenant::StoreKey;
 use crate::track::{CorrectionParams, Tracker};
+use axum::Extension;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -81,7 +84,7 @@ pub(crate) struct TrackRecord {
 /// the batch's idempotency key and the state before it.
 pub(crate) fn save(
     state: &AppState,
-    id: &str,
+    key: &StoreKey,
     track: &str,
     s: &TrackState,
     last: Option<(String, Snapshot)>,
@@ -97,19 +100,19 @@ pub(crate) fn save(
     let bytes = serde_json::to_vec(&record).map_err(ApiError::internal)?;
     state
         .definitions
-        .put_track(id, track, &bytes)
+        .put_track(key, track, &bytes)
         .map_err(persist_error)
 }
 
 /// The stored state of `track` (blocking), `None` when it is not stored.
 pub(crate) fn load(
     state: &AppState,
-    id: &str,
+    key: &StoreKey,
     track: &str,
 ) -> Result<Option<TrackRecord>, ApiError> {
     let Some(bytes) = state
         .definitions
-        .get_track(id, track)
+        .get_track(key, track)
         .map_err(persist_error)?
     else {
         return Ok(None);
@@ -154,7 +157,7 @@ pub(crate) async fn find_track(
     if let Some(t) = e.tracks.lock().ok().and_then(|g| g.get(track).cloned()) {
         return Ok(t);
     }
-    let (st, key, tk) = (state.clone(), id.to_string(), track.to_string());
+    let (st, key, tk) = (state.clone(), e.key.clone(), track.to_string());
     let Some(record) = blocking(move || load(&st, &key, &tk)).await? else {
         return Err(no_track(id, track));
     };
@@ -294,6 +297,7 @@ fn start(e: &SessionEntry, method: TrackMethod, req: &CreateTrack) -> Result<Tra
 /// `{"method": "landmarks" | "lk", "reference": "session" | "first_frame", "neutral_refine": bool}`.
 pub async fn create_track(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
     body: Bytes,
 ) -> Result<Response, ApiError> {
@@ -302,7 +306,7 @@ pub async fn create_track(
     } else {
         crate::service::error::parse_json("the track body", &body)?
     };
-    let e = crate::service::routes::sessions::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
     let first = start(&e, req.method.unwrap_or(e.default_method), &req)?;
     let track = Arc::new(Track {
         id: new_id(),
@@ -322,7 +326,7 @@ pub async fn create_track(
         err
     };
     crate::service::routes::sessions::recharge(&state, &e).map_err(forget)?;
-    let (st, key, t) = (state.clone(), id.clone(), track.clone());
+    let (st, key, t) = (state.clone(), e.key.clone(), track.clone());
     blocking(move || save(&st, &key, &t.id, &t.state.blocking_lock(), None))
         .await
         .map_err(forget)?;
@@ -338,11 +342,12 @@ pub async fn create_track(
 /// process's.
 pub async fn get_track(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let e = crate::service::routes::sessions::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
     if state.definitions.shared() {
-        let (st, key, tk) = (state.clone(), id.clone(), track.clone());
+        let (st, key, tk) = (state.clone(), e.key.clone(), track.clone());
         return match blocking(move || load(&st, &key, &tk)).await? {
             Some(r) => Ok(axum::Json(track_json(&track, &r.snapshot, &e)).into_response()),
             None => Err(no_track(&id, &track)),
@@ -356,14 +361,15 @@ pub async fn get_track(
 /// `DELETE /v1/sessions/{id}/tracks/{track}`: here and in the store.
 pub async fn delete_track(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let e = crate::service::routes::sessions::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
     let removed = e.tracks.lock().ok().and_then(|mut g| g.remove(&track));
     if removed.is_some() {
         let _ = crate::service::routes::sessions::recharge(&state, &e);
     }
-    let (st, key, tk) = (state.clone(), id.clone(), track.clone());
+    let (st, key, tk) = (state.clone(), e.key.clone(), track.clone());
     let stored = blocking(move || {
         st.definitions
             .delete_track(&key, &tk)
@@ -465,7 +471,7 @@ pub(crate) fn advance(
     images: &[Bytes],
 ) -> Result<Vec<TrackedFrame>, ApiError> {
     if st.definitions.shared() || key.is_some() {
-        let record = load(st, id, track)?.ok_or_else(|| no_track(id, track))?;
+        let record = load(st, &e.key, track)?.ok_or_else(|| no_track(id, track))?;
         let from = match (record.before, record.last_key) {
             (Some(before), Some(last)) if key == Some(last.as_str()) => Some(before),
             _ if record.writer != st.instance || record.snapshot.frames() != s.frames() => {
@@ -493,7 +499,7 @@ pub(crate) fn advance(
         }
     }
     if !done.is_empty() {
-        save(st, id, track, s, key.map(|k| (k.to_string(), before)))?;
+        save(st, &e.key, track, s, key.map(|k| (k.to_string(), before)))?;
     }
     match failed {
         Some(err) => Err(err),
@@ -595,6 +601,7 @@ fn binary_frames(
 /// `image/jpeg` body, or a `multipart/form-data` batch of images in order.
 pub async fn post_track_frames(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
     q: QueryResult<TrackFrameQuery>,
     req: Request,
@@ -610,7 +617,7 @@ pub async fn post_track_frames(
     let output = negotiate::choose(accept.as_deref()).ok_or_else(not_acceptable)?;
     let ct = content_type(req.headers());
     let key = idempotency_key(req.headers())?;
-    let e = crate::service::routes::sessions::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
     if mode == FrameOutput::Weights {
         require_targets(&e, "output")?;
     }
@@ -622,6 +629,7 @@ pub async fn post_track_frames(
         .at("landmarks"));
     }
     let (images, batch) = read_images(&ct, req, &state).await?;
+    state.auth.debit(&caller, images.len().saturating_sub(1));
     if with_landmarks && batch {
         return Err(
             ApiError::invalid("landmarks=true is for one frame a request, not a batch")
@@ -722,6 +730,7 @@ pub(crate) async fn read_images(
 /// (animated GLB by default).
 pub async fn post_track_animation(
     State(state): State<AppState>,
+    Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
     q: QueryResult<AnimationQuery>,
     req: Request,
@@ -748,12 +757,13 @@ pub async fn post_track_animation(
     }
     let ct = content_type(req.headers());
     let key = idempotency_key(req.headers())?;
-    let e = crate::service::routes::sessions::session(&state, &id).await?;
+    let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
     if q.encoding == Some(crate::output::animation::Encoding::Rig) {
         require_targets(&e, "encoding")?;
     }
     let t = find_track(&state, &e, &id, &track).await?;
     let (images, _) = read_images(&ct, req, &state).await?;
+    state.auth.debit(&caller, images.len().saturating_sub(1));
     let limit = state.config.max_animation_frames;
     if images.len() > limit {
         return Err(ApiError::too_large(format!(
