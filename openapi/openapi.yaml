@@ -475,6 +475,73 @@ paths:
         '415': {$ref: '#/components/responses/UnsupportedMedia'}
         '422': {$ref: '#/components/responses/Invalid'}
         '503': {$ref: '#/components/responses/Unavailable'}
+  /v1/sessions/{id}/stream:
+    parameters:
+      - $ref: '#/components/parameters/SessionId'
+    get:
+      summary: A WebSocket of frames in and faces out (one video may drive several sessions)
+      description: |
+        Upgrades to a WebSocket (RFC 6455; send `Connection: Upgrade`, `Upgrade: websocket`). OpenAPI cannot describe
+        the messages, so here they are in words (docs/api.md has a runnable client):
+
+        * **In:** a binary message is a frame image (JPEG or PNG) for the stream's track; a text message is a JSON
+          frame as `POST /v1/sessions/{id}/frames` takes it (points, displacements, displacements_3d or landmarks,
+          with `time`). Client messages are numbered from 0.
+        * **Out, `format=json`:** one text message per target session per answered frame,
+          `{"frame": k, "session": ID, "positions": [x, y, z, ...], "stats": {...}}` (`weights` in place of
+          `positions` with `output=weights`); `stats` adds `dropped` (frames dropped before this one), `server_ms`,
+          `face` and `time`. A frame that fails answers `{"error": {problem+json, "frame": k, "session": ID}}` and
+          the stream goes on.
+        * **Out, `format=binary` (default):** one binary message per target per answered frame: a 64-byte
+          little-endian header (u32 frame, u32 dropped, f64 time or NaN, f32 server ms, u16 flags: 1 face,
+          2 converged, 4 implausible, 8 dropped before, 16 head pose; u16 session index, 0 this session, k the
+          k-th of `also`; u32 value count; u32 landmark count; head pose rotation x, y, z, w, translation x, y, z
+          and scale as f32), then the f32 values, then the landmarks (x, y, z f32 each, with `landmarks=true`).
+        * **Latest wins:** while a frame is solved, a newer message replaces the one waiting, so a fast sender drops
+          stale frames instead of queueing them; drops are counted in the next answer and in
+          `visage_stream_frames_dropped`.
+        * **Close codes:** 1009 for a message over `VISAGE_MAX_BODY_BYTES`, 1012 when the server drains
+          (reconnect, with `track` to continue), 1001 after 60 s without a message or pong. The server pings
+          every 20 s.
+        * **State:** the stream runs on a track (the `x-track-id` header of the 101 answer names it), stored every
+          half second and when the stream ends; `track=` continues it, on any replica.
+        * **Imitation:** `also=ID,ID:1.5` (at most 16) drives those sessions too: an image is detected once and its
+          face drives each of them, from the person's first frame as their neutral, with the exaggeration after
+          the colon.
+
+        Browsers cannot set a WebSocket's headers: they pass the key as `access_token` (RFC 6750 §2.3).
+      operationId: openStream
+      parameters:
+        - {name: format, in: query, required: false, schema: {type: string, enum: [binary, json]}, description: "Answer encoding (default binary)."}
+        - {name: output, in: query, required: false, schema: {type: string, enum: [positions, weights]}, description: "What answers hold (default positions); weights need morph targets on every session."}
+        - {name: also, in: query, required: false, schema: {type: string}, description: "Other sessions to drive, `ID` or `ID:exaggeration`, comma-separated, at most 16."}
+        - {name: track, in: query, required: false, schema: {type: string, pattern: '^[0-9a-f]{32}$'}, description: "A track of this session to continue (default: a new one)."}
+        - {name: method, in: query, required: false, schema: {type: string, enum: [landmarks, lk]}, description: "The new track's method (default landmarks when the session can take it)."}
+        - {name: reference, in: query, required: false, schema: {type: string, enum: [session, first_frame]}, description: "The new track's reference, as POST .../tracks."}
+        - {name: exaggeration, in: query, required: false, schema: {type: number, minimum: 0, maximum: 10}, description: "This session's exaggeration (default 1)."}
+        - {name: landmarks, in: query, required: false, schema: {type: boolean}, description: "With binary positions: the face's landmarks after each answer."}
+        - {name: access_token, in: query, required: false, schema: {type: string}, description: "The API key, for browsers (RFC 6750 §2.3); otherwise send Authorization."}
+      responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '101':
+          description: Switching to the WebSocket protocol; `x-track-id` names the stream's track.
+          headers:
+            x-track-id: {schema: {type: string}}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '409':
+          description: The session already holds its most tracks.
+          content:
+            application/problem+json:
+              schema: {$ref: '#/components/schemas/Problem'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '426':
+          description: Not a WebSocket upgrade request.
+          content:
+            application/problem+json:
+              schema: {$ref: '#/components/schemas/Problem'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
+        '503': {$ref: '#/components/responses/Unavailable'}
   /v1/sessions/{id}/tracks:
     parameters:
       - $ref: '#/components/parameters/SessionId'

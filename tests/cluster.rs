@@ -425,6 +425,111 @@ async fn other_tenant_sees_nothing(c: &Cluster, base: &str, ids: &[String]) {
     assert_eq!(r.status(), 200, "the owner's session is still there");
 }
 
+type Socket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// Opens a WebSocket stream through NGINX with the admin's key: the socket
+/// and the stream's track (`x-track-id`).
+async fn open_stream(base: &str, query: &str) -> Result<(Socket, String), String> {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let url = format!("{}{query}", base.replace("http://", "ws://"));
+    let mut req = url.into_client_request().map_err(|e| e.to_string())?;
+    req.headers_mut().insert(
+        "authorization",
+        format!("Bearer {ADMIN_KEY}")
+            .parse()
+            .map_err(|_| "header".to_string())?,
+    );
+    let (ws, resp) = tokio_tungstenite::connect_async(req)
+        .await
+        .map_err(|e| e.to_string())?;
+    let track = resp
+        .headers()
+        .get("x-track-id")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or_default()
+        .to_string();
+    Ok((ws, track))
+}
+
+/// One image frame on a stream; its answer.
+async fn stream_frame(ws: &mut Socket, image: Vec<u8>) -> Value {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    ws.send(Message::Binary(image.into())).await.unwrap();
+    loop {
+        match tokio::time::timeout(Duration::from_secs(30), ws.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => return serde_json::from_str(&t).unwrap(),
+            Ok(Some(Ok(_))) => continue,
+            other => panic!("no stream answer: {other:?}"),
+        }
+    }
+}
+
+/// A stream's track continues on another replica after its replica is
+/// killed: the client reconnects through NGINX with `track=` and the
+/// track's frame count carries on from its stored state.
+async fn stream_survives_a_kill(c: &mut Cluster, base: &str, id: &str, report: &mut String) {
+    let (mut ws, track) = open_stream(
+        base,
+        &format!("/v1/sessions/{id}/stream?format=json&method=lk"),
+    )
+    .await
+    .unwrap();
+    let client = c.client.clone();
+    let mut frames = Vec::new();
+    for n in 1..=4 {
+        frames.push(png(&client, base, n).await);
+    }
+    for f in &frames[..3] {
+        let a = stream_frame(&mut ws, f.clone()).await;
+        assert!(a.get("positions").is_some(), "{a}");
+    }
+    // the stream stores its track every half second
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let mut holder = None;
+    for k in 0..3 {
+        if c.replicas[k].is_some() && c.metric(k, "visage_streams_open").await > 0.0 {
+            holder = Some(k);
+        }
+    }
+    let holder = holder.expect("a replica holds the stream");
+    c.kill(holder);
+    let t = Instant::now();
+    let query = format!("/v1/sessions/{id}/stream?format=json&track={track}");
+    let mut ws = loop {
+        if let Ok((ws, again)) = open_stream(base, &query).await {
+            assert_eq!(again, track);
+            break ws;
+        }
+        assert!(t.elapsed() < Duration::from_secs(10), "no reconnect");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let a = stream_frame(&mut ws, frames[3].clone()).await;
+    let reconnect = t.elapsed().as_secs_f64();
+    assert!(a.get("positions").is_some(), "{a}");
+    drop(ws);
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let state: Value = client
+        .get(format!("{base}/v1/sessions/{id}/tracks/{track}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(state["frames"], 4, "the track carried over: {state}");
+    assert!(reconnect < 2.0, "reconnected and answered in {reconnect} s");
+    writeln!(
+        report,
+        "- a WebSocket stream whose replica was killed reconnected through NGINX with its track and answered {reconnect:.2} s after the kill; the track went on from frame 3 to 4"
+    )
+    .unwrap();
+    let p = c.spawn(holder);
+    c.replicas[holder] = Some(p);
+    c.wait_healthy(holder).await;
+}
+
 /// The displacement input number `r` (pixels) for session number `s`.
 fn input(s: usize, r: usize, features: usize) -> Value {
     let d: Vec<[f64; 2]> = (0..features)
@@ -924,6 +1029,8 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
         )
         .unwrap();
     }
+    let (streamed, _) = create(&client, &base).await;
+    stream_survives_a_kill(&mut c, &base, &streamed, &mut report).await;
     if let Backend::S3 { endpoint, .. } = &c.backend {
         report.push_str(&store_times(endpoint, &c.dir));
     }

@@ -210,6 +210,14 @@ async fn tenants_see_only_their_own_on_every_route() {
             if let Some(b) = body_for(template) {
                 r = r.json(&b);
             }
+            if template.ends_with("/stream") {
+                // a WebSocket handshake, which the server answers before upgrading
+                r = r
+                    .header("connection", "upgrade")
+                    .header("upgrade", "websocket")
+                    .header("sec-websocket-version", "13")
+                    .header("sec-websocket-key", "dGhlIHNhbXBsZSBub25jZQ==");
+            }
             r.send()
         };
         let theirs = answer(send(path.clone()).await.unwrap(), &id).await;
@@ -229,7 +237,7 @@ async fn tenants_see_only_their_own_on_every_route() {
         assert_eq!(absent_track.0, 404, "{method} {template}");
         checked += 1;
     }
-    assert_eq!(checked, 10, "every route with a session id");
+    assert_eq!(checked, 11, "every route with a session id");
     // A's session and track survived B's deletes; A's second key sees them
     assert_eq!(s.list(A2).await, vec![id.clone()]);
     let r = s

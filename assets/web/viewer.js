@@ -295,6 +295,55 @@ async function trackFrame(id, track, image, type) {
   };
 }
 
+/** The session's stream (`GET /v1/sessions/{id}/stream`, a WebSocket) on track `track`:
+ * `frame(blob)` sends a JPEG and answers its positions, head pose, landmarks and drops. */
+async function openStream(id, track) {
+  const key = sessionStorage.getItem(KEY_SLOT);
+  const q = new URLSearchParams({ format: 'binary', landmarks: 'true', track });
+  // a browser cannot set a WebSocket's Authorization header: the key goes as access_token
+  if (key) q.set('access_token', key);
+  const proto = location.protocol === 'https:' ? 'wss' : 'ws';
+  const ws = new WebSocket(`${proto}://${location.host}/v1/sessions/${id}/stream?${q}`);
+  ws.binaryType = 'arraybuffer';
+  await new Promise((resolve, reject) => {
+    ws.onopen = resolve;
+    ws.onerror = () => reject(new Error('the stream did not open (is the session still there?)'));
+  });
+  let waiting = null;
+  const settle = (f) => { const w = waiting; waiting = null; if (w) f(w); };
+  ws.onmessage = (ev) => settle((w) => {
+    if (typeof ev.data === 'string') {
+      const p = JSON.parse(ev.data).error || {};
+      w.reject(new Error(`${p.title || 'error'}: ${p.detail || ev.data}`));
+    } else {
+      w.resolve(streamAnswer(ev.data));
+    }
+  });
+  ws.onclose = (ev) => settle((w) => w.reject(new Error(`the stream closed (${ev.code} ${ev.reason || ''})`)));
+  return {
+    frame: (blob) => new Promise((resolve, reject) => { waiting = { resolve, reject }; ws.send(blob); }),
+    close: () => ws.close(),
+  };
+}
+
+/** A binary stream answer: the 64-byte header (see docs/api.md), positions, then landmarks. */
+function streamAnswer(buffer) {
+  const h = new DataView(buffer);
+  const flags = h.getUint16(20, true), n = h.getUint32(24, true), m = h.getUint32(28, true);
+  const all = new Float32Array(buffer, 64, n + 3 * m);
+  const f32 = (o, k) => Array.from({ length: k }, (_, i) => h.getFloat32(o + 4 * i, true));
+  const pose = flags & 16 ? { rotation: f32(32, 4), translation: f32(48, 3), scale: h.getFloat32(60, true) } : null;
+  return {
+    positions: all.slice(0, n),
+    landmarks: m ? all.slice(n) : null,
+    pose,
+    face: (flags & 1) !== 0,
+    dropped: h.getUint32(4, true),
+    solveMs: h.getFloat32(16, true),
+    warning: flags & 4 ? 'implausible frame' : (flags & 2 ? '' : 'this frame did not converge: the face shown is the closest the solve came'),
+  };
+}
+
 /** A frame's flags in words, or '' when the answer can be trusted (`x-implausible`, `x-settled`). */
 function frameWarning(headers) {
   const reason = headers.get('x-implausible-reason');
@@ -497,19 +546,25 @@ async function startWebcam() {
   // One frame in flight: the server never holds more than one of ours, so a slow server drops
   // frames instead of queueing them. The next frame is captured and encoded while this one is
   // on the server.
+  // frames go over the session's stream (a WebSocket): no request per frame, and a server that
+  // falls behind drops stale frames (latest wins) and says how many
+  const live = await openStream(id, track.id);
+  let dropped = 0;
   let next = capture();
   while (state.webcam.on && state.session?.id === id) {
     const { blob, canvas, ms: captureMs } = await next;
     const t0 = performance.now();
-    const answer = trackFrame(id, track.id, blob, 'image/jpeg');
+    const answer = live.frame(blob);
     next = capture();
     let f;
     try {
       f = await answer;
     } catch (e) {
       stopWebcam();
+      live.close();
       throw e;
     }
+    dropped += f.dropped;
     const t1 = performance.now();
     if (!state.webcam.on) break;
     if (state.recording.images.length < RECORD_LIMIT) state.recording.images.push({ blob, type: 'image/jpeg' });
@@ -530,9 +585,11 @@ async function startWebcam() {
     w.fps = done.length > 1 ? (1000 * (done.length - 1)) / (t1 - done[0]) : 0;
     w.log.push({ latencyMs: w.latencyMs, captureMs, applyMs, fromPrevious, fromRest, face: f.face, solveMs: f.solveMs, at: t1 });
     if (w.log.length > 1000) w.log.shift();
-    $('webcam-stats').textContent = `${w.fps.toFixed(1)} frames/s · ${w.latencyMs.toFixed(0)} ms a frame (solve ${f.solveMs.toFixed(1)} ms)` +
-      ` · ${f.face ? 'face' : 'no face'} · frame ${w.frames}` + (f.warning ? ` · ⚠ ${f.warning}` : '');
+    w.dropped = dropped;
+    $('webcam-stats').textContent = `${w.fps.toFixed(1)} frames/s · round trip ${w.latencyMs.toFixed(0)} ms (server ${f.solveMs.toFixed(1)} ms)` +
+      ` · ${dropped} dropped · ${f.face ? 'face' : 'no face'} · frame ${w.frames}` + (f.warning ? ` · ⚠ ${f.warning}` : '');
   }
+  live.close();
 }
 
 // ---------------------------------------------------------------- wiring

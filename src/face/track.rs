@@ -143,6 +143,9 @@ pub struct DetectionTrack {
     /// The last frame with a face (faceless frames answer with it); not stored, so a track resumed
     /// elsewhere answers a faceless first frame with the neutral mesh.
     pub last: Option<RigFrame>,
+    /// The exaggeration of [`DetectionTrack::frame`]'s displacements (1 unless a stream sets it;
+    /// not stored).
+    pub exaggeration: f64,
 }
 
 /// One frame of a detection track.
@@ -199,6 +202,7 @@ impl DetectionTrack {
             neutral,
             stream: Stream::default(),
             last: None,
+            exaggeration: 1.0,
         }
     }
 
@@ -234,8 +238,26 @@ impl DetectionTrack {
     ) -> Result<DetectionFrame, DetectionError> {
         let mut video = self.snapshot.video.clone();
         let face = video.step(models, image)?;
+        let out = self.solve(rig, map, face, self.exaggeration)?;
+        self.snapshot.video = video;
+        Ok(out)
+    }
+
+    /// Runs a face found on this track's next frame (by [`DetectionTrack::frame`], or by another
+    /// track watching the same video: one detection driving several avatars) through `rig`, its
+    /// displacements scaled by `exaggeration`. `None`: no face on the frame, which answers the
+    /// last frame with a face (the neutral before any).
+    ///
+    /// # Errors
+    /// [`RigError`] when the pipeline refuses the frame.
+    pub fn solve(
+        &mut self,
+        rig: &Rig,
+        map: &PointMap,
+        face: Option<TrackedFace>,
+        exaggeration: f64,
+    ) -> Result<DetectionFrame, RigError> {
         let Some(face) = face else {
-            self.snapshot.video = video;
             self.snapshot.frames += 1;
             self.snapshot.status.fill(DetectionStatus::Missing);
             let frame = match &self.last {
@@ -265,13 +287,13 @@ impl DetectionTrack {
             }
             _ => {}
         }
-        let input = FrameInput::new(Measurement::Points3d(points.clone()));
+        let mut input = FrameInput::new(Measurement::Points3d(points.clone()));
+        input.exaggeration = exaggeration;
         let checked = rig.check(input)?;
         let solved = match (&self.neutral, uses_own) {
             (Some(own), true) => rig.frame_on(own, &checked, &mut self.stream)?,
             _ => rig.frame_checked(&checked, &mut self.stream)?,
         };
-        self.snapshot.video = video;
         self.snapshot.frames += 1;
         for (k, p) in points.iter().enumerate() {
             self.snapshot.status[k] = if p.is_some() {

@@ -359,8 +359,27 @@ impl Auth {
     /// 401 with a `WWW-Authenticate` challenge when keys are configured and
     /// the request has none, or one that is not known.
     pub fn authenticate(&self, headers: &HeaderMap) -> Result<Caller, ApiError> {
+        self.authenticate_or_token(headers, None)
+    }
+
+    /// As [`Auth::authenticate`], taking `token` (a WebSocket's
+    /// `access_token` query parameter, RFC 6750 §2.3: browsers cannot set a
+    /// WebSocket's headers) when the request has no `Authorization` header.
+    ///
+    /// # Errors
+    /// As [`Auth::authenticate`].
+    pub fn authenticate_or_token(
+        &self,
+        headers: &HeaderMap,
+        token: Option<&str>,
+    ) -> Result<Caller, ApiError> {
         if !self.enabled() {
             return Ok(Caller::open());
+        }
+        if let (None, Some(t)) = (headers.get(header::AUTHORIZATION), token) {
+            return self.ring().find(t).ok_or_else(|| {
+                unauthorized("the access_token is not a known API key", CHALLENGE_INVALID)
+            });
         }
         let Some(value) = headers.get(header::AUTHORIZATION) else {
             return Err(unauthorized(

@@ -57,6 +57,13 @@ pub struct Metrics {
     pub store_corrupt: Counter,
     /// `visage_sessions_rebuilt_total`
     pub rebuilds: Counter,
+    /// `visage_streams_open`: WebSocket streams open now.
+    pub streams_open: Gauge,
+    /// `visage_stream_frames_dropped`: stream frames replaced by a newer one before they were solved.
+    pub stream_dropped: Counter,
+    /// `visage_stream_detections`: stream images run through face detection (once a frame,
+    /// whatever the number of sessions it drives).
+    pub stream_detections: Counter,
     /// `visage_jobs_running`: CPU jobs holding a slot now.
     pub jobs_running: Gauge,
     /// `visage_jobs_waiting`: CPU jobs waiting for a slot now.
@@ -89,6 +96,24 @@ impl Default for Metrics {
         let rebuilds = Counter::default();
         let jobs_running = Gauge::default();
         let jobs_waiting = Gauge::default();
+        let streams_open = Gauge::default();
+        let stream_dropped = Counter::default();
+        let stream_detections = Counter::default();
+        registry.register(
+            "visage_streams_open",
+            "WebSocket streams open now",
+            streams_open.clone(),
+        );
+        registry.register(
+            "visage_stream_frames_dropped",
+            "Stream frames replaced by a newer one before they were solved (latest wins)",
+            stream_dropped.clone(),
+        );
+        registry.register(
+            "visage_stream_detections",
+            "Stream images run through face detection (once a frame, however many sessions it drives)",
+            stream_detections.clone(),
+        );
         registry.register(
             "visage_jobs_running",
             "CPU jobs holding a slot now",
@@ -175,6 +200,9 @@ impl Default for Metrics {
             rebuilds,
             jobs_running,
             jobs_waiting,
+            streams_open,
+            stream_dropped,
+            stream_detections,
         }
     }
 }

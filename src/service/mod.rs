@@ -436,7 +436,17 @@ impl Shared {
 /// request. A frame route takes its first frame from the tenant's rate
 /// quota here, before the body is read, so a flood is refused cheaply.
 async fn require_key(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
-    let caller = match state.auth.authenticate(req.headers()) {
+    let stream = req
+        .extensions()
+        .get::<MatchedPath>()
+        .is_some_and(|p| p.as_str() == "/v1/sessions/{id}/stream");
+    let token = stream
+        .then(|| access_token(req.uri().query().unwrap_or("")))
+        .flatten();
+    let caller = match state
+        .auth
+        .authenticate_or_token(req.headers(), token.as_deref())
+    {
         Ok(c) => c,
         Err(e) => return e.into_response(),
     };
@@ -451,6 +461,34 @@ async fn require_key(State(state): State<AppState>, mut req: Request, next: Next
     let tenant: Arc<str> = Arc::from(caller.tenant.name());
     req.extensions_mut().insert(caller);
     JOB_TENANT.scope(tenant, next.run(req)).await
+}
+
+/// The `access_token` parameter of a query string, percent-decoded.
+fn access_token(query: &str) -> Option<String> {
+    query.split('&').find_map(|kv| {
+        let v = kv.strip_prefix("access_token=")?;
+        let bytes = v.as_bytes();
+        let mut out = Vec::with_capacity(bytes.len());
+        let mut i = 0;
+        while i < bytes.len() {
+            match bytes[i] {
+                b'%' if i + 2 < bytes.len() => {
+                    let hex = std::str::from_utf8(&bytes[i + 1..i + 3]).ok()?;
+                    out.push(u8::from_str_radix(hex, 16).ok()?);
+                    i += 3;
+                }
+                b'+' => {
+                    out.push(b' ');
+                    i += 1;
+                }
+                b => {
+                    out.push(b);
+                    i += 1;
+                }
+            }
+        }
+        String::from_utf8(out).ok()
+    })
 }
 
 /// Records request metrics and turns any bare error response (unknown
@@ -638,7 +676,7 @@ pub async fn serve_listener(
     state: AppState,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> std::io::Result<()> {
-    use hyper_util::rt::{TokioIo, TokioTimer};
+    use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
     let router = app(state.clone());
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
     let connections = Arc::new(Semaphore::new(state.config.max_connections.max(1)));
@@ -675,13 +713,15 @@ pub async fn serve_listener(
                     }
                 };
                 let service = hyper_util::service::TowerToHyperService::new(router.clone());
-                let mut builder = hyper::server::conn::http1::Builder::new();
-                builder.timer(TokioTimer::new()).header_read_timeout(header_timeout);
-                let conn = builder.serve_connection(TokioIo::new(stream), service);
-                let conn = graceful.watch(conn);
+                let watcher = graceful.watcher();
                 tokio::spawn(async move {
                     let _permit = permit;
-                    let _ = conn.await;
+                    // HTTP/1.1 with upgrades (the WebSocket stream); an upgraded connection
+                    // leaves hyper, and its stream closes itself when the drain starts
+                    let mut builder = hyper_util::server::conn::auto::Builder::new(TokioExecutor::new()).http1_only();
+                    builder.http1().timer(TokioTimer::new()).header_read_timeout(header_timeout);
+                    let conn = builder.serve_connection_with_upgrades(TokioIo::new(stream), service);
+                    let _ = watcher.watch(conn).await;
                 });
             }
         }

@@ -6,6 +6,7 @@ pub(crate) mod health;
 pub(crate) mod landmarks;
 pub(crate) mod samples;
 pub(crate) mod sessions;
+pub(crate) mod stream;
 pub(crate) mod tracks;
 pub(crate) mod web;
 
@@ -37,6 +38,7 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/sessions/{id}/mesh"),
     ("post", "/v1/sessions/{id}/frames"),
     ("post", "/v1/sessions/{id}/animations"),
+    ("get", "/v1/sessions/{id}/stream"),
     ("post", "/v1/sessions/{id}/tracks"),
     ("get", "/v1/sessions/{id}/tracks/{track}"),
     ("delete", "/v1/sessions/{id}/tracks/{track}"),
@@ -166,6 +168,7 @@ fn api_routes() -> Router<AppState> {
             "/v1/sessions/{id}/animations",
             post(animations::post_animation),
         )
+        .route("/v1/sessions/{id}/stream", get(stream::open_stream))
         .route("/v1/sessions/{id}/tracks", post(tracks::create_track))
         .route(
             "/v1/sessions/{id}/tracks/{track}",

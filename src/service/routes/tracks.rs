@@ -202,16 +202,16 @@ fn resume(e: &SessionEntry, snapshot: Snapshot) -> Option<Result<TrackState, Api
 pub(crate) struct CreateTrack {
     /// `landmarks` or `lk`; the session's default when absent.
     #[serde(default)]
-    method: Option<TrackMethod>,
+    pub(crate) method: Option<TrackMethod>,
     /// `session` or `first_frame` (landmarks tracks only): where the track's reference frame
     /// comes from. The default is the session's reference when it has one, else the first frame.
     /// `neutral` is its former name, still taken.
     #[serde(default, alias = "neutral")]
-    reference: Option<TrackReference>,
+    pub(crate) reference: Option<TrackReference>,
     /// Refine the neutral from calmer frames of the same face (landmarks tracks only; the
     /// reference is then the track's first frame). Off by default.
     #[serde(default)]
-    neutral_refine: bool,
+    pub(crate) neutral_refine: bool,
 }
 
 /// Where a detection track's reference frame comes from.
@@ -307,12 +307,30 @@ pub async fn create_track(
         crate::service::error::parse_json("the track body", &body)?
     };
     let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
-    let first = start(&e, req.method.unwrap_or(e.default_method), &req)?;
+    let track = new_track(&state, &e, &req).await?;
+    let body = track_json(&track.id, &track.state.lock().await.snapshot(), &e);
+    let mut r = (StatusCode::CREATED, axum::Json(body)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&format!("/v1/sessions/{id}/tracks/{}", track.id)) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    Ok(r)
+}
+
+/// A new track on `e` as `req` describes, held here and stored.
+///
+/// # Errors
+/// 422 for options the session cannot take, 409 past [`MAX_TRACKS`], the
+/// store's errors.
+pub(crate) async fn new_track(
+    state: &AppState,
+    e: &Arc<SessionEntry>,
+    req: &CreateTrack,
+) -> Result<Arc<Track>, ApiError> {
+    let first = start(e, req.method.unwrap_or(e.default_method), req)?;
     let track = Arc::new(Track {
         id: new_id(),
         state: Arc::new(tokio::sync::Mutex::new(first)),
     });
-    let body = track_json(&track.id, &track.state.lock().await.snapshot(), &e);
     if let Ok(mut g) = e.tracks.lock() {
         if g.len() >= MAX_TRACKS {
             return Err(too_many_tracks());
@@ -325,16 +343,12 @@ pub async fn create_track(
         }
         err
     };
-    crate::service::routes::sessions::recharge(&state, &e).map_err(forget)?;
+    crate::service::routes::sessions::recharge(state, e).map_err(forget)?;
     let (st, key, t) = (state.clone(), e.key.clone(), track.clone());
     blocking(move || save(&st, &key, &t.id, &t.state.blocking_lock(), None))
         .await
         .map_err(forget)?;
-    let mut r = (StatusCode::CREATED, axum::Json(body)).into_response();
-    if let Ok(v) = HeaderValue::from_str(&format!("/v1/sessions/{id}/tracks/{}", track.id)) {
-        r.headers_mut().insert(header::LOCATION, v);
-    }
-    Ok(r)
+    Ok(track)
 }
 
 /// `GET /v1/sessions/{id}/tracks/{track}`: the stored state when the store
@@ -385,15 +399,17 @@ pub async fn delete_track(
 
 /// One tracked and deformed frame.
 pub(crate) struct TrackedFrame {
-    index: usize,
-    frame: RigFrame,
+    /// The frame's number in its track.
+    pub(crate) index: usize,
+    /// The solved frame.
+    pub(crate) frame: RigFrame,
     points: Vec<[f64; 2]>,
     /// Per point: `TrackStatus` (lk) or `DetectionStatus` (landmarks), as JSON.
     status: Value,
     /// Per point (lk only).
     confidence: Option<Vec<f64>>,
     /// The face found (landmarks tracks only; `Some(None)`: none on this frame).
-    face: Option<Option<TrackedFace>>,
+    pub(crate) face: Option<Option<TrackedFace>>,
     /// The neutral's revision the frame was solved against (landmarks tracks only).
     neutral_revision: Option<u32>,
 }
@@ -452,6 +468,35 @@ pub(crate) fn process(
     }
 }
 
+/// Brings `s` up to date with the stored state of `track` when the store
+/// is shared (another replica may have moved the track on) or `key` names a
+/// retried batch (blocking: the store's I/O).
+///
+/// # Errors
+/// 404 when the track is no longer stored; the store's errors.
+pub(crate) fn sync(
+    st: &AppState,
+    e: &SessionEntry,
+    (id, track): (&str, &str),
+    key: Option<&str>,
+    s: &mut TrackState,
+) -> Result<(), ApiError> {
+    if st.definitions.shared() || key.is_some() {
+        let record = load(st, &e.key, track)?.ok_or_else(|| no_track(id, track))?;
+        let from = match (record.before, record.last_key) {
+            (Some(before), Some(last)) if key == Some(last.as_str()) => Some(before),
+            _ if record.writer != st.instance || record.snapshot.frames() != s.frames() => {
+                Some(record.snapshot)
+            }
+            _ => None,
+        };
+        if let Some(resumed) = from.and_then(|snapshot| resume(e, snapshot)) {
+            *s = resumed?;
+        }
+    }
+    Ok(())
+}
+
 /// Runs `images` through track `track` in order (blocking): first brings
 /// the state up to date with the store when it is shared (another replica
 /// may have moved the track on: a failover, then this one rejoined; or
@@ -470,19 +515,7 @@ pub(crate) fn advance(
     s: &mut TrackState,
     images: &[Bytes],
 ) -> Result<Vec<TrackedFrame>, ApiError> {
-    if st.definitions.shared() || key.is_some() {
-        let record = load(st, &e.key, track)?.ok_or_else(|| no_track(id, track))?;
-        let from = match (record.before, record.last_key) {
-            (Some(before), Some(last)) if key == Some(last.as_str()) => Some(before),
-            _ if record.writer != st.instance || record.snapshot.frames() != s.frames() => {
-                Some(record.snapshot)
-            }
-            _ => None,
-        };
-        if let Some(resumed) = from.and_then(|snapshot| resume(e, snapshot)) {
-            *s = resumed?;
-        }
-    }
+    sync(st, e, (id, track), key, s)?;
     let before = s.snapshot();
     let mut done = Vec::with_capacity(images.len());
     let mut failed = None;
