@@ -208,6 +208,14 @@ paths:
         '429': {$ref: '#/components/responses/TooManyRequests'}
         '201':
           description: Created. `Location` names the session.
+          links:
+            getSession: {operationId: getSession, parameters: {id: '$response.body#/id'}, description: The session created.}
+            deleteSession: {operationId: deleteSession, parameters: {id: '$response.body#/id'}}
+            getSessionMesh: {operationId: getSessionMesh, parameters: {id: '$response.body#/id'}}
+            postFrame: {operationId: postFrame, parameters: {id: '$response.body#/id'}}
+            postAnimation: {operationId: postAnimation, parameters: {id: '$response.body#/id'}}
+            createTrack: {operationId: createTrack, parameters: {id: '$response.body#/id'}}
+            openStream: {operationId: openStream, parameters: {id: '$response.body#/id'}}
           headers:
             Location:
               schema: {type: string}
@@ -568,6 +576,11 @@ paths:
         '401': {$ref: '#/components/responses/Unauthorized'}
         '201':
           description: Created; `Location` names the track.
+          links:
+            getTrack: {operationId: getTrack, parameters: {id: '$request.path.id', track: '$response.body#/id'}, description: The track created.}
+            deleteTrack: {operationId: deleteTrack, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
+            postTrackFrames: {operationId: postTrackFrames, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
+            postTrackAnimation: {operationId: postTrackAnimation, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
           headers:
             Location: {schema: {type: string}}
           content:
@@ -611,7 +624,7 @@ paths:
       - $ref: '#/components/parameters/TrackId'
       - $ref: '#/components/parameters/IdempotencyKey'
       - {name: output, in: query, required: false, schema: {type: string, enum: [positions, weights]}, description: "positions (default), or weights: only the mesh's own morph-target weights per frame (JSON without positions, little-endian f32 with x-target-count, or the rig pose as GLB; 422 without morph targets).", example: positions}
-      - {name: landmarks, in: query, required: false, schema: {type: boolean, default: false}, description: "true, with binary output of positions and one frame a request: the face's 468 landmarks (f32 x, y, z, pixels) follow the positions in the body, x-landmark-count says how many (0: no face on the frame, or an lk track). 422 with JSON, GLB, weights or a batch.", example: true}
+      - {name: landmarks, in: query, required: false, schema: {type: boolean, default: false}, description: "The face's 468 landmarks in the answer. With binary positions of one frame: they follow the positions in the body (f32 x, y, z, pixels), x-landmark-count says how many (0: no face on the frame, or an lk track). With JSON weights (output=weights): a landmarks field, which weights-only JSON otherwise leaves out to stay small; JSON positions always carry it. 422 with GLB, binary weights, or a binary batch.", example: true}
     post:
       summary: Track video frames and deform the mesh
       description: |

@@ -192,9 +192,25 @@ async fn bad_images_get_a_problem_and_odd_ones_are_read() {
     let truncated = ASTRONAUT[..ASTRONAUT.len() / 2].to_vec();
     problem(
         post_image(&s, "/v1/landmarks", "image/png", truncated).await,
-        400,
+        422,
     )
     .await;
+    // a JPEG cut short is refused, not answered as a half-grey picture without a face
+    let mut jpeg = Vec::new();
+    image::load_from_memory(ASTRONAUT)
+        .unwrap()
+        .to_rgb8()
+        .write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+    let p = problem(
+        post_image(&s, "/v1/landmarks", "image/jpeg", jpeg[..3000].to_vec()).await,
+        422,
+    )
+    .await;
+    assert!(p["detail"].as_str().unwrap().contains("truncated"), "{p}");
     problem(
         post_image(&s, "/v1/landmarks", "text/plain", b"hi".to_vec()).await,
         415,
@@ -603,8 +619,12 @@ async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in
         .map(|i| (f64::from(f[i]) - rest["positions"][i].as_f64().unwrap()).abs())
         .fold(0.0, f64::max);
     assert!(moved > 0.1, "the jaw frame moved the mesh by {moved}");
-    // JSON has the landmarks already: the flag is refused there
-    let p = problem(post("application/json").await.unwrap(), 422).await;
+    // JSON positions carry the landmarks anyway; GLB cannot
+    let r = post("application/json").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["landmarks"].as_array().map(Vec::len), Some(468));
+    let p = problem(post("model/gltf-binary").await.unwrap(), 422).await;
     assert_eq!(p["pointer"], "landmarks");
 }
 

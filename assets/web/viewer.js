@@ -234,6 +234,7 @@ async function loadSession(id) {
 
 async function newSampleSession() {
   const s = await (await api('/v1/sessions', json({ sample: 'face' }))).json();
+  remember(s.id);
   await listSessions(s.id);
   await loadSession(s.id);
 }
@@ -248,8 +249,19 @@ async function upload() {
   form.append('mesh', file, file.name);
   form.append('config', JSON.stringify({ features }));
   const s = await (await api('/v1/sessions', { method: 'POST', body: form })).json();
+  remember(s.id);
   await listSessions(s.id);
   await loadSession(s.id);
+}
+
+// The sessions this browser created (localStorage): the page opens one of these, never the newest
+// of whoever else uses the service.
+const OWN_SLOT = 'visage.ownSessions';
+function ownSessions() {
+  try { return JSON.parse(localStorage.getItem(OWN_SLOT) || '[]'); } catch (_) { return []; }
+}
+function remember(id) {
+  localStorage.setItem(OWN_SLOT, JSON.stringify([id, ...ownSessions().filter((x) => x !== id)].slice(0, 50)));
 }
 
 // ---------------------------------------------------------------- frames and tracks
@@ -608,7 +620,9 @@ resize();
 action(async () => {
   try {
     const sessions = await listSessions();
-    const want = location.hash.slice(1) || sessions[0]?.id;
+    // the session in the address, else the newest this browser made; never another client's
+    const mine = ownSessions();
+    const want = location.hash.slice(1) || sessions.find((x) => mine.includes(x.id))?.id;
     if (want) await loadSession(want);
   } finally {
     state.ready = true;

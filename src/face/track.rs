@@ -260,10 +260,12 @@ impl DetectionTrack {
         let Some(face) = face else {
             self.snapshot.frames += 1;
             self.snapshot.status.fill(DetectionStatus::Missing);
-            let frame = match &self.last {
+            let mut frame = match &self.last {
                 Some(f) => f.clone(),
                 None => neutral_frame(rig, &mut self.stream)?,
             };
+            // no face: every point is missing on this frame, whatever the answer shows
+            frame.quality.missing = (0..rig.point_count()).collect();
             return Ok(DetectionFrame { frame, face: None });
         };
         let points = map.points(&face.landmarks.points);

@@ -49,13 +49,13 @@ pub(crate) fn decode_image(bytes: &[u8], field: &str) -> Result<crate::track::Gr
             ApiError::too_large(format!("{field}: {e}")).at(field.to_string())
         }
         crate::track::DecodeError::Corrupt(_) => {
-            ApiError::bad_request(format!("{field}: {e}")).at(field.to_string())
+            ApiError::invalid(format!("{field}: {e}")).at(field.to_string())
         }
     })
 }
 
 /// Decodes a frame image for the face models: 413 past the pixel limit (from the header, before
-/// decoding), 400 when it is not a PNG or JPEG, 422 when a side is under
+/// decoding), 422 when it is not a whole PNG or JPEG (truncated, corrupt) or a side is under
 /// [`crate::face::MIN_IMAGE_SIDE`] pixels.
 pub(crate) fn decode_rgb_image(bytes: &[u8], field: &str) -> Result<image::RgbImage, ApiError> {
     let img = crate::track::decode_rgb(bytes, MAX_IMAGE_PIXELS).map_err(|e| match e {
@@ -63,7 +63,7 @@ pub(crate) fn decode_rgb_image(bytes: &[u8], field: &str) -> Result<image::RgbIm
             ApiError::too_large(format!("{field}: {e}")).at(field.to_string())
         }
         crate::track::DecodeError::Corrupt(_) => {
-            ApiError::bad_request(format!("{field}: {e}")).at(field.to_string())
+            ApiError::invalid(format!("{field}: {e}")).at(field.to_string())
         }
     })?;
     let min = crate::face::MIN_IMAGE_SIDE;

@@ -74,6 +74,10 @@ impl FairPool {
     /// The number of jobs `tenant` already has waiting, when that is the
     /// limit.
     pub(crate) async fn acquire(self: &Arc<Self>, tenant: &Arc<str>) -> Result<Slot, usize> {
+        if self.per_tenant == 0 {
+            // no queue at all: every job is refused (a service kept to its cached answers)
+            return Err(0);
+        }
         let rx = {
             let mut g = self.lock();
             // a free slot means nobody alive is waiting: release hands slots

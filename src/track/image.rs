@@ -120,9 +120,34 @@ fn decode_checked(bytes: &[u8], max_pixels: u64) -> Result<::image::DynamicImage
             limit: max_pixels,
         });
     }
+    if let Some(why) = jpeg_truncated(bytes) {
+        return Err(DecodeError::Corrupt(why));
+    }
     reader()?
         .decode()
         .map_err(|e| DecodeError::Corrupt(e.to_string()))
+}
+
+/// Why a JPEG is cut short, if it is: its last scan (the last `FF DA` marker) has no end-of-image
+/// marker (`FF D9`) after it. The decoder would fill the missing rows with grey and answer a
+/// picture that was never sent. (A thumbnail's markers sit in an APP segment before the image's
+/// own scan, so they do not count.)
+fn jpeg_truncated(bytes: &[u8]) -> Option<String> {
+    if !bytes.starts_with(&[0xFF, 0xD8]) {
+        return None;
+    }
+    let last = |m: u8| bytes.windows(2).rposition(|w| w == [0xFF, m]);
+    match (last(0xDA), last(0xD9)) {
+        (Some(scan), Some(end)) if end > scan => None,
+        (None, _) => Some(format!(
+            "the JPEG has no image data (no start-of-scan marker in its {} bytes)",
+            bytes.len()
+        )),
+        _ => Some(format!(
+            "the JPEG is truncated: its {} bytes end before the end-of-image marker (FF D9)",
+            bytes.len()
+        )),
+    }
 }
 
 /// Decodes PNG or JPEG (any colour type) to grey with the BT.601 weights
@@ -191,5 +216,18 @@ mod tests {
             decode(&png, 10),
             Err(DecodeError::TooLarge { .. })
         ));
+        let mut jpeg = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            ::image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        assert!(decode(&jpeg, 1 << 24).is_ok());
+        for cut in [jpeg.len() - 2, jpeg.len() * 2 / 3] {
+            match decode(&jpeg[..cut], 1 << 24) {
+                Err(DecodeError::Corrupt(why)) => assert!(why.contains("truncated"), "{why}"),
+                other => panic!("{cut} of {} bytes: {other:?}", jpeg.len()),
+            }
+        }
     }
 }

@@ -234,7 +234,7 @@ impl Rig {
             return Err(input(
                 field,
                 format!(
-                    "is {}×{} pixels but the reference image is {w}×{h}",
+                    "is {}×{} pixels but the reference image is {w}×{h}: an lk track follows the reference image's pixels, so its frames must be that size; a detection track (method landmarks) takes frames of any size",
                     image.width, image.height
                 ),
             ));

@@ -32,7 +32,7 @@ use crate::service::http::require_targets;
 use crate::service::routes::samples::{QueryResult, query};
 use crate::service::routes::sessions::session;
 use crate::service::routes::tracks::{
-    CreateTrack, TrackReference, find_track, new_track, process, save, sync,
+    CreateTrack, TrackReference, find_track, new_track, process, save, single_image, sync,
 };
 use crate::service::store::{SessionEntry, Track, TrackMethod, TrackState};
 use axum::Extension;
@@ -489,7 +489,7 @@ fn solve_all(
             let tracked = match tracked {
                 Ok(t) => t,
                 Err(err) => {
-                    out.push(error_message(p.number, &primary.id, &strip_frames(err)));
+                    out.push(error_message(p.number, &primary.id, &single_image(err)));
                     return out;
                 }
             };
@@ -560,13 +560,6 @@ fn solve_all(
         _ => {}
     }
     out
-}
-
-/// A single image's error says "the frame", not `frames[0]`.
-fn strip_frames(mut err: ApiError) -> ApiError {
-    err.detail = err.detail.replacen("frames[0]: ", "", 1);
-    err.pointer = err.pointer.filter(|p| p != "frames[0]");
-    err
 }
 
 /// What the header of an answer says besides its values.

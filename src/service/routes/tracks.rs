@@ -543,7 +543,15 @@ pub(crate) fn advance(
 /// A tracked frame's JSON: its number, positions (unless `mode` is
 /// weights), weights when the mesh has morph targets, stats, and the
 /// tracked points with their status and confidence.
-pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) -> Value {
+///
+/// A weights-only answer is small (a few numbers a frame): it carries the
+/// face's 468 landmarks only when `landmarks` asks for them.
+pub(crate) fn frame_json(
+    e: &SessionEntry,
+    t: &TrackedFrame,
+    mode: FrameOutput,
+    landmarks: bool,
+) -> Value {
     let mut out = frame_fields(&t.frame, e.weights(&t.frame).as_ref(), mode);
     out.insert("frame".into(), json!(t.index));
     out.insert("points".into(), json!(t.points));
@@ -563,11 +571,13 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
                 |f| json!({"score": milli(f.score), "box": f.bbox.map(milli), "detected": f.detected}),
             ),
         );
-        out.insert(
-            "landmarks".into(),
-            face.as_ref()
-                .map_or(Value::Null, |f| points_json(&f.landmarks.points)),
-        );
+        if mode == FrameOutput::Positions || landmarks {
+            out.insert(
+                "landmarks".into(),
+                face.as_ref()
+                    .map_or(Value::Null, |f| points_json(&f.landmarks.points)),
+            );
+        }
     }
     Value::Object(out)
 }
@@ -578,8 +588,10 @@ pub(crate) fn frame_json(e: &SessionEntry, t: &TrackedFrame, mode: FrameOutput) 
 pub struct TrackFrameQuery {
     /// `positions` (default) or `weights`.
     pub output: Option<FrameOutput>,
-    /// With binary output of one frame of a landmarks track: the face's 468 landmarks (x, y, z
-    /// as f32, pixels) follow the positions; `x-landmark-count` says how many (0: no face).
+    /// The face's 468 landmarks in the answer: with binary positions of one frame of a
+    /// landmarks track they follow the positions (x, y, z as f32, pixels; `x-landmark-count` says
+    /// how many, 0: no face); a JSON answer of weights carries them only with this (a JSON answer
+    /// of positions always does).
     #[serde(default)]
     pub landmarks: bool,
 }
@@ -655,15 +667,21 @@ pub async fn post_track_frames(
         require_targets(&e, "output")?;
     }
     let t = find_track(&state, &e, &id, &track).await?;
-    if with_landmarks && !(output == Output::Binary && mode == FrameOutput::Positions) {
+    if with_landmarks && output == Output::Binary && mode == FrameOutput::Weights {
         return Err(ApiError::invalid(
-            "landmarks=true adds the face's landmarks to a binary answer of positions (Accept: application/octet-stream); JSON answers carry them already",
+            "landmarks=true adds the face's landmarks to a binary answer of positions, or to a JSON answer of weights; binary weights are the weights alone",
         )
         .at("landmarks"));
     }
+    if with_landmarks && output == Output::Glb {
+        return Err(
+            ApiError::invalid("landmarks=true is for JSON or binary answers, not GLB")
+                .at("landmarks"),
+        );
+    }
     let (images, batch) = read_images(&ct, req, &state).await?;
     state.auth.debit(&caller, images.len().saturating_sub(1));
-    if with_landmarks && batch {
+    if with_landmarks && batch && output == Output::Binary {
         return Err(
             ApiError::invalid("landmarks=true is for one frame a request, not a batch")
                 .at("landmarks"),
@@ -681,11 +699,12 @@ pub async fn post_track_frames(
     state
         .run_job(move || -> Result<Response, ApiError> {
             let mut guard = guard;
-            let done = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)?;
+            let done = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)
+                .map_err(|err| if batch { err } else { single_image(err) })?;
             Ok(match output {
-                Output::Json if batch => axum::Json(json!({"frames": done.iter().map(|d| frame_json(&e, d, mode)).collect::<Vec<_>>()}))
+                Output::Json if batch => axum::Json(json!({"frames": done.iter().map(|d| frame_json(&e, d, mode, with_landmarks)).collect::<Vec<_>>()}))
                     .into_response(),
-                Output::Json => axum::Json(frame_json(&e, &done[0], mode)).into_response(),
+                Output::Json => axum::Json(frame_json(&e, &done[0], mode, with_landmarks)).into_response(),
                 Output::Binary if mode == FrameOutput::Weights => {
                     let bytes: Vec<u8> = done
                         .iter()
@@ -714,6 +733,23 @@ pub async fn post_track_frames(
             })
         })
         .await?
+}
+
+/// A single image's error speaks of "the frame", not `frames[0]` (a batch's
+/// errors name their frame).
+pub(crate) fn single_image(mut err: ApiError) -> ApiError {
+    if let Some(rest) = err.detail.strip_prefix("frames[0]: ") {
+        err.detail = match rest.strip_prefix("is ") {
+            Some(_) => format!("the frame {rest}"),
+            None => format!("the frame: {rest}"),
+        };
+    }
+    err.pointer = err.pointer.and_then(|p| match p.strip_prefix("frames[0]") {
+        None => Some(p),
+        Some("") => None,
+        Some(rest) => Some(rest.trim_start_matches('.').to_string()),
+    });
+    err
 }
 
 /// Reads one image body, or a multipart batch of images in order.
