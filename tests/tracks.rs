@@ -184,17 +184,19 @@ async fn batches_order_and_errors() {
         "application/json",
     )
     .await;
-    assert_eq!(r.status(), 400);
+    assert_eq!(r.status(), 422, "not an image");
     let small_png = visage::samples::png(&image::RgbImage::new(32, 32));
     let r = post_image(&s, &id, &track, small_png, "application/json").await;
     assert_eq!(r.status(), 422);
     let v: Value = r.json().await.unwrap();
+    let detail = v["detail"].as_str().unwrap();
     assert!(
-        v["detail"]
-            .as_str()
-            .unwrap()
-            .contains("32×32 pixels but the reference image is 640×480"),
-        "{v}"
+        detail.starts_with("the frame is 32×32 pixels but the reference image is 640×480"),
+        "one image is 'the frame', not frames[0]: {v}"
+    );
+    assert!(
+        detail.contains("method landmarks"),
+        "it says what takes any size: {v}"
     );
     let r = post_image(&s, &id, "nope", frames[0].clone(), "application/json").await;
     assert_eq!(r.status(), 404);

@@ -554,7 +554,13 @@ pub(crate) fn frame_json(
 ) -> Value {
     let mut out = frame_fields(&t.frame, e.weights(&t.frame).as_ref(), mode);
     out.insert("frame".into(), json!(t.index));
-    out.insert("points".into(), json!(t.points));
+    // to 1/1000 pixel: far below any tracker's noise, and a small answer
+    let points: Vec<[f64; 2]> = t
+        .points
+        .iter()
+        .map(|p| p.map(|x| (x * 1000.0).round() / 1000.0))
+        .collect();
+    out.insert("points".into(), json!(points));
     out.insert("status".into(), t.status.clone());
     if let Some(c) = &t.confidence {
         out.insert("confidence".into(), json!(c));
