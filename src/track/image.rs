@@ -110,6 +110,9 @@ fn decode_checked(bytes: &[u8], max_pixels: u64) -> Result<::image::DynamicImage
             .with_guessed_format()
             .map_err(|e| DecodeError::Corrupt(e.to_string()))
     };
+    if let Some(why) = jpeg_truncated(bytes) {
+        return Err(DecodeError::Corrupt(why));
+    }
     let (w, h) = reader()?
         .into_dimensions()
         .map_err(|e| DecodeError::Corrupt(e.to_string()))?;
@@ -119,9 +122,6 @@ fn decode_checked(bytes: &[u8], max_pixels: u64) -> Result<::image::DynamicImage
             height: h,
             limit: max_pixels,
         });
-    }
-    if let Some(why) = jpeg_truncated(bytes) {
-        return Err(DecodeError::Corrupt(why));
     }
     reader()?
         .decode()
@@ -140,7 +140,7 @@ fn jpeg_truncated(bytes: &[u8]) -> Option<String> {
     match (last(0xDA), last(0xD9)) {
         (Some(scan), Some(end)) if end > scan => None,
         (None, _) => Some(format!(
-            "the JPEG has no image data (no start-of-scan marker in its {} bytes)",
+            "the JPEG is truncated or holds no image: no start-of-scan marker in its {} bytes",
             bytes.len()
         )),
         _ => Some(format!(
