@@ -176,19 +176,6 @@ fn resolve_source(
     })
 }
 
-/// Whether a sample session keeps the sample's own features: none given,
-/// or the very same ids. Only then do the sample's reference points and
-/// rendered reference image fit it; other features drop them (the summary
-/// then says `has_reference_points` and `has_reference_image` false).
-fn keeps_sample_features(spec: &SessionSpec, face: &crate::samples::SampleFace) -> bool {
-    spec.features.as_ref().is_none_or(|f| {
-        f.len() == face.features.len()
-            && f.iter()
-                .zip(&face.features)
-                .all(|(&a, &b)| usize::try_from(a).is_ok_and(|a| a == b))
-    })
-}
-
 /// A built-in sample face, its features and reference points unless the
 /// spec gives its own.
 fn sample_source(
@@ -199,10 +186,11 @@ fn sample_source(
         Some(f) => vertex_ids("features", f)?,
         None => face.features.clone(),
     };
-    let reference = spec
-        .reference_points
-        .clone()
-        .or_else(|| keeps_sample_features(spec, face).then(|| face.reference_points.clone()));
+    let reference = spec.reference_points.clone().or_else(|| {
+        spec.features
+            .is_none()
+            .then(|| face.reference_points.clone())
+    });
     let mouth = match spec.mouth_corners {
         Some(m) => point_ids("mouth_corners", m)?,
         None => crate::samples::MOUTH_CORNERS,
@@ -326,9 +314,7 @@ fn reference_image(
     Ok(match (image_bytes, sample) {
         (Some(b), _) => (Some(decode_image(&b, "reference_image")?), Some(b)),
         (None, Some(face))
-            if spec.sample.is_some()
-                && keeps_sample_features(spec, face)
-                && spec.landmarks.is_none() =>
+            if spec.sample.is_some() && spec.features.is_none() && spec.landmarks.is_none() =>
         {
             let img = face.render(&face.mesh.positions);
             (Some(crate::track::GrayImage::from_rgb(&img)), None)
