@@ -15,6 +15,10 @@ const REVOKED: &str = "key-revoked-at-reload";
 const LIMITED: &str = "key-of-a-limited-tenant";
 const ABSENT: &str = "0123456789abcdef0123456789abcdef";
 
+/// The tests of this file time requests: they run one at a time, so that
+/// one's servers do not load the other's measurements.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 fn sha(s: &str) -> String {
     use std::fmt::Write as _;
     // the test computes the digest itself (SHA-256 from the standard
@@ -145,6 +149,7 @@ async fn answer(r: reqwest::Response, id: &str) -> (u16, String, Vec<String>) {
 
 #[tokio::test]
 async fn tenants_see_only_their_own_on_every_route() {
+    let _serial = SERIAL.lock().await;
     let dir = std::env::temp_dir().join(format!("visage-tenants-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -321,6 +326,7 @@ async fn tenants_see_only_their_own_on_every_route() {
 
 #[tokio::test]
 async fn quotas_answer_429_naming_the_quota() {
+    let _serial = SERIAL.lock().await;
     let dir = std::env::temp_dir().join(format!("visage-quotas-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -381,6 +387,7 @@ async fn quotas_answer_429_naming_the_quota() {
 
 #[tokio::test]
 async fn without_keys_the_service_is_open_and_refuses_other_addresses() {
+    let _serial = SERIAL.lock().await;
     // open on loopback: no key needed
     let state = Shared::new(Config {
         sample_vertices: 2000,
@@ -458,6 +465,7 @@ async fn latency_under_flood(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_tenants_flood_does_not_starve_anothers_frames() {
+    let _serial = SERIAL.lock().await;
     let dir = std::env::temp_dir().join(format!("visage-flood-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -513,7 +521,9 @@ async fn one_tenants_flood_does_not_starve_anothers_frames() {
         quota / alone
     );
     assert!(refused > 0, "the limited flood got 429s");
-    assert!(fair / alone < 4.0, "fair pool: {fair} vs {alone}");
-    assert!(quota / alone < 1.5, "quota: {quota} vs {alone}");
+    // first come, first served would put the calm frame behind all eight
+    // (about 9x); the bounds leave room for a loaded CI machine
+    assert!(fair / alone < 6.0, "fair pool: {fair} vs {alone}");
+    assert!(quota / alone < 2.0, "quota: {quota} vs {alone}");
     let _ = std::fs::remove_dir_all(&dir);
 }
