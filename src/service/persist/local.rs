@@ -98,6 +98,24 @@ impl FileStore {
     fn path(&self, name: &str) -> PathBuf {
         self.dir.join(name)
     }
+
+    /// The entries of folder `dir` that are not hidden (temporary files
+    /// start with a dot), with their metadata; none when it does not exist.
+    fn entries(
+        &self,
+        dir: &str,
+    ) -> Result<impl Iterator<Item = (String, std::fs::Metadata)>, PersistError> {
+        let read = match std::fs::read_dir(self.path(dir)) {
+            Ok(d) => Some(d),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e.into()),
+        };
+        Ok(read.into_iter().flatten().flatten().filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let meta = e.metadata().ok()?;
+            (!name.starts_with('.')).then_some((name, meta))
+        }))
+    }
 }
 
 impl DefinitionStore for FileStore {
@@ -146,35 +164,16 @@ impl DefinitionStore for FileStore {
         }
     }
     fn list(&self, dir: &str) -> Result<Vec<(String, u64)>, PersistError> {
-        let mut out = Vec::new();
-        let entries = match std::fs::read_dir(self.path(dir)) {
-            Ok(d) => d,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-            Err(e) => return Err(e.into()),
-        };
-        for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let Ok(meta) = e.metadata() else { continue };
-            if meta.is_file() && !name.starts_with('.') {
-                out.push((name, meta.len()));
-            }
-        }
-        Ok(out)
+        Ok(self
+            .entries(dir)?
+            .filter_map(|(name, meta)| meta.is_file().then_some((name, meta.len())))
+            .collect())
     }
     fn list_dirs(&self, dir: &str) -> Result<Vec<String>, PersistError> {
-        let mut out = Vec::new();
-        let entries = match std::fs::read_dir(self.path(dir)) {
-            Ok(d) => d,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-            Err(e) => return Err(e.into()),
-        };
-        for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if e.file_type().is_ok_and(|t| t.is_dir()) && !name.starts_with('.') {
-                out.push(name);
-            }
-        }
-        Ok(out)
+        Ok(self
+            .entries(dir)?
+            .filter_map(|(name, meta)| meta.is_dir().then_some(name))
+            .collect())
     }
     fn describe(&self) -> String {
         format!("file://{}", self.dir.display())
