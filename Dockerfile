@@ -3,10 +3,11 @@ FROM rust:1.95-bookworm AS build
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
+COPY crates ./crates
 COPY openapi ./openapi
 COPY assets ./assets
 COPY tests ./tests
-RUN cargo build --release --locked --bin visage
+RUN cargo build --release --locked -p visage --bin visage
 
 FROM debian:bookworm-slim
 RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl \

@@ -4,22 +4,19 @@
 //! with Laplacian Deformation*, on Au et al. 2006's dual Laplacian editing.
 //! The paper, the algorithm spec and every work the code cites are in the
 //! repository's `docs/` (`paper.md`, `algorithms.md`, `references.md`); the
-//! module map, written once, is `docs/architecture.md`.
+//! crate graph and module map, written once, are `docs/architecture.md`.
 //!
-//! The layers, each using only those before it: [`engine`] (no HTTP, no
-//! images), [`track`] (video frames to points), [`face`] (face detection
-//! and 468 landmarks on frame images), [`output`] (glTF, clips,
-//! rendering), [`samples`] (the built-in faces and clips), [`service`]
-//! (HTTP, thin). The `visage bench` and `visage demo` tools live in the
-//! binary, outside this API.
-#![forbid(unsafe_code)]
-#![warn(missing_docs)]
-// `!(x > t)` is deliberate throughout: it is true for NaN, which must fail the check.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
+//! The layers are crates, each using only those before it:
+//! `visage-engine` ([`engine`]: no HTTP, no images), `visage-vision`
+//! ([`track`]: video frames to points; [`face`]: faces and their 468
+//! landmarks), `visage-output` ([`output`]: glTF, clips, weights,
+//! rendering). This crate adds [`samples`] (the built-in faces and clips)
+//! and [`service`] (HTTP, thin), and re-exports the layers under one name.
+//! The bench is its own crate, `visage-bench`.
 
-pub mod engine;
-pub mod face;
-pub mod output;
+pub use visage_engine as engine;
+pub use visage_output as output;
+pub use visage_vision::{face, track};
+
 pub mod samples;
 pub mod service;
-pub mod track;

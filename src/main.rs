@@ -1,6 +1,7 @@
-//! The `visage` binary: `visage [serve]`, `visage bench`.
+//! The `visage` binary: `visage [serve]`, `visage key`, `visage demo`.
+//! The bench is its own binary, `visage-bench` (crates/bench).
 
-mod tools;
+mod demo;
 
 use clap::{Parser, Subcommand};
 
@@ -21,41 +22,6 @@ struct Cli {
 enum Command {
     /// Run the HTTP service (the default).
     Serve,
-    /// Print the engine benchmark table (procedural faces, then each mesh file).
-    Bench {
-        /// Procedural face sizes (approximate vertex counts).
-        #[arg(long, value_delimiter = ',', default_value = "5000,13000,50000,200000")]
-        sizes: Vec<usize>,
-        /// Also run the HTTP load benchmark (frames per second, 2 clients, binary output).
-        #[arg(long)]
-        http: bool,
-        /// Run only the HTTP load benchmark.
-        #[arg(long)]
-        http_only: bool,
-        /// Run only the realism tables (landmarks, head pose, the real clip, smoothing).
-        #[arg(long)]
-        realism_only: bool,
-        /// Run only the speed table (the ICT face's solves per frame, ms per
-        /// frame in the engine and over HTTP, and the NumPy + CHOLMOD
-        /// reference when VISAGE_REFERENCE_PYTHON is set)
-        #[arg(long)]
-        speed_only: bool,
-        /// Folder of the shared data (ICT-FaceKit, MediaPipe, the Megamind clip) for the realism tables.
-        #[arg(long, default_value = "../shared/data")]
-        data: std::path::PathBuf,
-        /// Mesh files (OBJ, GLB, glTF, JSON) to add to the table.
-        files: Vec<String>,
-    },
-    /// Derive the expression model (`assets/ict-facekit/expression_model.json`) from
-    /// ICT-FaceKit's development expressions in the shared data.
-    ExpressionModel {
-        /// Folder of the shared data (ICT-FaceKit).
-        #[arg(long, default_value = "../shared/data")]
-        data: std::path::PathBuf,
-        /// Where to write the model.
-        #[arg(long, default_value = "assets/ict-facekit/expression_model.json")]
-        out: std::path::PathBuf,
-    },
     /// Make a new random API key and print its line for the keys file
     /// (`VISAGE_API_KEYS_FILE`): the key itself is printed once and stored nowhere.
     Key {
@@ -116,32 +82,6 @@ fn demo_face(
 fn main() {
     let cli = Cli::parse();
     match cli.command {
-        Some(Command::Bench {
-            sizes,
-            files,
-            http,
-            http_only,
-            realism_only,
-            speed_only,
-            data,
-        }) => {
-            if speed_only {
-                print!("{}", tools::bench::speed_table());
-                return;
-            }
-            if !http_only && !realism_only {
-                print!("{}", tools::bench::run(&files, &sizes));
-            }
-            if !http_only {
-                print!("{}", tools::bench::realism::run(&data));
-            }
-            if http || http_only {
-                match tools::bench::http_load(2, 1500) {
-                    Ok(s) => print!("{s}"),
-                    Err(e) => eprintln!("http bench failed: {e}"),
-                }
-            }
-        }
         Some(Command::Key { tenant, role }) => match visage::service::auth::new_key(&tenant, &role)
         {
             Ok((key, line)) => {
@@ -157,15 +97,6 @@ fn main() {
                 std::process::exit(2);
             }
         },
-        Some(Command::ExpressionModel { data, out }) => {
-            match tools::expression_model::run(&data, &out) {
-                Ok(report) => print!("{report}"),
-                Err(e) => {
-                    eprintln!("visage expression-model: {e}");
-                    std::process::exit(1);
-                }
-            }
-        }
         Some(Command::Demo {
             out,
             sample,
@@ -173,8 +104,8 @@ fn main() {
             motion,
             video,
         }) => match demo_face(&sample, vertices, &motion).and_then(|(face, motion)| match &video {
-            Some(dir) => tools::demo::run_video(&out, dir, face),
-            None => tools::demo::run(&out, face, motion),
+            Some(dir) => demo::run_video(&out, dir, face),
+            None => demo::run(&out, face, motion),
         }) {
             Ok(report) => print!("{report}"),
             Err(e) => {

@@ -186,12 +186,7 @@ async fn both_encodings_replay_the_solved_frames_and_validate() {
         )
         .await;
     assert_valid(&r.bytes().await.unwrap(), "frame");
-    let r = s
-        .client
-        .get(s.url(&format!("/v1/sessions/{id}/mesh")))
-        .send()
-        .await
-        .unwrap();
+    let r = s.get(&format!("/v1/sessions/{id}/mesh")).await;
     assert_valid(&r.bytes().await.unwrap(), "neutral mesh");
 }
 

@@ -1,8 +1,20 @@
-//! The module map in `docs/architecture.md` names every folder and file of
-//! `src/`, and names nothing that is not there.
+//! The module map in `docs/architecture.md` names every file of every
+//! crate's `src/`, and names nothing that is not there; no module imports a
+//! sibling that imports it back. That the crates only look down is the
+//! compiler's to check (`Cargo.toml`): a lower crate cannot name a higher
+//! one.
 
 use std::collections::BTreeSet;
 use std::path::Path;
+
+/// The workspace's crates: (source folder from the root, name in module paths).
+const CRATES: [(&str, &str); 5] = [
+    ("crates/engine/src", "engine"),
+    ("crates/vision/src", "vision"),
+    ("crates/output/src", "output"),
+    ("src", "visage"),
+    ("crates/bench/src", "bench"),
+];
 
 fn files(dir: &Path, out: &mut BTreeSet<String>) {
     for entry in std::fs::read_dir(dir).unwrap() {
@@ -15,28 +27,34 @@ fn files(dir: &Path, out: &mut BTreeSet<String>) {
     }
 }
 
-/// Every file under `src/`, as (path from the crate root, full path).
-fn source_files() -> Vec<(String, String)> {
+/// Every file under each crate's `src/`, as (path from the workspace root,
+/// full path, the crate's name).
+fn source_files() -> Vec<(String, String, &'static str)> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut found = BTreeSet::new();
-    files(&root.join("src"), &mut found);
     let prefix = root.to_string_lossy().replace('\\', "/") + "/";
-    found
-        .into_iter()
-        .map(|p| (p.strip_prefix(&prefix).unwrap_or(&p).to_string(), p))
-        .collect()
+    let mut out = Vec::new();
+    for (dir, name) in CRATES {
+        let mut found = BTreeSet::new();
+        files(&root.join(dir), &mut found);
+        out.extend(found.into_iter().map(|p| {
+            let rel = p.strip_prefix(&prefix).unwrap_or(&p).to_string();
+            (rel, p, name)
+        }));
+    }
+    out
 }
 
 #[test]
 fn the_module_map_matches_the_tree() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let tree: BTreeSet<String> = source_files().into_iter().map(|(rel, _)| rel).collect();
+    let tree: BTreeSet<String> = source_files().into_iter().map(|(rel, _, _)| rel).collect();
     let map = std::fs::read_to_string(root.join("docs/architecture.md")).unwrap();
     let named: BTreeSet<String> = map
         .lines()
-        .filter_map(|l| l.strip_prefix("| `src/"))
+        .filter_map(|l| l.strip_prefix("| `"))
+        .filter(|l| l.starts_with("src/") || l.starts_with("crates/"))
         .filter_map(|l| l.split('`').next())
-        .map(|p| format!("src/{p}"))
+        .map(str::to_string)
         .collect();
     let missing: Vec<_> = tree.difference(&named).collect();
     let stale: Vec<_> = named.difference(&tree).collect();
@@ -48,13 +66,13 @@ fn the_module_map_matches_the_tree() {
         stale.is_empty(),
         "docs/architecture.md names files that are gone: {stale:?}"
     );
-    // every folder is a layer the map's list names
-    for dir in [
-        "engine", "track", "face", "output", "samples", "service", "tools",
-    ] {
+    // every crate is one the map's crate graph names
+    for (dir, _) in CRATES {
+        let dir = dir.trim_end_matches("/src").trim_end_matches("src");
+        let dir = if dir.is_empty() { "visage" } else { dir };
         assert!(
-            map.contains(&format!("**`{dir}/`**")),
-            "the layer list does not name {dir}/"
+            map.contains(&format!("**`{dir}`**")),
+            "the crate graph does not name {dir}"
         );
     }
 }
@@ -70,16 +88,21 @@ fn the_library_root_points_at_the_map_instead_of_repeating_it() {
     );
 }
 
-/// A module's path under `src/` (`engine/deform/session/mod.rs` is
-/// `engine::deform::session`).
-fn module_of(file: &str) -> Vec<String> {
-    let mut p: Vec<String> = file
-        .trim_start_matches("src/")
-        .trim_end_matches(".rs")
-        .split('/')
-        .map(str::to_string)
+/// A module's path in crate `name` whose source folder is `dir`
+/// (`crates/engine/src/deform/session/mod.rs` is
+/// `engine::deform::session`; a crate root is the crate).
+fn module_of(file: &str, dir: &str, name: &str) -> Vec<String> {
+    let inner = file
+        .strip_prefix(dir)
+        .unwrap_or(file)
+        .trim_start_matches('/')
+        .trim_end_matches(".rs");
+    let mut p: Vec<String> = std::iter::once(name.to_string())
+        .chain(inner.split('/').map(str::to_string))
         .collect();
-    if p.last().is_some_and(|l| l == "mod") {
+    if p.last()
+        .is_some_and(|l| l == "mod" || l == "lib" || l == "main")
+    {
         p.pop();
     }
     p
@@ -92,7 +115,7 @@ fn references(me: &[String], code: &str) -> Vec<Vec<String>> {
     let mut out = Vec::new();
     for line in code.lines().filter(|l| !l.trim_start().starts_with("//")) {
         for (prefix, base) in [
-            ("crate::", Vec::new()),
+            ("crate::", me[..1].to_vec()),
             ("super::", me[..me.len() - 1].to_vec()),
         ] {
             for (i, _) in line.match_indices(prefix) {
@@ -124,15 +147,15 @@ fn no_module_imports_one_that_imports_it_back() {
     // edges between sibling modules: a → b where a and b share a parent
     let mut edges: std::collections::BTreeMap<Vec<String>, BTreeSet<Vec<String>>> =
         Default::default();
-    for (rel, f) in source_files() {
-        if rel.starts_with("src/tools/")
-            || rel == "src/main.rs"
-            || rel == "src/lib.rs"
-            || !rel.ends_with(".rs")
-        {
+    for (rel, f, name) in source_files() {
+        if !rel.ends_with(".rs") {
             continue;
         }
-        let me = module_of(&rel);
+        let dir = CRATES.iter().find(|c| c.1 == name).map_or("", |c| c.0);
+        let me = module_of(&rel, dir, name);
+        if me.len() < 2 {
+            continue; // a crate root names its modules
+        }
         let code = std::fs::read_to_string(&f).unwrap();
         for r in references(&me, &code) {
             let k = me.iter().zip(&r).take_while(|(a, b)| a == b).count();
@@ -176,19 +199,6 @@ fn no_module_imports_one_that_imports_it_back() {
         if !state.contains_key(u) {
             let cycle = visit(u, &edges, &mut state, &mut Vec::new());
             assert!(cycle.is_none(), "an import cycle: {cycle:?}");
-        }
-    }
-    // and the layers only look down: engine < track < face < output < samples < service
-    let layers = ["engine", "track", "face", "output", "samples", "service"];
-    for (from, tos) in &edges {
-        for to in tos {
-            let (a, b) = (
-                layers.iter().position(|l| *l == from[0]),
-                layers.iter().position(|l| *l == to[0]),
-            );
-            if let (Some(a), Some(b)) = (a, b) {
-                assert!(b <= a, "{from:?} imports {to:?}, a layer above it");
-            }
         }
     }
 }

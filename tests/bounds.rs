@@ -13,7 +13,7 @@ fn zeros(n: usize) -> Vec<[f64; 2]> {
 
 /// A frame of `body` on session `id`: its status and problem body.
 async fn frame_problem(server: &common::Server, id: &str, body: Value) -> (u16, Value) {
-    problem(server.frame(id, "application/json", body).await).await
+    common::any_problem(server.frame(id, "application/json", body).await).await
 }
 
 /// A 422 whose detail starts with `field` and whose pointer is it.
@@ -22,18 +22,6 @@ fn assert_names(status: u16, body: &Value, field: &str) {
     let detail = body["detail"].as_str().unwrap_or("");
     assert!(detail.starts_with(field), "{body}");
     assert_eq!(body["pointer"], field, "{body}");
-}
-
-async fn problem(r: reqwest::Response) -> (u16, Value) {
-    let status = r.status().as_u16();
-    let ct = r
-        .headers()
-        .get("content-type")
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("")
-        .to_string();
-    assert_eq!(ct, "application/problem+json", "status {status}");
-    (status, r.json().await.unwrap())
 }
 
 #[tokio::test]

@@ -93,6 +93,63 @@ fn positions(report: &Value, case: &str) -> Vec<f64> {
         .collect()
 }
 
+/// The neutral GLB uploaded as a game asset with the sample's features,
+/// and the GLB of frame `mid` on it.
+async fn roundtrip(s: &Server, v: &Value, neutral: &[u8], mid: Value) -> Vec<u8> {
+    // an uploaded GLB's round trip: the neutral GLB as a game asset
+    let config = json!({
+        "features": v["feature_vertices"],
+        "mouth_corners": v["mouth_corners"],
+        "reference_points": v["reference_points"],
+    });
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(neutral.to_vec())
+                .file_name("face.glb")
+                .mime_str("model/gltf-binary")
+                .unwrap(),
+        )
+        .text("config", config.to_string());
+    let r = s.create_multipart(form).await;
+    assert_eq!(r.status(), 201);
+    let up: Value = r.json().await.unwrap();
+    let up_id = up["id"].as_str().unwrap();
+    let round = post(
+        s,
+        &format!("/v1/sessions/{up_id}/frames"),
+        "model/gltf-binary",
+        mid,
+    )
+    .await;
+    round.bytes().await.unwrap().to_vec()
+}
+
+/// Runs `tests/support/browser.mjs` on the cases in `dir`: its report.
+async fn run_browser(dir: &Path) -> Value {
+    let out = tokio::task::spawn_blocking({
+        let dir = dir.to_path_buf();
+        move || {
+            Command::new("node")
+                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/browser.mjs"))
+                .arg(browser_dir())
+                .arg(&dir)
+                .arg(browser_dir())
+                .output()
+                .expect("node is needed for the browser test")
+        }
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "the browser check failed (exit {:?}): {}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_js_loads_and_plays_every_glb_the_service_writes() {
     let _one = ONE_BROWSER.lock().await;
@@ -138,33 +195,7 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
         errors.insert(enc, e);
         save(&format!("{enc}.glb"), &r.bytes().await.unwrap());
     }
-    // an uploaded GLB's round trip: the neutral GLB as a game asset
-    let config = json!({
-        "features": v["feature_vertices"],
-        "mouth_corners": v["mouth_corners"],
-        "reference_points": v["reference_points"],
-    });
-    let form = reqwest::multipart::Form::new()
-        .part(
-            "mesh",
-            reqwest::multipart::Part::bytes(neutral.clone())
-                .file_name("face.glb")
-                .mime_str("model/gltf-binary")
-                .unwrap(),
-        )
-        .text("config", config.to_string());
-    let r = s.create_multipart(form).await;
-    assert_eq!(r.status(), 201);
-    let up: Value = r.json().await.unwrap();
-    let up_id = up["id"].as_str().unwrap();
-    let round = post(
-        &s,
-        &format!("/v1/sessions/{up_id}/frames"),
-        "model/gltf-binary",
-        mid,
-    )
-    .await;
-    save("roundtrip.glb", &round.bytes().await.unwrap());
+    save("roundtrip.glb", &roundtrip(&s, &v, &neutral, mid).await);
     let t_mid = 2.0 / 25.0;
     // the avatar's own rig: a GLB with two named targets, a clip of weights
     let (rig_glb, rig_weights) = rig_clip(&s, &v).await;
@@ -179,27 +210,7 @@ async fn three_js_loads_and_plays_every_glb_the_service_writes() {
     ]});
     save("cases.json", cases.to_string().as_bytes());
 
-    let out = tokio::task::spawn_blocking({
-        let dir = dir.clone();
-        move || {
-            Command::new("node")
-                .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/browser.mjs"))
-                .arg(browser_dir())
-                .arg(&dir)
-                .arg(browser_dir())
-                .output()
-                .expect("node is needed for the browser test")
-        }
-    })
-    .await
-    .unwrap();
-    assert!(
-        out.status.success(),
-        "the browser check failed (exit {:?}): {}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = run_browser(&dir).await;
     let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(report["console"], json!([]), "console warnings or errors");
     for case in ["neutral", "frame", "roundtrip", "basis", "frames"] {
@@ -552,12 +563,7 @@ async fn the_page_and_its_files_are_served_from_the_binary() {
         core.contains(&format!("const REVISION = '{minor}';")),
         "three.js is not {THREE_VERSION}"
     );
-    let r = s
-        .client
-        .get(s.url("/web/../Cargo.toml"))
-        .send()
-        .await
-        .unwrap();
+    let r = s.get("/web/../Cargo.toml").await;
     assert_eq!(r.status(), 404);
     let r = s.client.get(s.url("/web/nothing.js")).send().await.unwrap();
     assert_eq!(r.status(), 404);

@@ -20,371 +20,17 @@
 
 use serde_json::{Value, json};
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{free_port, max_diff};
-
-fn target_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("target")
-}
-
-fn is_root() -> bool {
-    Command::new("id")
-        .arg("-u")
-        .output()
-        .map(|o| o.stdout.starts_with(b"0\n"))
-        .unwrap_or(false)
-}
-
-/// The nginx binary, installed from Debian's packages when missing.
-fn nginx() -> PathBuf {
-    if let Ok(p) = std::env::var("VISAGE_NGINX") {
-        return PathBuf::from(p);
-    }
-    let p = PathBuf::from("/usr/sbin/nginx");
-    if !p.exists() {
-        assert!(
-            is_root(),
-            "nginx is missing: install Debian's nginx-light (apt-get install nginx-light) or set VISAGE_NGINX"
-        );
-        let st = Command::new("sh")
-            .args([
-                "-c",
-                "apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light >/dev/null",
-            ])
-            .status()
-            .expect("apt-get is needed to install nginx");
-        assert!(
-            st.success() && p.exists(),
-            "apt-get install nginx-light failed"
-        );
-    }
-    p
-}
-
-const MOTO: &str = "moto[server]==5.2.7";
-
-/// moto's server, installed into `target/moto` when missing.
-fn moto_server() -> PathBuf {
-    let venv = target_dir().join("moto");
-    let bin = venv.join("bin").join("moto_server");
-    if !bin.exists() {
-        let st = Command::new("python3")
-            .args(["-m", "venv"])
-            .arg(&venv)
-            .status()
-            .expect("python3 is needed for moto");
-        assert!(st.success(), "python3 -m venv failed");
-        let st = Command::new(venv.join("bin").join("pip"))
-            .args(["install", "-q", MOTO])
-            .status()
-            .expect("pip");
-        assert!(st.success(), "pip install {MOTO} failed");
-    }
-    bin
-}
-
-/// A child process killed when dropped.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// NGINX as a foreground master, stopped (with its workers) when dropped.
-struct Nginx {
-    child: Child,
-    port: u16,
-}
-
-impl Drop for Nginx {
-    fn drop(&mut self) {
-        // SIGTERM: the master takes its workers down with it
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let _ = self.child.wait();
-    }
-}
-
-/// `deploy/nginx.conf` with its replicas replaced by `ports` and its
-/// listen port by `listen`.
-fn nginx_conf(ports: &[u16], listen: u16) -> String {
-    let conf =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/nginx.conf"))
-            .expect("deploy/nginx.conf");
-    let (head, rest) = conf
-        .split_once("# BEGIN replicas\n")
-        .expect("a BEGIN replicas line");
-    let (_, tail) = rest
-        .split_once("# END replicas\n")
-        .expect("an END replicas line");
-    let mut servers = String::new();
-    for p in ports {
-        writeln!(
-            servers,
-            "        server 127.0.0.1:{p} max_fails=1 fail_timeout=5s;"
-        )
-        .unwrap();
-    }
-    let out = format!("{head}{servers}{tail}");
-    assert!(out.contains("listen 8080;"));
-    out.replace("listen 8080;", &format!("listen 127.0.0.1:{listen};"))
-}
-
-/// NGINX in front of `ports`, once it proxies a health check.
-async fn start_nginx(dir: &Path, ports: &[u16], client: &reqwest::Client) -> Nginx {
-    let port = free_port();
-    let prefix = dir.join(format!("nginx-{port}"));
-    std::fs::create_dir_all(&prefix).unwrap();
-    let conf = prefix.join("nginx.conf");
-    std::fs::write(&conf, nginx_conf(ports, port)).unwrap();
-    let child = Command::new(nginx())
-        .arg("-p")
-        .arg(&prefix)
-        .arg("-c")
-        .arg(&conf)
-        .arg("-g")
-        .arg(format!(
-            "daemon off; pid {}/nginx.pid; error_log {}/error.log warn;",
-            prefix.display(),
-            prefix.display()
-        ))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("nginx starts");
-    let t = Instant::now();
-    let health = format!("http://127.0.0.1:{port}/healthz");
-    while client
-        .get(&health)
-        .send()
-        .await
-        .map(|r| r.status() != 200)
-        .unwrap_or(true)
-    {
-        assert!(
-            t.elapsed() < Duration::from_secs(20),
-            "nginx did not start; see {}",
-            prefix.display()
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    Nginx { child, port }
-}
-
-/// Where the replicas keep definitions.
-#[derive(Clone)]
-enum Backend {
-    S3 { endpoint: String, url: String },
-    Dir(PathBuf),
-}
-
-struct Cluster {
-    dir: PathBuf,
-    backend: Backend,
-    ports: Vec<u16>,
-    replicas: Vec<Option<Proc>>,
-    client: reqwest::Client,
-    _moto: Option<Proc>,
-}
-
-impl Cluster {
-    async fn start(name: &str, s3: bool) -> Cluster {
-        let dir =
-            std::env::temp_dir().join(format!("visage-cluster-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        // keys on: the scenario runs as an admin of tenant "ops" (it reads
-        // /metrics and every replica's list); tenant "globex" checks that it
-        // sees none of it on any replica
-        std::fs::write(
-            dir.join("keys"),
-            format!(
-                "ops admin {}\nglobex user {}\n",
-                sha256_hex(ADMIN_KEY),
-                sha256_hex(OTHER_KEY)
-            ),
-        )
-        .unwrap();
-        let client = keyed_client(ADMIN_KEY);
-        let (backend, moto) = if s3 {
-            let port = free_port();
-            let moto = Proc(
-                Command::new(moto_server())
-                    .args(["-H", "127.0.0.1", "-p", &port.to_string()])
-                    .stdout(Stdio::null())
-                    .stderr(Stdio::null())
-                    .spawn()
-                    .expect("moto_server starts"),
-            );
-            let endpoint = format!("http://127.0.0.1:{port}");
-            let t = Instant::now();
-            // moto accepts an unsigned bucket creation
-            loop {
-                if let Ok(r) = reqwest::Client::new()
-                    .put(format!("{endpoint}/visage"))
-                    .send()
-                    .await
-                    && r.status().is_success()
-                {
-                    break;
-                }
-                assert!(t.elapsed() < Duration::from_secs(60), "moto did not start");
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-            (
-                Backend::S3 {
-                    endpoint,
-                    url: format!("s3://visage/{name}"),
-                },
-                Some(moto),
-            )
-        } else {
-            (Backend::Dir(dir.join("store")), None)
-        };
-        let ports: Vec<u16> = (0..3).map(|_| free_port()).collect();
-        let mut c = Cluster {
-            dir,
-            backend,
-            replicas: Vec::new(),
-            ports,
-            client,
-            _moto: moto,
-        };
-        for k in 0..3 {
-            let p = c.spawn(k);
-            c.replicas.push(Some(p));
-        }
-        for k in 0..3 {
-            c.wait_healthy(k).await;
-        }
-        c
-    }
-
-    fn spawn(&self, k: usize) -> Proc {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_visage"));
-        cmd.env("VISAGE_ADDR", format!("127.0.0.1:{}", self.ports[k]))
-            .env("VISAGE_API_KEYS_FILE", self.dir.join("keys"))
-            .env("VISAGE_SAMPLE_VERTICES", "600")
-            .env("VISAGE_MAX_CONCURRENT_SOLVES", "1")
-            .env("VISAGE_STORE_RECHECK_MS", "500")
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(
-                std::fs::File::create(self.dir.join(format!("replica-{k}.log")))
-                    .map(Stdio::from)
-                    .unwrap_or_else(|_| Stdio::null()),
-            );
-        match &self.backend {
-            Backend::S3 { endpoint, url } => {
-                cmd.env("VISAGE_STORE", url)
-                    .env("AWS_ENDPOINT_URL", endpoint)
-                    .env("AWS_ALLOW_HTTP", "true")
-                    .env("AWS_ACCESS_KEY_ID", "visage")
-                    .env("AWS_SECRET_ACCESS_KEY", "visage-secret")
-                    .env("AWS_DEFAULT_REGION", "us-east-1");
-            }
-            Backend::Dir(d) => {
-                cmd.env("VISAGE_STORE", format!("file://{}", d.display()));
-            }
-        }
-        Proc(cmd.spawn().expect("the visage binary"))
-    }
-
-    fn replica_url(&self, k: usize, path: &str) -> String {
-        format!("http://127.0.0.1:{}{path}", self.ports[k])
-    }
-
-    async fn wait_healthy(&self, k: usize) {
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(60) {
-            if let Ok(r) = self.client.get(self.replica_url(k, "/readyz")).send().await
-                && r.status() == 200
-            {
-                return;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        panic!("replica {k} did not start; see {}", self.dir.display());
-    }
-
-    fn kill(&mut self, k: usize) {
-        if let Some(mut p) = self.replicas[k].take() {
-            // kill -9
-            p.0.kill().unwrap();
-            p.0.wait().unwrap();
-            std::mem::forget(p);
-        }
-    }
-
-    /// Session ids whose factor replica `k` holds now.
-    async fn held(&self, k: usize) -> Vec<String> {
-        let v: Value = self
-            .client
-            .get(self.replica_url(k, "/v1/sessions"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        v["sessions"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|s| s["id"].as_str().unwrap().to_string())
-            .collect()
-    }
-
-    async fn metric(&self, k: usize, name: &str) -> f64 {
-        let text = self
-            .client
-            .get(self.replica_url(k, "/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
-        text.lines()
-            .filter(|l| l.starts_with(name))
-            .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-            .sum()
-    }
-}
-
-const ADMIN_KEY: &str = "cluster-admin-key";
-const OTHER_KEY: &str = "cluster-other-tenant-key";
-
-fn sha256_hex(s: &str) -> String {
-    ring::digest::digest(&ring::digest::SHA256, s.as_bytes())
-        .as_ref()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
-
-/// A client that sends `key` on every request.
-fn keyed_client(key: &str) -> reqwest::Client {
-    let mut headers = reqwest::header::HeaderMap::new();
-    headers.insert(
-        reqwest::header::AUTHORIZATION,
-        reqwest::header::HeaderValue::from_str(&format!("Bearer {key}")).unwrap(),
-    );
-    reqwest::Client::builder()
-        .timeout(Duration::from_secs(60))
-        .default_headers(headers)
-        .build()
-        .unwrap()
-}
+#[path = "cluster/harness.rs"]
+mod harness;
+use common::max_diff;
+use harness::{
+    ADMIN_KEY, Backend, Cluster, Nginx, OTHER_KEY, keyed_client, start_nginx, target_dir,
+};
 
 /// Another tenant, on every replica and through NGINX, finds none of
 /// `ids`: 404 on each, an empty list, and its deletes remove nothing.
@@ -717,71 +363,312 @@ fn point_error(v: &Value, truth: &Value, n: usize) -> f64 {
 }
 
 /// The whole failover scenario on `sessions` sessions; the report's lines.
-async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: bool) -> String {
-    let mut c = Cluster::start(name, s3).await;
-    let client = c.client.clone();
-    let lb = start_nginx(&c.dir, &c.ports, &client).await;
-    let base = format!("http://127.0.0.1:{}", lb.port);
-    let mut report = String::new();
-    let backend = if s3 {
-        "S3 (moto on loopback)"
-    } else {
-        "one shared file:// directory"
-    };
-    writeln!(
-        report,
-        "### {sessions} sessions, 3 replicas, store: {backend}\n"
-    )
-    .unwrap();
+/// One scenario's cluster, its proxy, and what its phases share.
+struct Run {
+    c: Cluster,
+    client: reqwest::Client,
+    _lb: Nginx,
+    base: String,
+    report: String,
+    ids: Vec<String>,
+    tolerance: f64,
+    features: usize,
+    t0: Instant,
+}
 
-    // creates spread over the replicas; each session then lives where its id hashes
-    let t = Instant::now();
-    let mut ids = Vec::new();
-    let mut tolerance = 0.0;
-    let mut features = 0;
-    for _ in 0..sessions {
-        let (id, v) = create(&client, &base).await;
-        tolerance = v["tolerance"].as_f64().unwrap();
-        features = v["points"].as_u64().unwrap() as usize;
-        ids.push(id);
-    }
-    writeln!(
-        report,
-        "- {sessions} creates through NGINX: {:.2} s",
-        t.elapsed().as_secs_f64()
-    )
-    .unwrap();
-
-    // where each session was created (creates spread by request id)
-    let mut after_create = Vec::new();
-    for k in 0..3 {
-        after_create.push(c.held(k).await);
-    }
-    let created: Vec<usize> = ids
-        .iter()
-        .map(|id| (0..3).find(|k| after_create[*k].contains(id)).unwrap())
-        .collect();
-
-    // rounds 0..4 before the failover: the answers to compare with
-    let t0 = Instant::now();
-    let mut before: Vec<Vec<Vec<f64>>> = Vec::new();
-    for r in 0..4 {
-        let out = round(&client, &base, &ids, r, features, t0).await;
-        let mut answers = Vec::new();
-        for (s, res, _) in out {
-            answers.push(res.unwrap_or_else(|e| panic!("session {s} round {r}: {e}")));
+impl Run {
+    /// `sessions` creates spread over the replicas; each session then lives
+    /// where its id hashes.
+    async fn create_sessions(&mut self, sessions: usize) {
+        let t = Instant::now();
+        for _ in 0..sessions {
+            let (id, v) = create(&self.client, &self.base).await;
+            self.tolerance = v["tolerance"].as_f64().unwrap();
+            self.features = v["points"].as_u64().unwrap() as usize;
+            self.ids.push(id);
         }
-        before.push(answers);
+        writeln!(
+            self.report,
+            "- {sessions} creates through NGINX: {:.2} s",
+            t.elapsed().as_secs_f64()
+        )
+        .unwrap();
     }
-    // each session's home (where its id hashes): the other replica that
-    // built it for its frames, or the one that created it
-    let mut held = Vec::new();
-    for k in 0..3 {
-        held.push(c.held(k).await);
+
+    /// The sessions each replica holds now.
+    async fn held_all(&self) -> Vec<Vec<String>> {
+        let mut held = Vec::new();
+        for k in 0..3 {
+            held.push(self.c.held(k).await);
+        }
+        held
     }
+
+    /// Rounds 0..4 before the failover: the answers to compare with.
+    async fn rounds_before(&mut self) -> Vec<Vec<Vec<f64>>> {
+        self.t0 = Instant::now();
+        let mut before = Vec::new();
+        for r in 0..4 {
+            let out = round(
+                &self.client,
+                &self.base,
+                &self.ids,
+                r,
+                self.features,
+                self.t0,
+            )
+            .await;
+            let mut answers = Vec::new();
+            for (s, res, _) in out {
+                answers.push(res.unwrap_or_else(|e| panic!("session {s} round {r}: {e}")));
+            }
+            before.push(answers);
+        }
+        before
+    }
+
+    /// Build-on-miss: a frame on a replica that does not hold the session,
+    /// against the next frame there.
+    async fn build_on_miss(&mut self, held: &[Vec<String>]) {
+        let (mut miss, mut warm) = (Vec::new(), Vec::new());
+        // (under load the proxy's retries can leave a session on every replica: those have no miss)
+        let missing_somewhere = self
+            .ids
+            .iter()
+            .enumerate()
+            .filter_map(|(s, id)| (0..3).find(|k| !held[*k].contains(id)).map(|k| (s, id, k)));
+        for (s, id, k) in missing_somewhere.take(10) {
+            let base_k = self.c.replica_url(k, "");
+            for times in [&mut miss, &mut warm] {
+                let t = Instant::now();
+                frame(&self.client, &base_k, id, &input(s, 0, self.features))
+                    .await
+                    .unwrap();
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        writeln!(
+            self.report,
+            "- build on miss (a frame on a replica without the factor, {} vertices): median {:.1} ms, against {:.1} ms for the next frame there",
+            600,
+            median(miss),
+            median(warm)
+        )
+        .unwrap();
+    }
+
+    /// An image track on session `tid`: its id and the sample's true points.
+    async fn start_track(&self, tid: &str) -> (String, Value) {
+        let (client, base) = (&self.client, &self.base);
+        let truth: Value = client
+            .get(format!("{base}/v1/samples/procedural/points"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let r = client
+            .post(format!("{base}/v1/sessions/{tid}/tracks"))
+            .send()
+            .await
+            .unwrap();
+        let track = common::created_id(r).await;
+        (track, truth)
+    }
+
+    /// Kill -9 of `victim` mid-stream: rounds 4..12 go on, repeating the
+    /// inputs of rounds 0..4; none may fail or change.
+    async fn kill_mid_stream(&mut self, victim: usize, before: &[Vec<Vec<f64>>], moved: usize) {
+        let total_before = self.ids.len() * 4;
+        let (mut failed, mut total, mut mismatch) = (0, 0, 0.0f64);
+        let mut last_failure = None::<f64>;
+        let mut kill_at = 0.0;
+        for r in 4..12 {
+            if r == 6 {
+                kill_at = self.t0.elapsed().as_secs_f64();
+                self.c.kill(victim);
+            }
+            let out = round(
+                &self.client,
+                &self.base,
+                &self.ids,
+                r % 4,
+                self.features,
+                self.t0,
+            )
+            .await;
+            for (s, res, at) in out {
+                total += 1;
+                match res {
+                    Ok(p) => mismatch = mismatch.max(max_diff(&p, &before[r % 4][s])),
+                    Err(e) => {
+                        failed += 1;
+                        last_failure = Some(at);
+                        eprintln!("session {s} round {r}: {e}");
+                    }
+                }
+            }
+        }
+        let recovery = last_failure.map_or(0.0, |t| t - kill_at);
+        let tolerance = self.tolerance;
+        writeln!(
+            self.report,
+            "- kill -9 of replica {victim} ({moved} of {} sessions hash to it) mid-stream: {failed} of {total} frames failed after the kill (none of {total_before} before), recovery {recovery:.2} s; the largest difference from the answers before the kill for the same input: {mismatch:.2e} (tolerance {tolerance:.0e})",
+            self.ids.len(),
+        )
+        .unwrap();
+        assert_eq!(failed, 0, "frames must be retried on the next replica");
+        assert!(
+            mismatch <= 2.0 * tolerance,
+            "frames changed after the failover: {mismatch}"
+        );
+    }
+
+    /// The track goes on on another replica: frame numbers continue,
+    /// accuracy holds, and a retried batch gets the same frame number.
+    async fn track_after_kill(&mut self, track: (&str, &str), truth: &Value, err_before: &[f64]) {
+        let (client, base) = (&self.client, &self.base);
+        let err_after = clip_frames(client, base, track, 4..8, truth).await;
+        let (st, v) = track_frame(client, base, track, png(client, base, 7).await, "f7").await;
+        assert_eq!(st, 200);
+        assert_eq!(
+            v["frame"], 8,
+            "a retry with the same key is not a new frame"
+        );
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        writeln!(
+            self.report,
+            "- image track on a session of the killed replica: mean point error {:.3} px over frames 1-4, {:.3} px over frames 5-8 on the replica it moved to (resumed from the stored state and the reference image); frame numbers continued 5..8, and a batch resent with the same Idempotency-Key got frame 8 again",
+            mean(err_before),
+            mean(&err_after)
+        )
+        .unwrap();
+        assert!(
+            mean(&err_after) <= mean(err_before) + 0.5,
+            "the resumed track lost accuracy: {err_before:?} then {err_after:?}"
+        );
+    }
+
+    /// The restarted replica rejoins: after fail_timeout NGINX sends its
+    /// sessions back, and their answers equal those before the kill.
+    async fn rejoin(&mut self, victim: usize, moved: &[usize], before: &[Vec<Vec<f64>>]) {
+        let p = self.c.spawn(victim);
+        self.c.replicas[victim] = Some(p);
+        self.c.wait_healthy(victim).await;
+        let t = Instant::now();
+        let rejoined_at = loop {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            let out = round(
+                &self.client,
+                &self.base,
+                &self.ids,
+                1,
+                self.features,
+                self.t0,
+            )
+            .await;
+            for (s, res, _) in &out {
+                let p = res
+                    .as_ref()
+                    .unwrap_or_else(|e| panic!("session {s} after the restart: {e}"));
+                assert!(max_diff(p, &before[1][*s]) <= 2.0 * self.tolerance);
+            }
+            let back = self.c.held(victim).await;
+            if moved.iter().all(|s| back.contains(&self.ids[*s])) {
+                break t.elapsed().as_secs_f64();
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(30),
+                "replica {victim} never got its sessions back"
+            );
+        };
+        let frames_on_rejoined = self
+            .c
+            .metric(victim, "visage_solve_duration_seconds_count")
+            .await;
+        assert!(frames_on_rejoined > 0.0);
+        writeln!(
+            self.report,
+            "- replica {victim} restarted: it held its sessions again {rejoined_at:.1} s after it was ready (NGINX's fail_timeout is 5 s) and had solved {frames_on_rejoined} frames, all equal to the answers before the kill"
+        )
+        .unwrap();
+    }
+
+    /// DELETE through NGINX reaches a replica that still holds the factor:
+    /// a session of the victim was built on another replica during the
+    /// failover.
+    async fn delete_reaches_every_holder(&mut self, victim: usize, moved: &[usize]) {
+        let mut found = None;
+        for k in (0..3).filter(|k| *k != victim) {
+            let h = self.c.held(k).await;
+            if let Some(s) = moved.iter().find(|s| h.contains(&self.ids[**s])) {
+                found = Some((k, self.ids[*s].clone()));
+                break;
+            }
+        }
+        let (other, gone) = found.expect("the failover built the victim's sessions elsewhere");
+        let r = self
+            .client
+            .delete(format!("{}/v1/sessions/{gone}", self.base))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 204);
+        let t = Instant::now();
+        loop {
+            let r = self
+                .client
+                .get(self.c.replica_url(other, &format!("/v1/sessions/{gone}")))
+                .send()
+                .await
+                .unwrap();
+            if r.status() == 404 {
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(3),
+                "replica {other} still serves a deleted session"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        writeln!(
+            self.report,
+            "- a session deleted through NGINX answered 404 on another replica that held its factor {:.2} s later (VISAGE_STORE_RECHECK_MS=500)",
+            t.elapsed().as_secs_f64()
+        )
+        .unwrap();
+    }
+
+    /// Frames per second through one replica and through three.
+    async fn throughput_rows(&mut self) {
+        let (client, features) = (&self.client, self.features);
+        let lb1 = start_nginx(&self.c.dir, &self.c.ports[..1], client).await;
+        let base1 = format!("http://127.0.0.1:{}", lb1.port);
+        let hot: Vec<String> = self.ids.iter().skip(10).take(12).cloned().collect();
+        for (s, id) in hot.iter().enumerate() {
+            frame(client, &base1, id, &input(s, 0, features))
+                .await
+                .unwrap();
+        }
+        let one = throughput(client, &base1, &hot, features, 4.0).await;
+        let three = throughput(client, &self.base, &hot, features, 4.0).await;
+        writeln!(
+            self.report,
+            "- frames/s through NGINX, 4 clients, 12 sessions of 600 vertices, debug build, 2 cores: {one:.0} with 1 replica, {three:.0} with 3 (ratio {:.2}; on 2 cores it mostly shows the overhead)",
+            three / one
+        )
+        .unwrap();
+    }
+}
+
+/// Each session's home (where its id hashes): the other replica that
+/// built it for its frames, or the one that `created` it; the replica most
+/// sessions hash to, and those sessions.
+fn homes(ids: &[String], created: &[usize], held: &[Vec<String>]) -> (usize, Vec<usize>) {
     let home: Vec<usize> = ids
         .iter()
-        .zip(&created)
+        .zip(created)
         .map(|(id, &m)| {
             (0..3)
                 .find(|k| *k != m && held[*k].contains(id))
@@ -796,246 +683,75 @@ async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: boo
         !moved.is_empty(),
         "the hash gave replica {victim} no session"
     );
+    (victim, moved)
+}
 
-    // build-on-miss: a frame on a replica that does not hold the session
-    let mut miss = Vec::new();
-    let mut warm = Vec::new();
-    // (under load the proxy's retries can leave a session on every replica: those have no miss)
-    let missing_somewhere = ids
-        .iter()
-        .enumerate()
-        .filter_map(|(s, id)| (0..3).find(|k| !held[*k].contains(id)).map(|k| (s, id, k)));
-    for (s, id, k) in missing_somewhere.take(10) {
-        let base_k = c.replica_url(k, "");
-        let t = Instant::now();
-        frame(&client, &base_k, id, &input(s, 0, features))
-            .await
-            .unwrap();
-        miss.push(t.elapsed().as_secs_f64() * 1e3);
-        let t = Instant::now();
-        frame(&client, &base_k, id, &input(s, 0, features))
-            .await
-            .unwrap();
-        warm.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    writeln!(
-        report,
-        "- build on miss (a frame on a replica without the factor, {} vertices): median {:.1} ms, against {:.1} ms for the next frame there",
-        600,
-        median(miss),
-        median(warm)
-    )
-    .unwrap();
-
-    // an image track on a session of the victim: frames 0..3 before the failover
-    let truth: Value = client
-        .get(format!("{base}/v1/samples/procedural/points"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let tid = ids[moved[0]].clone();
-    let r = client
-        .post(format!("{base}/v1/sessions/{tid}/tracks"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 201);
-    let track = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let track_err_before = clip_frames(&client, &base, (&tid, &track), 0..4, &truth).await;
-
-    // kill -9 mid-stream: rounds 4..12 go on; the inputs repeat those of rounds 0..4
-    let total_before = ids.len() * 4;
-    let mut failed = 0;
-    let mut last_failure = None::<f64>;
-    let mut total = 0;
-    let mut mismatch = 0.0f64;
-    let mut kill_at = 0.0;
-    for r in 4..12 {
-        if r == 6 {
-            kill_at = t0.elapsed().as_secs_f64();
-            c.kill(victim);
-        }
-        let out = round(&client, &base, &ids, r % 4, features, t0).await;
-        for (s, res, at) in out {
-            total += 1;
-            match res {
-                Ok(p) => mismatch = mismatch.max(max_diff(&p, &before[r % 4][s])),
-                Err(e) => {
-                    failed += 1;
-                    last_failure = Some(at);
-                    eprintln!("session {s} round {r}: {e}");
-                }
-            }
-        }
-    }
-    let recovery = last_failure.map_or(0.0, |t| t - kill_at);
-    writeln!(
-        report,
-        "- kill -9 of replica {victim} ({} of {} sessions hash to it) mid-stream: {failed} of {total} frames failed after the kill (none of {total_before} before), recovery {recovery:.2} s; the largest difference from the answers before the kill for the same input: {mismatch:.2e} (tolerance {tolerance:.0e})",
-        moved.len(),
-        ids.len(),
-    )
-    .unwrap();
-    assert_eq!(failed, 0, "frames must be retried on the next replica");
-    assert!(
-        mismatch <= 2.0 * tolerance,
-        "frames changed after the failover: {mismatch}"
-    );
-
-    // the track goes on on another replica: frame numbers continue, accuracy holds
-    let track_err_after = clip_frames(&client, &base, (&tid, &track), 4..8, &truth).await;
-    // a retried batch (same Idempotency-Key) gets the same frame number again
-    let (st, v) = track_frame(
-        &client,
-        &base,
-        (&tid, &track),
-        png(&client, &base, 7).await,
-        "f7",
-    )
-    .await;
-    assert_eq!(st, 200);
-    assert_eq!(
-        v["frame"], 8,
-        "a retry with the same key is not a new frame"
-    );
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    writeln!(
-        report,
-        "- image track on a session of the killed replica: mean point error {:.3} px over frames 1-4, {:.3} px over frames 5-8 on the replica it moved to (resumed from the stored state and the reference image); frame numbers continued 5..8, and a batch resent with the same Idempotency-Key got frame 8 again",
-        mean(&track_err_before),
-        mean(&track_err_after)
-    )
-    .unwrap();
-    assert!(
-        mean(&track_err_after) <= mean(&track_err_before) + 0.5,
-        "the resumed track lost accuracy: {track_err_before:?} then {track_err_after:?}"
-    );
-
-    // the restarted replica rejoins: after fail_timeout NGINX sends its sessions back
-    let p = c.spawn(victim);
-    c.replicas[victim] = Some(p);
-    c.wait_healthy(victim).await;
-    let t = Instant::now();
-    let rejoined_at = loop {
-        tokio::time::sleep(Duration::from_millis(500)).await;
-        let out = round(&client, &base, &ids, 1, features, t0).await;
-        for (s, res, _) in &out {
-            let p = res
-                .as_ref()
-                .unwrap_or_else(|e| panic!("session {s} after the restart: {e}"));
-            assert!(max_diff(p, &before[1][*s]) <= 2.0 * tolerance);
-        }
-        let back = c.held(victim).await;
-        if moved.iter().all(|s| back.contains(&ids[*s])) {
-            break t.elapsed().as_secs_f64();
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(30),
-            "replica {victim} never got its sessions back"
-        );
+async fn scenario(name: &str, s3: bool, sessions: usize, measure_throughput: bool) -> String {
+    let c = Cluster::start(name, s3).await;
+    let client = c.client.clone();
+    let lb = start_nginx(&c.dir, &c.ports, &client).await;
+    let base = format!("http://127.0.0.1:{}", lb.port);
+    let backend = if s3 {
+        "S3 (moto on loopback)"
+    } else {
+        "one shared file:// directory"
     };
-    let frames_on_rejoined = c
-        .metric(victim, "visage_solve_duration_seconds_count")
+    let mut run = Run {
+        c,
+        client,
+        _lb: lb,
+        base,
+        report: format!("### {sessions} sessions, 3 replicas, store: {backend}\n\n"),
+        ids: Vec::new(),
+        tolerance: 0.0,
+        features: 0,
+        t0: Instant::now(),
+    };
+    run.create_sessions(sessions).await;
+    // where each session was created (creates spread by request id)
+    let after_create = run.held_all().await;
+    let created: Vec<usize> = run
+        .ids
+        .iter()
+        .map(|id| (0..3).find(|k| after_create[*k].contains(id)).unwrap())
+        .collect();
+    let before = run.rounds_before().await;
+    let held = run.held_all().await;
+    let (victim, moved) = homes(&run.ids, &created, &held);
+    run.build_on_miss(&held).await;
+    // an image track on a session of the victim: frames 0..3 before the failover
+    let tid = run.ids[moved[0]].clone();
+    let (track, truth) = run.start_track(&tid).await;
+    let err_before = clip_frames(&run.client, &run.base, (&tid, &track), 0..4, &truth).await;
+    run.kill_mid_stream(victim, &before, moved.len()).await;
+    run.track_after_kill((&tid, &track), &truth, &err_before)
         .await;
-    assert!(frames_on_rejoined > 0.0);
-    writeln!(
-        report,
-        "- replica {victim} restarted: it held its sessions again {rejoined_at:.1} s after it was ready (NGINX's fail_timeout is 5 s) and had solved {frames_on_rejoined} frames, all equal to the answers before the kill"
-    )
-    .unwrap();
+    run.rejoin(victim, &moved, &before).await;
     // the track came back too, and still continues
     let (st, v) = track_frame(
-        &client,
-        &base,
+        &run.client,
+        &run.base,
         (&tid, &track),
-        png(&client, &base, 8).await,
+        png(&run.client, &run.base, 8).await,
         "f8",
     )
     .await;
     assert_eq!(st, 200, "{v}");
     assert_eq!(v["frame"], 9);
-
     // after the failover, ownership holds on every replica (S3 or the directory)
-    other_tenant_sees_nothing(&c, &base, &ids).await;
-    writeln!(
-        report,
-        "- another tenant's key, on every replica after the failover: every session 404, an empty list, its DELETE 404"
-    )
-    .unwrap();
-
-    // DELETE through NGINX reaches a replica that still holds the factor:
-    // a session of the victim was built on another replica during the failover
-    let mut found = None;
-    for k in (0..3).filter(|k| *k != victim) {
-        let h = c.held(k).await;
-        if let Some(s) = moved.iter().find(|s| h.contains(&ids[**s])) {
-            found = Some((k, ids[*s].clone()));
-            break;
-        }
-    }
-    let (other, gone) = found.expect("the failover built the victim's sessions elsewhere");
-    {
-        let r = client
-            .delete(format!("{base}/v1/sessions/{gone}"))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 204);
-        let t = Instant::now();
-        loop {
-            let r = client
-                .get(c.replica_url(other, &format!("/v1/sessions/{gone}")))
-                .send()
-                .await
-                .unwrap();
-            if r.status() == 404 {
-                break;
-            }
-            assert!(
-                t.elapsed() < Duration::from_secs(3),
-                "replica {other} still serves a deleted session"
-            );
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        writeln!(
-            report,
-            "- a session deleted through NGINX answered 404 on another replica that held its factor {:.2} s later (VISAGE_STORE_RECHECK_MS=500)",
-            t.elapsed().as_secs_f64()
-        )
-        .unwrap();
-    }
-
+    other_tenant_sees_nothing(&run.c, &run.base, &run.ids).await;
+    run.report.push_str("- another tenant's key, on every replica after the failover: every session 404, an empty list, its DELETE 404\n");
+    run.delete_reaches_every_holder(victim, &moved).await;
     if measure_throughput {
-        let lb1 = start_nginx(&c.dir, &c.ports[..1], &client).await;
-        let base1 = format!("http://127.0.0.1:{}", lb1.port);
-        let hot: Vec<String> = ids.iter().skip(10).take(12).cloned().collect();
-        for (s, id) in hot.iter().enumerate() {
-            frame(&client, &base1, id, &input(s, 0, features))
-                .await
-                .unwrap();
-        }
-        let one = throughput(&client, &base1, &hot, features, 4.0).await;
-        let three = throughput(&client, &base, &hot, features, 4.0).await;
-        writeln!(
-            report,
-            "- frames/s through NGINX, 4 clients, 12 sessions of 600 vertices, debug build, 2 cores: {one:.0} with 1 replica, {three:.0} with 3 (ratio {:.2}; on 2 cores it mostly shows the overhead)",
-            three / one
-        )
-        .unwrap();
+        run.throughput_rows().await;
     }
-    let (streamed, _) = create(&client, &base).await;
-    stream_survives_a_kill(&mut c, &base, &streamed, &mut report).await;
-    if let Backend::S3 { endpoint, .. } = &c.backend {
-        report.push_str(&store_times(endpoint, &c.dir));
+    let (streamed, _) = create(&run.client, &run.base).await;
+    stream_survives_a_kill(&mut run.c, &run.base, &streamed, &mut run.report).await;
+    if let Backend::S3 { endpoint, .. } = &run.c.backend {
+        run.report.push_str(&store_times(endpoint, &run.c.dir));
     }
-    report.push('\n');
-    report
+    run.report.push('\n');
+    run.report
 }
 
 /// Store write and read times of a 13k-vertex session's definition (its

@@ -75,13 +75,14 @@ fn a_point_on_flat_skin_is_predicted_from_the_pose_and_its_neighbours() {
     };
     let tracker = Tracker::default();
     let reference = Arc::new(tracker.pyramid(paint(clip.reference_image(), at_rest)));
-    let mut track = rig.start_track(reference).unwrap();
+    let mut track = visage::track::ImageTrack::start(&rig, reference).unwrap();
     let texture = track.texture[K].unwrap();
     let (mut err, mut others, mut predicted) = (Vec::new(), Vec::new(), 0);
     for n in 0..CLIP_FRAMES {
         let img = paint(clip.frame_image(n).unwrap(), clip.points[n][K]);
         let correction = CorrectionParams::default();
-        rig.track_frame(&tracker, Some(&correction), &mut track, img, "frame")
+        track
+            .advance(&rig, &tracker, Some(&correction), img, "frame")
             .unwrap();
         let d = |k: usize| {
             let (p, q) = (track.points[k], clip.points[n][k]);

@@ -24,7 +24,11 @@ fn point_at(a: &Attachment, p: &[[f64; 3]]) -> [f64; 3] {
 
 /// MediaPipe-convention image points of mesh points turned by `r` about
 /// `c`.
-fn shoot(points: &[Option<[f64; 3]>], c: [f64; 3], r: &Rotation3<f64>) -> Vec<Option<[f64; 3]>> {
+fn mediapipe_pixels(
+    points: &[Option<[f64; 3]>],
+    c: [f64; 3],
+    r: &Rotation3<f64>,
+) -> Vec<Option<[f64; 3]>> {
     points
         .iter()
         .map(|p| {
@@ -81,7 +85,11 @@ fn rig(s: &Scene, mode: HeadPoseMode) -> Rig {
 /// A rig whose reference frame shows the face's landmarks at `reference`
 /// (mesh units), head-on.
 fn rig_on(s: &Scene, reference: &[Option<[f64; 3]>], config: RigConfig) -> Rig {
-    let reference = points(&shoot(reference, s.centre, &Rotation3::identity()));
+    let reference = points(&mediapipe_pixels(
+        reference,
+        s.centre,
+        &Rotation3::identity(),
+    ));
     Rig::new(
         &s.face.mesh,
         &HandleSpec {
@@ -143,7 +151,9 @@ fn a_modelled_expression_is_not_read_as_head_motion() {
     ] {
         let out = r
             .frame(
-                &FrameInput::new(Measurement::Points3d(shoot(&expr, s.centre, &truth))),
+                &FrameInput::new(Measurement::Points3d(mediapipe_pixels(
+                    &expr, s.centre, &truth,
+                ))),
                 &mut Stream::default(),
             )
             .unwrap();
@@ -156,7 +166,7 @@ fn a_modelled_expression_is_not_read_as_head_motion() {
     // the neutral is explained by nothing, and nothing is left
     let out = r
         .frame(
-            &FrameInput::new(Measurement::Points3d(shoot(
+            &FrameInput::new(Measurement::Points3d(mediapipe_pixels(
                 &s.rest,
                 s.centre,
                 &Rotation3::identity(),
@@ -178,7 +188,7 @@ fn ignore_keeps_the_depth_of_3d_landmarks() {
     }
     let out = r
         .frame(
-            &FrameInput::new(Measurement::Points3d(shoot(
+            &FrameInput::new(Measurement::Points3d(mediapipe_pixels(
                 &moved,
                 s.centre,
                 &Rotation3::identity(),
@@ -197,7 +207,7 @@ fn ignore_keeps_the_depth_of_3d_landmarks() {
 /// The mesh a rig gives for the face's landmarks at `at` (mesh units), seen
 /// head-on.
 fn mesh_for(s: &Scene, r: &Rig, at: &[Option<[f64; 3]>]) -> Vec<[f64; 3]> {
-    let m = Measurement::Points3d(shoot(at, s.centre, &Rotation3::identity()));
+    let m = Measurement::Points3d(mediapipe_pixels(at, s.centre, &Rotation3::identity()));
     r.frame(&FrameInput::new(m), &mut Stream::default())
         .unwrap()
         .frame
@@ -279,7 +289,9 @@ fn a_stream_refines_its_neutral_from_a_calmer_frame_of_the_same_face() {
     let r = rig_on(&s, &expressed(&s, 0.3), neutral(NeutralMode::Estimate));
     let current = r.reference().clone();
     let turn = Rotation3::from_euler_angles(0.1, 0.3, 0.0);
-    let seen = |at: &[Option<[f64; 3]>], rot: &Rotation3<f64>| points(&shoot(at, s.centre, rot));
+    let seen = |at: &[Option<[f64; 3]>], rot: &Rotation3<f64>| {
+        points(&mediapipe_pixels(at, s.centre, rot))
+    };
     // a more expressive frame is no better neutral
     assert!(
         r.refine(&current, &seen(&expressed(&s, 0.5), &turn))
@@ -300,7 +312,7 @@ fn a_stream_refines_its_neutral_from_a_calmer_frame_of_the_same_face() {
     assert!(calm.expression().unwrap().size < 0.1 * current.expression().unwrap().size);
     // and the head pose stays relative to the first reference
     let checked = r
-        .check(FrameInput::new(Measurement::Points3d(shoot(
+        .check(FrameInput::new(Measurement::Points3d(mediapipe_pixels(
             &s.rest, s.centre, &turn,
         ))))
         .unwrap();

@@ -126,15 +126,6 @@ async fn post_image(s: &common::Server, path: &str, ct: &str, body: Vec<u8>) -> 
         .unwrap()
 }
 
-async fn problem(r: reqwest::Response, status: u16) -> Value {
-    assert_eq!(r.status().as_u16(), status);
-    assert_eq!(
-        r.headers()["content-type"].to_str().unwrap(),
-        "application/problem+json"
-    );
-    r.json().await.unwrap()
-}
-
 #[tokio::test]
 async fn landmarks_of_a_photo_over_http() {
     let s = start(small()).await;
@@ -169,7 +160,7 @@ async fn landmarks_of_a_photo_over_http() {
 async fn bad_images_get_a_problem_and_odd_ones_are_read() {
     let s = start(small()).await;
     let tiny = png(&image::DynamicImage::ImageRgb8(RgbImage::new(1, 1)));
-    let p = problem(
+    let p = common::problem(
         post_image(&s, "/v1/landmarks", "image/png", tiny).await,
         422,
     )
@@ -184,13 +175,13 @@ async fn bad_images_get_a_problem_and_odd_ones_are_read() {
     huge[20..24].copy_from_slice(&20000u32.to_be_bytes());
     let crc = crc32fast::hash(&huge[12..29]);
     huge[29..33].copy_from_slice(&crc.to_be_bytes());
-    problem(
+    common::problem(
         post_image(&s, "/v1/landmarks", "image/png", huge).await,
         413,
     )
     .await;
     let truncated = ASTRONAUT[..ASTRONAUT.len() / 2].to_vec();
-    problem(
+    common::problem(
         post_image(&s, "/v1/landmarks", "image/png", truncated).await,
         422,
     )
@@ -205,18 +196,18 @@ async fn bad_images_get_a_problem_and_odd_ones_are_read() {
             image::ImageFormat::Jpeg,
         )
         .unwrap();
-    let p = problem(
+    let p = common::problem(
         post_image(&s, "/v1/landmarks", "image/jpeg", jpeg[..3000].to_vec()).await,
         422,
     )
     .await;
     assert!(p["detail"].as_str().unwrap().contains("truncated"), "{p}");
-    problem(
+    common::problem(
         post_image(&s, "/v1/landmarks", "text/plain", b"hi".to_vec()).await,
         415,
     )
     .await;
-    problem(
+    common::problem(
         post_image(
             &s,
             "/v1/landmarks?max_faces=0",
@@ -227,7 +218,7 @@ async fn bad_images_get_a_problem_and_odd_ones_are_read() {
         422,
     )
     .await;
-    problem(
+    common::problem(
         post_image(&s, "/v1/landmarks?faces=2", "image/png", ASTRONAUT.to_vec()).await,
         400,
     )
@@ -302,12 +293,7 @@ async fn a_detection_track_needs_no_points_placed_by_hand() {
     assert_eq!(st, 201, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
     let rest = rest(&s, &id).await;
-    let r = s
-        .client
-        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
-        .send()
-        .await
-        .unwrap();
+    let r = s.post_track(&id).await;
     assert_eq!(r.status(), 201);
     let t: Value = r.json().await.unwrap();
     assert_eq!(t["method"], "landmarks");
@@ -408,7 +394,7 @@ async fn the_reference_image_gives_the_neutral_and_lk_stays_available() {
         .unwrap();
     assert_eq!(lk["method"], "lk");
     let r = mk(Some(json!({"method": "sift"}))).await.unwrap();
-    problem(r, 422).await;
+    common::problem(r, 422).await;
     // the reference frame itself gives (nearly) the neutral mesh on both
     let rest = rest(&s, &id).await;
     for t in [&t, &lk] {
@@ -440,17 +426,7 @@ async fn another_replica_continues_a_detection_track() {
         .await;
     assert_eq!(st, 201, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
-    let r = a
-        .client
-        .post(a.url(&format!("/v1/sessions/{id}/tracks")))
-        .json(&json!({"method": "landmarks"}))
-        .send()
-        .await
-        .unwrap();
-    let track = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let track = a.track(&id, json!({"method": "landmarks"})).await;
     let first = track_frame(&a, &id, &track, stretched_jaw()).await;
     assert_eq!(first["face"]["detected"], true);
     // replica b: the stored state carries the region (no detector run) and the track's neutral
@@ -458,17 +434,7 @@ async fn another_replica_continues_a_detection_track() {
     let next = track_frame(&b, &id, &track, stretched_jaw()).await;
     assert_eq!(next["frame"], 2);
     assert_eq!(next["face"]["detected"], false);
-    let r = a
-        .client
-        .post(a.url(&format!("/v1/sessions/{id}/tracks")))
-        .json(&json!({"method": "landmarks"}))
-        .send()
-        .await
-        .unwrap();
-    let control = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let control = a.track(&id, json!({"method": "landmarks"})).await;
     track_frame(&a, &id, &control, stretched_jaw()).await;
     let same = track_frame(&a, &id, &control, stretched_jaw()).await;
     let d = rms_from(&next["positions"], &same["positions"]);
@@ -498,17 +464,8 @@ async fn a_mediapipe_scheme_session_needs_no_reference_for_detection() {
         .await;
     assert_eq!(st, 201, "{v}");
     let id = v["id"].as_str().unwrap().to_string();
-    let r = s
-        .client
-        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 201);
-    let track = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let r = s.post_track(&id).await;
+    let track = common::created_id(r).await;
     let first = track_frame(&s, &id, &track, ASTRONAUT.to_vec()).await;
     let status = first["status"].as_array().unwrap();
     assert_eq!(status.len(), 478);
@@ -550,7 +507,7 @@ async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in
             .json(&body)
             .send()
     };
-    problem(
+    common::problem(
         mk(json!({"method": "lk", "neutral": "first_frame"}))
             .await
             .unwrap(),
@@ -624,7 +581,7 @@ async fn a_track_can_take_its_first_frame_as_the_neutral_and_answer_landmarks_in
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["landmarks"].as_array().map(Vec::len), Some(468));
-    let p = problem(post("model/gltf-binary").await.unwrap(), 422).await;
+    let p = common::problem(post("model/gltf-binary").await.unwrap(), 422).await;
     assert_eq!(p["pointer"], "landmarks");
 }
 
@@ -646,7 +603,7 @@ async fn a_track_estimates_its_first_frames_expression_and_refines_its_neutral()
             .send()
     };
     // refining is for landmarks tracks on their own frames
-    let p = problem(
+    let p = common::problem(
         mk(json!({"method": "lk", "neutral_refine": true}))
             .await
             .unwrap(),
@@ -654,7 +611,7 @@ async fn a_track_estimates_its_first_frames_expression_and_refines_its_neutral()
     )
     .await;
     assert_eq!(p["pointer"], "neutral_refine");
-    let p = problem(mk(json!({"neutral_refine": "yes"})).await.unwrap(), 422).await;
+    let p = common::problem(mk(json!({"neutral_refine": "yes"})).await.unwrap(), 422).await;
     assert!(
         p["detail"].as_str().unwrap().contains("neutral_refine"),
         "{p}"
@@ -738,7 +695,7 @@ async fn a_track_estimates_its_first_frames_expression_and_refines_its_neutral()
         .send()
         .await
         .unwrap();
-    problem(r, 422).await;
+    common::problem(r, 422).await;
     let (st, p) = s
         .create(json!({"sample": "face", "neutral": "guess"}))
         .await;

@@ -333,12 +333,7 @@ async fn tracks_and_their_pyramids_count_against_the_budget() {
     let base = s.metric("visage_session_bytes").await;
     let mut tracks = Vec::new();
     for _ in 0..4 {
-        let r = s
-            .client
-            .post(s.url(&format!("/v1/sessions/{id}/tracks")))
-            .send()
-            .await
-            .unwrap();
+        let r = s.post_track(&id).await;
         assert_eq!(r.status(), 201);
         let v: serde_json::Value = r.json().await.unwrap();
         tracks.push(v["id"].as_str().unwrap().to_string());
@@ -368,12 +363,7 @@ async fn tracks_and_their_pyramids_count_against_the_budget() {
     let id = s.sample().await;
     let mut codes = Vec::new();
     for _ in 0..3 {
-        let r = s
-            .client
-            .post(s.url(&format!("/v1/sessions/{id}/tracks")))
-            .send()
-            .await
-            .unwrap();
+        let r = s.post_track(&id).await;
         codes.push(r.status().as_u16());
     }
     assert_eq!(codes, [201, 201, 413]);

@@ -7,16 +7,7 @@ use visage::samples::SampleFace;
 use visage::service::Config;
 
 mod common;
-use common::{small, start};
-
-async fn problem(r: reqwest::Response, status: u16) -> Value {
-    assert_eq!(r.status().as_u16(), status);
-    assert_eq!(r.headers()[CONTENT_TYPE], "application/problem+json");
-    let v: Value = r.json().await.unwrap();
-    assert_eq!(v["status"], status);
-    assert!(v["detail"].as_str().is_some_and(|d| !d.is_empty()));
-    v
-}
+use common::{Server, small, start};
 
 fn smile_points(face: &SampleFace) -> Vec<[f64; 2]> {
     face.clip_points(0.6)
@@ -34,16 +25,47 @@ async fn health_ready_metrics_openapi() {
     assert!(m.contains("visage_sessions_active 1"), "{m}");
     assert!(m.contains("visage_http_requests_total"));
     assert!(m.contains("visage_solve_duration_seconds"));
-    let y = s
-        .client
-        .get(s.url("/openapi.yaml"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let y = s.get("/openapi.yaml").await.text().await.unwrap();
     assert!(y.starts_with("openapi: 3.1"));
+}
+
+/// A frame as binary vertex buffers and as a GLB.
+async fn binary_and_glb_frames(
+    s: &Server,
+    id: &str,
+    face: &SampleFace,
+    pos: &[f64],
+    (n, target): (usize, f64),
+) {
+    let pts = smile_points(face);
+    let f12 = face.features[12];
+    // binary
+    let r = s
+        .frame(id, "application/octet-stream", json!({"points": pts}))
+        .await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        r.headers()["x-vertex-count"].to_str().unwrap(),
+        n.to_string()
+    );
+    let b = r.bytes().await.unwrap();
+    assert_eq!(b.len(), 12 * n);
+    let x12 = f32::from_le_bytes(b[12 * f12..12 * f12 + 4].try_into().unwrap());
+    assert!((f64::from(x12) - pos[3 * f12]).abs() < 1e-3);
+
+    // GLB
+    let r = s.frame(id, "model/gltf-binary", json!({"displacements": pts.iter().zip(&face.reference_points).map(|(p, q)| [p[0] - q[0], p[1] - q[1]]).collect::<Vec<_>>()})).await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()[CONTENT_TYPE], "model/gltf-binary");
+    let glb = r.bytes().await.unwrap();
+    let (doc, buffers, _) = gltf::import_slice(&glb).unwrap();
+    let prim = doc.meshes().next().unwrap().primitives().next().unwrap();
+    let reader = prim.reader(|b| Some(&buffers[b.index()]));
+    let p: Vec<[f32; 3]> = reader.read_positions().unwrap().collect();
+    assert_eq!(p.len(), n);
+    // displacements take the paper's path (f3/f2, no pose fit): on target
+    assert!((f64::from(p[f12][0]) - target).abs() < 1e-3);
+    assert!(reader.read_normals().is_some() && reader.read_tex_coords(0).is_some());
 }
 
 #[tokio::test]
@@ -123,41 +145,10 @@ async fn session_lifecycle_and_every_output_format() {
         pos[3 * f12]
     );
 
-    // binary
-    let r = s
-        .frame(&id, "application/octet-stream", json!({"points": pts}))
-        .await;
-    assert_eq!(r.status(), 200);
-    assert_eq!(
-        r.headers()["x-vertex-count"].to_str().unwrap(),
-        n.to_string()
-    );
-    let b = r.bytes().await.unwrap();
-    assert_eq!(b.len(), 12 * n);
-    let x12 = f32::from_le_bytes(b[12 * f12..12 * f12 + 4].try_into().unwrap());
-    assert!((f64::from(x12) - pos[3 * f12]).abs() < 1e-3);
-
-    // GLB
-    let r = s.frame(&id, "model/gltf-binary", json!({"displacements": pts.iter().zip(&face.reference_points).map(|(p, q)| [p[0] - q[0], p[1] - q[1]]).collect::<Vec<_>>()})).await;
-    assert_eq!(r.status(), 200);
-    assert_eq!(r.headers()[CONTENT_TYPE], "model/gltf-binary");
-    let glb = r.bytes().await.unwrap();
-    let (doc, buffers, _) = gltf::import_slice(&glb).unwrap();
-    let prim = doc.meshes().next().unwrap().primitives().next().unwrap();
-    let reader = prim.reader(|b| Some(&buffers[b.index()]));
-    let p: Vec<[f32; 3]> = reader.read_positions().unwrap().collect();
-    assert_eq!(p.len(), n);
-    // displacements take the paper's path (f3/f2, no pose fit): on target
-    assert!((f64::from(p[f12][0]) - target).abs() < 1e-3);
-    assert!(reader.read_normals().is_some() && reader.read_tex_coords(0).is_some());
+    binary_and_glb_frames(&s, &id, &face, &pos, (n, target)).await;
 
     // neutral mesh
-    let r = s
-        .client
-        .get(s.url(&format!("{loc}/mesh")))
-        .send()
-        .await
-        .unwrap();
+    let r = s.get(&format!("{loc}/mesh")).await;
     assert_eq!(r.status(), 200);
     let (doc, _, _) = gltf::import_slice(r.bytes().await.unwrap()).unwrap();
     assert_eq!(doc.meshes().count(), 1);
@@ -177,7 +168,7 @@ async fn session_lifecycle_and_every_output_format() {
     // delete
     let r = s.client.delete(s.url(&loc)).send().await.unwrap();
     assert_eq!(r.status(), 204);
-    problem(s.client.get(s.url(&loc)).send().await.unwrap(), 404).await;
+    common::problem(s.client.get(s.url(&loc)).send().await.unwrap(), 404).await;
 }
 
 fn obj_text(face: &SampleFace) -> String {
@@ -247,6 +238,66 @@ async fn multipart_obj_and_glb_round_trip() {
     }
 }
 
+/// 422s: a wrong number of points, an out-of-range feature, an unknown
+/// field, an external buffer; each names what is wrong.
+async fn unprocessable_inputs_name_what_is_wrong(s: &Server, id: &str) {
+    // 422: wrong number of points, out-of-range feature, unknown field, external buffer
+    let v = common::problem(
+        s.frame(id, "application/json", json!({"points": [[1.0, 2.0]]}))
+            .await,
+        422,
+    )
+    .await;
+    assert_eq!(
+        v["detail"],
+        "points has 1 entries but the session has 16 features"
+    );
+    let v = common::problem(s.client.post(s.url("/v1/sessions")).json(&json!({"mesh": {"positions": [0,0,0, 1,0,0, 0,1,0], "indices": [0,1,2]}, "features": [0, 7], "mouth_corners": [0, 1]})).send().await.unwrap(), 422).await;
+    assert_eq!(
+        v["detail"],
+        "features[1] = 7 is not a vertex of a 3-vertex mesh"
+    );
+    let v = common::problem(s.client.post(s.url("/v1/sessions")).json(&json!({"mesh": {"positions": [0,0,0, 1,0,0, 0,1,0], "indices": [0,1,3]}, "features": [0], "mouth_corners": [0, 1]})).send().await.unwrap(), 422).await;
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains("triangle 0 corner 2 = 3"),
+        "{v}"
+    );
+    // an unknown field, an absurd exaggeration, a negative cutoff: each 422
+    let mut last = Value::Null;
+    for body in [
+        json!({"points": vec![[0.0, 0.0]; 16], "bogus": 1}),
+        json!({"displacements": vec![[0.0, 0.0]; 16], "exaggeration": 1e9}),
+        json!({"points": vec![[0.0, 0.0]; 16], "pose_smoothing": {"min_cutoff": -1.0}}),
+    ] {
+        last = common::problem(s.frame(id, "application/json", body).await, 422).await;
+    }
+    let v = last;
+    assert!(
+        v["pointer"] == "/pose_smoothing" || v.to_string().contains("pose_smoothing"),
+        "{v}"
+    );
+    let gltf = json!({"asset": {"version": "2.0"}, "buffers": [{"uri": "file:///etc/passwd", "byteLength": 36}]}).to_string();
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "mesh",
+            reqwest::multipart::Part::bytes(gltf.into_bytes())
+                .mime_str("model/gltf+json")
+                .unwrap(),
+        )
+        .text(
+            "config",
+            json!({"features": [0], "mouth_corners": [0, 1]}).to_string(),
+        );
+    let v = common::problem(s.create_multipart(form).await, 422).await;
+    assert!(
+        v["detail"].as_str().unwrap().contains("never reads files"),
+        "{v}"
+    );
+}
+
 #[tokio::test]
 async fn every_error_status_is_problem_json() {
     let s = start(Config {
@@ -264,10 +315,10 @@ async fn every_error_status_is_problem_json() {
         .send()
         .await
         .unwrap();
-    let v = problem(r, 400).await;
+    let v = common::problem(r, 400).await;
     assert!(v["detail"].as_str().unwrap().contains("line 1"), "{v}");
     // 404
-    problem(
+    common::problem(
         s.client
             .get(s.url("/v1/sessions/0123"))
             .send()
@@ -276,13 +327,13 @@ async fn every_error_status_is_problem_json() {
         404,
     )
     .await;
-    problem(
+    common::problem(
         s.client.get(s.url("/v2/nothing")).send().await.unwrap(),
         404,
     )
     .await;
     // 405
-    problem(
+    common::problem(
         s.client.put(s.url("/v1/sessions")).send().await.unwrap(),
         405,
     )
@@ -295,7 +346,7 @@ async fn every_error_status_is_problem_json() {
             json!({"displacements": vec![[0.0, 0.0]; 16]}),
         )
         .await;
-    let v = problem(r, 406).await;
+    let v = common::problem(r, 406).await;
     assert!(v["detail"].as_str().unwrap().contains("model/gltf-binary"));
     // 413
     let big = "x".repeat(300_000);
@@ -307,7 +358,7 @@ async fn every_error_status_is_problem_json() {
         .send()
         .await
         .unwrap();
-    problem(r, 413).await;
+    common::problem(r, 413).await;
     // 415
     let r = s
         .client
@@ -317,82 +368,8 @@ async fn every_error_status_is_problem_json() {
         .send()
         .await
         .unwrap();
-    problem(r, 415).await;
-    // 422: wrong number of points, out-of-range feature, unknown field, external buffer
-    let v = problem(
-        s.frame(&id, "application/json", json!({"points": [[1.0, 2.0]]}))
-            .await,
-        422,
-    )
-    .await;
-    assert_eq!(
-        v["detail"],
-        "points has 1 entries but the session has 16 features"
-    );
-    let v = problem(s.client.post(s.url("/v1/sessions")).json(&json!({"mesh": {"positions": [0,0,0, 1,0,0, 0,1,0], "indices": [0,1,2]}, "features": [0, 7], "mouth_corners": [0, 1]})).send().await.unwrap(), 422).await;
-    assert_eq!(
-        v["detail"],
-        "features[1] = 7 is not a vertex of a 3-vertex mesh"
-    );
-    let v = problem(s.client.post(s.url("/v1/sessions")).json(&json!({"mesh": {"positions": [0,0,0, 1,0,0, 0,1,0], "indices": [0,1,3]}, "features": [0], "mouth_corners": [0, 1]})).send().await.unwrap(), 422).await;
-    assert!(
-        v["detail"]
-            .as_str()
-            .unwrap()
-            .contains("triangle 0 corner 2 = 3"),
-        "{v}"
-    );
-    problem(
-        s.frame(
-            &id,
-            "application/json",
-            json!({"points": vec![[0.0, 0.0]; 16], "bogus": 1}),
-        )
-        .await,
-        422,
-    )
-    .await;
-    problem(
-        s.frame(
-            &id,
-            "application/json",
-            json!({"displacements": vec![[0.0, 0.0]; 16], "exaggeration": 1e9}),
-        )
-        .await,
-        422,
-    )
-    .await;
-    let v = problem(
-        s.frame(
-            &id,
-            "application/json",
-            json!({"points": vec![[0.0, 0.0]; 16], "pose_smoothing": {"min_cutoff": -1.0}}),
-        )
-        .await,
-        422,
-    )
-    .await;
-    assert!(
-        v["pointer"] == "/pose_smoothing" || v.to_string().contains("pose_smoothing"),
-        "{v}"
-    );
-    let gltf = json!({"asset": {"version": "2.0"}, "buffers": [{"uri": "file:///etc/passwd", "byteLength": 36}]}).to_string();
-    let form = reqwest::multipart::Form::new()
-        .part(
-            "mesh",
-            reqwest::multipart::Part::bytes(gltf.into_bytes())
-                .mime_str("model/gltf+json")
-                .unwrap(),
-        )
-        .text(
-            "config",
-            json!({"features": [0], "mouth_corners": [0, 1]}).to_string(),
-        );
-    let v = problem(s.create_multipart(form).await, 422).await;
-    assert!(
-        v["detail"].as_str().unwrap().contains("never reads files"),
-        "{v}"
-    );
+    common::problem(r, 415).await;
+    unprocessable_inputs_name_what_is_wrong(&s, &id).await;
     // the session survived every bad request
     assert_eq!(
         s.client
@@ -420,7 +397,7 @@ async fn queue_full_gives_503_with_retry_after() {
         .await
         .unwrap();
     assert!(r.headers().contains_key("retry-after"));
-    problem(r, 503).await;
+    common::problem(r, 503).await;
 }
 
 #[tokio::test]
@@ -445,12 +422,7 @@ async fn eviction_drops_only_the_factor() {
     assert!(m.contains("visage_sessions_evicted_total 1"), "{m}");
     // both answer: the evicted one is rebuilt from its definition
     for id in [&a, &b, &a] {
-        let r = s
-            .client
-            .get(s.url(&format!("/v1/sessions/{id}")))
-            .send()
-            .await
-            .unwrap();
+        let r = s.get(&format!("/v1/sessions/{id}")).await;
         assert_eq!(r.status(), 200);
         let v: Value = r.json().await.unwrap();
         assert_eq!(v["id"], id.as_str());
@@ -458,7 +430,7 @@ async fn eviction_drops_only_the_factor() {
     let m = s.get_text("/metrics").await;
     assert!(m.contains("visage_sessions_rebuilt_total 3"), "{m}");
     // an unknown id is still a 404 problem
-    problem(
+    common::problem(
         s.client
             .get(s.url("/v1/sessions/0123456789abcdef0123456789abcdef"))
             .send()
@@ -618,7 +590,7 @@ async fn a_batch_of_frames_answers_as_the_same_frames_one_at_a_time() {
     // errors name the frame and the field
     let mut bad = batch.clone();
     bad[2] = json!({"points": [[1.0, 2.0]]});
-    let p = problem(
+    let p = common::problem(
         s.frame(&id, "application/json", json!({"frames": bad}))
             .await,
         422,
@@ -630,20 +602,20 @@ async fn a_batch_of_frames_answers_as_the_same_frames_one_at_a_time() {
     );
     let mut bad = batch.clone();
     bad[1] = json!({"points": clip[1], "stream": "x"});
-    let p = problem(
+    let p = common::problem(
         s.frame(&id, "application/json", json!({"frames": bad}))
             .await,
         422,
     )
     .await;
     assert_eq!(p["pointer"], "frames[1].stream");
-    problem(
+    common::problem(
         s.frame(&id, "application/json", json!({"frames": []}))
             .await,
         422,
     )
     .await;
-    problem(
+    common::problem(
         s.frame(&id, "model/gltf-binary", json!({"frames": batch}))
             .await,
         406,

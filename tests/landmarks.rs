@@ -12,7 +12,7 @@ use visage::engine::landmarks::{CANONICAL_OBJ, MEDIAPIPE_FEATURES, MEDIAPIPE_POI
 /// 478 MediaPipe-convention points (pixels, y down, z negative toward the
 /// camera) of the canonical model turned by `r`, 20 px per unit, centred
 /// at (320, 240); the 10 iris points copy the eye corners.
-fn shoot(r: &Rotation3<f64>, depth: bool) -> Vec<Value> {
+fn canonical_landmarks(r: &Rotation3<f64>, depth: bool) -> Vec<Value> {
     let model = visage::engine::landmarks::canonical().unwrap();
     let mut out: Vec<Value> = model
         .positions
@@ -59,7 +59,7 @@ async fn create(s: &common::Server, landmarks: Value) -> (u16, Value) {
 #[tokio::test]
 async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() {
     let s = common::start(common::small()).await;
-    let reference = shoot(&Rotation3::identity(), true);
+    let reference = canonical_landmarks(&Rotation3::identity(), true);
     let (status, v) = create(&s, json!({"scheme": "mediapipe", "reference": reference})).await;
     assert_eq!(status, 201, "{v}");
     let lm = &v["landmarks"];
@@ -82,7 +82,7 @@ async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() 
         .frame(
             &id,
             "application/json",
-            json!({"landmarks": shoot(&turn, true)}),
+            json!({"landmarks": canonical_landmarks(&turn, true)}),
         )
         .await;
     assert_eq!(r.status(), 200);
@@ -101,7 +101,7 @@ async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() 
     assert_eq!(st["implausible"], false);
 
     // X–Y only, with two points missed (null and presence)
-    let mut pts = shoot(&turn, false);
+    let mut pts = canonical_landmarks(&turn, false);
     pts[61] = Value::Null;
     let mut presence = vec![true; 478];
     presence[291] = false;
@@ -122,7 +122,7 @@ async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() 
         .frame(
             &id,
             "model/gltf-binary",
-            json!({"landmarks": shoot(&turn, true)}),
+            json!({"landmarks": canonical_landmarks(&turn, true)}),
         )
         .await;
     assert_eq!(r.status(), 200);
@@ -138,7 +138,7 @@ async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() 
     let frames: Vec<Value> = (0..6)
         .map(|k| {
             let r = Rotation3::from_euler_angles(0.0, 0.05 * k as f64, 0.0);
-            json!({"landmarks": shoot(&r, true)})
+            json!({"landmarks": canonical_landmarks(&r, true)})
         })
         .collect();
     let r = s
@@ -165,7 +165,7 @@ async fn canonical_face_corresponds_to_itself_and_frames_remove_the_head_pose() 
 #[tokio::test]
 async fn explicit_vertices_and_bad_landmark_input() {
     let s = common::start(common::small()).await;
-    let reference = shoot(&Rotation3::identity(), false);
+    let reference = canonical_landmarks(&Rotation3::identity(), false);
     // ibug68 needs vertices
     let (status, v) = create(
         &s,
@@ -291,7 +291,7 @@ fn noisy_xy(r: &Rotation3<f64>, seed: &mut u64, amplitude: f64) -> Vec<Value> {
         *seed ^= *seed << 17;
         (*seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
     };
-    shoot(r, false)
+    canonical_landmarks(r, false)
         .iter()
         .map(|p| {
             let (x, y) = (p[0].as_f64().unwrap(), p[1].as_f64().unwrap());
@@ -311,7 +311,7 @@ fn floats(v: &Value) -> Vec<f64> {
 #[tokio::test]
 async fn a_named_stream_carries_the_expression_prior_and_a_lone_frame_does_not() {
     let s = common::start(common::small()).await;
-    let reference = shoot(&Rotation3::identity(), false);
+    let reference = canonical_landmarks(&Rotation3::identity(), false);
     let (status, v) = create(&s, json!({"scheme": "mediapipe", "reference": reference})).await;
     assert_eq!(status, 201, "{v}");
     let id = v["id"].as_str().unwrap().to_string();

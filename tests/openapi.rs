@@ -7,7 +7,7 @@ use std::collections::BTreeSet;
 mod common;
 
 fn spec() -> Value {
-    serde_yaml::from_str(visage::service::OPENAPI_YAML).expect("openapi.yaml parses")
+    serde_yaml_ng::from_str(visage::service::OPENAPI_YAML).expect("openapi.yaml parses")
 }
 
 fn resolve<'a>(root: &'a Value, v: &'a Value) -> &'a Value {
@@ -120,9 +120,9 @@ fn router_and_spec_list_the_same_routes() {
             }
         }
     }
-    let in_router: BTreeSet<(String, String)> = visage::service::ROUTES
-        .iter()
-        .map(|(m, p)| (m.to_string(), p.to_string()))
+    let in_router: BTreeSet<(String, String)> = visage::service::routes()
+        .into_iter()
+        .map(|(m, p, _)| (m.to_string(), p))
         .collect();
     assert_eq!(in_spec, in_router);
 }

@@ -268,12 +268,7 @@ async fn corrupt_entries_full_stores_and_evicted_factors() {
         ..small()
     })
     .await;
-    let r = s2
-        .client
-        .get(s2.url(&format!("/v1/sessions/{id}")))
-        .send()
-        .await
-        .unwrap();
+    let r = s2.get(&format!("/v1/sessions/{id}")).await;
     assert_eq!(r.status(), 404);
     let p: Value = r.json().await.unwrap();
     assert!(

@@ -25,7 +25,7 @@ enum Cam {
 /// Image points of the face's handles displaced by `d` (mesh units), posed
 /// by `r` about the handles' centroid, scaled by `s` and shifted by `t`
 /// pixels.
-fn shoot(
+fn posed_pixels(
     rest: &[[f64; 3]],
     d: &[[f64; 3]],
     r: &Rotation3<f64>,
@@ -67,7 +67,7 @@ fn rig(f: &SampleFace, cam: Cam) -> Rig {
     let rest = probe.feature_rest();
     let zero = vec![[0.0; 3]; 16];
     let reference: Vec<Option<Vec<f64>>> =
-        shoot(&rest, &zero, &Rotation3::identity(), 1.0, [0.0; 2], cam)
+        posed_pixels(&rest, &zero, &Rotation3::identity(), 1.0, [0.0; 2], cam)
             .into_iter()
             .map(|p| p.map(|p| p.to_vec()))
             .collect();
@@ -162,7 +162,7 @@ fn check(cam: Cam) {
     let rest = rig.session.feature_rest();
     let expression = model_expression(&rest);
     let still = {
-        let pts = shoot(
+        let pts = posed_pixels(
             &rest,
             &expression,
             &Rotation3::identity(),
@@ -181,7 +181,7 @@ fn check(cam: Cam) {
     for (yaw, pitch, roll, s, t) in poses() {
         let r =
             Rotation3::from_euler_angles(pitch.to_radians(), yaw.to_radians(), roll.to_radians());
-        let pts = shoot(&rest, &expression, &r, s, t, cam);
+        let pts = posed_pixels(&rest, &expression, &r, s, t, cam);
         let out = rig
             .frame(
                 &FrameInput::new(Measurement::Points2d(pts)),
@@ -234,7 +234,7 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
     let r = rig(&f, Cam::Ortho);
     let rest = r.session.feature_rest();
     let zero = vec![[0.0; 3]; 16];
-    let pts = shoot(
+    let pts = posed_pixels(
         &rest,
         &zero,
         &Rotation3::identity(),
@@ -261,7 +261,7 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
     assert!((hp.rotation[3] - 1.0).abs() < 1e-9 && (hp.scale - 1.0).abs() < 1e-9);
     // a pure head turn: with head_pose = ignore it all becomes expression
     let turn = Rotation3::from_euler_angles(0.0, 0.3, 0.0);
-    let turned = shoot(&rest, &zero, &turn, 1.0, [0.0; 2], Cam::Ortho);
+    let turned = posed_pixels(&rest, &zero, &turn, 1.0, [0.0; 2], Cam::Ortho);
     let kept = r
         .frame(
             &FrameInput::new(Measurement::Points2d(turned.clone())),
@@ -309,7 +309,7 @@ fn missing_points_are_reported_and_ignored() {
     let r = rig(&f, Cam::Ortho);
     let rest = r.session.feature_rest();
     let expression = samples::clip_displacements(1.0);
-    let mut pts = shoot(
+    let mut pts = posed_pixels(
         &rest,
         &expression,
         &Rotation3::identity(),
@@ -341,7 +341,7 @@ fn missing_points_are_reported_and_ignored() {
 fn still_points(r: &Rig) -> Vec<Option<[f64; 2]>> {
     let rest = r.session.feature_rest();
     let zero = vec![[0.0; 3]; rest.len()];
-    shoot(
+    posed_pixels(
         &rest,
         &zero,
         &Rotation3::identity(),

@@ -437,12 +437,7 @@ async fn image_tracks_answer_with_weights_too() {
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
     let id = v["id"].as_str().unwrap();
-    let r = s
-        .client
-        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
-        .send()
-        .await
-        .unwrap();
+    let r = s.post_track(id).await;
     let track: Value = r.json().await.unwrap();
     let track = track["id"].as_str().unwrap();
     let frame = s.get_bytes("/v1/samples/procedural/frames/40.png").await;
@@ -498,12 +493,7 @@ async fn image_tracks_answer_with_weights_too() {
     assert_valid(&r.bytes().await.unwrap(), "track rig clip");
     // weights from a session without targets: 422
     let plain = s.sample().await;
-    let r = s
-        .client
-        .post(s.url(&format!("/v1/sessions/{plain}/tracks")))
-        .send()
-        .await
-        .unwrap();
+    let r = s.post_track(&plain).await;
     let t: Value = r.json().await.unwrap();
     let r = s
         .client

@@ -100,20 +100,10 @@ async fn samples_are_chosen_and_sized_with_clear_errors() {
         .create(json!({"sample": "procedural", "vertices": 100_000_000_u64}))
         .await;
     assert_eq!(st, 413, "{v}");
-    let r = s
-        .client
-        .get(s.url("/v1/samples/egg/points"))
-        .send()
-        .await
-        .unwrap();
+    let r = s.get("/v1/samples/egg/points").await;
     assert_eq!(r.status(), 404);
     assert_eq!(r.headers()["content-type"], "application/problem+json");
-    let r = s
-        .client
-        .get(s.url("/v1/samples/procedural/points?motion=spin"))
-        .send()
-        .await
-        .unwrap();
+    let r = s.get("/v1/samples/procedural/points?motion=spin").await;
     assert_eq!(r.status(), 400);
     assert_eq!(r.headers()["content-type"], "application/problem+json");
 }

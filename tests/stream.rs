@@ -54,6 +54,36 @@ async fn metric(s: &Server, name: &str) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// A flood: latest wins, drops reported, the last frame always answered.
+async fn flood_keeps_the_latest(ws: &mut Socket, frames: &[Vec<u8>], face: &str) {
+    // a flood: latest wins, drops reported, the last frame always answered
+    let sent = 30;
+    for k in 0..sent {
+        ws.send(Message::Binary(frames[k % frames.len()].clone().into()))
+            .await
+            .unwrap();
+    }
+    let (mut answered, mut dropped, mut last) = (0, 0, 7);
+    while last < 7 + sent {
+        let a = next_json(ws).await;
+        let n = a["frame"].as_u64().unwrap() as usize;
+        assert!(n >= last, "in order: {n} after {last}");
+        if a["session"] == json!(face) {
+            answered += 1;
+            dropped += a["stats"]["dropped"].as_u64().unwrap() as usize;
+        }
+        last = n;
+    }
+    let _ = next_json(ws).await; // the last frame's second answer
+    assert_eq!(
+        answered + dropped,
+        sent,
+        "every frame answered or counted as dropped"
+    );
+    assert!(dropped > 0, "a flood drops stale frames");
+    eprintln!("flood of {sent} frames: {answered} answered, {dropped} dropped");
+}
+
 #[tokio::test]
 async fn a_stream_drives_several_avatars_and_survives_bad_input() {
     let s = start(common::small()).await;
@@ -108,32 +138,7 @@ async fn a_stream_drives_several_avatars_and_survives_bad_input() {
         .unwrap();
     assert_eq!(next_json(&mut ws).await["frame"], 7);
     assert_eq!(next_json(&mut ws).await["frame"], 7);
-    // a flood: latest wins, drops reported, the last frame always answered
-    let sent = 30;
-    for k in 0..sent {
-        ws.send(Message::Binary(frames[k % frames.len()].clone().into()))
-            .await
-            .unwrap();
-    }
-    let (mut answered, mut dropped, mut last) = (0, 0, 7);
-    while last < 7 + sent {
-        let a = next_json(&mut ws).await;
-        let n = a["frame"].as_u64().unwrap() as usize;
-        assert!(n >= last, "in order: {n} after {last}");
-        if a["session"] == json!(face) {
-            answered += 1;
-            dropped += a["stats"]["dropped"].as_u64().unwrap() as usize;
-        }
-        last = n;
-    }
-    let _ = next_json(&mut ws).await; // the last frame's second answer
-    assert_eq!(
-        answered + dropped,
-        sent,
-        "every frame answered or counted as dropped"
-    );
-    assert!(dropped > 0, "a flood drops stale frames");
-    eprintln!("flood of {sent} frames: {answered} answered, {dropped} dropped");
+    flood_keeps_the_latest(&mut ws, &frames, &face).await;
     ws.close(None).await.unwrap();
     // the track stored what the stream did, and a reconnect continues it
     tokio::time::sleep(Duration::from_millis(300)).await;

@@ -5,7 +5,9 @@
 use reqwest::StatusCode;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
-use visage::service::{AppState, Config, ROUTES, Shared, app};
+use visage::service::{AppState, Config, Shared, app, routes};
+
+mod common;
 
 const A: &str = "key-of-tenant-a";
 const A2: &str = "second-key-of-tenant-a";
@@ -147,142 +149,93 @@ async fn answer(r: reqwest::Response, id: &str) -> (u16, String, Vec<String>) {
     (status, text.replace(id, "ID"), names)
 }
 
-#[tokio::test]
-async fn tenants_see_only_their_own_on_every_route() {
-    let _serial = SERIAL.lock().await;
-    let dir = std::env::temp_dir().join(format!("visage-tenants-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    keys_file(&dir, false);
-    let s = start(&dir).await;
-    let (st, a) = s
-        .json("post", "/v1/sessions", A, json!({"sample": "procedural"}))
-        .await;
-    assert_eq!(st, 201, "{a}");
-    let id = a["id"].as_str().unwrap().to_string();
-    let r = s
-        .req("post", &format!("/v1/sessions/{id}/tracks"), Some(A))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 201);
-    let track = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    // the revoked key works until the file is read again
-    assert_eq!(s.list(REVOKED).await, vec![id.clone()]);
-    keys_file(&dir, true);
-    assert_eq!(s.state.auth.reload().unwrap(), 5);
-
-    let mut checked = 0;
-    for &(method, template) in ROUTES {
-        let open = matches!(
-            template,
-            "/" | "/viewer" | "/web/{file}" | "/healthz" | "/readyz" | "/openapi.yaml"
-        );
-        let fill = |sid: &str, tid: &str| {
-            template
-                .replace("{id}", sid)
-                .replace("{track}", tid)
-                .replace("{file}", "0.png")
-                .replace("{sample}", "procedural")
-        };
-        let path = fill(&id, &track);
-        // no key, a wrong key, a revoked key: 401 with the Bearer challenge
-        for key in [None, Some("not-a-key"), Some(REVOKED)] {
-            let r = s.req(method, &path, key).send().await.unwrap();
-            if open {
-                assert_ne!(r.status(), 401, "{method} {template} is open");
-                continue;
-            }
-            assert_eq!(r.status(), 401, "{method} {template} with {key:?}");
-            let challenge = r.headers()["www-authenticate"].to_str().unwrap();
-            assert!(challenge.starts_with("Bearer"), "{challenge}");
-            assert!(
-                r.headers()["content-type"]
-                    .to_str()
-                    .unwrap()
-                    .starts_with("application/problem+json")
-            );
-        }
-        if !template.contains("{id}") {
+/// One route without a key, with wrong and revoked keys (401 unless it is
+/// open), and with tenant B's key on A's session `id` and `track`
+/// (exactly as on ids nobody holds); whether the route takes a session id.
+async fn check_route(
+    s: &Server,
+    (method, template, open): (&str, &str, bool),
+    id: &str,
+    track: &str,
+) -> bool {
+    // the open routes are exactly these (a route opened by mistake fails here)
+    let expected_open = matches!(
+        template,
+        "/" | "/viewer" | "/web/{file}" | "/healthz" | "/readyz" | "/openapi.yaml"
+    );
+    assert_eq!(
+        open, expected_open,
+        "{method} {template}: open in the router"
+    );
+    let fill = |sid: &str, tid: &str| {
+        template
+            .replace("{id}", sid)
+            .replace("{track}", tid)
+            .replace("{file}", "0.png")
+            .replace("{sample}", "procedural")
+    };
+    let path = fill(id, track);
+    // no key, a wrong key, a revoked key: 401 with the Bearer challenge
+    for key in [None, Some("not-a-key"), Some(REVOKED)] {
+        let r = s.req(method, &path, key).send().await.unwrap();
+        if open {
+            assert_ne!(r.status(), 401, "{method} {template} is open");
             continue;
         }
-        // tenant B on A's ids answers exactly as on ids nobody holds
-        let send = |p: String| {
-            let mut r = s.req(method, &p, Some(B));
-            if let Some(b) = body_for(template) {
-                r = r.json(&b);
-            }
-            if template.ends_with("/stream") {
-                // a WebSocket handshake, which the server answers before upgrading
-                r = r
-                    .header("connection", "upgrade")
-                    .header("upgrade", "websocket")
-                    .header("sec-websocket-version", "13")
-                    .header("sec-websocket-key", "dGhlIHNhbXBsZSBub25jZQ==");
-            }
-            r.send()
-        };
-        let theirs = answer(send(path.clone()).await.unwrap(), &id).await;
-        let absent = answer(send(fill(ABSENT, ABSENT)).await.unwrap(), ABSENT).await;
-        let absent_track = answer(send(fill(&id, ABSENT)).await.unwrap(), &id).await;
-        assert_eq!(theirs.0, 404, "{method} {template}: {}", theirs.1);
-        assert_eq!(
-            (theirs.0, &theirs.2),
-            (absent.0, &absent.2),
-            "{method} {template}"
+        assert_eq!(r.status(), 401, "{method} {template} with {key:?}");
+        let challenge = r.headers()["www-authenticate"].to_str().unwrap();
+        assert!(challenge.starts_with("Bearer"), "{challenge}");
+        assert!(
+            r.headers()["content-type"]
+                .to_str()
+                .unwrap()
+                .starts_with("application/problem+json")
         );
-        assert_eq!(
-            theirs.1,
-            absent.1.replace(ABSENT, "ID"),
-            "{method} {template}"
-        );
-        assert_eq!(absent_track.0, 404, "{method} {template}");
-        checked += 1;
     }
-    assert_eq!(checked, 11, "every route with a session id");
-    // A's session and track survived B's deletes; A's second key sees them
-    assert_eq!(s.list(A2).await, vec![id.clone()]);
-    let r = s
-        .req("get", &format!("/v1/sessions/{id}/tracks/{track}"), Some(A))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200);
-    // lists: B sees none of A's, the admin sees all
-    let (_, b) = s
-        .json("post", "/v1/sessions", B, json!({"sample": "procedural"}))
-        .await;
-    let bid = b["id"].as_str().unwrap().to_string();
-    assert_eq!(s.list(B).await, vec![bid.clone()]);
-    assert_eq!(s.list(A).await, vec![id.clone()]);
-    let mut both = vec![id.clone(), bid.clone()];
-    both.sort();
-    assert_eq!(s.list(ADMIN).await, both);
-    // metrics: admin only
+    if !template.contains("{id}") {
+        return false;
+    }
+    // tenant B on A's ids answers exactly as on ids nobody holds
+    let send = |p: String| {
+        let mut r = s.req(method, &p, Some(B));
+        if let Some(b) = body_for(template) {
+            r = r.json(&b);
+        }
+        if template.ends_with("/stream") {
+            // a WebSocket handshake, which the server answers before upgrading
+            r = r
+                .header("connection", "upgrade")
+                .header("upgrade", "websocket")
+                .header("sec-websocket-version", "13")
+                .header("sec-websocket-key", "dGhlIHNhbXBsZSBub25jZQ==");
+        }
+        r.send()
+    };
+    let theirs = answer(send(path.clone()).await.unwrap(), id).await;
+    let absent = answer(send(fill(ABSENT, ABSENT)).await.unwrap(), ABSENT).await;
+    let absent_track = answer(send(fill(id, ABSENT)).await.unwrap(), id).await;
+    assert_eq!(theirs.0, 404, "{method} {template}: {}", theirs.1);
     assert_eq!(
-        s.req("get", "/metrics", Some(A))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        403
+        (theirs.0, &theirs.2),
+        (absent.0, &absent.2),
+        "{method} {template}"
     );
     assert_eq!(
-        s.req("get", "/metrics", Some(ADMIN))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
+        theirs.1,
+        absent.1.replace(ABSENT, "ID"),
+        "{method} {template}"
     );
+    assert_eq!(absent_track.0, 404, "{method} {template}");
+    true
+}
 
+/// A restart on the same store keeps ownership; another tenant's id
+/// answers 404 as fast as an absent one.
+async fn restart_keeps_ownership(dir: &Path, id: &str, bid: &str) {
     // a restart on the same store: ownership holds
-    let s2 = start(&dir).await;
-    assert_eq!(s2.list(A).await, vec![id.clone()]);
-    assert_eq!(s2.list(B).await, vec![bid.clone()]);
+    let s2 = start(dir).await;
+    assert_eq!(s2.list(A).await, vec![id.to_string()]);
+    assert_eq!(s2.list(B).await, vec![bid.to_string()]);
     let (st, _) = s2
         .json("get", &format!("/v1/sessions/{id}"), B, Value::Null)
         .await;
@@ -321,6 +274,76 @@ async fn tenants_see_only_their_own_on_every_route() {
         (t / a - 1.0).abs() < 0.25,
         "another tenant's id {t} s vs absent {a} s"
     );
+}
+
+#[tokio::test]
+async fn tenants_see_only_their_own_on_every_route() {
+    let _serial = SERIAL.lock().await;
+    let dir = std::env::temp_dir().join(format!("visage-tenants-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    keys_file(&dir, false);
+    let s = start(&dir).await;
+    let (st, a) = s
+        .json("post", "/v1/sessions", A, json!({"sample": "procedural"}))
+        .await;
+    assert_eq!(st, 201, "{a}");
+    let id = a["id"].as_str().unwrap().to_string();
+    let r = s
+        .req("post", &format!("/v1/sessions/{id}/tracks"), Some(A))
+        .send()
+        .await
+        .unwrap();
+    let track = common::created_id(r).await;
+    // the revoked key works until the file is read again
+    assert_eq!(s.list(REVOKED).await, vec![id.clone()]);
+    keys_file(&dir, true);
+    assert_eq!(s.state.auth.reload().unwrap(), 5);
+
+    let mut checked = 0;
+    for (method, template, open) in routes() {
+        if check_route(&s, (method, &template, open), &id, &track).await {
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 11, "every route with a session id");
+    // A's session and track survived B's deletes; A's second key sees them
+    assert_eq!(s.list(A2).await, vec![id.clone()]);
+    let r = s
+        .req("get", &format!("/v1/sessions/{id}/tracks/{track}"), Some(A))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    // lists: B sees none of A's, the admin sees all
+    let (_, b) = s
+        .json("post", "/v1/sessions", B, json!({"sample": "procedural"}))
+        .await;
+    let bid = b["id"].as_str().unwrap().to_string();
+    assert_eq!(s.list(B).await, vec![bid.clone()]);
+    assert_eq!(s.list(A).await, vec![id.clone()]);
+    let mut both = vec![id.clone(), bid.clone()];
+    both.sort();
+    assert_eq!(s.list(ADMIN).await, both);
+    // metrics: admin only
+    assert_eq!(
+        s.req("get", "/metrics", Some(A))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        403
+    );
+    assert_eq!(
+        s.req("get", "/metrics", Some(ADMIN))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+
+    restart_keeps_ownership(&dir, &id, &bid).await;
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -31,12 +31,7 @@ async fn post_image(
 }
 
 async fn new_track(s: &Server, id: &str) -> String {
-    let r = s
-        .client
-        .post(s.url(&format!("/v1/sessions/{id}/tracks")))
-        .send()
-        .await
-        .unwrap();
+    let r = s.post_track(id).await;
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
     // every point has its relative texture in the reference image: the
@@ -93,6 +88,89 @@ async fn tracking_the_sample_clip_follows_the_ground_truth() {
     assert_eq!(t["frames"], 30);
 }
 
+/// Two frames posted back to back on a new track are processed in order.
+async fn back_to_back_frames_are_ordered(s: &Server, id: &str, frames: &[Vec<u8>]) {
+    // two frames posted back to back on a new track are processed in order
+    let t2 = new_track(s, id).await;
+    let (a, b) = (frames[0].clone(), frames[1].clone());
+    let (s1, s2) = (
+        Server {
+            base: s.base.clone(),
+            client: s.client.clone(),
+        },
+        Server {
+            base: s.base.clone(),
+            client: s.client.clone(),
+        },
+    );
+    let (id1, id2, tr1, tr2) = (id.to_string(), id.to_string(), t2.clone(), t2.clone());
+    let first = tokio::spawn(async move {
+        post_image(&s1, &id1, &tr1, a, "application/json")
+            .await
+            .json::<Value>()
+            .await
+            .unwrap()
+    });
+    // the first holds the track (its job is counted) before the second is sent
+    loop {
+        if first.is_finished() || s.metric("visage_jobs_running").await >= 1.0 {
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    let second = tokio::spawn(async move {
+        post_image(&s2, &id2, &tr2, b, "application/json")
+            .await
+            .json::<Value>()
+            .await
+            .unwrap()
+    });
+    let (first, second) = (first.await.unwrap(), second.await.unwrap());
+    assert_eq!(
+        (first["frame"].as_u64(), second["frame"].as_u64()),
+        (Some(1), Some(2))
+    );
+}
+
+/// Frames that are not images, of the wrong size, on an unknown track or
+/// of the wrong type are refused, saying why.
+async fn bad_frames_are_refused(s: &Server, id: &str, track: &str, frames: &[Vec<u8>]) {
+    // errors
+    let r = post_image(
+        s,
+        id,
+        track,
+        b"definitely not a png".to_vec(),
+        "application/json",
+    )
+    .await;
+    assert_eq!(r.status(), 422, "not an image");
+    let small_png = visage::samples::png(&image::RgbImage::new(32, 32));
+    let r = post_image(s, id, track, small_png, "application/json").await;
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    let detail = v["detail"].as_str().unwrap();
+    assert!(
+        detail.starts_with("the frame is 32×32 pixels but the reference image is 640×480"),
+        "one image is 'the frame', not frames[0]: {v}"
+    );
+    assert!(
+        detail.contains("method landmarks"),
+        "it says what takes any size: {v}"
+    );
+    let r = post_image(s, id, "nope", frames[0].clone(), "application/json").await;
+    assert_eq!(r.status(), 404);
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames")))
+        .header("content-type", "text/plain")
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn batches_order_and_errors() {
     let s = start(small()).await;
@@ -135,80 +213,8 @@ async fn batches_order_and_errors() {
     )
     .await;
     assert_eq!(r.headers()["x-frame-count"], "1");
-    // two frames posted back to back on a new track are processed in order
-    let t2 = new_track(&s, &id).await;
-    let (a, b) = (frames[0].clone(), frames[1].clone());
-    let (s1, s2) = (
-        Server {
-            base: s.base.clone(),
-            client: s.client.clone(),
-        },
-        Server {
-            base: s.base.clone(),
-            client: s.client.clone(),
-        },
-    );
-    let (id1, id2, tr1, tr2) = (id.clone(), id.clone(), t2.clone(), t2.clone());
-    let first = tokio::spawn(async move {
-        post_image(&s1, &id1, &tr1, a, "application/json")
-            .await
-            .json::<Value>()
-            .await
-            .unwrap()
-    });
-    // the first holds the track (its job is counted) before the second is sent
-    loop {
-        if first.is_finished() || s.metric("visage_jobs_running").await >= 1.0 {
-            break;
-        }
-        tokio::task::yield_now().await;
-    }
-    let second = tokio::spawn(async move {
-        post_image(&s2, &id2, &tr2, b, "application/json")
-            .await
-            .json::<Value>()
-            .await
-            .unwrap()
-    });
-    let (first, second) = (first.await.unwrap(), second.await.unwrap());
-    assert_eq!(
-        (first["frame"].as_u64(), second["frame"].as_u64()),
-        (Some(1), Some(2))
-    );
-    // errors
-    let r = post_image(
-        &s,
-        &id,
-        &track,
-        b"definitely not a png".to_vec(),
-        "application/json",
-    )
-    .await;
-    assert_eq!(r.status(), 422, "not an image");
-    let small_png = visage::samples::png(&image::RgbImage::new(32, 32));
-    let r = post_image(&s, &id, &track, small_png, "application/json").await;
-    assert_eq!(r.status(), 422);
-    let v: Value = r.json().await.unwrap();
-    let detail = v["detail"].as_str().unwrap();
-    assert!(
-        detail.starts_with("the frame is 32×32 pixels but the reference image is 640×480"),
-        "one image is 'the frame', not frames[0]: {v}"
-    );
-    assert!(
-        detail.contains("method landmarks"),
-        "it says what takes any size: {v}"
-    );
-    let r = post_image(&s, &id, "nope", frames[0].clone(), "application/json").await;
-    assert_eq!(r.status(), 404);
-    let r = s
-        .client
-        .post(s.url(&format!("/v1/sessions/{id}/tracks/{track}/frames")))
-        .header("content-type", "text/plain")
-        .body("x")
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 415);
+    back_to_back_frames_are_ordered(&s, &id, &frames).await;
+    bad_frames_are_refused(&s, &id, &track, &frames).await;
     // a session without a reference image cannot track
     let (_, v) = s.create(json!({"sample": "procedural", "features": [0, 1], "mouth_corners": [0, 1], "reference_points": [[0, 0], [10, 0]]})).await;
     let r = s

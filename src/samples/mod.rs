@@ -70,12 +70,8 @@ pub const ICT_FEATURES: [usize; 16] = [
     268, 1401, 3615, 2509, 1507, 1528, 3742, 3721, 4857, 1140, 3360, 1147, 5708, 6213, 0, 5518,
 ];
 
-const HALF_W: f64 = 7.5;
-const HALF_H: f64 = 10.0;
-const MOUTH_Y: f64 = -4.6;
-const MOUTH_HALF: f64 = 2.5;
 /// Mouth width the scripted clip's displacements are written for, mesh units.
-const CLIP_MOUTH_WIDTH: f64 = 2.0 * MOUTH_HALF;
+const CLIP_MOUTH_WIDTH: f64 = 2.0 * crate::engine::mesh::procedural::MOUTH_HALF_WIDTH;
 
 /// Which built-in sample face.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -123,171 +119,12 @@ pub struct SampleFace {
     pub skin: Skin,
 }
 
-fn gauss(x: f64, y: f64, cx: f64, cy: f64, sx: f64, sy: f64) -> f64 {
-    (-((x - cx).powi(2) / (2.0 * sx * sx) + (y - cy).powi(2) / (2.0 * sy * sy))).exp()
-}
-
-/// Height of the face surface at `(x, y)`, mesh units.
-pub fn height(x: f64, y: f64) -> f64 {
-    let r = 1.0 - (x / 8.6).powi(2) - (y / 11.5).powi(2);
-    let dome = 6.0 * r.max(0.0).sqrt();
-    let nose_ridge = 2.0 * gauss(x, y, 0.0, 0.6, 0.75, 1.9);
-    let nose_tip = 0.9 * gauss(x, y, 0.0, -1.0, 0.8, 0.7);
-    let alae = 0.6 * (gauss(x, y, -1.3, -1.6, 0.45, 0.4) + gauss(x, y, 1.3, -1.6, 0.45, 0.4));
-    let sockets = -0.9 * (gauss(x, y, -3.0, 2.5, 1.3, 0.9) + gauss(x, y, 3.0, 2.5, 1.3, 0.9));
-    let brow = 0.45 * gauss(x, y, -3.0, 4.2, 1.8, 0.5) + 0.45 * gauss(x, y, 3.0, 4.2, 1.8, 0.5);
-    let lips = 0.6 * gauss(x, y, 0.0, MOUTH_Y, 2.2, 0.7);
-    let chin = 0.4 * gauss(x, y, 0.0, -7.6, 1.8, 1.0);
-    dome + nose_ridge + nose_tip + alae + sockets + brow + lips + chin
-}
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 impl SampleFace {
     /// Builds the procedural face with about `target_vertices` vertices (at
     /// least ~500).
     pub fn procedural(target_vertices: usize) -> SampleFace {
-        let target = target_vertices.max(500) as f64;
-        let h = (std::f64::consts::PI * HALF_W * HALF_H / target).sqrt();
-        let nx = (2.0 * HALF_W / h).ceil() as i64 + 1;
-        let ny = (2.0 * HALF_H / h).ceil() as i64 + 1;
-        // Snap the grid so one row sits exactly on the mouth line.
-        let y_origin = MOUTH_Y - ((MOUTH_Y + HALF_H) / h).round() * h;
-        let mouth_row = ((MOUTH_Y - y_origin) / h).round() as i64;
-        let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
-        let inside = |x: f64, y: f64| (x / HALF_W).powi(2) + (y / HALF_H).powi(2) <= 1.0;
-        let gx = |i: i64| -HALF_W + i as f64 * (2.0 * HALF_W) / (nx - 1) as f64;
-        let gy = |j: i64| y_origin + j as f64 * h;
-        let mut id = vec![u32::MAX; (nx * ny) as usize];
-        let mut lower = vec![u32::MAX; nx as usize];
-        let mut positions: Vec<[f64; 3]> = Vec::new();
-        let mut quads = Vec::new();
-        for j in 0..ny - 1 {
-            for i in 0..nx - 1 {
-                let corners = [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)];
-                if corners.iter().all(|&(a, b)| inside(gx(a), gy(b))) {
-                    quads.push((i, j));
-                }
-            }
-        }
-        let is_slit = |i: i64| gx(i).abs() < MOUTH_HALF - 1e-9;
-        let mut vertex =
-            |i: i64, j: i64, below: bool, positions: &mut Vec<[f64; 3]>, rng: &mut Rng| -> u32 {
-                let slot = if below {
-                    &mut lower[i as usize]
-                } else {
-                    &mut id[(j * nx + i) as usize]
-                };
-                if *slot == u32::MAX {
-                    let mut x = gx(i);
-                    let mut y = gy(j);
-                    let border = [(i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)]
-                        .iter()
-                        .any(|&(a, b)| !inside(gx(a), gy(b)));
-                    if j == mouth_row && gx(i).abs() < MOUTH_HALF + h {
-                        // lips: x jitter only; the lower lip sits slightly below
-                        if !border {
-                            x += (rng.next() - 0.5) * 0.3 * h * f64::from(u8::from(is_slit(i)));
-                        }
-                        if below {
-                            let t = 1.0 - (x / MOUTH_HALF).powi(2);
-                            y -= h * (0.12 + 0.25 * t.max(0.0));
-                        }
-                    } else if !border {
-                        x += (rng.next() - 0.5) * 0.5 * h;
-                        y += (rng.next() - 0.5) * 0.5 * h;
-                    }
-                    *slot = positions.len() as u32;
-                    positions.push([x, y, height(x, y)]);
-                }
-                *slot
-            };
-        let mut triangles = Vec::with_capacity(quads.len() * 2);
-        let mut diag_rng = Rng(0xD1B5_4A32_D192_ED03);
-        for &(i, j) in &quads {
-            // quads just below the mouth row take the lower-lip copies
-            let use_lower = |ii: i64, jj: i64| jj == mouth_row && j == mouth_row - 1 && is_slit(ii);
-            let mut v = |ii: i64, jj: i64, positions: &mut Vec<[f64; 3]>, rng: &mut Rng| {
-                vertex(ii, jj, use_lower(ii, jj), positions, rng)
-            };
-            let a = v(i, j, &mut positions, &mut rng);
-            let b = v(i + 1, j, &mut positions, &mut rng);
-            let c = v(i + 1, j + 1, &mut positions, &mut rng);
-            let d = v(i, j + 1, &mut positions, &mut rng);
-            if diag_rng.next() < 0.5 {
-                triangles.push([a, b, c]);
-                triangles.push([a, c, d]);
-            } else {
-                triangles.push([a, b, d]);
-                triangles.push([b, c, d]);
-            }
-        }
-        // Features: nearest vertex to each landmark; lips and corners exact.
-        let corner_i = |sign: f64| -> i64 {
-            (0..nx)
-                .filter(|&i| !is_slit(i) && gx(i) * sign > 0.0)
-                .min_by(|&a, &b| gx(a).abs().total_cmp(&gx(b).abs()))
-                .unwrap_or(0)
-        };
-        let landmarks: [(f64, f64); 12] = [
-            (-4.5, 4.3),
-            (-1.3, 4.0),
-            (1.3, 4.0),
-            (4.5, 4.3),
-            (-4.2, 2.5),
-            (-1.8, 2.5),
-            (1.8, 2.5),
-            (4.2, 2.5),
-            (0.0, -1.0),
-            (-1.3, -1.6),
-            (1.3, -1.6),
-            (0.0, -2.3),
-        ];
-        let nearest = |lx: f64, ly: f64| -> usize {
-            positions
-                .iter()
-                .enumerate()
-                .min_by(|a, b| {
-                    ((a.1[0] - lx).powi(2) + (a.1[1] - ly).powi(2))
-                        .total_cmp(&((b.1[0] - lx).powi(2) + (b.1[1] - ly).powi(2)))
-                })
-                .map(|(k, _)| k)
-                .unwrap_or(0)
-        };
-        let mut features: Vec<usize> = landmarks.iter().map(|&(lx, ly)| nearest(lx, ly)).collect();
-        features.push(id[(mouth_row * nx + corner_i(-1.0)) as usize] as usize);
-        features.push(id[(mouth_row * nx + corner_i(1.0)) as usize] as usize);
-        // lip centres on the outer lip contour (iBUG 51 and 57), clear of the slit
-        features.push(nearest(0.0, MOUTH_Y + 0.65));
-        features.push(nearest(0.0, MOUTH_Y - 0.65));
-        let uvs = positions
-            .iter()
-            .map(|p| {
-                [
-                    ((p[0] + HALF_W) / (2.0 * HALF_W)) as f32,
-                    ((HALF_H - p[1]) / (2.0 * HALF_H)) as f32,
-                ]
-            })
-            .collect();
-        SampleFace::assemble(
-            SampleKind::Procedural,
-            Mesh {
-                positions,
-                triangles,
-                uvs: Some(uvs),
-                morph_targets: Vec::new(),
-            },
-            features,
-            [0.0, 0.0],
-        )
+        let face = crate::engine::mesh::procedural::procedural_face(target_vertices);
+        SampleFace::assemble(SampleKind::Procedural, face.mesh, face.features, [0.0, 0.0])
     }
 
     /// The ICT-FaceKit neutral face with its 16 features (parsed from the

@@ -13,6 +13,24 @@ use std::sync::Arc;
 /// # Errors
 /// Engine errors, as text.
 pub fn sample_rig(face: &SampleFace) -> Result<Rig, String> {
+    let reference = face
+        .reference_points
+        .iter()
+        .map(|p| Some(p.to_vec()))
+        .collect();
+    feature_rig(face, Some(reference))
+}
+
+/// A default rig (auto anchors, default options) on the face's 16
+/// features, with this `reference` frame (`None`: none, the first frame
+/// a detection track sees becomes it).
+///
+/// # Errors
+/// Engine errors, as text.
+pub fn feature_rig(
+    face: &SampleFace,
+    reference: Option<Vec<Option<Vec<f64>>>>,
+) -> Result<Rig, String> {
     Rig::new(
         &face.mesh,
         &HandleSpec {
@@ -22,12 +40,7 @@ pub fn sample_rig(face: &SampleFace) -> Result<Rig, String> {
                 .iter()
                 .map(|&v| Some(Attachment::Vertex(v)))
                 .collect(),
-            reference: Some(
-                face.reference_points
-                    .iter()
-                    .map(|p| Some(p.to_vec()))
-                    .collect(),
-            ),
+            reference,
             mouth_corners: super::MOUTH_CORNERS,
         },
         &Anchors::Auto,
@@ -86,7 +99,7 @@ pub fn track_sample_clip(
 ) -> Result<ClipTracking, String> {
     let tracker = Tracker::default();
     let reference = Arc::new(tracker.pyramid(GrayImage::from_rgb(&clip.reference_image())));
-    let mut track = rig.start_track(reference).map_err(|e| e.to_string())?;
+    let mut track = crate::track::ImageTrack::start(rig, reference).map_err(|e| e.to_string())?;
     let mut out = ClipTracking {
         errors: Vec::new(),
         status: Vec::new(),
@@ -97,8 +110,8 @@ pub fn track_sample_clip(
     for n in 0..super::CLIP_FRAMES {
         let img = GrayImage::from_rgb(&clip.frame_image(n).ok_or("missing frame")?);
         let t = std::time::Instant::now();
-        let f = rig
-            .track_frame(&tracker, correction, &mut track, img, "frame")
+        let f = track
+            .advance(rig, &tracker, correction, img, "frame")
             .map_err(|e| e.to_string())?;
         out.track_ms
             .push(t.elapsed().as_secs_f64() * 1e3 - f.frame.stats.solve_ms);

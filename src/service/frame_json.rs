@@ -12,7 +12,7 @@ use serde_json::{Value, json};
 /// `displacements_3d`, `landmarks`).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct FrameRequest {
+pub(super) struct FrameRequest {
     /// Tracked points, pixels (y down), one per session point.
     #[serde(default)]
     pub points: Option<Vec<[f64; 2]>>,
@@ -64,7 +64,7 @@ pub struct FrameRequest {
 /// What a frame's answer holds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum FrameOutput {
+pub(super) enum FrameOutput {
     /// The solved vertex positions (and the weights, when the session's
     /// mesh has morph targets).
     #[default]
@@ -74,13 +74,13 @@ pub enum FrameOutput {
 }
 
 /// A solved frame's weight fit: the weights and the milliseconds it took.
-pub type FittedWeights = (crate::output::blendshapes::Weights, f64);
+pub(super) type FittedWeights = (crate::output::blendshapes::Weights, f64);
 
 /// A solved frame's JSON fields: `positions` (not for
 /// [`FrameOutput::Weights`]), `weights` when the session has morph targets,
 /// and `stats` (with the fit's `weights_residual_rms`, mesh units, and
 /// `weights_ms`).
-pub fn frame_fields(
+pub(super) fn frame_fields(
     f: &RigFrame,
     w: Option<&FittedWeights>,
     mode: FrameOutput,
@@ -101,7 +101,7 @@ pub fn frame_fields(
 }
 
 /// Little-endian f32 weights, one a target.
-pub fn weights_f32_le(w: &[f32]) -> Vec<u8> {
+pub(super) fn weights_f32_le(w: &[f32]) -> Vec<u8> {
     w.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
@@ -110,7 +110,7 @@ pub fn weights_f32_le(w: &[f32]) -> Vec<u8> {
 ///
 /// # Errors
 /// 422 naming `field`.
-pub fn parse_smoothing(v: &Value, field: &str) -> Result<Option<OneEuro>, ApiError> {
+pub(super) fn parse_smoothing(v: &Value, field: &str) -> Result<Option<OneEuro>, ApiError> {
     crate::service::spec::smoothing_from(v, field)
         .map_err(|e| ApiError::invalid(e).at(field.to_string()))
 }
@@ -121,7 +121,7 @@ pub fn parse_smoothing(v: &Value, field: &str) -> Result<Option<OneEuro>, ApiErr
 ///
 /// # Errors
 /// 422 naming the field and index at fault.
-pub fn to_input(
+pub(super) fn to_input(
     rig: &Rig,
     f: &FrameRequest,
     exaggeration: Option<f64>,
@@ -271,7 +271,7 @@ fn landmarks(
 }
 
 /// A frame's stats as JSON: the solver's, the head pose and the quality.
-pub fn stats_json(f: &RigFrame) -> Value {
+pub(super) fn stats_json(f: &RigFrame) -> Value {
     let s = &f.frame.stats;
     json!({
         "iterations": s.iterations,
@@ -295,7 +295,7 @@ pub fn stats_json(f: &RigFrame) -> Value {
 }
 
 /// The same stats as `x-*` headers of a binary answer.
-pub fn stats_headers(h: &mut HeaderMap, f: &RigFrame) {
+pub(super) fn stats_headers(h: &mut HeaderMap, f: &RigFrame) {
     let s = &f.frame.stats;
     h.insert("x-iterations", HeaderValue::from(s.iterations));
     for (name, v) in [

@@ -41,7 +41,7 @@ pub(crate) fn missing(id: &str, m: Missing) -> ApiError {
 }
 
 /// Largest image accepted (pixels), for the reference image and frames.
-pub const MAX_IMAGE_PIXELS: u64 = 40_000_000;
+pub(super) const MAX_IMAGE_PIXELS: u64 = 40_000_000;
 
 pub(crate) fn decode_image(bytes: &[u8], field: &str) -> Result<crate::track::GrayImage, ApiError> {
     crate::track::decode(bytes, MAX_IMAGE_PIXELS).map_err(|e| match e {
@@ -148,7 +148,7 @@ pub(crate) fn glb_response(bytes: Vec<u8>) -> Response {
 }
 
 /// Little-endian f32 x, y, z per vertex.
-pub fn positions_f32_le(p: &[[f64; 3]]) -> Vec<u8> {
+pub(super) fn positions_f32_le(p: &[[f64; 3]]) -> Vec<u8> {
     let mut out = Vec::with_capacity(p.len() * 12);
     for v in p {
         for x in v {

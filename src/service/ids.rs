@@ -16,6 +16,6 @@ pub(crate) fn new_id() -> String {
 
 /// Whether `id` has the form of a session id (32 lowercase hex digits), so
 /// it is safe as a file or object name.
-pub fn is_session_id(id: &str) -> bool {
+pub(super) fn is_session_id(id: &str) -> bool {
     id.len() == 32 && id.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
 }

@@ -76,116 +76,138 @@ impl std::fmt::Debug for Metrics {
     }
 }
 
+/// Registers `metric` under `name` with its `help` text; the metric.
+fn metric<M: prometheus_client::registry::Metric + Clone>(
+    registry: &mut Registry,
+    name: &str,
+    help: &str,
+    metric: M,
+) -> M {
+    registry.register(name, help, metric.clone());
+    metric
+}
+
+/// The WebSocket streams' metrics: open, frames dropped, detections.
+fn stream_metrics(r: &mut Registry) -> (Gauge, Counter, Counter) {
+    let streams_open = metric(
+        r,
+        "visage_streams_open",
+        "WebSocket streams open now",
+        Gauge::default(),
+    );
+    let stream_dropped = metric(
+        r,
+        "visage_stream_frames_dropped",
+        "Stream frames replaced by a newer one before they were solved (latest wins)",
+        Counter::default(),
+    );
+    let stream_detections = metric(
+        r,
+        "visage_stream_detections",
+        "Stream images run through face detection (once a frame, however many sessions it drives)",
+        Counter::default(),
+    );
+    (streams_open, stream_dropped, stream_detections)
+}
+
+/// The definition store's metrics: definitions, bytes, corrupt, rebuilds.
+fn store_metrics(r: &mut Registry) -> (Gauge, Gauge, Counter, Counter) {
+    let definitions = metric(
+        r,
+        "visage_store_definitions",
+        "Session definitions in the store",
+        Gauge::default(),
+    );
+    let definition_bytes = metric(
+        r,
+        "visage_store_bytes",
+        "Bytes of session definitions in the store",
+        Gauge::default(),
+    );
+    let store_corrupt = metric(
+        r,
+        "visage_store_corrupt",
+        "Stored definitions found unreadable",
+        Counter::default(),
+    );
+    let rebuilds = metric(
+        r,
+        "visage_sessions_rebuilt",
+        "Sessions rebuilt from their stored definition (after a restart or an eviction)",
+        Counter::default(),
+    );
+    (definitions, definition_bytes, store_corrupt, rebuilds)
+}
+
 impl Default for Metrics {
     fn default() -> Self {
-        let mut registry = Registry::default();
-        let requests = Family::<RequestLabels, Counter>::default();
-        let latency = Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(
-            latency_histogram as fn() -> Histogram,
-        );
-        let sessions = Gauge::default();
-        let session_bytes = Gauge::default();
-        let solve = Histogram::new(exponential_buckets(0.0005, 2.0, 14));
-        let iterations =
-            Histogram::new([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0, 30.0, 50.0]);
-        let build = Histogram::new(exponential_buckets(0.005, 2.0, 14));
-        let evicted = Counter::default();
-        let definitions = Gauge::default();
-        let definition_bytes = Gauge::default();
-        let store_corrupt = Counter::default();
-        let rebuilds = Counter::default();
-        let jobs_running = Gauge::default();
-        let jobs_waiting = Gauge::default();
-        let streams_open = Gauge::default();
-        let stream_dropped = Counter::default();
-        let stream_detections = Counter::default();
-        registry.register(
-            "visage_streams_open",
-            "WebSocket streams open now",
-            streams_open.clone(),
-        );
-        registry.register(
-            "visage_stream_frames_dropped",
-            "Stream frames replaced by a newer one before they were solved (latest wins)",
-            stream_dropped.clone(),
-        );
-        registry.register(
-            "visage_stream_detections",
-            "Stream images run through face detection (once a frame, however many sessions it drives)",
-            stream_detections.clone(),
-        );
-        registry.register(
+        let r = &mut Registry::default();
+        let (streams_open, stream_dropped, stream_detections) = stream_metrics(r);
+        let jobs_running = metric(
+            r,
             "visage_jobs_running",
             "CPU jobs holding a slot now",
-            jobs_running.clone(),
+            Gauge::default(),
         );
-        registry.register(
+        let jobs_waiting = metric(
+            r,
             "visage_jobs_waiting",
             "CPU jobs waiting for a slot now",
-            jobs_waiting.clone(),
+            Gauge::default(),
         );
-        registry.register(
-            "visage_store_definitions",
-            "Session definitions in the store",
-            definitions.clone(),
-        );
-        registry.register(
-            "visage_store_bytes",
-            "Bytes of session definitions in the store",
-            definition_bytes.clone(),
-        );
-        registry.register(
-            "visage_store_corrupt",
-            "Stored definitions found unreadable",
-            store_corrupt.clone(),
-        );
-        registry.register(
-            "visage_sessions_rebuilt",
-            "Sessions rebuilt from their stored definition (after a restart or an eviction)",
-            rebuilds.clone(),
-        );
-        registry.register(
+        let (definitions, definition_bytes, store_corrupt, rebuilds) = store_metrics(r);
+        let requests = metric(
+            r,
             "visage_http_requests",
             "HTTP requests by route, method and status",
-            requests.clone(),
+            Family::<RequestLabels, Counter>::default(),
         );
-        registry.register(
+        let latency = metric(
+            r,
             "visage_http_request_duration_seconds",
             "HTTP request latency by route",
-            latency.clone(),
+            Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+                latency_histogram as fn() -> Histogram,
+            ),
         );
-        registry.register(
+        let sessions = metric(
+            r,
             "visage_sessions_active",
             "Live deformation sessions",
-            sessions.clone(),
+            Gauge::default(),
         );
-        registry.register(
+        let session_bytes = metric(
+            r,
             "visage_session_bytes",
             "Bytes held by live sessions",
-            session_bytes.clone(),
+            Gauge::default(),
         );
-        registry.register(
+        let solve = metric(
+            r,
             "visage_solve_duration_seconds",
             "Time to solve one frame",
-            solve.clone(),
+            Histogram::new(exponential_buckets(0.0005, 2.0, 14)),
         );
-        registry.register(
+        let iterations = metric(
+            r,
             "visage_solve_iterations",
             "Linear solves per frame",
-            iterations.clone(),
+            Histogram::new([1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0, 30.0, 50.0]),
         );
-        registry.register(
+        let build = metric(
+            r,
             "visage_session_build_duration_seconds",
             "Time to import, build and factor a session",
-            build.clone(),
+            Histogram::new(exponential_buckets(0.005, 2.0, 14)),
         );
-        registry.register(
+        let evicted = metric(
+            r,
             "visage_sessions_evicted",
             "Sessions evicted to stay within the memory budget",
-            evicted.clone(),
+            Counter::default(),
         );
         Metrics {
-            registry,
+            registry: std::mem::take(r),
             requests,
             latency,
             sessions,

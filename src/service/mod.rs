@@ -30,7 +30,7 @@ mod spec;
 pub mod store;
 pub mod tenant;
 
-pub use routes::{OPENAPI_YAML, ROUTES, app};
+pub use routes::{OPENAPI_YAML, app, routes};
 
 use crate::samples::{ClipMotion, SampleClip, SampleFace, SampleKind};
 use axum::extract::{MatchedPath, Request, State};

@@ -382,6 +382,7 @@ fn rig_config(
         scale: options.scale,
         neutral: spec.neutral,
         reference_detected,
+        rigidity: crate::engine::pipeline::RigidityPrior::Learned,
     })
 }
 

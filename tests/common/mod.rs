@@ -6,12 +6,12 @@ use reqwest::header::ACCEPT;
 use serde_json::{Value, json};
 use visage::service::{Config, Shared, app};
 
-pub struct Server {
+pub(crate) struct Server {
     pub base: String,
     pub client: reqwest::Client,
 }
 
-pub async fn start(config: Config) -> Server {
+pub(crate) async fn start(config: Config) -> Server {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let state = Shared::new(config);
@@ -24,7 +24,7 @@ pub async fn start(config: Config) -> Server {
     }
 }
 
-pub fn small() -> Config {
+pub(crate) fn small() -> Config {
     Config {
         sample_vertices: 2000,
         ..Config::default()
@@ -32,10 +32,36 @@ pub fn small() -> Config {
 }
 
 impl Server {
-    pub fn url(&self, p: &str) -> String {
+    /// `GET path`.
+    pub(crate) async fn get(&self, path: &str) -> reqwest::Response {
+        self.client.get(self.url(path)).send().await.unwrap()
+    }
+
+    /// `POST /v1/sessions/{id}/tracks` without a body.
+    pub(crate) async fn post_track(&self, id: &str) -> reqwest::Response {
+        self.client
+            .post(self.url(&format!("/v1/sessions/{id}/tracks")))
+            .send()
+            .await
+            .unwrap()
+    }
+
+    /// Creates a track on session `id` with `body` (`Value::Null`: none):
+    /// its id.
+    pub(crate) async fn track(&self, id: &str, body: Value) -> String {
+        let mut req = self
+            .client
+            .post(self.url(&format!("/v1/sessions/{id}/tracks")));
+        if !body.is_null() {
+            req = req.json(&body);
+        }
+        created_id(req.send().await.unwrap()).await
+    }
+
+    pub(crate) fn url(&self, p: &str) -> String {
         format!("{}{p}", self.base)
     }
-    pub async fn create(&self, body: Value) -> (reqwest::StatusCode, Value) {
+    pub(crate) async fn create(&self, body: Value) -> (reqwest::StatusCode, Value) {
         let r = self
             .client
             .post(self.url("/v1/sessions"))
@@ -47,7 +73,7 @@ impl Server {
         (s, r.json().await.unwrap_or(Value::Null))
     }
     /// GET `path` and parse the body as JSON.
-    pub async fn get_text(&self, path: &str) -> String {
+    pub(crate) async fn get_text(&self, path: &str) -> String {
         self.client
             .get(self.url(path))
             .send()
@@ -59,7 +85,7 @@ impl Server {
     }
 
     /// GET `path` and return the status code.
-    pub async fn status(&self, path: &str) -> u16 {
+    pub(crate) async fn status(&self, path: &str) -> u16 {
         self.client
             .get(self.url(path))
             .send()
@@ -70,7 +96,7 @@ impl Server {
     }
 
     /// GET `path` and return the body's bytes.
-    pub async fn get_bytes(&self, path: &str) -> Vec<u8> {
+    pub(crate) async fn get_bytes(&self, path: &str) -> Vec<u8> {
         self.client
             .get(self.url(path))
             .send()
@@ -83,7 +109,7 @@ impl Server {
     }
 
     /// The value of metric `name` (a line `name value` of `/metrics`).
-    pub async fn metric(&self, name: &str) -> f64 {
+    pub(crate) async fn metric(&self, name: &str) -> f64 {
         let text = self.get_text("/metrics").await;
         text.lines()
             .find_map(|l| {
@@ -96,7 +122,7 @@ impl Server {
 
     /// Waits until metric `name` satisfies `ok`: an ordering barrier for
     /// tests (no fixed sleeps). Panics after 60 s.
-    pub async fn wait_metric(&self, name: &str, ok: impl Fn(f64) -> bool) {
+    pub(crate) async fn wait_metric(&self, name: &str, ok: impl Fn(f64) -> bool) {
         let t = std::time::Instant::now();
         loop {
             if ok(self.metric(name).await) {
@@ -111,7 +137,7 @@ impl Server {
         }
     }
 
-    pub async fn get_json(&self, path: &str) -> Value {
+    pub(crate) async fn get_json(&self, path: &str) -> Value {
         self.client
             .get(self.url(path))
             .send()
@@ -121,12 +147,12 @@ impl Server {
             .await
             .unwrap()
     }
-    pub async fn sample(&self) -> String {
+    pub(crate) async fn sample(&self) -> String {
         let (s, v) = self.create(json!({"sample": "procedural"})).await;
         assert_eq!(s, 201, "{v}");
         v["id"].as_str().unwrap().to_string()
     }
-    pub async fn frame(&self, id: &str, accept: &str, body: Value) -> reqwest::Response {
+    pub(crate) async fn frame(&self, id: &str, accept: &str, body: Value) -> reqwest::Response {
         self.client
             .post(self.url(&format!("/v1/sessions/{id}/frames")))
             .header(ACCEPT, accept)
@@ -135,7 +161,10 @@ impl Server {
             .await
             .unwrap()
     }
-    pub async fn create_multipart(&self, form: reqwest::multipart::Form) -> reqwest::Response {
+    pub(crate) async fn create_multipart(
+        &self,
+        form: reqwest::multipart::Form,
+    ) -> reqwest::Response {
         self.client
             .post(self.url("/v1/sessions"))
             .multipart(form)
@@ -149,7 +178,7 @@ impl Server {
 /// `gltf-validator`, installed into `target/gltf-validator` on first use)
 /// and returns its report. Panics when node or npm is missing: the check is
 /// part of the test suite, not optional.
-pub fn gltf_validate(glb: &[u8]) -> Value {
+pub(crate) fn gltf_validate(glb: &[u8]) -> Value {
     use std::process::Command;
     use std::sync::Mutex;
     static INSTALL: Mutex<()> = Mutex::new(());
@@ -193,14 +222,14 @@ pub fn gltf_validate(glb: &[u8]) -> Value {
 }
 
 /// Asserts a validator report has no errors and no warnings.
-pub fn assert_valid(glb: &[u8], what: &str) {
+pub(crate) fn assert_valid(glb: &[u8], what: &str) {
     let r = gltf_validate(glb);
     assert_eq!(r["errors"], 0, "{what}: {r}");
     assert_eq!(r["warnings"], 0, "{what}: {r}");
 }
 
 /// A free TCP port on 127.0.0.1.
-pub fn free_port() -> u16 {
+pub(crate) fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -209,10 +238,37 @@ pub fn free_port() -> u16 {
 }
 
 /// Largest absolute difference of two equally long vectors.
-pub fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn max_diff(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter()
         .zip(b)
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max)
+}
+
+/// The `id` of a `201 Created` answer.
+pub(crate) async fn created_id(r: reqwest::Response) -> String {
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().await.unwrap();
+    v["id"].as_str().unwrap().to_string()
+}
+
+/// An RFC 9457 answer of `status`: `application/problem+json`, the status
+/// in the body too, and a detail; the body.
+pub(crate) async fn problem(r: reqwest::Response, status: u16) -> Value {
+    assert_eq!(r.status().as_u16(), status);
+    assert_eq!(
+        r.headers()["content-type"].to_str().unwrap(),
+        "application/problem+json"
+    );
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["status"], status);
+    assert!(v["detail"].as_str().is_some_and(|d| !d.is_empty()), "{v}");
+    v
+}
+
+/// An RFC 9457 answer of any status: the status and the body.
+pub(crate) async fn any_problem(r: reqwest::Response) -> (u16, Value) {
+    let status = r.status().as_u16();
+    (status, problem(r, status).await)
 }

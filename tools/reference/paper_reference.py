@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The paper's deformation in NumPy + CHOLMOD: the speed reference of `visage bench --reference`.
+"""The paper's deformation in NumPy + CHOLMOD: the speed reference of `visage-bench --speed-only` (with VISAGE_REFERENCE_PYTHON).
 
 Zhao & Tai's per-frame scheme on the dual Laplacian of Au et al. (docs/algorithms.md §2), written
 the way an evaluation script would write it: SciPy sparse matrices, one CHOLMOD factor per session,
@@ -16,7 +16,7 @@ weight `w_a`, and the uniform-Laplacian regulariser `ε L_uᵀ L_u` on the displ
 Needs numpy, scipy and scikit-sparse (CHOLMOD):
 
     python3 -m venv /tmp/ref && /tmp/ref/bin/pip install numpy scipy scikit-sparse==0.4.12
-    VISAGE_REFERENCE_PYTHON=/tmp/ref/bin/python3 target/release/visage bench --reference
+    VISAGE_REFERENCE_PYTHON=/tmp/ref/bin/python3 target/release/visage-bench --reference
 
 Input (argv[1], JSON): vertices (n×3, welded), triangles (m×3), features (vertex indices), anchors
 (vertex indices), handle_weight, anchor_weight, regularizer, tolerance, max_iterations, and frames

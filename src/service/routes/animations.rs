@@ -25,7 +25,7 @@ use serde_json::{Value, json};
 /// A whole clip.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct AnimationRequest {
+pub(crate) struct AnimationRequest {
     /// Frames per second of the clip (default 25).
     #[serde(default)]
     pub fps: Option<f64>,
@@ -45,7 +45,7 @@ pub struct AnimationRequest {
 }
 
 /// `POST /v1/sessions/{id}/animations`
-pub async fn post_animation(
+pub(crate) async fn post_animation(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,

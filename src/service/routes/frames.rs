@@ -98,7 +98,7 @@ pub(crate) fn weights_response(
 }
 
 /// `POST /v1/sessions/{id}/frames`
-pub async fn post_frame(
+pub(crate) async fn post_frame(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
@@ -135,7 +135,7 @@ pub async fn post_frame(
 /// A batch of frames for one stream, solved in order in one job.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct FrameBatchRequest {
+pub(crate) struct FrameBatchRequest {
     /// The frames, each as a single `/frames` request takes it (without
     /// `stream` and `output`, which are the batch's).
     pub frames: Vec<FrameRequest>,

@@ -16,7 +16,7 @@ pub(crate) const MAX_FACES: usize = 16;
 /// Options of `POST /v1/landmarks` (query string).
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct LandmarksQuery {
+pub(crate) struct LandmarksQuery {
     /// Faces to return at most, best first (1 to 16; default 1).
     pub max_faces: Option<usize>,
 }
@@ -39,7 +39,7 @@ pub(crate) fn face_json(f: &Face) -> Value {
 }
 
 /// `POST /v1/landmarks`: one `image/png` or `image/jpeg` body.
-pub async fn post_landmarks(
+pub(crate) async fn post_landmarks(
     State(state): State<AppState>,
     q: QueryResult<LandmarksQuery>,
     req: Request,

@@ -13,43 +13,168 @@ pub(crate) mod web;
 use super::AppState;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
+use axum::handler::Handler;
 use axum::http::StatusCode;
 use axum::middleware;
-use axum::routing::get;
+use axum::routing::{MethodFilter, MethodRouter, on};
 use std::time::Duration;
 
 /// The OpenAPI document, embedded at build time.
 pub const OPENAPI_YAML: &str = include_str!("../../../openapi/openapi.yaml");
 
-/// Every route of the service as (method, path template), for the spec test.
-pub const ROUTES: &[(&str, &str)] = &[
-    ("get", "/"),
-    ("get", "/viewer"),
-    ("get", "/web/{file}"),
-    ("get", "/healthz"),
-    ("get", "/readyz"),
-    ("get", "/metrics"),
-    ("get", "/openapi.yaml"),
-    ("post", "/v1/landmarks"),
-    ("post", "/v1/sessions"),
-    ("get", "/v1/sessions"),
-    ("get", "/v1/sessions/{id}"),
-    ("delete", "/v1/sessions/{id}"),
-    ("get", "/v1/sessions/{id}/mesh"),
-    ("post", "/v1/sessions/{id}/frames"),
-    ("post", "/v1/sessions/{id}/animations"),
-    ("get", "/v1/sessions/{id}/stream"),
-    ("post", "/v1/sessions/{id}/tracks"),
-    ("get", "/v1/sessions/{id}/tracks/{track}"),
-    ("delete", "/v1/sessions/{id}/tracks/{track}"),
-    ("post", "/v1/sessions/{id}/tracks/{track}/frames"),
-    ("post", "/v1/sessions/{id}/tracks/{track}/animation"),
-    ("get", "/v1/samples/photo.png"),
-    ("get", "/v1/samples/{sample}/reference.png"),
-    ("get", "/v1/samples/{sample}/frames/{file}"),
-    ("get", "/v1/samples/{sample}/points"),
-    ("get", "/v1/samples/{sample}/rigged.glb"),
-];
+/// The HTTP methods the service routes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verb {
+    Get,
+    Post,
+    Delete,
+}
+
+impl Verb {
+    fn filter(self) -> MethodFilter {
+        match self {
+            Verb::Get => MethodFilter::GET,
+            Verb::Post => MethodFilter::POST,
+            Verb::Delete => MethodFilter::DELETE,
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Verb::Get => "get",
+            Verb::Post => "post",
+            Verb::Delete => "delete",
+        }
+    }
+}
+
+/// Whether a route needs a key (when keys are configured).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Access {
+    Open,
+    Keyed,
+}
+
+/// One route: method, path in the router's syntax (`{*file}` for a
+/// wildcard), access, and its handler.
+struct Route {
+    verb: Verb,
+    path: &'static str,
+    access: Access,
+    handler: MethodRouter<AppState>,
+}
+
+fn route<H, T>(verb: Verb, path: &'static str, access: Access, handler: H) -> Route
+where
+    H: Handler<T, AppState>,
+    T: 'static,
+{
+    Route {
+        verb,
+        path,
+        access,
+        handler: on(verb.filter(), handler),
+    }
+}
+
+/// Every route of the service: the one table the router is built from and
+/// the route list is read from.
+fn table() -> Vec<Route> {
+    use Access::{Keyed, Open};
+    use Verb::{Delete, Get, Post};
+    vec![
+        route(Get, "/", Open, web::page),
+        route(Get, "/viewer", Open, web::page),
+        route(Get, "/web/{*file}", Open, web::web_file),
+        route(Get, "/healthz", Open, health::healthz),
+        route(Get, "/readyz", Open, health::readyz),
+        route(Get, "/openapi.yaml", Open, health::openapi),
+        route(Get, "/metrics", Keyed, health::metrics_text),
+        route(Post, "/v1/landmarks", Keyed, landmarks::post_landmarks),
+        route(Post, "/v1/sessions", Keyed, sessions::create_session),
+        route(Get, "/v1/sessions", Keyed, sessions::list_sessions),
+        route(Get, "/v1/sessions/{id}", Keyed, sessions::get_session),
+        route(Delete, "/v1/sessions/{id}", Keyed, sessions::delete_session),
+        route(Get, "/v1/sessions/{id}/mesh", Keyed, sessions::get_mesh),
+        route(Post, "/v1/sessions/{id}/frames", Keyed, frames::post_frame),
+        route(
+            Post,
+            "/v1/sessions/{id}/animations",
+            Keyed,
+            animations::post_animation,
+        ),
+        route(Get, "/v1/sessions/{id}/stream", Keyed, stream::open_stream),
+        route(
+            Post,
+            "/v1/sessions/{id}/tracks",
+            Keyed,
+            tracks::create_track,
+        ),
+        route(
+            Get,
+            "/v1/sessions/{id}/tracks/{track}",
+            Keyed,
+            tracks::get_track,
+        ),
+        route(
+            Delete,
+            "/v1/sessions/{id}/tracks/{track}",
+            Keyed,
+            tracks::delete_track,
+        ),
+        route(
+            Post,
+            "/v1/sessions/{id}/tracks/{track}/frames",
+            Keyed,
+            tracks::post_track_frames,
+        ),
+        route(
+            Post,
+            "/v1/sessions/{id}/tracks/{track}/animation",
+            Keyed,
+            tracks::post_track_animation,
+        ),
+        route(Get, "/v1/samples/photo.png", Keyed, samples::sample_photo),
+        route(
+            Get,
+            "/v1/samples/{sample}/reference.png",
+            Keyed,
+            samples::sample_reference,
+        ),
+        route(
+            Get,
+            "/v1/samples/{sample}/frames/{file}",
+            Keyed,
+            samples::sample_frame,
+        ),
+        route(
+            Get,
+            "/v1/samples/{sample}/points",
+            Keyed,
+            samples::sample_points,
+        ),
+        route(
+            Get,
+            "/v1/samples/{sample}/rigged.glb",
+            Keyed,
+            samples::sample_rigged,
+        ),
+    ]
+}
+
+/// Every route of the service as (method, OpenAPI path template, open to
+/// callers without a key), read from the table the router is built from.
+pub fn routes() -> Vec<(&'static str, String, bool)> {
+    table()
+        .into_iter()
+        .map(|r| {
+            (
+                r.verb.name(),
+                r.path.replace("{*", "{"),
+                r.access == Access::Open,
+            )
+        })
+        .collect()
+}
 
 /// Whether POSTs to the route template `path` carry frames (they count in
 /// the tenant's `fps` quota).
@@ -68,14 +193,14 @@ pub(crate) fn takes_frames(path: &str) -> bool {
 /// other route needs a key when keys are configured.
 pub fn app(state: AppState) -> Router {
     let timeout = Duration::from_secs(state.config.request_timeout_secs.max(1));
-    let open = Router::new()
-        .route("/", get(web::page))
-        .route("/viewer", get(web::page))
-        .route("/web/{*file}", get(web::web_file))
-        .route("/healthz", get(health::healthz))
-        .route("/readyz", get(health::readyz))
-        .route("/openapi.yaml", get(health::openapi));
-    let keyed = api_routes().route_layer(middleware::from_fn_with_state(
+    let (mut open, mut keyed) = (Router::new(), Router::new());
+    for r in table() {
+        match r.access {
+            Access::Open => open = open.route(r.path, r.handler),
+            Access::Keyed => keyed = keyed.route(r.path, r.handler),
+        }
+    }
+    let keyed = keyed.route_layer(middleware::from_fn_with_state(
         state.clone(),
         super::require_key,
     ));
@@ -146,54 +271,4 @@ fn cors(origins: &[String]) -> Option<tower_http::cors::CorsLayer> {
             .expose_headers(exposed)
             .max_age(Duration::from_secs(600)),
     )
-}
-
-/// The routes that need a key (when keys are configured).
-fn api_routes() -> Router<AppState> {
-    use axum::routing::post;
-    Router::new()
-        .route("/metrics", get(health::metrics_text))
-        .route("/v1/landmarks", post(landmarks::post_landmarks))
-        .route(
-            "/v1/sessions",
-            post(sessions::create_session).get(sessions::list_sessions),
-        )
-        .route(
-            "/v1/sessions/{id}",
-            get(sessions::get_session).delete(sessions::delete_session),
-        )
-        .route("/v1/sessions/{id}/mesh", get(sessions::get_mesh))
-        .route("/v1/sessions/{id}/frames", post(frames::post_frame))
-        .route(
-            "/v1/sessions/{id}/animations",
-            post(animations::post_animation),
-        )
-        .route("/v1/sessions/{id}/stream", get(stream::open_stream))
-        .route("/v1/sessions/{id}/tracks", post(tracks::create_track))
-        .route(
-            "/v1/sessions/{id}/tracks/{track}",
-            get(tracks::get_track).delete(tracks::delete_track),
-        )
-        .route(
-            "/v1/sessions/{id}/tracks/{track}/frames",
-            post(tracks::post_track_frames),
-        )
-        .route(
-            "/v1/sessions/{id}/tracks/{track}/animation",
-            post(tracks::post_track_animation),
-        )
-        .route("/v1/samples/photo.png", get(samples::sample_photo))
-        .route(
-            "/v1/samples/{sample}/reference.png",
-            get(samples::sample_reference),
-        )
-        .route(
-            "/v1/samples/{sample}/frames/{file}",
-            get(samples::sample_frame),
-        )
-        .route("/v1/samples/{sample}/points", get(samples::sample_points))
-        .route(
-            "/v1/samples/{sample}/rigged.glb",
-            get(samples::sample_rigged),
-        )
 }

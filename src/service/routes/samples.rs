@@ -29,7 +29,7 @@ pub(crate) fn query<T>(q: QueryResult<T>) -> Result<T, ApiError> {
 /// Query of the sample clip routes: `?motion=head` turns the head.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct SampleQuery {
+pub(crate) struct SampleQuery {
     /// `none` (default) or `head`.
     #[serde(default)]
     pub motion: crate::samples::ClipMotion,
@@ -54,7 +54,7 @@ pub(crate) async fn clip(
 }
 
 /// `GET /v1/samples/{sample}/reference.png`
-pub async fn sample_reference(
+pub(crate) async fn sample_reference(
     State(state): State<AppState>,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
@@ -71,13 +71,13 @@ pub async fn sample_reference(
 
 /// `GET /v1/samples/photo.png`: a real face photo (public domain) to try `/v1/landmarks` and
 /// detection tracks on.
-pub async fn sample_photo() -> Response {
+pub(crate) async fn sample_photo() -> Response {
     png_response(crate::samples::PHOTO_PNG.to_vec())
 }
 
 /// `GET /v1/samples/{sample}/rigged.glb`: the sample face with ARKit-named
 /// demo morph targets, to upload as a rigged avatar.
-pub async fn sample_rigged(
+pub(crate) async fn sample_rigged(
     State(state): State<AppState>,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
@@ -88,7 +88,7 @@ pub async fn sample_rigged(
 }
 
 /// `GET /v1/samples/{sample}/frames/{n}.png`
-pub async fn sample_frame(
+pub(crate) async fn sample_frame(
     State(state): State<AppState>,
     Path((name, file)): Path<(String, String)>,
     q: QueryResult<SampleQuery>,
@@ -113,7 +113,7 @@ pub async fn sample_frame(
 }
 
 /// `GET /v1/samples/{sample}/points`
-pub async fn sample_points(
+pub(crate) async fn sample_points(
     State(state): State<AppState>,
     Path(name): Path<String>,
     q: QueryResult<SampleQuery>,
@@ -142,7 +142,7 @@ pub async fn sample_points(
 /// Clip options of a track animation (query string).
 #[derive(Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct AnimationQuery {
+pub(crate) struct AnimationQuery {
     /// Frames per second (default 25).
     pub fps: Option<f64>,
     /// `basis` (default) or `frames`.

@@ -50,7 +50,7 @@ pub(crate) fn admit(state: &AppState, entry: Arc<SessionEntry>) -> Result<(), Ap
 
 /// `POST /v1/sessions`: builds the session, stores its definition
 /// (atomically, before answering), then answers 201.
-pub async fn create_session(
+pub(crate) async fn create_session(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     req: Request,
@@ -214,7 +214,7 @@ pub(crate) async fn still_stored(
 /// `GET /v1/sessions`: the summaries of the caller's sessions in memory,
 /// and the ids of its stored sessions whose factor is not built now (any
 /// request to one builds it). An admin sees every tenant's.
-pub async fn list_sessions(
+pub(crate) async fn list_sessions(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
 ) -> Response {
@@ -247,7 +247,7 @@ pub async fn list_sessions(
 }
 
 /// `GET /v1/sessions/{id}`
-pub async fn get_session(
+pub(crate) async fn get_session(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
@@ -257,7 +257,7 @@ pub async fn get_session(
 }
 
 /// `DELETE /v1/sessions/{id}`
-pub async fn delete_session(
+pub(crate) async fn delete_session(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
@@ -281,7 +281,7 @@ pub async fn delete_session(
 }
 
 /// `GET /v1/sessions/{id}/mesh`: the neutral mesh as GLB.
-pub async fn get_mesh(
+pub(crate) async fn get_mesh(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
@@ -305,7 +305,7 @@ pub async fn get_mesh(
 /// Query of `GET /v1/sessions/{id}/mesh`.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct MeshQuery {
+pub(crate) struct MeshQuery {
     /// `true`: the session's mesh alone as one primitive in upload order and world units (what
     /// binary frame positions index directly), without the uploaded asset's other meshes,
     /// materials and nodes. Default `false`: the uploaded asset itself.

@@ -46,22 +46,22 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Most sessions one stream drives besides its own.
-pub const MAX_ALSO: usize = 16;
+pub(crate) const MAX_ALSO: usize = 16;
 
 /// Close codes (RFC 6455 §7.4).
 mod close {
     /// The server is draining: reconnect (to another replica).
-    pub const RECONNECT: u16 = 1012;
+    pub(super) const RECONNECT: u16 = 1012;
     /// The client went quiet (no message or pong for a minute).
-    pub const IDLE: u16 = 1001;
+    pub(super) const IDLE: u16 = 1001;
     /// Unusable input that ends the stream.
-    pub const POLICY: u16 = 1008;
+    pub(super) const POLICY: u16 = 1008;
 }
 
 /// Query of `GET /v1/sessions/{id}/stream`.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct StreamQuery {
+pub(crate) struct StreamQuery {
     /// `binary` (default) or `json`.
     format: Option<StreamFormat>,
     /// `positions` (default) or `weights`.
@@ -116,7 +116,7 @@ struct Shape {
 /// `GET /v1/sessions/{id}/stream`: checks everything it can before the
 /// upgrade (sessions, track, options), so a bad stream is a 4xx, not a
 /// socket that closes.
-pub async fn open_stream(
+pub(crate) async fn open_stream(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
@@ -621,7 +621,7 @@ fn answer(
 }
 
 /// Size of a binary answer's header, bytes.
-pub const HEADER_BYTES: usize = 64;
+pub(crate) const HEADER_BYTES: usize = 64;
 
 /// A binary answer: a 64-byte little-endian header, then `values` as f32
 /// (positions x, y, z per vertex in upload order, mesh units, or weights in

@@ -19,7 +19,7 @@ use crate::service::routes::landmarks::{milli, points_json};
 use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
 use crate::service::store::{SessionEntry, Snapshot, Track, TrackMethod, TrackState};
 use crate::service::tenant::StoreKey;
-use crate::track::{CorrectionParams, Tracker};
+use crate::track::{CorrectionParams, ImageTrack, Tracker};
 use axum::Extension;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
@@ -185,8 +185,7 @@ fn resume(e: &SessionEntry, snapshot: Snapshot) -> Option<Result<TrackState, Api
     Some(match snapshot {
         Snapshot::Lk(s) => {
             let reference = e.reference.clone()?;
-            e.rig
-                .resume_track(reference, s)
+            ImageTrack::resume(&e.rig, reference, s)
                 .map(|t| TrackState::Lk(Box::new(t)))
                 .map_err(ApiError::from)
         }
@@ -267,7 +266,7 @@ fn start(e: &SessionEntry, method: TrackMethod, req: &CreateTrack) -> Result<Tra
             let Some(reference) = e.reference.clone() else {
                 return Err(ApiError::invalid("this session has no reference_image; create it with one (multipart part 'reference_image' or base64 field) to track frames with lk").at("reference_image"));
             };
-            Ok(TrackState::Lk(Box::new(e.rig.start_track(reference)?)))
+            Ok(TrackState::Lk(Box::new(ImageTrack::start(&e.rig, reference)?)))
         }
         TrackMethod::Landmarks => {
             let Some(map) = &e.face_points else {
@@ -295,7 +294,7 @@ fn start(e: &SessionEntry, method: TrackMethod, req: &CreateTrack) -> Result<Tra
 
 /// `POST /v1/sessions/{id}/tracks`: an optional JSON body
 /// `{"method": "landmarks" | "lk", "reference": "session" | "first_frame", "neutral_refine": bool}`.
-pub async fn create_track(
+pub(crate) async fn create_track(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
@@ -354,7 +353,7 @@ pub(crate) async fn new_track(
 /// `GET /v1/sessions/{id}/tracks/{track}`: the stored state when the store
 /// is shared (another replica may have moved the track on), else this
 /// process's.
-pub async fn get_track(
+pub(crate) async fn get_track(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
@@ -373,7 +372,7 @@ pub async fn get_track(
 }
 
 /// `DELETE /v1/sessions/{id}/tracks/{track}`: here and in the store.
-pub async fn delete_track(
+pub(crate) async fn delete_track(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
@@ -426,10 +425,10 @@ pub(crate) fn process(
     match s {
         TrackState::Lk(s) => {
             let img = decode_image(bytes, &field)?;
-            let frame = e.rig.track_frame(
+            let frame = s.advance(
+                &e.rig,
                 &Tracker::default(),
                 Some(&CorrectionParams::default()),
-                s,
                 img,
                 &field,
             )?;
@@ -591,7 +590,7 @@ pub(crate) fn frame_json(
 /// Options of a track's frames (query string).
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct TrackFrameQuery {
+pub(crate) struct TrackFrameQuery {
     /// `positions` (default) or `weights`.
     pub output: Option<FrameOutput>,
     /// The face's 468 landmarks in the answer: with binary positions of one frame of a
@@ -650,7 +649,7 @@ fn binary_frames(
 
 /// `POST /v1/sessions/{id}/tracks/{track}/frames`: one `image/png` or
 /// `image/jpeg` body, or a `multipart/form-data` batch of images in order.
-pub async fn post_track_frames(
+pub(crate) async fn post_track_frames(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,
@@ -803,7 +802,7 @@ pub(crate) async fn read_images(
 /// `POST /v1/sessions/{id}/tracks/{track}/animation`: a multipart body of
 /// frame images (or one image), tracked in order, returned as one clip
 /// (animated GLB by default).
-pub async fn post_track_animation(
+pub(crate) async fn post_track_animation(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path((id, track)): Path<(String, String)>,

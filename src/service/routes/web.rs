@@ -73,12 +73,12 @@ fn index() -> Response {
 }
 
 /// `GET /` and `GET /viewer`: the page.
-pub async fn page() -> Response {
+pub(crate) async fn page() -> Response {
     index()
 }
 
 /// `GET /web/{file}`: one of the page's files (`file` may hold `/`).
-pub async fn web_file(Path(file): Path<String>) -> Result<Response, ApiError> {
+pub(crate) async fn web_file(Path(file): Path<String>) -> Result<Response, ApiError> {
     FILES
         .iter()
         .find(|f| f.path == file)
