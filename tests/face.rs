@@ -116,6 +116,28 @@ fn video_mode_follows_the_face_and_detects_again_after_it_is_lost() {
     assert!(again.detected);
 }
 
+#[test]
+fn a_detected_frame_is_reproduced_by_the_next_identical_one() {
+    let models = FaceModels::load().unwrap();
+    let face = decode(ASTRONAUT);
+    let mut state = visage::face::VideoState::default();
+    let first = state.step(&models, &face).unwrap().unwrap();
+    let second = state.step(&models, &face).unwrap().unwrap();
+    assert!(first.detected && !second.detected);
+    let d: Vec<f32> = first
+        .landmarks
+        .points
+        .iter()
+        .zip(&second.landmarks.points)
+        .map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt())
+        .collect();
+    let mean = d.iter().sum::<f32>() / d.len() as f32;
+    let max = d.iter().copied().fold(0.0, f32::max);
+    eprintln!("identical frames: landmarks {mean:.3} px apart on average, {max:.3} px at most");
+    // the detector's region alone gave about 2 px
+    assert!(mean < 0.1 && max < 0.3, "mean {mean} px, max {max} px");
+}
+
 async fn post_image(s: &common::Server, path: &str, ct: &str, body: Vec<u8>) -> reqwest::Response {
     s.client
         .post(s.url(path))

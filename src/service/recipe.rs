@@ -268,16 +268,18 @@ fn face_points(spec: &SessionSpec, points: usize) -> Option<crate::face::PointMa
     }
 }
 
-/// The session points on the reference image, from the face detected on it (3D, pixels).
+/// The session points on the reference image, from the face detected on it (3D, pixels), by
+/// the rule of a detection track's frames (video mode, its landmarks settled on their own
+/// region), so the reference image sent again as a frame gives the neutral mesh.
 fn detected_reference(
     bytes: &[u8],
     map: &crate::face::PointMap,
 ) -> Result<Vec<Option<Vec<f64>>>, ApiError> {
     let img = crate::service::http::decode_rgb_image(bytes, "reference_image")?;
-    let faces = crate::service::http::face_models()?
-        .faces(&img, 1)
+    let face = crate::face::VideoState::default()
+        .step(crate::service::http::face_models()?, &img)
         .map_err(ApiError::internal)?;
-    let Some(face) = faces.first() else {
+    let Some(face) = face else {
         return Err(ApiError::invalid(
             "no face was found on reference_image; send a frame with the face in view, or give reference_points",
         )

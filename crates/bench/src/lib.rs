@@ -9,6 +9,7 @@
 //! solves per frame and memory. For the ICT-FaceKit face it also prints the
 //! fidelity against the twelve real expressions. Single thread, wall clock.
 
+mod e2e;
 pub(crate) mod expression;
 pub mod expression_model;
 mod face;

@@ -166,6 +166,14 @@ pub fn run(data: &Path) -> String {
             if want("cost") {
                 out.push_str(&cost_table(&ict));
             }
+            if want("e2e") {
+                match super::e2e::e2e_table(&ict) {
+                    Ok(t) => out.push_str(&t),
+                    Err(e) => {
+                        let _ = writeln!(out, "\n(end-to-end table failed: {e})");
+                    }
+                }
+            }
             if want("rig") {
                 match super::rig::rig_table(&ict, data) {
                     Ok(t) => out.push_str(&t),

@@ -42,7 +42,7 @@ pub(super) fn run<T: Coeff>(
     if isa == Isa::Best
         && let Some(simd) = pulp::x86::V3::try_new()
     {
-        simd.vectorize(|| sweeps(avx::Avx2(simd), sw));
+        simd.vectorize(Avx2Sweeps(simd, sw));
         return;
     }
     let _ = isa;
@@ -99,6 +99,25 @@ impl<T: Coeff> pulp::WithSimd for Sweeps<'_, T> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
         sweeps(Portable, self);
+    }
+}
+
+/// The sweeps with the AVX2 + FMA kernels, as a `pulp` operation: pulp's
+/// `V3::vectorize` calls `call` (always inlined, as is everything it
+/// calls) inside its own `#[target_feature(enable = "avx2,fma")]`
+/// function, so the kernels are compiled for AVX2 + FMA there by
+/// construction, not by an inlining decision about a closure's call
+/// operator (which several codegen units could undo).
+#[cfg(target_arch = "x86_64")]
+struct Avx2Sweeps<'a, T>(pulp::x86::V3, Sweeps<'a, T>);
+
+#[cfg(target_arch = "x86_64")]
+impl<T: Coeff> pulp::NullaryFnOnce for Avx2Sweeps<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn call(self) {
+        sweeps(avx::Avx2(self.0), self.1);
     }
 }
 

@@ -6,7 +6,9 @@
 //! frame on which the carried region loses the face has no face, and the detector runs on the next
 //! one. (Running it on that same frame instead was tried: it changes the next frames' regions, and
 //! with them the landmarks by up to 6.6 px on the Megamind clip, for one frame more with a face.)
-//! With several faces, the one nearest the previous face is followed.
+//! With several faces, the one nearest the previous face is followed. Unlike MediaPipe, a
+//! detected frame's landmarks are run again on their own region until they settle ([`settle`]),
+//! so the frame after it, if unchanged, reproduces them.
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -70,6 +72,7 @@ impl VideoState {
             *self = VideoState::default();
             return Ok(None);
         }
+        let landmarks = settle(models, image, landmarks)?;
         Ok(Some(self.keep(landmarks, true)))
     }
 
@@ -98,6 +101,41 @@ impl VideoState {
             None => detections.first(),
         }
     }
+}
+
+/// Landmark runs at most after a detection, to settle them on their own region.
+const SETTLE_ROUNDS: usize = 4;
+
+/// Landmarks that move less than this between two runs have settled, pixels.
+const SETTLE_PX: f32 = 0.05;
+
+/// A detected frame's landmarks run again on the region of their own answer until they settle
+/// (at most [`SETTLE_ROUNDS`] runs, until no point moves [`SETTLE_PX`]): they then come from the
+/// same rule as every later frame's (the previous landmarks' region), so an unchanged face on the
+/// next frame gives unchanged landmarks. The detector's region and the landmarks' own disagree by
+/// about 2 px on the same image, which a detection track's reference would read as expression.
+fn settle(
+    models: &FaceModels,
+    image: &RgbImage,
+    mut landmarks: FaceLandmarks,
+) -> Result<FaceLandmarks, NetworkError> {
+    for _ in 0..SETTLE_ROUNDS {
+        let next = models.landmarker.landmarks(image, &landmarks.next_roi())?;
+        if !(next.presence >= MIN_PRESENCE) {
+            break;
+        }
+        let moved = landmarks
+            .points
+            .iter()
+            .zip(&next.points)
+            .map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt())
+            .fold(0.0f32, f32::max);
+        landmarks = next;
+        if !(moved >= SETTLE_PX) {
+            break;
+        }
+    }
+    Ok(landmarks)
 }
 
 /// Whether a region is usable on this image: finite, and touching it.

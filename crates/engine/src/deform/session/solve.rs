@@ -70,26 +70,6 @@ impl Workspace {
     }
 }
 
-/// How a frame starts and what the stream's motion model can add.
-pub(super) struct Start {
-    /// The warm state was the stream's last answer with the same missing
-    /// set: the motion model applies.
-    pub(super) chained: bool,
-    /// Every present handle is at rest (the frame starts cold).
-    pub(super) zero: bool,
-    /// Target changes since the last frame, flattened (when chained).
-    pub(super) dc: Vec<f64>,
-}
-
-/// What a frame's handle motion is measured from, for the start response.
-#[derive(Clone, Copy)]
-pub(super) enum Since<'a> {
-    /// The stream's last frame: the flattened target changes.
-    Last(&'a [f64]),
-    /// The start state (rest, or a warm state outside the chain).
-    Start(&'a [[f64; 3]]),
-}
-
 /// Which point a converged iteration returns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Answer {
