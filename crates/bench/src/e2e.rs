@@ -258,13 +258,41 @@ fn measure(ict: &Ict, clip: &Clip, answers: &[Option<Vec<[f64; 3]>>]) -> Figures
     f
 }
 
-/// Creates the client's default session: the plain OBJ and its 16 features.
-async fn session(conn: &Conn) -> Result<String, String> {
+/// Which session the clips run on.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Path {
+    /// The client's default: the plain OBJ and its 16 features.
+    Features,
+    /// The `mediapipe` scheme (468 points found on the mesh from the 16
+    /// features), with the rendered neutral as the reference image.
+    MediaPipe,
+    /// The default with `head_pose: ignore`: what the pose fit costs (or
+    /// gives) when the head does not move.
+    NoPose,
+}
+
+/// Creates the session of `path` (the neutral render `reference`, PNG,
+/// goes with the `mediapipe` scheme).
+async fn session(conn: &Conn, path: Path, reference: &[u8]) -> Result<String, String> {
     let boundary = "visage-bench-e2e";
-    let config = json!({"features": ICT_FEATURES, "mouth_corners": samples::MOUTH_CORNERS});
+    let config = match path {
+        Path::Features => {
+            json!({"features": ICT_FEATURES, "mouth_corners": samples::MOUTH_CORNERS})
+        }
+        Path::MediaPipe => {
+            json!({"features": ICT_FEATURES, "mouth_corners": samples::MOUTH_CORNERS, "landmarks": {"scheme": "mediapipe"}})
+        }
+        Path::NoPose => {
+            json!({"features": ICT_FEATURES, "mouth_corners": samples::MOUTH_CORNERS, "head_pose": "ignore"})
+        }
+    };
     let mut body = Vec::new();
     body.extend(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"mesh\"; filename=\"face.obj\"\r\nContent-Type: model/obj\r\n\r\n").bytes());
     body.extend_from_slice(samples::ICT_FACE_OBJ.as_bytes());
+    if path == Path::MediaPipe {
+        body.extend(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"reference_image\"; filename=\"neutral.png\"\r\nContent-Type: image/png\r\n\r\n").bytes());
+        body.extend_from_slice(reference);
+    }
     body.extend(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"config\"\r\nContent-Type: application/json\r\n\r\n{config}\r\n--{boundary}--\r\n").bytes());
     let ct = format!("multipart/form-data; boundary={boundary}");
     let (status, out, _, _) = conn
@@ -328,12 +356,32 @@ pub(super) fn e2e_table(ict: &Ict) -> Result<String, String> {
     }
     let clips = clips(ict);
     let rt = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
-    let mut rows = Vec::new();
+    let mut out = String::new();
     let mut sheet = Vec::new();
-    rt.block_on(async {
+    let neutral = samples::png(&face.render(&ict.neutral.positions));
+    for path in [Path::Features, Path::MediaPipe, Path::NoPose] {
+        let rows = rt.block_on(run_path(ict, &face, &clips, path, &neutral, &mut sheet))?;
+        out.push_str(&format_table(&rows, path));
+    }
+    write_sheet(&sheet);
+    Ok(out)
+}
+
+/// The clips through one session kind: a row per clip; the default
+/// path's peaks go on the contact sheet.
+async fn run_path(
+    ict: &Ict,
+    face: &SampleFace,
+    clips: &[Clip],
+    path: Path,
+    neutral: &[u8],
+    sheet: &mut Vec<[image::RgbImage; 3]>,
+) -> Result<Vec<(String, bool, Figures)>, String> {
+    let mut rows = Vec::new();
+    {
         let conn = connect(serve_loopback().await?).await?;
-        let id = session(&conn).await?;
-        for clip in &clips {
+        let id = session(&conn, path, neutral).await?;
+        for clip in clips {
             let frames: Vec<Vec<u8>> = clip
                 .shown
                 .iter()
@@ -344,26 +392,35 @@ pub(super) fn e2e_table(ict: &Ict) -> Result<String, String> {
             let peak = (0..CLIP)
                 .max_by(|&a, &b| clip.weights[a].total_cmp(&clip.weights[b]))
                 .unwrap_or(0);
-            sheet.push([
-                face.render(&clip.shown[peak]),
-                face.render(&clip.truth[peak]),
-                answers[peak]
-                    .as_ref()
-                    .map_or_else(|| image::RgbImage::new(640, 480), |a| face.render(a)),
-            ]);
+            if path == Path::Features {
+                sheet.push([
+                    face.render(&clip.shown[peak]),
+                    face.render(&clip.truth[peak]),
+                    answers[peak]
+                        .as_ref()
+                        .map_or_else(|| image::RgbImage::new(640, 480), |a| face.render(a)),
+                ]);
+            }
             rows.push((clip.label.clone(), clip.held_out, f));
         }
-        Ok::<(), String>(())
-    })?;
-    write_sheet(&sheet);
-    Ok(format_table(&rows))
+    }
+    Ok(rows)
 }
 
 /// The table's text: a row per clip, then the means of the single
 /// expressions, development and held-out apart.
-fn format_table(rows: &[(String, bool, Figures)]) -> String {
-    let mut s = String::from(
-        "\nEnd to end: rendered ICT faces (painted skin, 640×480, 30 frames: neutral → expression → neutral) as PNG frames through a detection track on a session of the plain OBJ and its 16 features, every default, over HTTP\n\n| clip | error ÷ do-nothing, face / where it moves | gain | hold error | hold jitter | frames without a face |\n|---|---:|---:|---:|---:|---:|\n",
+fn format_table(rows: &[(String, bool, Figures)], path: Path) -> String {
+    let session = match path {
+        Path::Features => "a session of the plain OBJ and its 16 features, every default",
+        Path::MediaPipe => {
+            "a `mediapipe`-scheme session (468 points found from the 16 features) with the rendered neutral as its reference image"
+        }
+        Path::NoPose => {
+            "the default session with `head_pose: ignore` (a diagnostic: the head turns in one clip)"
+        }
+    };
+    let mut s = format!(
+        "\nEnd to end: rendered ICT faces (painted skin, 640×480, 30 frames: neutral → expression → neutral) as PNG frames through a detection track on {session}, over HTTP\n\n| clip | error ÷ do-nothing, face / where it moves | gain | hold error | hold jitter | frames without a face |\n|---|---:|---:|---:|---:|---:|\n",
     );
     for (label, held, f) in rows {
         let mark = if *held { " (held out)" } else { "" };
