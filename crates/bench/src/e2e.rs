@@ -311,7 +311,7 @@ async fn run_track(
     conn: &Conn,
     id: &str,
     frames: &[Vec<u8>],
-) -> Result<Vec<Option<Vec<[f64; 3]>>>, String> {
+) -> Result<(Vec<Option<Vec<[f64; 3]>>>, Vec<Value>), String> {
     let body = json!({"method": "landmarks"}).to_string().into_bytes();
     let path = format!("/v1/sessions/{id}/tracks");
     let (status, out, _, _) = conn
@@ -323,7 +323,7 @@ async fn run_track(
     }
     let track = v["id"].as_str().unwrap_or_default();
     let path = format!("/v1/sessions/{id}/tracks/{track}/frames");
-    let mut answers = Vec::new();
+    let (mut answers, mut points) = (Vec::new(), Vec::new());
     for png in frames {
         let (status, out, _, _) = conn
             .send("POST", &path, "image/png", "application/json", png.clone())
@@ -333,6 +333,7 @@ async fn run_track(
             return Err(format!("frame: {status} {v}"));
         }
         let detected = !v["face"].is_null();
+        points.push(v["points"].clone());
         let p: Vec<f64> = v["positions"]
             .as_array()
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
@@ -341,7 +342,44 @@ async fn run_track(
             (detected && !p.is_empty()).then(|| p.chunks(3).map(|c| [c[0], c[1], c[2]]).collect()),
         );
     }
-    Ok(answers)
+    Ok((answers, points))
+}
+
+/// With `VISAGE_BENCH_DEBUG`: the mouth's four features at the clip's peak,
+/// as detected and as the truth projects them (pixels from the first
+/// frame), to tell the detector's reading from the engine's.
+fn debug_mouth(face: &SampleFace, clip: &Clip, points: &[Value], peak: usize) {
+    if std::env::var("VISAGE_BENCH_DEBUG").is_err() {
+        return;
+    }
+    let at = |k: usize, f: usize| -> Option<[f64; 2]> {
+        let p = points.get(k)?.get(f)?.as_array()?;
+        Some([p.first()?.as_f64()?, p.get(1)?.as_f64()?])
+    };
+    let mut line = format!("{}:", clip.label);
+    for (name, f) in [
+        ("R corner", 12),
+        ("L corner", 13),
+        ("upper", 14),
+        ("lower", 15),
+    ] {
+        let v = face.features[f];
+        let (t0, t1) = (
+            face.camera.project(clip.shown[0][v]),
+            face.camera.project(clip.shown[peak][v]),
+        );
+        let detected = at(0, f)
+            .zip(at(peak, f))
+            .map_or([f64::NAN; 2], |(a, b)| [b[0] - a[0], b[1] - a[1]]);
+        line.push_str(&format!(
+            " {name} detected ({:+.1}, {:+.1}) true ({:+.1}, {:+.1});",
+            detected[0],
+            detected[1],
+            t1[0] - t0[0],
+            t1[1] - t0[1]
+        ));
+    }
+    eprintln!("{line}");
 }
 
 /// The table, and a contact sheet (input, truth, answer at each clip's
@@ -387,12 +425,13 @@ async fn run_path(
                 .iter()
                 .map(|p| samples::png(&face.render(p)))
                 .collect();
-            let answers = run_track(&conn, &id, &frames).await?;
+            let (answers, points) = run_track(&conn, &id, &frames).await?;
             let f = measure(ict, clip, &answers);
             let peak = (0..CLIP)
                 .max_by(|&a, &b| clip.weights[a].total_cmp(&clip.weights[b]))
                 .unwrap_or(0);
             if path == Path::Features {
+                debug_mouth(face, clip, &points, peak);
                 sheet.push([
                     face.render(&clip.shown[peak]),
                     face.render(&clip.truth[peak]),
