@@ -14,7 +14,7 @@ use visage::face::{FaceModels, VideoState};
 /// MediaPipe's own landmarks for the clip, per frame (`None`: it found no face).
 fn reference() -> Result<Vec<Option<Vec<[f64; 3]>>>, String> {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tools/reference/megamind.mediapipe-plain.jsonl");
+        .join("../../tools/reference/megamind.mediapipe-plain.jsonl");
     let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     text.lines()
         .map(|l| {
