@@ -59,7 +59,7 @@ fn a_point_on_flat_skin_is_predicted_from_the_pose_and_its_neighbours() {
     let face = Arc::new(SampleFace::procedural(4000));
     let rig = sample_rig(&face).unwrap();
     let clip = SampleClip::new(face.clone(), ClipMotion::Head).unwrap();
-    let at_rest = rig.reference_px().unwrap()[K].unwrap();
+    let at_rest = rig.reference().reference_px().unwrap()[K].unwrap();
     let paint = |mut img: image::RgbImage, at: [f64; 2]| {
         let (w, h) = img.dimensions();
         for y in 0..h {

@@ -11,7 +11,8 @@ use visage::engine::deform::{Attachment, DeformOptions};
 use visage::engine::expression::{FaceFrame, model};
 use visage::engine::landmarks::{MEDIAPIPE_POINTS, correspond_mediapipe};
 use visage::engine::pipeline::{
-    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, NeutralMode, Rig, RigConfig, Stream,
+    Anchors, FrameInput, HandleSpec, HeadPoseMode, Measurement, NeutralMode, On, Rig, RigConfig,
+    Stream,
 };
 use visage::engine::pose::rotation_angle;
 use visage::samples::SampleFace;
@@ -150,7 +151,7 @@ fn a_modelled_expression_is_not_read_as_head_motion() {
         Rotation3::from_euler_angles(0.2, -0.4, 0.1),
     ] {
         let out = r
-            .frame(
+            .run(
                 &FrameInput::new(Measurement::Points3d(mediapipe_pixels(
                     &expr, s.centre, &truth,
                 ))),
@@ -165,7 +166,7 @@ fn a_modelled_expression_is_not_read_as_head_motion() {
     }
     // the neutral is explained by nothing, and nothing is left
     let out = r
-        .frame(
+        .run(
             &FrameInput::new(Measurement::Points3d(mediapipe_pixels(
                 &s.rest,
                 s.centre,
@@ -187,7 +188,7 @@ fn ignore_keeps_the_depth_of_3d_landmarks() {
         p[2] += 0.5;
     }
     let out = r
-        .frame(
+        .run(
             &FrameInput::new(Measurement::Points3d(mediapipe_pixels(
                 &moved,
                 s.centre,
@@ -208,7 +209,7 @@ fn ignore_keeps_the_depth_of_3d_landmarks() {
 /// head-on.
 fn mesh_for(s: &Scene, r: &Rig, at: &[Option<[f64; 3]>]) -> Vec<[f64; 3]> {
     let m = Measurement::Points3d(mediapipe_pixels(at, s.centre, &Rotation3::identity()));
-    r.frame(&FrameInput::new(m), &mut Stream::default())
+    r.run(&FrameInput::new(m), &mut Stream::default())
         .unwrap()
         .frame
         .positions
@@ -316,7 +317,9 @@ fn a_stream_refines_its_neutral_from_a_calmer_frame_of_the_same_face() {
             &s.rest, s.centre, &turn,
         ))))
         .unwrap();
-    let out = r.frame_on(&calm, &checked, &mut Stream::default()).unwrap();
+    let out = r
+        .run(&checked, On::stream(&mut Stream::default()).against(&calm))
+        .unwrap();
     let err = angle(&out.head_pose.unwrap(), &turn);
     assert!(err < 0.1, "rotation error {err}°");
     assert!(out.quality.max_displacement < 1e-3 * r.face_size());

@@ -170,7 +170,7 @@ fn check(cam: Cam) {
             [0.0; 2],
             cam,
         );
-        rig.frame(
+        rig.run(
             &FrameInput::new(Measurement::Points2d(pts)),
             &mut Stream::default(),
         )
@@ -183,7 +183,7 @@ fn check(cam: Cam) {
             Rotation3::from_euler_angles(pitch.to_radians(), yaw.to_radians(), roll.to_radians());
         let pts = posed_pixels(&rest, &expression, &r, s, t, cam);
         let out = rig
-            .frame(
+            .run(
                 &FrameInput::new(Measurement::Points2d(pts)),
                 &mut Stream::default(),
             )
@@ -243,7 +243,7 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
         Cam::Ortho,
     );
     let out = r
-        .frame(
+        .run(
             &FrameInput::new(Measurement::Points2d(pts.clone())),
             &mut Stream::default(),
         )
@@ -263,7 +263,7 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
     let turn = Rotation3::from_euler_angles(0.0, 0.3, 0.0);
     let turned = posed_pixels(&rest, &zero, &turn, 1.0, [0.0; 2], Cam::Ortho);
     let kept = r
-        .frame(
+        .run(
             &FrameInput::new(Measurement::Points2d(turned.clone())),
             &mut Stream::default(),
         )
@@ -294,7 +294,7 @@ fn the_reference_frame_is_rest_and_ignore_is_the_paper() {
     )
     .unwrap();
     let fake = paper
-        .frame(
+        .run(
             &FrameInput::new(Measurement::Points2d(turned)),
             &mut Stream::default(),
         )
@@ -319,7 +319,7 @@ fn missing_points_are_reported_and_ignored() {
     );
     pts[15] = None;
     let out = r
-        .frame(
+        .run(
             &FrameInput::new(Measurement::Points2d(pts)),
             &mut Stream::default(),
         )
@@ -329,7 +329,7 @@ fn missing_points_are_reported_and_ignored() {
     // too few points for a pose
     let none: Vec<Option<[f64; 2]>> = (0..16).map(|k| (k < 3).then_some([1.0, 2.0])).collect();
     assert!(
-        r.frame(
+        r.run(
             &FrameInput::new(Measurement::Points2d(none)),
             &mut Stream::default()
         )
@@ -386,7 +386,7 @@ fn the_pose_prior_steadies_a_still_head_and_is_off_by_default() {
             let pts = noisy(&base, &mut seed, 0.6);
             let mut input = FrameInput::new(Measurement::Points2d(pts));
             input.pose_smoothing = pose_smoothing;
-            let out = r.frame(&input, &mut stream).unwrap();
+            let out = r.run(&input, &mut stream).unwrap();
             let q = out.head_pose.unwrap().rotation;
             let rot = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
                 q[3], q[0], q[1], q[2],
@@ -432,7 +432,7 @@ fn smoothing_reduces_jitter_on_a_still_face() {
             let pts = noisy(&base, &mut seed, 1.0);
             let mut input = FrameInput::new(Measurement::Points2d(pts));
             input.smoothing = Some(smoothing);
-            let out = r.frame(&input, &mut stream).unwrap();
+            let out = r.run(&input, &mut stream).unwrap();
             if n > 10
                 && let Some(p) = &prev
             {

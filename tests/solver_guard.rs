@@ -127,7 +127,7 @@ fn displacements(f: &Fixture, w: &Wild) -> Vec<[f64; 3]> {
 fn frame(f: &Fixture, stream: &mut Stream, d: Vec<[f64; 3]>) -> visage::engine::pipeline::RigFrame {
     let input = FrameInput::new(Measurement::Displacements3d(d));
     f.rig
-        .frame(&input, stream)
+        .run(&input, stream)
         .expect("a finite frame of the right size is always answered")
 }
 
@@ -299,7 +299,7 @@ fn a_fold_at_the_mouth_corner_settles_as_stalled() {
         )
         .expect("the ICT rig builds");
         let out = rig
-            .frame(
+            .run(
                 &FrameInput::new(Measurement::Displacements3d(fold.clone())),
                 &mut Stream::default(),
             )

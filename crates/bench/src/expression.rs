@@ -1,6 +1,6 @@
 //! Pose apart from expression (issue 20's measure): the ICT expressions
 //! sent the way a client sends them, as absolute landmarks in pixels with
-//! the neutral face as the reference, through [`Rig::frame`] with the
+//! the neutral face as the reference, through [`Rig::run`] with the
 //! client's defaults (pose removal on). Error ÷ do-nothing per expression
 //! (0 exact, 1 no better than not moving), the development expressions and
 //! the held-out ones ([`HELD_OUT`]) apart.
@@ -321,7 +321,7 @@ fn run_case(ict: &Ict, case: &Case, c: Vector3<f64>) -> Result<(Vec<f64>, Vec<f6
         for pose in &poses {
             let m = measure(&atts, &expr.positions, c, pose, case.depth);
             let out = rig
-                .frame(&FrameInput::new(m), &mut Stream::default())
+                .run(&FrameInput::new(m), &mut Stream::default())
                 .map_err(|e| e.to_string())?;
             sum += face_error(&out.frame.positions, &expr.positions) / nothing.max(1e-300);
             if let Some(hp) = out.head_pose {
@@ -513,7 +513,7 @@ fn motion_case(
             let mut input = FrameInput::new(m);
             input.expression_drift = Some(drift);
             input.time = Some(t as f64 / 30.0);
-            let out = rig.frame(&input, &mut stream).map_err(|e| e.to_string())?;
+            let out = rig.run(&input, &mut stream).map_err(|e| e.to_string())?;
             err += face_error(&out.frame.positions, &truth);
             nothing += face_error(rest, &truth);
             if (16..30).contains(&t) {

@@ -22,15 +22,7 @@ use visage::track::{CorrectionParams, GrayImage, Tracker};
 enum Case {
     /// MediaPipe's landmarks as frames: all 478 (`dense`) or the 16
     /// features, with depth or X–Y only, One-Euro smoothed or not.
-    Landmarks {
-        label: &'static str,
-        dense: bool,
-        depth: bool,
-        smoothing: bool,
-        mode: HeadPoseMode,
-        /// Also measure how far the answers are from the fixed point.
-        exactness: bool,
-    },
+    Landmarks(LandmarkCase),
     /// The clip's frame images through an image track of the 16 features
     /// (or every landmark: `dense`), with one drift correction.
     Track {
@@ -40,19 +32,34 @@ enum Case {
     },
 }
 
+/// A landmark row: MediaPipe's landmarks as frames, all 478 (`dense`) or the
+/// 16 features, with depth or X–Y only, One-Euro smoothed or not.
+#[derive(Debug, Clone, Copy)]
+struct LandmarkCase {
+    label: &'static str,
+    dense: bool,
+    depth: bool,
+    smoothing: bool,
+    mode: HeadPoseMode,
+    /// Also measure how far the answers are from the fixed point.
+    exactness: bool,
+}
+
 /// The table's rows, in order.
 fn cases() -> Vec<Case> {
     use HeadPoseMode::{Ignore, Remove};
-    let lm = |label, dense, depth, smoothing, mode| Case::Landmarks {
-        label,
-        dense,
-        depth,
-        smoothing,
-        mode,
-        exactness: false,
+    let lm = |label, dense, depth, smoothing, mode| {
+        Case::Landmarks(LandmarkCase {
+            label,
+            dense,
+            depth,
+            smoothing,
+            mode,
+            exactness: false,
+        })
     };
     let exact = |mut case: Case| {
-        if let Case::Landmarks { exactness, .. } = &mut case {
+        if let Case::Landmarks(LandmarkCase { exactness, .. }) = &mut case {
             *exactness = true;
         }
         case
@@ -173,16 +180,8 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
     let quick = std::env::var("VISAGE_BENCH_QUICK").is_ok();
     for case in cases() {
         match case {
-            Case::Landmarks {
-                label,
-                dense,
-                depth,
-                smoothing,
-                mode,
-                exactness,
-            } => {
-                let (row, note) =
-                    landmark_case(ict, &clip, label, dense, depth, smoothing, mode, exactness)?;
+            Case::Landmarks(case) => {
+                let (row, note) = landmark_case(ict, &clip, &case)?;
                 s.push_str(&row);
                 notes.push_str(&note);
             }
@@ -214,17 +213,15 @@ pub(super) fn megamind(data: &Path, ict: &Ict) -> Result<String, String> {
 }
 
 /// A landmark case's row: every frame of the clip through one stream.
-#[allow(clippy::too_many_arguments)]
-fn landmark_case(
-    ict: &Ict,
-    clip: &Clip,
-    label: &str,
-    dense: bool,
-    depth: bool,
-    smoothing: bool,
-    mode: HeadPoseMode,
-    exactness: bool,
-) -> Result<(String, String), String> {
+fn landmark_case(ict: &Ict, clip: &Clip, case: &LandmarkCase) -> Result<(String, String), String> {
+    let LandmarkCase {
+        label,
+        dense,
+        depth,
+        smoothing,
+        mode,
+        exactness,
+    } = *case;
     let ids = point_ids(dense);
     let pick = |lm: &[[f64; 3]]| -> Vec<Option<Vec<f64>>> {
         ids.iter()
@@ -274,7 +271,7 @@ fn landmark_case(
         if smoothing {
             input.smoothing = Some(Some(visage::engine::smoothing::OneEuro::default()));
         }
-        if let Ok(out) = rig.frame(&input, &mut stream) {
+        if let Ok(out) = rig.run(&input, &mut stream) {
             stats.add(&out, ms(t));
             if let Some(e) = exact.as_mut()
                 && k % e.every == 0

@@ -9,7 +9,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 use visage::engine::deform::DeformOptions;
-use visage::engine::pipeline::{FrameInput, HeadPoseMode, Measurement, RigConfig, Stream};
+use visage::engine::pipeline::{FrameInput, HeadPoseMode, Measurement, On, RigConfig, Stream};
 
 /// The Megamind clip's neutral note ([`neutral_note`]).
 /// The 478 3D landmark frames with the first frame as the reference, its neutral taken as it is
@@ -88,7 +88,7 @@ fn neutral_note(ict: &Ict, clip: &Clip, have_images: bool) -> Result<String, Str
             }
             let out = rig
                 .check(FrameInput::new(m))
-                .and_then(|c| rig.frame_on(&current, &c, &mut stream));
+                .and_then(|c| rig.run(&c, On::stream(&mut stream).against(&current)));
             if let Ok(out) = out {
                 stats.add(&out, ms(t));
                 if sheet_frames.contains(&n) {

@@ -1,7 +1,7 @@
 //! A neutral that is neutral (issue 21's measure): the reference frame is a
 //! talking face (a blend of two or three ICT expressions at 0.3–0.7), the
 //! frames are the other expressions alone, sent as landmarks in pixels
-//! through [`Rig::frame`] with pose removal on. Per frame: the mesh error ÷
+//! through [`Rig::run`] with pose removal on. Per frame: the mesh error ÷
 //! the size of the frame's own expression (both mean distances over the
 //! face area, mesh units); the reference frame's own mesh ÷ the size of the
 //! reference's expression. `neutral: reference` (the paper's: the reference
@@ -111,7 +111,7 @@ fn run(
 ) -> Result<Vec<[f64; 3]>, String> {
     let still = (Rotation3::identity(), 1.0, [0.0; 2]);
     let m = measure(atts, positions, c, &still, depth);
-    rig.frame(&FrameInput::new(m), &mut Stream::default())
+    rig.run(&FrameInput::new(m), &mut Stream::default())
         .map(|f| f.frame.positions)
         .map_err(|e| e.to_string())
 }
@@ -254,7 +254,7 @@ fn other_person(ict: &Ict, row: &Row, mode: NeutralMode) -> Result<(f64, f64), S
             .collect();
         let m = measure_points(&frame, c, &still, row.depth);
         let got = rig
-            .frame(&FrameInput::new(m), &mut Stream::default())
+            .run(&FrameInput::new(m), &mut Stream::default())
             .map_err(|e| e.to_string())?
             .frame
             .positions;

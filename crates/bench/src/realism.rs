@@ -367,7 +367,7 @@ fn pose_table(ict: &Ict) -> String {
                     let m = Measurement::Points2d(
                         img.iter().zip(&atts).map(|(p, a)| a.map(|_| *p)).collect(),
                     );
-                    rig.frame(&FrameInput::new(m), &mut Stream::default())
+                    rig.run(&FrameInput::new(m), &mut Stream::default())
                 };
                 let Ok(still) = frame(&Rotation3::identity(), 1.0, [0.0; 2]) else {
                     continue;
@@ -473,7 +473,7 @@ fn cost_table(ict: &Ict) -> String {
             let m =
                 Measurement::Points2d(img.iter().zip(&atts).map(|(p, a)| a.map(|_| *p)).collect());
             let t = Instant::now();
-            let Ok(out) = rig.frame(&FrameInput::new(m), &mut stream) else {
+            let Ok(out) = rig.run(&FrameInput::new(m), &mut stream) else {
                 continue;
             };
             total.push(ms(t));
@@ -495,7 +495,7 @@ fn cost_table(ict: &Ict) -> String {
         for k in 0..200 {
             let m = frame(0.2 * (k as f64 * 0.05).sin());
             let t = Instant::now();
-            let Ok(out) = rig.frame(&FrameInput::new(m), &mut stream) else {
+            let Ok(out) = rig.run(&FrameInput::new(m), &mut stream) else {
                 continue;
             };
             total.push(ms(t));

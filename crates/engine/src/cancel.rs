@@ -24,7 +24,7 @@ impl Token {
     }
 
     /// Whether stopping was asked.
-    pub fn is_cancelled(&self) -> bool {
+    pub(crate) fn is_cancelled(&self) -> bool {
         self.0.load(Ordering::Relaxed)
     }
 }
@@ -76,7 +76,7 @@ pub fn check() -> Result<(), Cancelled> {
 ///
 /// # Errors
 /// The first chunk's error, in order.
-pub fn in_chunks<I: Sync, T: Send, E: Send>(
+pub(crate) fn in_chunks<I: Sync, T: Send, E: Send>(
     items: &[I],
     threads: usize,
     f: impl Fn(usize, &[I]) -> Result<Vec<T>, E> + Sync,

@@ -17,7 +17,8 @@ use serde::{Deserialize, Serialize};
 use std::sync::OnceLock;
 
 /// The shipped model (JSON, see the module doc).
-pub const MODEL_JSON: &str = include_str!("../../../assets/ict-facekit/expression_model.json");
+pub(crate) const MODEL_JSON: &str =
+    include_str!("../../../assets/ict-facekit/expression_model.json");
 
 /// How many of the model's nearest points a handle interpolates.
 const NEIGHBOURS: usize = 4;
@@ -95,7 +96,7 @@ impl ExpressionModel {
                 for &(i, w) in &blend {
                     d = add(d, scale(self.basis[c][i], w));
                 }
-                b.push(frame.to_mesh_vector(d));
+                b.push(frame.in_mesh_axes(d));
             }
         }
         HandleModel {
@@ -162,7 +163,7 @@ impl FaceFrame {
 
     /// A displacement in face coordinates (mouth widths) as a mesh vector
     /// (mesh units).
-    pub fn to_mesh_vector(&self, d: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn in_mesh_axes(&self, d: [f64; 3]) -> [f64; 3] {
         let mut v = [0.0; 3];
         for (c, a) in self.axes.iter().enumerate() {
             v = add(v, scale(*a, d[c] * self.width));
@@ -199,7 +200,7 @@ impl HandleModel {
 /// The motion, mouth widths, at which a handle's rigidity prior halves
 /// (0.01 / 0.03 / 0.1 measured in `visage-bench`, "Pose apart from
 /// expression"; 0.03 was best on the development expressions).
-pub const MOTION_SCALE: f64 = 0.03;
+pub(crate) const MOTION_SCALE: f64 = 0.03;
 
 #[cfg(test)]
 mod tests {
@@ -229,7 +230,7 @@ mod tests {
         );
         assert_eq!(f.width, 4.0);
         assert_eq!(f.to_face([0.0, 4.0, 1.0]), [0.0, 1.0, 0.0]);
-        assert_eq!(f.to_mesh_vector([0.0, 0.0, 1.0]), [0.0, 0.0, 4.0]);
+        assert_eq!(f.in_mesh_axes([0.0, 0.0, 1.0]), [0.0, 0.0, 4.0]);
     }
 
     #[test]

@@ -37,11 +37,6 @@ pub const MEDIAPIPE_FEATURES: [usize; 16] = [
     70, 107, 336, 300, 33, 133, 362, 263, 1, 129, 358, 2, 61, 291, 0, 17,
 ];
 
-/// iBUG-68 ids of the 16 features, in feature order.
-pub const IBUG68_FEATURES: [usize; 16] = [
-    17, 21, 22, 26, 36, 39, 42, 45, 30, 31, 35, 33, 48, 54, 51, 57,
-];
-
 /// Landmarks of the MediaPipe scheme (468 face points and 10 iris points).
 pub const MEDIAPIPE_POINTS: usize = 478;
 /// Face points of the MediaPipe scheme (the irises, 468–477, are ignored).
@@ -49,7 +44,7 @@ pub const MEDIAPIPE_FACE_POINTS: usize = 468;
 
 /// Largest distance from the warped model to the attachment point, in
 /// mouth widths, before a landmark counts as off the mesh.
-pub const DROP_DISTANCE: f64 = 0.25;
+pub(crate) const DROP_DISTANCE: f64 = 0.25;
 
 /// Which detector's points a session takes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -141,7 +136,7 @@ pub fn canonical() -> Result<&'static Mesh, LandmarkError> {
 
 /// Closest point to `p` on triangle `(a, b, c)`: the point and its
 /// barycentric weights (Ericson, *Real-Time Collision Detection* §5.1.5).
-pub fn closest_on_triangle(
+pub(crate) fn closest_on_triangle(
     p: [f64; 3],
     a: [f64; 3],
     b: [f64; 3],

@@ -191,7 +191,7 @@ impl Transfer {
     /// # Errors
     /// [`TransferError`] for a wrong count, non-finite values, an
     /// exaggeration outside `[-10, 10]`, or an unknown scale.
-    pub fn from_displacements(
+    pub(crate) fn map_displacements(
         &self,
         d: &[[f64; 2]],
         exaggeration: f64,
@@ -206,8 +206,8 @@ impl Transfer {
     /// Tracked points (pixels) to 3D displacements: `points − reference`.
     ///
     /// # Errors
-    /// As [`Transfer::from_displacements`], naming `points`.
-    pub fn from_points(
+    /// As [`Transfer::map_displacements`], naming `points`.
+    pub(crate) fn map_points(
         &self,
         p: &[[f64; 2]],
         exaggeration: f64,
@@ -222,21 +222,7 @@ impl Transfer {
             .zip(reference)
             .map(|(q, r)| [q[0] - r[0], q[1] - r[1]])
             .collect();
-        self.from_displacements(&d, exaggeration)
-    }
-
-    /// 3D displacements (mesh units, e.g. from a depth camera), scaled by the
-    /// exaggeration only.
-    ///
-    /// # Errors
-    /// As [`Transfer::from_displacements`], naming `displacements_3d`.
-    pub fn from_displacements_3d(
-        &self,
-        d: &[[f64; 3]],
-        exaggeration: f64,
-    ) -> Result<Vec<[f64; 3]>, TransferError> {
-        check_input("displacements_3d", self.features, d, Some(exaggeration))?;
-        Ok(d.iter().map(|e| scale(*e, exaggeration)).collect())
+        self.map_displacements(&d, exaggeration)
     }
 }
 
@@ -262,7 +248,7 @@ mod tests {
         let t = two();
         assert!((t.scale().unwrap() - 0.1).abs() < 1e-15);
         let d = t
-            .from_displacements(&[[10.0, 10.0], [0.0, 0.0]], 2.0)
+            .map_displacements(&[[10.0, 10.0], [0.0, 0.0]], 2.0)
             .unwrap();
         assert!((d[0][0] - 2.0).abs() < 1e-12 && (d[0][1] + 2.0).abs() < 1e-12 && d[0][2] == 0.0);
     }
@@ -271,7 +257,7 @@ mod tests {
     fn points_at_reference_give_zero() {
         let t = two();
         let d = t
-            .from_points(&[[100.0, 200.0], [150.0, 200.0]], 1.0)
+            .map_points(&[[100.0, 200.0], [150.0, 200.0]], 1.0)
             .unwrap();
         assert!(d.iter().all(|v| v.iter().all(|&x| x == 0.0)));
     }
@@ -280,14 +266,14 @@ mod tests {
     fn errors_name_fields() {
         let t = two();
         assert!(matches!(
-            t.from_points(&[[0.0, 0.0]], 1.0),
+            t.map_points(&[[0.0, 0.0]], 1.0),
             Err(TransferError::Count {
                 field: "points",
                 ..
             })
         ));
         assert!(matches!(
-            t.from_displacements(&[[f64::NAN, 0.0], [0.0, 0.0]], 1.0),
+            t.map_displacements(&[[f64::NAN, 0.0], [0.0, 0.0]], 1.0),
             Err(TransferError::NonFinite { index: 0, .. })
         ));
     }
@@ -296,8 +282,8 @@ mod tests {
         #[test]
         fn map_is_linear(a in -50.0f64..50.0, b in -50.0f64..50.0, c in -50.0f64..50.0, r in 0.1f64..3.0) {
             let t = two();
-            let d1 = t.from_displacements(&[[a, b], [c, 0.0]], r).unwrap();
-            let d2 = t.from_displacements(&[[2.0 * a, 2.0 * b], [2.0 * c, 0.0]], r).unwrap();
+            let d1 = t.map_displacements(&[[a, b], [c, 0.0]], r).unwrap();
+            let d2 = t.map_displacements(&[[2.0 * a, 2.0 * b], [2.0 * c, 0.0]], r).unwrap();
             for k in 0..2 { for m in 0..3 { proptest::prop_assert!((2.0 * d1[k][m] - d2[k][m]).abs() < 1e-9); } }
         }
     }

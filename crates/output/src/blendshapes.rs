@@ -111,7 +111,7 @@ pub enum RigKind {
 /// (`blendShape1.jawOpen`, `Face:JawOpen`); `_L`/`_R` read as
 /// `Left`/`Right` (`eyeBlink_L`); a prefix ending in `_` dropped when the
 /// rest is an ARKit name (`ARKit_jawOpen`).
-pub fn arkit_index(name: &str) -> Option<usize> {
+pub(crate) fn arkit_index(name: &str) -> Option<usize> {
     let tail = name.rsplit(['.', ':', '|']).next().unwrap_or(name);
     let mut key = tail.to_ascii_lowercase();
     for (short, long) in [("_l", "left"), ("_r", "right")] {
@@ -128,7 +128,7 @@ pub fn arkit_index(name: &str) -> Option<usize> {
 
 /// [`RigKind::Arkit`] when all 52 ARKit names are among `names`, else
 /// [`RigKind::Custom`].
-pub fn rig_kind(names: &[String]) -> RigKind {
+pub(crate) fn rig_kind(names: &[String]) -> RigKind {
     let mut seen = [false; 52];
     for n in names {
         if let Some(i) = arkit_index(n) {
@@ -490,7 +490,7 @@ fn column_dot(c: &Column, d: &[[f32; 3]]) -> f64 {
 /// edge and binds the weight it reached, and the bound weight with the most
 /// negative slope is freed, until none has one. Exact in finitely many
 /// steps; capped at `3k + 10` outer steps, always feasible.
-pub fn solve_box(g: &DMatrix<f64>, b: &[f64]) -> Vec<f64> {
+pub(crate) fn solve_box(g: &DMatrix<f64>, b: &[f64]) -> Vec<f64> {
     block_pivoting(g, b, 4 * b.len() + 10).unwrap_or_else(|| active_set(g, b))
 }
 

@@ -1,7 +1,7 @@
 //! `POST /v1/sessions/{id}/frames`: one frame in, one frame out; or a
 //! batch (`{"frames": [...]}`) in, its frames out in order.
 
-use crate::engine::pipeline::RigFrame;
+use crate::engine::pipeline::{On, RigFrame, solve_batch};
 use crate::service::AppState;
 use crate::service::auth::Caller;
 use crate::service::error::ApiError;
@@ -122,7 +122,7 @@ pub(crate) async fn post_frame(
     let st = state.clone();
     let resp = state
         .run_job(move || -> Result<Response, ApiError> {
-            let f = e.rig.frame_pooled(&input, req.stream.as_deref())?;
+            let f = e.rig.run(&input, On::pooled(req.stream.as_deref()))?;
             st.metrics.observe_frame(&f.frame.stats);
             let r = frame_response(&e, &f, output, mode);
             let _ = recharge(&st, &e);
@@ -229,9 +229,7 @@ async fn post_batch(
     let st = state.clone();
     state
         .run_job(move || -> Result<Response, ApiError> {
-            let frames = e
-                .rig
-                .frames_pooled(&inputs, req.stream.as_deref())
+            let frames = solve_batch(&e.rig, &inputs, req.stream.as_deref())
                 .map_err(|(k, err)| ApiError::from(err).in_frame(k))?;
             for f in &frames {
                 st.metrics.observe_frame(&f.frame.stats);

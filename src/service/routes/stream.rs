@@ -23,6 +23,7 @@
 //!   detected once, on the stream's track, and its face drives every target
 //!   from the person's first frame as their neutral.
 
+use crate::engine::pipeline::On;
 use crate::face::{DetectionTrack, NeutralChoice, TrackedFace};
 use crate::service::AppState;
 use crate::service::auth::Caller;
@@ -81,9 +82,10 @@ pub(crate) struct StreamQuery {
     #[serde(default)]
     landmarks: bool,
     /// The API key, for browsers, which cannot set a WebSocket's
-    /// `Authorization` header (RFC 6750 §2.3); read by the key check.
-    #[allow(dead_code)]
-    access_token: Option<String>,
+    /// `Authorization` header (RFC 6750 §2.3): accepted here so the query
+    /// parses, and read from the raw query by the key check before routing.
+    #[serde(rename = "access_token")]
+    _access_token: Option<String>,
 }
 
 /// How answers are encoded.
@@ -545,7 +547,7 @@ fn solve_all(
                 let key = format!("stream:{track}");
                 let solved = to_input(&e.rig, &req_k, None).and_then(|input| {
                     e.rig
-                        .frame_pooled(&input, Some(&key))
+                        .run(&input, On::pooled(Some(&key)))
                         .map_err(ApiError::from)
                 });
                 match solved {

@@ -272,7 +272,7 @@ fn start(e: &SessionEntry, method: TrackMethod, req: &CreateTrack) -> Result<Tra
             let Some(map) = &e.face_points else {
                 return Err(ApiError::invalid("method landmarks needs a session whose points the face models give: 16 features, or the mediapipe landmark scheme; use method lk").at("method"));
             };
-            if reference == Some(TrackReference::Session) && e.rig.reference_px().is_none() {
+            if reference == Some(TrackReference::Session) && e.rig.reference().reference_px().is_none() {
                 return Err(ApiError::invalid("reference session needs a session with a reference (reference_points, landmarks.reference or a reference_image with a face); omit it to take the first frame").at("reference"));
             }
             if req.neutral_refine && reference == Some(TrackReference::Session) {

@@ -68,7 +68,7 @@ fn centroid(v: &[[f64; 3]], t: [u32; 3]) -> [f64; 3] {
 /// The barycentric weights of the projection of `c` onto the plane of
 /// `p`, the plane's unit normal and the signed height; `None` when the
 /// triangle `p` is degenerate (twice its area below `min_area2`).
-pub fn projection_weights(
+pub(crate) fn projection_weights(
     c: [f64; 3],
     p: [[f64; 3]; 3],
     min_area2: f64,
@@ -189,7 +189,7 @@ impl DualLaplacian {
     /// along the current neighbour-plane normal, keeping its length `|h_f|`;
     /// boundary rows keep their rest vector. `centroids` is scratch of
     /// `#F` entries.
-    pub fn update_targets(
+    pub(crate) fn update_targets(
         &self,
         v: &[[f64; 3]],
         triangles: &[[u32; 3]],
@@ -224,7 +224,7 @@ impl DualLaplacian {
 /// Each face's vertex sum (three times its centroid) into `out`: what the
 /// rotating rows' plane normals are taken over (their direction is scale
 /// invariant).
-pub fn face_sums(v: &[[f64; 3]], triangles: &[[u32; 3]], out: &mut Vec<[f64; 3]>) {
+pub(crate) fn face_sums(v: &[[f64; 3]], triangles: &[[u32; 3]], out: &mut Vec<[f64; 3]>) {
     out.clear();
     out.extend(triangles.iter().map(|t| {
         let (a, b, c) = (v[t[0] as usize], v[t[1] as usize], v[t[2] as usize]);

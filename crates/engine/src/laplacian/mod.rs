@@ -18,7 +18,7 @@ use sprs::{CsMat, TriMat};
 
 /// Is the triangle degenerate (twice its area `≤ 1e-12·ℓ_max²`, or not
 /// finite)? Such triangles contribute nothing to the operators.
-pub fn is_degenerate(v: [[f64; 3]; 3]) -> bool {
+pub(crate) fn is_degenerate(v: [[f64; 3]; 3]) -> bool {
     use crate::geom::{cross, dot, norm, sub};
     let e = [sub(v[2], v[1]), sub(v[0], v[2]), sub(v[1], v[0])];
     let lmax2 = e.iter().map(|x| dot(*x, *x)).fold(0.0, f64::max);
@@ -28,7 +28,7 @@ pub fn is_degenerate(v: [[f64; 3]; 3]) -> bool {
 
 /// The uniform graph Laplacian `L_u`: `+1` per edge neighbour, `−deg` on the
 /// diagonal. Symmetric, negative semi-definite, rows sum to 0.
-pub fn uniform_rows(n: usize, triangles: &[[u32; 3]]) -> CsMat<f64> {
+pub(crate) fn uniform_rows(n: usize, triangles: &[[u32; 3]]) -> CsMat<f64> {
     let mut edges: Vec<(u32, u32)> = Vec::with_capacity(triangles.len() * 3);
     for t in triangles {
         for k in 0..3 {

@@ -64,7 +64,7 @@ impl FaceAdjacency {
 /// Connected components of the vertex graph of `triangles` over `n`
 /// vertices. Returns the component id of each vertex (vertices in no
 /// triangle get their own ids) and the component count.
-pub fn vertex_components(n: usize, triangles: &[[u32; 3]]) -> (Vec<u32>, usize) {
+pub(crate) fn vertex_components(n: usize, triangles: &[[u32; 3]]) -> (Vec<u32>, usize) {
     let mut parent: Vec<u32> = (0..n as u32).collect();
     fn find(p: &mut [u32], mut x: u32) -> u32 {
         while p[x as usize] != x {

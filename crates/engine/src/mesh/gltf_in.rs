@@ -20,6 +20,7 @@
 //! are one target of the concatenated mesh; vertices of primitives without
 //! it do not move in it.
 
+use super::gltf_check::{check_accessor_references, check_images_embedded, gltf_err};
 use super::{Mesh, MeshError, MeshLimits, MorphTarget, check_target_room};
 use base64::Engine as _;
 use gltf::mesh::Mode;
@@ -64,15 +65,8 @@ pub struct MeshTargets {
     pub targets: Vec<usize>,
 }
 
-fn gltf_err(message: impl Into<String>) -> MeshError {
-    MeshError::Parse {
-        format: "glTF",
-        message: message.into(),
-    }
-}
-
 /// Decodes a `data:[mime];base64,...` URI.
-pub fn decode_data_uri(uri: &str) -> Option<Vec<u8>> {
+pub(crate) fn decode_data_uri(uri: &str) -> Option<Vec<u8>> {
     let rest = uri.strip_prefix("data:")?;
     let (meta, data) = rest.split_once(',')?;
     if !meta.ends_with(";base64") {
@@ -95,7 +89,7 @@ fn mat_mul(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
 }
 
 /// Applies a column-major affine matrix to a point.
-pub fn transform_point(m: &[[f64; 4]; 4], p: [f64; 3]) -> [f64; 3] {
+pub(crate) fn transform_point(m: &[[f64; 4]; 4], p: [f64; 3]) -> [f64; 3] {
     let mut out = [0.0; 3];
     for (r, o) in out.iter_mut().enumerate() {
         *o = m[0][r] * p[0] + m[1][r] * p[1] + m[2][r] * p[2] + m[3][r];
@@ -110,111 +104,6 @@ pub const IDENTITY: [[f64; 4]; 4] = [
     [0.0, 0.0, 1.0, 0.0],
     [0.0, 0.0, 0.0, 1.0],
 ];
-
-/// Every accessor index a mesh primitive names (attributes, indices,
-/// morph-target attributes) must exist.
-fn check_accessor_references(json: &serde_json::Value) -> Result<(), MeshError> {
-    let count = json["accessors"].as_array().map_or(0, Vec::len);
-    let check = |v: &serde_json::Value, what: &dyn Fn() -> String| -> Result<(), MeshError> {
-        match v.as_u64() {
-            Some(i) if (i as usize) < count => Ok(()),
-            _ => Err(gltf_err(format!(
-                "{} = {v} is not one of the {count} accessors",
-                what()
-            ))),
-        }
-    };
-    // gltf's `Image::source` unwraps mimeType (with a bufferView) or uri
-    for (i, image) in json["images"].as_array().into_iter().flatten().enumerate() {
-        let ok = if image.get("bufferView").is_some() {
-            image["mimeType"].is_string()
-        } else {
-            image["uri"].is_string()
-        };
-        if !ok {
-            return Err(gltf_err(format!(
-                "images[{i}] needs a uri, or a bufferView with a mimeType"
-            )));
-        }
-    }
-    for (m, mesh) in json["meshes"].as_array().into_iter().flatten().enumerate() {
-        for (p, prim) in mesh["primitives"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .enumerate()
-        {
-            for (name, a) in prim["attributes"].as_object().into_iter().flatten() {
-                check(a, &|| {
-                    format!("meshes[{m}].primitives[{p}].attributes.{name}")
-                })?;
-            }
-            if !prim["indices"].is_null() {
-                check(&prim["indices"], &|| {
-                    format!("meshes[{m}].primitives[{p}].indices")
-                })?;
-                // gltf's index reader has no arm for other component types
-                let a = &json["accessors"][prim["indices"].as_u64().unwrap_or(0) as usize];
-                let ct = a["componentType"].as_u64().unwrap_or(0);
-                if !matches!(ct, 5121 | 5123 | 5125) || a["type"] != "SCALAR" {
-                    return Err(gltf_err(format!(
-                        "meshes[{m}].primitives[{p}].indices: accessor has componentType {ct} and type {}; indices are SCALAR unsigned byte, short or int (5121, 5123, 5125)",
-                        a["type"]
-                    )));
-                }
-            }
-            if let Some(pos) = prim["attributes"]["POSITION"].as_u64() {
-                let a = &json["accessors"][pos as usize];
-                if a["componentType"] != 5126 || a["type"] != "VEC3" {
-                    return Err(MeshError::Unsupported(format!(
-                        "meshes[{m}].primitives[{p}].attributes.POSITION: accessor has componentType {} and type {}; positions must be VEC3 float (5126)",
-                        a["componentType"], a["type"]
-                    )));
-                }
-            }
-            for (t, target) in prim["targets"].as_array().into_iter().flatten().enumerate() {
-                for (name, a) in target.as_object().into_iter().flatten() {
-                    check(a, &|| {
-                        format!("meshes[{m}].primitives[{p}].targets[{t}].{name}")
-                    })?;
-                }
-                check_target_positions(json, prim, (m, p, t))?;
-            }
-        }
-    }
-    Ok(())
-}
-
-/// A morph target's `POSITION` must be VEC3 float with one delta per vertex
-/// of its primitive (glTF requires it; the reader would pad or misread).
-fn check_target_positions(
-    json: &serde_json::Value,
-    prim: &serde_json::Value,
-    (m, p, t): (usize, usize, usize),
-) -> Result<(), MeshError> {
-    let Some(tp) = prim["targets"][t]["POSITION"].as_u64() else {
-        return Ok(());
-    };
-    let a = &json["accessors"][tp as usize];
-    if a["componentType"] != 5126 || a["type"] != "VEC3" {
-        return Err(MeshError::Unsupported(format!(
-            "meshes[{m}].primitives[{p}].targets[{t}].POSITION: accessor has componentType {} and type {}; morph target positions must be VEC3 float (5126)",
-            a["componentType"], a["type"]
-        )));
-    }
-    let vertices = prim["attributes"]["POSITION"]
-        .as_u64()
-        .map(|i| &json["accessors"][i as usize]["count"]);
-    if let Some(v) = vertices
-        && *v != a["count"]
-    {
-        return Err(gltf_err(format!(
-            "meshes[{m}].primitives[{p}].targets[{t}].POSITION has {} entries but the primitive has {v} vertices",
-            a["count"]
-        )));
-    }
-    Ok(())
-}
 
 /// Parses a GLB or glTF upload into a [`Mesh`] and its [`GltfSource`].
 ///
@@ -322,22 +211,6 @@ fn embedded_buffers(gltf: &gltf::Gltf) -> Result<Vec<Vec<u8>>, MeshError> {
         buffers.push(data);
     }
     Ok(buffers)
-}
-
-/// Images must be embedded too (a bufferView or a `data:` URI).
-fn check_images_embedded(gltf: &gltf::Gltf) -> Result<(), MeshError> {
-    for image in gltf.images() {
-        if let gltf::image::Source::Uri { uri, .. } = image.source()
-            && !uri.starts_with("data:")
-        {
-            return Err(MeshError::Unsupported(format!(
-                "images[{}] has uri '{}', which is not embedded; embed images (bufferView or data: URI), the service never reads files or URLs",
-                image.index(),
-                uri.chars().take(80).collect::<String>()
-            )));
-        }
-    }
-    Ok(())
 }
 
 /// A column-major 4×4 transform.

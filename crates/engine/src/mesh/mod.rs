@@ -9,6 +9,7 @@
 //! the `i`-th vertex of the concatenated glTF primitives (see [`gltf_in`]).
 //! Feature indices always count in that order.
 
+mod gltf_check;
 pub mod gltf_in;
 pub mod json;
 pub mod obj;
@@ -46,12 +47,12 @@ pub struct MorphTarget {
 }
 
 /// Most morph targets a mesh may carry.
-pub const MAX_MORPH_TARGETS: usize = 256;
+pub(crate) const MAX_MORPH_TARGETS: usize = 256;
 /// Most target displacements (targets × vertices) a mesh may carry: 16.8 M,
 /// about 200 MB as f32.
-pub const MAX_TARGET_VALUES: usize = 1 << 24;
+pub(crate) const MAX_TARGET_VALUES: usize = 1 << 24;
 /// Longest morph-target name, bytes.
-pub const MAX_TARGET_NAME: usize = 256;
+pub(crate) const MAX_TARGET_NAME: usize = 256;
 
 /// Size limits applied while importing, chosen by the caller (the service
 /// passes its configured limits).
@@ -213,7 +214,7 @@ impl Mesh {
     /// # Errors
     /// [`MeshError::TooLarge`], [`MeshError::BadLength`] or
     /// [`MeshError::Unsupported`] naming the target.
-    pub fn validate_targets(&self) -> Result<(), MeshError> {
+    pub(crate) fn validate_targets(&self) -> Result<(), MeshError> {
         check_target_room(self.morph_targets.len(), self.positions.len())?;
         let n = self.positions.len();
         for (k, t) in self.morph_targets.iter().enumerate() {
@@ -295,7 +296,7 @@ impl Mesh {
 ///
 /// # Errors
 /// [`MeshError::TooLarge`].
-pub fn check_target_room(targets: usize, vertices: usize) -> Result<(), MeshError> {
+pub(crate) fn check_target_room(targets: usize, vertices: usize) -> Result<(), MeshError> {
     if targets > MAX_MORPH_TARGETS {
         return Err(MeshError::TooLarge {
             what: "morph targets",

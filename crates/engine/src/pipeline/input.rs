@@ -104,13 +104,13 @@ impl FrameInput {
 /// reference image's size (or the reference points' extent) for pixels,
 /// 100 × the face's size for mesh units. Without a reference, pixels are
 /// held to 10⁶.
-pub const REACH: f64 = 100.0;
+pub(crate) const REACH: f64 = 100.0;
 
 /// Pixel values allowed when the rig knows no image size.
 const MAX_PIXELS_WITHOUT_REFERENCE: f64 = 1e6;
 
 /// Largest exaggeration ratio, either sign.
-pub const MAX_EXAGGERATION: f64 = 10.0;
+pub(crate) const MAX_EXAGGERATION: f64 = 10.0;
 
 /// A [`FrameInput`] checked against one rig: one value per point, every
 /// value finite and within [`REACH`], the exaggeration within
@@ -155,7 +155,11 @@ impl Rig {
             }
             .into());
         }
-        self.check_reach(m, &flat)?;
+        let limit = match m {
+            Measurement::Displacements3d(_) => Reach::Face(self.face_size()),
+            _ => Reach::Image(self.reference.image_extent),
+        };
+        check_reach(m, &flat, limit)?;
         if let Some(Some(s)) = frame.pose_smoothing {
             s.validate().map_err(|e| input("pose_smoothing", e))?;
         }
@@ -167,36 +171,43 @@ impl Rig {
         }
         Ok(CheckedInput(frame))
     }
+}
 
-    /// Refuses values far beyond the image or the face: they can only be a
-    /// client's mistake, and would solve to meaningless positions.
-    fn check_reach(&self, m: &Measurement, flat: &[f64]) -> Result<(), RigError> {
-        let (limit, unit, what) = match m {
-            Measurement::Displacements3d(_) => (REACH * self.face_size(), "mesh units", "the face"),
-            _ => (
-                self.image_extent()
-                    .map_or(MAX_PIXELS_WITHOUT_REFERENCE, |e| REACH * e),
-                "pixels",
-                "the reference image or points",
+/// What a frame's values may reach: [`REACH`] times the face's size (mesh units, for 3D
+/// displacements), or times the reference image's extent (pixels; `None`: no reference).
+#[derive(Debug, Clone, Copy)]
+enum Reach {
+    Face(f64),
+    Image(Option<f64>),
+}
+
+/// Refuses values far beyond the image or the face: they can only be a
+/// client's mistake, and would solve to meaningless positions.
+fn check_reach(m: &Measurement, flat: &[f64], reach: Reach) -> Result<(), RigError> {
+    let (limit, unit, what) = match reach {
+        Reach::Face(size) => (REACH * size, "mesh units", "the face"),
+        Reach::Image(extent) => (
+            extent.map_or(MAX_PIXELS_WITHOUT_REFERENCE, |e| REACH * e),
+            "pixels",
+            "the reference image or points",
+        ),
+    };
+    let dim = m.dim();
+    match flat.iter().position(|x| !(x.abs() <= limit)) {
+        None => Ok(()),
+        Some(k) => Err(input(
+            format!("{}[{}]", m.field(), k / dim),
+            format!(
+                "has {:.4e} {unit}, beyond {limit:.4e} ({REACH} × the size of {what})",
+                flat[k]
             ),
-        };
-        let dim = m.dim();
-        match flat.iter().position(|x| !(x.abs() <= limit)) {
-            None => Ok(()),
-            Some(k) => Err(input(
-                format!("{}[{}]", m.field(), k / dim),
-                format!(
-                    "has {:.4e} {unit}, beyond {limit:.4e} ({REACH} × the size of {what})",
-                    flat[k]
-                ),
-            )),
-        }
+        )),
     }
 }
 
 /// The largest `expression_drift`: beyond it the prior pulls less than a
 /// thousandth of the data, and is as good as off.
-pub const MAX_EXPRESSION_DRIFT: f64 = 100.0;
+pub(crate) const MAX_EXPRESSION_DRIFT: f64 = 100.0;
 
 /// Refuses an `expression_drift` that is not a positive finite fraction up
 /// to [`MAX_EXPRESSION_DRIFT`].

@@ -1,13 +1,15 @@
 //! One pipeline from a frame's input to deformed vertices: smoothing →
 //! head pose → transfer → solve. Every client path (the frame route, image
-//! tracks, clips, `visage demo`) calls [`Rig::frame`]; the service only
+//! tracks, clips, `visage demo`) calls [`Rig::run`]; the service only
 //! parses and encodes. Two callers solve the session directly on purpose:
 //! the bench's engine table (to time the solver alone) and the sample
 //! clip's ground truth ([`crate::deform::solve_sequence`]).
 //!
-//! Files: `rig.rs` builds a [`Rig`]; `input.rs` is a frame's validated
-//! input; `frame.rs` runs one frame; `stream.rs` holds per-stream state,
-//! the stream pool and clips.
+//! Files: `rig.rs` builds a [`Rig`]; `reference.rs` makes its
+//! [`RigReference`]s; `pose_model.rs` is its pose model and `posed.rs` a
+//! posed frame's fit; `input.rs` is a frame's validated input; `frame.rs`
+//! runs one frame ([`Rig::run`]); `stream.rs` holds per-stream state, the
+//! stream pool, batches and clips.
 //!
 //! A [`Rig`] is a factored [`DeformationSession`] plus everything that maps
 //! a detector's points to its handles: which handle each input point drives
@@ -34,23 +36,23 @@
 //! [`Stream`] carries what a sequence of frames shares: the warm start and
 //! solver workspace, the One-Euro filter state and the frame count. A frame
 //! is a pure function of its input (within the solver tolerance) unless
-//! smoothing is on. [`Rig::frame_pooled`] serves stateless callers from a
+//! smoothing is on. [`On::pooled`] serves stateless callers from a
 //! small pool of streams, matched by a client's `stream` key or else by
 //! the nearest previous input, so interleaved clients keep their own warm
 //! starts.
 
 mod frame;
 mod input;
+mod pose_model;
+mod posed;
 mod reference;
 mod rig;
 mod stream;
 
-pub use input::{
-    CheckedInput, FrameInput, MAX_EXAGGERATION, MAX_EXPRESSION_DRIFT, Measurement, REACH,
-    check_drift,
-};
+pub use frame::{On, RunInput};
+pub use input::{CheckedInput, FrameInput, Measurement, check_drift};
 pub use rig::{ReferenceExpression, Rig, RigReference};
-pub use stream::{Stream, solve_clip};
+pub use stream::{Stream, solve_batch, solve_clip};
 
 use crate::deform::{Attachment, DeformError, DeformOptions, Frame};
 use crate::pose::{Camera, PoseError};
@@ -87,7 +89,7 @@ impl NeutralMode {
     /// [`NeutralMode::Estimate`] for a detected reference (a reference
     /// image, a track's first frame), [`NeutralMode::Reference`] for one the
     /// client gave (its points are taken to be a neutral face).
-    pub fn by_source(chosen: Option<NeutralMode>, detected: bool) -> NeutralMode {
+    pub(crate) fn by_source(chosen: Option<NeutralMode>, detected: bool) -> NeutralMode {
         chosen.unwrap_or(if detected {
             NeutralMode::Estimate
         } else {

@@ -2,14 +2,15 @@
 //! expression estimated and taken away, the neutral's pose fit, and a
 //! stream's refined (calmer) neutral.
 
-use super::rig::{DENSE_HANDLES, Neutral, image_extent, mat_apply, reference_per_handle};
+use super::pose_model::{DENSE_HANDLES, PoseModel, mat_apply};
+use super::rig::{Neutral, image_extent, reference_per_handle};
 use super::{HeadPoseMode, NeutralMode, ReferenceExpression, Rig, RigError, RigReference, input};
 use crate::index::PointId;
 use crate::pose::{self, FitSettings, PoseKind, Projection};
 use crate::transfer::Transfer;
 
 /// The reference estimate's second-pass noise, in units of the first
-/// pass's residual per coordinate ([`Rig::estimate_expression`]). Chosen on
+/// pass's residual per coordinate ([`PoseModel::estimate_expression`]). Chosen on
 /// the Megamind clip (a cartoon face far from the mesh's: 1 read its shape
 /// as a 7σ expression, 10 removed nearly nothing) and the held-out talking
 /// reference of `visage-bench` ("A neutral that is neutral"); the
@@ -49,7 +50,7 @@ pub(super) fn rms_apart(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
 }
 
 /// The soft threshold of the reference estimate, in units of its residual
-/// ([`Rig::estimate_expression`]), for a reference with depth and one in 2D
+/// ([`PoseModel::estimate_expression`]), for a reference with depth and one in 2D
 /// (where the basis gives the depth, so it explains more of a face's shape):
 /// chosen so MediaPipe's canonical face, a neutral face that is not the
 /// mesh's, keeps nothing taken away (it reads as 0.099 for a 0.333 residual
@@ -98,7 +99,7 @@ impl Rig {
         let mode = NeutralMode::by_source(self.config.neutral, detected);
         let estimate = match mode {
             NeutralMode::Reference => None,
-            NeutralMode::Estimate => match self.estimate_expression(&per_handle) {
+            NeutralMode::Estimate => match self.pose.estimate_expression(&per_handle) {
                 Ok(e) => Some(e),
                 Err(_) if self.config.neutral.is_none() => None,
                 Err(e) => {
@@ -111,7 +112,7 @@ impl Rig {
         };
         let offsets = estimate.as_ref().map(|(_, cam)| cam.as_slice());
         let neutral = if self.config.head_pose == HeadPoseMode::Remove {
-            match self.fit_neutral(&per_handle, offsets) {
+            match self.pose.fit_neutral(&per_handle, offsets) {
                 Ok(n) => Some(n),
                 Err(_) if !self.config.head_pose_explicit && self.point_of_handle.len() < 4 => None,
                 Err(e) => return Err(e),
@@ -139,6 +140,58 @@ impl Rig {
         })
     }
 
+    /// A stream's neutral refined by one frame (`neutral_refine`): `frame` (per input point, as
+    /// for [`Rig::rebase`]) becomes the new reference when its estimated expression is clearly
+    /// smaller than the current one's, under [`REFINE_FRACTION`] of its size, and fits no worse
+    /// (a residual at most [`REFINE_RESIDUAL`] times the current's, plus the frames' noise: a poor
+    /// detection or an expression the model cannot explain fits worse), and is the same face (its
+    /// neutral within [`REFINE_SAME_FACE`] times the two expressions' sizes of the current
+    /// neutral: a scene cut to another face is not a neutral). So a clip that starts mid-word settles on
+    /// its calmest frame. `None`: keep the current neutral (also when the frame misses an attached point,
+    /// or the current neutral has no estimate to compare with).
+    pub fn refine(
+        &self,
+        current: &RigReference,
+        frame: &[Option<Vec<f64>>],
+    ) -> Option<RigReference> {
+        let now = current.expression()?;
+        let seen = |k: &PointId| frame.get(k.get()).is_some_and(Option::is_some);
+        if !self.point_of_handle.iter().all(seen) {
+            return None;
+        }
+        let mut candidate = self.rebase(frame).ok()?;
+        let e = candidate.expression()?;
+        let calmer = e.size < REFINE_FRACTION * now.size
+            && e.residual <= REFINE_RESIDUAL * now.residual + self.pose.expression_noise;
+        // the same face: the two neutrals differ by no more than the two expressions could
+        let apart = match (&candidate.neutral, &current.neutral) {
+            (Some(a), Some(b)) => rms_apart(&a.model2, &b.model2),
+            _ => 0.0,
+        };
+        if !(calmer && apart <= REFINE_SAME_FACE * (e.size + now.size)) {
+            return None;
+        }
+        keep_pose(&mut candidate, current);
+        Some(candidate)
+    }
+
+    /// [`Rig::rebase`] on `frame`, with the head pose kept relative to `origin` (a stream's first
+    /// reference): how a stored refined neutral ([`Rig::refine`]) is made again.
+    ///
+    /// # Errors
+    /// As [`Rig::rebase`].
+    pub fn rebase_keeping_pose(
+        &self,
+        frame: &[Option<Vec<f64>>],
+        origin: &RigReference,
+    ) -> Result<RigReference, RigError> {
+        let mut r = self.rebase(frame)?;
+        keep_pose(&mut r, origin);
+        Ok(r)
+    }
+}
+
+impl PoseModel {
     /// The expression on a reference frame (per handle, all present), fitted jointly with its head
     /// pose against the mesh's handles; with it, the offsets in camera axes.
     ///
@@ -162,7 +215,7 @@ impl Rig {
         let mut basis = self.expression_basis();
         // sparse rigs fit the pose plainly and the coefficients at that pose: with few points the
         // basis could mimic a head turn
-        if self.model.len() < DENSE_HANDLES {
+        if self.model_cam.len() < DENSE_HANDLES {
             basis.alternations = 1;
         }
         let n = self.model_cam.len().max(1) as f64;
@@ -257,56 +310,6 @@ impl Rig {
             })
             .collect();
         Ok((fit, head))
-    }
-
-    /// A stream's neutral refined by one frame (`neutral_refine`): `frame` (per input point, as
-    /// for [`Rig::rebase`]) becomes the new reference when its estimated expression is clearly
-    /// smaller than the current one's, under [`REFINE_FRACTION`] of its size, and fits no worse
-    /// (a residual at most [`REFINE_RESIDUAL`] times the current's, plus the frames' noise: a poor
-    /// detection or an expression the model cannot explain fits worse), and is the same face (its
-    /// neutral within [`REFINE_SAME_FACE`] times the two expressions' sizes of the current
-    /// neutral: a scene cut to another face is not a neutral). So a clip that starts mid-word settles on
-    /// its calmest frame. `None`: keep the current neutral (also when the frame misses an attached point,
-    /// or the current neutral has no estimate to compare with).
-    pub fn refine(
-        &self,
-        current: &RigReference,
-        frame: &[Option<Vec<f64>>],
-    ) -> Option<RigReference> {
-        let now = current.expression()?;
-        let seen = |k: &PointId| frame.get(k.get()).is_some_and(Option::is_some);
-        if !self.point_of_handle.iter().all(seen) {
-            return None;
-        }
-        let mut candidate = self.rebase(frame).ok()?;
-        let e = candidate.expression()?;
-        let calmer = e.size < REFINE_FRACTION * now.size
-            && e.residual <= REFINE_RESIDUAL * now.residual + self.expression_noise;
-        // the same face: the two neutrals differ by no more than the two expressions could
-        let apart = match (&candidate.neutral, &current.neutral) {
-            (Some(a), Some(b)) => rms_apart(&a.model2, &b.model2),
-            _ => 0.0,
-        };
-        if !(calmer && apart <= REFINE_SAME_FACE * (e.size + now.size)) {
-            return None;
-        }
-        keep_pose(&mut candidate, current);
-        Some(candidate)
-    }
-
-    /// [`Rig::rebase`] on `frame`, with the head pose kept relative to `origin` (a stream's first
-    /// reference): how a stored refined neutral ([`Rig::refine`]) is made again.
-    ///
-    /// # Errors
-    /// As [`Rig::rebase`].
-    pub fn rebase_keeping_pose(
-        &self,
-        frame: &[Option<Vec<f64>>],
-        origin: &RigReference,
-    ) -> Result<RigReference, RigError> {
-        let mut r = self.rebase(frame)?;
-        keep_pose(&mut r, origin);
-        Ok(r)
     }
 
     /// The neutral face in the head frame, fitted to the reference frame (per handle, all

@@ -1,20 +1,20 @@
 //! Building a [`Rig`]: the point map, anchors, the factored session, the
 //! pose model and the neutral frame.
 
-use super::stream::PoolSlot;
+use super::pose_model::PoseModel;
+use super::stream::StreamPool;
 use super::{
     Anchors, HandleSpec, HeadPoseMode, NeutralMode, RigConfig, RigError, RigSpec, RigidityPrior,
     input,
 };
 use crate::deform::anchors::{AUTO_ANCHOR_FACTOR, auto_anchors};
 use crate::deform::{Attachment, DeformError, DeformOptions, DeformationSession};
-use crate::expression::{self, FaceFrame, HandleModel};
+
 use crate::geom::norm;
 use crate::index::{HandleId, PointId};
 use crate::mesh::Mesh;
-use crate::pose::{self, FitSettings, Pose, PoseKind, Projection};
+use crate::pose::{self, FitSettings, Pose, PoseKind};
 use crate::transfer::Transfer;
-use std::sync::Mutex;
 
 /// The neutral frame, fitted once.
 #[derive(Debug, Clone)]
@@ -39,34 +39,20 @@ pub struct Rig {
     pub(super) point_of_handle: Vec<PointId>,
     /// Per handle: rest position, mesh units (kept for the paper's path).
     pub(super) model: Vec<[f64; 3]>,
-    /// Rows: the mesh's right, up and toward-camera directions; mesh to
-    /// camera axes.
-    pub(super) basis: nalgebra::Matrix3<f64>,
-    /// Per handle: rest position in camera axes, mesh units (the pose model).
-    pub(super) model_cam: Vec<[f64; 3]>,
-    /// Per handle: rigidity prior for the pose fit.
-    pub(super) prior: Vec<f64>,
-    /// The expression model at the handles, camera axes, mesh units (the
-    /// joint fit's basis).
-    pub(super) expression: HandleModel,
-    /// The joint fit's noise: what the basis does not explain, mesh units.
-    pub(super) expression_noise: f64,
+    /// The pose fit's model of the handles.
+    pub(super) pose: PoseModel,
     /// The mouth corners' handles.
     pub(super) mouth: [HandleId; 2],
     /// What the rig takes from the session's neutral reference frame.
     pub(super) reference: RigReference,
-    pub(super) projection: Projection,
+    /// The settings, as resolved at build (`head_pose` may step back to
+    /// `ignore` where a pose cannot be had).
     pub(super) config: RigConfig,
     /// Bounding-box diagonal of the handles' rest positions, mesh units.
     pub(super) face_size: f64,
-    pub(super) anchors: usize,
     /// Streams for unnamed single frames and batches, reused so a frame
-    /// starts warm (`stream.rs`). A `Mutex` because a `Rig` is shared
-    /// (`Arc`) by every request on its session while frames run in
-    /// parallel on the blocking pool: the lock is held only to take a
-    /// slot out and to put it back, never during a solve, and a poisoned
-    /// lock is recovered (a slot is plain data).
-    pub(super) pool: Mutex<Vec<PoolSlot>>,
+    /// starts warm.
+    pub(super) pool: StreamPool,
 }
 
 /// What a rig takes from a neutral reference frame: the paper's transfer (its `f3/f2` scale and
@@ -81,7 +67,9 @@ pub struct RigReference {
     /// Per input point: its neutral image position, pixels (tracks start
     /// here).
     pub(super) reference_px: Option<Vec<Option<[f64; 2]>>>,
-    /// See [`Rig::image_extent`].
+    /// The size of the video frames this reference expects, pixels: the
+    /// session's reference image's larger side, else the diagonal of the
+    /// reference points' bounding box (`None` without either).
     pub(super) image_extent: Option<f64>,
     /// Per handle: the reference frame's depth (MediaPipe's z, pixels),
     /// when every handle's reference has one (`head_pose: ignore` keeps
@@ -100,6 +88,11 @@ impl RigReference {
     /// for the rig's placeholder before any reference.
     pub fn reference_px(&self) -> Option<&[Option<[f64; 2]>]> {
         self.reference_px.as_deref()
+    }
+
+    /// The paper's transfer (scale, reference points) on this frame.
+    pub fn transfer(&self) -> &Transfer {
+        &self.transfer
     }
 
     /// How the neutral face was had from the reference frame.
@@ -181,22 +174,9 @@ impl Rig {
         )?;
         let model = session.feature_rest();
         let mouth = points.mouth_handles(handles.mouth_corners)?;
-        let (expression, face_frame) = handle_expression(&model, mouth, &config)?;
-        let prior = rigidity_priors(&model, &expression, &face_frame);
+        let pose = PoseModel::new(&model, mouth, &config)?;
         let (lo, hi) = crate::mesh::bounds(&model);
         let face_size = norm(crate::geom::sub(hi, lo)).max(f64::MIN_POSITIVE);
-        let projection = projection(&config)?;
-        let basis = camera_basis(&config);
-        let model_cam: Vec<[f64; 3]> = model.iter().map(|&p| mat_apply(&basis, p)).collect();
-        let expression_noise = EXPRESSION_NOISE * face_frame.width;
-        let expression = HandleModel {
-            basis: expression
-                .basis
-                .iter()
-                .map(|b| b.iter().map(|&v| mat_apply(&basis, v)).collect())
-                .collect(),
-            ..expression
-        };
         let transfer = Transfer::new(
             None,
             &model,
@@ -215,20 +195,14 @@ impl Rig {
                 expression: None,
             },
             mouth,
-            anchors: session.summary().anchors,
-            basis,
-            model_cam,
-            expression,
-            expression_noise,
+            pose,
             session,
             handle_of_point: points.handle_of_point,
             point_of_handle: points.point_of_handle,
             model,
-            prior,
-            projection,
             config,
             face_size,
-            pool: Mutex::new(Vec::new()),
+            pool: StreamPool::default(),
         };
         if let Some(r) = &handles.reference {
             rig.reference = rig.rebase_field(r, handles.field, rig.config.reference_detected)?;
@@ -239,7 +213,8 @@ impl Rig {
             }
         }
         if rig.config.rigidity != RigidityPrior::Learned {
-            rig.apply_rigidity();
+            rig.pose
+                .apply_rigidity(&rig.point_of_handle, &rig.config.rigidity);
         }
         Ok(rig)
     }
@@ -255,29 +230,8 @@ impl Rig {
         self.point_of_handle
             .iter()
             .map(|p| p.get())
-            .zip(self.prior.iter().copied())
+            .zip(self.pose.prior.iter().copied())
             .collect()
-    }
-
-    /// Applies the configured [`RigidityPrior`] to each handle's prior.
-    fn apply_rigidity(&mut self) {
-        let given =
-            |list: &[(usize, f64)], id: usize| list.iter().find(|w| w.0 == id).map_or(0.0, |w| w.1);
-        let weight = |id: usize, learned: f64| match &self.config.rigidity {
-            RigidityPrior::Learned => learned,
-            RigidityPrior::Given(list) => given(list, id),
-            RigidityPrior::LearnedPlus(list) => learned + given(list, id),
-        };
-        let priors: Vec<f64> = self
-            .point_of_handle
-            .iter()
-            .zip(&self.prior)
-            .map(|(p, &w)| {
-                let x = weight(p.get(), w);
-                if x.is_finite() && x > 0.0 { x } else { 0.0 }
-            })
-            .collect();
-        self.prior = priors;
     }
 
     /// Number of input points a frame gives.
@@ -288,12 +242,6 @@ impl Rig {
     /// Per input point, its handle (`None`: not attached).
     pub fn handle_of_point(&self) -> &[Option<HandleId>] {
         &self.handle_of_point
-    }
-
-    /// Per input point, its position in the neutral frame, pixels (y down),
-    /// when the session has one.
-    pub fn reference_px(&self) -> Option<&[Option<[f64; 2]>]> {
-        self.reference.reference_px.as_deref()
     }
 
     /// The head's pose fitted to the points found (`found[k]`: point `k`'s
@@ -309,14 +257,14 @@ impl Rig {
         for (i, &k) in self.point_of_handle.iter().enumerate() {
             if let Some(p) = found.get(k.get()).copied().flatten() {
                 pts[i] = p;
-                prior[i] = self.prior[i];
+                prior[i] = self.pose.prior[i];
             }
         }
         let fit = pose::fit_2d(
             &neutral.model2,
             &pts,
             &prior,
-            self.projection,
+            self.pose.projection,
             &FitSettings::default(),
         )
         .ok()?;
@@ -324,20 +272,12 @@ impl Rig {
             self.handle_of_point
                 .iter()
                 .map(|h| {
-                    h.map(|i| pose::project(&fit.pose, self.projection, neutral.model2[i.get()]))
+                    h.map(|i| {
+                        pose::project(&fit.pose, self.pose.projection, neutral.model2[i.get()])
+                    })
                 })
                 .collect(),
         )
-    }
-
-    /// Anchors held at rest.
-    pub fn anchor_count(&self) -> usize {
-        self.anchors
-    }
-
-    /// The paper's transfer (scale, reference points).
-    pub fn transfer(&self) -> &Transfer {
-        &self.reference.transfer
     }
 
     /// Whether frames of absolute points get a pose fit.
@@ -350,22 +290,15 @@ impl Rig {
         self.face_size
     }
 
-    /// The size of the video frames this rig expects, pixels: the reference
-    /// image's larger side, else the diagonal of the reference points'
-    /// bounding box (`None` without either). Fixed at build.
-    pub fn image_extent(&self) -> Option<f64> {
-        self.reference.image_extent
-    }
-
     /// The rig's settings.
     pub fn config(&self) -> &RigConfig {
         &self.config
     }
-}
 
-pub(super) fn mat_apply(m: &nalgebra::Matrix3<f64>, p: [f64; 3]) -> [f64; 3] {
-    let q = m * nalgebra::Vector3::from(p);
-    [q.x, q.y, q.z]
+    /// Bytes held by the pooled streams beyond their frame vectors.
+    pub fn pool_bytes(&self) -> usize {
+        self.pool.bytes()
+    }
 }
 
 /// Which input point drives which handle.
@@ -484,93 +417,9 @@ fn resolve_anchors(
     }
 }
 
-/// The expression model at the handles ([`crate::expression`]), in the projection frame,
-/// and the face frame it was carried over in.
-fn handle_expression(
-    model: &[[f64; 3]],
-    mouth: [HandleId; 2],
-    config: &RigConfig,
-) -> Result<(HandleModel, FaceFrame), RigError> {
-    let frame = FaceFrame::new(
-        model[mouth[0].get()],
-        model[mouth[1].get()],
-        config.projection.right,
-        config.projection.up,
-    );
-    let shipped = expression::model()?;
-    Ok((shipped.at_handles(model, &frame), frame))
-}
-
-/// The joint pose-and-expression fit's noise, mouth widths: the size of
-/// what the expression basis does not explain.
-const EXPRESSION_NOISE: f64 = 0.01;
-
-/// Per handle, its rigidity prior for the pose fit. Dense handle sets (at
-/// least [`DENSE_HANDLES`]: MediaPipe's, a custom list spread over the face)
-/// take the prior learned from how much the expression model's points move
-/// ([`HandleModel::rigidity`]); sparse ones (16 features) keep the regions
-/// of [`crate::landmarks::rigidity`]. On the ICT expressions the
-/// learned prior is as good for 16 points, but on faces whose proportions
-/// differ from ICT's (the procedural sample) the mouth-width face
-/// coordinates carry a few points' weights badly, and with 16 points each
-/// weight matters.
-fn rigidity_priors(model: &[[f64; 3]], handles: &HandleModel, frame: &FaceFrame) -> Vec<f64> {
-    if model.len() >= DENSE_HANDLES {
-        return handles.rigidity(frame.width);
-    }
-    let [right, up, _] = frame.axes;
-    model
-        .iter()
-        .map(|&p| crate::landmarks::rigidity(p, frame.mouth, frame.width, up, right))
-        .collect()
-}
-
-/// Handles from which a rig counts as dense (see [`rigidity_priors`]).
-pub(super) const DENSE_HANDLES: usize = 28;
-
-/// The pose fit's projection: weak perspective, or the session's camera.
-fn projection(config: &RigConfig) -> Result<Projection, RigError> {
-    let Some(c) = config.camera else {
-        return Ok(Projection::Weak);
-    };
-    if !(c.focal_px.is_finite() && c.focal_px > 0.0) {
-        return Err(input(
-            "camera.focal_px",
-            format!("{} must be positive (pixels)", c.focal_px),
-        ));
-    }
-    let center = match (c.center, config.image_size) {
-        (Some(cc), _) if cc.iter().all(|x| x.is_finite()) => cc,
-        (Some(_), _) => return Err(input("camera.center", "must be finite pixels")),
-        (None, Some((w, h))) => [f64::from(w) / 2.0, f64::from(h) / 2.0],
-        (None, None) => {
-            return Err(input(
-                "camera.center",
-                "is required when the session has no reference image (its centre is the default)",
-            ));
-        }
-    };
-    Ok(Projection::Perspective {
-        focal_px: c.focal_px,
-        center,
-    })
-}
-
-/// Mesh to camera axes: rows right, up (made orthogonal to right), right × up.
-fn camera_basis(config: &RigConfig) -> nalgebra::Matrix3<f64> {
-    let right = crate::geom::normalize_or(config.projection.right, [1.0, 0.0, 0.0]);
-    let up = crate::geom::normalize_or(config.projection.up, [0.0, 1.0, 0.0]);
-    let up_o = crate::geom::normalize_or(
-        crate::geom::sub(up, crate::geom::scale(right, crate::geom::dot(up, right))),
-        up,
-    );
-    let toward = crate::geom::cross(right, up_o);
-    nalgebra::Matrix3::new(
-        right[0], right[1], right[2], up_o[0], up_o[1], up_o[2], toward[0], toward[1], toward[2],
-    )
-}
-
-/// See [`Rig::image_extent`].
+/// The size of the video frames this reference expects, pixels: the
+/// session's reference image's larger side, else the diagonal of the
+/// reference points' bounding box (`None` without either).
 pub(super) fn image_extent(
     config: &RigConfig,
     reference_px: Option<&[Option<[f64; 2]>]>,

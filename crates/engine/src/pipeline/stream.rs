@@ -5,6 +5,7 @@ use super::{CheckedInput, Rig, RigError, RigFrame};
 use crate::deform::{DeformError, WarmStart, Workspace};
 use crate::pose::Pose;
 use crate::smoothing::OneEuroState;
+use std::sync::Mutex;
 
 /// What a sequence of frames carries.
 #[derive(Debug, Default)]
@@ -44,82 +45,29 @@ pub(super) struct PoolSlot {
 
 pub(super) const POOL: usize = 8;
 
-impl Rig {
-    /// Runs one frame on a pooled stream: the one with `key`, or else the
-    /// free one whose last input is nearest (a new one while fewer than 8
-    /// exist).
-    ///
-    /// # Errors
-    /// As [`Rig::frame_checked`].
-    pub fn frame_pooled(
-        &self,
-        input_frame: &CheckedInput,
-        key: Option<&str>,
-    ) -> Result<RigFrame, RigError> {
-        let flat = input_frame.input().measurement.flat();
-        let (slot, mut stream) = self.take(&flat, key);
-        // unnamed frames need not be one sequence: no prior between them
-        stream.independent = key.is_none();
-        let out = self.frame_checked(input_frame, &mut stream);
-        self.put(slot, flat, key, stream);
-        out
+/// Streams for unnamed single frames and batches, reused so a frame starts warm: up to
+/// [`POOL`] streams, each with the key it last served (a client's `stream`) and its last input.
+///
+/// Why a `Mutex`: a [`Rig`] is shared (`Arc`) by every request on its session while frames run
+/// in parallel on the blocking pool, and each takes a stream out for its solve. The lock is held
+/// only to take a slot out and to put it back, never during a solve, so it is never contended for
+/// long; a poisoned lock is recovered, because a slot is plain data that a panic cannot leave
+/// half-written.
+#[derive(Debug, Default)]
+pub(super) struct StreamPool {
+    slots: Mutex<Vec<PoolSlot>>,
+}
+
+impl StreamPool {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<PoolSlot>> {
+        self.slots.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Runs a batch of frames, in order, on one pooled stream (chosen as
-    /// [`Rig::frame_pooled`] chooses it for the first frame): each frame
-    /// warm-starts from the one before, so the answers are those of the
-    /// same frames sent one at a time with one stream key. The stream goes
-    /// back to the pool with the last frame's input, also when a frame
-    /// fails (the frames before it stand).
-    ///
-    /// # Errors
-    /// The first failing frame's index and [`RigError`].
-    pub fn frames_pooled(
-        &self,
-        inputs: &[CheckedInput],
-        key: Option<&str>,
-    ) -> Result<Vec<RigFrame>, (usize, RigError)> {
-        let Some(first) = inputs.first() else {
-            return Ok(Vec::new());
-        };
-        let (slot, mut stream) = self.take(&first.input().measurement.flat(), key);
-        // a batch is one sequence; without a key it starts its own
-        stream.independent = false;
-        if key.is_none() {
-            stream.last_coefficients = None;
-        }
-        let mut out = Vec::with_capacity(inputs.len());
-        let mut last = first;
-        let mut failed = None;
-        for (k, f) in inputs.iter().enumerate() {
-            if let Err(c) = crate::cancel::check() {
-                failed = Some((k, RigError::Deform(DeformError::from(c))));
-                break;
-            }
-            match self.frame_checked(f, &mut stream) {
-                Ok(r) => {
-                    out.push(r);
-                    last = f;
-                }
-                Err(e) => {
-                    failed = Some((k, e));
-                    break;
-                }
-            }
-        }
-        self.put(slot, last.input().measurement.flat(), key, stream);
-        match failed {
-            Some(e) => Err(e),
-            None => Ok(out),
-        }
-    }
-
-    fn lock_pool(&self) -> std::sync::MutexGuard<'_, Vec<PoolSlot>> {
-        self.pool.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
-    fn take(&self, flat: &[f64], key: Option<&str>) -> (Option<usize>, Stream) {
-        let mut g = self.lock_pool();
+    /// Takes out the stream with `key`, or else the free unnamed one whose last input is nearest
+    /// `flat`, or a new one: with the slot to put it back in (`None`: every slot is busy, the
+    /// stream is not kept).
+    pub(super) fn take(&self, flat: &[f64], key: Option<&str>) -> (Option<usize>, Stream) {
+        let mut g = self.lock();
         let dist = |s: &PoolSlot| -> f64 {
             if s.last.len() != flat.len() {
                 return f64::INFINITY;
@@ -162,9 +110,16 @@ impl Rig {
         }
     }
 
-    fn put(&self, slot: Option<usize>, flat: Vec<f64>, key: Option<&str>, stream: Stream) {
+    /// Puts `stream` back in `slot`, with the key and last input it served.
+    pub(super) fn put(
+        &self,
+        slot: Option<usize>,
+        flat: Vec<f64>,
+        key: Option<&str>,
+        stream: Stream,
+    ) {
         let Some(slot) = slot else { return };
-        let mut g = self.lock_pool();
+        let mut g = self.lock();
         let tick = g.iter().map(|s| s.used).max().unwrap_or(0) + 1;
         if let Some(s) = g.get_mut(slot) {
             *s = PoolSlot {
@@ -177,12 +132,60 @@ impl Rig {
     }
 
     /// Bytes held by the pooled streams beyond their frame vectors.
-    pub fn pool_bytes(&self) -> usize {
-        self.lock_pool()
+    pub(super) fn bytes(&self) -> usize {
+        self.lock()
             .iter()
             .filter_map(|s| s.stream.as_ref())
             .map(Stream::extra_bytes)
             .sum()
+    }
+}
+
+/// Runs a batch of frames, in order, on one pooled stream (chosen as [`super::On::pooled`] chooses it
+/// for the first frame): each frame warm-starts from the one before, so the answers are those of
+/// the same frames sent one at a time with one stream key. The stream goes back to the pool with
+/// the last frame's input, also when a frame fails (the frames before it stand).
+///
+/// # Errors
+/// The first failing frame's index and [`RigError`].
+pub fn solve_batch(
+    rig: &Rig,
+    inputs: &[CheckedInput],
+    key: Option<&str>,
+) -> Result<Vec<RigFrame>, (usize, RigError)> {
+    let Some(first) = inputs.first() else {
+        return Ok(Vec::new());
+    };
+    let (slot, mut stream) = rig.pool.take(&first.input().measurement.flat(), key);
+    // a batch is one sequence; without a key it starts its own
+    stream.independent = false;
+    if key.is_none() {
+        stream.last_coefficients = None;
+    }
+    let mut out = Vec::with_capacity(inputs.len());
+    let mut last = first;
+    let mut failed = None;
+    for (k, f) in inputs.iter().enumerate() {
+        if let Err(c) = crate::cancel::check() {
+            failed = Some((k, RigError::Deform(DeformError::from(c))));
+            break;
+        }
+        match rig.run(f, &mut stream) {
+            Ok(r) => {
+                out.push(r);
+                last = f;
+            }
+            Err(e) => {
+                failed = Some((k, e));
+                break;
+            }
+        }
+    }
+    rig.pool
+        .put(slot, last.input().measurement.flat(), key, stream);
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(out),
     }
 }
 
@@ -204,7 +207,10 @@ pub fn solve_clip(
     let mut prepared = Vec::with_capacity(inputs.len());
     for (k, f) in inputs.iter().enumerate() {
         crate::cancel::check().map_err(|c| (k, RigError::Deform(DeformError::from(c))))?;
-        prepared.push(rig.prepare(f, &mut input_state).map_err(|e| (k, e))?);
+        prepared.push(
+            rig.prepare(&rig.reference, f, &mut input_state)
+                .map_err(|e| (k, e))?,
+        );
     }
     crate::cancel::in_chunks(
         &prepared,

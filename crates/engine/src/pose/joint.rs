@@ -26,11 +26,11 @@ use nalgebra::{DMatrix, DVector, Vector3};
 
 /// Alternations between the pose and the coefficients (the default of
 /// [`ExpressionBasis::alternations`]).
-pub const ALTERNATIONS: usize = 4;
+pub(crate) const ALTERNATIONS: usize = 4;
 
 /// A linear expression model at a fit's points, in the model's frame.
 #[derive(Debug, Clone, Copy)]
-pub struct ExpressionBasis<'a> {
+pub(crate) struct ExpressionBasis<'a> {
     /// Per component, per point: its displacement, mesh units (the model's
     /// axes).
     pub components: &'a [Vec<[f64; 3]>],
@@ -60,7 +60,7 @@ pub struct ExpressionBasis<'a> {
 /// A joint fit: the pose, the expression coefficients and each point's
 /// expression offset `Σⱼ cⱼ·bⱼ` (mesh units, the model's axes).
 #[derive(Debug, Clone)]
-pub struct ExpressionFit {
+pub(crate) struct ExpressionFit {
     /// The pose fit on the expressed model.
     pub fit: PoseFit,
     /// Per component: its coefficient.
@@ -71,7 +71,7 @@ pub struct ExpressionFit {
 
 impl ExpressionFit {
     /// A plain pose fit as a joint fit with no expression.
-    pub fn plain(fit: PoseFit) -> ExpressionFit {
+    pub(crate) fn plain(fit: PoseFit) -> ExpressionFit {
         let n = fit.robust.len();
         ExpressionFit {
             fit,
@@ -86,7 +86,7 @@ impl ExpressionFit {
 ///
 /// # Errors
 /// As [`fit_3d`].
-pub fn fit_3d_with_expression(
+pub(crate) fn fit_3d_with_expression(
     model: &[[f64; 3]],
     points: &[[f64; 3]],
     prior: &[f64],
@@ -120,7 +120,7 @@ pub fn fit_3d_with_expression(
 ///
 /// # Errors
 /// As [`fit_2d`].
-pub fn fit_2d_with_expression(
+pub(crate) fn fit_2d_with_expression(
     model: &[[f64; 3]],
     image: &[[f64; 2]],
     prior: &[f64],

@@ -28,8 +28,11 @@
 //! weighted Procrustes.
 
 mod joint;
+mod rigid3d;
 
-pub use joint::{
+pub(crate) use rigid3d::{camera_frame, fit_3d, head_displacement_3d};
+
+pub(crate) use joint::{
     ALTERNATIONS, ExpressionBasis, ExpressionFit, fit_2d_with_expression, fit_3d_with_expression,
 };
 
@@ -82,11 +85,6 @@ impl Pose {
         let q = UnitQuaternion::from_rotation_matrix(&self.rotation);
         [q.i, q.j, q.k, q.w]
     }
-
-    /// Rotation angle, degrees.
-    pub fn angle_deg(&self) -> f64 {
-        rotation_angle(&self.rotation).to_degrees()
-    }
 }
 
 /// The angle of a rotation, radians, robust near 0 (through the
@@ -116,7 +114,7 @@ pub enum PoseError {
 
 /// Settings of the robust fit.
 #[derive(Debug, Clone, Copy)]
-pub struct FitSettings {
+pub(crate) struct FitSettings {
     /// Reweighting rounds (0: plain weighted least squares).
     pub rounds: usize,
     /// Gauss–Newton steps per round.
@@ -145,7 +143,7 @@ impl FitSettings {
     /// which reject an expression the basis does not span instead of
     /// reading it as head motion (measured in `visage-bench`, "Pose apart
     /// from expression").
-    pub fn landmarks_3d() -> FitSettings {
+    pub(crate) fn landmarks_3d() -> FitSettings {
         FitSettings {
             cauchy: 1.5,
             min_sigma: 0.25,
@@ -156,7 +154,7 @@ impl FitSettings {
 
 /// A fitted pose with its per-point robust weights.
 #[derive(Debug, Clone)]
-pub struct PoseFit {
+pub(crate) struct PoseFit {
     /// The pose.
     pub pose: Pose,
     /// The final robust factor per point, in `[0, 1]` (0 for absent points).
@@ -190,7 +188,7 @@ pub fn project(pose: &Pose, projection: Projection, x: [f64; 3]) -> [f64; 2] {
 /// the 2×2 system `J_xy(x + d)·δ = u − project(x + d)` (one step is exact
 /// under weak perspective; three under perspective). Falls back to the
 /// least-norm 3D step when the face is seen edge-on.
-pub fn head_displacement(
+pub(crate) fn head_displacement(
     pose: &Pose,
     projection: Projection,
     x: [f64; 3],
@@ -325,7 +323,7 @@ fn reweight(res: &[f64], prior: &[f64], settings: &FitSettings, min_sigma: f64) 
 ///
 /// # Errors
 /// [`PoseError`] for fewer than 4 weighted points or degenerate input.
-pub fn fit_2d(
+pub(crate) fn fit_2d(
     model: &[[f64; 3]],
     image: &[[f64; 2]],
     prior: &[f64],
@@ -396,7 +394,7 @@ impl PoseFit {
 
 /// A point counts as rigid (for the fit's RMS and the trust check) when its
 /// prior weight is at least this fraction of the largest.
-pub const RIGID_FRACTION: f64 = 0.5;
+pub(crate) const RIGID_FRACTION: f64 = 0.5;
 
 /// RMS of `res` over the rigid points ([`RIGID_FRACTION`]).
 fn rms_of_rigid(res: &[f64], prior: &[f64]) -> f64 {
@@ -528,103 +526,6 @@ fn apply_step(pose: Pose, projection: Projection, delta: &SVector<f64, 6>) -> Po
     }
 }
 
-/// MediaPipe-convention 3D point (pixels, y down, z toward the camera
-/// negative) in the right-handed frame `(x, −y, −z)`.
-pub fn camera_frame(p: [f64; 3]) -> Vector3<f64> {
-    Vector3::new(p[0], -p[1], -p[2])
-}
-
-/// Fits a similarity `Y ≈ s·R·X + c` to 3D image points (MediaPipe
-/// convention, pixels), robustly, with prior weights (0 = absent).
-///
-/// # Errors
-/// [`PoseError`] for fewer than 3 weighted points or degenerate input.
-pub fn fit_3d(
-    model: &[[f64; 3]],
-    points: &[[f64; 3]],
-    prior: &[f64],
-    settings: &FitSettings,
-) -> Result<PoseFit, PoseError> {
-    let used = prior.iter().filter(|&&w| w > 0.0).count();
-    if used < 3 {
-        return Err(PoseError::TooFewPoints(used));
-    }
-    let ys: Vec<Vector3<f64>> = points.iter().map(|&p| camera_frame(p)).collect();
-    let mut weights = prior.to_vec();
-    let mut robust = vec![1.0; model.len()];
-    for round in 0..=settings.rounds {
-        let pose = umeyama(model, &ys, &weights)?;
-        let res: Vec<f64> = model
-            .iter()
-            .zip(&ys)
-            .map(|(x, y)| {
-                (pose.scale * (pose.rotation * Vector3::from(*x)) + pose.translation - y).norm()
-            })
-            .collect();
-        if round == settings.rounds {
-            return Ok(PoseFit::new(pose, &res, &robust, prior));
-        }
-        robust = reweight(&res, prior, settings, settings.min_sigma);
-        weights = robust.iter().zip(prior).map(|(r, p)| r * p).collect();
-    }
-    Err(PoseError::Degenerate)
-}
-
-/// Weighted Umeyama similarity.
-fn umeyama(model: &[[f64; 3]], ys: &[Vector3<f64>], w: &[f64]) -> Result<Pose, PoseError> {
-    let wsum: f64 = w.iter().sum();
-    if !(wsum > 0.0) {
-        return Err(PoseError::Degenerate);
-    }
-    let mut xm = Vector3::zeros();
-    let mut ym = Vector3::zeros();
-    for i in 0..model.len() {
-        xm += w[i] * Vector3::from(model[i]);
-        ym += w[i] * ys[i];
-    }
-    xm /= wsum;
-    ym /= wsum;
-    let mut cov = Matrix3::zeros();
-    let mut var = 0.0;
-    for i in 0..model.len() {
-        let x = Vector3::from(model[i]) - xm;
-        let y = ys[i] - ym;
-        cov += w[i] * y * x.transpose();
-        var += w[i] * x.norm_squared();
-    }
-    if !(var > 0.0) {
-        return Err(PoseError::Degenerate);
-    }
-    let svd = cov.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
-        return Err(PoseError::Degenerate);
-    };
-    let mut d = Matrix3::identity();
-    if (u * vt).determinant() < 0.0 {
-        d[(2, 2)] = -1.0;
-    }
-    let r = u * d * vt;
-    let sv = svd.singular_values;
-    let s = (sv[0] * d[(0, 0)] + sv[1] * d[(1, 1)] + sv[2] * d[(2, 2)]) / var;
-    if !(s > 0.0) || !s.is_finite() {
-        return Err(PoseError::Degenerate);
-    }
-    let rotation = Rotation3::from_matrix_unchecked(r);
-    Ok(Pose {
-        rotation,
-        scale: s,
-        translation: ym - s * (rotation * xm),
-    })
-}
-
-/// Head-frame 3D displacement (mesh units) that moves `x` onto the 3D
-/// image point `y` (MediaPipe convention) under a 3D pose.
-pub fn head_displacement_3d(pose: &Pose, x: [f64; 3], y: [f64; 3]) -> [f64; 3] {
-    let posed = pose.scale * (pose.rotation * Vector3::from(x)) + pose.translation;
-    let d = pose.rotation.inverse() * (camera_frame(y) - posed) / pose.scale;
-    [d.x, d.y, d.z]
-}
-
 /// Which fit a pose came from (their translations differ in meaning).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PoseKind {
@@ -661,184 +562,4 @@ pub fn relative(reference: &Pose, frame: &Pose, kind: PoseKind) -> (Rotation3<f6
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use proptest::prelude::*;
-
-    /// The weighted median by sorting, as the definition reads.
-    fn weighted_median_sorted(v: &[f64], w: &[f64]) -> f64 {
-        let mut idx: Vec<usize> = (0..v.len()).filter(|&i| w[i] > 0.0).collect();
-        idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-        let total: f64 = idx.iter().map(|&i| w[i]).sum();
-        let mut acc = 0.0;
-        for &i in &idx {
-            acc += w[i];
-            if acc >= 0.5 * total {
-                return v[i];
-            }
-        }
-        0.0
-    }
-
-    proptest! {
-        // integer weights keep every partial sum exact, so both orders of
-        // summation agree on where half the total is reached
-        #[test]
-        fn the_weighted_quickselect_is_the_sorted_weighted_median(
-            pairs in proptest::collection::vec((-50i32..50, 0u8..4), 0..200)
-        ) {
-            let v: Vec<f64> = pairs.iter().map(|p| f64::from(p.0) * 0.25).collect();
-            let w: Vec<f64> = pairs.iter().map(|p| f64::from(p.1)).collect();
-            prop_assert_eq!(weighted_median(&v, &w), weighted_median_sorted(&v, &w));
-        }
-    }
-
-    fn model() -> Vec<[f64; 3]> {
-        // a face-like point set: eyes, nose, mouth, brows (mesh units)
-        vec![
-            [-4.0, 3.0, 0.0],
-            [-1.5, 3.2, 0.8],
-            [1.5, 3.2, 0.8],
-            [4.0, 3.0, 0.0],
-            [-3.5, 1.5, 0.3],
-            [-1.2, 1.4, 0.6],
-            [1.2, 1.4, 0.6],
-            [3.5, 1.5, 0.3],
-            [0.0, -1.0, 3.0],
-            [-1.0, -1.6, 1.6],
-            [1.0, -1.6, 1.6],
-            [0.0, -2.0, 1.9],
-            [-2.2, -3.8, 0.9],
-            [2.2, -3.8, 0.9],
-            [0.0, -3.2, 1.6],
-            [0.0, -4.6, 1.4],
-        ]
-    }
-
-    fn rot(yaw: f64, pitch: f64, roll: f64) -> Rotation3<f64> {
-        Rotation3::from_euler_angles(pitch.to_radians(), yaw.to_radians(), roll.to_radians())
-    }
-
-    fn fit_weak(m: &[[f64; 3]], img: &[[f64; 2]]) -> PoseFit {
-        fit_2d(
-            m,
-            img,
-            &vec![1.0; m.len()],
-            Projection::Weak,
-            &FitSettings::default(),
-        )
-        .unwrap()
-    }
-
-    fn degrees_between(a: &Pose, b: &Pose) -> f64 {
-        rotation_angle(&(a.rotation.inverse() * b.rotation)).to_degrees()
-    }
-
-    #[test]
-    fn weak_fit_recovers_a_known_pose() {
-        let m = model();
-        let truth = Pose {
-            rotation: rot(25.0, -12.0, 8.0),
-            scale: 11.0,
-            translation: Vector3::new(320.0, 240.0, 0.0),
-        };
-        let img: Vec<[f64; 2]> = m
-            .iter()
-            .map(|&x| project(&truth, Projection::Weak, x))
-            .collect();
-        let fit = fit_weak(&m, &img);
-        let err = degrees_between(&fit.pose, &truth);
-        assert!(err < 1e-6, "{err}");
-        assert!((fit.pose.scale - 11.0).abs() < 1e-6);
-        assert!(fit.rms_px < 1e-6);
-    }
-
-    #[test]
-    fn perspective_fit_recovers_a_known_pose() {
-        let m = model();
-        let proj = Projection::Perspective {
-            focal_px: 1400.0,
-            center: [320.0, 240.0],
-        };
-        let truth = Pose {
-            rotation: rot(-20.0, 15.0, -10.0),
-            scale: 0.0,
-            translation: Vector3::new(2.0, -1.0, -60.0),
-        };
-        let img: Vec<[f64; 2]> = m.iter().map(|&x| project(&truth, proj, x)).collect();
-        let fit = fit_2d(&m, &img, &vec![1.0; m.len()], proj, &FitSettings::default()).unwrap();
-        let err = (fit.pose.rotation.inverse() * truth.rotation)
-            .angle()
-            .to_degrees();
-        assert!(err < 1e-4, "{err}");
-        assert!((fit.pose.translation - truth.translation).norm() < 1e-3);
-    }
-
-    #[test]
-    fn robust_fit_ignores_moving_points() {
-        let m = model();
-        let truth = Pose {
-            rotation: rot(15.0, 5.0, -5.0),
-            scale: 10.0,
-            translation: Vector3::new(300.0, 200.0, 0.0),
-        };
-        let mut img: Vec<[f64; 2]> = m
-            .iter()
-            .map(|&x| project(&truth, Projection::Weak, x))
-            .collect();
-        // an open mouth and a raised brow
-        img[15][1] += 25.0;
-        img[12][0] -= 8.0;
-        img[13][0] += 8.0;
-        img[0][1] -= 10.0;
-        let fit = fit_weak(&m, &img);
-        let err = degrees_between(&fit.pose, &truth);
-        assert!(err < 1.0, "{err}");
-        assert!(fit.robust[15] < 0.2);
-    }
-
-    #[test]
-    fn fit_3d_and_displacements() {
-        let m = model();
-        let truth = Pose {
-            rotation: rot(30.0, -10.0, 12.0),
-            scale: 9.0,
-            translation: Vector3::new(300.0, -200.0, 40.0),
-        };
-        let mut pts: Vec<[f64; 3]> = m
-            .iter()
-            .map(|&x| {
-                let y = truth.scale * (truth.rotation * Vector3::from(x)) + truth.translation;
-                [y.x, -y.y, -y.z]
-            })
-            .collect();
-        let fit = fit_3d(&m, &pts, &vec![1.0; m.len()], &FitSettings::default()).unwrap();
-        let a = rotation_angle(&(fit.pose.rotation.inverse() * truth.rotation));
-        assert!(a < 1e-6, "{a} {} {}", fit.pose.scale, fit.pose.translation);
-        // move point 15 down by 1 mesh unit in the head frame
-        let y = truth.scale
-            * (truth.rotation * (Vector3::from(m[15]) + Vector3::new(0.0, -1.0, 0.0)))
-            + truth.translation;
-        pts[15] = [y.x, -y.y, -y.z];
-        let d = head_displacement_3d(&fit.pose, m[15], pts[15]);
-        assert!((d[1] + 1.0).abs() < 1e-9 && d[0].abs() < 1e-9);
-        // and in 2D
-        let mut moved = m[3];
-        moved[0] += 0.5;
-        let u = project(&truth, Projection::Weak, moved);
-        let d2 = head_displacement(&truth, Projection::Weak, m[3], u);
-        assert!((d2[0] - 0.5).abs() < 1e-9 && d2[1].abs() < 1e-9);
-    }
-
-    #[test]
-    fn too_few_points() {
-        let m = model();
-        let img = vec![[0.0, 0.0]; m.len()];
-        let mut prior = vec![0.0; m.len()];
-        prior[0] = 1.0;
-        assert!(matches!(
-            fit_2d(&m, &img, &prior, Projection::Weak, &FitSettings::default()),
-            Err(PoseError::TooFewPoints(1))
-        ));
-    }
-}
+mod tests;

@@ -102,7 +102,7 @@ pub fn posed_glb(
 /// # Errors
 /// [`GltfWriteError`] when a node matrix is singular or the document lacks
 /// the structure it had at upload.
-pub fn source_glb(
+pub(crate) fn source_glb(
     src: &GltfSource,
     mesh: &Mesh,
     positions: &[[f64; 3]],

@@ -13,7 +13,7 @@ use super::roi::{Border, Roi, crop, sigmoid};
 /// The landmark model's tensor side, pixels.
 pub(super) const LANDMARK_SIZE: usize = 192;
 /// Landmarks per face.
-pub const NUM_LANDMARKS: usize = 468;
+pub(crate) const NUM_LANDMARKS: usize = 468;
 /// Below this face-presence probability the landmarks are dropped (MediaPipe's
 /// `min_tracking_confidence` default).
 pub(super) const MIN_PRESENCE: f32 = 0.5;
@@ -45,7 +45,7 @@ impl FaceLandmarks {
     /// The region to crop on the next frame of a video: the points' box squared on its long side,
     /// ×1.5, turned so that the outer eye corners are level (MediaPipe's
     /// `face_landmark_landmarks_to_roi.pbtxt`).
-    pub fn next_roi(&self) -> Roi {
+    pub(crate) fn next_roi(&self) -> Roi {
         let [a, b] = EYE_OUTER.map(|k| [self.points[k][0], self.points[k][1]]);
         Roi::around_box(self.bbox(), Roi::rotation_between(a, b), 1.5)
     }

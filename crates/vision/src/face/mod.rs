@@ -21,7 +21,7 @@ use std::sync::OnceLock;
 use image::RgbImage;
 
 pub use detector::{Detection, Detector};
-pub use landmarker::{FaceLandmarks, Landmarker, NUM_LANDMARKS};
+pub use landmarker::{FaceLandmarks, Landmarker};
 pub use network::{Network, NetworkError};
 pub use track::{
     DetectionFrame, DetectionSnapshot, DetectionStatus, DetectionTrack, NeutralChoice, PointMap,

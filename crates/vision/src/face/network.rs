@@ -57,7 +57,7 @@ impl Network {
     ///
     /// # Errors
     /// [`NetworkError`] when the bytes are not a model or it uses an unsupported operator.
-    pub fn from_tflite(bytes: &[u8]) -> Result<Network, NetworkError> {
+    pub(crate) fn from_tflite(bytes: &[u8]) -> Result<Network, NetworkError> {
         let model =
             tflite::root_as_model(bytes).map_err(|e| NetworkError::Format(e.to_string()))?;
         let (typed, input_shape) = Loader::new(model)?.load()?;
@@ -67,11 +67,6 @@ impl Network {
             .into_runnable()
             .map_err(tract_err)?;
         Ok(Network { plan, input_shape })
-    }
-
-    /// The input's shape, NHWC.
-    pub fn input_shape(&self) -> &[usize] {
-        &self.input_shape
     }
 
     /// Runs the model on one NHWC f32 input of [`Network::input_shape`]; each output comes back

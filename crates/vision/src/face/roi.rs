@@ -48,7 +48,7 @@ impl Roi {
     /// A square region around an axis-aligned box `[x0, y0, x1, y1]` (pixels): centred on it, turned
     /// by `rotation`, its side the box's longer side times `scale` (MediaPipe's
     /// `RectTransformationCalculator` with `square_long` and `scale_x = scale_y`).
-    pub fn around_box(bbox: [f32; 4], rotation: f32, scale: f32) -> Roi {
+    pub(crate) fn around_box(bbox: [f32; 4], rotation: f32, scale: f32) -> Roi {
         let (w, h) = (bbox[2] - bbox[0], bbox[3] - bbox[1]);
         let side = w.max(h) * scale;
         Roi {
@@ -62,7 +62,7 @@ impl Roi {
 
     /// The rotation that makes the line from `start` to `end` (pixels) horizontal, normalised to
     /// (−π, π] (MediaPipe's `DetectionsToRectsCalculator` with a target angle of 0).
-    pub fn rotation_between(start: [f32; 2], end: [f32; 2]) -> f32 {
+    pub(crate) fn rotation_between(start: [f32; 2], end: [f32; 2]) -> f32 {
         normalize_radians(-(-(end[1] - start[1])).atan2(end[0] - start[0]))
     }
 
@@ -75,7 +75,7 @@ impl Roi {
     }
 
     /// Whether every number is finite and the sides positive.
-    pub fn is_valid(&self) -> bool {
+    pub(crate) fn is_valid(&self) -> bool {
         [self.cx, self.cy, self.width, self.height, self.rotation]
             .iter()
             .all(|v| v.is_finite())
@@ -85,7 +85,7 @@ impl Roi {
 }
 
 /// `angle` wrapped to (−π, π].
-pub fn normalize_radians(angle: f32) -> f32 {
+pub(crate) fn normalize_radians(angle: f32) -> f32 {
     use std::f32::consts::PI;
     angle - 2.0 * PI * ((angle + PI) / (2.0 * PI)).floor()
 }
@@ -203,7 +203,7 @@ impl<'a> Sampler<'a> {
 }
 
 /// Sigmoid, `1 / (1 + e^−x)`.
-pub fn sigmoid(x: f32) -> f32 {
+pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 

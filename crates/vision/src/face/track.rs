@@ -22,7 +22,7 @@ use super::video::{TrackedFace, VideoState};
 use super::{FaceModels, NetworkError};
 use visage_engine::landmarks::{MEDIAPIPE_FACE_POINTS, MEDIAPIPE_FEATURES, MEDIAPIPE_POINTS};
 use visage_engine::pipeline::{
-    FrameInput, Measurement, Rig, RigError, RigFrame, RigReference, Stream,
+    FrameInput, Measurement, On, Rig, RigError, RigFrame, RigReference, Stream,
 };
 
 /// Which of MediaPipe's 468 landmarks is each of a session's points.
@@ -127,7 +127,7 @@ impl DetectionSnapshot {
         self.first_frame_neutral
             || self.neutral_refine
             || self.neutral.is_some()
-            || rig.reference_px().is_none()
+            || rig.reference().reference_px().is_none()
     }
 }
 
@@ -182,11 +182,6 @@ impl DetectionTrack {
             },
             None,
         )
-    }
-
-    /// The track's own reference, once it has one (see [`DetectionTrack::uses_own_neutral`]).
-    pub fn own_reference(&self) -> Option<&RigReference> {
-        self.neutral.as_ref()
     }
 
     /// Whether this track's neutral is its own first frame with a face (not the session's).
@@ -293,8 +288,8 @@ impl DetectionTrack {
         input.exaggeration = exaggeration;
         let checked = rig.check(input)?;
         let solved = match (&self.neutral, uses_own) {
-            (Some(own), true) => rig.frame_on(own, &checked, &mut self.stream)?,
-            _ => rig.frame_checked(&checked, &mut self.stream)?,
+            (Some(own), true) => rig.run(&checked, On::stream(&mut self.stream).against(own))?,
+            _ => rig.run(&checked, &mut self.stream)?,
         };
         self.snapshot.frames += 1;
         for (k, p) in points.iter().enumerate() {
@@ -320,5 +315,5 @@ fn neutral_frame(rig: &Rig, stream: &mut Stream) -> Result<RigFrame, RigError> {
     let zeros = vec![[0.0; 3]; rig.point_count()];
     let input = FrameInput::new(Measurement::Displacements3d(zeros));
     let checked = rig.check(input)?;
-    rig.frame_checked(&checked, stream)
+    rig.run(&checked, stream)
 }

@@ -113,7 +113,7 @@ impl Affine {
     }
 
     /// Inverse of the linear part (`None` when singular).
-    pub fn inverse_linear(&self) -> Option<[[f64; 2]; 2]> {
+    pub(crate) fn inverse_linear(&self) -> Option<[[f64; 2]; 2]> {
         let [[a, b], [c, d]] = self.m;
         let det = a * d - b * c;
         (det.abs() > 1e-9).then(|| [[d / det, -b / det], [-c / det, a / det]])
@@ -134,7 +134,7 @@ impl Affine {
     /// that a point's template follows the face's local foreshortening (a
     /// turning head shrinks the near cheek less than the far one) rather
     /// than the whole face's average.
-    pub fn fit_local(
+    pub(crate) fn fit_local(
         src: &[[f64; 2]],
         dst: &[[f64; 2]],
         centre: [f64; 2],
@@ -257,7 +257,7 @@ pub(super) fn texture(image: &GrayImage, points: &[Option<[f64; 2]>]) -> Vec<Opt
 
 /// What a registration found.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Registration {
+pub(crate) struct Registration {
     /// The registered position in the current frame, pixels.
     pub position: [f64; 2],
     /// Normalised cross-correlation of template and frame there, in [−1, 1].

@@ -43,7 +43,7 @@ impl GrayImage {
 
     /// Intensity at integer `(x, y)` with reflect-101 borders.
     #[inline]
-    pub fn at_reflect(&self, x: isize, y: isize) -> f32 {
+    pub(crate) fn at_reflect(&self, x: isize, y: isize) -> f32 {
         let rx = reflect101(x, self.width);
         let ry = reflect101(y, self.height);
         self.data[ry * self.width + rx]
@@ -51,7 +51,7 @@ impl GrayImage {
 
     /// Bilinear sample at `(x, y)` with reflect-101 borders.
     #[inline]
-    pub fn bilinear(&self, x: f64, y: f64) -> f32 {
+    pub(crate) fn bilinear(&self, x: f64, y: f64) -> f32 {
         let (x0, y0) = (x.floor(), y.floor());
         let (ax, ay) = ((x - x0) as f32, (y - y0) as f32);
         let (xi, yi) = (x0 as isize, y0 as isize);

@@ -16,7 +16,7 @@ mod lk;
 mod pyramid;
 mod video;
 
-pub use correct::{Affine, CorrectionParams, Registration};
+pub use correct::{Affine, CorrectionParams};
 pub use image::{DecodeError, GrayImage, decode, decode_rgb};
 pub use lk::{PointStatus, TrackedPoint, Tracker, TrackerParams};
 pub use pyramid::Pyramid;

@@ -1,6 +1,6 @@
 //! Image tracks: the 16 (or any) points followed through a video by
 //! pyramidal Lucas–Kanade with drift correction, each frame then run
-//! through the one pipeline ([`Rig::frame`]). Pixels, y down.
+//! through the one pipeline ([`Rig::run`]). Pixels, y down.
 
 use super::correct::{self, Affine, CorrectionParams};
 use super::{GrayImage, PointStatus, Pyramid, TrackedPoint, Tracker};
@@ -118,7 +118,7 @@ impl ImageTrack {
     /// # Errors
     /// [`RigError::Input`] when the rig has no reference points.
     pub fn start(rig: &Rig, reference: Arc<Pyramid>) -> Result<ImageTrack, RigError> {
-        let r = rig.reference_px().ok_or_else(|| {
+        let r = rig.reference().reference_px().ok_or_else(|| {
             input(
                 "reference_points",
                 "an image track needs the points' positions in the reference image",
@@ -189,7 +189,7 @@ impl ImageTrack {
         Ok(track)
     }
 
-    /// Tracks one video frame and runs it through [`Rig::frame`]:
+    /// Tracks one video frame and runs it through [`Rig::run`]:
     ///
     /// 1. pyramidal Lucas–Kanade from the previous frame, with the
     ///    forward–backward check;
@@ -219,7 +219,7 @@ impl ImageTrack {
     ///
     /// # Errors
     /// [`RigError::Input`] for a frame of another size than the reference;
-    /// otherwise as [`Rig::frame`].
+    /// otherwise as [`Rig::run`].
     pub fn advance(
         &mut self,
         rig: &Rig,
@@ -238,7 +238,7 @@ impl ImageTrack {
                 ),
             ));
         }
-        let reference: Vec<Option<[f64; 2]>> = match rig.reference_px() {
+        let reference: Vec<Option<[f64; 2]>> = match rig.reference().reference_px() {
             Some(r) => r.to_vec(),
             None => vec![None; self.points.len()],
         };
@@ -288,7 +288,7 @@ impl ImageTrack {
         self.prev = next;
         self.frames += 1;
         self.resumed = false;
-        rig.frame(
+        rig.run(
             &FrameInput::new(Measurement::Points2d(pts)),
             &mut self.stream,
         )

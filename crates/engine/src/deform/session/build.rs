@@ -3,49 +3,22 @@
 //! components (the solve mesh), operators, assembly, factorisation
 //! (symbolic and numeric, in [`Factor::within`]) and the contraction rate.
 
+use super::mesh_stage::{SolveMesh, solve_mesh, weld};
 use super::rows::{PackedRows, ResidualTerms, add_gt_b, assemble_normal, handle_rows};
-use super::{BuildTimings, DeformationSession, Handle, SessionSummary, Shape, Workspace};
+use super::{BuildTimings, DeformationSession, SessionSummary, Shape, Workspace};
 use crate::deform::factor::Factor;
 use crate::deform::{
     Attachment, ConstraintKind, DeformError, DeformOptions, Domain, FactorPrecision, Ordering,
 };
-use crate::geom::{norm, scale, sub};
-use crate::index::{FreeUnknown, HandleId, SolveVertex, WeldedVertex};
+use crate::geom::norm;
+use crate::index::{FreeUnknown, HandleId, SolveVertex};
 use crate::laplacian::cotan::{apply, cotan_laplacian};
 use crate::laplacian::dual::{DualLaplacian, three_colourable};
-use crate::laplacian::topology::{FaceAdjacency, vertex_components};
+use crate::laplacian::topology::FaceAdjacency;
 use crate::laplacian::uniform_rows;
 use crate::mesh::Mesh;
-use crate::mesh::weld::Weld;
 use sprs::CsMat;
-use std::collections::HashMap;
 use std::time::Instant;
-
-/// A handle on the welded mesh: up to three vertices and their weights.
-type WeldedHandle = ([WeldedVertex; 3], [f64; 3]);
-
-/// Stage 1, weld: the welded mesh, and the handles and anchors on it.
-struct Welded {
-    weld: Weld,
-    /// Per handle: welded vertices and barycentric weights.
-    handles: Vec<WeldedHandle>,
-    anchors: Vec<WeldedVertex>,
-}
-
-/// Stage 2, components: the solve mesh (components holding a handle),
-/// centred.
-struct SolveMesh {
-    v0: Vec<[f64; 3]>,
-    centre: [f64; 3],
-    diagonal: f64,
-    triangles: Vec<[u32; 3]>,
-    solve_of_upload: Vec<Option<SolveVertex>>,
-    seam_offset: Vec<[f32; 3]>,
-    handles: Vec<Handle>,
-    anchors: Vec<SolveVertex>,
-    components: usize,
-    held: Vec<usize>,
-}
 
 /// Stage 3, operators: the shape rows and the regulariser.
 struct Operators {
@@ -142,7 +115,7 @@ impl DeformationSession {
         let mut factor = factorise(&asm, &sm.v0, &options)?;
         let single = options.factor_precision == FactorPrecision::Single;
         let free_of = (asm.n_free != sm.v0.len()).then_some(&asm.free_of[..]);
-        let residual = (single && factor.into_single()).then(|| ResidualTerms {
+        let residual = (single && factor.narrow_to_single()).then(|| ResidualTerms {
             shape: PackedRows::new(ops.shape.rows(), free_of),
             regularizer: ops.lu.take().map(|l| {
                 let t = apply(&l, &sm.v0);
@@ -337,230 +310,6 @@ fn probe_cost(rate: f64, probe_ms: f64) -> f64 {
         probe_ms / PROBE_STEPS as f64 / -rate.log10()
     } else {
         f64::INFINITY
-    }
-}
-
-/// The welded vertex of upload vertex `index`, named `field[position]` in
-/// errors.
-fn weld_of(
-    weld: &Weld,
-    field: &'static str,
-    position: usize,
-    index: usize,
-) -> Result<WeldedVertex, DeformError> {
-    let n_up = weld.of_upload.len();
-    if index >= n_up {
-        return Err(DeformError::IndexOutOfRange {
-            field,
-            position,
-            index: index as u64,
-            vertex_count: n_up,
-        });
-    }
-    weld.of_upload[index].ok_or(DeformError::Unreferenced {
-        field,
-        position,
-        index,
-    })
-}
-
-/// One handle on the welded mesh, and its upload vertex when it is one
-/// vertex (a vertex attachment, or any attachment in hard mode, snapped to
-/// its heaviest corner).
-fn resolve_attachment(
-    weld: &Weld,
-    field: &'static str,
-    position: usize,
-    a: &Attachment,
-    hard: bool,
-) -> Result<(WeldedHandle, Option<usize>), DeformError> {
-    match *a {
-        Attachment::Vertex(v) => {
-            let w = weld_of(weld, field, position, v)?;
-            Ok((([w; 3], [1.0, 0.0, 0.0]), Some(v)))
-        }
-        Attachment::Triangle { vertices, weights } => {
-            let sum: f64 = weights.iter().sum();
-            if weights.iter().any(|w| !(w.is_finite() && *w >= -1e-9))
-                || !((sum - 1.0).abs() < 1e-6)
-            {
-                return Err(DeformError::BadWeights { field, position });
-            }
-            let mut ws = [WeldedVertex::new(0); 3];
-            for k in 0..3 {
-                ws[k] = weld_of(weld, field, position, vertices[k])?;
-            }
-            let weights = weights.map(|w| w.max(0.0) / sum);
-            if hard {
-                let k = (0..3)
-                    .max_by(|&a, &b| weights[a].total_cmp(&weights[b]))
-                    .unwrap_or(0);
-                Ok((([ws[k]; 3], [1.0, 0.0, 0.0]), Some(vertices[k])))
-            } else {
-                Ok(((ws, weights), None))
-            }
-        }
-    }
-}
-
-/// Stage 1: welds the mesh and resolves handles and anchors on it. Vertex
-/// handles must be distinct where they are unknowns removed (hard mode) or
-/// where the caller named vertices (`features`); anchors must be distinct
-/// from them and from each other.
-fn weld(
-    mesh: &Mesh,
-    field: &'static str,
-    attachments: &[Attachment],
-    anchors: &[usize],
-    options: &DeformOptions,
-) -> Result<Welded, DeformError> {
-    let diag_up = mesh.diagonal().max(f64::MIN_POSITIVE);
-    let weld = Weld::new(mesh, options.weld_tolerance * diag_up);
-    let hard = options.constraints == ConstraintKind::Hard;
-    let resolved = attachments
-        .iter()
-        .enumerate()
-        .map(|(position, a)| resolve_attachment(&weld, field, position, a, hard))
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut seen: HashMap<WeldedVertex, (usize, usize)> = HashMap::new();
-    for (position, (h, vertex)) in resolved.iter().enumerate() {
-        let Some(index) = *vertex else { continue };
-        if !hard && field != "features" {
-            continue;
-        }
-        if let Some(&(first, a)) = seen.get(&h.0[0]) {
-            return Err(DeformError::Duplicate {
-                field,
-                first,
-                second: position,
-                a,
-                b: index,
-            });
-        }
-        seen.insert(h.0[0], (position, index));
-    }
-    let handles: Vec<_> = resolved.into_iter().map(|(h, _)| h).collect();
-    let mut anchor_w = Vec::with_capacity(anchors.len());
-    let mut seen_a = HashMap::new();
-    for (position, &index) in anchors.iter().enumerate() {
-        let w = weld_of(&weld, "anchors", position, index)?;
-        if let Some(&(first, a)) = seen.get(&w).or_else(|| seen_a.get(&w)) {
-            return Err(DeformError::Duplicate {
-                field: "anchors",
-                first,
-                second: position,
-                a,
-                b: index,
-            });
-        }
-        seen_a.insert(w, (position, index));
-        anchor_w.push(w);
-    }
-    Ok(Welded {
-        weld,
-        handles,
-        anchors: anchor_w,
-    })
-}
-
-/// Per welded component: whether a handle touches it, and the sizes of the
-/// components held at rest.
-fn active_components(welded: &Welded) -> (Vec<u32>, Vec<bool>, Vec<usize>) {
-    let weld = &welded.weld;
-    let (comp, ncomp) = vertex_components(weld.positions.len(), &weld.triangles);
-    let mut active = vec![false; ncomp];
-    for (hw, ww) in &welded.handles {
-        for k in 0..3 {
-            if ww[k] > 0.0 {
-                active[comp[hw[k].get()] as usize] = true;
-            }
-        }
-    }
-    let mut comp_size = vec![0usize; ncomp];
-    for &c in &comp {
-        comp_size[c as usize] += 1;
-    }
-    let held: Vec<usize> = (0..ncomp)
-        .filter(|&c| !active[c])
-        .map(|c| comp_size[c])
-        .collect();
-    (comp, active, held)
-}
-
-/// The centroid of `points` (the origin for none).
-fn centroid(points: &[[f64; 3]]) -> [f64; 3] {
-    let mut c = [0.0; 3];
-    for p in points {
-        for k in 0..3 {
-            c[k] += p[k];
-        }
-    }
-    scale(c, 1.0 / points.len().max(1) as f64)
-}
-
-/// Stage 2: components with a handle are solved, the rest stay at rest;
-/// the solve mesh is numbered densely and centred.
-fn solve_mesh(mesh: &Mesh, welded: &Welded) -> SolveMesh {
-    let weld = &welded.weld;
-    let nw = weld.positions.len();
-    let (comp, active, held) = active_components(welded);
-    let mut solve_of_weld: Vec<Option<SolveVertex>> = vec![None; nw];
-    let mut solve_pos = Vec::new();
-    for w in 0..nw {
-        if active[comp[w] as usize] {
-            solve_of_weld[w] = Some(SolveVertex::new(solve_pos.len()));
-            solve_pos.push(weld.positions[w]);
-        }
-    }
-    let triangles: Vec<[u32; 3]> = weld
-        .triangles
-        .iter()
-        .filter(|t| active[comp[t[0] as usize] as usize])
-        .filter_map(|t| {
-            let s = [0, 1, 2].map(|k| solve_of_weld[t[k] as usize]);
-            Some([s[0]?.raw(), s[1]?.raw(), s[2]?.raw()])
-        })
-        .collect();
-    let (lo, hi) = crate::mesh::bounds(&solve_pos);
-    let diagonal = norm(sub(hi, lo)).max(f64::MIN_POSITIVE);
-    let centre = centroid(&solve_pos);
-    let v0: Vec<[f64; 3]> = solve_pos.iter().map(|p| sub(*p, centre)).collect();
-    let n_up = mesh.positions.len();
-    let mut solve_of_upload = vec![None; n_up];
-    let mut seam_offset = vec![[0.0f32; 3]; n_up];
-    for i in 0..n_up {
-        let Some(w) = weld.of_upload[i] else { continue };
-        if let Some(s) = solve_of_weld[w.get()] {
-            solve_of_upload[i] = Some(s);
-            let rep = weld.positions[w.get()];
-            seam_offset[i] = sub(mesh.positions[i], rep).map(|x| x as f32);
-        }
-    }
-    // a triangle's corners share its component, so all are solved
-    let handles: Vec<Handle> = welded
-        .handles
-        .iter()
-        .map(|(hw, ww)| Handle {
-            v: hw.map(|w| solve_of_weld[w.get()].unwrap_or(SolveVertex::new(0))),
-            w: *ww,
-        })
-        .collect();
-    let anchors: Vec<SolveVertex> = welded
-        .anchors
-        .iter()
-        .filter_map(|&w| solve_of_weld[w.get()])
-        .collect();
-    SolveMesh {
-        v0,
-        centre,
-        diagonal,
-        triangles,
-        solve_of_upload,
-        seam_offset,
-        handles,
-        anchors,
-        components: active.len(),
-        held,
     }
 }
 

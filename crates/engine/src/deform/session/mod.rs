@@ -1,9 +1,12 @@
 //! [`DeformationSession`]: built once per (mesh, features, anchors,
 //! options), then solved per frame.
 //!
-//! * `build.rs`: the named build stages (weld, components, operators,
-//!   assembly, symbolic and numeric factorisation, contraction).
-//! * `solve.rs`: a frame's fixed-point iteration and its [`Workspace`].
+//! * `build.rs`: the named build stages (operators, assembly, symbolic and
+//!   numeric factorisation, contraction); `mesh_stage.rs` the first two
+//!   (weld, components).
+//! * `solve.rs`: a frame's solve (targets, residuals, warm start, missing
+//!   handles); `iterate.rs` its fixed-point iteration; `workspace.rs` the
+//!   [`Workspace`] it runs in.
 //! * `missing.rs`: frames with missing handles (a low-rank correction).
 //! * `rows.rs`: the sparse row blocks and the normal-matrix assembly.
 //!
@@ -12,14 +15,17 @@
 
 mod build;
 mod guard;
+mod iterate;
+mod mesh_stage;
 mod missing;
 mod response;
 mod rows;
 mod slow;
 mod solve;
 mod start;
+mod workspace;
 
-pub use solve::Workspace;
+pub use workspace::Workspace;
 
 use super::factor::Factor;
 use super::{DeformOptions, Frame, WarmStart};
@@ -291,7 +297,7 @@ impl DeformationSession {
     /// The frame whose state is `warm` (a stream's last answer), or the rest
     /// mesh: what a frame answers when its own solve has nothing sane to
     /// give. Its stats say no solve ran (`settled: recovered`).
-    pub fn frame_at(&self, warm: Option<&WarmStart>) -> Frame {
+    pub(crate) fn frame_at(&self, warm: Option<&WarmStart>) -> Frame {
         let state = match warm {
             Some(w) if w.state.len() == self.v0.len() => w.state.clone(),
             _ => std::sync::Arc::new(self.v0.clone()),
