@@ -322,6 +322,7 @@ paths:
   /v1/sessions/{id}/frames:
     parameters:
       - $ref: '#/components/parameters/SessionId'
+      - {name: precision, in: query, required: false, schema: {type: integer, minimum: 0, maximum: 9}, description: "Decimal places of JSON positions (mesh units; default every digit, about 19 bytes a number; 4 takes about 8). Binary and GLB answers are f32 whatever this says.", example: 4}
     post:
       summary: Deform one frame
       description: |
@@ -528,6 +529,7 @@ paths:
         - {name: reference, in: query, required: false, schema: {type: string, enum: [session, first_frame]}, description: "The new track's reference, as POST .../tracks."}
         - {name: exaggeration, in: query, required: false, schema: {type: number, minimum: 0, maximum: 10}, description: "This session's exaggeration (default 1)."}
         - {name: landmarks, in: query, required: false, schema: {type: boolean}, description: "With binary positions: the face's landmarks after each answer."}
+        - {name: precision, in: query, required: false, schema: {type: integer, minimum: 0, maximum: 9}, description: "Decimal places of JSON positions (mesh units; default every digit, about 19 bytes a number; 4 takes about 8). Binary and GLB answers are f32 whatever this says.", example: 4}
         - {name: access_token, in: query, required: false, schema: {type: string}, description: "The API key, for browsers (RFC 6750 §2.3); otherwise send Authorization."}
       responses:
         '401': {$ref: '#/components/responses/Unauthorized'}
@@ -581,6 +583,7 @@ paths:
             deleteTrack: {operationId: deleteTrack, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
             postTrackFrames: {operationId: postTrackFrames, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
             postTrackAnimation: {operationId: postTrackAnimation, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
+            getTrackAnimation: {operationId: getTrackAnimation, parameters: {id: '$request.path.id', track: '$response.body#/id'}}
           headers:
             Location: {schema: {type: string}}
           content:
@@ -625,6 +628,7 @@ paths:
       - $ref: '#/components/parameters/IdempotencyKey'
       - {name: output, in: query, required: false, schema: {type: string, enum: [positions, weights]}, description: "positions (default), or weights: only the mesh's own morph-target weights per frame (JSON without positions, little-endian f32 with x-target-count, or the rig pose as GLB; 422 without morph targets).", example: positions}
       - {name: landmarks, in: query, required: false, schema: {type: boolean, default: false}, description: "The face's 468 landmarks in the answer. With binary positions of one frame: they follow the positions in the body (f32 x, y, z, pixels), x-landmark-count says how many (0: no face on the frame, or an lk track). With JSON weights (output=weights): a landmarks field, which weights-only JSON otherwise leaves out to stay small; JSON positions always carry it. 422 with GLB, binary weights, or a binary batch.", example: true}
+      - {name: precision, in: query, required: false, schema: {type: integer, minimum: 0, maximum: 9}, description: "Decimal places of JSON positions (mesh units; default every digit, about 19 bytes a number; 4 takes about 8). Binary and GLB answers are f32 whatever this says.", example: 4}
     post:
       summary: Track video frames and deform the mesh
       description: |
@@ -693,14 +697,57 @@ paths:
     parameters:
       - $ref: '#/components/parameters/SessionId'
       - $ref: '#/components/parameters/TrackId'
-      - $ref: '#/components/parameters/IdempotencyKey'
-      - {name: fps, in: query, required: false, schema: {type: number}, description: "Frames per second (default 25).", example: 25}
+      - {name: fps, in: query, required: false, schema: {type: number, exclusiveMinimum: 0, maximum: 1000}, description: "Frames per second (default 25).", example: 25}
       - {name: encoding, in: query, required: false, schema: {type: string, enum: [frames, basis, rig]}, description: "Morph-target encoding (default basis; rig: the mesh's own morph targets driven by fitted weights, 422 without targets).", example: basis}
-      - {name: tolerance, in: query, required: false, schema: {type: number}, description: "Basis tolerance, fraction of the diagonal (default 1e-4).", example: 0.0001}
+      - {name: tolerance, in: query, required: false, schema: {type: number, exclusiveMinimum: 0, maximum: 0.1}, description: "Basis tolerance, fraction of the diagonal (default 1e-4).", example: 0.0001}
+    get:
+      summary: The frames this track has answered, as one clip, without sending them again
+      description: >-
+        The track keeps its latest answered frames (`VISAGE_KEEP_TRACK_FRAMES`, default 1500, about 25 bytes
+        a handle each) in the memory of the replica that answered them, for as long as the track is held
+        there; they are solved again (warm-chained, to the solver's tolerance) into one clip, answered as
+        `POST` answers. `from` and `to` pick frames by the numbers the answers gave them. The track's summary
+        says what it keeps (`kept`). 409 when no kept frame is in the range (none yet, or the track was
+        resumed on another replica or after a restart).
+      operationId: getTrackAnimation
+      parameters:
+        - {name: from, in: query, required: false, schema: {type: integer, minimum: 1}, description: "The first frame's number (default the first kept)."}
+        - {name: to, in: query, required: false, schema: {type: integer, minimum: 1}, description: "The last frame's number (default the last kept)."}
+      responses:
+        '401': {$ref: '#/components/responses/Unauthorized'}
+        '429': {$ref: '#/components/responses/TooManyRequests'}
+        '200':
+          description: The clip.
+          headers:
+            x-frame-count: {schema: {type: integer}, description: "Frames in the clip."}
+            x-frame-range: {schema: {type: string}, description: "The first and last frames' numbers, `first-last`."}
+            x-morph-targets: {schema: {type: integer}, description: "Morph targets in the GLB."}
+            x-max-error: {schema: {type: string}, description: "Largest vertex error against the solved frames, mesh units."}
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+            application/octet-stream:
+              schema: {type: string, contentMediaType: application/octet-stream}
+            application/json:
+              schema:
+                type: object
+                required: [fps, frames]
+                properties:
+                  fps: {type: number}
+                  frames: {type: array, items: {$ref: '#/components/schemas/FrameResult'}}
+        '400': {$ref: '#/components/responses/BadRequest'}
+        '404': {$ref: '#/components/responses/NotFound'}
+        '406': {$ref: '#/components/responses/NotAcceptable'}
+        '409': {$ref: '#/components/responses/Conflict'}
+        '413': {$ref: '#/components/responses/TooLarge'}
+        '422': {$ref: '#/components/responses/Invalid'}
+        '503': {$ref: '#/components/responses/Unavailable'}
     post:
       summary: Track a batch of video frames and return the whole clip as one animated GLB
-      description: A multipart/form-data body of frame images in order (or one image/png or image/jpeg body). Frames continue the track. Output as for `/animations` (default model/gltf-binary).
+      description: A multipart/form-data body of frame images in order (or one image/png or image/jpeg body). Frames continue the track (and are kept, as for `/frames`). Output as for `/animations` (default model/gltf-binary).
       operationId: postTrackAnimation
+      parameters:
+        - $ref: '#/components/parameters/IdempotencyKey'
       requestBody:
         required: true
         content:
@@ -772,8 +819,8 @@ paths:
       - name: file
         in: path
         required: true
-        description: "`N.png` for frame N of the scripted clip, 0 to 99 (25 fps: smile, open mouth, raised brows, blink, speech)."
-        schema: {type: string}
+        description: "`N.png` (or `N.jpg`, JPEG at quality 90, as a camera or ffmpeg writes frames) for frame N of the scripted clip, 0 to 99 (25 fps: smile, open mouth, raised brows, blink, speech)."
+        schema: {type: string, pattern: '^[0-9]{1,2}\.(png|jpg)$'}
         example: 12.png
       - {$ref: '#/components/parameters/SampleMotion'}
     get:
@@ -782,10 +829,12 @@ paths:
       responses:
         '401': {$ref: '#/components/responses/Unauthorized'}
         '200':
-          description: PNG.
+          description: PNG, or JPEG for `N.jpg`.
           content:
             image/png:
               schema: {type: string, contentMediaType: image/png}
+            image/jpeg:
+              schema: {type: string, contentMediaType: image/jpeg}
         '400': {$ref: '#/components/responses/BadRequest'}
         '404': {$ref: '#/components/responses/NotFound'}
   /v1/samples/{sample}/rigged.glb:
@@ -945,6 +994,12 @@ components:
         application/problem+json:
           schema: {$ref: '#/components/schemas/Problem'}
           example: {type: about:blank, title: Unprocessable Entity, status: 422, detail: "features[3] = 90210 is not a vertex of a 5023-vertex mesh", pointer: features}
+    Conflict:
+      description: The resource is not in a state that can answer (a track with no kept frames in the range).
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+          example: {type: about:blank, title: Conflict, status: 409, detail: "track '0123' has no kept frames in the range asked for; it holds frames 1 to 40"}
     StoreFull:
       description: The session store is at its byte limit (VISAGE_STORE_MAX_BYTES); nothing stored was dropped.
       content:

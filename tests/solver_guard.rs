@@ -37,7 +37,10 @@ fn fixture() -> &'static Fixture {
                 hi[c] = hi[c].max(p[c]);
             }
         }
-        let centre = [0, 1, 2].map(|c| 0.5 * (lo[c] + hi[c]));
+        // the engine's bound is about the solve mesh's centroid (its centred
+        // positions), not the box's centre: the sample face is one component
+        let n = rest_mesh.len() as f64;
+        let centre = [0, 1, 2].map(|c| rest_mesh.iter().map(|p| p[c]).sum::<f64>() / n);
         let diagonal = (0..3).map(|c| (hi[c] - lo[c]).powi(2)).sum::<f64>().sqrt();
         Fixture {
             rig,
@@ -131,7 +134,8 @@ fn frame(f: &Fixture, stream: &mut Stream, d: Vec<[f64; 3]>) -> visage::engine::
         .expect("a finite frame of the right size is always answered")
 }
 
-/// Every coordinate finite and within ten diagonals of the centre.
+/// Every coordinate finite and within ten diagonals of the centroid (the
+/// engine's guard bound, `BOUND_DIAGONALS`).
 fn bounded(f: &Fixture, positions: &[[f64; 3]]) -> Result<(), String> {
     let limit = 10.0 * f.diagonal;
     for (i, p) in positions.iter().enumerate() {

@@ -306,7 +306,7 @@ async fn tenants_see_only_their_own_on_every_route() {
             checked += 1;
         }
     }
-    assert_eq!(checked, 11, "every route with a session id");
+    assert_eq!(checked, 12, "every route with a session id");
     // A's session and track survived B's deletes; A's second key sees them
     assert_eq!(s.list(A2).await, vec![id.clone()]);
     let r = s

@@ -314,6 +314,121 @@ async fn a_batch_of_frames_becomes_one_animated_glb() {
     assert_eq!(r.status(), 400);
 }
 
+/// A clip's frames as JSON positions, from `GET` or `POST …/animation`.
+fn clip_positions(v: &Value) -> Vec<Vec<f64>> {
+    v["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            f["positions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tracks_answered_frames_become_a_clip_without_sending_them_again() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let frames = futures_frames(&s, 5).await;
+    let kept = new_track(&s, &id).await;
+    let clip = |track: &str, query: &str| {
+        s.client
+            .get(s.url(&format!(
+                "/v1/sessions/{id}/tracks/{track}/animation{query}"
+            )))
+            .header("accept", "application/json")
+            .send()
+    };
+    // nothing answered yet: a 409 that says how to get frames
+    let r = clip(&kept, "").await.unwrap();
+    assert_eq!(r.status(), 409);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let p: Value = r.json().await.unwrap();
+    assert!(p["detail"].as_str().unwrap().contains("/frames"), "{p}");
+    for f in &frames {
+        let r = post_image(&s, &id, &kept, f.clone(), "application/octet-stream").await;
+        assert_eq!(r.status(), 200);
+    }
+    let t: Value = s
+        .get_json(&format!("/v1/sessions/{id}/tracks/{kept}"))
+        .await;
+    assert_eq!(t["kept"]["frames"], 5, "{t}");
+    assert_eq!(t["kept"]["first"], 1);
+    assert_eq!(t["kept"]["last"], 5);
+    // the same frames sent again as one clip, on a second track
+    let other = new_track(&s, &id).await;
+    let mut form = reqwest::multipart::Form::new();
+    for (k, f) in frames.iter().enumerate() {
+        form = form.part(
+            format!("f{k}"),
+            reqwest::multipart::Part::bytes(f.clone())
+                .mime_str("image/png")
+                .unwrap(),
+        );
+    }
+    let r = s
+        .client
+        .post(s.url(&format!("/v1/sessions/{id}/tracks/{other}/animation")))
+        .header("accept", "application/json")
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let sent = clip_positions(&r.json().await.unwrap());
+    let r = clip(&kept, "").await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["x-frame-range"], "1-5");
+    let again = clip_positions(&r.json().await.unwrap());
+    assert_eq!(again.len(), sent.len());
+    // solved again from the kept handles: the same frames to the solver's tolerance
+    let worst = again
+        .iter()
+        .flatten()
+        .zip(sent.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f64, f64::max);
+    assert!(worst < 1e-2, "the kept clip is {worst} from the sent one");
+    let moved = sent[4]
+        .iter()
+        .zip(&sent[0])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f64, f64::max);
+    assert!(
+        moved > 10.0 * worst,
+        "the clip moves {moved}, the difference is {worst}"
+    );
+    // a range, as GLB
+    let r = s
+        .client
+        .get(s.url(&format!(
+            "/v1/sessions/{id}/tracks/{kept}/animation?from=2&to=4&encoding=frames"
+        )))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "model/gltf-binary");
+    assert_eq!(r.headers()["x-frame-count"], "3");
+    assert_eq!(r.headers()["x-frame-range"], "2-4");
+    assert_valid(&r.bytes().await.unwrap(), "kept track animation");
+    for (query, status) in [
+        ("?from=9", 409),
+        ("?from=4&to=2", 422),
+        ("?fps=0", 422),
+        ("?to=x", 400),
+    ] {
+        let r = clip(&kept, query).await.unwrap();
+        assert_eq!(r.status(), status, "{query}");
+    }
+}
+
 /// Posts `bytes` with an `Idempotency-Key`; (status, frame number).
 async fn post_keyed(s: &Server, id: &str, track: &str, bytes: Vec<u8>, key: &str) -> (u16, Value) {
     let r = s
@@ -382,4 +497,77 @@ async fn a_resent_batch_with_the_same_key_gets_the_same_frame_numbers() {
             .await["frames"],
         4
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn json_positions_keep_the_precision_asked_for_and_sample_frames_come_as_jpeg() {
+    let s = start(small()).await;
+    let id = s.sample().await;
+    let body = json!({"displacements_3d": vec![[0.0, 0.01, 0.02]; 16]});
+    let post = |query: &'static str| {
+        s.client
+            .post(s.url(&format!("/v1/sessions/{id}/frames{query}")))
+            .json(&body)
+            .send()
+    };
+    let full = post("").await.unwrap().bytes().await.unwrap();
+    let r = post("?precision=3").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let short = r.bytes().await.unwrap();
+    let (a, b): (Value, Value) = (
+        serde_json::from_slice(&full).unwrap(),
+        serde_json::from_slice(&short).unwrap(),
+    );
+    let (a, b) = (
+        a["positions"].as_array().unwrap(),
+        b["positions"].as_array().unwrap(),
+    );
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+        // the two answers are two solves (to the solver's tolerance) as well as a rounding
+        assert!((x - y).abs() <= 0.0005 + 2e-3, "{x} rounded to {y}");
+        assert_eq!((y * 1000.0).round() / 1000.0, y);
+    }
+    assert!(
+        short.len() * 2 < full.len(),
+        "{} of {} bytes",
+        short.len(),
+        full.len()
+    );
+    for (query, status) in [
+        ("?precision=10", 422),
+        ("?precision=-1", 400),
+        ("?bogus=1", 400),
+    ] {
+        assert_eq!(post(query).await.unwrap().status(), status, "{query}");
+    }
+    // a track's JSON answers round the same way; a JPEG frame of the sample clip is a frame
+    let track = new_track(&s, &id).await;
+    let jpeg = s
+        .client
+        .get(s.url("/v1/samples/procedural/frames/3.jpg"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(jpeg.status(), 200);
+    assert_eq!(jpeg.headers()["content-type"], "image/jpeg");
+    let jpeg = jpeg.bytes().await.unwrap().to_vec();
+    assert!(jpeg.starts_with(&[0xFF, 0xD8]));
+    let r = s
+        .client
+        .post(s.url(&format!(
+            "/v1/sessions/{id}/tracks/{track}/frames?precision=2"
+        )))
+        .header("content-type", "image/jpeg")
+        .body(jpeg)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    for x in v["positions"].as_array().unwrap() {
+        let x = x.as_f64().unwrap();
+        assert_eq!((x * 100.0).round() / 100.0, x);
+    }
 }

@@ -630,7 +630,16 @@ impl SampleClip {
     }
 }
 
-/// Encodes an RGB image as PNG.
+/// Encodes an RGB image as JPEG at quality 90 (a camera's or ffmpeg's
+/// frames; an in-memory write cannot fail).
+pub fn jpeg(img: &image::RgbImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90);
+    let _ = img.write_with_encoder(encoder);
+    out
+}
+
+/// Encodes an RGB image as PNG (an in-memory write cannot fail).
 pub fn png(img: &image::RgbImage) -> Vec<u8> {
     let mut out = Vec::new();
     let _ = img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png);

@@ -73,6 +73,46 @@ pub(super) enum FrameOutput {
     Weights,
 }
 
+/// How many decimal places JSON positions keep (`?precision=N`, 0 to 9,
+/// mesh units): each coordinate is rounded to a multiple of 10^-N, so the
+/// sample face's 11,248 vertices take about 8 bytes a number at N = 4
+/// instead of about 19 with every digit (the default, f64 round trip).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(super) struct Precision(Option<u8>);
+
+impl Precision {
+    /// The most decimal places asked for.
+    pub(super) const MAX: u8 = 9;
+
+    /// `?precision=` checked: `None` keeps every digit.
+    ///
+    /// # Errors
+    /// 422 at `precision` over [`Precision::MAX`].
+    pub(super) fn parse(places: Option<u8>) -> Result<Precision, ApiError> {
+        match places {
+            Some(n) if n > Self::MAX => Err(ApiError::invalid(format!(
+                "precision = {n} decimal places; at most {} are kept (f32 binary answers are smaller still)",
+                Self::MAX
+            ))
+            .at("precision")),
+            n => Ok(Precision(n)),
+        }
+    }
+
+    /// `x` to this precision.
+    pub(super) fn round(self, x: f64) -> f64 {
+        match self.0 {
+            Some(n) => {
+                let scale = 10f64.powi(i32::from(n));
+                let r = (x * scale).round() / scale;
+                // a sign on zero carries nothing
+                if r == 0.0 { 0.0 } else { r }
+            }
+            None => x,
+        }
+    }
+}
+
 /// A solved frame's weight fit: the weights and the milliseconds it took.
 pub(super) type FittedWeights = (crate::output::blendshapes::Weights, f64);
 
@@ -84,10 +124,17 @@ pub(super) fn frame_fields(
     f: &RigFrame,
     w: Option<&FittedWeights>,
     mode: FrameOutput,
+    precision: Precision,
 ) -> serde_json::Map<String, Value> {
     let mut out = serde_json::Map::new();
     if mode == FrameOutput::Positions {
-        let flat: Vec<f64> = f.frame.positions.iter().flatten().copied().collect();
+        let flat: Vec<f64> = f
+            .frame
+            .positions
+            .iter()
+            .flatten()
+            .map(|&x| precision.round(x))
+            .collect();
         out.insert("positions".into(), json!(flat));
     }
     let mut stats = stats_json(f);

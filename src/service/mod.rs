@@ -92,6 +92,10 @@ pub struct Config {
     /// Most frames in one animation request.
     #[arg(long, env = "VISAGE_MAX_ANIMATION_FRAMES", default_value_t = 3000)]
     pub max_animation_frames: usize,
+    /// Frames a track keeps for `GET …/tracks/{t}/animation` (its latest;
+    /// about 25 bytes a handle each, in this replica's memory). 0 keeps none.
+    #[arg(long, env = "VISAGE_KEEP_TRACK_FRAMES", default_value_t = 1500)]
+    pub keep_track_frames: usize,
     /// Largest response body an animation may produce, bytes.
     #[arg(long, env = "VISAGE_MAX_OUTPUT_BYTES", default_value_t = 512 << 20)]
     pub max_output_bytes: usize,
@@ -161,6 +165,7 @@ impl Default for Config {
             max_queue: 256,
             request_timeout_secs: 120,
             max_animation_frames: 3000,
+            keep_track_frames: 1500,
             max_output_bytes: 512 << 20,
             sample_vertices: 13_000,
             store: "memory:".into(),

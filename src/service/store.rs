@@ -68,12 +68,17 @@ impl SessionEntry {
     }
 
     /// What the tracks and warm streams hold now, bytes: one frame pyramid
-    /// (the size of the reference's) per track, plus each stream's caches.
+    /// (the size of the reference's) per track, its kept frames, plus each
+    /// stream's caches.
     pub fn measure_extra(&self) -> usize {
         let per_track = self.reference.as_ref().map_or(0, |r| r.bytes());
         let tracks = self.tracks.lock().map_or(0, |g| {
             g.values()
-                .map(|t| per_track + t.state.try_lock().map_or(0, |s| s.stream().extra_bytes()))
+                .map(|t| {
+                    per_track
+                        + t.state.try_lock().map_or(0, |s| s.stream().extra_bytes())
+                        + t.kept.lock().map_or(0, |k| k.bytes())
+                })
                 .sum()
         });
         tracks + self.rig.pool_bytes()
@@ -99,6 +104,107 @@ pub struct Track {
     /// frames of one track are processed one at a time in arrival order
     /// (tokio's mutex is fair: waiters are served first come, first served).
     pub state: Arc<tokio::sync::Mutex<TrackState>>,
+    /// The latest answered frames, for a clip made without sending them
+    /// again. A plain mutex: held only to push or copy, never across a
+    /// solve.
+    pub kept: Mutex<KeptFrames>,
+}
+
+impl Track {
+    /// A new track `id` in `state`, keeping up to `keep` frames.
+    pub fn new(id: String, state: TrackState, keep: usize) -> Track {
+        Track {
+            id,
+            state: Arc::new(tokio::sync::Mutex::new(state)),
+            kept: Mutex::new(KeptFrames::new(keep)),
+        }
+    }
+
+    /// Keeps the answered frame `index` (numbers count from 1, as answers
+    /// do).
+    pub fn keep(&self, index: usize, frame: &crate::engine::pipeline::RigFrame) {
+        if let Ok(mut k) = self.kept.lock() {
+            k.keep(index, frame.handle_frame());
+        }
+    }
+}
+
+/// A track's latest answered frames, as what their solves took (the
+/// handles' displacements, their mask and the head pose, about 25 bytes a
+/// handle), so that `GET …/tracks/{t}/animation` can solve them again
+/// into a clip. At most `cap` frames, the oldest dropped first. Held in
+/// memory by the replica that answered them, for as long as the track is
+/// held there (deleted, evicted with its session, or a restart: gone); not
+/// part of the track's stored state.
+#[derive(Debug)]
+pub struct KeptFrames {
+    frames: VecDeque<(usize, crate::engine::pipeline::HandleFrame)>,
+    cap: usize,
+}
+
+impl KeptFrames {
+    /// Empty, holding at most `cap` frames.
+    pub fn new(cap: usize) -> KeptFrames {
+        KeptFrames {
+            frames: VecDeque::new(),
+            cap,
+        }
+    }
+
+    /// Keeps frame `index`. A frame numbered at or before the last kept
+    /// (a retried batch, answered again from the state before it) replaces
+    /// the frames from its number on.
+    pub fn keep(&mut self, index: usize, frame: crate::engine::pipeline::HandleFrame) {
+        if self.cap == 0 {
+            return;
+        }
+        while self.frames.back().is_some_and(|(k, _)| *k >= index) {
+            self.frames.pop_back();
+        }
+        self.frames.push_back((index, frame));
+        while self.frames.len() > self.cap {
+            self.frames.pop_front();
+        }
+    }
+
+    /// The kept frames numbered `from..=to` (either end open), in order,
+    /// with their numbers.
+    pub fn select(
+        &self,
+        from: Option<usize>,
+        to: Option<usize>,
+    ) -> Vec<(usize, crate::engine::pipeline::HandleFrame)> {
+        self.frames
+            .iter()
+            .filter(|(k, _)| from.is_none_or(|f| *k >= f) && to.is_none_or(|t| *k <= t))
+            .cloned()
+            .collect()
+    }
+
+    /// The first and last kept frames' numbers, `None` when none is kept.
+    pub fn span(&self) -> Option<(usize, usize)> {
+        Some((self.frames.front()?.0, self.frames.back()?.0))
+    }
+
+    /// The most frames kept.
+    pub fn limit(&self) -> usize {
+        self.cap
+    }
+
+    /// Frames kept.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Whether no frame is kept.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.frames.iter().map(|(_, f)| f.bytes() + 8).sum()
+    }
 }
 
 /// A track's state: the paper's Lucas–Kanade points, or faces found by detection.

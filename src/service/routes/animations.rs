@@ -6,7 +6,7 @@ use crate::service::AppState;
 use crate::service::auth::Caller;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{
-    FrameOutput, FrameRequest, frame_fields, to_input, weights_f32_le,
+    FrameOutput, FrameRequest, Precision, frame_fields, to_input, weights_f32_le,
 };
 use crate::service::http::{
     glb_response, json_body, not_acceptable, octet_response, positions_f32_le, require_targets,
@@ -185,6 +185,7 @@ pub(crate) fn clip_response(
                         f,
                         e.weights(f).as_ref(),
                         FrameOutput::Positions,
+                        Precision::default(),
                     ))
                 })
                 .collect();
@@ -280,7 +281,14 @@ fn rig_clip_response(
             let list: Vec<Value> = frames
                 .iter()
                 .zip(&fitted)
-                .map(|(f, w)| Value::Object(frame_fields(f, Some(w), FrameOutput::Weights)))
+                .map(|(f, w)| {
+                    Value::Object(frame_fields(
+                        f,
+                        Some(w),
+                        FrameOutput::Weights,
+                        Precision::default(),
+                    ))
+                })
                 .collect();
             axum::Json(json!({"fps": fps, "targets": fit.names(), "frames": list})).into_response()
         }

@@ -6,13 +6,15 @@ use crate::service::AppState;
 use crate::service::auth::Caller;
 use crate::service::error::ApiError;
 use crate::service::frame_json::{
-    FittedWeights, FrameOutput, FrameRequest, frame_fields, stats_headers, to_input, weights_f32_le,
+    FittedWeights, FrameOutput, FrameRequest, Precision, frame_fields, stats_headers, to_input,
+    weights_f32_le,
 };
 use crate::service::http::{
     glb_for, glb_response, json_body, not_acceptable, octet_response, positions_f32_le,
     require_targets,
 };
 use crate::service::negotiate::{self, Output};
+use crate::service::routes::samples::{QueryResult, query};
 use crate::service::routes::sessions::{recharge, session};
 use crate::service::store::SessionEntry;
 use axum::Extension;
@@ -32,6 +34,7 @@ pub(crate) fn frame_response(
     f: &RigFrame,
     output: Output,
     mode: FrameOutput,
+    precision: Precision,
 ) -> Result<Response, ApiError> {
     // only answers that carry weights pay for the fit
     let weights = (mode == FrameOutput::Weights || output == Output::Json)
@@ -44,7 +47,9 @@ pub(crate) fn frame_response(
         }
     }
     Ok(match output {
-        Output::Json => axum::Json(frame_fields(f, weights.as_ref(), mode)).into_response(),
+        Output::Json => {
+            axum::Json(frame_fields(f, weights.as_ref(), mode, precision)).into_response()
+        }
         Output::Binary => {
             let mut r = octet_response(
                 positions_f32_le(&f.frame.positions),
@@ -71,9 +76,13 @@ pub(crate) fn weights_response(
 ) -> Result<Response, ApiError> {
     let w = &fitted.0;
     Ok(match output {
-        Output::Json => {
-            axum::Json(frame_fields(f, Some(fitted), FrameOutput::Weights)).into_response()
-        }
+        Output::Json => axum::Json(frame_fields(
+            f,
+            Some(fitted),
+            FrameOutput::Weights,
+            Precision::default(),
+        ))
+        .into_response(),
         Output::Binary => {
             let mut r = octet_response(
                 weights_f32_le(&w.weights),
@@ -97,20 +106,30 @@ pub(crate) fn weights_response(
     })
 }
 
+/// The query of `POST …/frames`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct FramesQuery {
+    /// Decimal places of JSON positions (0 to 9; default every digit).
+    precision: Option<u8>,
+}
+
 /// `POST /v1/sessions/{id}/frames`
 pub(crate) async fn post_frame(
     State(state): State<AppState>,
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
+    q: QueryResult<FramesQuery>,
     headers: HeaderMap,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
 ) -> Result<Response, ApiError> {
+    let precision = Precision::parse(query(q)?.precision)?;
     let output = negotiate::choose(headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()))
         .ok_or_else(not_acceptable)?;
     let body = body.map(|b| (is_batch(&b), b));
     if let Ok((true, _)) = &body {
         let req: FrameBatchRequest = json_body(&headers, body.map(|(_, b)| b))?;
-        return post_batch(state, caller, id, output, req).await;
+        return post_batch(state, caller, id, (output, precision), req).await;
     }
     let req: FrameRequest = json_body(&headers, body.map(|(_, b)| b))?;
     let e = session(&state, &caller.tenant.key(&id)).await?;
@@ -124,7 +143,7 @@ pub(crate) async fn post_frame(
         .run_job(move || -> Result<Response, ApiError> {
             let f = e.rig.run(&input, On::pooled(req.stream.as_deref()))?;
             st.metrics.observe_frame(&f.frame.stats);
-            let r = frame_response(&e, &f, output, mode);
+            let r = frame_response(&e, &f, output, mode, precision);
             let _ = recharge(&st, &e);
             r
         })
@@ -217,7 +236,7 @@ async fn post_batch(
     state: AppState,
     caller: Caller,
     id: String,
-    output: Output,
+    (output, precision): (Output, Precision),
     req: FrameBatchRequest,
 ) -> Result<Response, ApiError> {
     state
@@ -235,7 +254,7 @@ async fn post_batch(
                 st.metrics.observe_frame(&f.frame.stats);
             }
             let _ = recharge(&st, &e);
-            batch_response(&e, &frames, output, mode)
+            batch_response(&e, &frames, output, mode, precision)
         })
         .await?
 }
@@ -248,6 +267,7 @@ fn batch_response(
     frames: &[RigFrame],
     output: Output,
     mode: FrameOutput,
+    precision: Precision,
 ) -> Result<Response, ApiError> {
     let weights: Vec<Option<FittedWeights>> = frames
         .iter()
@@ -261,7 +281,7 @@ fn batch_response(
         let list: Vec<Value> = frames
             .iter()
             .zip(&weights)
-            .map(|(f, w)| Value::Object(frame_fields(f, w.as_ref(), mode)))
+            .map(|(f, w)| Value::Object(frame_fields(f, w.as_ref(), mode, precision)))
             .collect();
         return Ok(axum::Json(json!({ "frames": list })).into_response());
     }

@@ -7,6 +7,7 @@ pub(crate) mod landmarks;
 pub(crate) mod samples;
 pub(crate) mod sessions;
 pub(crate) mod stream;
+pub(crate) mod track_clips;
 pub(crate) mod tracks;
 pub(crate) mod web;
 
@@ -131,7 +132,13 @@ fn table() -> Vec<Route> {
             Post,
             "/v1/sessions/{id}/tracks/{track}/animation",
             Keyed,
-            tracks::post_track_animation,
+            track_clips::post_track_animation,
+        ),
+        route(
+            Get,
+            "/v1/sessions/{id}/tracks/{track}/animation",
+            Keyed,
+            track_clips::get_track_animation,
         ),
         route(Get, "/v1/samples/photo.png", Keyed, samples::sample_photo),
         route(

@@ -94,22 +94,38 @@ pub(crate) async fn sample_frame(
     q: QueryResult<SampleQuery>,
 ) -> Result<Response, ApiError> {
     let q = query(q)?;
-    let n: usize = file
+    let (n, jpeg) = file
         .strip_suffix(".png")
-        .and_then(|n| n.parse().ok())
-        .filter(|&n| n < crate::samples::CLIP_FRAMES)
+        .map(|n| (n, false))
+        .or_else(|| file.strip_suffix(".jpg").map(|n| (n, true)))
+        .and_then(|(n, jpeg)| Some((n.parse::<usize>().ok()?, jpeg)))
+        .filter(|&(n, _)| n < crate::samples::CLIP_FRAMES)
         .ok_or_else(|| {
             ApiError::not_found(format!(
-                "frame '{file}' does not exist; the clip has frames 0.png to {}.png",
+                "frame '{file}' does not exist; the clip has frames 0.png to {}.png (or .jpg)",
                 crate::samples::CLIP_FRAMES - 1
             ))
         })?;
     let c = clip(&state, &name, q.motion).await?;
-    let png = state
-        .run_job(move || c.frame_image(n).map(|i| crate::samples::png(&i)))
+    let bytes = state
+        .run_job(move || {
+            c.frame_image(n).map(|i| {
+                if jpeg {
+                    crate::samples::jpeg(&i)
+                } else {
+                    crate::samples::png(&i)
+                }
+            })
+        })
         .await?
         .ok_or_else(|| ApiError::not_found("no such frame"))?;
-    Ok(png_response(png))
+    if jpeg {
+        let mut r = bytes.into_response();
+        r.headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/jpeg"));
+        return Ok(r);
+    }
+    Ok(png_response(bytes))
 }
 
 /// `GET /v1/samples/{sample}/points`

@@ -28,7 +28,7 @@ use crate::face::{DetectionTrack, NeutralChoice, TrackedFace};
 use crate::service::AppState;
 use crate::service::auth::Caller;
 use crate::service::error::{ApiError, problem_body};
-use crate::service::frame_json::{FrameOutput, FrameRequest, frame_fields, to_input};
+use crate::service::frame_json::{FrameOutput, FrameRequest, Precision, frame_fields, to_input};
 use crate::service::http::require_targets;
 use crate::service::routes::samples::{QueryResult, query};
 use crate::service::routes::sessions::session;
@@ -81,6 +81,8 @@ pub(crate) struct StreamQuery {
     /// With binary positions: the face's landmarks after each answer.
     #[serde(default)]
     landmarks: bool,
+    /// Decimal places of JSON positions (`format=json`; 0 to 9, default every digit).
+    precision: Option<u8>,
     /// The API key, for browsers, which cannot set a WebSocket's
     /// `Authorization` header (RFC 6750 §2.3): accepted here so the query
     /// parses, and read from the raw query by the key check before routing.
@@ -113,6 +115,7 @@ struct Shape {
     format: StreamFormat,
     output: FrameOutput,
     landmarks: bool,
+    precision: Precision,
 }
 
 /// `GET /v1/sessions/{id}/stream`: checks everything it can before the
@@ -137,6 +140,7 @@ pub(crate) async fn open_stream(
         format: q.format.unwrap_or_default(),
         output: q.output.unwrap_or_default(),
         landmarks: q.landmarks,
+        precision: Precision::parse(q.precision)?,
     };
     if shape.landmarks
         && (shape.format == StreamFormat::Json || shape.output == FrameOutput::Weights)
@@ -441,7 +445,7 @@ impl Stream {
                     };
                     solve_all(
                         &job_state,
-                        (&id, &track.id),
+                        (&id, &track),
                         guard.as_deref_mut(),
                         &mut targets,
                         &p,
@@ -461,7 +465,7 @@ impl Stream {
 /// One message solved on every target (blocking).
 fn solve_all(
     st: &AppState,
-    (_, track): (&str, &str),
+    (_, track): (&str, &Track),
     state: Option<&mut TrackState>,
     targets: &mut [Target],
     p: &Pending,
@@ -497,6 +501,7 @@ fn solve_all(
             };
             st.metrics.observe_frame(&tracked.frame.frame.stats);
             st.metrics.stream_detections.inc();
+            track.keep(tracked.index, &tracked.frame);
             let face: Option<TrackedFace> = tracked.face.clone().flatten();
             let found = tracked.face.as_ref().map(Option::is_some);
             out.push(answer(
@@ -544,7 +549,7 @@ fn solve_all(
                 if k > 0 || req_k.exaggeration.is_none() {
                     req_k.exaggeration = Some(t.exaggeration);
                 }
-                let key = format!("stream:{track}");
+                let key = format!("stream:{}", track.id);
                 let solved = to_input(&e.rig, &req_k, None).and_then(|input| {
                     e.rig
                         .run(&input, On::pooled(Some(&key)))
@@ -587,7 +592,7 @@ fn answer(
         .flatten();
     match shape.format {
         StreamFormat::Json => {
-            let mut out = frame_fields(f, weights.as_ref(), shape.output);
+            let mut out = frame_fields(f, weights.as_ref(), shape.output, shape.precision);
             out.insert("frame".into(), json!(m.number));
             out.insert("session".into(), json!(e.id));
             if let Some(Value::Object(stats)) = out.get_mut("stats") {

@@ -6,7 +6,7 @@ use crate::face::{DetectionTrack, NeutralChoice, TrackedFace};
 use crate::service::AppState;
 use crate::service::auth::Caller;
 use crate::service::error::ApiError;
-use crate::service::frame_json::{FrameOutput, frame_fields, weights_f32_le};
+use crate::service::frame_json::{FrameOutput, Precision, frame_fields, weights_f32_le};
 use crate::service::http::{
     body_error, content_type, decode_image, glb_for, glb_response, not_acceptable, octet_response,
     persist_error, positions_f32_le, require_targets,
@@ -16,7 +16,7 @@ use crate::service::negotiate::{self, Output};
 use crate::service::recipe::neutral_json;
 use crate::service::routes::frames::weights_response;
 use crate::service::routes::landmarks::{milli, points_json};
-use crate::service::routes::samples::{AnimationQuery, QueryResult, query};
+use crate::service::routes::samples::{QueryResult, query};
 use crate::service::store::{SessionEntry, Snapshot, Track, TrackMethod, TrackState};
 use crate::service::tenant::StoreKey;
 use crate::track::{CorrectionParams, ImageTrack, Tracker};
@@ -161,12 +161,11 @@ pub(crate) async fn find_track(
     let Some(record) = blocking(move || load(&st, &key, &tk)).await? else {
         return Err(no_track(id, track));
     };
-    let resumed = Arc::new(Track {
-        id: track.to_string(),
-        state: Arc::new(tokio::sync::Mutex::new(
-            resume(e, record.snapshot).ok_or_else(|| no_track(id, track))??,
-        )),
-    });
+    let resumed = Arc::new(Track::new(
+        track.to_string(),
+        resume(e, record.snapshot).ok_or_else(|| no_track(id, track))??,
+        state.config.keep_track_frames,
+    ));
     let t = {
         let mut g = e.tracks.lock().map_err(|_| no_track(id, track))?;
         if g.len() >= MAX_TRACKS && !g.contains_key(track) {
@@ -326,10 +325,7 @@ pub(crate) async fn new_track(
     req: &CreateTrack,
 ) -> Result<Arc<Track>, ApiError> {
     let first = start(e, req.method.unwrap_or(e.default_method), req)?;
-    let track = Arc::new(Track {
-        id: new_id(),
-        state: Arc::new(tokio::sync::Mutex::new(first)),
-    });
+    let track = Arc::new(Track::new(new_id(), first, state.config.keep_track_frames));
     if let Ok(mut g) = e.tracks.lock() {
         if g.len() >= MAX_TRACKS {
             return Err(too_many_tracks());
@@ -367,8 +363,18 @@ pub(crate) async fn get_track(
         };
     }
     let t = find_track(&state, &e, &id, &track).await?;
-    let body = track_json(&t.id, &t.state.lock().await.snapshot(), &e);
+    let mut body = track_json(&t.id, &t.state.lock().await.snapshot(), &e);
+    body["kept"] = kept_json(&t);
     Ok(axum::Json(body).into_response())
+}
+
+/// What a track keeps for `GET …/animation`: how many frames, their
+/// numbers' span (`null` when none) and the bound.
+fn kept_json(t: &Track) -> Value {
+    t.kept.lock().map_or(Value::Null, |k| {
+        let span = k.span();
+        json!({"frames": k.len(), "first": span.map(|s| s.0), "last": span.map(|s| s.1), "limit": k.limit()})
+    })
 }
 
 /// `DELETE /v1/sessions/{id}/tracks/{track}`: here and in the store.
@@ -509,11 +515,12 @@ pub(crate) fn sync(
 pub(crate) fn advance(
     st: &AppState,
     e: &SessionEntry,
-    (id, track): (&str, &str),
+    (id, t): (&str, &Track),
     key: Option<&str>,
     s: &mut TrackState,
     images: &[Bytes],
 ) -> Result<Vec<TrackedFrame>, ApiError> {
+    let track = t.id.as_str();
     sync(st, e, (id, track), key, s)?;
     let before = s.snapshot();
     let mut done = Vec::with_capacity(images.len());
@@ -522,6 +529,7 @@ pub(crate) fn advance(
         match process(e, s, img, k) {
             Ok(d) => {
                 st.metrics.observe_frame(&d.frame.frame.stats);
+                t.keep(d.index, &d.frame);
                 done.push(d);
             }
             Err(err) => {
@@ -548,10 +556,10 @@ pub(crate) fn advance(
 pub(crate) fn frame_json(
     e: &SessionEntry,
     t: &TrackedFrame,
-    mode: FrameOutput,
+    (mode, precision): (FrameOutput, Precision),
     landmarks: bool,
 ) -> Value {
-    let mut out = frame_fields(&t.frame, e.weights(&t.frame).as_ref(), mode);
+    let mut out = frame_fields(&t.frame, e.weights(&t.frame).as_ref(), mode, precision);
     out.insert("frame".into(), json!(t.index));
     // to 1/1000 pixel: far below any tracker's noise, and a small answer
     let points: Vec<[f64; 2]> = t
@@ -599,6 +607,8 @@ pub(crate) struct TrackFrameQuery {
     /// of positions always does).
     #[serde(default)]
     pub landmarks: bool,
+    /// Decimal places of JSON positions (0 to 9; default every digit).
+    pub precision: Option<u8>,
 }
 
 /// A binary answer: the frames' positions back to back (f32 x, y, z per vertex). One frame also
@@ -658,6 +668,7 @@ pub(crate) async fn post_track_frames(
 ) -> Result<Response, ApiError> {
     let q = query(q)?;
     let mode = q.output.unwrap_or_default();
+    let precision = Precision::parse(q.precision)?;
     let with_landmarks = q.landmarks;
     let accept = req
         .headers()
@@ -704,12 +715,12 @@ pub(crate) async fn post_track_frames(
     state
         .run_job(move || -> Result<Response, ApiError> {
             let mut guard = guard;
-            let done = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)
+            let done = advance(&st, &e, (&id, &t), key.as_deref(), &mut guard, &images)
                 .map_err(|err| if batch { err } else { single_image(err) })?;
             Ok(match output {
-                Output::Json if batch => axum::Json(json!({"frames": done.iter().map(|d| frame_json(&e, d, mode, with_landmarks)).collect::<Vec<_>>()}))
+                Output::Json if batch => axum::Json(json!({"frames": done.iter().map(|d| frame_json(&e, d, (mode, precision), with_landmarks)).collect::<Vec<_>>()}))
                     .into_response(),
-                Output::Json => axum::Json(frame_json(&e, &done[0], mode, with_landmarks)).into_response(),
+                Output::Json => axum::Json(frame_json(&e, &done[0], (mode, precision), with_landmarks)).into_response(),
                 Output::Binary if mode == FrameOutput::Weights => {
                     let bytes: Vec<u8> = done
                         .iter()
@@ -797,80 +808,4 @@ pub(crate) async fn read_images(
             )));
         }
     })
-}
-
-/// `POST /v1/sessions/{id}/tracks/{track}/animation`: a multipart body of
-/// frame images (or one image), tracked in order, returned as one clip
-/// (animated GLB by default).
-pub(crate) async fn post_track_animation(
-    State(state): State<AppState>,
-    Extension(caller): Extension<Caller>,
-    Path((id, track)): Path<(String, String)>,
-    q: QueryResult<AnimationQuery>,
-    req: Request,
-) -> Result<Response, ApiError> {
-    let q = query(q)?;
-    let accept = req
-        .headers()
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .map(str::to_string);
-    let output = negotiate::choose_from(accept.as_deref(), &negotiate::OFFERED_GLB_FIRST)
-        .ok_or_else(not_acceptable)?;
-    let fps = q.fps.unwrap_or(crate::output::animation::DEFAULT_FPS);
-    if !(fps.is_finite() && fps > 0.0 && fps <= 1000.0) {
-        return Err(ApiError::invalid(format!("fps = {fps} must be in (0, 1000]")).at("fps"));
-    }
-    let tol = q
-        .tolerance
-        .unwrap_or(crate::output::animation::DEFAULT_BASIS_TOLERANCE);
-    if !(tol.is_finite() && tol > 0.0 && tol <= 0.1) {
-        return Err(
-            ApiError::invalid(format!("tolerance = {tol} must be in (0, 0.1]")).at("tolerance"),
-        );
-    }
-    let ct = content_type(req.headers());
-    let key = idempotency_key(req.headers())?;
-    let e = crate::service::routes::sessions::session(&state, &caller.tenant.key(&id)).await?;
-    if q.encoding == Some(crate::output::animation::Encoding::Rig) {
-        require_targets(&e, "encoding")?;
-    }
-    let t = find_track(&state, &e, &id, &track).await?;
-    let (images, _) = read_images(&ct, req, &state).await?;
-    state.auth.debit(&caller, images.len().saturating_sub(1));
-    let limit = state.config.max_animation_frames;
-    if images.len() > limit {
-        return Err(ApiError::too_large(format!(
-            "the body holds {} frames, more than the limit of {limit} per request",
-            images.len()
-        ))
-        .at("frames"));
-    }
-    let max_out = state.config.max_output_bytes;
-    crate::service::routes::animations::check_clip_size(
-        images.len(),
-        e.session().rest_positions().len(),
-        output,
-        max_out,
-    )?;
-    let guard = t.state.clone().lock_owned().await;
-    let st = state.clone();
-    state
-        .run_job(move || -> Result<Response, ApiError> {
-            let mut guard = guard;
-            let frames = advance(&st, &e, (&id, &track), key.as_deref(), &mut guard, &images)?
-                .into_iter()
-                .map(|d| d.frame)
-                .collect();
-            crate::service::routes::animations::clip_response(
-                &e,
-                frames,
-                output,
-                q.encoding.unwrap_or_default(),
-                tol,
-                fps,
-                max_out,
-            )
-        })
-        .await?
 }

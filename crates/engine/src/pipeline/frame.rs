@@ -3,10 +3,9 @@
 
 use super::input::CheckedInput;
 use super::posed::{ExpressionMemory, Notes, PosePrior, PoseState};
+use super::prepared::Prepared;
 use super::rig::{Neutral, RigReference};
-use super::{
-    FrameInput, HeadPose, Implausible, Measurement, Quality, Rig, RigError, RigFrame, Stream,
-};
+use super::{FrameInput, Implausible, Measurement, Quality, Rig, RigError, RigFrame, Stream};
 use crate::deform::{DeformError, DeformationSession, Frame};
 use crate::geom::norm;
 use crate::index::PointId;
@@ -451,22 +450,6 @@ fn add_reference_expression(d: &mut [[f64; 3]], reference: &RigReference) {
             *dk = crate::geom::add(*dk, *o);
         }
     }
-}
-
-/// A frame's displacements before its solve ([`Rig::prepare`]): what
-/// [`RigFrame`] carries beyond the solve's answer.
-#[derive(Debug, Clone)]
-pub(super) struct Prepared {
-    /// Per handle, mesh units.
-    displacements: Vec<[f64; 3]>,
-    /// Per handle, whether it was measured.
-    present: Vec<bool>,
-    quality: Quality,
-    head_pose: Option<HeadPose>,
-    /// Whether the input had depth.
-    depth: bool,
-    /// Whether the solve starts from the stream's last answer.
-    warm_start: bool,
 }
 
 fn smooth<const K: usize>(

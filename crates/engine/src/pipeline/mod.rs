@@ -45,14 +45,16 @@ mod frame;
 mod input;
 mod pose_model;
 mod posed;
+mod prepared;
 mod reference;
 mod rig;
 mod stream;
 
 pub use frame::{On, RunInput};
 pub use input::{CheckedInput, FrameInput, Measurement, check_drift};
+pub use prepared::HandleFrame;
 pub use rig::{ReferenceExpression, Rig, RigReference};
-pub use stream::{Stream, solve_batch, solve_clip};
+pub use stream::{Stream, solve_batch, solve_clip, solve_handle_frames};
 
 use crate::deform::{Attachment, DeformError, DeformOptions, Frame};
 use crate::pose::{Camera, PoseError};

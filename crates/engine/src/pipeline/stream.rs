@@ -1,6 +1,7 @@
 //! What a sequence of frames carries, the pool of streams for stateless
 //! callers, and clips.
 
+use super::prepared::{HandleFrame, Prepared};
 use super::{CheckedInput, Rig, RigError, RigFrame};
 use crate::deform::{DeformError, WarmStart, Workspace};
 use crate::pose::Pose;
@@ -212,8 +213,34 @@ pub fn solve_clip(
                 .map_err(|e| (k, e))?,
         );
     }
+    solve_in_chunks(rig, &prepared, threads, |p| p)
+}
+
+/// Solves a track's kept frames again, in order, as [`solve_clip`] solves
+/// its prepared frames: warm-chained, one contiguous chunk per thread. The
+/// answers agree with the frames' first answers to the solver's tolerance
+/// (their warm starts differ).
+///
+/// # Errors
+/// The first failing frame's [`RigError`], with its index.
+pub fn solve_handle_frames(
+    rig: &Rig,
+    frames: &[HandleFrame],
+    threads: usize,
+) -> Result<Vec<RigFrame>, (usize, RigError)> {
+    solve_in_chunks(rig, frames, threads, HandleFrame::prepared)
+}
+
+/// The solves of a clip's prepared frames, warm-chained within each
+/// thread's contiguous chunk.
+fn solve_in_chunks<T: Sync>(
+    rig: &Rig,
+    items: &[T],
+    threads: usize,
+    prepared: impl Fn(&T) -> &Prepared + Sync,
+) -> Result<Vec<RigFrame>, (usize, RigError)> {
     crate::cancel::in_chunks(
-        &prepared,
+        items,
         threads,
         |first, chunk| {
             let mut stream = Stream::default();
@@ -222,7 +249,7 @@ pub fn solve_clip(
                 crate::cancel::check()
                     .map_err(|c| (first + k, RigError::Deform(DeformError::from(c))))?;
                 out.push(
-                    rig.solve_prepared(p.clone(), &mut stream)
+                    rig.solve_prepared(prepared(p).clone(), &mut stream)
                         .map_err(|e| (first + k, e))?,
                 );
             }
