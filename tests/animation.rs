@@ -7,7 +7,7 @@ use visage::samples::SampleFace;
 use visage::service::Config;
 
 mod common;
-use common::{Server, assert_valid, small, start};
+use common::{Server, assert_valid, clip_positions, small, start};
 
 fn clip(face: &SampleFace, frames: usize) -> Vec<Value> {
     (0..frames)
@@ -107,19 +107,7 @@ async fn both_encodings_replay_the_solved_frames_and_validate() {
     .json()
     .await
     .unwrap();
-    let solved: Vec<Vec<f64>> = solved["frames"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| {
-            f["positions"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_f64().unwrap())
-                .collect()
-        })
-        .collect();
+    let solved = clip_positions(&solved);
     assert_eq!(solved.len(), 30);
 
     for encoding in ["frames", "basis"] {

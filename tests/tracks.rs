@@ -4,7 +4,7 @@
 use serde_json::{Value, json};
 
 mod common;
-use common::{Server, assert_valid, small, start};
+use common::{Server, assert_valid, clip_positions, small, start};
 
 async fn png(s: &Server, path: &str) -> Vec<u8> {
     let r = s.client.get(s.url(path)).send().await.unwrap();
@@ -312,23 +312,6 @@ async fn a_batch_of_frames_becomes_one_animated_glb() {
         .await
         .unwrap();
     assert_eq!(r.status(), 400);
-}
-
-/// A clip's frames as JSON positions, from `GET` or `POST …/animation`.
-fn clip_positions(v: &Value) -> Vec<Vec<f64>> {
-    v["frames"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|f| {
-            f["positions"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_f64().unwrap())
-                .collect()
-        })
-        .collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -272,3 +272,20 @@ pub(crate) async fn any_problem(r: reqwest::Response) -> (u16, Value) {
     let status = r.status().as_u16();
     (status, problem(r, status).await)
 }
+
+/// A JSON clip's frames' positions (`{"frames": [{"positions": [...]}]}`).
+pub(crate) fn clip_positions(v: &Value) -> Vec<Vec<f64>> {
+    v["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            f["positions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        })
+        .collect()
+}

@@ -80,11 +80,7 @@ fn row_rig(
     let (atts, mouth) = scheme_points(ict, row.scheme)?;
     let still = (Rotation3::identity(), 1.0, [0.0; 2]);
     let c = face_centre(ict);
-    let points = match measure(&atts, reference, c, &still, row.depth) {
-        Measurement::Points3d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
-        Measurement::Points2d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
-        _ => Vec::new(),
-    };
+    let points = as_lists(measure(&atts, reference, c, &still, row.depth));
     let config = RigConfig {
         neutral: Some(mode),
         ..Default::default()
@@ -220,11 +216,7 @@ fn other_person(ict: &Ict, row: &Row, mode: NeutralMode) -> Result<(f64, f64), S
     let person = canonical_person(row, ict, &atts)?;
     let still = (Rotation3::identity(), 1.0, [0.0; 2]);
     let c = face_centre(ict);
-    let reference = match measure_points(&person, c, &still, row.depth) {
-        Measurement::Points3d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
-        Measurement::Points2d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
-        _ => Vec::new(),
-    };
+    let reference = as_lists(measure_points(&person, c, &still, row.depth));
     let config = RigConfig {
         neutral: Some(mode),
         ..Default::default()
@@ -325,4 +317,14 @@ pub(super) fn neutral_table(ict: &Ict) -> String {
         }
     }
     s
+}
+
+/// A measurement's points as the lists a session's `reference` takes
+/// (absent points `None`; displacements give none).
+fn as_lists(m: Measurement) -> Vec<Option<Vec<f64>>> {
+    match m {
+        Measurement::Points3d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
+        Measurement::Points2d(p) => p.iter().map(|q| q.map(|q| q.to_vec())).collect(),
+        _ => Vec::new(),
+    }
 }

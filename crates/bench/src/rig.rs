@@ -394,9 +394,9 @@ fn cost_rows(ict: &Ict) -> String {
 /// A solved frame: positions, the service's weights, the fit's ms.
 type SolvedFrame = (Vec<[f64; 3]>, Vec<f64>, f64);
 
-/// A frame through the router (JSON, positions): the solved positions, the
-/// weights the service fitted, and the fit's ms.
-async fn solve(app: &Conn, id: &str, frame: &Value) -> Result<SolvedFrame, String> {
+/// `frame` posted to session `id`'s `/frames` as JSON; its JSON answer,
+/// an error unless 200.
+async fn post_frame_json(app: &Conn, id: &str, frame: &Value) -> Result<Value, String> {
     let (status, out) = call(
         app,
         &format!("/v1/sessions/{id}/frames"),
@@ -409,6 +409,13 @@ async fn solve(app: &Conn, id: &str, frame: &Value) -> Result<SolvedFrame, Strin
     if status != 200 {
         return Err(format!("frame: {status} {v}"));
     }
+    Ok(v)
+}
+
+/// A frame through the router (JSON, positions): the solved positions, the
+/// weights the service fitted, and the fit's ms.
+async fn solve(app: &Conn, id: &str, frame: &Value) -> Result<SolvedFrame, String> {
+    let v = post_frame_json(app, id, frame).await?;
     let nums = |x: &Value| -> Vec<f64> {
         x.as_array()
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
@@ -703,18 +710,7 @@ async fn clip_run(
         let Some(lm) = lm else { continue };
         let frame = json!({"landmarks": lm, "output": "weights", "stream": stream,
                            "smoothing": smoothing, "time": n as f64 / 25.0});
-        let (status, out) = call(
-            app,
-            &format!("/v1/sessions/{id}/frames"),
-            "application/json",
-            "application/json",
-            frame.to_string().into_bytes(),
-        )
-        .await?;
-        let v: Value = serde_json::from_slice(&out).map_err(|e| e.to_string())?;
-        if status != 200 {
-            return Err(format!("frame: {status} {v}"));
-        }
+        let v = post_frame_json(app, id, &frame).await?;
         let w: Vec<f64> = v["weights"]
             .as_array()
             .map(|a| a.iter().filter_map(Value::as_f64).collect())
