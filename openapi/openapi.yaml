@@ -680,7 +680,15 @@ paths:
             x-head-pose: {schema: {type: string}, description: "Binary output of one frame: the head pose as JSON (rotation [x, y, z, w], translation, scale), as in a JSON answer; the other stats are x-iterations, x-solve-ms, x-max-move, x-converged and the rest, as for /frames."}
           content:
             application/json:
-              schema: {$ref: '#/components/schemas/TrackedFrame'}
+              schema:
+                description: 'One frame for an image body; a multipart batch (of any number of parts) answers `{"frames": [...]}` in order.'
+                oneOf:
+                  - {$ref: '#/components/schemas/TrackedFrame'}
+                  - type: object
+                    required: [frames]
+                    additionalProperties: false
+                    properties:
+                      frames: {type: array, items: {$ref: '#/components/schemas/TrackedFrame'}}
               example: {frame: 1, positions: [0.0, 0.0, 0.0], stats: {iterations: 1, max_move: 1.0e-6, max_feature_error: 2.0e-6, converged: true, solve_ms: 3.1}, points: [[231.2, 150.8]], status: [corrected], confidence: [0.97]}
             application/octet-stream:
               schema: {type: string, contentMediaType: application/octet-stream}
